@@ -1,0 +1,10 @@
+//! The Locus context service: it stores the pose events of a robot cell, learns
+//! stable poses and spatial constraints from them (paper Section III), and
+//! locates parts in point clouds cropped to those constraints (Section IV).
+//!
+//! Data flows one way: event → store → learner → constraints; cloud → segment
+//! → locate → detections → outcome → event. Only [`service`] knows gRPC.
+
+pub mod constraints;
+pub mod events;
+pub mod stable_pose;
