@@ -8,3 +8,4 @@
 pub mod constraints;
 pub mod events;
 pub mod stable_pose;
+pub mod store;

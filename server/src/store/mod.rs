@@ -1,0 +1,85 @@
+//! Durable storage: the event log and a few named blobs (the learner's
+//! snapshot, prepared models, the blacklist, declared settings).
+//!
+//! The domain talks to the narrow [`Store`] trait; [`SledStore`] is the one
+//! engine today. Writes reach it only through the [`writer`]'s group commit.
+
+mod codec;
+mod sled_store;
+pub mod writer;
+
+pub use sled_store::{SCHEMA_VERSION, SledStore};
+
+use crate::events::{EventId, ObjectType, PoseEvent, StoredEvent, Timestamp};
+
+/// Why the store failed.
+#[derive(Debug, thiserror::Error)]
+pub enum StoreError {
+    #[error(
+        "the store at {path} could not be opened: {reason}. If the service was stopped abruptly, \
+         restart it once more; if that fails, move the directory aside and restore the latest \
+         backup into a fresh one (see the README's runbook)"
+    )]
+    Open { path: String, reason: String },
+    #[error(
+        "the store at {path} has schema version {found}, this build reads version {expected}; \
+         run a build that matches it, or restore a backup into a fresh directory"
+    )]
+    SchemaVersion { path: String, found: u32, expected: u32 },
+    #[error("stored data is corrupt: {0}")]
+    Corrupt(String),
+    #[error("storage I/O failed: {0}")]
+    Io(String),
+    #[error("the store is shutting down")]
+    Closed,
+}
+
+/// A page of events, in id order.
+#[derive(Debug, Clone, Default)]
+pub struct EventPage {
+    pub events: Vec<StoredEvent>,
+    /// The id to continue after, when there may be more.
+    pub next_after: Option<EventId>,
+}
+
+/// Which events to list.
+#[derive(Debug, Clone, Default)]
+pub struct EventQuery {
+    pub object_type: Option<ObjectType>,
+    /// Only ids greater than this.
+    pub after: Option<EventId>,
+    /// time >= since.
+    pub since: Option<Timestamp>,
+    /// time < until.
+    pub until: Option<Timestamp>,
+    pub limit: usize,
+}
+
+/// The storage the domain needs. Implementations are internally synchronised.
+pub trait Store: Send + Sync + 'static {
+    /// Appends events with consecutive ids, durably (fsynced) before it
+    /// returns. Only the [`writer`] calls it, so ids are monotonic.
+    fn append(&self, events: &[PoseEvent]) -> Result<Vec<EventId>, StoreError>;
+    /// Events matching `query`, in id order.
+    fn list(&self, query: &EventQuery) -> Result<EventPage, StoreError>;
+    /// Calls `f` on every event with id > `after`, in id order (for replay).
+    fn for_each_after(
+        &self,
+        after: Option<EventId>,
+        f: &mut dyn FnMut(StoredEvent),
+    ) -> Result<u64, StoreError>;
+    fn last_event_id(&self) -> Option<EventId>;
+    fn event_count(&self) -> u64;
+    /// Deletes every event of `object_type`, durably; returns how many.
+    fn delete_object_type(&self, object_type: &ObjectType) -> Result<u64, StoreError>;
+    /// A named blob, e.g. `learner/snapshot` or `model/rotorcap`.
+    fn get_blob(&self, key: &str) -> Result<Option<Vec<u8>>, StoreError>;
+    /// Writes (or with `None` deletes) a named blob, durably.
+    fn put_blob(&self, key: &str, value: Option<&[u8]>) -> Result<(), StoreError>;
+    /// Blobs whose key starts with `prefix`, in key order.
+    fn blobs_with_prefix(&self, prefix: &str) -> Result<Vec<(String, Vec<u8>)>, StoreError>;
+    /// Bytes on disk.
+    fn size_on_disk(&self) -> u64;
+    /// Flushes and fsyncs everything (for shutdown).
+    fn sync(&self) -> Result<(), StoreError>;
+}

@@ -1,0 +1,159 @@
+//! The single writer: group commit of pose events.
+//!
+//! Every RPC that records events sends them here and waits. The writer thread
+//! takes every job waiting in the queue, appends them as one batch, flushes and
+//! fsyncs once, tells the [`CommitSink`] (the learner) in id order, and only
+//! then answers all of them. Durability costs one fsync per group, not per
+//! event, and there is exactly one flusher (sled #1308).
+
+use std::sync::Arc;
+use std::thread::JoinHandle;
+
+use tokio::sync::{mpsc, oneshot};
+
+use crate::events::{EventId, PoseEvent, StoredEvent};
+
+use super::{Store, StoreError};
+
+/// The most events one group commit takes.
+pub const MAX_GROUP_EVENTS: usize = 16_384;
+/// Jobs waiting before senders are made to wait (back-pressure).
+const QUEUE_DEPTH: usize = 65_536;
+
+/// Receives events once they are durable, in id order, on the writer thread.
+pub trait CommitSink: Send + 'static {
+    fn committed(&mut self, events: &[StoredEvent]);
+}
+
+impl<F: FnMut(&[StoredEvent]) + Send + 'static> CommitSink for F {
+    fn committed(&mut self, events: &[StoredEvent]) {
+        self(events);
+    }
+}
+
+type Reply = oneshot::Sender<Result<Vec<EventId>, StoreError>>;
+
+struct Job {
+    events: Vec<PoseEvent>,
+    reply: Reply,
+}
+
+/// A handle to the writer thread. Cloning shares the queue; the thread ends
+/// when every handle is dropped and the queue is drained.
+#[derive(Clone)]
+pub struct EventWriter {
+    tx: mpsc::Sender<Job>,
+}
+
+impl EventWriter {
+    /// Starts the writer thread.
+    pub fn spawn(store: Arc<dyn Store>, sink: impl CommitSink) -> (Self, JoinHandle<()>) {
+        let (tx, rx) = mpsc::channel(QUEUE_DEPTH);
+        let handle = std::thread::Builder::new()
+            .name("locus-writer".into())
+            .spawn(move || run(store, rx, sink))
+            .unwrap_or_else(|e| panic!("cannot start the writer thread: {e}"));
+        (Self { tx }, handle)
+    }
+
+    /// Appends `events` durably and returns their ids, in order.
+    pub async fn append(&self, events: Vec<PoseEvent>) -> Result<Vec<EventId>, StoreError> {
+        if events.is_empty() {
+            return Ok(Vec::new());
+        }
+        let (reply, rx) = oneshot::channel();
+        self.tx.send(Job { events, reply }).await.map_err(|_| StoreError::Closed)?;
+        rx.await.map_err(|_| StoreError::Closed)?
+    }
+}
+
+fn run(store: Arc<dyn Store>, mut rx: mpsc::Receiver<Job>, mut sink: impl CommitSink) {
+    let mut replies: Vec<(Reply, usize)> = Vec::new();
+    let mut batch: Vec<PoseEvent> = Vec::new();
+    while let Some(first) = rx.blocking_recv() {
+        let mut take = |mut job: Job, batch: &mut Vec<PoseEvent>| {
+            replies.push((job.reply, job.events.len()));
+            batch.append(&mut job.events);
+        };
+        take(first, &mut batch);
+        while batch.len() < MAX_GROUP_EVENTS {
+            match rx.try_recv() {
+                Ok(job) => take(job, &mut batch),
+                Err(_) => break,
+            }
+        }
+        match store.append(&batch) {
+            Ok(ids) => {
+                let stored: Vec<StoredEvent> = ids
+                    .iter()
+                    .zip(batch.drain(..))
+                    .map(|(&id, event)| StoredEvent { id, event })
+                    .collect();
+                sink.committed(&stored);
+                let mut offset = 0;
+                for (reply, len) in replies.drain(..) {
+                    let _ = reply.send(Ok(ids[offset..offset + len].to_vec()));
+                    offset += len;
+                }
+            }
+            Err(e) => {
+                tracing::error!(error = %e, events = batch.len(), "group commit failed");
+                batch.clear();
+                let msg = e.to_string();
+                for (reply, _) in replies.drain(..) {
+                    let _ = reply.send(Err(StoreError::Io(msg.clone())));
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::sync::Mutex;
+
+    use super::*;
+    use crate::events::{Action, ObjectType, Timestamp};
+    use crate::store::SledStore;
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn concurrent_appends_get_distinct_ids_and_the_sink_sees_id_order() {
+        let dir = tempfile::tempdir().unwrap();
+        let store: Arc<dyn Store> = Arc::new(SledStore::open(dir.path()).unwrap());
+        let seen = Arc::new(Mutex::new(Vec::new()));
+        let sink_seen = seen.clone();
+        let (writer, handle) = EventWriter::spawn(store.clone(), move |events: &[StoredEvent]| {
+            sink_seen.lock().unwrap().extend(events.iter().map(|e| e.id.0));
+        });
+        let mut tasks = Vec::new();
+        for task in 0..8 {
+            let writer = writer.clone();
+            tasks.push(tokio::spawn(async move {
+                let mut ids = Vec::new();
+                for i in 0..50 {
+                    let event = PoseEvent {
+                        object_type: ObjectType::try_new(format!("t{task}")).unwrap(),
+                        world_from_object: nalgebra::Isometry3::identity(),
+                        action: Action::Observe,
+                        time: Timestamp(i),
+                        source: String::new(),
+                    };
+                    ids.extend(writer.append(vec![event]).await.unwrap());
+                }
+                ids
+            }));
+        }
+        let mut all = Vec::new();
+        for t in tasks {
+            let ids = t.await.unwrap();
+            assert!(ids.windows(2).all(|w| w[0] < w[1]), "one client's ids must increase");
+            all.extend(ids.into_iter().map(|id| id.0));
+        }
+        drop(writer);
+        handle.join().unwrap();
+        all.sort_unstable();
+        assert_eq!(all, (1..=400).collect::<Vec<u64>>());
+        assert_eq!(*seen.lock().unwrap(), (1..=400).collect::<Vec<u64>>());
+        assert_eq!(store.event_count(), 400);
+    }
+}
