@@ -1,1 +1,482 @@
-//! Client.
+//! A typed Rust client for the Locus service: every RPC of `locus.v1.Context`
+//! and `locus.v1.Perception`, health, and conversions between nalgebra and the
+//! wire types.
+
+use std::time::{Duration, SystemTime};
+
+use locus_proto::v1::context_client::ContextClient;
+use locus_proto::v1::perception_client::PerceptionClient;
+use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
+use tonic::transport::{Channel, Endpoint};
+use tonic_health::pb::health_check_response::ServingStatus;
+use tonic_health::pb::health_client::HealthClient;
+
+pub use locus_proto::v1 as pb;
+
+/// Why a client call failed.
+#[derive(Debug, thiserror::Error)]
+pub enum ClientError {
+    #[error("invalid server address {url}: {reason}")]
+    Address { url: String, reason: String },
+    #[error("cannot connect to {url}: {source}")]
+    Connect {
+        url: String,
+        source: tonic::transport::Error,
+    },
+    /// The server answered with an error status.
+    #[error("{}: {}", code_name(.0.code()), .0.message())]
+    Status(tonic::Status),
+    #[error("the server sent an invalid {what}")]
+    InvalidResponse { what: &'static str },
+}
+
+impl From<tonic::Status> for ClientError {
+    fn from(status: tonic::Status) -> Self {
+        ClientError::Status(status)
+    }
+}
+
+/// The canonical gRPC name of a status code, e.g. `INVALID_ARGUMENT`.
+#[must_use]
+pub fn code_name(code: tonic::Code) -> &'static str {
+    use tonic::Code;
+    match code {
+        Code::Ok => "OK",
+        Code::Cancelled => "CANCELLED",
+        Code::Unknown => "UNKNOWN",
+        Code::InvalidArgument => "INVALID_ARGUMENT",
+        Code::DeadlineExceeded => "DEADLINE_EXCEEDED",
+        Code::NotFound => "NOT_FOUND",
+        Code::AlreadyExists => "ALREADY_EXISTS",
+        Code::PermissionDenied => "PERMISSION_DENIED",
+        Code::ResourceExhausted => "RESOURCE_EXHAUSTED",
+        Code::FailedPrecondition => "FAILED_PRECONDITION",
+        Code::Aborted => "ABORTED",
+        Code::OutOfRange => "OUT_OF_RANGE",
+        Code::Unimplemented => "UNIMPLEMENTED",
+        Code::Internal => "INTERNAL",
+        Code::Unavailable => "UNAVAILABLE",
+        Code::DataLoss => "DATA_LOSS",
+        Code::Unauthenticated => "UNAUTHENTICATED",
+    }
+}
+
+pub type Result<T, E = ClientError> = std::result::Result<T, E>;
+
+/// The largest message the client sends or accepts (a VGA cloud is ~5 MB).
+pub const MAX_MESSAGE_BYTES: usize = 64 * 1024 * 1024;
+
+/// world_from_object → the wire pose (quaternion in x, y, z, w order).
+#[must_use]
+pub fn pose_from_isometry(pose: &Isometry3<f64>) -> pb::Pose {
+    let t = pose.translation.vector;
+    let q = pose.rotation.quaternion().coords;
+    pb::Pose {
+        position: Some(pb::Vec3 {
+            x: t.x,
+            y: t.y,
+            z: t.z,
+        }),
+        orientation: Some(pb::Quaternion {
+            x: q.x,
+            y: q.y,
+            z: q.z,
+            w: q.w,
+        }),
+    }
+}
+
+/// The wire pose → an isometry; `None` when a part is missing or the
+/// quaternion is zero.
+#[must_use]
+pub fn isometry_from_pose(pose: &pb::Pose) -> Option<Isometry3<f64>> {
+    let p = pose.position.as_ref()?;
+    let q = pose.orientation.as_ref()?;
+    let q = Quaternion::new(q.w, q.x, q.y, q.z);
+    if q.norm().is_nan() || q.norm() <= 0.0 {
+        return None;
+    }
+    Some(Isometry3::from_parts(
+        Translation3::new(p.x, p.y, p.z),
+        UnitQuaternion::new_normalize(q),
+    ))
+}
+
+/// A `SystemTime` as a protobuf timestamp.
+#[must_use]
+pub fn timestamp(t: SystemTime) -> prost_types::Timestamp {
+    let d = t.duration_since(SystemTime::UNIX_EPOCH).unwrap_or_default();
+    prost_types::Timestamp {
+        seconds: i64::try_from(d.as_secs()).unwrap_or(i64::MAX),
+        nanos: i32::try_from(d.subsec_nanos()).unwrap_or(0),
+    }
+}
+
+/// A protobuf timestamp as a `SystemTime` (clamped at the epoch).
+#[must_use]
+pub fn system_time(t: &prost_types::Timestamp) -> SystemTime {
+    let secs = u64::try_from(t.seconds).unwrap_or(0);
+    let nanos = u32::try_from(t.nanos).unwrap_or(0);
+    SystemTime::UNIX_EPOCH + Duration::new(secs, nanos)
+}
+
+/// A pose event to record.
+#[derive(Clone, Debug)]
+pub struct Event {
+    pub object_type: String,
+    pub world_from_object: Isometry3<f64>,
+    pub action: pb::Action,
+    /// `None`: the server stamps the time it receives the event.
+    pub time: Option<SystemTime>,
+    pub source: String,
+}
+
+impl Event {
+    #[must_use]
+    pub fn new(
+        object_type: impl Into<String>,
+        world_from_object: Isometry3<f64>,
+        action: pb::Action,
+    ) -> Self {
+        Self {
+            object_type: object_type.into(),
+            world_from_object,
+            action,
+            time: None,
+            source: String::new(),
+        }
+    }
+
+    #[must_use]
+    pub fn to_proto(&self) -> pb::PoseEvent {
+        pb::PoseEvent {
+            object_type: self.object_type.clone(),
+            pose: Some(pose_from_isometry(&self.world_from_object)),
+            action: self.action.into(),
+            time: self.time.map(timestamp),
+            source: self.source.clone(),
+        }
+    }
+}
+
+/// A connection to one Locus server. Cheap to clone: clones share the HTTP/2
+/// connection.
+#[derive(Clone, Debug)]
+pub struct LocusClient {
+    context: ContextClient<Channel>,
+    perception: PerceptionClient<Channel>,
+    health: HealthClient<Channel>,
+}
+
+impl LocusClient {
+    /// Connects to `url`, e.g. `http://127.0.0.1:50051`.
+    pub async fn connect(url: impl Into<String>) -> Result<Self> {
+        let url = url.into();
+        let endpoint = Endpoint::from_shared(url.clone())
+            .map_err(|e| ClientError::Address {
+                url: url.clone(),
+                reason: e.to_string(),
+            })?
+            .tcp_nodelay(true)
+            .connect_timeout(Duration::from_secs(5));
+        let channel = endpoint
+            .connect()
+            .await
+            .map_err(|source| ClientError::Connect { url, source })?;
+        Ok(Self::from_channel(channel))
+    }
+
+    /// Uses an existing channel.
+    #[must_use]
+    pub fn from_channel(channel: Channel) -> Self {
+        Self {
+            context: ContextClient::new(channel.clone())
+                .max_decoding_message_size(MAX_MESSAGE_BYTES)
+                .max_encoding_message_size(MAX_MESSAGE_BYTES),
+            perception: PerceptionClient::new(channel.clone())
+                .max_decoding_message_size(MAX_MESSAGE_BYTES)
+                .max_encoding_message_size(MAX_MESSAGE_BYTES),
+            health: HealthClient::new(channel),
+        }
+    }
+
+    /// The generated Context stub, for calls this wrapper does not cover.
+    pub fn context(&mut self) -> &mut ContextClient<Channel> {
+        &mut self.context
+    }
+
+    /// The generated Perception stub.
+    pub fn perception(&mut self) -> &mut PerceptionClient<Channel> {
+        &mut self.perception
+    }
+
+    /// `grpc.health.v1` status of the whole server (`service = ""`).
+    pub async fn health(&mut self) -> Result<ServingStatus> {
+        let response = self
+            .health
+            .check(tonic_health::pb::HealthCheckRequest {
+                service: String::new(),
+            })
+            .await?
+            .into_inner();
+        ServingStatus::try_from(response.status).map_err(|_| ClientError::InvalidResponse {
+            what: "health status",
+        })
+    }
+
+    pub async fn ping(&mut self) -> Result<String> {
+        Ok(self
+            .context
+            .ping(pb::PingRequest {})
+            .await?
+            .into_inner()
+            .version)
+    }
+
+    /// Records one event durably; returns its id.
+    pub async fn record_event(&mut self, event: &Event) -> Result<u64> {
+        let request = pb::RecordEventRequest {
+            event: Some(event.to_proto()),
+        };
+        Ok(self
+            .context
+            .record_event(request)
+            .await?
+            .into_inner()
+            .event_id)
+    }
+
+    /// Streams events for bulk import.
+    pub async fn record_events(&mut self, events: Vec<Event>) -> Result<pb::RecordEventsResponse> {
+        let stream = tokio_stream::iter(
+            events
+                .into_iter()
+                .map(|e| pb::RecordEventRequest {
+                    event: Some(e.to_proto()),
+                })
+                .collect::<Vec<_>>(),
+        );
+        Ok(self.context.record_events(stream).await?.into_inner())
+    }
+
+    /// One page of events.
+    pub async fn list_events(
+        &mut self,
+        object_type: Option<&str>,
+        page_size: u32,
+        page_token: &str,
+    ) -> Result<pb::ListEventsResponse> {
+        let request = pb::ListEventsRequest {
+            object_type: object_type.unwrap_or_default().to_owned(),
+            page_size,
+            page_token: page_token.to_owned(),
+            since: None,
+            until: None,
+        };
+        Ok(self.context.list_events(request).await?.into_inner())
+    }
+
+    /// Every event, following page tokens.
+    pub async fn list_all_events(
+        &mut self,
+        object_type: Option<&str>,
+    ) -> Result<Vec<pb::StoredEvent>> {
+        let mut all = Vec::new();
+        let mut token = String::new();
+        loop {
+            let page = self.list_events(object_type, 1000, &token).await?;
+            all.extend(page.events);
+            if page.next_page_token.is_empty() {
+                return Ok(all);
+            }
+            token = page.next_page_token;
+        }
+    }
+
+    pub async fn list_constraints(
+        &mut self,
+        object_type: Option<&str>,
+        kind: pb::ConstraintKind,
+        include_retired: bool,
+    ) -> Result<Vec<pb::Constraint>> {
+        let request = pb::ListConstraintsRequest {
+            object_type: object_type.unwrap_or_default().to_owned(),
+            kind: kind.into(),
+            include_retired,
+        };
+        Ok(self
+            .context
+            .list_constraints(request)
+            .await?
+            .into_inner()
+            .constraints)
+    }
+
+    pub async fn stable_poses(&mut self, object_type: &str) -> Result<Vec<pb::StablePose>> {
+        let request = pb::GetStablePosesRequest {
+            object_type: object_type.to_owned(),
+        };
+        Ok(self
+            .context
+            .get_stable_poses(request)
+            .await?
+            .into_inner()
+            .stable_poses)
+    }
+
+    /// A stream of constraint changes.
+    pub async fn watch_constraints(
+        &mut self,
+        object_type: Option<&str>,
+        send_initial: bool,
+    ) -> Result<tonic::Streaming<pb::ConstraintChange>> {
+        let request = pb::WatchConstraintsRequest {
+            object_type: object_type.unwrap_or_default().to_owned(),
+            send_initial,
+        };
+        Ok(self.context.watch_constraints(request).await?.into_inner())
+    }
+
+    pub async fn declare_constraint(
+        &mut self,
+        constraint: pb::Constraint,
+    ) -> Result<pb::Constraint> {
+        let request = pb::DeclareConstraintRequest {
+            constraint: Some(constraint),
+        };
+        self.context
+            .declare_constraint(request)
+            .await?
+            .into_inner()
+            .constraint
+            .ok_or(ClientError::InvalidResponse {
+                what: "DeclareConstraintResponse",
+            })
+    }
+
+    pub async fn forget_object(&mut self, object_type: &str) -> Result<pb::ForgetObjectResponse> {
+        let request = pb::ForgetObjectRequest {
+            object_type: object_type.to_owned(),
+        };
+        Ok(self.context.forget_object(request).await?.into_inner())
+    }
+
+    /// Sets ε for an object type; returns the value in force.
+    pub async fn configure_object(&mut self, object_type: &str, epsilon: f64) -> Result<f64> {
+        let request = pb::ConfigureObjectRequest {
+            object_type: object_type.to_owned(),
+            epsilon,
+        };
+        Ok(self
+            .context
+            .configure_object(request)
+            .await?
+            .into_inner()
+            .epsilon)
+    }
+
+    pub async fn register_model(
+        &mut self,
+        object_type: &str,
+        mesh: Vec<u8>,
+        format: pb::MeshFormat,
+        units: pb::LengthUnit,
+    ) -> Result<pb::ModelInfo> {
+        let request = pb::RegisterModelRequest {
+            object_type: object_type.to_owned(),
+            mesh,
+            format: format.into(),
+            units: units.into(),
+        };
+        self.perception
+            .register_model(request)
+            .await?
+            .into_inner()
+            .model
+            .ok_or(ClientError::InvalidResponse {
+                what: "RegisterModelResponse",
+            })
+    }
+
+    pub async fn list_models(&mut self) -> Result<Vec<pb::ModelInfo>> {
+        Ok(self
+            .perception
+            .list_models(pb::ListModelsRequest {})
+            .await?
+            .into_inner()
+            .models)
+    }
+
+    pub async fn segment(&mut self, request: pb::SegmentRequest) -> Result<pb::SegmentResponse> {
+        Ok(self.perception.segment(request).await?.into_inner())
+    }
+
+    pub async fn locate(&mut self, request: pb::LocateRequest) -> Result<pb::LocateResponse> {
+        Ok(self.perception.locate(request).await?.into_inner())
+    }
+
+    pub async fn report_outcome(
+        &mut self,
+        request: pb::ReportOutcomeRequest,
+    ) -> Result<pb::ReportOutcomeResponse> {
+        Ok(self.perception.report_outcome(request).await?.into_inner())
+    }
+}
+
+/// Packs sensor-frame points as a PointCloud2-layout cloud (point_step 12).
+#[must_use]
+pub fn point_cloud(points: &[[f32; 3]], width: u32, height: u32, frame_id: &str) -> pb::PointCloud {
+    let mut data = Vec::with_capacity(points.len() * 12);
+    for p in points {
+        for c in p {
+            data.extend_from_slice(&c.to_le_bytes());
+        }
+    }
+    pb::PointCloud {
+        data,
+        point_step: 12,
+        width,
+        height,
+        frame_id: frame_id.to_owned(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn isometry_round_trips_through_the_wire_pose() {
+        let iso = Isometry3::new(
+            nalgebra::Vector3::new(0.1, -0.2, 0.9),
+            nalgebra::Vector3::new(0.3, -0.1, 1.2),
+        );
+        let back = isometry_from_pose(&pose_from_isometry(&iso)).unwrap();
+        assert!((back.translation.vector - iso.translation.vector).norm() < 1e-12);
+        assert!(back.rotation.angle_to(&iso.rotation) < 1e-12);
+    }
+
+    #[test]
+    fn zero_quaternion_is_not_a_pose() {
+        let pose = pb::Pose {
+            position: Some(pb::Vec3 {
+                x: 0.0,
+                y: 0.0,
+                z: 0.0,
+            }),
+            orientation: Some(pb::Quaternion {
+                x: 0.0,
+                y: 0.0,
+                z: 0.0,
+                w: 0.0,
+            }),
+        };
+        assert!(isometry_from_pose(&pose).is_none());
+    }
+
+    #[test]
+    fn timestamps_round_trip() {
+        let t = SystemTime::UNIX_EPOCH + Duration::new(1_765_000_000, 5);
+        assert_eq!(system_time(&timestamp(t)), t);
+    }
+}

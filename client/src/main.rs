@@ -1,1 +1,552 @@
-fn main() {}
+//! `locus`: the command line for people at the cell.
+
+use std::process::ExitCode;
+
+use anyhow::{Context as _, bail};
+use clap::{Parser, Subcommand, ValueEnum};
+use locus_client::{Event, LocusClient, pb};
+use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
+
+#[derive(Parser)]
+#[command(
+    name = "locus",
+    version,
+    about = "Talk to a Locus server from the cell"
+)]
+struct Cli {
+    /// The server's URL.
+    #[arg(
+        long,
+        global = true,
+        env = "LOCUS_SERVER",
+        default_value = "http://127.0.0.1:50051"
+    )]
+    server: String,
+    /// Print JSON instead of a table.
+    #[arg(long, global = true)]
+    json: bool,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Is the server serving? Exit 0 when it is (a container HEALTHCHECK).
+    Health,
+    /// Round-trip time of a no-op RPC.
+    Ping,
+    /// Pose events.
+    #[command(subcommand)]
+    Events(EventsCommand),
+    /// Learned and declared constraints.
+    #[command(subcommand)]
+    Constraints(ConstraintsCommand),
+    /// Learned stable poses of an object type.
+    StablePoses {
+        #[arg(long = "type")]
+        object_type: String,
+    },
+    /// CAD models.
+    #[command(subcommand)]
+    Models(ModelsCommand),
+}
+
+#[derive(Subcommand)]
+enum EventsCommand {
+    /// Record one pose event.
+    Record {
+        #[arg(long = "type")]
+        object_type: String,
+        /// x,y,z in metres, world frame.
+        #[arg(long, value_parser = parse_floats::<3>, allow_hyphen_values = true)]
+        position: [f64; 3],
+        /// Quaternion x,y,z,w.
+        #[arg(long, value_parser = parse_floats::<4>, allow_hyphen_values = true, default_value = "0,0,0,1")]
+        orientation: [f64; 4],
+        #[arg(long, value_enum)]
+        action: ActionArg,
+        #[arg(long, default_value = "locus-cli")]
+        source: String,
+    },
+    /// List stored events, oldest first.
+    List {
+        #[arg(long = "type")]
+        object_type: Option<String>,
+        /// At most this many (all pages are followed up to it).
+        #[arg(long, default_value_t = 50)]
+        limit: usize,
+    },
+}
+
+#[derive(Subcommand)]
+enum ConstraintsCommand {
+    /// List constraints.
+    List {
+        #[arg(long = "type")]
+        object_type: Option<String>,
+        #[arg(long, value_enum)]
+        kind: Option<KindArg>,
+        /// Also show retired constraints.
+        #[arg(long)]
+        retired: bool,
+    },
+}
+
+#[derive(Subcommand)]
+enum ModelsCommand {
+    /// Upload an STL or PLY mesh for an object type.
+    Register {
+        #[arg(long = "type")]
+        object_type: String,
+        #[arg(long)]
+        file: std::path::PathBuf,
+        /// Units of the file's coordinates.
+        #[arg(long, value_enum, default_value = "m")]
+        units: UnitsArg,
+    },
+    /// List registered models.
+    List,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum ActionArg {
+    Pick,
+    Place,
+    Observe,
+    Teleop,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum KindArg {
+    Point,
+    Belt,
+    Table,
+    Fixture,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum UnitsArg {
+    M,
+    Mm,
+}
+
+fn parse_floats<const N: usize>(s: &str) -> Result<[f64; N], String> {
+    let parts: Vec<&str> = s.split(',').map(str::trim).collect();
+    if parts.len() != N {
+        return Err(format!(
+            "expected {N} comma-separated numbers, got {}",
+            parts.len()
+        ));
+    }
+    let mut out = [0.0; N];
+    for (slot, p) in out.iter_mut().zip(parts) {
+        *slot = p.parse().map_err(|e| format!("{p:?}: {e}"))?;
+    }
+    Ok(out)
+}
+
+fn kind_name(kind: i32) -> &'static str {
+    match pb::ConstraintKind::try_from(kind) {
+        Ok(pb::ConstraintKind::Point) => "point",
+        Ok(pb::ConstraintKind::Belt) => "belt",
+        Ok(pb::ConstraintKind::Table) => "table",
+        Ok(pb::ConstraintKind::Fixture) => "fixture",
+        _ => "?",
+    }
+}
+
+fn action_name(action: i32) -> &'static str {
+    match pb::Action::try_from(action) {
+        Ok(pb::Action::Pick) => "pick",
+        Ok(pb::Action::Place) => "place",
+        Ok(pb::Action::Observe) => "observe",
+        Ok(pb::Action::Teleop) => "teleop",
+        _ => "?",
+    }
+}
+
+fn v3(v: &Option<pb::Vec3>) -> String {
+    v.as_ref().map_or_else(
+        || "-".into(),
+        |v| format!("({:.3}, {:.3}, {:.3})", v.x, v.y, v.z),
+    )
+}
+
+fn time(t: &Option<prost_types::Timestamp>) -> String {
+    t.as_ref().map_or_else(
+        || "-".into(),
+        |t| format!("{}.{:03}", t.seconds, t.nanos / 1_000_000),
+    )
+}
+
+/// Prints rows as aligned columns.
+fn table(header: &[&str], rows: &[Vec<String>]) {
+    let mut widths: Vec<usize> = header.iter().map(|h| h.len()).collect();
+    for row in rows {
+        for (w, cell) in widths.iter_mut().zip(row) {
+            *w = (*w).max(cell.chars().count());
+        }
+    }
+    let line = |cells: Vec<String>| {
+        let parts: Vec<String> = cells
+            .iter()
+            .zip(&widths)
+            .map(|(c, w)| format!("{c:<w$}"))
+            .collect();
+        println!("{}", parts.join("  ").trim_end());
+    };
+    line(header.iter().map(|h| h.to_string()).collect());
+    for row in rows {
+        line(row.clone());
+    }
+}
+
+fn geometry(c: &pb::Constraint) -> String {
+    use pb::constraint::Geometry;
+    match &c.geometry {
+        Some(Geometry::Point(p)) => format!("centre {}", v3(&p.center)),
+        Some(Geometry::Belt(b)) => format!(
+            "through {} along {}, t in [{:.3}, {:.3}] m",
+            v3(&b.point),
+            v3(&b.direction),
+            b.t_min,
+            b.t_max
+        ),
+        Some(Geometry::Table(t)) => format!(
+            "through {} normal {}, {:.2} x {:.2} m",
+            v3(&t.point),
+            v3(&t.normal),
+            t.u_max - t.u_min,
+            t.w_max - t.w_min
+        ),
+        Some(Geometry::Fixture(f)) => {
+            let occupied = f.slots.iter().filter(|s| s.occupied).count();
+            format!(
+                "origin {} spans {} {}, {}x{} slots, {occupied} occupied",
+                v3(&f.origin),
+                v3(&f.span1),
+                v3(&f.span2),
+                f.n_max - f.n_min + 1,
+                f.m_max - f.m_min + 1
+            )
+        }
+        None => "-".into(),
+    }
+}
+
+async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
+    let mut client = LocusClient::connect(cli.server.clone()).await?;
+    match cli.command {
+        Command::Health => {
+            let status = client.health().await?;
+            let serving = status == tonic_health::pb::health_check_response::ServingStatus::Serving;
+            if cli.json {
+                println!("{}", serde_json::json!({ "status": status.as_str_name() }));
+            } else {
+                println!("{}", status.as_str_name());
+            }
+            return Ok(if serving {
+                ExitCode::SUCCESS
+            } else {
+                ExitCode::FAILURE
+            });
+        }
+        Command::Ping => {
+            let start = std::time::Instant::now();
+            let version = client.ping().await?;
+            let ms = start.elapsed().as_secs_f64() * 1e3;
+            if cli.json {
+                println!(
+                    "{}",
+                    serde_json::json!({ "version": version, "rtt_ms": ms })
+                );
+            } else {
+                println!("locus-server {version}: {ms:.2} ms");
+            }
+        }
+        Command::Events(EventsCommand::Record {
+            object_type,
+            position,
+            orientation,
+            action,
+            source,
+        }) => {
+            let [x, y, z, w] = orientation;
+            let q = Quaternion::new(w, x, y, z);
+            if q.norm().is_nan() || q.norm() <= 0.0 {
+                bail!("--orientation must not be zero");
+            }
+            // The server checks |q| ≈ 1; send what was given so it can.
+            let pose = Isometry3::from_parts(
+                Translation3::new(position[0], position[1], position[2]),
+                UnitQuaternion::new_unchecked(q),
+            );
+            let action = match action {
+                ActionArg::Pick => pb::Action::Pick,
+                ActionArg::Place => pb::Action::Place,
+                ActionArg::Observe => pb::Action::Observe,
+                ActionArg::Teleop => pb::Action::Teleop,
+            };
+            let mut event = Event::new(object_type, pose, action);
+            event.source = source;
+            let id = client.record_event(&event).await?;
+            if cli.json {
+                println!("{}", serde_json::json!({ "event_id": id }));
+            } else {
+                println!("recorded event {id}");
+            }
+        }
+        Command::Events(EventsCommand::List { object_type, limit }) => {
+            let mut events = Vec::new();
+            let mut token = String::new();
+            while events.len() < limit {
+                let page_size = u32::try_from((limit - events.len()).min(1000)).unwrap_or(1000);
+                let page = client
+                    .list_events(object_type.as_deref(), page_size, &token)
+                    .await?;
+                events.extend(page.events);
+                if page.next_page_token.is_empty() {
+                    break;
+                }
+                token = page.next_page_token;
+            }
+            if cli.json {
+                let rows: Vec<_> = events
+                    .iter()
+                    .map(|e| {
+                        let ev = e.event.clone().unwrap_or_default();
+                        let pose = ev.pose.unwrap_or_default();
+                        let p = pose.position.unwrap_or_default();
+                        let q = pose.orientation.unwrap_or_default();
+                        serde_json::json!({
+                            "event_id": e.event_id, "object_type": ev.object_type,
+                            "action": action_name(ev.action), "position": [p.x, p.y, p.z],
+                            "orientation": [q.x, q.y, q.z, q.w],
+                            "time": ev.time.map(|t| t.seconds as f64 + f64::from(t.nanos) * 1e-9),
+                            "source": ev.source,
+                        })
+                    })
+                    .collect();
+                println!("{}", serde_json::to_string_pretty(&rows)?);
+            } else {
+                let rows: Vec<Vec<String>> = events
+                    .iter()
+                    .map(|e| {
+                        let ev = e.event.clone().unwrap_or_default();
+                        let pose = ev.pose.unwrap_or_default();
+                        let q = pose.orientation.unwrap_or_default();
+                        vec![
+                            e.event_id.to_string(),
+                            ev.object_type,
+                            action_name(ev.action).into(),
+                            v3(&pose.position),
+                            format!("({:.3}, {:.3}, {:.3}, {:.3})", q.x, q.y, q.z, q.w),
+                            time(&ev.time),
+                            ev.source,
+                        ]
+                    })
+                    .collect();
+                table(
+                    &[
+                        "ID",
+                        "TYPE",
+                        "ACTION",
+                        "POSITION (m)",
+                        "ORIENTATION (xyzw)",
+                        "TIME (s)",
+                        "SOURCE",
+                    ],
+                    &rows,
+                );
+            }
+        }
+        Command::Constraints(ConstraintsCommand::List {
+            object_type,
+            kind,
+            retired,
+        }) => {
+            let kind = match kind {
+                None => pb::ConstraintKind::Unspecified,
+                Some(KindArg::Point) => pb::ConstraintKind::Point,
+                Some(KindArg::Belt) => pb::ConstraintKind::Belt,
+                Some(KindArg::Table) => pb::ConstraintKind::Table,
+                Some(KindArg::Fixture) => pb::ConstraintKind::Fixture,
+            };
+            let constraints = client
+                .list_constraints(object_type.as_deref(), kind, retired)
+                .await?;
+            if cli.json {
+                let rows: Vec<_> = constraints
+                    .iter()
+                    .map(|c| {
+                        serde_json::json!({
+                            "id": c.id, "object_type": c.object_type, "kind": kind_name(c.kind),
+                            "structured": c.structured, "stable_pose_id": c.structured.then_some(c.stable_pose_id),
+                            "epsilon": c.epsilon, "support": c.support, "rms_residual": c.rms_residual,
+                            "origin": if c.origin == pb::ConstraintOrigin::Declared as i32 { "declared" } else { "learned" },
+                            "geometry": geometry(c),
+                        })
+                    })
+                    .collect();
+                println!("{}", serde_json::to_string_pretty(&rows)?);
+            } else {
+                let rows: Vec<Vec<String>> = constraints
+                    .iter()
+                    .map(|c| {
+                        vec![
+                            c.id.clone(),
+                            kind_name(c.kind).into(),
+                            if c.structured {
+                                format!("pose {}", c.stable_pose_id)
+                            } else {
+                                "any".into()
+                            },
+                            format!("{:.3}", c.epsilon),
+                            c.support.to_string(),
+                            format!("{:.1}", c.rms_residual * 1e3),
+                            if c.origin == pb::ConstraintOrigin::Declared as i32 {
+                                "declared"
+                            } else {
+                                "learned"
+                            }
+                            .into(),
+                            geometry(c),
+                        ]
+                    })
+                    .collect();
+                table(
+                    &[
+                        "ID",
+                        "KIND",
+                        "STABLE POSE",
+                        "EPS (m)",
+                        "SUPPORT",
+                        "RMS (mm)",
+                        "ORIGIN",
+                        "GEOMETRY",
+                    ],
+                    &rows,
+                );
+            }
+        }
+        Command::StablePoses { object_type } => {
+            let poses = client.stable_poses(&object_type).await?;
+            if cli.json {
+                let rows: Vec<_> = poses
+                    .iter()
+                    .map(|p| {
+                        let u = p.axis_in_object.unwrap_or_default();
+                        let n = p.support_normal.unwrap_or_default();
+                        serde_json::json!({
+                            "id": p.id, "axis_in_object": [u.x, u.y, u.z], "support_normal": [n.x, n.y, n.z],
+                            "normal_estimated": p.normal_estimated, "count": p.count, "spread_rad": p.spread,
+                        })
+                    })
+                    .collect();
+                println!("{}", serde_json::to_string_pretty(&rows)?);
+            } else {
+                let rows: Vec<Vec<String>> = poses
+                    .iter()
+                    .map(|p| {
+                        vec![
+                            p.id.to_string(),
+                            v3(&p.axis_in_object),
+                            format!(
+                                "{}{}",
+                                v3(&p.support_normal),
+                                if p.normal_estimated { "" } else { " (assumed)" }
+                            ),
+                            p.count.to_string(),
+                            format!("{:.2}", p.spread.to_degrees()),
+                        ]
+                    })
+                    .collect();
+                table(
+                    &[
+                        "ID",
+                        "AXIS IN OBJECT (u)",
+                        "SUPPORT NORMAL (n)",
+                        "COUNT",
+                        "SPREAD (deg)",
+                    ],
+                    &rows,
+                );
+            }
+        }
+        Command::Models(ModelsCommand::Register {
+            object_type,
+            file,
+            units,
+        }) => {
+            let bytes =
+                std::fs::read(&file).with_context(|| format!("reading {}", file.display()))?;
+            let units = match units {
+                UnitsArg::M => pb::LengthUnit::Metres,
+                UnitsArg::Mm => pb::LengthUnit::Millimetres,
+            };
+            let model = client
+                .register_model(&object_type, bytes, pb::MeshFormat::Unspecified, units)
+                .await?;
+            print_models(&[model], cli.json)?;
+        }
+        Command::Models(ModelsCommand::List) => {
+            let models = client.list_models().await?;
+            print_models(&models, cli.json)?;
+        }
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+fn print_models(models: &[pb::ModelInfo], json: bool) -> anyhow::Result<()> {
+    if json {
+        let rows: Vec<_> = models
+            .iter()
+            .map(|m| {
+                serde_json::json!({
+                    "object_type": m.object_type, "diameter": m.diameter, "triangles": m.triangles,
+                    "surface_points": m.surface_points, "voting_points": m.voting_points,
+                    "preparation_ms": m.preparation_ms,
+                })
+            })
+            .collect();
+        println!("{}", serde_json::to_string_pretty(&rows)?);
+    } else {
+        let rows: Vec<Vec<String>> = models
+            .iter()
+            .map(|m| {
+                vec![
+                    m.object_type.clone(),
+                    format!("{:.1}", m.diameter * 1e3),
+                    m.triangles.to_string(),
+                    m.surface_points.to_string(),
+                    m.voting_points.to_string(),
+                    format!("{:.0}", m.preparation_ms),
+                ]
+            })
+            .collect();
+        table(
+            &[
+                "TYPE",
+                "DIAMETER (mm)",
+                "TRIANGLES",
+                "SURFACE PTS",
+                "VOTING PTS",
+                "PREP (ms)",
+            ],
+            &rows,
+        );
+    }
+    Ok(())
+}
+
+#[tokio::main(flavor = "current_thread")]
+async fn main() -> ExitCode {
+    let cli = Cli::parse();
+    match run(cli).await {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("locus: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}

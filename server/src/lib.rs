@@ -5,7 +5,10 @@
 //! Data flows one way: event → store → learner → constraints; cloud → segment
 //! → locate → detections → outcome → event. Only [`service`] knows gRPC.
 
+pub mod config;
 pub mod constraints;
+pub mod engine;
 pub mod events;
+pub mod service;
 pub mod stable_pose;
 pub mod store;

@@ -22,9 +22,9 @@ pub fn event_key(id: EventId) -> [u8; 8] {
 }
 
 pub fn decode_key(key: &[u8]) -> Result<EventId, StoreError> {
-    let bytes: [u8; 8] = key
-        .try_into()
-        .map_err(|_| StoreError::Corrupt(format!("event key of {} bytes, expected 8", key.len())))?;
+    let bytes: [u8; 8] = key.try_into().map_err(|_| {
+        StoreError::Corrupt(format!("event key of {} bytes, expected 8", key.len()))
+    })?;
     Ok(EventId(u64::from_be_bytes(bytes)))
 }
 
@@ -53,7 +53,10 @@ struct Reader<'a> {
 impl<'a> Reader<'a> {
     fn take(&mut self, n: usize) -> Result<&'a [u8], StoreError> {
         if self.bytes.len() < n {
-            return Err(StoreError::Corrupt(format!("event {} is truncated", self.id.0)));
+            return Err(StoreError::Corrupt(format!(
+                "event {} is truncated",
+                self.id.0
+            )));
         }
         let (head, tail) = self.bytes.split_at(n);
         self.bytes = tail;
@@ -78,8 +81,9 @@ impl<'a> Reader<'a> {
 pub fn decode_event(id: EventId, bytes: &[u8]) -> Result<StoredEvent, StoreError> {
     let mut r = Reader { bytes, id };
     let [code] = r.array::<1>()?;
-    let action = Action::from_code(code)
-        .ok_or_else(|| StoreError::Corrupt(format!("event {} has unknown action code {code}", id.0)))?;
+    let action = Action::from_code(code).ok_or_else(|| {
+        StoreError::Corrupt(format!("event {} has unknown action code {code}", id.0))
+    })?;
     let time = Timestamp(i64::from_le_bytes(r.array()?));
     let mut v = [0.0; 7];
     for slot in &mut v {
@@ -94,7 +98,13 @@ pub fn decode_event(id: EventId, bytes: &[u8]) -> Result<StoredEvent, StoreError
     );
     Ok(StoredEvent {
         id,
-        event: PoseEvent { object_type, world_from_object, action, time, source },
+        event: PoseEvent {
+            object_type,
+            world_from_object,
+            action,
+            time,
+            source,
+        },
     })
 }
 
@@ -115,7 +125,8 @@ mod tests {
     fn event_round_trips_bit_for_bit() {
         let event = PoseEvent {
             object_type: ObjectType::try_new("rotorcap").unwrap(),
-            world_from_object: try_pose([0.1, -2.5, 0.75], [0.0, 0.0, 0.3826834, 0.9238795]).unwrap(),
+            world_from_object: try_pose([0.1, -2.5, 0.75], [0.0, 0.0, 0.3826834, 0.9238795])
+                .unwrap(),
             action: Action::Place,
             time: Timestamp(1_700_000_000_123_456_789),
             source: "cell-1".into(),

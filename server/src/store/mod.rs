@@ -25,7 +25,11 @@ pub enum StoreError {
         "the store at {path} has schema version {found}, this build reads version {expected}; \
          run a build that matches it, or restore a backup into a fresh directory"
     )]
-    SchemaVersion { path: String, found: u32, expected: u32 },
+    SchemaVersion {
+        path: String,
+        found: u32,
+        expected: u32,
+    },
     #[error("stored data is corrupt: {0}")]
     Corrupt(String),
     #[error("storage I/O failed: {0}")]

@@ -55,12 +55,17 @@ impl SledStore {
             Err(first) => {
                 let moved = move_aside_unfinished_snapshots(&path);
                 if moved == 0 {
-                    return Err(StoreError::Open { path: shown, reason: first.to_string() });
+                    return Err(StoreError::Open {
+                        path: shown,
+                        reason: first.to_string(),
+                    });
                 }
                 tracing::warn!(path = %shown, moved, error = %first,
                     "sled refused to open; moved unfinished snapshot files aside and retried");
-                Self::open_db(&path)
-                    .map_err(|e| StoreError::Open { path: shown.clone(), reason: e.to_string() })?
+                Self::open_db(&path).map_err(|e| StoreError::Open {
+                    path: shown.clone(),
+                    reason: e.to_string(),
+                })?
             }
         };
         let meta = db.open_tree("meta").map_err(io)?;
@@ -78,7 +83,8 @@ impl SledStore {
                 }
             }
             None => {
-                meta.insert(META_SCHEMA, &SCHEMA_VERSION.to_le_bytes()).map_err(io)?;
+                meta.insert(META_SCHEMA, &SCHEMA_VERSION.to_le_bytes())
+                    .map_err(io)?;
             }
         }
         let events = db.open_tree("events").map_err(io)?;
@@ -133,17 +139,23 @@ impl SledStore {
         for entry in std::fs::read_dir(&self.path).map_err(io)? {
             let entry = entry.map_err(io)?;
             if entry.file_type().map_err(io)?.is_file() {
-                File::open(entry.path()).and_then(|f| f.sync_all()).map_err(io)?;
+                File::open(entry.path())
+                    .and_then(|f| f.sync_all())
+                    .map_err(io)?;
             }
         }
-        File::open(&self.path).and_then(|d| d.sync_all()).map_err(io)?;
+        File::open(&self.path)
+            .and_then(|d| d.sync_all())
+            .map_err(io)?;
         Ok(())
     }
 }
 
 /// Renames `snap.*.generating` files to `*.aside`; returns how many.
 fn move_aside_unfinished_snapshots(path: &Path) -> usize {
-    let Ok(entries) = std::fs::read_dir(path) else { return 0 };
+    let Ok(entries) = std::fs::read_dir(path) else {
+        return 0;
+    };
     let mut moved = 0;
     for entry in entries.flatten() {
         let name = entry.file_name().to_string_lossy().into_owned();
@@ -172,7 +184,8 @@ impl Store for SledStore {
         }
         self.events.apply_batch(batch).map_err(io)?;
         self.flush_and_fsync()?;
-        self.next_id.store(first + events.len() as u64, Ordering::Release);
+        self.next_id
+            .store(first + events.len() as u64, Ordering::Release);
         self.count.fetch_add(events.len() as u64, Ordering::AcqRel);
         Ok(ids)
     }
@@ -244,7 +257,11 @@ impl Store for SledStore {
     }
 
     fn get_blob(&self, key: &str) -> Result<Option<Vec<u8>>, StoreError> {
-        Ok(self.blobs.get(key.as_bytes()).map_err(io)?.map(|v| v.to_vec()))
+        Ok(self
+            .blobs
+            .get(key.as_bytes())
+            .map_err(io)?
+            .map(|v| v.to_vec()))
     }
 
     fn put_blob(&self, key: &str, value: Option<&[u8]>) -> Result<(), StoreError> {
@@ -296,26 +313,53 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         {
             let store = SledStore::open(dir.path()).unwrap();
-            let ids = store.append(&[event("a", 0.0, 1), event("b", 1.0, 2)]).unwrap();
+            let ids = store
+                .append(&[event("a", 0.0, 1), event("b", 1.0, 2)])
+                .unwrap();
             assert_eq!(ids, vec![EventId(1), EventId(2)]);
         }
         let store = SledStore::open(dir.path()).unwrap();
         assert_eq!(store.last_event_id(), Some(EventId(2)));
-        let ids = store.append(&[event("a", 2.0, 3), event("a", 3.0, 4)]).unwrap();
+        let ids = store
+            .append(&[event("a", 2.0, 3), event("a", 3.0, 4)])
+            .unwrap();
         assert_eq!(ids, vec![EventId(3), EventId(4)]);
         assert_eq!(store.event_count(), 4);
 
-        let q = EventQuery { object_type: Some(ObjectType::try_new("a").unwrap()), limit: 2, ..Default::default() };
+        let q = EventQuery {
+            object_type: Some(ObjectType::try_new("a").unwrap()),
+            limit: 2,
+            ..Default::default()
+        };
         let page = store.list(&q).unwrap();
         let got: Vec<u64> = page.events.iter().map(|e| e.id.0).collect();
         assert_eq!(got, vec![1, 3]);
         assert_eq!(page.next_after, Some(EventId(3)));
-        let page = store.list(&EventQuery { after: page.next_after, ..q.clone() }).unwrap();
-        assert_eq!(page.events.iter().map(|e| e.id.0).collect::<Vec<_>>(), vec![4]);
+        let page = store
+            .list(&EventQuery {
+                after: page.next_after,
+                ..q.clone()
+            })
+            .unwrap();
+        assert_eq!(
+            page.events.iter().map(|e| e.id.0).collect::<Vec<_>>(),
+            vec![4]
+        );
         assert_eq!(page.next_after, None);
 
-        let windowed = EventQuery { since: Some(Timestamp(2)), until: Some(Timestamp(4)), limit: 10, ..Default::default() };
-        let ids: Vec<u64> = store.list(&windowed).unwrap().events.iter().map(|e| e.id.0).collect();
+        let windowed = EventQuery {
+            since: Some(Timestamp(2)),
+            until: Some(Timestamp(4)),
+            limit: 10,
+            ..Default::default()
+        };
+        let ids: Vec<u64> = store
+            .list(&windowed)
+            .unwrap()
+            .events
+            .iter()
+            .map(|e| e.id.0)
+            .collect();
         assert_eq!(ids, vec![2, 3]);
     }
 
@@ -329,7 +373,17 @@ mod tests {
             store.sync().unwrap();
         }
         let err = SledStore::open(dir.path()).err().unwrap();
-        assert!(matches!(err, StoreError::SchemaVersion { found: 99, expected: 1, .. }), "{err}");
+        assert!(
+            matches!(
+                err,
+                StoreError::SchemaVersion {
+                    found: 99,
+                    expected: 1,
+                    ..
+                }
+            ),
+            "{err}"
+        );
         assert!(err.to_string().contains("schema version 99"));
     }
 
@@ -337,9 +391,21 @@ mod tests {
     fn delete_object_type_removes_only_that_type() {
         let dir = tempfile::tempdir().unwrap();
         let store = SledStore::open(dir.path()).unwrap();
-        store.append(&[event("a", 0.0, 1), event("b", 1.0, 2), event("a", 2.0, 3)]).unwrap();
-        assert_eq!(store.delete_object_type(&ObjectType::try_new("a").unwrap()).unwrap(), 2);
-        let all = store.list(&EventQuery { limit: 10, ..Default::default() }).unwrap();
+        store
+            .append(&[event("a", 0.0, 1), event("b", 1.0, 2), event("a", 2.0, 3)])
+            .unwrap();
+        assert_eq!(
+            store
+                .delete_object_type(&ObjectType::try_new("a").unwrap())
+                .unwrap(),
+            2
+        );
+        let all = store
+            .list(&EventQuery {
+                limit: 10,
+                ..Default::default()
+            })
+            .unwrap();
         assert_eq!(all.events.len(), 1);
         assert_eq!(all.events[0].event.object_type.as_str(), "b");
         assert_eq!(store.event_count(), 1);
@@ -352,7 +418,10 @@ mod tests {
         store.put_blob("model/a", Some(b"xyz")).unwrap();
         store.put_blob("model/b", Some(b"uvw")).unwrap();
         store.put_blob("other", Some(b"1")).unwrap();
-        assert_eq!(store.get_blob("model/a").unwrap().as_deref(), Some(&b"xyz"[..]));
+        assert_eq!(
+            store.get_blob("model/a").unwrap().as_deref(),
+            Some(&b"xyz"[..])
+        );
         assert_eq!(store.blobs_with_prefix("model/").unwrap().len(), 2);
         store.put_blob("model/a", None).unwrap();
         assert_eq!(store.get_blob("model/a").unwrap(), None);

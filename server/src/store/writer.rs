@@ -62,7 +62,10 @@ impl EventWriter {
             return Ok(Vec::new());
         }
         let (reply, rx) = oneshot::channel();
-        self.tx.send(Job { events, reply }).await.map_err(|_| StoreError::Closed)?;
+        self.tx
+            .send(Job { events, reply })
+            .await
+            .map_err(|_| StoreError::Closed)?;
         rx.await.map_err(|_| StoreError::Closed)?
     }
 }
@@ -122,9 +125,13 @@ mod tests {
         let store: Arc<dyn Store> = Arc::new(SledStore::open(dir.path()).unwrap());
         let seen = Arc::new(Mutex::new(Vec::new()));
         let sink_seen = seen.clone();
-        let (writer, handle) = EventWriter::spawn(store.clone(), move |events: &[StoredEvent]| {
-            sink_seen.lock().unwrap().extend(events.iter().map(|e| e.id.0));
-        });
+        let (writer, handle) =
+            EventWriter::spawn(store.clone(), move |events: &[StoredEvent]| {
+                sink_seen
+                    .lock()
+                    .unwrap()
+                    .extend(events.iter().map(|e| e.id.0));
+            });
         let mut tasks = Vec::new();
         for task in 0..8 {
             let writer = writer.clone();
@@ -146,7 +153,10 @@ mod tests {
         let mut all = Vec::new();
         for t in tasks {
             let ids = t.await.unwrap();
-            assert!(ids.windows(2).all(|w| w[0] < w[1]), "one client's ids must increase");
+            assert!(
+                ids.windows(2).all(|w| w[0] < w[1]),
+                "one client's ids must increase"
+            );
             all.extend(ids.into_iter().map(|id| id.0));
         }
         drop(writer);

@@ -1,0 +1,254 @@
+//! `locus.v1.Context`: pose events and what is learned from them.
+
+use std::sync::Arc;
+
+use locus_proto::v1 as pb;
+use locus_proto::v1::context_server::Context;
+use tokio_stream::StreamExt;
+use tonic::{Request, Response, Status, Streaming};
+
+use crate::engine::Engine;
+use crate::events::{EventId, Timestamp};
+use crate::store::EventQuery;
+
+use super::convert::{self, FieldViolation};
+
+/// Events per append while importing a stream: large enough to amortise the
+/// fsync, small enough to bound memory.
+const IMPORT_CHUNK: usize = 4096;
+const DEFAULT_PAGE_SIZE: u32 = 100;
+const MAX_PAGE_SIZE: u32 = 1000;
+
+pub struct ContextService {
+    engine: Arc<Engine>,
+}
+
+impl ContextService {
+    pub fn new(engine: Arc<Engine>) -> Self {
+        Self { engine }
+    }
+}
+
+fn record_span_object_type(object_type: &str) {
+    tracing::Span::current().record("object_type", object_type);
+}
+
+/// The opaque page token is the last listed id, prefixed to keep clients from
+/// treating it as a number.
+fn encode_page_token(after: EventId) -> String {
+    format!("after-{}", after.0)
+}
+
+fn decode_page_token(token: &str) -> Result<Option<EventId>, FieldViolation> {
+    if token.is_empty() {
+        return Ok(None);
+    }
+    token
+        .strip_prefix("after-")
+        .and_then(|n| n.parse::<u64>().ok())
+        .map(|n| Some(EventId(n)))
+        .ok_or_else(|| {
+            FieldViolation::new(
+                "locus.v1.ListEventsRequest.page_token",
+                "is not a token from a previous ListEventsResponse",
+            )
+        })
+}
+
+fn learning_missing(rpc: &str) -> Status {
+    Status::unimplemented(format!(
+        "{rpc}: learning of stable poses and constraints (issue 3) is not in this build"
+    ))
+}
+
+#[tonic::async_trait]
+impl Context for ContextService {
+    async fn record_event(
+        &self,
+        request: Request<pb::RecordEventRequest>,
+    ) -> Result<Response<pb::RecordEventResponse>, Status> {
+        let pb::RecordEventRequest { event } = request.into_inner();
+        let event = convert::required(&event, "locus.v1.RecordEventRequest.event")?;
+        let event =
+            convert::pose_event(event, "locus.v1.RecordEventRequest.event", Timestamp::now())?;
+        record_span_object_type(event.object_type.as_str());
+        let ids = self.engine.record(vec![event]).await?;
+        let event_id = ids.first().map_or(0, |id| id.0);
+        Ok(Response::new(pb::RecordEventResponse { event_id }))
+    }
+
+    async fn record_events(
+        &self,
+        request: Request<Streaming<pb::RecordEventRequest>>,
+    ) -> Result<Response<pb::RecordEventsResponse>, Status> {
+        let mut stream = request.into_inner();
+        let mut chunk = Vec::with_capacity(IMPORT_CHUNK);
+        let mut response = pb::RecordEventsResponse::default();
+        let mut index = 0u64;
+        let flush = async |chunk: &mut Vec<_>, response: &mut pb::RecordEventsResponse| {
+            let ids = self.engine.record(std::mem::take(chunk)).await?;
+            if let (Some(first), Some(last)) = (ids.first(), ids.last()) {
+                if response.first_event_id == 0 {
+                    response.first_event_id = first.0;
+                }
+                response.last_event_id = last.0;
+                response.recorded += ids.len() as u64;
+            }
+            Ok::<_, Status>(())
+        };
+        while let Some(message) = stream.next().await {
+            let pb::RecordEventRequest { event } = message?;
+            let checked =
+                convert::required(&event, "locus.v1.RecordEventRequest.event").and_then(|e| {
+                    convert::pose_event(e, "locus.v1.RecordEventRequest.event", Timestamp::now())
+                });
+            match checked {
+                Ok(event) => chunk.push(event),
+                Err(violation) => {
+                    flush(&mut chunk, &mut response).await?;
+                    return Err(Status::invalid_argument(format!(
+                        "event #{index} of the stream (the {} before it are stored): {violation}",
+                        response.recorded
+                    )));
+                }
+            }
+            index += 1;
+            if chunk.len() == IMPORT_CHUNK {
+                flush(&mut chunk, &mut response).await?;
+            }
+        }
+        flush(&mut chunk, &mut response).await?;
+        Ok(Response::new(response))
+    }
+
+    async fn list_events(
+        &self,
+        request: Request<pb::ListEventsRequest>,
+    ) -> Result<Response<pb::ListEventsResponse>, Status> {
+        let pb::ListEventsRequest {
+            object_type,
+            page_size,
+            page_token,
+            since,
+            until,
+        } = request.into_inner();
+        let object_type = if object_type.is_empty() {
+            None
+        } else {
+            Some(convert::object_type(
+                &object_type,
+                "locus.v1.ListEventsRequest.object_type",
+            )?)
+        };
+        let limit = match page_size {
+            0 => DEFAULT_PAGE_SIZE,
+            n if n <= MAX_PAGE_SIZE => n,
+            n => {
+                return Err(FieldViolation::new(
+                    "locus.v1.ListEventsRequest.page_size",
+                    format!("{n} is above the limit of {MAX_PAGE_SIZE}"),
+                )
+                .into());
+            }
+        };
+        let since = since
+            .map(|t| convert::timestamp(&t, "locus.v1.ListEventsRequest.since"))
+            .transpose()?;
+        let until = until
+            .map(|t| convert::timestamp(&t, "locus.v1.ListEventsRequest.until"))
+            .transpose()?;
+        let query = EventQuery {
+            object_type,
+            after: decode_page_token(&page_token)?,
+            since,
+            until,
+            limit: limit as usize,
+        };
+        let engine = self.engine.clone();
+        let page = tokio::task::spawn_blocking(move || engine.list_events(&query))
+            .await
+            .map_err(|e| Status::internal(format!("list task failed: {e}")))??;
+        Ok(Response::new(pb::ListEventsResponse {
+            events: page
+                .events
+                .iter()
+                .map(|e| pb::StoredEvent {
+                    event_id: e.id.0,
+                    event: Some(convert::pose_event_to_proto(&e.event)),
+                })
+                .collect(),
+            next_page_token: page.next_after.map(encode_page_token).unwrap_or_default(),
+        }))
+    }
+
+    async fn list_constraints(
+        &self,
+        _request: Request<pb::ListConstraintsRequest>,
+    ) -> Result<Response<pb::ListConstraintsResponse>, Status> {
+        Err(learning_missing("ListConstraints"))
+    }
+
+    async fn get_stable_poses(
+        &self,
+        _request: Request<pb::GetStablePosesRequest>,
+    ) -> Result<Response<pb::GetStablePosesResponse>, Status> {
+        Err(learning_missing("GetStablePoses"))
+    }
+
+    type WatchConstraintsStream = std::pin::Pin<
+        Box<dyn tokio_stream::Stream<Item = Result<pb::ConstraintChange, Status>> + Send>,
+    >;
+
+    async fn watch_constraints(
+        &self,
+        _request: Request<pb::WatchConstraintsRequest>,
+    ) -> Result<Response<Self::WatchConstraintsStream>, Status> {
+        Err(learning_missing("WatchConstraints"))
+    }
+
+    async fn declare_constraint(
+        &self,
+        _request: Request<pb::DeclareConstraintRequest>,
+    ) -> Result<Response<pb::DeclareConstraintResponse>, Status> {
+        Err(learning_missing("DeclareConstraint"))
+    }
+
+    async fn forget_object(
+        &self,
+        _request: Request<pb::ForgetObjectRequest>,
+    ) -> Result<Response<pb::ForgetObjectResponse>, Status> {
+        Err(learning_missing("ForgetObject"))
+    }
+
+    async fn configure_object(
+        &self,
+        _request: Request<pb::ConfigureObjectRequest>,
+    ) -> Result<Response<pb::ConfigureObjectResponse>, Status> {
+        Err(learning_missing("ConfigureObject"))
+    }
+
+    async fn ping(
+        &self,
+        _request: Request<pb::PingRequest>,
+    ) -> Result<Response<pb::PingResponse>, Status> {
+        Ok(Response::new(pb::PingResponse {
+            version: env!("CARGO_PKG_VERSION").into(),
+        }))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn page_tokens_round_trip_and_garbage_is_rejected() {
+        assert_eq!(
+            decode_page_token(&encode_page_token(EventId(42))).unwrap(),
+            Some(EventId(42))
+        );
+        assert_eq!(decode_page_token("").unwrap(), None);
+        let err = decode_page_token("42").unwrap_err();
+        assert_eq!(err.field, "locus.v1.ListEventsRequest.page_token");
+    }
+}

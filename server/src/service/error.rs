@@ -1,0 +1,21 @@
+//! The one mapping from domain errors to gRPC status codes.
+
+use tonic::Status;
+
+use crate::engine::EngineError;
+use crate::store::StoreError;
+
+impl From<EngineError> for Status {
+    fn from(e: EngineError) -> Self {
+        match e {
+            EngineError::Store(s) => match s {
+                StoreError::Closed => Status::unavailable(s.to_string()),
+                StoreError::Corrupt(_) => Status::data_loss(s.to_string()),
+                StoreError::Io(_) => Status::unavailable(s.to_string()),
+                StoreError::Open { .. } | StoreError::SchemaVersion { .. } => {
+                    Status::failed_precondition(s.to_string())
+                }
+            },
+        }
+    }
+}

@@ -1,0 +1,175 @@
+//! The gRPC layer: `locus.v1.Context`, `locus.v1.Perception`, health and
+//! reflection on one tonic server. Only this module knows tonic and the proto
+//! types; it validates, converts and calls the [`Engine`].
+
+pub mod context;
+pub mod convert;
+mod error;
+pub mod perception;
+
+use std::future::Future;
+use std::net::SocketAddr;
+use std::sync::Arc;
+
+use locus_proto::v1::context_server::ContextServer;
+use locus_proto::v1::perception_server::PerceptionServer;
+use tokio::net::TcpListener;
+use tokio::sync::oneshot;
+use tokio_stream::wrappers::TcpListenerStream;
+
+use crate::config::Config;
+use crate::engine::{Engine, EngineConfig, EngineError};
+
+pub use context::ContextService;
+pub use perception::PerceptionService;
+
+/// Why the server could not run.
+#[derive(Debug, thiserror::Error)]
+pub enum ServeError {
+    #[error("invalid configuration: {0}")]
+    Config(String),
+    #[error(transparent)]
+    Engine(#[from] EngineError),
+    #[error("cannot listen on {addr}: {source}")]
+    Bind {
+        addr: SocketAddr,
+        source: std::io::Error,
+    },
+    #[error("reflection setup failed: {0}")]
+    Reflection(String),
+    #[error("gRPC transport failed: {0}")]
+    Transport(#[from] tonic::transport::Error),
+}
+
+/// Opens the store and serves until `shutdown` resolves; then stops taking
+/// requests, drains those in flight, flushes the store and returns.
+pub async fn serve(
+    config: Config,
+    listener: TcpListener,
+    shutdown: impl Future<Output = ()> + Send,
+) -> Result<(), ServeError> {
+    config.validate().map_err(ServeError::Config)?;
+    let data_dir = config.data_dir.clone();
+    let engine = tokio::task::spawn_blocking(move || Engine::open(&EngineConfig { data_dir }))
+        .await
+        .map_err(|e| ServeError::Config(format!("store open task failed: {e}")))??;
+    let engine = Arc::new(engine);
+    let addr = listener.local_addr().map_err(|source| ServeError::Bind {
+        addr: config.listen,
+        source,
+    })?;
+    tracing::info!(
+        version = env!("CARGO_PKG_VERSION"),
+        %addr,
+        data_dir = %config.data_dir.display(),
+        events = engine.event_count(),
+        store_bytes = engine.store_size(),
+        max_message_bytes = config.max_message_bytes,
+        max_points = config.max_points,
+        "locus-server serving"
+    );
+
+    let (health_reporter, health_service) = tonic_health::server::health_reporter();
+    health_reporter
+        .set_serving::<ContextServer<ContextService>>()
+        .await;
+    health_reporter
+        .set_serving::<PerceptionServer<PerceptionService>>()
+        .await;
+
+    let reflection_v1 = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(locus_proto::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1()
+        .map_err(|e| ServeError::Reflection(e.to_string()))?;
+    let reflection_v1alpha = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(locus_proto::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1alpha()
+        .map_err(|e| ServeError::Reflection(e.to_string()))?;
+
+    let limit = config.max_message_bytes;
+    let context = ContextServer::new(ContextService::new(engine.clone()))
+        .max_decoding_message_size(limit)
+        .max_encoding_message_size(limit);
+    let perception = PerceptionServer::new(PerceptionService::new(engine.clone()))
+        .max_decoding_message_size(limit)
+        .max_encoding_message_size(limit);
+
+    let result = tonic::transport::Server::builder()
+        .tcp_nodelay(true)
+        .trace_fn(|request| {
+            tracing::info_span!(
+                "rpc",
+                path = %request.uri().path(),
+                object_type = tracing::field::Empty,
+                points_in = tracing::field::Empty,
+                points_out = tracing::field::Empty,
+            )
+        })
+        .add_service(health_service)
+        .add_service(reflection_v1)
+        .add_service(reflection_v1alpha)
+        .add_service(context)
+        .add_service(perception)
+        .serve_with_incoming_shutdown(TcpListenerStream::new(listener), shutdown)
+        .await;
+    tracing::info!("stopped taking requests; flushing the store");
+    let closing = engine.clone();
+    tokio::task::spawn_blocking(move || closing.close())
+        .await
+        .map_err(|e| ServeError::Config(format!("close task failed: {e}")))??;
+    tracing::info!("store flushed; bye");
+    result.map_err(ServeError::from)
+}
+
+/// A server running in this process on a loopback port, for tests, the
+/// harness's embedded mode and benchmarks.
+pub struct RunningServer {
+    pub addr: SocketAddr,
+    stop: Option<oneshot::Sender<()>>,
+    task: tokio::task::JoinHandle<Result<(), ServeError>>,
+}
+
+impl RunningServer {
+    /// Binds `config.listen` (use port 0) and serves in a task.
+    pub async fn start(config: Config) -> Result<Self, ServeError> {
+        let listener =
+            TcpListener::bind(config.listen)
+                .await
+                .map_err(|source| ServeError::Bind {
+                    addr: config.listen,
+                    source,
+                })?;
+        let addr = listener.local_addr().map_err(|source| ServeError::Bind {
+            addr: config.listen,
+            source,
+        })?;
+        let (stop, stopped) = oneshot::channel::<()>();
+        let task = tokio::spawn(serve(config, listener, async {
+            let _ = stopped.await;
+        }));
+        Ok(Self {
+            addr,
+            stop: Some(stop),
+            task,
+        })
+    }
+
+    /// `http://addr`, for clients.
+    #[must_use]
+    pub fn url(&self) -> String {
+        format!("http://{}", self.addr)
+    }
+
+    /// Graceful stop: drains requests and flushes the store.
+    pub async fn stop(mut self) -> Result<(), ServeError> {
+        if let Some(stop) = self.stop.take() {
+            let _ = stop.send(());
+        }
+        match (&mut self.task).await {
+            Ok(r) => r,
+            Err(e) => Err(ServeError::Config(format!("server task failed: {e}"))),
+        }
+    }
+}
