@@ -1,1 +1,8 @@
-//! Sim.
+//! The simulated robot cell of paper Section V: CAD meshes, scene geometry and
+//! a ray-cast depth camera, driving Locus through its client as a real cell
+//! controller would.
+
+pub mod camera;
+pub mod mesh;
+pub mod rotorcap;
+pub mod scene;
