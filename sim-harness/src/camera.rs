@@ -5,7 +5,10 @@
 //! axis, x right, y down in the image — in metres.
 
 use nalgebra::{Isometry3, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
-use parry3d::query::Ray;
+use parry3d::bounding_volume::Aabb;
+use parry3d::math::Isometry;
+use parry3d::query::{PointQuery, Ray};
+use parry3d::shape::Shape;
 use rand_distr::{Distribution, StandardNormal};
 use rand_pcg::Pcg32;
 use rayon::prelude::*;
@@ -145,7 +148,7 @@ impl Default for RenderOptions {
 }
 
 /// An organised point cloud, row-major, with the object each ray hit.
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug)]
 pub struct DepthFrame {
     /// Columns.
     pub width: u32,
@@ -209,35 +212,47 @@ impl DepthFrame {
 /// range perturbed by N(0, σ²) along the ray. Rows run in parallel (rayon);
 /// the noise of row `v` comes from its own PCG stream, so a seed gives the
 /// same frame on any number of threads.
+///
+/// Culling is in image space: each object is cast against only by the pixels
+/// inside the projection of its world AABB, nearest object first.
 #[must_use]
 pub fn render(scene: &Scene, camera: &Camera, options: &RenderOptions) -> DepthFrame {
     let k = camera.intrinsics;
     let (w, h) = (k.width as usize, k.height as usize);
-    let caster = scene.ray_caster();
+    let targets = Targets::new(scene, camera);
     let pose = camera.world_from_camera.cast::<f32>();
     let origin = Point3::from(pose.translation.vector);
     let sigma = options.noise_sigma as f32;
     let (min_range, max_range) = (options.min_range as f32, options.max_range as f32);
-    // Sensor-frame unit directions of one row's columns and of the rows:
-    // ((u − cx)/fx, (v − cy)/fy, 1), normalised per pixel below.
+    // Sensor-frame directions ((u − cx)/fx, (v − cy)/fy, 1), normalised per pixel.
     let xs: Vec<f32> = (0..k.width)
         .map(|u| ((f64::from(u) - k.cx) / k.fx) as f32)
         .collect();
-    let nan = [f32::NAN; 3];
-    let mut points = vec![nan; w * h];
+    let mut points = vec![[f32::NAN; 3]; w * h];
     let mut labels = vec![None; w * h];
     points
         .par_chunks_mut(w.max(1))
         .zip(labels.par_chunks_mut(w.max(1)))
         .enumerate()
-        .for_each(|(v, (row_points, row_labels))| {
+        .for_each_init(Vec::new, |row_targets, (v, (row_points, row_labels))| {
             let mut rng = Pcg32::new(options.seed, v as u64);
             let y = ((v as f64 - k.cy) / k.fy) as f32;
+            row_targets.clear();
+            row_targets.extend(targets.in_row(v as u32));
             for (u, (point, label)) in row_points.iter_mut().zip(row_labels.iter_mut()).enumerate()
             {
                 let dir = Vector3::new(xs[u], y, 1.0).normalize();
                 let ray = Ray::new(origin, pose.rotation * dir);
-                let Some((id, toi)) = caster.first_hit(&ray, max_range) else {
+                let mut best: Option<(ObjectId, f32)> = None;
+                for t in row_targets.iter().filter(|t| t.covers_column(u as u32)) {
+                    let max_toi = best.map_or(max_range, |b| b.1);
+                    if let Some(toi) = t.shape.cast_ray(&t.pose, &ray, max_toi, false)
+                        && toi < max_toi
+                    {
+                        best = Some((t.id, toi));
+                    }
+                }
+                let Some((id, toi)) = best else {
                     continue;
                 };
                 let noise: f32 = StandardNormal.sample(&mut rng);
@@ -256,6 +271,100 @@ pub fn render(scene: &Scene, camera: &Camera, options: &RenderOptions) -> DepthF
         labels,
         world_from_sensor: camera.world_from_camera,
     }
+}
+
+/// One object as the renderer sees it: f32 pose, shape and the pixel
+/// rectangle that may see it.
+struct Target<'a> {
+    id: ObjectId,
+    shape: &'a dyn Shape,
+    pose: Isometry<f32>,
+    /// Inclusive pixel bounds `[u0, u1] × [v0, v1]`.
+    columns: (u32, u32),
+    rows: (u32, u32),
+}
+
+impl Target<'_> {
+    fn covers_column(&self, u: u32) -> bool {
+        self.columns.0 <= u && u <= self.columns.1
+    }
+}
+
+/// The scene's objects ordered nearest first, each with the pixel rectangle
+/// of its projected world AABB.
+struct Targets<'a> {
+    targets: Vec<Target<'a>>,
+}
+
+impl<'a> Targets<'a> {
+    fn new(scene: &'a Scene, camera: &Camera) -> Self {
+        let k = camera.intrinsics;
+        let camera_from_world = camera.world_from_camera.inverse();
+        let eye = Point3::from(camera.world_from_camera.translation.vector);
+        let (umax, vmax) = (k.width.saturating_sub(1), k.height.saturating_sub(1));
+        let mut near: Vec<(f64, Target<'a>)> = scene
+            .objects()
+            .iter()
+            .filter_map(|o| {
+                let pose = o.world_from_object.cast::<f32>();
+                let aabb = o.shape.compute_aabb(&pose);
+                let distance = f64::from(aabb.distance_to_local_point(&eye.cast::<f32>(), true));
+                let (columns, rows) = project_aabb(&aabb, &camera_from_world, &k)?;
+                let target = Target {
+                    id: o.id,
+                    shape: o.shape.as_ref(),
+                    pose,
+                    columns: (columns.0, columns.1.min(umax)),
+                    rows: (rows.0, rows.1.min(vmax)),
+                };
+                Some((distance, target))
+            })
+            .collect();
+        near.sort_by(|a, b| a.0.total_cmp(&b.0));
+        Self {
+            targets: near.into_iter().map(|(_, t)| t).collect(),
+        }
+    }
+
+    fn in_row(&self, v: u32) -> impl Iterator<Item = &Target<'a>> {
+        self.targets
+            .iter()
+            .filter(move |t| t.rows.0 <= v && v <= t.rows.1)
+    }
+}
+
+/// The pixel rectangle (columns, rows; inclusive, grown by a pixel) that
+/// contains the image of a world AABB: the bounds of its corners'
+/// projections, which bound the projection of the whole (convex) box when
+/// every corner is in front of the camera; the whole image otherwise.
+/// `None` when the box is entirely behind the camera or off the image.
+fn project_aabb(
+    aabb: &Aabb,
+    camera_from_world: &Isometry3<f64>,
+    k: &Intrinsics,
+) -> Option<((u32, u32), (u32, u32))> {
+    let corners = aabb.vertices().map(|c| camera_from_world * c.cast::<f64>());
+    if corners.iter().all(|c| c.z <= 0.0) {
+        return None;
+    }
+    let whole = ((0, u32::MAX), (0, u32::MAX));
+    if corners.iter().any(|c| c.z < 1e-3) {
+        return Some(whole);
+    }
+    let (mut u0, mut u1, mut v0, mut v1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
+    for c in &corners {
+        let (u, v) = (k.fx * c.x / c.z + k.cx, k.fy * c.y / c.z + k.cy);
+        (u0, u1, v0, v1) = (u0.min(u), u1.max(u), v0.min(v), v1.max(v));
+    }
+    let (w, h) = (f64::from(k.width), f64::from(k.height));
+    if u1 < -1.0 || v1 < -1.0 || u0 > w || v0 > h {
+        return None;
+    }
+    let clamp = |x: f64, limit: f64| (x.clamp(0.0, limit)) as u32;
+    Some((
+        (clamp((u0 - 1.0).floor(), w), clamp((u1 + 1.0).ceil(), w)),
+        (clamp((v0 - 1.0).floor(), h), clamp((v1 + 1.0).ceil(), h)),
+    ))
 }
 
 #[cfg(test)]

@@ -1,13 +1,10 @@
 //! The scene: shapes at world poses, each with an id the renderer reports per
 //! pixel, and the ground-truth poses of the parts.
 
-use std::sync::{Arc, OnceLock};
+use std::sync::OnceLock;
 
 use nalgebra::Isometry3;
-use parry3d::bounding_volume::Aabb;
-use parry3d::partitioning::{Bvh, BvhBuildStrategy};
-use parry3d::query::Ray;
-use parry3d::shape::{Shape, SharedShape};
+use parry3d::shape::SharedShape;
 
 use crate::mesh::Mesh;
 use crate::rotorcap::rotorcap_mesh;
@@ -147,49 +144,5 @@ impl Scene {
             .iter()
             .filter(|o| o.kind == ObjectKind::Part)
             .map(|o| (o.id, o.world_from_object))
-    }
-
-    /// The scene prepared for ray casting: f32 poses and a BVH over the
-    /// objects' world AABBs.
-    #[must_use]
-    pub(crate) fn ray_caster(&self) -> RayCaster {
-        let poses: Vec<parry3d::math::Isometry<f32>> = self
-            .objects
-            .iter()
-            .map(|o| o.world_from_object.cast::<f32>())
-            .collect();
-        let aabbs: Vec<Aabb> = self
-            .objects
-            .iter()
-            .zip(&poses)
-            .map(|(o, pose)| o.shape.compute_aabb(pose))
-            .collect();
-        RayCaster {
-            bvh: Bvh::from_leaves(BvhBuildStrategy::Binned, &aabbs),
-            shapes: self.objects.iter().map(|o| o.shape.0.clone()).collect(),
-            poses,
-            ids: self.objects.iter().map(|o| o.id).collect(),
-        }
-    }
-}
-
-/// A scene frozen for ray casting.
-pub(crate) struct RayCaster {
-    bvh: Bvh,
-    shapes: Vec<Arc<dyn Shape>>,
-    poses: Vec<parry3d::math::Isometry<f32>>,
-    ids: Vec<ObjectId>,
-}
-
-impl RayCaster {
-    /// The first hit of a world-frame ray within `max_toi` (in units of the
-    /// ray's direction): the object hit and the time of impact.
-    pub(crate) fn first_hit(&self, ray: &Ray, max_toi: f32) -> Option<(ObjectId, f32)> {
-        self.bvh
-            .cast_ray(ray, max_toi, |leaf, best| {
-                let i = leaf as usize;
-                self.shapes[i].cast_ray(&self.poses[i], ray, best, false)
-            })
-            .map(|(leaf, toi)| (self.ids[leaf as usize], toi))
     }
 }
