@@ -3,6 +3,8 @@
 //! controller would.
 
 pub mod camera;
+pub mod cell;
 pub mod mesh;
+pub mod output;
 pub mod rotorcap;
 pub mod scene;
