@@ -4,6 +4,8 @@
 //! Sensor frame: the REP-103 optical frame — z forward along the optical
 //! axis, x right, y down in the image — in metres.
 
+use std::collections::HashMap;
+
 use nalgebra::{Isometry3, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
 use parry3d::bounding_volume::Aabb;
 use parry3d::math::Isometry;
@@ -178,6 +180,26 @@ impl DepthFrame {
     #[must_use]
     pub fn points_on(&self, id: ObjectId) -> usize {
         self.labels.iter().filter(|&&l| l == Some(id)).count()
+    }
+
+    /// The number of points on each object that got any.
+    #[must_use]
+    pub fn points_per_object(&self) -> HashMap<ObjectId, usize> {
+        let mut counts = HashMap::new();
+        for id in self.labels.iter().flatten() {
+            *counts.entry(*id).or_default() += 1;
+        }
+        counts
+    }
+
+    /// The points with a return, in the world frame (m):
+    /// p_world = world_from_sensor · p_sensor.
+    #[must_use]
+    pub fn world_points(&self) -> Vec<Point3<f64>> {
+        self.finite_points()
+            .iter()
+            .map(|p| self.world_from_sensor * Point3::new(p[0], p[1], p[2]).cast::<f64>())
+            .collect()
     }
 
     /// The points with a return, sensor frame (m).

@@ -392,11 +392,49 @@ mod tests {
     }
 
     #[test]
+    fn a_part_in_every_slot_is_seen_and_picking_removes_it() {
+        let layout = CellLayout::paper();
+        let (mut scene, _) = layout.static_scene();
+        let mut placed = Vec::new();
+        for row in 0..layout.fixture.rows {
+            for col in 0..layout.fixture.cols {
+                placed.push(scene.add_part(layout.slot_pose(row, col, 0.1 * col as f64)));
+            }
+        }
+        let frame = render(&scene, &layout.camera(), &RenderOptions::default());
+        let counts = frame.points_per_object();
+        for id in &placed {
+            assert!(counts.get(id).copied().unwrap_or(0) > 300, "{id:?}");
+        }
+        let pose = scene.remove_part(placed[0]).expect("a part");
+        assert_eq!(pose, layout.slot_pose(0, 0, 0.0));
+        assert_eq!(scene.parts().count(), placed.len() - 1);
+        assert!(scene.remove_part(placed[0]).is_none());
+        let frame = render(&scene, &layout.camera(), &RenderOptions::default());
+        assert_eq!(frame.points_on(placed[0]), 0);
+    }
+
+    #[test]
     fn the_paper_cell_renders_like_a_real_sensor_with_every_part_seen() {
         let (scene, truth) = paper_cell_scene(1);
         let layout = CellLayout::paper();
         let frame = render(&scene, &layout.camera(), &RenderOptions::default());
         let finite = frame.finite_count();
+        assert_eq!(frame.world_points().len(), finite);
+        // Each part's points, taken to its object frame through the sensor
+        // pose and its ground truth, lie on it (give or take the noise).
+        for (p, label) in frame.points.iter().zip(&frame.labels) {
+            let Some((_, pose)) = truth.parts.iter().find(|(id, _)| Some(*id) == *label) else {
+                continue;
+            };
+            let world = frame.world_from_sensor * Point3::new(p[0], p[1], p[2]).cast::<f64>();
+            let q = pose.inverse_transform_point(&world);
+            assert!(q.x.hypot(q.y) < FLANGE_RADIUS + 0.006, "{q:?}");
+            assert!(
+                q.z > -0.006 && q.z < crate::rotorcap::HEIGHT + 0.006,
+                "{q:?}"
+            );
+        }
         assert!(
             (200_000..=300_000).contains(&finite),
             "{finite} finite points"

@@ -283,6 +283,26 @@ mod tests {
     }
 
     #[test]
+    fn stl_bytes_read_back_as_the_mesh_triangles() {
+        let m = crate::rotorcap::rotorcap_mesh();
+        let stl = m.to_stl_bytes();
+        let f = |at: usize| f32::from_le_bytes([stl[at], stl[at + 1], stl[at + 2], stl[at + 3]]);
+        let count = u32::from_le_bytes([stl[80], stl[81], stl[82], stl[83]]) as usize;
+        assert_eq!(count, m.indices.len());
+        assert_eq!(stl.len(), 84 + 50 * count);
+        let normals = m.face_normals();
+        for (t, tri) in m.indices.iter().enumerate() {
+            let at = 84 + 50 * t;
+            for k in 0..3 {
+                assert_eq!(f(at + 4 * k), normals[t][k]);
+                for (c, &i) in tri.iter().enumerate() {
+                    assert_eq!(f(at + 12 + 12 * c + 4 * k), m.vertices[i as usize][k]);
+                }
+            }
+        }
+    }
+
+    #[test]
     fn cylinder_and_tube_are_closed_with_nearly_analytic_volumes() {
         let pi = std::f64::consts::PI;
         let c = cylinder_mesh(0.04, 0.04, 120);
