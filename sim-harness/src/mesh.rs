@@ -293,8 +293,8 @@ mod tests {
         let normals = m.face_normals();
         for (t, tri) in m.indices.iter().enumerate() {
             let at = 84 + 50 * t;
-            for k in 0..3 {
-                assert_eq!(f(at + 4 * k), normals[t][k]);
+            for (k, n) in normals[t].iter().enumerate() {
+                assert_eq!(f(at + 4 * k), *n);
                 for (c, &i) in tri.iter().enumerate() {
                     assert_eq!(f(at + 12 + 12 * c + 4 * k), m.vertices[i as usize][k]);
                 }
