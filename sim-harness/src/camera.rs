@@ -505,6 +505,12 @@ mod tests {
         let bytes = a.to_pointcloud2_bytes();
         assert_eq!(bytes, b.to_pointcloud2_bytes());
         assert_eq!(a.labels, b.labels);
+        let one_thread = rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .build()
+            .expect("a thread pool");
+        let c = one_thread.install(|| render(&scene, &camera, &options));
+        assert_eq!(bytes, c.to_pointcloud2_bytes(), "the same on one thread");
         let other = render(&scene, &camera, &RenderOptions { seed: 8, ..options });
         assert_ne!(bytes, other.to_pointcloud2_bytes());
         assert_eq!(bytes.len(), 80 * 60 * POINT_STEP);

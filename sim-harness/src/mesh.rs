@@ -4,7 +4,7 @@
 use std::collections::HashMap;
 
 use nalgebra::{Point3, Vector3};
-use parry3d::shape::{TriMesh, TriMeshBuilderError};
+use parry3d::shape::{TriMesh, TriMeshBuilderError, TriMeshFlags};
 
 /// A triangle mesh in its object frame, in metres.
 ///
@@ -75,12 +75,19 @@ impl Mesh {
             .all(|(&(a, b), &n)| n == 1 && directed.get(&(b, a)) == Some(&1))
     }
 
-    /// The mesh as a parry3d shape, for ray casting and point queries.
+    /// The mesh as a parry3d shape, for ray casting and point queries, with
+    /// [`TriMeshFlags::ORIENTED`] so that `contains_point` and
+    /// `project_point_and_get_location` can tell inside from outside.
     ///
     /// # Errors
-    /// When the mesh has no triangles.
+    /// When the mesh has no triangles or is not a consistently wound
+    /// manifold.
     pub fn to_trimesh(&self) -> Result<TriMesh, TriMeshBuilderError> {
-        TriMesh::new(self.vertices.clone(), self.indices.clone())
+        TriMesh::with_flags(
+            self.vertices.clone(),
+            self.indices.clone(),
+            TriMeshFlags::ORIENTED,
+        )
     }
 
     /// The mesh as a binary STL file (little-endian, metres): an 80-byte

@@ -279,6 +279,24 @@ mod tests {
     }
 
     #[test]
+    fn the_trimesh_tells_material_from_holes() {
+        use parry3d::math::Point;
+        use parry3d::query::PointQuery;
+        let t = rotorcap_mesh().to_trimesh().expect("a closed mesh");
+        let inside = |x: f64, y: f64, z: f64| {
+            t.contains_local_point(&Point::new(x as f32, y as f32, z as f32))
+        };
+        let d = std::f64::consts::FRAC_1_SQRT_2 * BOLT_CIRCLE_RADIUS;
+        assert!(inside(0.03, 0.0, 0.02), "body");
+        assert!(inside(-0.044, 0.0, 0.004), "flange");
+        assert!(inside(BOSS_OFFSET, 0.0, 0.036), "boss");
+        assert!(!inside(0.0, 0.0, 0.02), "bore");
+        assert!(!inside(d, d, 0.004), "bolt hole");
+        assert!(!inside(-BOSS_OFFSET, 0.0, 0.036), "no boss on -x");
+        assert!(!inside(0.044, 0.0, 0.02), "above the flange");
+    }
+
+    #[test]
     fn plain_cylinder_is_closed() {
         let m = plain_cylinder_mesh();
         assert!(m.is_closed());
