@@ -323,10 +323,17 @@ impl CellLayout {
     /// and the whole fixture.
     #[must_use]
     pub fn camera(&self) -> Camera {
+        self.camera_sized(640, 480)
+    }
+
+    /// The default camera's view at another resolution (a small one for
+    /// quick tests); the field of view stays 57° across.
+    #[must_use]
+    pub fn camera_sized(&self, width: u32, height: u32) -> Camera {
         let eye = Point3::new(0.0, -0.7, self.table_top + 1.2);
         let target = Point3::new(0.0, -0.02, self.table_top);
         Camera {
-            intrinsics: Intrinsics::from_hfov(640, 480, 57_f64.to_radians()),
+            intrinsics: Intrinsics::from_hfov(width, height, 57_f64.to_radians()),
             world_from_camera: look_at(eye, target, Vector3::z()),
         }
     }
