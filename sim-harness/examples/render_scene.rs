@@ -37,19 +37,25 @@ fn main() -> anyhow::Result<()> {
     // Warm up (builds the rotorcap BVH once), then time a few renders on the
     // global rayon pool and on one thread.
     let frame = render(&scene, &camera, &options);
-    let runs = 5;
+    // The machine may be shared: report the best and the median of 10.
+    let runs = 10;
     let time = |f: &dyn Fn()| {
-        let t = Instant::now();
-        for _ in 0..runs {
-            f();
-        }
-        t.elapsed().as_secs_f64() * 1e3 / f64::from(runs)
+        let mut ms: Vec<f64> = (0..runs)
+            .map(|_| {
+                let t = Instant::now();
+                f();
+                t.elapsed().as_secs_f64() * 1e3
+            })
+            .collect();
+        ms.sort_by(f64::total_cmp);
+        (ms[0], ms[runs / 2])
     };
-    let parallel = time(&|| drop(render(&scene, &camera, &options)));
+    let (best, median) = time(&|| drop(render(&scene, &camera, &options)));
     let one = rayon::ThreadPoolBuilder::new().num_threads(1).build()?;
-    let single = one.install(|| time(&|| drop(render(&scene, &camera, &options))));
+    let (best1, median1) = one.install(|| time(&|| drop(render(&scene, &camera, &options))));
     println!(
-        "render {}x{}: {parallel:.1} ms on {} threads, {single:.1} ms on 1 thread (mean of {runs})",
+        "render {}x{}: {} threads best {best:.1} ms, median {median:.1} ms; \
+         1 thread best {best1:.1} ms, median {median1:.1} ms ({runs} runs)",
         k.width,
         k.height,
         rayon::current_num_threads()
