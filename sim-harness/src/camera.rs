@@ -219,12 +219,11 @@ impl DepthFrame {
     /// [`POINT_STEP`] bytes; NaN where there is no return.
     #[must_use]
     pub fn to_pointcloud2_bytes(&self) -> Vec<u8> {
-        let mut out = Vec::with_capacity(self.points.len() * POINT_STEP);
-        for p in &self.points {
-            for c in p {
-                out.extend_from_slice(&c.to_le_bytes());
+        let mut out = vec![0; self.points.len() * POINT_STEP];
+        for (bytes, p) in out.chunks_exact_mut(POINT_STEP).zip(&self.points) {
+            for (field, c) in bytes.chunks_exact_mut(4).zip(p) {
+                field.copy_from_slice(&c.to_le_bytes());
             }
-            out.extend_from_slice(&[0; POINT_STEP - 12]);
         }
         out
     }
