@@ -11,6 +11,8 @@ use serde::{Deserialize, Serialize};
 use crate::events::{ObjectType, Timestamp};
 use crate::stable_pose::StablePoseId;
 
+pub mod fit;
+
 /// The paper's default member threshold ε, metres (Section V-A).
 pub const DEFAULT_EPSILON: f64 = 0.12;
 

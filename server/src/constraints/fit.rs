@@ -1,0 +1,851 @@
+//! Fitting the four kinds of eqs. (1)–(4) to a few noisy positions: moments
+//! (sufficient statistics for the least-squares fits, O(1) to update) and a
+//! robust model selection over a group's short list of recent members.
+//!
+//! # The selection rule
+//!
+//! Given the members M (at most [`MAX_MEMBERS`] positions), each kind k is
+//! fitted robustly — exhaustive minimal subsets (a centre, a pair, a triple,
+//! a lattice basis), then least squares over the inliers — and is
+//! *admissible* when
+//!
+//! - its inliers number at least `min_support(k)` (point 2, belt 3, table 4,
+//!   fixture 5) and at least ⌈f·|M|⌉ (f = [`Tolerances::min_fraction`], 0.75:
+//!   a quarter of the recent members may be outliers), and
+//! - the inliers really have the kind's shape: point — all within τ of the
+//!   centre; fixture — within τ_g of the lattice nodes, on ≥ 2 distinct n and
+//!   ≥ 2 distinct m indices, spans ≥ 4·τ_g; belt — within τ of the line, at ≥ 3
+//!   positions more than τ_g apart; table — within τ of the plane and not all
+//!   within τ of one line.
+//!
+//! The chosen kind is the first admissible one in the order point → fixture
+//! → belt → table (most specific first), except that a later admissible kind
+//! replaces it when it explains at least [`PREFER_MORE_INLIERS`] (2) more
+//! members: a single off-model member is treated as an outlier, two make the
+//! less specific kind.
+//!
+//! τ (the shape tolerance) is ε/8 and τ_g (the lattice tolerance) is
+//! max(5 mm, 4σ) for position noise σ; see [`Tolerances`].
+
+use nalgebra::{Matrix2, Matrix3, Point3, SymmetricEigen, Unit, Vector2, Vector3};
+use serde::{Deserialize, Serialize};
+
+use super::ConstraintKind;
+
+/// The longest member list a group keeps for model selection.
+pub const MAX_MEMBERS: usize = 12;
+
+/// A less specific kind wins when it explains this many more members.
+pub const PREFER_MORE_INLIERS: usize = 2;
+
+/// The least number of members that make each kind.
+#[must_use]
+pub fn min_support(kind: ConstraintKind) -> usize {
+    match kind {
+        ConstraintKind::Point => 2,
+        ConstraintKind::Belt => 3,
+        ConstraintKind::Table => 4,
+        ConstraintKind::Fixture => 5,
+    }
+}
+
+/// The thresholds of the selection rule, metres.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Tolerances {
+    /// τ: the largest distance of a point, belt or table member from the
+    /// fitted centre, line or plane.
+    pub shape: f64,
+    /// τ_g: the largest distance of a fixture member from its lattice node.
+    pub lattice: f64,
+    /// The shortest lattice span.
+    pub min_span: f64,
+    /// The least fraction of the members a kind must explain.
+    pub min_fraction: f64,
+}
+
+impl Tolerances {
+    /// τ = ε/8, τ_g = max(5 mm, 4σ), spans ≥ 4τ_g, f = 0.75.
+    #[must_use]
+    pub fn new(epsilon: f64, position_noise: f64) -> Self {
+        let lattice = (4.0 * position_noise).max(0.005);
+        Self {
+            shape: epsilon / 8.0,
+            lattice,
+            min_span: 4.0 * lattice,
+            min_fraction: 0.75,
+        }
+    }
+
+    fn need(&self, kind: ConstraintKind, members: usize) -> usize {
+        let fraction = (self.min_fraction * members as f64 - 1e-9).ceil();
+        min_support(kind).max(fraction as usize)
+    }
+}
+
+/// Count, Σd and Σddᵀ of positions d = p − reference, in f64: the sufficient
+/// statistics of the point, line and plane fits.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Moments {
+    reference: Point3<f64>,
+    count: u64,
+    sum: Vector3<f64>,
+    scatter: Matrix3<f64>,
+}
+
+impl Moments {
+    /// Empty moments about `reference` (a nearby point, for precision).
+    #[must_use]
+    pub fn new(reference: Point3<f64>) -> Self {
+        Self {
+            reference,
+            count: 0,
+            sum: Vector3::zeros(),
+            scatter: Matrix3::zeros(),
+        }
+    }
+
+    pub fn add(&mut self, p: &Point3<f64>) {
+        let d = p - self.reference;
+        self.count += 1;
+        self.sum += d;
+        self.scatter += d * d.transpose();
+    }
+
+    #[must_use]
+    pub fn count(&self) -> u64 {
+        self.count
+    }
+
+    /// The centroid c = reference + Σd/N.
+    #[must_use]
+    pub fn mean(&self) -> Point3<f64> {
+        if self.count == 0 {
+            return self.reference;
+        }
+        self.reference + self.sum / self.count as f64
+    }
+
+    /// The covariance Σddᵀ/N − d̄d̄ᵀ, m².
+    #[must_use]
+    pub fn covariance(&self) -> Matrix3<f64> {
+        if self.count == 0 {
+            return Matrix3::zeros();
+        }
+        let n = self.count as f64;
+        let mean = self.sum / n;
+        self.scatter / n - mean * mean.transpose()
+    }
+
+    /// Least-squares point (eq. 1): the centroid, and the RMS distance to it.
+    #[must_use]
+    pub fn point(&self) -> (Point3<f64>, f64) {
+        (self.mean(), self.covariance().trace().max(0.0).sqrt())
+    }
+
+    /// Least-squares line (eq. 2): through the centroid along the principal
+    /// axis of the covariance, and the RMS perpendicular residual √(λ₂+λ₃).
+    #[must_use]
+    pub fn line(&self) -> (Point3<f64>, Unit<Vector3<f64>>, f64) {
+        let (values, vectors) = sorted_eigen(&self.covariance());
+        let direction = canonical(vectors[2]);
+        (
+            self.mean(),
+            direction,
+            (values[0] + values[1]).max(0.0).sqrt(),
+        )
+    }
+
+    /// Least-squares plane (eq. 3): through the centroid, normal to the least
+    /// principal axis, and the RMS residual √λ₁.
+    #[must_use]
+    pub fn plane(&self) -> (Point3<f64>, Unit<Vector3<f64>>, f64) {
+        let (values, vectors) = sorted_eigen(&self.covariance());
+        (
+            self.mean(),
+            canonical(vectors[0]),
+            values[0].max(0.0).sqrt(),
+        )
+    }
+}
+
+/// Eigenvalues ascending with their unit eigenvectors.
+fn sorted_eigen(m: &Matrix3<f64>) -> ([f64; 3], [Vector3<f64>; 3]) {
+    let eigen = SymmetricEigen::new(*m);
+    let mut order = [0usize, 1, 2];
+    order.sort_by(|&a, &b| eigen.eigenvalues[a].total_cmp(&eigen.eigenvalues[b]));
+    let values = order.map(|i| eigen.eigenvalues[i]);
+    let vectors = order.map(|i| eigen.eigenvectors.column(i).into_owned());
+    (values, vectors)
+}
+
+/// A unit vector with its largest component positive, so that fits of the
+/// same data agree on the sign (the x axis when `v` is zero).
+#[must_use]
+pub fn canonical(v: Vector3<f64>) -> Unit<Vector3<f64>> {
+    let i = v.iamax();
+    let v = if v[i] < 0.0 { -v } else { v };
+    Unit::try_new(v, 1e-12).unwrap_or_else(Vector3::x_axis)
+}
+
+/// Σaaᵀ and Σa(p − reference)ᵀ for a = (1, n, m): the sufficient statistics
+/// of the least-squares lattice p ≈ v + n·s₁ + m·s₂ (eq. 4) with known
+/// indices.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LatticeMoments {
+    reference: Point3<f64>,
+    normal: Matrix3<f64>,
+    rhs: Matrix3<f64>,
+}
+
+impl LatticeMoments {
+    #[must_use]
+    pub fn new(reference: Point3<f64>) -> Self {
+        Self {
+            reference,
+            normal: Matrix3::zeros(),
+            rhs: Matrix3::zeros(),
+        }
+    }
+
+    pub fn add(&mut self, n: i32, m: i32, p: &Point3<f64>) {
+        let a = Vector3::new(1.0, f64::from(n), f64::from(m));
+        self.normal += a * a.transpose();
+        self.rhs += a * (p - self.reference).transpose();
+    }
+
+    /// The least-squares lattice (v, s₁, s₂); `None` while the nodes seen are
+    /// collinear in index space.
+    #[must_use]
+    pub fn solve(&self) -> Option<Lattice> {
+        let det = self.normal.determinant();
+        if det.abs() < 1e-9 {
+            return None;
+        }
+        let x = self.normal.try_inverse()? * self.rhs;
+        Some(Lattice {
+            origin: self.reference + x.row(0).transpose(),
+            span1: x.row(1).transpose(),
+            span2: x.row(2).transpose(),
+        })
+    }
+}
+
+/// An unbounded lattice of eq. (4).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Lattice {
+    pub origin: Point3<f64>,
+    pub span1: Vector3<f64>,
+    pub span2: Vector3<f64>,
+}
+
+impl Lattice {
+    /// The index (n, m) of the node nearest `p` (rounded lattice
+    /// coordinates, exact for a reduced basis near the nodes) and the
+    /// distance to it.
+    #[must_use]
+    pub fn nearest(&self, p: &Point3<f64>) -> Option<((i32, i32), f64)> {
+        let d = p - self.origin;
+        let gram = Matrix2::new(
+            self.span1.norm_squared(),
+            self.span1.dot(&self.span2),
+            self.span1.dot(&self.span2),
+            self.span2.norm_squared(),
+        );
+        let ab = gram.try_inverse()? * Vector2::new(self.span1.dot(&d), self.span2.dot(&d));
+        if !(ab.x.is_finite() && ab.y.is_finite()) || ab.x.abs() > 1e6 || ab.y.abs() > 1e6 {
+            return None;
+        }
+        let (n, m) = (ab.x.round() as i32, ab.y.round() as i32);
+        let node = self.origin + self.span1 * f64::from(n) + self.span2 * f64::from(m);
+        Some(((n, m), (p - node).norm()))
+    }
+}
+
+/// A fitted unbounded model.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub enum Model {
+    Point {
+        center: Point3<f64>,
+    },
+    Line {
+        point: Point3<f64>,
+        direction: Unit<Vector3<f64>>,
+    },
+    Plane {
+        point: Point3<f64>,
+        normal: Unit<Vector3<f64>>,
+    },
+    Lattice(Lattice),
+}
+
+impl Model {
+    #[must_use]
+    pub fn kind(&self) -> ConstraintKind {
+        match self {
+            Model::Point { .. } => ConstraintKind::Point,
+            Model::Line { .. } => ConstraintKind::Belt,
+            Model::Plane { .. } => ConstraintKind::Table,
+            Model::Lattice(_) => ConstraintKind::Fixture,
+        }
+    }
+
+    /// The unbounded residual of eqs. (1)–(4): distance to the centre, to the
+    /// line, to the plane or to the nearest lattice node, metres.
+    #[must_use]
+    pub fn residual(&self, p: &Point3<f64>) -> f64 {
+        match self {
+            Model::Point { center } => (p - center).norm(),
+            Model::Line { point, direction } => {
+                let d = p - point;
+                (d - direction.into_inner() * d.dot(direction)).norm()
+            }
+            Model::Plane { point, normal } => (p - point).dot(normal).abs(),
+            Model::Lattice(lattice) => lattice.nearest(p).map_or(f64::INFINITY, |(_, r)| r),
+        }
+    }
+
+    /// The tolerance of this kind's residual.
+    #[must_use]
+    pub fn tolerance(&self, tol: &Tolerances) -> f64 {
+        match self {
+            Model::Lattice(_) => tol.lattice,
+            _ => tol.shape,
+        }
+    }
+}
+
+/// The members with residual within the tolerance, as a bit mask.
+fn inliers(model: &Model, points: &[Point3<f64>], tolerance: f64) -> u32 {
+    let mut mask = 0u32;
+    for (i, p) in points.iter().enumerate() {
+        if model.residual(p) <= tolerance {
+            mask |= 1 << i;
+        }
+    }
+    mask
+}
+
+fn moments_of(points: &[Point3<f64>], mask: u32) -> Moments {
+    let mut moments = Moments::new(points[mask.trailing_zeros() as usize]);
+    for (i, p) in points.iter().enumerate() {
+        if mask & (1 << i) != 0 {
+            moments.add(p);
+        }
+    }
+    moments
+}
+
+/// A model with the members it explains.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Fit {
+    pub model: Model,
+    /// Bit i set when member i is an inlier.
+    pub inliers: u32,
+}
+
+impl Fit {
+    #[must_use]
+    pub fn count(&self) -> usize {
+        self.inliers.count_ones() as usize
+    }
+}
+
+/// Refines a model by least squares over the inliers of a minimal-subset
+/// candidate, then recounts (twice: the refit can gain members).
+fn refine(
+    kind: ConstraintKind,
+    mut mask: u32,
+    points: &[Point3<f64>],
+    tolerance: f64,
+) -> Option<Fit> {
+    let mut model = None;
+    for _ in 0..2 {
+        if mask == 0 {
+            return None;
+        }
+        let moments = moments_of(points, mask);
+        let m = match kind {
+            ConstraintKind::Point => Model::Point {
+                center: moments.mean(),
+            },
+            ConstraintKind::Belt => {
+                let (point, direction, _) = moments.line();
+                Model::Line { point, direction }
+            }
+            ConstraintKind::Table => {
+                let (point, normal, _) = moments.plane();
+                Model::Plane { point, normal }
+            }
+            ConstraintKind::Fixture => return None,
+        };
+        mask = inliers(&m, points, tolerance);
+        model = Some(m);
+    }
+    model.map(|model| Fit {
+        model,
+        inliers: mask,
+    })
+}
+
+/// Eq. (1), robustly: the centre candidate (each member) with the most
+/// members within τ, refined to their centroid.
+#[must_use]
+pub fn best_point(points: &[Point3<f64>], tol: &Tolerances) -> Option<Fit> {
+    let mut best = 0u32;
+    for c in points {
+        let mask = inliers(&Model::Point { center: *c }, points, tol.shape);
+        if mask.count_ones() > best.count_ones() {
+            best = mask;
+        }
+    }
+    refine(ConstraintKind::Point, best, points, tol.shape)
+}
+
+/// Eq. (2), robustly: the line through the pair of members with the most
+/// members within τ, refined by least squares.
+#[must_use]
+pub fn best_line(points: &[Point3<f64>], tol: &Tolerances) -> Option<Fit> {
+    let mut best = 0u32;
+    for (i, a) in points.iter().enumerate() {
+        for b in &points[i + 1..] {
+            let Some(direction) = Unit::try_new(b - a, tol.shape) else {
+                continue;
+            };
+            let mask = inliers(
+                &Model::Line {
+                    point: *a,
+                    direction,
+                },
+                points,
+                tol.shape,
+            );
+            if mask.count_ones() > best.count_ones() {
+                best = mask;
+            }
+        }
+    }
+    refine(ConstraintKind::Belt, best, points, tol.shape)
+}
+
+/// Eq. (3), robustly: the plane through the triple of members with the most
+/// members within τ, refined by least squares.
+#[must_use]
+pub fn best_plane(points: &[Point3<f64>], tol: &Tolerances) -> Option<Fit> {
+    let mut best = 0u32;
+    for (i, a) in points.iter().enumerate() {
+        for (j, b) in points.iter().enumerate().skip(i + 1) {
+            let ab = b - a;
+            let ab_len = ab.norm();
+            if ab_len < tol.shape {
+                continue;
+            }
+            for c in &points[j + 1..] {
+                let cross = ab.cross(&(c - a));
+                // c must lie farther than τ from the line ab.
+                if cross.norm() < tol.shape * ab_len {
+                    continue;
+                }
+                let mask = inliers(
+                    &Model::Plane {
+                        point: *a,
+                        normal: Unit::new_normalize(cross),
+                    },
+                    points,
+                    tol.shape,
+                );
+                if mask.count_ones() > best.count_ones() {
+                    best = mask;
+                }
+            }
+        }
+    }
+    refine(ConstraintKind::Table, best, points, tol.shape)
+}
+
+/// Lagrange–Gauss reduction of a 2-D lattice basis: afterwards |s₁| ≤ |s₂|
+/// and |s₁·s₂| ≤ |s₁|²/2, so rounding lattice coordinates finds the nearest
+/// node.
+fn gauss_reduce(mut s1: Vector3<f64>, mut s2: Vector3<f64>) -> (Vector3<f64>, Vector3<f64>) {
+    for _ in 0..32 {
+        if s2.norm_squared() < s1.norm_squared() {
+            std::mem::swap(&mut s1, &mut s2);
+        }
+        let mu = (s1.dot(&s2) / s1.norm_squared()).round();
+        if mu == 0.0 {
+            break;
+        }
+        s2 -= s1 * mu;
+    }
+    (s1, s2)
+}
+
+/// A lattice fit with the node index of each member.
+#[derive(Clone, Debug, PartialEq)]
+pub struct LatticeFit {
+    pub lattice: Lattice,
+    pub inliers: u32,
+    /// The node (n, m) of each member (meaningful for inliers).
+    pub indices: [(i32, i32); MAX_MEMBERS],
+}
+
+fn assign(
+    lattice: &Lattice,
+    points: &[Point3<f64>],
+    tolerance: f64,
+) -> (u32, [(i32, i32); MAX_MEMBERS], f64) {
+    let mut mask = 0u32;
+    let mut indices = [(0, 0); MAX_MEMBERS];
+    let mut residual_sum = 0.0;
+    for (i, p) in points.iter().enumerate().take(MAX_MEMBERS) {
+        if let Some((nm, r)) = lattice.nearest(p) {
+            indices[i] = nm;
+            if r <= tolerance {
+                mask |= 1 << i;
+                residual_sum += r;
+            }
+        }
+    }
+    (mask, indices, residual_sum)
+}
+
+/// Eq. (4), robustly. Candidate spans are the shortest pairwise differences
+/// (at least `min_span` long): s₁ one of the three shortest, s₂ the shortest
+/// not parallel to it, Gauss-reduced. Each member is tried as the origin
+/// and the candidate explaining the most members within 2τ_g wins; it is
+/// refined by least squares over the integer indices and recounted within
+/// τ_g. The result is oriented (s₁ the span nearer the world x axis and
+/// pointing along +x, s₁ × s₂ along +z) and its origin moved to the lowest
+/// indices of the inliers.
+#[must_use]
+pub fn best_lattice(points: &[Point3<f64>], tol: &Tolerances) -> Option<LatticeFit> {
+    let points = &points[..points.len().min(MAX_MEMBERS)];
+    if points.len() < min_support(ConstraintKind::Fixture) {
+        return None;
+    }
+    let min_span_sq = tol.min_span * tol.min_span;
+    let mut diffs: Vec<Vector3<f64>> = Vec::with_capacity(points.len() * points.len() / 2);
+    for (i, a) in points.iter().enumerate() {
+        for b in &points[i + 1..] {
+            let d = b - a;
+            if d.norm_squared() >= min_span_sq {
+                diffs.push(d);
+            }
+        }
+    }
+    diffs.sort_by(|a, b| a.norm_squared().total_cmp(&b.norm_squared()));
+    let loose = 2.0 * tol.lattice;
+    let mut best: Option<(u32, f64, Lattice)> = None;
+    for (a, s1) in diffs.iter().enumerate().take(3) {
+        let Some(s1_unit) = Unit::try_new(*s1, 1e-12) else {
+            continue;
+        };
+        let Some(s2) = diffs.iter().enumerate().find_map(|(b, d)| {
+            let perpendicular = d - s1_unit.into_inner() * d.dot(&s1_unit);
+            (b != a && perpendicular.norm() >= tol.min_span).then_some(*d)
+        }) else {
+            continue;
+        };
+        let (s1, s2) = gauss_reduce(*s1, s2);
+        if s1.norm() < tol.min_span || s2.norm() < tol.min_span {
+            continue;
+        }
+        for origin in points {
+            let lattice = Lattice {
+                origin: *origin,
+                span1: s1,
+                span2: s2,
+            };
+            let (mask, _, residual) = assign(&lattice, points, loose);
+            let better = best.as_ref().is_none_or(|(m, r, _)| {
+                mask.count_ones() > m.count_ones()
+                    || (mask.count_ones() == m.count_ones() && residual < *r)
+            });
+            if better {
+                best = Some((mask, residual, lattice));
+            }
+        }
+    }
+    let (mut mask, _, mut lattice) = best?;
+    let mut indices;
+    (_, indices, _) = assign(&lattice, points, loose);
+    for tolerance in [loose, tol.lattice] {
+        let mut moments = LatticeMoments::new(lattice.origin);
+        for (i, p) in points.iter().enumerate() {
+            if mask & (1 << i) != 0 {
+                moments.add(indices[i].0, indices[i].1, p);
+            }
+        }
+        lattice = moments.solve()?;
+        (mask, indices, _) = assign(&lattice, points, tolerance);
+    }
+    if lattice.span1.norm() < tol.min_span || lattice.span2.norm() < tol.min_span {
+        return None;
+    }
+    Some(orient(lattice, mask, indices, points.len()))
+}
+
+/// Orients a lattice canonically and moves its origin to the lowest indices.
+fn orient(
+    mut lattice: Lattice,
+    mask: u32,
+    mut indices: [(i32, i32); MAX_MEMBERS],
+    len: usize,
+) -> LatticeFit {
+    if lattice.span2.x.abs() > lattice.span1.x.abs() {
+        std::mem::swap(&mut lattice.span1, &mut lattice.span2);
+        for nm in &mut indices {
+            *nm = (nm.1, nm.0);
+        }
+    }
+    if lattice.span1.x < 0.0 {
+        lattice.span1 = -lattice.span1;
+        for nm in &mut indices {
+            nm.0 = -nm.0;
+        }
+    }
+    if lattice.span1.cross(&lattice.span2).z < 0.0 {
+        lattice.span2 = -lattice.span2;
+        for nm in &mut indices {
+            nm.1 = -nm.1;
+        }
+    }
+    let inlier_indices = || {
+        (0..len)
+            .filter(|i| mask & (1 << i) != 0)
+            .map(|i| indices[i])
+    };
+    let n_min = inlier_indices().map(|nm| nm.0).min().unwrap_or(0);
+    let m_min = inlier_indices().map(|nm| nm.1).min().unwrap_or(0);
+    lattice.origin += lattice.span1 * f64::from(n_min) + lattice.span2 * f64::from(m_min);
+    for nm in &mut indices {
+        *nm = (nm.0 - n_min, nm.1 - m_min);
+    }
+    LatticeFit {
+        lattice,
+        inliers: mask,
+        indices,
+    }
+}
+
+/// The number of members more than `apart` from every earlier counted one.
+fn distinct_positions(points: &[Point3<f64>], mask: u32, apart: f64) -> usize {
+    let mut chosen = 0u32;
+    for (i, p) in points.iter().enumerate() {
+        if mask & (1 << i) == 0 {
+            continue;
+        }
+        let far = points
+            .iter()
+            .enumerate()
+            .filter(|(j, _)| chosen & (1 << j) != 0)
+            .all(|(_, q)| (p - q).norm() > apart);
+        if far {
+            chosen |= 1 << i;
+        }
+    }
+    chosen.count_ones() as usize
+}
+
+/// The outcome of model selection.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Selection {
+    pub model: Model,
+    pub inliers: u32,
+    /// For a fixture: the node of each member.
+    pub indices: Option<[(i32, i32); MAX_MEMBERS]>,
+}
+
+impl Selection {
+    #[must_use]
+    pub fn count(&self) -> usize {
+        self.inliers.count_ones() as usize
+    }
+}
+
+/// The fixture candidate on its own, with its admissibility (used to upgrade
+/// a belt or table to a fixture without a full selection).
+#[must_use]
+pub fn admissible_fixture(points: &[Point3<f64>], tol: &Tolerances) -> Option<Selection> {
+    let fit = best_lattice(points, tol)?;
+    let count = fit.inliers.count_ones() as usize;
+    if count < tol.need(ConstraintKind::Fixture, points.len()) {
+        return None;
+    }
+    let nodes = || {
+        (0..points.len())
+            .filter(|i| fit.inliers & (1 << i) != 0)
+            .map(|i| fit.indices[i])
+    };
+    let distinct_n = nodes().any(|nm| nm.0 != 0);
+    let distinct_m = nodes().any(|nm| nm.1 != 0);
+    // After `orient` the lowest indices are 0, so a non-zero index means at
+    // least two distinct values.
+    (distinct_n && distinct_m).then_some(Selection {
+        model: Model::Lattice(fit.lattice),
+        inliers: fit.inliers,
+        indices: Some(fit.indices),
+    })
+}
+
+/// Selects the kind that explains `points` by the rule in the module doc.
+#[must_use]
+pub fn select(points: &[Point3<f64>], tol: &Tolerances) -> Option<Selection> {
+    let points = &points[..points.len().min(MAX_MEMBERS)];
+    let len = points.len();
+    let plain = |fit: Fit| Selection {
+        model: fit.model,
+        inliers: fit.inliers,
+        indices: None,
+    };
+    let mut best: Option<Selection> = None;
+    let mut consider = |candidate: Option<Selection>| {
+        if let Some(c) = candidate {
+            let replace = best
+                .as_ref()
+                .is_none_or(|b| c.count() >= b.count() + PREFER_MORE_INLIERS);
+            if replace {
+                best = Some(c);
+            }
+        }
+    };
+    consider(
+        best_point(points, tol)
+            .filter(|f| f.count() >= tol.need(ConstraintKind::Point, len))
+            .map(plain),
+    );
+    consider(admissible_fixture(points, tol));
+    consider(
+        best_line(points, tol)
+            .filter(|f| {
+                f.count() >= tol.need(ConstraintKind::Belt, len)
+                    && distinct_positions(points, f.inliers, tol.lattice) >= 3
+            })
+            .map(plain),
+    );
+    consider(
+        best_plane(points, tol)
+            .filter(|f| {
+                if f.count() < tol.need(ConstraintKind::Table, len) {
+                    return false;
+                }
+                // Not all within τ of one line: some inlier is off the
+                // least-squares line of the inliers.
+                let (point, direction, _) = moments_of(points, f.inliers).line();
+                let line = Model::Line { point, direction };
+                let on_line = inliers(&line, points, tol.shape) & f.inliers;
+                on_line != f.inliers
+            })
+            .map(plain),
+    );
+    best
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tol() -> Tolerances {
+        Tolerances::new(0.12, 0.002)
+    }
+
+    /// A deterministic ±1 mm jitter.
+    fn jitter(i: usize) -> Vector3<f64> {
+        let f = |k: usize| (((i * 7919 + k * 104_729) % 1000) as f64 / 1000.0 - 0.5) * 0.002;
+        Vector3::new(f(1), f(2), f(3))
+    }
+
+    fn kind_of(points: &[Point3<f64>]) -> Option<ConstraintKind> {
+        select(points, &tol()).map(|s| s.model.kind())
+    }
+
+    #[test]
+    fn two_close_positions_are_a_point_and_two_far_ones_nothing() {
+        let a = Point3::new(0.5, 0.2, 0.1);
+        assert_eq!(kind_of(&[a, a + jitter(1)]), Some(ConstraintKind::Point));
+        assert_eq!(kind_of(&[a, a + Vector3::new(0.3, 0.0, 0.0)]), None);
+    }
+
+    #[test]
+    fn kinds_are_chosen_most_specific_first() {
+        let on_line: Vec<_> = [0.0, 0.13, 0.41]
+            .iter()
+            .enumerate()
+            .map(|(i, t)| Point3::new(*t, 0.3 * t, 0.8) + jitter(i))
+            .collect();
+        assert_eq!(kind_of(&on_line), Some(ConstraintKind::Belt));
+        let on_plane: Vec<_> = [(0.0, 0.0), (0.3, 0.05), (0.1, 0.4), (0.45, 0.35)]
+            .iter()
+            .enumerate()
+            .map(|(i, (x, y))| Point3::new(*x, *y, 0.7) + jitter(i))
+            .collect();
+        assert_eq!(kind_of(&on_plane), Some(ConstraintKind::Table));
+        let grid: Vec<_> = [(0, 0), (1, 0), (2, 0), (0, 1), (1, 1)]
+            .iter()
+            .enumerate()
+            .map(|(i, (n, m))| {
+                Point3::new(0.2 + 0.1 * f64::from(*n), 0.1 * f64::from(*m), 0.7) + jitter(i)
+            })
+            .collect();
+        assert_eq!(kind_of(&grid[..3]), Some(ConstraintKind::Belt));
+        // Three in a row and one off it: the belt with one outlier is preferred
+        // to a table explaining just one more member.
+        assert_eq!(kind_of(&grid[..4]), Some(ConstraintKind::Belt));
+        assert_eq!(kind_of(&grid), Some(ConstraintKind::Fixture));
+    }
+
+    #[test]
+    fn a_point_and_one_outlier_is_not_a_belt() {
+        let a = Point3::new(0.5, 0.2, 0.1);
+        let points = [
+            a,
+            a + jitter(1),
+            a + Vector3::new(0.3, 0.1, 0.0),
+            a + jitter(2),
+        ];
+        assert_eq!(kind_of(&points), Some(ConstraintKind::Point));
+        assert_eq!(kind_of(&points[..3]), None);
+    }
+
+    #[test]
+    fn lattice_fit_recovers_spans_from_a_shuffled_fill() {
+        let s1 = Vector3::new(0.1, 0.02, 0.0);
+        let s2 = Vector3::new(-0.015, 0.08, 0.0);
+        let v = Point3::new(1.0, -0.5, 0.3);
+        let order = [(2, 3), (0, 0), (1, 2), (2, 0), (0, 3), (1, 1), (2, 2)];
+        let points: Vec<_> = order
+            .iter()
+            .enumerate()
+            .map(|(i, (n, m))| v + s1 * f64::from(*n) + s2 * f64::from(*m) + jitter(i))
+            .collect();
+        let fit = best_lattice(&points, &tol()).expect("a lattice");
+        assert_eq!(fit.inliers.count_ones(), 7);
+        assert!((fit.lattice.span1 - s1).norm() < 0.002, "{:?}", fit.lattice);
+        assert!((fit.lattice.span2 - s2).norm() < 0.002, "{:?}", fit.lattice);
+        assert!((fit.lattice.origin - v).norm() < 0.002);
+        for (i, nm) in order.iter().enumerate() {
+            assert_eq!(fit.indices[i], *nm);
+        }
+    }
+
+    #[test]
+    fn moments_fit_a_line_and_a_plane() {
+        let mut m = Moments::new(Point3::new(1.0, 1.0, 1.0));
+        for k in 0..10 {
+            let t = f64::from(k) * 0.1;
+            m.add(&Point3::new(1.0 + t, 2.0 + 2.0 * t, 0.5));
+        }
+        let (_, direction, rms) = m.line();
+        let expected = Vector3::new(1.0, 2.0, 0.0).normalize();
+        assert!((direction.into_inner() - expected).norm() < 1e-9);
+        assert!(rms < 1e-6);
+        let mut m = Moments::new(Point3::origin());
+        for (x, y) in [(0.0, 0.0), (0.3, 0.1), (-0.2, 0.4), (0.5, -0.3)] {
+            m.add(&Point3::new(x, y, 0.5 + 0.1 * x));
+        }
+        let (point, normal, rms) = m.plane();
+        let expected = Vector3::new(-0.1, 0.0, 1.0).normalize();
+        assert!((normal.into_inner() - expected).norm() < 1e-9);
+        assert!(((point - Point3::new(0.0, 0.0, 0.5)).dot(&expected)).abs() < 1e-9);
+        assert!(rms < 1e-6);
+    }
+}
