@@ -14,9 +14,13 @@
 //!   a quarter of the recent members may be outliers), and
 //! - the inliers really have the kind's shape: point — all within τ of the
 //!   centre; fixture — within τ_g of the lattice nodes, on ≥ 2 distinct n and
-//!   ≥ 2 distinct m indices, spans ≥ 4·τ_g; belt — within τ of the line, at ≥ 3
-//!   positions more than τ_g apart; table — within τ of the plane and not all
-//!   within τ of one line.
+//!   ≥ 2 distinct m indices, spans ≥ 4·τ_g and ≥ 45° apart, a cell area
+//!   |s₁ × s₂| ≥ 10·π·τ_g² (a random position is within τ_g of a node with
+//!   chance ≤ 1/10) and at least a quarter of the index range's nodes
+//!   occupied, and two rows and two columns each holding two distinct
+//!   occupied nodes (so no collinear set is a fixture); belt — within τ of the line, at ≥ 3
+//!   positions more than τ_g apart; table — within τ of the plane, with at
+//!   least two distinct inliers (more than τ apart) off the best line.
 //!
 //! The chosen kind is the first admissible one in the order point → fixture
 //! → belt → table (most specific first), except that a later admissible kind
@@ -34,6 +38,9 @@ use super::ConstraintKind;
 
 /// The longest member list a group keeps for model selection.
 pub const MAX_MEMBERS: usize = 12;
+
+/// The least sine of the angle between a fixture's spans.
+pub const MIN_SPAN_SINE: f64 = 0.7;
 
 /// A less specific kind wins when it explains this many more members.
 pub const PREFER_MORE_INLIERS: usize = 2;
@@ -76,7 +83,9 @@ impl Tolerances {
         }
     }
 
-    fn need(&self, kind: ConstraintKind, members: usize) -> usize {
+    /// The inliers kind `kind` needs among `members` members.
+    #[must_use]
+    pub fn need(&self, kind: ConstraintKind, members: usize) -> usize {
         let fraction = (self.min_fraction * members as f64 - 1e-9).ceil();
         min_support(kind).max(fraction as usize)
     }
@@ -680,7 +689,50 @@ pub fn admissible_fixture(points: &[Point3<f64>], tol: &Tolerances) -> Option<Se
     let distinct_m = nodes().any(|nm| nm.1 != 0);
     // After `orient` the lowest indices are 0, so a non-zero index means at
     // least two distinct values.
-    (distinct_n && distinct_m).then_some(Selection {
+    if !(distinct_n && distinct_m) {
+        return None;
+    }
+    // A fine or skewed lattice fits anything: a random position lies within
+    // τ_g of a node with chance π·τ_g²/|s₁ × s₂|. Require that chance to be
+    // at most 1/10, and the spans to be at least 45° apart.
+    let (s1, s2) = (&fit.lattice.span1, &fit.lattice.span2);
+    let area = s1.cross(s2).norm();
+    if area < 10.0 * std::f64::consts::PI * tol.lattice * tol.lattice
+        || area < MIN_SPAN_SINE * s1.norm() * s2.norm()
+    {
+        return None;
+    }
+    // The members must cover a quarter of the nodes of their index range.
+    let (n_max, m_max) = nodes().fold((0, 0), |(a, b), nm| (a.max(nm.0), b.max(nm.1)));
+    let range_nodes = (i64::from(n_max) + 1) * (i64::from(m_max) + 1);
+    let mut distinct = 0i64;
+    for (k, nm) in nodes().enumerate() {
+        if nodes().take(k).all(|other| other != nm) {
+            distinct += 1;
+        }
+    }
+    if 4 * distinct < range_nodes {
+        return None;
+    }
+    // Two rows and two columns each hold two distinct nodes: no collinear
+    // set of members is a fixture (a line through a lattice meets each row
+    // or each column at most once).
+    let mut rows = 0;
+    let mut columns = 0;
+    for (k, nm) in nodes().enumerate() {
+        let first_of_row = nodes().take(k).all(|o| o.1 != nm.1);
+        if first_of_row && nodes().filter(|o| o.1 == nm.1 && o.0 != nm.0).count() >= 1 {
+            rows += 1;
+        }
+        let first_of_column = nodes().take(k).all(|o| o.0 != nm.0);
+        if first_of_column && nodes().filter(|o| o.0 == nm.0 && o.1 != nm.1).count() >= 1 {
+            columns += 1;
+        }
+    }
+    if rows < 2 || columns < 2 {
+        return None;
+    }
+    Some(Selection {
         model: Model::Lattice(fit.lattice),
         inliers: fit.inliers,
         indices: Some(fit.indices),
@@ -728,12 +780,21 @@ pub fn select(points: &[Point3<f64>], tol: &Tolerances) -> Option<Selection> {
                 if f.count() < tol.need(ConstraintKind::Table, len) {
                     return false;
                 }
-                // Not all within τ of one line: some inlier is off the
-                // least-squares line of the inliers.
-                let (point, direction, _) = moments_of(points, f.inliers).line();
-                let line = Model::Line { point, direction };
-                let on_line = inliers(&line, points, tol.shape) & f.inliers;
-                on_line != f.inliers
+                // Not all within τ of one line: at least two distinct
+                // inliers (more than τ apart) are off the best line through
+                // the inliers.
+                let mut subset = [Point3::origin(); MAX_MEMBERS];
+                let mut len = 0;
+                for (i, p) in points.iter().enumerate() {
+                    if f.inliers & (1 << i) != 0 {
+                        subset[len] = *p;
+                        len += 1;
+                    }
+                }
+                let subset = &subset[..len];
+                let on_line = best_line(subset, tol).map_or(0, |l| l.inliers);
+                let off = !on_line & ((1u32 << len) - 1);
+                distinct_positions(subset, off, tol.shape) >= 2
             })
             .map(plain),
     );

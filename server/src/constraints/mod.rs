@@ -8,7 +8,7 @@
 use nalgebra::{Point3, Unit, Vector3};
 use serde::{Deserialize, Serialize};
 
-use crate::events::{ObjectType, Timestamp};
+use crate::events::{MAX_ABS_COORDINATE, ObjectType, Timestamp};
 use crate::stable_pose::StablePoseId;
 
 pub mod fit;
@@ -171,6 +171,207 @@ impl Geometry {
     }
 }
 
+/// The most nodes a fixture's index range may hold.
+pub const MAX_FIXTURE_SLOTS: u64 = 4096;
+/// How far a unit vector's norm may be from 1.
+pub const UNIT_TOLERANCE: f64 = 1e-6;
+/// The shortest fixture span, metres.
+pub const MIN_SPAN: f64 = 1e-3;
+
+/// Why a geometry is invalid; each names the offending field and value.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum GeometryError {
+    #[error("{field} is {value}, not a finite number within ±{MAX_ABS_COORDINATE} m")]
+    BadNumber { field: &'static str, value: f64 },
+    #[error("{field} has norm {norm}, not a unit vector")]
+    NotUnit { field: &'static str, norm: f64 },
+    #[error("{field}: {min} > {max}, the range is empty")]
+    EmptyRange {
+        field: &'static str,
+        min: f64,
+        max: f64,
+    },
+    #[error("axis_u, axis_w and normal are not orthonormal (|axis_u·axis_w| = {0})")]
+    NotOrthonormal(f64),
+    #[error("{field} is {length} m long, shorter than {MIN_SPAN} m")]
+    ShortSpan { field: &'static str, length: f64 },
+    #[error("span1 and span2 are parallel (|sin angle| = {0})")]
+    ParallelSpans(f64),
+    #[error("the index range holds {0} nodes, more than {MAX_FIXTURE_SLOTS}")]
+    TooManySlots(u64),
+    #[error("slot ({n}, {m}) is outside the index range")]
+    SlotOutOfRange { n: i32, m: i32 },
+}
+
+fn check_number(field: &'static str, value: f64) -> Result<(), GeometryError> {
+    if value.is_finite() && value.abs() <= MAX_ABS_COORDINATE {
+        Ok(())
+    } else {
+        Err(GeometryError::BadNumber { field, value })
+    }
+}
+
+fn check_vector(field: [&'static str; 3], v: &Vector3<f64>) -> Result<(), GeometryError> {
+    for (value, name) in v.iter().zip(field) {
+        check_number(name, *value)?;
+    }
+    Ok(())
+}
+
+fn check_unit(field: [&'static str; 3], v: &Unit<Vector3<f64>>) -> Result<(), GeometryError> {
+    check_vector(field, v.as_ref())?;
+    let norm = v.norm();
+    if (norm - 1.0).abs() > UNIT_TOLERANCE {
+        return Err(GeometryError::NotUnit {
+            field: field[0],
+            norm,
+        });
+    }
+    Ok(())
+}
+
+fn check_range(field: &'static str, min: f64, max: f64) -> Result<(), GeometryError> {
+    check_number(field, min)?;
+    check_number(field, max)?;
+    if min > max {
+        return Err(GeometryError::EmptyRange { field, min, max });
+    }
+    Ok(())
+}
+
+impl FixtureConstraint {
+    /// The nodes of the index range in fill order (row-major over (m, n)),
+    /// occupied where `occupied(n, m)` says so.
+    #[must_use]
+    pub fn slots_in_range(&self, occupied: impl Fn(i32, i32) -> bool) -> Vec<FixtureSlot> {
+        let mut slots = Vec::new();
+        for m in self.m_min..=self.m_max {
+            for n in self.n_min..=self.n_max {
+                slots.push(FixtureSlot {
+                    n,
+                    m,
+                    occupied: occupied(n, m),
+                });
+            }
+        }
+        slots
+    }
+
+    /// The number of nodes in the index range.
+    #[must_use]
+    pub fn node_count(&self) -> u64 {
+        let rows = (i64::from(self.n_max) - i64::from(self.n_min) + 1).max(0);
+        let columns = (i64::from(self.m_max) - i64::from(self.m_min) + 1).max(0);
+        u64::try_from(rows * columns).unwrap_or(u64::MAX)
+    }
+}
+
+impl Geometry {
+    /// Checks a geometry given by hand: finite numbers within the cell, unit
+    /// vectors, an orthonormal table frame, non-degenerate fixture spans and
+    /// non-empty ranges. A fixture's `slots` are rebuilt to hold every node
+    /// of the range in fill order, keeping the given `occupied` flags.
+    pub fn validate(mut self) -> Result<Self, GeometryError> {
+        match &mut self {
+            Geometry::Point(c) => {
+                check_vector(["center.x", "center.y", "center.z"], &c.center.coords)?;
+            }
+            Geometry::Belt(b) => {
+                check_vector(["point.x", "point.y", "point.z"], &b.point.coords)?;
+                check_unit(["direction.x", "direction.y", "direction.z"], &b.direction)?;
+                check_range("t_min..t_max", b.t_min, b.t_max)?;
+            }
+            Geometry::Table(t) => {
+                check_vector(["point.x", "point.y", "point.z"], &t.point.coords)?;
+                check_unit(["normal.x", "normal.y", "normal.z"], &t.normal)?;
+                check_unit(["axis_u.x", "axis_u.y", "axis_u.z"], &t.axis_u)?;
+                check_unit(["axis_w.x", "axis_w.y", "axis_w.z"], &t.axis_w)?;
+                let off = t
+                    .axis_u
+                    .dot(&t.axis_w)
+                    .abs()
+                    .max((t.axis_u.cross(&t.axis_w) - t.normal.into_inner()).norm());
+                if off > 1e-3 {
+                    return Err(GeometryError::NotOrthonormal(off));
+                }
+                check_range("u_min..u_max", t.u_min, t.u_max)?;
+                check_range("w_min..w_max", t.w_min, t.w_max)?;
+            }
+            Geometry::Fixture(f) => {
+                check_vector(["origin.x", "origin.y", "origin.z"], &f.origin.coords)?;
+                check_vector(["span1.x", "span1.y", "span1.z"], &f.span1)?;
+                check_vector(["span2.x", "span2.y", "span2.z"], &f.span2)?;
+                for (field, span) in [("span1", &f.span1), ("span2", &f.span2)] {
+                    let length = span.norm();
+                    if length < MIN_SPAN {
+                        return Err(GeometryError::ShortSpan { field, length });
+                    }
+                }
+                let sin = f.span1.cross(&f.span2).norm() / (f.span1.norm() * f.span2.norm());
+                if sin < 1e-2 {
+                    return Err(GeometryError::ParallelSpans(sin));
+                }
+                check_range("n_min..n_max", f64::from(f.n_min), f64::from(f.n_max))?;
+                check_range("m_min..m_max", f64::from(f.m_min), f64::from(f.m_max))?;
+                let count = f.node_count();
+                if count > MAX_FIXTURE_SLOTS {
+                    return Err(GeometryError::TooManySlots(count));
+                }
+                if let Some(s) = f
+                    .slots
+                    .iter()
+                    .find(|s| s.n < f.n_min || s.n > f.n_max || s.m < f.m_min || s.m > f.m_max)
+                {
+                    return Err(GeometryError::SlotOutOfRange { n: s.n, m: s.m });
+                }
+                let given = std::mem::take(&mut f.slots);
+                f.slots = f.slots_in_range(|n, m| {
+                    given.iter().any(|s| s.n == n && s.m == m && s.occupied)
+                });
+            }
+        }
+        Ok(self)
+    }
+
+    /// True when the two differ by more than `position` metres in a point,
+    /// offset or extent, or `angle` radians in a direction, or in any index,
+    /// range or slot: the threshold for reporting an update.
+    #[must_use]
+    pub fn differs(&self, other: &Geometry, position: f64, angle: f64) -> bool {
+        let far = |a: &Point3<f64>, b: &Point3<f64>| (a - b).norm() > position;
+        let turned = |a: &Unit<Vector3<f64>>, b: &Unit<Vector3<f64>>| {
+            a.dot(b).clamp(-1.0, 1.0).acos() > angle
+        };
+        let moved = |a: f64, b: f64| (a - b).abs() > position;
+        match (self, other) {
+            (Geometry::Point(a), Geometry::Point(b)) => far(&a.center, &b.center),
+            (Geometry::Belt(a), Geometry::Belt(b)) => {
+                far(&a.point, &b.point)
+                    || turned(&a.direction, &b.direction)
+                    || moved(a.t_min, b.t_min)
+                    || moved(a.t_max, b.t_max)
+            }
+            (Geometry::Table(a), Geometry::Table(b)) => {
+                far(&a.point, &b.point)
+                    || turned(&a.normal, &b.normal)
+                    || turned(&a.axis_u, &b.axis_u)
+                    || moved(a.u_min, b.u_min)
+                    || moved(a.u_max, b.u_max)
+                    || moved(a.w_min, b.w_min)
+                    || moved(a.w_max, b.w_max)
+            }
+            (Geometry::Fixture(a), Geometry::Fixture(b)) => {
+                far(&a.origin, &b.origin)
+                    || (a.span1 - b.span1).norm() > position
+                    || (a.span2 - b.span2).norm() > position
+                    || (a.n_min, a.n_max, a.m_min, a.m_max) != (b.n_min, b.n_max, b.m_min, b.m_max)
+                    || a.slots != b.slots
+            }
+            _ => true,
+        }
+    }
+}
+
 /// Where a constraint came from.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub enum Origin {
@@ -232,6 +433,86 @@ mod tests {
         let g = belt();
         assert!((g.distance(&Point3::new(0.3, 0.04, 0.0)) - 0.04).abs() < 1e-12);
         assert!((g.distance(&Point3::new(0.8, 0.0, 0.0)) - 0.3).abs() < 1e-12);
+    }
+
+    #[test]
+    fn validation_names_the_offending_value() {
+        let bad = Geometry::Belt(BeltConstraint {
+            point: Point3::new(0.0, f64::NAN, 0.0),
+            direction: Vector3::x_axis(),
+            t_min: 0.0,
+            t_max: 1.0,
+        });
+        let err = bad.validate().unwrap_err();
+        assert!(matches!(
+            err,
+            GeometryError::BadNumber {
+                field: "point.y",
+                ..
+            }
+        ));
+        let reversed = Geometry::Belt(BeltConstraint {
+            point: Point3::origin(),
+            direction: Vector3::x_axis(),
+            t_min: 1.0,
+            t_max: 0.0,
+        });
+        assert!(
+            reversed
+                .validate()
+                .unwrap_err()
+                .to_string()
+                .contains("t_min..t_max")
+        );
+        let parallel = Geometry::Fixture(FixtureConstraint {
+            origin: Point3::origin(),
+            span1: Vector3::new(0.1, 0.0, 0.0),
+            span2: Vector3::new(0.2, 0.0, 0.0),
+            n_min: 0,
+            n_max: 1,
+            m_min: 0,
+            m_max: 1,
+            slots: Vec::new(),
+        });
+        assert!(matches!(
+            parallel.validate(),
+            Err(GeometryError::ParallelSpans(_))
+        ));
+    }
+
+    #[test]
+    fn validation_fills_fixture_slots_in_fill_order() {
+        let g = Geometry::Fixture(FixtureConstraint {
+            origin: Point3::origin(),
+            span1: Vector3::new(0.1, 0.0, 0.0),
+            span2: Vector3::new(0.0, 0.1, 0.0),
+            n_min: 0,
+            n_max: 2,
+            m_min: 0,
+            m_max: 1,
+            slots: vec![FixtureSlot {
+                n: 1,
+                m: 1,
+                occupied: true,
+            }],
+        })
+        .validate()
+        .unwrap();
+        let Geometry::Fixture(f) = g else {
+            panic!("not a fixture")
+        };
+        let order: Vec<_> = f.slots.iter().map(|s| (s.n, s.m, s.occupied)).collect();
+        assert_eq!(
+            order,
+            vec![
+                (0, 0, false),
+                (1, 0, false),
+                (2, 0, false),
+                (0, 1, false),
+                (1, 1, true),
+                (2, 1, false)
+            ]
+        );
     }
 
     #[test]
