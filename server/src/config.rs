@@ -40,7 +40,7 @@ pub struct Config {
 
     /// Write a snapshot of the learned state every this many events, so a
     /// restart replays only the tail.
-    #[arg(long, env = "LOCUS_SNAPSHOT_EVERY", default_value_t = 50_000)]
+    #[arg(long, env = "LOCUS_SNAPSHOT_EVERY", default_value_t = 10_000)]
     pub snapshot_every: u64,
 
     /// Serve Prometheus metrics on this address (off when unset).
@@ -59,7 +59,7 @@ impl Config {
             log_format: LogFormat::Text,
             max_message_bytes: 64 * 1024 * 1024,
             max_points: 2_000_000,
-            snapshot_every: 50_000,
+            snapshot_every: 10_000,
             metrics_listen: None,
         }
     }

@@ -1,42 +1,170 @@
-//! The service's domain core: owns the store and the writer, and answers the
-//! domain questions the gRPC layer asks. It knows nothing of gRPC.
+//! The service's domain core: owns the store, the writer and the learner, and
+//! answers the domain questions the gRPC layer asks. It knows nothing of gRPC.
+//!
+//! The learner is fed on the writer thread, in id order, right after each
+//! group commit, so what it knows is always a prefix of the durable log. Every
+//! `snapshot_every` events (and at shutdown, and after every declared change)
+//! its state is written to the store with the last event id it has seen; a
+//! restart loads that snapshot and replays only the events after it.
 
-use std::sync::{Arc, Mutex};
+use std::sync::{Arc, Mutex, RwLock, RwLockReadGuard};
 use std::thread::JoinHandle;
 
-use crate::events::{EventId, PoseEvent, StoredEvent};
+use serde::{Deserialize, Serialize};
+use tokio::sync::broadcast;
+
+use crate::constraints::{Constraint, Geometry};
+use crate::events::{EventId, ObjectType, PoseEvent, StoredEvent, Timestamp};
+use crate::learner::{ConstraintChange, Learner, LearnerConfig, LearnerError};
+use crate::stable_pose::StablePoseId;
 use crate::store::writer::EventWriter;
 use crate::store::{EventPage, EventQuery, SledStore, Store, StoreError};
+
+const SNAPSHOT_KEY: &str = "learner/snapshot";
+/// Bumped when the learner's serialised form changes; an older snapshot is
+/// then ignored and the learner rebuilt from the events.
+const SNAPSHOT_VERSION: u32 = 1;
+/// Changes buffered per watcher before it is told it fell behind.
+const WATCH_BUFFER: usize = 4096;
 
 /// Why a domain request failed. The gRPC layer maps each to one status code.
 #[derive(Debug, thiserror::Error)]
 pub enum EngineError {
     #[error(transparent)]
     Store(#[from] StoreError),
+    #[error(transparent)]
+    Learner(#[from] LearnerError),
+    #[error("object type {0:?} has no events, constraints or settings")]
+    UnknownObjectType(String),
+    #[error("the learner's state is unavailable after a panic")]
+    Poisoned,
 }
 
 /// What the engine needs at start.
 #[derive(Clone, Debug)]
 pub struct EngineConfig {
     pub data_dir: std::path::PathBuf,
+    /// Snapshot the learner every this many events.
+    pub snapshot_every: u64,
+    pub learner: LearnerConfig,
+}
+
+#[derive(Serialize)]
+struct SnapshotRef<'a> {
+    version: u32,
+    learner: &'a Learner,
+}
+
+#[derive(Deserialize)]
+struct SnapshotOwned {
+    version: u32,
+    learner: Learner,
+}
+
+/// How the engine came up, for the start-up log line.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct StartupReport {
+    pub events_stored: u64,
+    pub snapshot_event_id: Option<EventId>,
+    pub replayed: u64,
+    pub seconds: f64,
 }
 
 pub struct Engine {
     store: Arc<dyn Store>,
+    learner: Arc<RwLock<Learner>>,
+    changes: broadcast::Sender<ConstraintChange>,
     writer: Mutex<Option<EventWriter>>,
     writer_thread: Mutex<Option<JoinHandle<()>>>,
+    startup: StartupReport,
+}
+
+/// Serialises the learner into the store.
+fn write_snapshot(store: &dyn Store, learner: &Learner) -> Result<(), EngineError> {
+    let bytes = serde_json::to_vec(&SnapshotRef { version: SNAPSHOT_VERSION, learner })
+        .map_err(|e| StoreError::Io(format!("cannot serialise the learner: {e}")))?;
+    store.put_blob(SNAPSHOT_KEY, Some(&bytes))?;
+    Ok(())
+}
+
+fn load_learner(store: &dyn Store, config: &LearnerConfig) -> Result<(Learner, u64, Option<EventId>), EngineError> {
+    let mut learner = match store.get_blob(SNAPSHOT_KEY)? {
+        Some(bytes) => match serde_json::from_slice::<SnapshotOwned>(&bytes) {
+            Ok(s) if s.version == SNAPSHOT_VERSION && s.learner.last_event_id() <= store.last_event_id() => {
+                s.learner
+            }
+            Ok(s) => {
+                tracing::warn!(version = s.version, "learner snapshot does not match; rebuilding from events");
+                Learner::new(config.clone())
+            }
+            Err(e) => {
+                tracing::warn!(error = %e, "learner snapshot unreadable; rebuilding from events");
+                Learner::new(config.clone())
+            }
+        },
+        None => Learner::new(config.clone()),
+    };
+    let from = learner.last_event_id();
+    let replayed = store.for_each_after(from, &mut |e| {
+        learner.observe(&e);
+    })?;
+    Ok((learner, replayed, from))
 }
 
 impl Engine {
-    /// Opens the store and starts the writer.
+    /// Opens the store, restores the learner and starts the writer.
     pub fn open(config: &EngineConfig) -> Result<Self, EngineError> {
+        let started = std::time::Instant::now();
         let store: Arc<dyn Store> = Arc::new(SledStore::open(&config.data_dir)?);
-        let (writer, thread) = EventWriter::spawn(store.clone(), |_events: &[StoredEvent]| {});
+        let (learner, replayed, snapshot_event_id) = load_learner(store.as_ref(), &config.learner)?;
+        if replayed > 0 {
+            write_snapshot(store.as_ref(), &learner)?;
+        }
+        let learner = Arc::new(RwLock::new(learner));
+        let (changes, _) = broadcast::channel(WATCH_BUFFER);
+
+        let sink_store = store.clone();
+        let sink_learner = learner.clone();
+        let sink_changes = changes.clone();
+        let snapshot_every = config.snapshot_every.max(1);
+        let mut since_snapshot = 0u64;
+        let (writer, thread) = EventWriter::spawn(store.clone(), move |events: &[StoredEvent]| {
+            let Ok(mut learner) = sink_learner.write() else { return };
+            let mut changed = Vec::new();
+            for e in events {
+                changed.extend(learner.observe(e));
+            }
+            since_snapshot += events.len() as u64;
+            if since_snapshot >= snapshot_every {
+                since_snapshot = 0;
+                if let Err(e) = write_snapshot(sink_store.as_ref(), &learner) {
+                    tracing::error!(error = %e, "learner snapshot failed; a restart replays more events");
+                }
+            }
+            drop(learner);
+            for c in changed {
+                let _ = sink_changes.send(c);
+            }
+        });
+        let startup = StartupReport {
+            events_stored: store.event_count(),
+            snapshot_event_id,
+            replayed,
+            seconds: started.elapsed().as_secs_f64(),
+        };
         Ok(Self {
             store,
+            learner,
+            changes,
             writer: Mutex::new(Some(writer)),
             writer_thread: Mutex::new(Some(thread)),
+            startup,
         })
+    }
+
+    #[must_use]
+    pub fn startup(&self) -> StartupReport {
+        self.startup
     }
 
     fn writer(&self) -> Result<EventWriter, EngineError> {
@@ -47,13 +175,91 @@ impl Engine {
             .ok_or(EngineError::Store(StoreError::Closed))
     }
 
-    /// Records events durably, in order; answers with their ids.
+    /// Read access to the learned state.
+    pub fn learner(&self) -> Result<RwLockReadGuard<'_, Learner>, EngineError> {
+        self.learner.read().map_err(|_| EngineError::Poisoned)
+    }
+
+    /// A mutation of the learner outside the event stream (declare, forget,
+    /// configure): applied under the lock, snapshotted at once so it is
+    /// durable, and its changes broadcast.
+    fn mutate_learner<T>(
+        &self,
+        f: impl FnOnce(&mut Learner) -> Result<(T, Vec<ConstraintChange>), EngineError>,
+    ) -> Result<T, EngineError> {
+        let mut learner = self.learner.write().map_err(|_| EngineError::Poisoned)?;
+        let before = learner.clone();
+        let (value, changes) = f(&mut learner)?;
+        if let Err(e) = write_snapshot(self.store.as_ref(), &learner) {
+            // Not durable: undo, so memory never runs ahead of the store.
+            *learner = before;
+            return Err(e);
+        }
+        drop(learner);
+        for c in changes {
+            let _ = self.changes.send(c);
+        }
+        Ok(value)
+    }
+
+    /// Records events durably, in order; answers with their ids once they
+    /// are fsynced and the learner has seen them.
     pub async fn record(&self, events: Vec<PoseEvent>) -> Result<Vec<EventId>, EngineError> {
         Ok(self.writer()?.append(events).await?)
     }
 
     pub fn list_events(&self, query: &EventQuery) -> Result<EventPage, EngineError> {
         Ok(self.store.list(query)?)
+    }
+
+    /// A receiver of every constraint change from now on.
+    #[must_use]
+    pub fn watch(&self) -> broadcast::Receiver<ConstraintChange> {
+        self.changes.subscribe()
+    }
+
+    /// Adds a hand-drawn constraint.
+    pub fn declare(
+        &self,
+        object_type: ObjectType,
+        geometry: Geometry,
+        epsilon: Option<f64>,
+        stable_pose: Option<StablePoseId>,
+    ) -> Result<Constraint, EngineError> {
+        self.mutate_learner(|l| {
+            let c = l.declare(object_type, geometry, epsilon, stable_pose, Timestamp::now())?;
+            Ok((c.clone(), vec![ConstraintChange::Created(c)]))
+        })
+    }
+
+    /// Sets ε for an object type; returns the value in force.
+    pub fn configure(&self, object_type: &ObjectType, epsilon: Option<f64>) -> Result<f64, EngineError> {
+        match epsilon {
+            None => Ok(self.learner()?.epsilon(object_type)),
+            Some(e) => self.mutate_learner(|l| {
+                let changes = l.set_epsilon(object_type, e)?;
+                Ok((l.epsilon(object_type), changes))
+            }),
+        }
+    }
+
+    /// Deletes an object type's events and everything learned or declared
+    /// about it. Returns (events removed, constraints removed).
+    pub fn forget(&self, object_type: &ObjectType) -> Result<(u64, u32), EngineError> {
+        let known = {
+            let l = self.learner()?;
+            l.constraints().any(|c| &c.object_type == object_type)
+                || !l.stable_poses(object_type).is_empty()
+        };
+        let events = self.store.delete_object_type(object_type)?;
+        if events == 0 && !known {
+            return Err(EngineError::UnknownObjectType(object_type.as_str().to_owned()));
+        }
+        let removed = self.mutate_learner(|l| {
+            let changes = l.forget(object_type);
+            Ok((changes.len() as u32, changes))
+        })?;
+        Ok((events, removed))
     }
 
     #[must_use]
@@ -66,8 +272,9 @@ impl Engine {
         self.store.size_on_disk()
     }
 
-    /// Stops the writer once its queue is drained, then fsyncs the store.
-    /// Call after the gRPC server has stopped taking requests.
+    /// Stops the writer once its queue is drained, snapshots the learner and
+    /// fsyncs the store. Call after the gRPC server has stopped taking
+    /// requests.
     pub fn close(&self) -> Result<(), EngineError> {
         if let Ok(mut w) = self.writer.lock() {
             w.take();
@@ -78,6 +285,7 @@ impl Engine {
             // exits when the last clone is dropped.
             let _ = thread.join();
         }
+        write_snapshot(self.store.as_ref(), &*self.learner()?)?;
         Ok(self.store.sync()?)
     }
 }

@@ -9,6 +9,7 @@ use tonic::{Request, Response, Status, Streaming};
 
 use crate::engine::Engine;
 use crate::events::{EventId, Timestamp};
+use crate::learner::ConstraintChange;
 use crate::store::EventQuery;
 
 use super::convert::{self, FieldViolation};
@@ -53,12 +54,6 @@ fn decode_page_token(token: &str) -> Result<Option<EventId>, FieldViolation> {
                 "is not a token from a previous ListEventsResponse",
             )
         })
-}
-
-fn learning_missing(rpc: &str) -> Status {
-    Status::unimplemented(format!(
-        "{rpc}: learning of stable poses and constraints (issue 3) is not in this build"
-    ))
 }
 
 #[tonic::async_trait]
@@ -183,48 +178,164 @@ impl Context for ContextService {
 
     async fn list_constraints(
         &self,
-        _request: Request<pb::ListConstraintsRequest>,
+        request: Request<pb::ListConstraintsRequest>,
     ) -> Result<Response<pb::ListConstraintsResponse>, Status> {
-        Err(learning_missing("ListConstraints"))
+        let pb::ListConstraintsRequest { object_type, kind, include_retired } = request.into_inner();
+        let object_type = if object_type.is_empty() {
+            None
+        } else {
+            Some(convert::object_type(&object_type, "locus.v1.ListConstraintsRequest.object_type")?)
+        };
+        let kind = convert::kind_filter(kind, "locus.v1.ListConstraintsRequest.kind")?;
+        let learner = self.engine.learner()?;
+        let constraints = learner
+            .constraints()
+            .filter(|c| object_type.as_ref().is_none_or(|t| &c.object_type == t))
+            .filter(|c| kind.is_none_or(|k| c.kind() == k))
+            .filter(|c| include_retired || !c.retired)
+            .map(convert::constraint_to_proto)
+            .collect();
+        Ok(Response::new(pb::ListConstraintsResponse { constraints }))
     }
 
     async fn get_stable_poses(
         &self,
-        _request: Request<pb::GetStablePosesRequest>,
+        request: Request<pb::GetStablePosesRequest>,
     ) -> Result<Response<pb::GetStablePosesResponse>, Status> {
-        Err(learning_missing("GetStablePoses"))
+        let pb::GetStablePosesRequest { object_type } = request.into_inner();
+        let object_type = convert::object_type(&object_type, "locus.v1.GetStablePosesRequest.object_type")?;
+        record_span_object_type(object_type.as_str());
+        let learner = self.engine.learner()?;
+        let stable_poses = learner
+            .stable_poses(&object_type)
+            .iter()
+            .map(|p| convert::stable_pose_to_proto(object_type.as_str(), p))
+            .collect();
+        Ok(Response::new(pb::GetStablePosesResponse { stable_poses }))
     }
 
-    type WatchConstraintsStream = std::pin::Pin<
-        Box<dyn tokio_stream::Stream<Item = Result<pb::ConstraintChange, Status>> + Send>,
-    >;
+    type WatchConstraintsStream =
+        std::pin::Pin<Box<dyn tokio_stream::Stream<Item = Result<pb::ConstraintChange, Status>> + Send>>;
 
     async fn watch_constraints(
         &self,
-        _request: Request<pb::WatchConstraintsRequest>,
+        request: Request<pb::WatchConstraintsRequest>,
     ) -> Result<Response<Self::WatchConstraintsStream>, Status> {
-        Err(learning_missing("WatchConstraints"))
+        let pb::WatchConstraintsRequest { object_type, send_initial } = request.into_inner();
+        let object_type = if object_type.is_empty() {
+            None
+        } else {
+            Some(convert::object_type(&object_type, "locus.v1.WatchConstraintsRequest.object_type")?)
+        };
+        // Subscribe before reading the initial state, so no change falls in
+        // between (a change may then arrive twice, never not at all).
+        let mut changes = self.engine.watch();
+        let initial: Vec<pb::ConstraintChange> = if send_initial {
+            let learner = self.engine.learner()?;
+            learner
+                .constraints()
+                .filter(|c| !c.retired && object_type.as_ref().is_none_or(|t| &c.object_type == t))
+                .map(|c| pb::ConstraintChange {
+                    r#type: pb::ChangeType::Created.into(),
+                    constraint: Some(convert::constraint_to_proto(c)),
+                })
+                .collect()
+        } else {
+            Vec::new()
+        };
+        let (tx, rx) = tokio::sync::mpsc::channel(64);
+        tokio::spawn(async move {
+            for change in initial {
+                if tx.send(Ok(change)).await.is_err() {
+                    return;
+                }
+            }
+            loop {
+                let change = tokio::select! {
+                    // Stop as soon as the client goes away.
+                    () = tx.closed() => return,
+                    c = changes.recv() => c,
+                };
+                let (kind, constraint) = match change {
+                    Ok(ConstraintChange::Created(c)) => (pb::ChangeType::Created, c),
+                    Ok(ConstraintChange::Updated(c)) => (pb::ChangeType::Updated, c),
+                    Ok(ConstraintChange::Retired(c)) => (pb::ChangeType::Retired, c),
+                    Err(tokio::sync::broadcast::error::RecvError::Lagged(n)) => {
+                        let _ = tx
+                            .send(Err(Status::aborted(format!(
+                                "this watcher fell {n} changes behind; watch again with send_initial"
+                            ))))
+                            .await;
+                        return;
+                    }
+                    Err(tokio::sync::broadcast::error::RecvError::Closed) => return,
+                };
+                if object_type.as_ref().is_some_and(|t| &constraint.object_type != t) {
+                    continue;
+                }
+                let message = pb::ConstraintChange {
+                    r#type: kind.into(),
+                    constraint: Some(convert::constraint_to_proto(&constraint)),
+                };
+                if tx.send(Ok(message)).await.is_err() {
+                    return;
+                }
+            }
+        });
+        Ok(Response::new(Box::pin(tokio_stream::wrappers::ReceiverStream::new(rx))))
     }
 
     async fn declare_constraint(
         &self,
-        _request: Request<pb::DeclareConstraintRequest>,
+        request: Request<pb::DeclareConstraintRequest>,
     ) -> Result<Response<pb::DeclareConstraintResponse>, Status> {
-        Err(learning_missing("DeclareConstraint"))
+        let pb::DeclareConstraintRequest { constraint } = request.into_inner();
+        let parent = "locus.v1.DeclareConstraintRequest.constraint";
+        let d = convert::declaration(convert::required(&constraint, parent)?, parent)?;
+        record_span_object_type(d.object_type.as_str());
+        let engine = self.engine.clone();
+        let c = tokio::task::spawn_blocking(move || engine.declare(d.object_type, d.geometry, d.epsilon, d.stable_pose))
+            .await
+            .map_err(|e| Status::internal(format!("declare task failed: {e}")))??;
+        Ok(Response::new(pb::DeclareConstraintResponse { constraint: Some(convert::constraint_to_proto(&c)) }))
     }
 
     async fn forget_object(
         &self,
-        _request: Request<pb::ForgetObjectRequest>,
+        request: Request<pb::ForgetObjectRequest>,
     ) -> Result<Response<pb::ForgetObjectResponse>, Status> {
-        Err(learning_missing("ForgetObject"))
+        let pb::ForgetObjectRequest { object_type } = request.into_inner();
+        let object_type = convert::object_type(&object_type, "locus.v1.ForgetObjectRequest.object_type")?;
+        record_span_object_type(object_type.as_str());
+        let engine = self.engine.clone();
+        let (events_removed, constraints_removed) = tokio::task::spawn_blocking(move || engine.forget(&object_type))
+            .await
+            .map_err(|e| Status::internal(format!("forget task failed: {e}")))??;
+        Ok(Response::new(pb::ForgetObjectResponse { events_removed, constraints_removed }))
     }
 
     async fn configure_object(
         &self,
-        _request: Request<pb::ConfigureObjectRequest>,
+        request: Request<pb::ConfigureObjectRequest>,
     ) -> Result<Response<pb::ConfigureObjectResponse>, Status> {
-        Err(learning_missing("ConfigureObject"))
+        let pb::ConfigureObjectRequest { object_type, epsilon } = request.into_inner();
+        let object_type = convert::object_type(&object_type, "locus.v1.ConfigureObjectRequest.object_type")?;
+        let epsilon = if epsilon == 0.0 {
+            None
+        } else if !(epsilon.is_finite() && epsilon > 0.0 && epsilon <= 10.0) {
+            return Err(FieldViolation::new(
+                "locus.v1.ConfigureObjectRequest.epsilon",
+                format!("{epsilon} is not in (0, 10] m"),
+            )
+            .into());
+        } else {
+            Some(epsilon)
+        };
+        let engine = self.engine.clone();
+        let epsilon = tokio::task::spawn_blocking(move || engine.configure(&object_type, epsilon))
+            .await
+            .map_err(|e| Status::internal(format!("configure task failed: {e}")))??;
+        Ok(Response::new(pb::ConfigureObjectResponse { epsilon }))
     }
 
     async fn ping(

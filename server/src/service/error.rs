@@ -8,6 +8,9 @@ use crate::store::StoreError;
 impl From<EngineError> for Status {
     fn from(e: EngineError) -> Self {
         match e {
+            EngineError::Learner(l) => Status::invalid_argument(l.to_string()),
+            EngineError::UnknownObjectType(_) => Status::not_found(e.to_string()),
+            EngineError::Poisoned => Status::internal(e.to_string()),
             EngineError::Store(s) => match s {
                 StoreError::Closed => Status::unavailable(s.to_string()),
                 StoreError::Corrupt(_) => Status::data_loss(s.to_string()),

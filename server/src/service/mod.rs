@@ -19,6 +19,7 @@ use tokio_stream::wrappers::TcpListenerStream;
 
 use crate::config::Config;
 use crate::engine::{Engine, EngineConfig, EngineError};
+use crate::learner::LearnerConfig;
 
 pub use context::ContextService;
 pub use perception::PerceptionService;
@@ -49,8 +50,12 @@ pub async fn serve(
     shutdown: impl Future<Output = ()> + Send,
 ) -> Result<(), ServeError> {
     config.validate().map_err(ServeError::Config)?;
-    let data_dir = config.data_dir.clone();
-    let engine = tokio::task::spawn_blocking(move || Engine::open(&EngineConfig { data_dir }))
+    let engine_config = EngineConfig {
+        data_dir: config.data_dir.clone(),
+        snapshot_every: config.snapshot_every,
+        learner: LearnerConfig::default(),
+    };
+    let engine = tokio::task::spawn_blocking(move || Engine::open(&engine_config))
         .await
         .map_err(|e| ServeError::Config(format!("store open task failed: {e}")))??;
     let engine = Arc::new(engine);
@@ -63,6 +68,9 @@ pub async fn serve(
         %addr,
         data_dir = %config.data_dir.display(),
         events = engine.event_count(),
+        snapshot_event = engine.startup().snapshot_event_id.map_or(0, |id| id.0),
+        replayed = engine.startup().replayed,
+        startup_s = engine.startup().seconds,
         store_bytes = engine.store_size(),
         max_message_bytes = config.max_message_bytes,
         max_points = config.max_points,
