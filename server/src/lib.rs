@@ -5,6 +5,8 @@
 //! Data flows one way: event → store → learner → constraints; cloud → segment
 //! → locate → detections → outcome → event. Only [`service`] knows gRPC.
 
+pub mod cloud;
 pub mod constraints;
 pub mod events;
+pub mod segment;
 pub mod stable_pose;

@@ -1,0 +1,268 @@
+//! One constraint prepared for the per-point loop: its member test in f32,
+//! relative to a local centre, and its world-frame bounding box grown by ε.
+//!
+//! Each test is the bounded member test of eqs. (1)–(4) written as a squared
+//! distance compared with ε², the same formula as
+//! [`Geometry::distance`](crate::constraints::Geometry::distance) with no
+//! square root.
+
+use nalgebra::{Matrix3, Point3, Vector3};
+
+use crate::constraints::{Constraint, Geometry};
+
+/// Extra growth of every box, metres, so f32 rounding never cuts a member.
+pub(crate) const BOX_MARGIN: f64 = 1e-4;
+
+/// Fixtures with more nodes than this are not classified per grid cell (the
+/// reference scan would cost too much to build); their points are tested.
+pub(crate) const MAX_CLASSIFIED_NODES: usize = 256;
+
+/// Fixtures with more nodes than this crop nothing: no cell has a grid of
+/// 65 536 slots, and the node table would be unbounded.
+pub const MAX_FIXTURE_NODES: usize = 1 << 16;
+
+/// An axis-aligned box, world frame, metres.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub(crate) struct Aabb {
+    pub lo: [f64; 3],
+    pub hi: [f64; 3],
+}
+
+impl Aabb {
+    pub(crate) const EMPTY: Aabb = Aabb {
+        lo: [f64::INFINITY; 3],
+        hi: [f64::NEG_INFINITY; 3],
+    };
+
+    fn of_points(points: impl IntoIterator<Item = Point3<f64>>, grow: f64) -> Self {
+        let mut b = Self::EMPTY;
+        for p in points {
+            for k in 0..3 {
+                b.lo[k] = b.lo[k].min(p[k] - grow);
+                b.hi[k] = b.hi[k].max(p[k] + grow);
+            }
+        }
+        b
+    }
+
+    pub(crate) fn union(&self, other: &Aabb) -> Aabb {
+        let mut b = *self;
+        for k in 0..3 {
+            b.lo[k] = b.lo[k].min(other.lo[k]);
+            b.hi[k] = b.hi[k].max(other.hi[k]);
+        }
+        b
+    }
+
+    pub(crate) fn is_empty(&self) -> bool {
+        !(0..3).all(|k| self.lo[k] <= self.hi[k])
+    }
+
+    fn is_finite(&self) -> bool {
+        self.lo.iter().chain(&self.hi).all(|v| v.is_finite())
+    }
+}
+
+/// The f32 member test of one constraint kind, relative to `centre`.
+#[derive(Clone, Debug)]
+enum Shape {
+    /// Eq. (1): ‖p − c‖² < ε².
+    Ball,
+    /// Eq. (2), bounded: t = clamp((p − c)·s, −h, h), ‖(p − c) − t s‖² < ε².
+    Capsule { s: [f32; 3], h: f32 },
+    /// Eq. (3), bounded: a = (p − c)·u, b = (p − c)·w, z = (p − c)·n,
+    /// (|a| − h_u)₊² + (|b| − h_w)₊² + z² < ε².
+    Slab {
+        u: [f32; 3],
+        w: [f32; 3],
+        n: [f32; 3],
+        hu: f32,
+        hw: f32,
+    },
+    /// Eq. (4), bounded: ∃ node q: ‖p − q‖² < ε² (nodes relative to c).
+    Nodes { nodes: Vec<[f32; 3]> },
+}
+
+/// A constraint ready for the per-point loop.
+#[derive(Clone, Debug)]
+pub(crate) struct RegionTest {
+    shape: Shape,
+    centre: [f32; 3],
+    eps2: f32,
+    /// The box holding every member, grown by ε and [`BOX_MARGIN`].
+    pub aabb: Aabb,
+    lo: [f32; 3],
+    hi: [f32; 3],
+    /// The Lipschitz constant of `Geometry::distance` for this shape (1 for a
+    /// distance to a set; σ_max of the axes for a table with skewed axes).
+    #[allow(dead_code)]
+    pub lipschitz: f64,
+    /// Whether grid cells may be classified with `Geometry::distance`.
+    #[allow(dead_code)]
+    pub classifiable: bool,
+}
+
+#[inline(always)]
+fn sub(a: [f32; 3], b: [f32; 3]) -> [f32; 3] {
+    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
+}
+
+#[inline(always)]
+fn dot(a: [f32; 3], b: [f32; 3]) -> f32 {
+    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+}
+
+fn f32x3(v: &Vector3<f64>) -> [f32; 3] {
+    [v.x as f32, v.y as f32, v.z as f32]
+}
+
+impl RegionTest {
+    /// Prepares `constraint`, or `None` when it can hold no point: ε not a
+    /// positive finite number, parameters not finite, an empty extent (belt
+    /// t_min > t_max, fixture n_min > n_max), table axes not independent, or
+    /// a fixture of more than [`MAX_FIXTURE_NODES`] nodes.
+    pub(crate) fn new(constraint: &Constraint) -> Option<Self> {
+        let eps = constraint.epsilon;
+        if !(eps.is_finite() && eps > 0.0) {
+            return None;
+        }
+        let grow = eps + BOX_MARGIN;
+        let (centre, shape, aabb, lipschitz, classifiable) = match &constraint.geometry {
+            Geometry::Point(c) => (
+                c.center,
+                Shape::Ball,
+                Aabb::of_points([c.center], grow),
+                1.0,
+                true,
+            ),
+            Geometry::Belt(b) => {
+                if !(b.t_min.is_finite() && b.t_max.is_finite()) || b.t_min > b.t_max {
+                    return None;
+                }
+                let s = b.direction.into_inner();
+                let centre = b.point + s * (0.5 * (b.t_min + b.t_max));
+                let h = 0.5 * (b.t_max - b.t_min);
+                let ends = [b.point + s * b.t_min, b.point + s * b.t_max];
+                let shape = Shape::Capsule {
+                    s: f32x3(&s),
+                    h: h as f32,
+                };
+                (centre, shape, Aabb::of_points(ends, grow), 1.0, true)
+            }
+            Geometry::Table(t) => {
+                let (u, w, n) = (
+                    t.axis_u.into_inner(),
+                    t.axis_w.into_inner(),
+                    t.normal.into_inner(),
+                );
+                let ca = 0.5 * (t.u_min + t.u_max);
+                let cb = 0.5 * (t.w_min + t.w_max);
+                let hu = 0.5 * (t.u_max - t.u_min);
+                let hw = 0.5 * (t.w_max - t.w_min);
+                let centre = t.point + u * ca + w * cb;
+                // Members satisfy |a| < |h_u| + ε, |b| < |h_w| + ε, |z| < ε in
+                // the (u, w, n) coordinates: a parallelepiped whose vertices
+                // are c + M⁻¹ (±…, ±…, ±…) with M's rows u, w, n.
+                let m = Matrix3::from_rows(&[u.transpose(), w.transpose(), n.transpose()]);
+                if m.determinant().abs() < 1e-6 {
+                    return None;
+                }
+                let m_inv = m.try_inverse()?;
+                let half = Vector3::new(hu.abs() + grow, hw.abs() + grow, grow);
+                let corners = (0..8).map(|i| {
+                    let sign = |bit: usize| if i & bit == 0 { -1.0 } else { 1.0 };
+                    let local = Vector3::new(sign(1) * half.x, sign(2) * half.y, sign(4) * half.z);
+                    centre + m_inv * local
+                });
+                let aabb = Aabb::of_points(corners, 0.0);
+                let lipschitz = m.singular_values().max().max(1.0);
+                let shape = Shape::Slab {
+                    u: f32x3(&u),
+                    w: f32x3(&w),
+                    n: f32x3(&n),
+                    hu: hu as f32,
+                    hw: hw as f32,
+                };
+                (centre, shape, aabb, lipschitz, true)
+            }
+            Geometry::Fixture(f) => {
+                if f.n_min > f.n_max || f.m_min > f.m_max {
+                    return None;
+                }
+                let count = (i64::from(f.n_max) - i64::from(f.n_min) + 1)
+                    * (i64::from(f.m_max) - i64::from(f.m_min) + 1);
+                if count > MAX_FIXTURE_NODES as i64 {
+                    return None;
+                }
+                let centre = f.origin;
+                let nodes: Vec<[f32; 3]> = (f.m_min..=f.m_max)
+                    .flat_map(|m| (f.n_min..=f.n_max).map(move |n| (n, m)))
+                    .map(|(n, m)| f32x3(&(f.node(n, m) - centre)))
+                    .collect();
+                let corners = [
+                    f.node(f.n_min, f.m_min),
+                    f.node(f.n_max, f.m_min),
+                    f.node(f.n_min, f.m_max),
+                    f.node(f.n_max, f.m_max),
+                ];
+                let classifiable = count <= MAX_CLASSIFIED_NODES as i64;
+                (
+                    centre,
+                    Shape::Nodes { nodes },
+                    Aabb::of_points(corners, grow),
+                    1.0,
+                    classifiable,
+                )
+            }
+        };
+        if !aabb.is_finite() || aabb.is_empty() || !centre.iter().all(|v| v.is_finite()) {
+            return None;
+        }
+        let eps32 = eps as f32;
+        Some(Self {
+            shape,
+            centre: f32x3(&centre.coords),
+            eps2: eps32 * eps32,
+            aabb,
+            lo: aabb.lo.map(|v| v as f32),
+            hi: aabb.hi.map(|v| v as f32),
+            lipschitz,
+            classifiable,
+        })
+    }
+
+    /// The box pre-test.
+    #[inline(always)]
+    pub(crate) fn in_box(&self, p: [f32; 3]) -> bool {
+        p[0] >= self.lo[0]
+            && p[0] <= self.hi[0]
+            && p[1] >= self.lo[1]
+            && p[1] <= self.hi[1]
+            && p[2] >= self.lo[2]
+            && p[2] <= self.hi[2]
+    }
+
+    /// The member test on a world-frame f32 point.
+    #[inline(always)]
+    pub(crate) fn contains(&self, p: [f32; 3]) -> bool {
+        let d = sub(p, self.centre);
+        match &self.shape {
+            Shape::Ball => dot(d, d) < self.eps2,
+            Shape::Capsule { s, h } => {
+                let t = dot(d, *s).max(-*h).min(*h);
+                let e = [d[0] - t * s[0], d[1] - t * s[1], d[2] - t * s[2]];
+                dot(e, e) < self.eps2
+            }
+            Shape::Slab { u, w, n, hu, hw } => {
+                let z = dot(d, *n);
+                let da = (dot(d, *u).abs() - hu).max(0.0);
+                let db = (dot(d, *w).abs() - hw).max(0.0);
+                da * da + db * db + z * z < self.eps2
+            }
+            Shape::Nodes { nodes } => nodes.iter().any(|q| {
+                let e = sub(d, *q);
+                dot(e, e) < self.eps2
+            }),
+        }
+    }
+}
