@@ -13,6 +13,7 @@
 //! [`Constraint::contains`](crate::constraints::Constraint::contains) (f64)
 //! except for points within about 1e-5 m of a region's boundary.
 
+mod grid;
 mod region;
 
 use nalgebra::Isometry3;
@@ -21,8 +22,9 @@ use rayon::prelude::*;
 use crate::cloud::{CloudView, POINTS_PER_CHUNK, RigidF32, is_finite3, read_xyz};
 use crate::constraints::{Constraint, ConstraintId, ConstraintKind};
 
+use grid::{ALL_IN, CellGrid};
 pub use region::MAX_FIXTURE_NODES;
-use region::{Aabb, RegionTest};
+use region::RegionTest;
 
 /// The crop of one constraint.
 #[derive(Clone, Debug, PartialEq)]
@@ -71,9 +73,8 @@ pub struct Segmenter {
     outputs: Vec<(ConstraintId, ConstraintKind)>,
     /// `(output index, test)` for the constraints that can hold a point.
     tests: Vec<(usize, RegionTest)>,
-    /// The union of the tests' boxes, f32.
-    lo: [f32; 3],
-    hi: [f32; 3],
+    /// Which tests each cell of space needs.
+    grid: CellGrid,
 }
 
 /// What one chunk of the cloud produced.
@@ -97,19 +98,13 @@ impl Segmenter {
             .enumerate()
             .filter_map(|(i, c)| RegionTest::new(c).map(|t| (i, t)))
             .collect();
-        let union = tests
-            .iter()
-            .fold(Aabb::EMPTY, |acc, (_, t)| acc.union(&t.aabb));
-        let (lo, hi) = if union.is_empty() {
-            ([f32::INFINITY; 3], [f32::NEG_INFINITY; 3])
-        } else {
-            (union.lo.map(|v| v as f32), union.hi.map(|v| v as f32))
-        };
+        let pairs: Vec<(&Constraint, &RegionTest)> =
+            tests.iter().map(|(i, t)| (active[*i], t)).collect();
+        let grid = CellGrid::new(&pairs);
         Self {
             outputs,
             tests,
-            lo,
-            hi,
+            grid,
         }
     }
 
@@ -147,7 +142,6 @@ impl Segmenter {
     fn run_chunk(&self, bytes: &[u8], step: usize, rigid: &RigidF32) -> ChunkOut {
         let mut regions: Vec<Vec<[f32; 3]>> = vec![Vec::new(); self.outputs.len()];
         let (mut kept, mut non_finite) = (0usize, 0usize);
-        let (lo, hi) = (self.lo, self.hi);
         for record in bytes.chunks_exact(step) {
             let p = read_xyz(record);
             if !is_finite3(p) {
@@ -155,19 +149,15 @@ impl Segmenter {
                 continue;
             }
             let q = rigid.apply(p);
-            if !(q[0] >= lo[0]
-                && q[0] <= hi[0]
-                && q[1] >= lo[1]
-                && q[1] <= hi[1]
-                && q[2] >= lo[2]
-                && q[2] <= hi[2])
-            {
-                continue;
-            }
             let mut any = false;
-            for (out, test) in &self.tests {
-                if test.in_box(q) && test.contains(q) {
-                    regions[*out].push(q);
+            for &entry in self.grid.candidates(q) {
+                let Some((out, test)) = self.tests.get((entry & !ALL_IN) as usize) else {
+                    continue;
+                };
+                if entry & ALL_IN != 0 || test.contains(q) {
+                    if let Some(region) = regions.get_mut(*out) {
+                        region.push(q);
+                    }
                     any = true;
                 }
             }

@@ -91,14 +91,10 @@ pub(crate) struct RegionTest {
     eps2: f32,
     /// The box holding every member, grown by ε and [`BOX_MARGIN`].
     pub aabb: Aabb,
-    lo: [f32; 3],
-    hi: [f32; 3],
     /// The Lipschitz constant of `Geometry::distance` for this shape (1 for a
     /// distance to a set; σ_max of the axes for a table with skewed axes).
-    #[allow(dead_code)]
     pub lipschitz: f64,
     /// Whether grid cells may be classified with `Geometry::distance`.
-    #[allow(dead_code)]
     pub classifiable: bool,
 }
 
@@ -224,22 +220,9 @@ impl RegionTest {
             centre: f32x3(&centre.coords),
             eps2: eps32 * eps32,
             aabb,
-            lo: aabb.lo.map(|v| v as f32),
-            hi: aabb.hi.map(|v| v as f32),
             lipschitz,
             classifiable,
         })
-    }
-
-    /// The box pre-test.
-    #[inline(always)]
-    pub(crate) fn in_box(&self, p: [f32; 3]) -> bool {
-        p[0] >= self.lo[0]
-            && p[0] <= self.hi[0]
-            && p[1] >= self.lo[1]
-            && p[1] <= self.hi[1]
-            && p[2] >= self.lo[2]
-            && p[2] <= self.hi[2]
     }
 
     /// The member test on a world-frame f32 point.

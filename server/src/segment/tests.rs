@@ -228,6 +228,27 @@ fn large_cloud_matches_the_reference_in_order() {
     assert_eq!(segmenter.segment(&cloud, &world_from_sensor), seg);
 }
 
+#[test]
+fn the_grid_drops_far_cells_and_marks_inner_cells_all_in() {
+    let cs = [
+        constraint("t", table_z(0.0, 1.0), 0.12),
+        constraint(
+            "b",
+            Geometry::Belt(BeltConstraint {
+                point: Point3::new(0.0, 0.0, 0.3),
+                direction: Unit::new_normalize(Vector3::new(1.0, 1.0, 0.0)),
+                t_min: -1.0,
+                t_max: 1.0,
+            }),
+            0.12,
+        ),
+    ];
+    let (cells, entries, all_in) = Segmenter::new(&cs).grid.stats();
+    assert!(cells > 1000, "{cells} cells");
+    assert!(entries < cells, "{entries} entries in {cells} cells");
+    assert!(all_in > entries / 10, "{all_in} of {entries} all-in");
+}
+
 // ---- property: the fast test equals the f64 reference off the boundary ----
 
 fn unit() -> impl Strategy<Value = Unit<Vector3<f64>>> {
@@ -334,33 +355,43 @@ fn pose() -> impl Strategy<Value = Isometry3<f64>> {
 proptest! {
     #![proptest_config(ProptestConfig::with_cases(512))]
 
+    /// Two random constraints (the second changes the grid's extent and cell
+    /// size), points near each, through the whole segmenter.
     #[test]
     fn fast_test_equals_reference_off_the_boundary(
-        g in geometry(),
+        g1 in geometry(),
+        g2 in geometry(),
         eps in 0.01..0.3f64,
         world_from_sensor in pose(),
         samples in proptest::collection::vec(
-            (-0.2..1.2f64, -0.2..1.2f64, -1.0..1.0f64, -1.0..1.0f64, -1.0..1.0f64),
+            (proptest::bool::ANY, -0.2..1.2f64, -0.2..1.2f64,
+             -1.0..1.0f64, -1.0..1.0f64, -1.0..1.0f64),
             48,
         ),
     ) {
-        let c = constraint("c", g, eps);
-        let segmenter = Segmenter::new(std::slice::from_ref(&c));
+        let cs = [constraint("c1", g1, eps), constraint("c2", g2, 0.12)];
+        let segmenter = Segmenter::new(&cs);
         let sensor_from_world = world_from_sensor.inverse();
-        for (a, b, x, y, z) in samples {
-            let p_world = near(&c.geometry, a, b, Vector3::new(x, y, z), eps);
+        for (second, a, b, x, y, z) in samples {
+            let near_to = &cs[usize::from(second)];
+            let p_world = near(&near_to.geometry, a, b, Vector3::new(x, y, z), near_to.epsilon);
             let p = sensor_from_world * p_world;
             let p32 = [p.x as f32, p.y as f32, p.z as f32];
             // The reference sees exactly the point the fast path decoded.
             let q = world_from_sensor
                 * Point3::new(f64::from(p32[0]), f64::from(p32[1]), f64::from(p32[2]));
-            let d = c.geometry.distance(&q);
-            if (d - eps).abs() < 1e-4 {
-                continue;
-            }
             let data = encode(&[p32], 12);
             let seg = segmenter.segment(&view(&data, 12), &world_from_sensor);
-            prop_assert_eq!(seg.regions[0].count() == 1, d < eps, "d = {}, ε = {}", d, eps);
+            for (c, region) in cs.iter().zip(&seg.regions) {
+                let d = c.geometry.distance(&q);
+                if (d - c.epsilon).abs() < 1e-4 {
+                    continue;
+                }
+                prop_assert_eq!(
+                    region.count() == 1, d < c.epsilon,
+                    "{}: d = {}, ε = {}", c.id, d, c.epsilon
+                );
+            }
         }
     }
 }

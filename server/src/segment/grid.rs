@@ -1,0 +1,171 @@
+//! A uniform grid of cells over the union of the regions' boxes. Each cell
+//! lists the regions that may hold a point of it, and marks those that hold
+//! all of it, so the per-point loop tests only the regions near the point.
+//!
+//! Cells are classified once with the reference distance d of
+//! [`Geometry::distance`]: d is L-Lipschitz (L = 1 for a distance to a set),
+//! so for a cell with centre c and half-diagonal r, every point q of the cell
+//! has |d(q) − d(c)| ≤ L·r. A region is dropped from a cell when
+//! d(c) − L·r > ε + margin and is all-in when d(c) + L·r + margin < ε; the
+//! margin (0.1 mm) covers f32 rounding of the point and its cell index.
+
+use rayon::prelude::*;
+
+use super::region::{Aabb, BOX_MARGIN, RegionTest};
+use crate::constraints::Constraint;
+
+/// At most this many cells (256 KiB of offsets).
+pub(crate) const MAX_CELLS: usize = 1 << 16;
+/// Cells are never smaller than this, metres.
+const MIN_CELL_EDGE: f64 = 0.02;
+/// Set on an entry whose region holds the whole cell.
+pub(crate) const ALL_IN: u32 = 1 << 31;
+
+#[derive(Clone, Debug)]
+pub(crate) struct CellGrid {
+    lo: [f32; 3],
+    hi: [f32; 3],
+    inv_edge: [f32; 3],
+    dims: [usize; 3],
+    /// Cell k's entries are `entries[offsets[k]..offsets[k + 1]]`.
+    offsets: Vec<u32>,
+    /// A test index, or'ed with [`ALL_IN`].
+    entries: Vec<u32>,
+}
+
+impl CellGrid {
+    /// A grid over `tests`, each with the constraint it was prepared from.
+    pub(crate) fn new(tests: &[(&Constraint, &RegionTest)]) -> Self {
+        let union = tests
+            .iter()
+            .fold(Aabb::EMPTY, |acc, (_, t)| acc.union(&t.aabb));
+        if union.is_empty() {
+            return Self {
+                lo: [f32::INFINITY; 3],
+                hi: [f32::NEG_INFINITY; 3],
+                inv_edge: [0.0; 3],
+                dims: [1; 3],
+                offsets: vec![0, 0],
+                entries: Vec::new(),
+            };
+        }
+        let extent: [f64; 3] = std::array::from_fn(|k| union.hi[k] - union.lo[k]);
+        let volume: f64 = extent.iter().map(|e| e.max(MIN_CELL_EDGE)).product();
+        let mut edge = (volume / MAX_CELLS as f64).cbrt().max(MIN_CELL_EDGE);
+        let dims = loop {
+            let dims: [usize; 3] =
+                std::array::from_fn(|k| ((extent[k] / edge).ceil() as usize).clamp(1, MAX_CELLS));
+            if dims.iter().product::<usize>() <= MAX_CELLS {
+                break dims;
+            }
+            edge *= 1.1;
+        };
+        let size: [f64; 3] = std::array::from_fn(|k| extent[k] / dims[k] as f64);
+        let half_diagonal = 0.5 * size.iter().map(|s| s * s).sum::<f64>().sqrt();
+
+        // Per region, its (cell, entry) pairs, in parallel; regions stay in
+        // order within each cell.
+        let per_test: Vec<Vec<(u32, u32)>> = tests
+            .par_iter()
+            .enumerate()
+            .map(|(index, (constraint, test))| {
+                let range: [(usize, usize); 3] = std::array::from_fn(|k| {
+                    let cell = |v: f64| {
+                        if size[k] > 0.0 {
+                            (((v - union.lo[k]) / size[k]).floor().max(0.0) as usize)
+                                .min(dims[k] - 1)
+                        } else {
+                            0
+                        }
+                    };
+                    (cell(test.aabb.lo[k]), cell(test.aabb.hi[k]))
+                });
+                let eps = constraint.epsilon;
+                let reach = test.lipschitz * half_diagonal;
+                let mut out = Vec::new();
+                for iz in range[2].0..=range[2].1 {
+                    for iy in range[1].0..=range[1].1 {
+                        for ix in range[0].0..=range[0].1 {
+                            let cell = ix + dims[0] * (iy + dims[1] * iz);
+                            let mut entry = index as u32;
+                            if test.classifiable {
+                                let centre = nalgebra::Point3::new(
+                                    union.lo[0] + (ix as f64 + 0.5) * size[0],
+                                    union.lo[1] + (iy as f64 + 0.5) * size[1],
+                                    union.lo[2] + (iz as f64 + 0.5) * size[2],
+                                );
+                                let d = constraint.geometry.distance(&centre);
+                                if d - reach > eps + BOX_MARGIN {
+                                    continue;
+                                }
+                                if d + reach + BOX_MARGIN < eps {
+                                    entry |= ALL_IN;
+                                }
+                            }
+                            out.push((cell as u32, entry));
+                        }
+                    }
+                }
+                out
+            })
+            .collect();
+
+        let cells = dims.iter().product::<usize>();
+        let mut offsets = vec![0u32; cells + 1];
+        for &(cell, _) in per_test.iter().flatten() {
+            offsets[cell as usize + 1] += 1;
+        }
+        for k in 0..cells {
+            offsets[k + 1] += offsets[k];
+        }
+        let mut fill = offsets.clone();
+        let mut entries = vec![0u32; offsets[cells] as usize];
+        for &(cell, entry) in per_test.iter().flatten() {
+            let slot = &mut fill[cell as usize];
+            entries[*slot as usize] = entry;
+            *slot += 1;
+        }
+        Self {
+            lo: union.lo.map(|v| v as f32),
+            hi: union.hi.map(|v| v as f32),
+            inv_edge: std::array::from_fn(|k| {
+                if size[k] > 0.0 {
+                    (1.0 / size[k]) as f32
+                } else {
+                    0.0
+                }
+            }),
+            dims,
+            offsets,
+            entries,
+        }
+    }
+
+    /// The entries of the cell holding `q`, empty outside the grid.
+    #[inline(always)]
+    pub(crate) fn candidates(&self, q: [f32; 3]) -> &[u32] {
+        let (lo, hi) = (self.lo, self.hi);
+        if !(q[0] >= lo[0]
+            && q[0] <= hi[0]
+            && q[1] >= lo[1]
+            && q[1] <= hi[1]
+            && q[2] >= lo[2]
+            && q[2] <= hi[2])
+        {
+            return &[];
+        }
+        let index = |k: usize| (((q[k] - lo[k]) * self.inv_edge[k]) as usize).min(self.dims[k] - 1);
+        let cell = index(0) + self.dims[0] * (index(1) + self.dims[1] * index(2));
+        match (self.offsets.get(cell), self.offsets.get(cell + 1)) {
+            (Some(&a), Some(&b)) => self.entries.get(a as usize..b as usize).unwrap_or(&[]),
+            _ => &[],
+        }
+    }
+
+    /// (cells, entries, all-in entries): a measure of the grid's work.
+    #[cfg(test)]
+    pub(crate) fn stats(&self) -> (usize, usize, usize) {
+        let all_in = self.entries.iter().filter(|e| *e & ALL_IN != 0).count();
+        (self.offsets.len() - 1, self.entries.len(), all_in)
+    }
+}
