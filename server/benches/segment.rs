@@ -129,6 +129,37 @@ fn scene() -> (Isometry3<f64>, Vec<u8>) {
     (world_from_sensor, encode(&points, 16))
 }
 
+/// CPU seconds used by this process so far (user + system, 10 ms ticks), from
+/// `/proc/self/stat`; `None` off Linux.
+fn cpu_seconds() -> Option<f64> {
+    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
+    // Fields after the parenthesised command name; utime and stime are the
+    // 14th and 15th fields of the line.
+    let fields: Vec<&str> = stat.rsplit_once(')')?.1.split_whitespace().collect();
+    let utime: f64 = fields.get(11)?.parse().ok()?;
+    let stime: f64 = fields.get(12)?.parse().ok()?;
+    Some((utime + stime) / 100.0)
+}
+
+/// CPU time and wall time per call over `calls` calls: on a shared machine
+/// wall time measures the neighbours, CPU time (over 2 threads) much less so.
+fn cpu_per_call<T>(label: &str, calls: u32, mut f: impl FnMut() -> T) {
+    let (Some(cpu0), wall0) = (cpu_seconds(), std::time::Instant::now()) else {
+        return;
+    };
+    for _ in 0..calls {
+        black_box(f());
+    }
+    let wall = wall0.elapsed().as_secs_f64();
+    if let Some(cpu1) = cpu_seconds() {
+        eprintln!(
+            "{label}: {:.3} ms CPU per call, {:.3} ms wall per call",
+            (cpu1 - cpu0) * 1e3 / f64::from(calls),
+            wall * 1e3 / f64::from(calls)
+        );
+    }
+}
+
 fn bench(c: &mut Criterion) {
     let constraints = constraints();
     let (world_from_sensor, data) = scene();
@@ -142,6 +173,19 @@ fn bench(c: &mut Criterion) {
         seg.points_kept,
         seg.regions.iter().map(|r| r.count()).sum::<usize>()
     );
+
+    if std::env::var_os("LOCUS_BENCH_CPU").is_some() {
+        let segmenter = Segmenter::new(&constraints);
+        cpu_per_call("segment", 300, || {
+            segment(cloud, &world_from_sensor, &constraints)
+        });
+        cpu_per_call("prepared", 300, || {
+            segmenter.segment(&cloud, &world_from_sensor)
+        });
+        cpu_per_call("prepare_only", 300, || Segmenter::new(&constraints));
+        cpu_per_call("to_world", 300, || to_world(&cloud, &world_from_sensor));
+        cpu_per_call("memcpy", 3000, || data.to_vec());
+    }
 
     let mut group = c.benchmark_group("segment_300k_16");
     group.bench_function("segment", |b| {

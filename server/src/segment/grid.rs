@@ -20,13 +20,18 @@ pub(crate) const MAX_CELLS: usize = 1 << 16;
 const MIN_CELL_EDGE: f64 = 0.02;
 /// Set on an entry whose region holds the whole cell.
 pub(crate) const ALL_IN: u32 = 1 << 31;
+/// The cell of a point outside the grid (no cell has this index).
+pub(crate) const OUTSIDE: u32 = u32::MAX;
 
 #[derive(Clone, Debug)]
 pub(crate) struct CellGrid {
     lo: [f32; 3],
     hi: [f32; 3],
     inv_edge: [f32; 3],
-    dims: [usize; 3],
+    /// dims − 1: the largest cell index on each axis.
+    last: [u32; 3],
+    /// Cell index strides (1, dims₀, dims₀·dims₁).
+    stride: [u32; 3],
     /// Cell k's entries are `entries[offsets[k]..offsets[k + 1]]`.
     offsets: Vec<u32>,
     /// A test index, or'ed with [`ALL_IN`].
@@ -44,7 +49,8 @@ impl CellGrid {
                 lo: [f32::INFINITY; 3],
                 hi: [f32::NEG_INFINITY; 3],
                 inv_edge: [0.0; 3],
-                dims: [1; 3],
+                last: [0; 3],
+                stride: [1, 1, 1],
                 offsets: vec![0, 0],
                 entries: Vec::new(),
             };
@@ -135,15 +141,16 @@ impl CellGrid {
                     0.0
                 }
             }),
-            dims,
+            last: dims.map(|d| (d - 1) as u32),
+            stride: [1, dims[0] as u32, (dims[0] * dims[1]) as u32],
             offsets,
             entries,
         }
     }
 
-    /// The entries of the cell holding `q`, empty outside the grid.
+    /// The cell holding `q`, or [`OUTSIDE`] when no region can hold it.
     #[inline(always)]
-    pub(crate) fn candidates(&self, q: [f32; 3]) -> &[u32] {
+    pub(crate) fn cell_of(&self, q: [f32; 3]) -> u32 {
         let (lo, hi) = (self.lo, self.hi);
         if !(q[0] >= lo[0]
             && q[0] <= hi[0]
@@ -152,10 +159,25 @@ impl CellGrid {
             && q[2] >= lo[2]
             && q[2] <= hi[2])
         {
-            return &[];
+            return OUTSIDE;
         }
-        let index = |k: usize| (((q[k] - lo[k]) * self.inv_edge[k]) as usize).min(self.dims[k] - 1);
-        let cell = index(0) + self.dims[0] * (index(1) + self.dims[1] * index(2));
+        // In the box, x = (q − lo)/edge ∈ [0, dims]. Adding 1.5·2²³ to x − ½
+        // rounds it to an integer (ulp 1 in [2²³, 2²⁴)) that lands in the low
+        // mantissa bits, over 2²²: ⌊x⌋ with no branch and no saturating
+        // conversion. A tie (x an integer) may give ⌊x⌋ − 1: the point is then
+        // on the face shared by both cells, and each cell's classification
+        // holds on its closure. `min` keeps q = hi in range.
+        let index = |k: usize| {
+            let shifted = ((q[k] - lo[k]) * self.inv_edge[k] - 0.5) + 12_582_912.0;
+            ((shifted.to_bits() & 0x007f_ffff).wrapping_sub(0x0040_0000)).min(self.last[k])
+        };
+        index(0) + self.stride[1] * index(1) + self.stride[2] * index(2)
+    }
+
+    /// The entries of a cell, empty for [`OUTSIDE`].
+    #[inline]
+    pub(crate) fn entries(&self, cell: u32) -> &[u32] {
+        let cell = cell as usize;
         match (self.offsets.get(cell), self.offsets.get(cell + 1)) {
             (Some(&a), Some(&b)) => self.entries.get(a as usize..b as usize).unwrap_or(&[]),
             _ => &[],
@@ -167,5 +189,38 @@ impl CellGrid {
     pub(crate) fn stats(&self) -> (usize, usize, usize) {
         let all_in = self.entries.iter().filter(|e| *e & ALL_IN != 0).count();
         (self.offsets.len() - 1, self.entries.len(), all_in)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn cell_of_is_the_floor_of_the_scaled_offset() {
+        let grid = CellGrid {
+            lo: [0.0; 3],
+            hi: [1.0, 1.0, 1.0],
+            inv_edge: [10.0; 3],
+            last: [9; 3],
+            stride: [1, 10, 100],
+            offsets: vec![0; 1001],
+            entries: Vec::new(),
+        };
+        for (x, want) in [
+            (0.0, 0),
+            (0.04, 0),
+            (0.0999, 0),
+            (0.1001, 1),
+            (0.55, 5),
+            (0.96, 9),
+            (1.0, 9),
+        ] {
+            assert_eq!(grid.cell_of([x, 0.0, 0.0]), want, "x = {x}");
+            assert_eq!(grid.cell_of([0.0, x, 0.0]), 10 * want, "y = {x}");
+            assert_eq!(grid.cell_of([0.0, 0.0, x]), 100 * want, "z = {x}");
+        }
+        assert_eq!(grid.cell_of([-0.001, 0.5, 0.5]), OUTSIDE);
+        assert_eq!(grid.cell_of([0.5, 1.001, 0.5]), OUTSIDE);
     }
 }

@@ -22,7 +22,7 @@ use rayon::prelude::*;
 use crate::cloud::{CloudView, POINTS_PER_CHUNK, RigidF32, is_finite3, read_xyz};
 use crate::constraints::{Constraint, ConstraintId, ConstraintKind};
 
-use grid::{ALL_IN, CellGrid};
+use grid::{ALL_IN, CellGrid, OUTSIDE};
 pub use region::MAX_FIXTURE_NODES;
 use region::RegionTest;
 
@@ -77,9 +77,25 @@ pub struct Segmenter {
     grid: CellGrid,
 }
 
-/// What one chunk of the cloud produced.
+/// The longest run of points of one cell handled at once (a u64 mask).
+const MAX_RUN: usize = 64;
+
+/// Members of one region among a run of a chunk's points: bit i of `mask`
+/// is `points[start + i]`.
+#[derive(Clone, Copy, Debug)]
+struct Pick {
+    start: u32,
+    mask: u64,
+}
+
+/// What the first pass over one chunk of the cloud found.
 struct ChunkOut {
-    regions: Vec<Vec<[f32; 3]>>,
+    /// The chunk's finite points inside the grid, world frame, in order.
+    points: Vec<[f32; 3]>,
+    /// Per region, its members among `points`, in order.
+    picks: Vec<Vec<Pick>>,
+    /// Per region, the number of members.
+    counts: Vec<usize>,
     kept: usize,
     non_finite: usize,
 }
@@ -121,6 +137,11 @@ impl Segmenter {
 
     /// Crops `cloud` (sensor frame) to the regions, in the world frame:
     /// p_world = world_from_sensor · p_sensor.
+    ///
+    /// Two steps: the first, parallel over chunks, decodes, transforms and
+    /// tests each point once, keeping the chunk's points and, per region, bit
+    /// masks of its members; the second, parallel over regions, copies each
+    /// region's members into its buffer, sized exactly, in chunk order.
     #[must_use]
     pub fn segment(
         &self,
@@ -128,81 +149,140 @@ impl Segmenter {
         world_from_sensor: &Isometry3<f64>,
     ) -> Segmentation {
         let rigid = RigidF32::new(world_from_sensor);
-        let chunks: Vec<ChunkOut> = if cloud.len() <= POINTS_PER_CHUNK {
-            vec![self.run_chunk(cloud.data(), cloud.point_step(), &rigid)]
-        } else {
+        let parallel = cloud.len() > POINTS_PER_CHUNK;
+        let chunks: Vec<ChunkOut> = if parallel {
             cloud
                 .par_record_chunks(POINTS_PER_CHUNK)
-                .map(|bytes| self.run_chunk(bytes, cloud.point_step(), &rigid))
+                .map(|bytes| self.test_chunk(bytes, cloud.point_step(), &rigid))
                 .collect()
+        } else {
+            vec![self.test_chunk(cloud.data(), cloud.point_step(), &rigid)]
         };
-        self.gather(chunks, cloud.len())
+
+        let gather = |r: usize| {
+            let total = chunks.iter().map(|c| c.counts[r]).sum();
+            let mut points = Vec::with_capacity(total);
+            for chunk in &chunks {
+                append_picks(chunk, r, &mut points);
+            }
+            points
+        };
+        let points: Vec<Vec<[f32; 3]>> = if parallel {
+            (0..self.outputs.len())
+                .into_par_iter()
+                .map(gather)
+                .collect()
+        } else {
+            (0..self.outputs.len()).map(gather).collect()
+        };
+
+        Segmentation {
+            regions: self
+                .outputs
+                .iter()
+                .zip(points)
+                .map(|((id, kind), points)| Region {
+                    constraint_id: id.clone(),
+                    kind: *kind,
+                    points,
+                })
+                .collect(),
+            points_in: cloud.len(),
+            points_kept: chunks.iter().map(|c| c.kept).sum(),
+            non_finite: chunks.iter().map(|c| c.non_finite).sum(),
+        }
     }
 
-    fn run_chunk(&self, bytes: &[u8], step: usize, rigid: &RigidF32) -> ChunkOut {
-        let mut regions: Vec<Vec<[f32; 3]>> = vec![Vec::new(); self.outputs.len()];
-        let (mut kept, mut non_finite) = (0usize, 0usize);
+    /// The first pass over one chunk: decode, transform, and collect runs of
+    /// consecutive points in the same grid cell (organised clouds have long
+    /// runs); each run is tested once per region of its cell.
+    fn test_chunk(&self, bytes: &[u8], step: usize, rigid: &RigidF32) -> ChunkOut {
+        let regions = self.outputs.len();
+        let mut out = ChunkOut {
+            points: Vec::with_capacity(bytes.len() / step),
+            picks: vec![Vec::new(); regions],
+            counts: vec![0; regions],
+            kept: 0,
+            non_finite: 0,
+        };
+        let (mut run_start, mut run_cell) = (0usize, OUTSIDE);
         for record in bytes.chunks_exact(step) {
             let p = read_xyz(record);
             if !is_finite3(p) {
-                non_finite += 1;
+                out.non_finite += 1;
                 continue;
             }
             let q = rigid.apply(p);
-            let mut any = false;
-            for &entry in self.grid.candidates(q) {
-                let Some((out, test)) = self.tests.get((entry & !ALL_IN) as usize) else {
-                    continue;
-                };
-                if entry & ALL_IN != 0 || test.contains(q) {
-                    if let Some(region) = regions.get_mut(*out) {
-                        region.push(q);
-                    }
-                    any = true;
-                }
+            let cell = self.grid.cell_of(q);
+            if cell == OUTSIDE {
+                continue;
             }
-            kept += usize::from(any);
+            if cell != run_cell || out.points.len() - run_start == MAX_RUN {
+                self.test_run(&mut out, run_start, run_cell);
+                run_start = out.points.len();
+                run_cell = cell;
+            }
+            out.points.push(q);
         }
-        ChunkOut {
-            regions,
-            kept,
-            non_finite,
-        }
+        self.test_run(&mut out, run_start, run_cell);
+        out
     }
 
-    fn gather(&self, chunks: Vec<ChunkOut>, points_in: usize) -> Segmentation {
-        let mut kept = 0;
-        let mut non_finite = 0;
-        let mut totals = vec![0usize; self.outputs.len()];
-        for c in &chunks {
-            kept += c.kept;
-            non_finite += c.non_finite;
-            for (t, r) in totals.iter_mut().zip(&c.regions) {
-                *t += r.len();
+    /// Tests `out.points[start..]` (one cell's run) against the cell's regions.
+    #[inline]
+    fn test_run(&self, out: &mut ChunkOut, start: usize, cell: u32) {
+        let Some(run) = out.points.get(start..).filter(|r| !r.is_empty()) else {
+            return;
+        };
+        let all = u64::MAX >> (64 - run.len().min(MAX_RUN));
+        let mut any = 0u64;
+        for &entry in self.grid.entries(cell) {
+            let Some((r, test)) = self.tests.get((entry & !ALL_IN) as usize) else {
+                continue;
+            };
+            let mask = if entry & ALL_IN != 0 {
+                all
+            } else {
+                test.select(run)
+            };
+            if mask != 0 {
+                if let (Some(picks), Some(count)) = (out.picks.get_mut(*r), out.counts.get_mut(*r))
+                {
+                    picks.push(Pick {
+                        start: start as u32,
+                        mask,
+                    });
+                    *count += mask.count_ones() as usize;
+                }
+                any |= mask;
             }
         }
-        let mut points: Vec<Vec<[f32; 3]>> =
-            totals.iter().map(|&n| Vec::with_capacity(n)).collect();
-        for c in &chunks {
-            for (dst, src) in points.iter_mut().zip(&c.regions) {
-                dst.extend_from_slice(src);
+        out.kept += any.count_ones() as usize;
+    }
+}
+
+/// The second pass, for region `r` and one chunk: append its members in
+/// order.
+fn append_picks(chunk: &ChunkOut, r: usize, out: &mut Vec<[f32; 3]>) {
+    let Some(picks) = chunk.picks.get(r) else {
+        return;
+    };
+    for pick in picks {
+        let Some(run) = chunk.points.get(pick.start as usize..) else {
+            continue;
+        };
+        if pick.mask & pick.mask.wrapping_add(1) == 0 {
+            // The first n points of the run: one copy.
+            let n = pick.mask.count_ones() as usize;
+            out.extend_from_slice(run.get(..n).unwrap_or(&[]));
+        } else {
+            let mut m = pick.mask;
+            while m != 0 {
+                if let Some(p) = run.get(m.trailing_zeros() as usize) {
+                    out.push(*p);
+                }
+                m &= m - 1;
             }
-        }
-        let regions = self
-            .outputs
-            .iter()
-            .zip(points)
-            .map(|((id, kind), points)| Region {
-                constraint_id: id.clone(),
-                kind: *kind,
-                points,
-            })
-            .collect();
-        Segmentation {
-            regions,
-            points_in,
-            points_kept: kept,
-            non_finite,
         }
     }
 }

@@ -108,6 +108,16 @@ fn dot(a: [f32; 3], b: [f32; 3]) -> f32 {
     a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 }
 
+/// The bit mask of the points p of `run` (at most 64) with `inside(p − c)`.
+#[inline(always)]
+fn select_with(run: &[[f32; 3]], c: [f32; 3], inside: impl Fn([f32; 3]) -> bool) -> u64 {
+    let mut mask = 0u64;
+    for (i, &p) in run.iter().take(64).enumerate() {
+        mask |= u64::from(inside(sub(p, c))) << i;
+    }
+    mask
+}
+
 fn f32x3(v: &Vector3<f64>) -> [f32; 3] {
     [v.x as f32, v.y as f32, v.z as f32]
 }
@@ -225,26 +235,31 @@ impl RegionTest {
         })
     }
 
-    /// The member test on a world-frame f32 point.
-    #[inline(always)]
-    pub(crate) fn contains(&self, p: [f32; 3]) -> bool {
-        let d = sub(p, self.centre);
+    /// The bit mask of the members of `run` (bit i for `run[i]`; only the
+    /// first 64 points count). The kind is matched once per run, so each loop
+    /// is tight.
+    #[inline]
+    pub(crate) fn select(&self, run: &[[f32; 3]]) -> u64 {
+        let c = self.centre;
+        let eps2 = self.eps2;
         match &self.shape {
-            Shape::Ball => dot(d, d) < self.eps2,
-            Shape::Capsule { s, h } => {
+            Shape::Ball => select_with(run, c, |d| dot(d, d) < eps2),
+            Shape::Capsule { s, h } => select_with(run, c, |d| {
                 let t = dot(d, *s).max(-*h).min(*h);
                 let e = [d[0] - t * s[0], d[1] - t * s[1], d[2] - t * s[2]];
-                dot(e, e) < self.eps2
-            }
-            Shape::Slab { u, w, n, hu, hw } => {
+                dot(e, e) < eps2
+            }),
+            Shape::Slab { u, w, n, hu, hw } => select_with(run, c, |d| {
                 let z = dot(d, *n);
                 let da = (dot(d, *u).abs() - hu).max(0.0);
                 let db = (dot(d, *w).abs() - hw).max(0.0);
-                da * da + db * db + z * z < self.eps2
-            }
-            Shape::Nodes { nodes } => nodes.iter().any(|q| {
-                let e = sub(d, *q);
-                dot(e, e) < self.eps2
+                da * da + db * db + z * z < eps2
+            }),
+            Shape::Nodes { nodes } => select_with(run, c, |d| {
+                nodes.iter().any(|q| {
+                    let e = sub(d, *q);
+                    dot(e, e) < eps2
+                })
             }),
         }
     }
