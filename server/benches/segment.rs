@@ -141,23 +141,28 @@ fn cpu_seconds() -> Option<f64> {
     Some((utime + stime) / 100.0)
 }
 
-/// CPU time and wall time per call over `calls` calls: on a shared machine
-/// wall time measures the neighbours, CPU time (over 2 threads) much less so.
+/// CPU time and wall time per call, the least over 5 rounds of `calls`
+/// calls: on a shared machine wall time measures the neighbours, CPU time
+/// (summed over threads) much less so, and the least round the least.
 fn cpu_per_call<T>(label: &str, calls: u32, mut f: impl FnMut() -> T) {
-    let (Some(cpu0), wall0) = (cpu_seconds(), std::time::Instant::now()) else {
-        return;
-    };
-    for _ in 0..calls {
-        black_box(f());
+    let (mut best_cpu, mut best_wall) = (f64::INFINITY, f64::INFINITY);
+    for _ in 0..5 {
+        let (Some(cpu0), wall0) = (cpu_seconds(), std::time::Instant::now()) else {
+            return;
+        };
+        for _ in 0..calls {
+            black_box(f());
+        }
+        let wall = wall0.elapsed().as_secs_f64();
+        let Some(cpu1) = cpu_seconds() else { return };
+        best_cpu = best_cpu.min((cpu1 - cpu0) / f64::from(calls));
+        best_wall = best_wall.min(wall / f64::from(calls));
     }
-    let wall = wall0.elapsed().as_secs_f64();
-    if let Some(cpu1) = cpu_seconds() {
-        eprintln!(
-            "{label}: {:.3} ms CPU per call, {:.3} ms wall per call",
-            (cpu1 - cpu0) * 1e3 / f64::from(calls),
-            wall * 1e3 / f64::from(calls)
-        );
-    }
+    eprintln!(
+        "{label}: {:.3} ms CPU per call, {:.3} ms wall per call (least of 5 rounds)",
+        best_cpu * 1e3,
+        best_wall * 1e3
+    );
 }
 
 fn bench(c: &mut Criterion) {
@@ -176,15 +181,15 @@ fn bench(c: &mut Criterion) {
 
     if std::env::var_os("LOCUS_BENCH_CPU").is_some() {
         let segmenter = Segmenter::new(&constraints);
-        cpu_per_call("segment", 300, || {
+        cpu_per_call("segment", 100, || {
             segment(cloud, &world_from_sensor, &constraints)
         });
-        cpu_per_call("prepared", 300, || {
+        cpu_per_call("prepared", 100, || {
             segmenter.segment(&cloud, &world_from_sensor)
         });
-        cpu_per_call("prepare_only", 300, || Segmenter::new(&constraints));
-        cpu_per_call("to_world", 300, || to_world(&cloud, &world_from_sensor));
-        cpu_per_call("memcpy", 3000, || data.to_vec());
+        cpu_per_call("prepare_only", 100, || Segmenter::new(&constraints));
+        cpu_per_call("to_world", 200, || to_world(&cloud, &world_from_sensor));
+        cpu_per_call("memcpy", 1000, || data.to_vec());
     }
 
     let mut group = c.benchmark_group("segment_300k_16");
