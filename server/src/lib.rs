@@ -8,5 +8,6 @@
 pub mod cloud;
 pub mod constraints;
 pub mod events;
+pub mod mesh;
 pub mod segment;
 pub mod stable_pose;
