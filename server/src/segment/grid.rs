@@ -148,30 +148,30 @@ impl CellGrid {
         }
     }
 
-    /// The cell holding `q`, or [`OUTSIDE`] when no region can hold it.
+    /// The cell holding `q`, or [`OUTSIDE`] when no region can hold it (or a
+    /// coordinate is NaN). Branch-free.
     #[inline(always)]
     pub(crate) fn cell_of(&self, q: [f32; 3]) -> u32 {
         let (lo, hi) = (self.lo, self.hi);
-        if !(q[0] >= lo[0]
-            && q[0] <= hi[0]
-            && q[1] >= lo[1]
-            && q[1] <= hi[1]
-            && q[2] >= lo[2]
-            && q[2] <= hi[2])
-        {
-            return OUTSIDE;
-        }
+        let inside = (q[0] >= lo[0])
+            & (q[0] <= hi[0])
+            & (q[1] >= lo[1])
+            & (q[1] <= hi[1])
+            & (q[2] >= lo[2])
+            & (q[2] <= hi[2]);
         // In the box, x = (q − lo)/edge ∈ [0, dims]. Adding 1.5·2²³ to x − ½
         // rounds it to an integer (ulp 1 in [2²³, 2²⁴)) that lands in the low
         // mantissa bits, over 2²²: ⌊x⌋ with no branch and no saturating
         // conversion. A tie (x an integer) may give ⌊x⌋ − 1: the point is then
         // on the face shared by both cells, and each cell's classification
-        // holds on its closure. `min` keeps q = hi in range.
+        // holds on its closure. `min` keeps q = hi in range, and any q
+        // outside (whose bits are garbage) in range too.
         let index = |k: usize| {
             let shifted = ((q[k] - lo[k]) * self.inv_edge[k] - 0.5) + 12_582_912.0;
             ((shifted.to_bits() & 0x007f_ffff).wrapping_sub(0x0040_0000)).min(self.last[k])
         };
-        index(0) + self.stride[1] * index(1) + self.stride[2] * index(2)
+        let cell = index(0) + self.stride[1] * index(1) + self.stride[2] * index(2);
+        if inside { cell } else { OUTSIDE }
     }
 
     /// The entries of a cell, empty for [`OUTSIDE`].

@@ -80,11 +80,13 @@ pub struct Segmenter {
 /// The longest run of points of one cell handled at once (a u64 mask).
 const MAX_RUN: usize = 64;
 
-/// Members of one region among a run of a chunk's points: bit i of `mask`
-/// is `points[start + i]`.
+/// Members of one region among a chunk's points: `points[start..start +
+/// span]` when `span > 0` (adjacent all-member runs merge into one span, one
+/// copy), else bit i of `mask` is `points[start + i]`.
 #[derive(Clone, Copy, Debug)]
 struct Pick {
     start: u32,
+    span: u32,
     mask: u64,
 }
 
@@ -193,45 +195,58 @@ impl Segmenter {
         }
     }
 
-    /// The first pass over one chunk: decode, transform, and collect runs of
-    /// consecutive points in the same grid cell (organised clouds have long
-    /// runs); each run is tested once per region of its cell.
+    /// The first pass over one chunk. A branch-free loop decodes, transforms
+    /// and finds the cell of every point, keeping those inside the grid;
+    /// then runs of consecutive points in one cell (organised clouds have
+    /// long runs) are each tested once per region of their cell.
     fn test_chunk(&self, bytes: &[u8], step: usize, rigid: &RigidF32) -> ChunkOut {
         let regions = self.outputs.len();
+        let n = bytes.len() / step;
+        let mut points = vec![[0.0f32; 3]; n];
+        let mut cells = vec![OUTSIDE; n];
+        let (mut kept_points, mut non_finite) = (0usize, 0usize);
+        for record in bytes.chunks_exact(step) {
+            let p = read_xyz(record);
+            non_finite += usize::from(!is_finite3(p));
+            let q = rigid.apply(p);
+            let cell = self.grid.cell_of(q);
+            if let (Some(slot), Some(c)) = (points.get_mut(kept_points), cells.get_mut(kept_points))
+            {
+                *slot = q;
+                *c = cell;
+            }
+            kept_points += usize::from(cell != OUTSIDE);
+        }
+        points.truncate(kept_points);
+        cells.truncate(kept_points);
+
         let mut out = ChunkOut {
-            points: Vec::with_capacity(bytes.len() / step),
+            points,
             picks: vec![Vec::new(); regions],
             counts: vec![0; regions],
             kept: 0,
-            non_finite: 0,
+            non_finite,
         };
-        let (mut run_start, mut run_cell) = (0usize, OUTSIDE);
-        for record in bytes.chunks_exact(step) {
-            let p = read_xyz(record);
-            if !is_finite3(p) {
-                out.non_finite += 1;
-                continue;
-            }
-            let q = rigid.apply(p);
-            let cell = self.grid.cell_of(q);
-            if cell == OUTSIDE {
-                continue;
-            }
-            if cell != run_cell || out.points.len() - run_start == MAX_RUN {
-                self.test_run(&mut out, run_start, run_cell);
-                run_start = out.points.len();
-                run_cell = cell;
-            }
-            out.points.push(q);
+        let mut start = 0;
+        while let Some(&cell) = cells.get(start) {
+            let len = cells
+                .get(start..)
+                .unwrap_or(&[])
+                .iter()
+                .take(MAX_RUN)
+                .take_while(|&&c| c == cell)
+                .count();
+            self.test_run(&mut out, start, len, cell);
+            start += len.max(1);
         }
-        self.test_run(&mut out, run_start, run_cell);
         out
     }
 
-    /// Tests `out.points[start..]` (one cell's run) against the cell's regions.
+    /// Tests `out.points[start..start + len]` (one cell's run) against the
+    /// cell's regions.
     #[inline]
-    fn test_run(&self, out: &mut ChunkOut, start: usize, cell: u32) {
-        let Some(run) = out.points.get(start..).filter(|r| !r.is_empty()) else {
+    fn test_run(&self, out: &mut ChunkOut, start: usize, len: usize, cell: u32) {
+        let Some(run) = out.points.get(start..start + len).filter(|r| !r.is_empty()) else {
             return;
         };
         let all = u64::MAX >> (64 - run.len().min(MAX_RUN));
@@ -248,11 +263,28 @@ impl Segmenter {
             if mask != 0 {
                 if let (Some(picks), Some(count)) = (out.picks.get_mut(*r), out.counts.get_mut(*r))
                 {
-                    picks.push(Pick {
-                        start: start as u32,
-                        mask,
-                    });
-                    *count += mask.count_ones() as usize;
+                    let n = mask.count_ones();
+                    let start = start as u32;
+                    if mask & mask.wrapping_add(1) != 0 {
+                        picks.push(Pick {
+                            start,
+                            span: 0,
+                            mask,
+                        });
+                    } else {
+                        // The first n points of the run.
+                        match picks.last_mut() {
+                            Some(last) if last.span > 0 && last.start + last.span == start => {
+                                last.span += n;
+                            }
+                            _ => picks.push(Pick {
+                                start,
+                                span: n,
+                                mask: 0,
+                            }),
+                        }
+                    }
+                    *count += n as usize;
                 }
                 any |= mask;
             }
@@ -271,10 +303,8 @@ fn append_picks(chunk: &ChunkOut, r: usize, out: &mut Vec<[f32; 3]>) {
         let Some(run) = chunk.points.get(pick.start as usize..) else {
             continue;
         };
-        if pick.mask & pick.mask.wrapping_add(1) == 0 {
-            // The first n points of the run: one copy.
-            let n = pick.mask.count_ones() as usize;
-            out.extend_from_slice(run.get(..n).unwrap_or(&[]));
+        if pick.span > 0 {
+            out.extend_from_slice(run.get(..pick.span as usize).unwrap_or(&[]));
         } else {
             let mut m = pick.mask;
             while m != 0 {
