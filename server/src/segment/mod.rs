@@ -3,15 +3,20 @@
 //! balls at grid nodes, each bounded — and return one crop per constraint so
 //! that each region can be searched alone.
 //!
-//! One pass over the cloud: each record is decoded in place, transformed to
-//! the world frame in f32, and tested only against the constraints whose
-//! ε-grown box holds it. Work is split over rayon chunks with per-chunk output
-//! buffers, concatenated in chunk order, so the result is deterministic and in
-//! cloud order. No allocation per point.
+//! One pass over the cloud: each record is decoded in place and transformed
+//! to the world frame in f32. A grid of cells over the regions' ε-grown boxes
+//! (see `grid`) says, per cell, which regions to test and which hold the
+//! whole cell; consecutive points of one cell (organised clouds have long
+//! runs) are tested together, once per region of their cell. Work is split
+//! over rayon chunks; each chunk records its members as bit masks and spans,
+//! and each region's buffer, sized exactly, is then filled in chunk order, so
+//! the result is deterministic and in cloud order. No allocation per point.
 //!
 //! The member test agrees with the reference
 //! [`Constraint::contains`](crate::constraints::Constraint::contains) (f64)
-//! except for points within about 1e-5 m of a region's boundary.
+//! except for points within 1e-4 m of a region's boundary (a property test
+//! checks it for every kind), for coordinates within tens of metres of the
+//! world origin (f32).
 
 mod grid;
 mod region;
@@ -228,16 +233,15 @@ impl Segmenter {
             non_finite,
         };
         let mut start = 0;
-        while let Some(&cell) = cells.get(start) {
-            let len = cells
-                .get(start..)
-                .unwrap_or(&[])
-                .iter()
-                .take(MAX_RUN)
-                .take_while(|&&c| c == cell)
-                .count();
-            self.test_run(&mut out, start, len, cell);
-            start += len.max(1);
+        while start < cells.len() {
+            let cell = cells[start];
+            let limit = cells.len().min(start + MAX_RUN);
+            let mut end = start + 1;
+            while end < limit && cells[end] == cell {
+                end += 1;
+            }
+            self.test_run(&mut out, start, end - start, cell);
+            start = end;
         }
         out
     }
