@@ -165,15 +165,18 @@ impl RegionTest {
                 let cb = 0.5 * (t.w_min + t.w_max);
                 let hu = 0.5 * (t.u_max - t.u_min);
                 let hw = 0.5 * (t.w_max - t.w_min);
-                let centre = t.point + u * ca + w * cb;
-                // Members satisfy |a| < |h_u| + ε, |b| < |h_w| + ε, |z| < ε in
-                // the (u, w, n) coordinates: a parallelepiped whose vertices
-                // are c + M⁻¹ (±…, ±…, ±…) with M's rows u, w, n.
+                // M's rows are u, w, n: M (p − v) = (a, b, z) of the
+                // reference. The centre c has coordinates (c_a, c_b, 0), so
+                // that (p − c)·u = a − c_a even when the axes are not
+                // orthogonal.
                 let m = Matrix3::from_rows(&[u.transpose(), w.transpose(), n.transpose()]);
                 if m.determinant().abs() < 1e-6 {
                     return None;
                 }
                 let m_inv = m.try_inverse()?;
+                let centre = t.point + m_inv * Vector3::new(ca, cb, 0.0);
+                // Members satisfy |a − c_a| < |h_u| + ε, |b − c_b| < |h_w| + ε,
+                // |z| < ε: a parallelepiped with vertices c + M⁻¹ (±…, ±…, ±…).
                 let half = Vector3::new(hu.abs() + grow, hw.abs() + grow, grow);
                 let corners = (0..8).map(|i| {
                     let sign = |bit: usize| if i & bit == 0 { -1.0 } else { 1.0 };

@@ -296,6 +296,33 @@ fn geometry() -> impl Strategy<Value = Geometry> {
                     w_max: w0 + dw,
                 })
             }),
+        // A table whose axes are unit but not orthogonal: the reference
+        // formula still defines it, and the fast test must follow.
+        (
+            position(),
+            unit(),
+            unit(),
+            unit(),
+            -1.0..0.0f64,
+            0.0..1.5f64,
+            -1.0..0.0f64,
+            0.0..1.5f64
+        )
+            .prop_filter("axes independent", |(_, n, u, w, ..)| {
+                n.dot(&u.cross(w)).abs() > 0.3
+            })
+            .prop_map(|(point, normal, axis_u, axis_w, u0, du, w0, dw)| {
+                Geometry::Table(TableConstraint {
+                    point,
+                    normal,
+                    axis_u,
+                    axis_w,
+                    u_min: u0,
+                    u_max: u0 + du,
+                    w_min: w0,
+                    w_max: w0 + dw,
+                })
+            }),
         (
             position(),
             unit(),
