@@ -9,17 +9,29 @@
 //! d(c) − L·r > ε + margin and is all-in when d(c) + L·r + margin < ε; the
 //! margin (0.1 mm) covers f32 rounding of the point and its cell index.
 
+use nalgebra::Point3;
 use rayon::prelude::*;
 
-use super::region::{Aabb, BOX_MARGIN, RegionTest};
-use crate::constraints::Constraint;
+use super::region::{Aabb, BOX_MARGIN, RegionTest, fixture_nodes};
+use crate::constraints::{Constraint, Geometry};
 
-/// At most this many cells (256 KiB of offsets).
-pub(crate) const MAX_CELLS: usize = 1 << 16;
+/// At most this many cells (64 KiB of offsets). Finer grids cost more to build
+/// (a reference distance per cell and region) and gain nothing in the pass.
+pub(crate) const MAX_CELLS: usize = 1 << 14;
 /// Cells are never smaller than this, metres.
 const MIN_CELL_EDGE: f64 = 0.02;
 /// Set on an entry whose region holds the whole cell.
 pub(crate) const ALL_IN: u32 = 1 << 31;
+/// One region to consider in a cell.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) struct Entry {
+    /// The test's index, or'ed with [`ALL_IN`].
+    pub test: u32,
+    /// For a fixture of at most 64 nodes, the nodes (bit j for node j in
+    /// the test's order) that can reach the cell; all bits otherwise.
+    pub nodes: u64,
+}
+
 /// The cell of a point outside the grid (no cell has this index).
 pub(crate) const OUTSIDE: u32 = u32::MAX;
 
@@ -34,8 +46,7 @@ pub(crate) struct CellGrid {
     stride: [u32; 3],
     /// Cell k's entries are `entries[offsets[k]..offsets[k + 1]]`.
     offsets: Vec<u32>,
-    /// A test index, or'ed with [`ALL_IN`].
-    entries: Vec<u32>,
+    entries: Vec<Entry>,
 }
 
 impl CellGrid {
@@ -71,7 +82,7 @@ impl CellGrid {
 
         // Per region, its (cell, entry) pairs, in parallel; regions stay in
         // order within each cell.
-        let per_test: Vec<Vec<(u32, u32)>> = tests
+        let per_test: Vec<Vec<(u32, Entry)>> = tests
             .par_iter()
             .enumerate()
             .map(|(index, (constraint, test))| {
@@ -88,14 +99,23 @@ impl CellGrid {
                 });
                 let eps = constraint.epsilon;
                 let reach = test.lipschitz * half_diagonal;
+                // A fixture's nodes, to keep per cell only those that reach it.
+                let nodes: Vec<Point3<f64>> = match &constraint.geometry {
+                    Geometry::Fixture(f) if test.classifiable => fixture_nodes(f).collect(),
+                    _ => Vec::new(),
+                };
+                let nodes = if nodes.len() <= 64 { nodes } else { Vec::new() };
                 let mut out = Vec::new();
                 for iz in range[2].0..=range[2].1 {
                     for iy in range[1].0..=range[1].1 {
                         for ix in range[0].0..=range[0].1 {
                             let cell = ix + dims[0] * (iy + dims[1] * iz);
-                            let mut entry = index as u32;
+                            let mut entry = Entry {
+                                test: index as u32,
+                                nodes: u64::MAX,
+                            };
                             if test.classifiable {
-                                let centre = nalgebra::Point3::new(
+                                let centre = Point3::new(
                                     union.lo[0] + (ix as f64 + 0.5) * size[0],
                                     union.lo[1] + (iy as f64 + 0.5) * size[1],
                                     union.lo[2] + (iz as f64 + 0.5) * size[2],
@@ -105,7 +125,16 @@ impl CellGrid {
                                     continue;
                                 }
                                 if d + reach + BOX_MARGIN < eps {
-                                    entry |= ALL_IN;
+                                    entry.test |= ALL_IN;
+                                }
+                                if !nodes.is_empty() {
+                                    entry.nodes = nodes
+                                        .iter()
+                                        .enumerate()
+                                        .filter(|(_, q)| {
+                                            (centre - **q).norm() - reach <= eps + BOX_MARGIN
+                                        })
+                                        .fold(0, |m, (j, _)| m | 1 << j);
                                 }
                             }
                             out.push((cell as u32, entry));
@@ -125,7 +154,7 @@ impl CellGrid {
             offsets[k + 1] += offsets[k];
         }
         let mut fill = offsets.clone();
-        let mut entries = vec![0u32; offsets[cells] as usize];
+        let mut entries = vec![Entry { test: 0, nodes: 0 }; offsets[cells] as usize];
         for &(cell, entry) in per_test.iter().flatten() {
             let slot = &mut fill[cell as usize];
             entries[*slot as usize] = entry;
@@ -176,7 +205,7 @@ impl CellGrid {
 
     /// The entries of a cell, empty for [`OUTSIDE`].
     #[inline]
-    pub(crate) fn entries(&self, cell: u32) -> &[u32] {
+    pub(crate) fn entries(&self, cell: u32) -> &[Entry] {
         let cell = cell as usize;
         match (self.offsets.get(cell), self.offsets.get(cell + 1)) {
             (Some(&a), Some(&b)) => self.entries.get(a as usize..b as usize).unwrap_or(&[]),
@@ -187,7 +216,7 @@ impl CellGrid {
     /// (cells, entries, all-in entries): a measure of the grid's work.
     #[cfg(test)]
     pub(crate) fn stats(&self) -> (usize, usize, usize) {
-        let all_in = self.entries.iter().filter(|e| *e & ALL_IN != 0).count();
+        let all_in = self.entries.iter().filter(|e| e.test & ALL_IN != 0).count();
         (self.offsets.len() - 1, self.entries.len(), all_in)
     }
 }

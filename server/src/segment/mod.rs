@@ -255,14 +255,14 @@ impl Segmenter {
         };
         let all = u64::MAX >> (64 - run.len().min(MAX_RUN));
         let mut any = 0u64;
-        for &entry in self.grid.entries(cell) {
-            let Some((r, test)) = self.tests.get((entry & !ALL_IN) as usize) else {
+        for entry in self.grid.entries(cell) {
+            let Some((r, test)) = self.tests.get((entry.test & !ALL_IN) as usize) else {
                 continue;
             };
-            let mask = if entry & ALL_IN != 0 {
+            let mask = if entry.test & ALL_IN != 0 {
                 all
             } else {
-                test.select(run)
+                test.select(run, entry.nodes)
             };
             if mask != 0 {
                 if let (Some(picks), Some(count)) = (out.picks.get_mut(*r), out.counts.get_mut(*r))

@@ -8,7 +8,7 @@
 
 use nalgebra::{Matrix3, Point3, Vector3};
 
-use crate::constraints::{Constraint, Geometry};
+use crate::constraints::{Constraint, FixtureConstraint, Geometry};
 
 /// Extra growth of every box, metres, so f32 rounding never cuts a member.
 pub(crate) const BOX_MARGIN: f64 = 1e-4;
@@ -118,6 +118,11 @@ fn select_with(run: &[[f32; 3]], c: [f32; 3], inside: impl Fn([f32; 3]) -> bool)
     mask
 }
 
+/// A fixture's nodes in the order of its tests: row-major over (m, n).
+pub(crate) fn fixture_nodes(f: &FixtureConstraint) -> impl Iterator<Item = Point3<f64>> + '_ {
+    (f.m_min..=f.m_max).flat_map(move |m| (f.n_min..=f.n_max).map(move |n| f.node(n, m)))
+}
+
 fn f32x3(v: &Vector3<f64>) -> [f32; 3] {
     [v.x as f32, v.y as f32, v.z as f32]
 }
@@ -204,10 +209,7 @@ impl RegionTest {
                     return None;
                 }
                 let centre = f.origin;
-                let nodes: Vec<[f32; 3]> = (f.m_min..=f.m_max)
-                    .flat_map(|m| (f.n_min..=f.n_max).map(move |n| (n, m)))
-                    .map(|(n, m)| f32x3(&(f.node(n, m) - centre)))
-                    .collect();
+                let nodes: Vec<[f32; 3]> = fixture_nodes(f).map(|q| f32x3(&(q - centre))).collect();
                 let corners = [
                     f.node(f.n_min, f.m_min),
                     f.node(f.n_max, f.m_min),
@@ -240,9 +242,10 @@ impl RegionTest {
 
     /// The bit mask of the members of `run` (bit i for `run[i]`; only the
     /// first 64 points count). The kind is matched once per run, so each loop
-    /// is tight.
+    /// is tight. `node_mask` limits a fixture of at most 64 nodes to the
+    /// nodes that can reach the run's cell.
     #[inline]
-    pub(crate) fn select(&self, run: &[[f32; 3]]) -> u64 {
+    pub(crate) fn select(&self, run: &[[f32; 3]], node_mask: u64) -> u64 {
         let c = self.centre;
         let eps2 = self.eps2;
         match &self.shape {
@@ -257,6 +260,19 @@ impl RegionTest {
                 let da = (dot(d, *u).abs() - hu).max(0.0);
                 let db = (dot(d, *w).abs() - hw).max(0.0);
                 da * da + db * db + z * z < eps2
+            }),
+            Shape::Nodes { nodes } if nodes.len() <= 64 => select_with(run, c, |d| {
+                let mut m = node_mask;
+                while m != 0 {
+                    if let Some(q) = nodes.get(m.trailing_zeros() as usize) {
+                        let e = sub(d, *q);
+                        if dot(e, e) < eps2 {
+                            return true;
+                        }
+                    }
+                    m &= m - 1;
+                }
+                false
             }),
             Shape::Nodes { nodes } => select_with(run, c, |d| {
                 nodes.iter().any(|q| {
