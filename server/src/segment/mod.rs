@@ -24,7 +24,7 @@ mod region;
 use nalgebra::Isometry3;
 use rayon::prelude::*;
 
-use crate::cloud::{CloudView, POINTS_PER_CHUNK, RigidF32, is_finite3, read_xyz};
+use crate::cloud::{CloudView, POINTS_PER_CHUNK, RigidF32, read_xyz};
 use crate::constraints::{Constraint, ConstraintId, ConstraintKind};
 
 use grid::{ALL_IN, CellGrid, OUTSIDE};
@@ -207,17 +207,45 @@ impl Segmenter {
     fn test_chunk(&self, bytes: &[u8], step: usize, rigid: &RigidF32) -> ChunkOut {
         let regions = self.outputs.len();
         let n = bytes.len() / step;
-        let mut points = vec![[0.0f32; 3]; n];
+        // Decode into coordinate lanes (x, y, z), so that the finite count,
+        // the transform and the cell index below are plain loops over
+        // contiguous f32 that the compiler vectorises.
+        let (mut xs, mut ys, mut zs) = (vec![0.0f32; n], vec![0.0f32; n], vec![0.0f32; n]);
+        for (record, ((x, y), z)) in bytes
+            .chunks_exact(step)
+            .zip(xs.iter_mut().zip(ys.iter_mut()).zip(zs.iter_mut()))
+        {
+            [*x, *y, *z] = read_xyz(record);
+        }
+        let non_finite: usize = xs
+            .iter()
+            .zip(&ys)
+            .zip(&zs)
+            .map(|((x, y), z)| usize::from(!(x.is_finite() & y.is_finite() & z.is_finite())))
+            .sum();
         let mut cells = vec![OUTSIDE; n];
-        let (mut kept_points, mut non_finite) = (0usize, 0usize);
-        for record in bytes.chunks_exact(step) {
-            let p = read_xyz(record);
-            non_finite += usize::from(!is_finite3(p));
-            let q = rigid.apply(p);
-            let cell = self.grid.cell_of(q);
+        for (((x, y), z), c) in xs
+            .iter_mut()
+            .zip(ys.iter_mut())
+            .zip(zs.iter_mut())
+            .zip(cells.iter_mut())
+        {
+            let q = rigid.apply([*x, *y, *z]);
+            [*x, *y, *z] = q;
+            *c = self.grid.cell_of(q);
+        }
+        // Keep the points inside the grid, in order (cells compacted in place).
+        let mut points = vec![[0.0f32; 3]; n];
+        let mut kept_points = 0usize;
+        for i in 0..n {
+            let (Some(&cell), Some(&x), Some(&y), Some(&z)) =
+                (cells.get(i), xs.get(i), ys.get(i), zs.get(i))
+            else {
+                break;
+            };
             if let (Some(slot), Some(c)) = (points.get_mut(kept_points), cells.get_mut(kept_points))
             {
-                *slot = q;
+                *slot = [x, y, z];
                 *c = cell;
             }
             kept_points += usize::from(cell != OUTSIDE);

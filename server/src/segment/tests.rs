@@ -2,7 +2,7 @@ use nalgebra::{Point3, Translation3, Unit, UnitQuaternion, Vector3};
 use proptest::prelude::*;
 
 use super::*;
-use crate::cloud::{CloudView, encode};
+use crate::cloud::{CloudView, encode, is_finite3};
 use crate::constraints::{
     BeltConstraint, FixtureConstraint, Geometry, Origin, PointConstraint, TableConstraint,
 };
