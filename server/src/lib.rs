@@ -6,11 +6,14 @@
 //! → locate → detections → outcome → event. Only [`service`] knows gRPC.
 
 pub mod app;
+pub mod cloud;
 pub mod config;
 pub mod constraints;
 pub mod engine;
 pub mod events;
 pub mod learner;
+pub mod mesh;
+pub mod segment;
 pub mod service;
 pub mod stable_pose;
 pub mod store;
