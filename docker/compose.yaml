@@ -1,0 +1,53 @@
+# Locus beside a cell controller.
+#
+#   docker compose -f docker/compose.yaml up -d --build        # the service
+#   docker compose -f docker/compose.yaml --profile load run --rm load
+#                                                              # + a load run
+# The podman equivalents are in the README (podman 4.3 has no compose of its own).
+name: locus
+
+services:
+  locus:
+    build:
+      context: ..
+      dockerfile: docker/Dockerfile
+      target: runtime
+    image: localhost/locus:latest
+    restart: unless-stopped
+    environment:
+      LOCUS_LOG_FORMAT: json
+    ports:
+      # The cell controller's side. Use "127.0.0.1:50051:50051" to keep it
+      # on this host only.
+      - "50051:50051"
+    volumes:
+      - locus-data:/var/lib/locus
+    # locus-server drains and flushes the store on SIGTERM and exits 0; it
+    # needs no init. The grace period covers a flush of a busy store.
+    stop_grace_period: 20s
+    # HEALTHCHECK comes from the image: `locus health` over gRPC.
+
+  # The harness's load generator (sim-harness `locus-sim load`), only with
+  # `--profile load`. Bounded in count and time; exits when done.
+  load:
+    profiles: ["load"]
+    build:
+      context: ..
+      dockerfile: docker/Dockerfile
+      target: harness
+    image: localhost/locus-harness:latest
+    depends_on:
+      locus:
+        condition: service_healthy
+    command:
+      - load
+      - --server
+      - http://locus:50051
+      - --cells
+      - "${LOAD_CELLS:-8}"
+      - --duration
+      - "${LOAD_DURATION:-60s}"
+    restart: "no"
+
+volumes:
+  locus-data:
