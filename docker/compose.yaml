@@ -17,9 +17,9 @@ services:
     environment:
       LOCUS_LOG_FORMAT: json
     ports:
-      # The cell controller's side. Use "127.0.0.1:50051:50051" to keep it
-      # on this host only.
-      - "50051:50051"
+      # The cell controller's side: all interfaces by default. LOCUS_PUBLISH
+      # picks the host side, e.g. LOCUS_PUBLISH=127.0.0.1:50051 for this host only.
+      - "${LOCUS_PUBLISH:-50051}:50051"
     volumes:
       - locus-data:/var/lib/locus
     # locus-server drains and flushes the store on SIGTERM and exits 0; it
