@@ -47,7 +47,17 @@
 //! recently, and the old one has had no supporting event for
 //! `retire_after_events` (20) events of that type and action. A moved belt
 //! is thus relearned after 3 events at its new place and the old one retired
-//! 20 events later. Declared constraints are never aged.
+//! 20 events later. A learned constraint with less than twice its kind's
+//! minimum support that has had no support for `prune_after_events` (100)
+//! events is unconfirmed and retired too (chance alignments of outliers end
+//! there). A belt moved by less than the join radius stays in its
+//! group: the members of old and new place make it a table for a while, and
+//! the periodic re-selection (every [`MAX_MEMBERS`] supporting events) turns
+//! it back into a belt at the new place once its recent members are all
+//! there; either way the old place stops being cropped. Declared constraints
+//! are never aged; they count as support the events within their ε (and
+//! stable pose, when structured) and their fixture slots fill and free like
+//! learned ones.
 //!
 //! # Determinism
 //!
@@ -697,12 +707,13 @@ impl Learner {
             }
         }
         for d in &mut state.declared {
-            d.constraint.last_seen = d.constraint.last_seen.max(event.time);
             if set_slot(&mut d.constraint, &position, occupied) {
                 changes.push(ConstraintChange::Updated(d.constraint.clone()));
             }
-            if d.constraint.contains(&position) {
+            let in_pose = d.constraint.stable_pose.is_none_or(|sp| sp == stable_pose);
+            if in_pose && d.constraint.contains(&position) {
                 d.constraint.support += 1;
+                d.constraint.last_seen = d.constraint.last_seen.max(event.time);
             }
         }
 
@@ -763,14 +774,23 @@ impl Learner {
             // (a moved belt first makes a table across old and new place):
             // a full selection every MAX_MEMBERS-th supporting event.
             let periodic = l.constraint.support % MAX_MEMBERS as u64 == 0;
-            if periodic && matches!(l.model, Model::Line { .. } | Model::Plane { .. }) {
+            let structured = matches!(l.model, Model::Line { .. } | Model::Plane { .. });
+            let current = points
+                .iter()
+                .filter(|p| l.model.residual(p) <= tol.shape)
+                .count();
+            // A fixture has two rows and two columns, so at least two members
+            // off any line; a young table is checked at every event, an old
+            // one with the periodic selection.
+            let may_be_fixture = match l.model {
+                Model::Line { .. } => current + 2 <= len,
+                Model::Plane { .. } => l.constraint.support <= 2 * MAX_MEMBERS as u64,
+                _ => false,
+            };
+            if periodic && structured {
                 fit::select(points, tol)
                     .filter(|s| kind_index(s.model.kind()) < kind_index(l.model.kind()))
-            } else if matches!(l.model, Model::Line { .. } | Model::Plane { .. }) {
-                let current = points
-                    .iter()
-                    .filter(|p| l.model.residual(p) <= tol.shape)
-                    .count();
+            } else if may_be_fixture {
                 fit::admissible_fixture(points, tol)
                     .filter(|f| f.count() + fit::PREFER_MORE_INLIERS > current)
             } else {
@@ -974,6 +994,14 @@ impl Learner {
             } else {
                 match &g.learned {
                     None => seq - g.last_joined_seq >= config.prune_after_events,
+                    // Unconfirmed: little support, none for a long while
+                    // (chance alignments of outliers end here).
+                    Some(l)
+                        if l.constraint.support < 2 * fit::min_support(l.model.kind()) as u64
+                            && seq - l.last_support_seq >= config.prune_after_events =>
+                    {
+                        true
+                    }
                     Some(l) => {
                         seq - l.last_support_seq >= config.retire_after_events
                             && state.groups.iter().any(|h| {

@@ -248,25 +248,45 @@ pub struct Lattice {
 }
 
 impl Lattice {
-    /// The index (n, m) of the node nearest `p` (rounded lattice
-    /// coordinates, exact for a reduced basis near the nodes) and the
-    /// distance to it.
+    /// The dual basis (d₁, d₂) with dᵢ·sⱼ = δᵢⱼ in the lattice plane: the
+    /// lattice coordinates of p are (d₁·(p − v), d₂·(p − v)).
     #[must_use]
-    pub fn nearest(&self, p: &Point3<f64>) -> Option<((i32, i32), f64)> {
-        let d = p - self.origin;
+    pub fn dual(&self) -> Option<(Vector3<f64>, Vector3<f64>)> {
         let gram = Matrix2::new(
             self.span1.norm_squared(),
             self.span1.dot(&self.span2),
             self.span1.dot(&self.span2),
             self.span2.norm_squared(),
         );
-        let ab = gram.try_inverse()? * Vector2::new(self.span1.dot(&d), self.span2.dot(&d));
+        let inv = gram.try_inverse()?;
+        let d1 = self.span1 * inv[(0, 0)] + self.span2 * inv[(0, 1)];
+        let d2 = self.span1 * inv[(1, 0)] + self.span2 * inv[(1, 1)];
+        Some((d1, d2))
+    }
+
+    /// [`Lattice::nearest`] with a precomputed [`Lattice::dual`].
+    #[must_use]
+    pub fn nearest_with(
+        &self,
+        dual: &(Vector3<f64>, Vector3<f64>),
+        p: &Point3<f64>,
+    ) -> Option<((i32, i32), f64)> {
+        let d = p - self.origin;
+        let ab = Vector2::new(dual.0.dot(&d), dual.1.dot(&d));
         if !(ab.x.is_finite() && ab.y.is_finite()) || ab.x.abs() > 1e6 || ab.y.abs() > 1e6 {
             return None;
         }
         let (n, m) = (ab.x.round() as i32, ab.y.round() as i32);
         let node = self.origin + self.span1 * f64::from(n) + self.span2 * f64::from(m);
         Some(((n, m), (p - node).norm()))
+    }
+
+    /// The index (n, m) of the node nearest `p` (rounded lattice
+    /// coordinates, exact for a reduced basis near the nodes) and the
+    /// distance to it.
+    #[must_use]
+    pub fn nearest(&self, p: &Point3<f64>) -> Option<((i32, i32), f64)> {
+        self.nearest_with(&self.dual()?, p)
     }
 }
 
@@ -505,8 +525,11 @@ fn assign(
     let mut mask = 0u32;
     let mut indices = [(0, 0); MAX_MEMBERS];
     let mut residual_sum = 0.0;
+    let Some(dual) = lattice.dual() else {
+        return (mask, indices, residual_sum);
+    };
     for (i, p) in points.iter().enumerate().take(MAX_MEMBERS) {
-        if let Some((nm, r)) = lattice.nearest(p) {
+        if let Some((nm, r)) = lattice.nearest_with(&dual, p) {
             indices[i] = nm;
             if r <= tolerance {
                 mask |= 1 << i;
