@@ -314,36 +314,32 @@ impl Learned {
             .then(|| StablePoseId(u32::try_from(i).unwrap_or(u32::MAX)))
     }
 
-    fn rms_residual(&self) -> f64 {
-        match &self.model {
-            Model::Point { .. } => self.moments.point().1,
-            Model::Line { .. } => self.moments.line().2,
-            Model::Plane { .. } => self.moments.plane().2,
-            Model::Lattice(_) => {
-                (self.lattice_residual_sq / self.moments.count().max(1) as f64).sqrt()
-            }
-        }
-    }
-
-    /// Refits the model from the moments, keeping the sign of directions.
+    /// Refits the model from the moments, keeping the sign of directions,
+    /// and the RMS residual with it.
     fn refit(&mut self) {
         match &mut self.model {
-            Model::Point { center } => *center = self.moments.mean(),
+            Model::Point { center } => {
+                let (c, rms) = self.moments.point();
+                *center = c;
+                self.constraint.rms_residual = rms;
+            }
             Model::Line { point, direction } => {
-                let (p, mut d, _) = self.moments.line();
+                let (p, mut d, rms) = self.moments.line();
                 if d.dot(direction) < 0.0 {
                     d = -d;
                 }
                 *point = p;
                 *direction = d;
+                self.constraint.rms_residual = rms;
             }
             Model::Plane { point, normal } => {
-                let (p, mut n, _) = self.moments.plane();
+                let (p, mut n, rms) = self.moments.plane();
                 if n.dot(normal) < 0.0 {
                     n = -n;
                 }
                 *point = p;
                 *normal = n;
+                self.constraint.rms_residual = rms;
             }
             Model::Lattice(l) => {
                 if let Some(solved) = self
@@ -353,6 +349,8 @@ impl Learned {
                 {
                     *l = solved;
                 }
+                self.constraint.rms_residual =
+                    (self.lattice_residual_sq / self.moments.count().max(1) as f64).sqrt();
             }
         }
     }
@@ -408,7 +406,6 @@ impl Learned {
         };
         self.constraint.geometry = geometry;
         self.constraint.stable_pose = self.structured_pose();
-        self.constraint.rms_residual = self.rms_residual();
     }
 
     /// Adds a supporting event: O(1) statistics, refit, extent.
@@ -523,6 +520,7 @@ fn learn(
     }
     learned.lo = lo;
     learned.hi = hi;
+    learned.refit();
     learned.sync();
     if let (Model::Lattice(l), Geometry::Fixture(f)) =
         (&learned.model, &mut learned.constraint.geometry)
@@ -792,7 +790,7 @@ impl Learner {
                     .filter(|s| kind_index(s.model.kind()) < kind_index(l.model.kind()))
             } else if may_be_fixture {
                 fit::admissible_fixture(points, tol)
-                    .filter(|f| f.count() + fit::PREFER_MORE_INLIERS > current)
+                    .filter(|f| f.count() + fit::prefer_more_inliers(len) > current)
             } else {
                 None
             }

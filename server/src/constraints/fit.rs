@@ -20,13 +20,21 @@
 //!   occupied, and two rows and two columns each holding two distinct
 //!   occupied nodes (so no collinear set is a fixture); belt — within τ of the line, at ≥ 3
 //!   positions more than τ_g apart; table — within τ of the plane, with at
-//!   least two distinct inliers (more than τ apart) off the best line.
+//!   least two distinct inliers (more than τ apart; one among at most four
+//!   members) off the best line.
 //!
 //! The chosen kind is the first admissible one in the order point → fixture
 //! → belt → table (most specific first), except that a later admissible kind
 //! replaces it when it explains at least [`PREFER_MORE_INLIERS`] (2) more
-//! members: a single off-model member is treated as an outlier, two make the
-//! less specific kind.
+//! members — one more while the group has at most four members: with five
+//! or more, a single off-model member is treated as an outlier and two make
+//! the less specific kind; four positions of which three are in a row are a
+//! table (the target: a table after 4 events), not a belt with an outlier.
+//!
+//! A group that already has a constraint keeps its kind against a less
+//! specific one as long as its kind still explains ⌈f·|M|⌉ members
+//! (hysteresis, in the learner), so an outlier next to an established belt
+//! does not make it a table.
 //!
 //! τ (the shape tolerance) is ε/8 and τ_g (the lattice tolerance) is
 //! max(5 mm, 4σ) for position noise σ; see [`Tolerances`].
@@ -42,8 +50,15 @@ pub const MAX_MEMBERS: usize = 12;
 /// The least sine of the angle between a fixture's spans.
 pub const MIN_SPAN_SINE: f64 = 0.7;
 
-/// A less specific kind wins when it explains this many more members.
+/// A less specific kind wins when it explains this many more members (one
+/// more among at most four members).
 pub const PREFER_MORE_INLIERS: usize = 2;
+
+/// The margin of [`PREFER_MORE_INLIERS`] for a group of `members`.
+#[must_use]
+pub fn prefer_more_inliers(members: usize) -> usize {
+    if members <= 4 { 1 } else { PREFER_MORE_INLIERS }
+}
 
 /// The least number of members that make each kind.
 #[must_use]
@@ -425,6 +440,9 @@ pub fn best_point(points: &[Point3<f64>], tol: &Tolerances) -> Option<Fit> {
         let mask = inliers(&Model::Point { center: *c }, points, tol.shape);
         if mask.count_ones() > best.count_ones() {
             best = mask;
+            if best.count_ones() as usize == points.len() {
+                break;
+            }
         }
     }
     refine(ConstraintKind::Point, best, points, tol.shape)
@@ -435,7 +453,8 @@ pub fn best_point(points: &[Point3<f64>], tol: &Tolerances) -> Option<Fit> {
 #[must_use]
 pub fn best_line(points: &[Point3<f64>], tol: &Tolerances) -> Option<Fit> {
     let mut best = 0u32;
-    for (i, a) in points.iter().enumerate() {
+    let all = points.len() as u32;
+    'search: for (i, a) in points.iter().enumerate() {
         for b in &points[i + 1..] {
             let Some(direction) = Unit::try_new(b - a, tol.shape) else {
                 continue;
@@ -450,6 +469,9 @@ pub fn best_line(points: &[Point3<f64>], tol: &Tolerances) -> Option<Fit> {
             );
             if mask.count_ones() > best.count_ones() {
                 best = mask;
+                if best.count_ones() == all {
+                    break 'search;
+                }
             }
         }
     }
@@ -461,7 +483,8 @@ pub fn best_line(points: &[Point3<f64>], tol: &Tolerances) -> Option<Fit> {
 #[must_use]
 pub fn best_plane(points: &[Point3<f64>], tol: &Tolerances) -> Option<Fit> {
     let mut best = 0u32;
-    for (i, a) in points.iter().enumerate() {
+    let all = points.len() as u32;
+    'search: for (i, a) in points.iter().enumerate() {
         for (j, b) in points.iter().enumerate().skip(i + 1) {
             let ab = b - a;
             let ab_len = ab.norm();
@@ -484,6 +507,9 @@ pub fn best_plane(points: &[Point3<f64>], tol: &Tolerances) -> Option<Fit> {
                 );
                 if mask.count_ones() > best.count_ones() {
                     best = mask;
+                    if best.count_ones() == all {
+                        break 'search;
+                    }
                 }
             }
         }
@@ -555,19 +581,32 @@ pub fn best_lattice(points: &[Point3<f64>], tol: &Tolerances) -> Option<LatticeF
         return None;
     }
     let min_span_sq = tol.min_span * tol.min_span;
-    let mut diffs: Vec<Vector3<f64>> = Vec::with_capacity(points.len() * points.len() / 2);
+    let mut storage = [Vector3::zeros(); MAX_MEMBERS * (MAX_MEMBERS - 1) / 2];
+    let mut count = 0;
     for (i, a) in points.iter().enumerate() {
         for b in &points[i + 1..] {
             let d = b - a;
             if d.norm_squared() >= min_span_sq {
-                diffs.push(d);
+                storage[count] = d;
+                count += 1;
             }
         }
     }
+    let diffs = &mut storage[..count];
     diffs.sort_by(|a, b| a.norm_squared().total_cmp(&b.norm_squared()));
+    let diffs = &*diffs;
     let loose = 2.0 * tol.lattice;
     let mut best: Option<(u32, f64, Lattice)> = None;
     for (a, s1) in diffs.iter().enumerate().take(3) {
+        // On a lattice with two rows and two columns each of two nodes, a
+        // span recurs: some other difference is ±s₁ (within 2τ_g).
+        let recurs = diffs
+            .iter()
+            .enumerate()
+            .any(|(b, d)| b != a && ((d - s1).norm() <= loose || (d + s1).norm() <= loose));
+        if !recurs {
+            continue;
+        }
         let Some(s1_unit) = Unit::try_new(*s1, 1e-12) else {
             continue;
         };
@@ -777,7 +816,7 @@ pub fn select(points: &[Point3<f64>], tol: &Tolerances) -> Option<Selection> {
         if let Some(c) = candidate {
             let replace = best
                 .as_ref()
-                .is_none_or(|b| c.count() >= b.count() + PREFER_MORE_INLIERS);
+                .is_none_or(|b| c.count() >= b.count() + prefer_more_inliers(len));
             if replace {
                 best = Some(c);
             }
@@ -804,8 +843,8 @@ pub fn select(points: &[Point3<f64>], tol: &Tolerances) -> Option<Selection> {
                     return false;
                 }
                 // Not all within τ of one line: at least two distinct
-                // inliers (more than τ apart) are off the best line through
-                // the inliers.
+                // inliers (more than τ apart; one among four members) are
+                // off the best line through the inliers.
                 let mut subset = [Point3::origin(); MAX_MEMBERS];
                 let mut len = 0;
                 for (i, p) in points.iter().enumerate() {
@@ -817,7 +856,7 @@ pub fn select(points: &[Point3<f64>], tol: &Tolerances) -> Option<Selection> {
                 let subset = &subset[..len];
                 let on_line = best_line(subset, tol).map_or(0, |l| l.inliers);
                 let off = !on_line & ((1u32 << len) - 1);
-                distinct_positions(subset, off, tol.shape) >= 2
+                distinct_positions(subset, off, tol.shape) >= prefer_more_inliers(len)
             })
             .map(plain),
     );
@@ -871,9 +910,17 @@ mod tests {
             })
             .collect();
         assert_eq!(kind_of(&grid[..3]), Some(ConstraintKind::Belt));
-        // Three in a row and one off it: the belt with one outlier is preferred
-        // to a table explaining just one more member.
-        assert_eq!(kind_of(&grid[..4]), Some(ConstraintKind::Belt));
+        // Three in a row and one off it: among four members one more is
+        // enough for the table.
+        assert_eq!(kind_of(&grid[..4]), Some(ConstraintKind::Table));
+        // Among five, a single member off the belt is an outlier.
+        let mut belt_and_outlier: Vec<_> = [0.0, 0.13, 0.41, 0.3]
+            .iter()
+            .enumerate()
+            .map(|(i, t)| Point3::new(*t, 0.3 * t, 0.8) + jitter(i))
+            .collect();
+        belt_and_outlier.push(Point3::new(0.2, 0.4, 0.8));
+        assert_eq!(kind_of(&belt_and_outlier), Some(ConstraintKind::Belt));
         assert_eq!(kind_of(&grid), Some(ConstraintKind::Fixture));
     }
 
