@@ -9,7 +9,7 @@ use std::time::Instant;
 
 use locus_server::constraints::{Constraint, ConstraintKind, Geometry};
 use locus_server::events::{Action, EventId, ObjectType, PoseEvent, StoredEvent, Timestamp};
-use locus_server::learner::{Learner, LearnerConfig};
+use locus_server::learner::{ConstraintChange, Learner, LearnerConfig};
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
 use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, Normal};
@@ -300,31 +300,69 @@ fn steady_state(events: u64) -> (f64, f64) {
     let mut learner = Learner::new(LearnerConfig::default());
     let origin = Point3::new(1.0, 0.3, 0.75);
     let mut times = Vec::with_capacity(usize::try_from(events).unwrap_or(0));
+    let mut created = [0u32; 4];
+    let mut retired = 0u32;
+    let (mut covered, mut on_structure) = (0u64, 0u64);
+    let ty = ObjectType::try_new("part").ok();
     let start_all = Instant::now();
     for k in 0..events {
-        let event = if g.u(0.0, 1.0) < OUTLIER_RATE {
+        let (event, at) = if g.u(0.0, 1.0) < OUTLIER_RATE {
             let at = Point3::new(g.u(-1.5, 1.5), g.u(-1.5, 1.5), g.u(0.0, 1.0));
-            g.event(Action::Pick, at, lying())
+            (g.event(Action::Pick, at, lying()), None)
         } else if k % 2 == 0 {
             let at = Point3::new(0.2 + g.u(0.0, 0.6), -0.5, 0.8);
-            g.event(Action::Pick, at, lying())
+            (g.event(Action::Pick, at, lying()), Some(at))
         } else {
             let slot = i32::try_from((k / 2) % 12).unwrap_or(0);
             let at =
                 origin + Vector3::new(0.1 * f64::from(slot % 3), 0.1 * f64::from(slot / 3), 0.0);
-            g.event(Action::Place, at, lying())
+            (g.event(Action::Place, at, lying()), Some(at))
         };
+        // Would the constraints before this event have cropped to it?
+        if let (Some(at), Some(t), true) = (at, &ty, k >= 100) {
+            on_structure += 1;
+            if learner.constraints_of(t).any(|c| c.contains(&at)) {
+                covered += 1;
+            }
+        }
         let start = Instant::now();
-        std::hint::black_box(learner.observe(&event));
+        let changes = learner.observe(&event);
         times.push(start.elapsed().as_nanos() as f64);
+        for change in &changes {
+            match change {
+                ConstraintChange::Created(c) => {
+                    created[match c.kind() {
+                        ConstraintKind::Point => 0,
+                        ConstraintKind::Belt => 1,
+                        ConstraintKind::Table => 2,
+                        ConstraintKind::Fixture => 3,
+                    }] += 1;
+                }
+                ConstraintChange::Retired(_) => retired += 1,
+                ConstraintChange::Updated(_) => {}
+            }
+        }
     }
     let total = start_all.elapsed().as_secs_f64() * 1e6 / events as f64;
-    let ty = ObjectType::try_new("part").ok();
     let kinds: Vec<_> = ty
         .iter()
-        .flat_map(|t| learner.constraints_of(t).map(|c| c.id.0.clone()))
+        .flat_map(|t| {
+            learner
+                .constraints_of(t)
+                .map(|c| (c.id.0.clone(), c.support))
+        })
         .collect();
-    println!("steady state, {events} events: active constraints {kinds:?}");
+    println!(
+        "steady state, {events} events (rotorcap-like cell, 10 % outliers anywhere): active at the end {kinds:?}"
+    );
+    println!(
+        "  created point {} / belt {} / table {} / fixture {}, retired {retired}; on-structure events inside an active constraint (after the first 100 events): {:.2} %",
+        created[0],
+        created[1],
+        created[2],
+        created[3],
+        100.0 * covered as f64 / on_structure.max(1) as f64
+    );
     (total, percentile(&times, 0.99) / 1e3)
 }
 

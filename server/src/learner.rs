@@ -48,8 +48,8 @@
 //! `retire_after_events` (20) events of that type and action. A moved belt
 //! is thus relearned after 3 events at its new place and the old one retired
 //! 20 events later. A learned constraint with less than twice its kind's
-//! minimum support that has had no support for `prune_after_events` (100)
-//! events is unconfirmed and retired too (chance alignments of outliers end
+//! minimum support that has had no support for `retire_after_events` (20)
+//! events of its type and action is unconfirmed and retired too (chance alignments of outliers end
 //! there). A belt moved by less than the join radius stays in its
 //! group: the members of old and new place make it a table for a while, and
 //! the periodic re-selection (every [`MAX_MEMBERS`] supporting events) turns
@@ -288,6 +288,14 @@ impl Learned {
                 }
                 None => f64::INFINITY,
             },
+        }
+    }
+
+    /// The fixture node nearest `p` and the distance to it.
+    fn slot_of(&self, p: &Point3<f64>) -> Option<((i32, i32), f64)> {
+        match &self.model {
+            Model::Lattice(l) => l.nearest(p),
+            _ => None,
         }
     }
 
@@ -766,7 +774,23 @@ impl Learner {
             let Some(last) = group.members.back() else {
                 return;
             };
+            let old_range = (l.node_lo, l.node_hi);
             l.support(last, seq);
+            if (l.node_lo, l.node_hi) != old_range {
+                // New slots: the members already at them (which did not fit
+                // the lattice closely enough to extend it then) fill them.
+                for m in &group.members {
+                    if let Some(((n, mm), _)) = l.slot_of(&m.position) {
+                        let was_outside = n < old_range.0.0
+                            || n > old_range.1.0
+                            || mm < old_range.0.1
+                            || mm > old_range.1.1;
+                        if was_outside {
+                            set_slot(&mut l.constraint, &m.position, group.action != Action::Pick);
+                        }
+                    }
+                }
+            }
             // A belt or table may turn out to be a fixture filling up (tried
             // at every event, it is cheap), or to have become more specific
             // (a moved belt first makes a table across old and new place):
@@ -800,17 +824,26 @@ impl Learner {
         let Some(selection) = selection else {
             return;
         };
-        // Hysteresis: a constraint gives way to a less specific kind only
-        // when its own kind no longer explains the members.
+        // Hysteresis: a constraint gives way to a less specific kind, or to
+        // the same kind elsewhere, only when it no longer explains the
+        // members: ⌈f·|M|⌉ of them while the member list fills, half of a
+        // full list (a few outliers among the last 12 must not unmake an
+        // established belt).
         if let Some(l) = &group.learned
-            && kind_index(selection.model.kind()) > kind_index(l.model.kind())
+            && kind_index(selection.model.kind()) >= kind_index(l.model.kind())
         {
+            let kind = l.model.kind();
             let tolerance = l.model.tolerance(tol);
             let explained = points
                 .iter()
                 .filter(|p| l.model.residual(p) <= tolerance)
                 .count();
-            if explained >= tol.need(l.model.kind(), points.len()) {
+            let keep = if points.len() == MAX_MEMBERS {
+                fit::min_support(kind).max(MAX_MEMBERS / 2)
+            } else {
+                tol.need(kind, points.len())
+            };
+            if explained >= keep {
                 return;
             }
         }
@@ -818,16 +851,6 @@ impl Learner {
         match &group.learned {
             None => {}
             Some(l) if l.model.kind() == selection.model.kind() => {
-                let old = &l.model;
-                let tolerance = old.tolerance(tol);
-                let compatible = points
-                    .iter()
-                    .enumerate()
-                    .filter(|(k, _)| selection.inliers & (1 << k) != 0)
-                    .all(|(_, p)| old.residual(p) <= tolerance);
-                if compatible {
-                    return;
-                }
                 // Same kind elsewhere: the constraint moved; relearn it from
                 // the members under the same id.
                 let id = l.constraint.id.clone();
@@ -992,11 +1015,11 @@ impl Learner {
             } else {
                 match &g.learned {
                     None => seq - g.last_joined_seq >= config.prune_after_events,
-                    // Unconfirmed: little support, none for a long while
-                    // (chance alignments of outliers end here).
+                    // Unconfirmed: little support, none for a while (chance
+                    // alignments of outliers end here).
                     Some(l)
                         if l.constraint.support < 2 * fit::min_support(l.model.kind()) as u64
-                            && seq - l.last_support_seq >= config.prune_after_events =>
+                            && seq - l.last_support_seq >= config.retire_after_events =>
                     {
                         true
                     }
@@ -1375,7 +1398,7 @@ mod tests {
             assert!((f.span2 - Vector3::new(0.0, 0.1, 0.0)).norm() < 0.005);
             assert!((f.origin - slot_point(0, 0)).norm() < 0.005);
             assert_eq!(f.slots.len(), 12);
-            assert!(f.slots.iter().all(|s| s.occupied));
+            assert!(f.slots.iter().all(|s| s.occupied), "seed {seed}: {f:?}");
             assert_eq!((f.slots[4].n, f.slots[4].m), (1, 1));
             assert_eq!(learner.stable_poses(&rotorcap()).len(), 1);
             assert!(learner.stable_poses(&rotorcap())[0].normal_estimated);
