@@ -963,26 +963,25 @@ impl Learner {
     /// constraints and whose members all support its constraint (the first
     /// picks of a long belt may have started apart).
     fn absorb(state: &mut TypeState, i: usize, tol: &Tolerances, join: f64, seq: u64) {
-        let Some(l) = &state.groups[i].learned else {
-            return;
-        };
         let action = state.groups[i].action;
-        let absorbed: Vec<usize> = state
-            .groups
-            .iter()
-            .enumerate()
-            .filter(|(j, g)| {
-                *j != i
-                    && g.action == action
-                    && g.learned.is_none()
-                    && g.members
-                        .iter()
-                        .all(|m| l.is_inlier(&m.position, tol, join))
-            })
-            .map(|(j, _)| j)
-            .collect();
         let mut i = i;
-        for j in absorbed.into_iter().rev() {
+        let mut j = state.groups.len();
+        while j > 0 {
+            j -= 1;
+            let Some(l) = &state.groups[i].learned else {
+                return;
+            };
+            let other = &state.groups[j];
+            let absorbable = j != i
+                && other.action == action
+                && other.learned.is_none()
+                && other
+                    .members
+                    .iter()
+                    .all(|m| l.is_inlier(&m.position, tol, join));
+            if !absorbable {
+                continue;
+            }
             let other = state.groups.remove(j);
             if j < i {
                 i -= 1;

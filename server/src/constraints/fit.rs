@@ -812,23 +812,34 @@ pub fn select(points: &[Point3<f64>], tol: &Tolerances) -> Option<Selection> {
         indices: None,
     };
     let mut best: Option<Selection> = None;
-    let mut consider = |candidate: Option<Selection>| {
+    // Once a kind explains every member no later kind can explain more, so
+    // the remaining fits are skipped.
+    let done = |best: &Option<Selection>| best.as_ref().is_some_and(|b| b.count() == len);
+    let consider = |best: &mut Option<Selection>, candidate: Option<Selection>| {
         if let Some(c) = candidate {
             let replace = best
                 .as_ref()
                 .is_none_or(|b| c.count() >= b.count() + prefer_more_inliers(len));
             if replace {
-                best = Some(c);
+                *best = Some(c);
             }
         }
     };
     consider(
+        &mut best,
         best_point(points, tol)
             .filter(|f| f.count() >= tol.need(ConstraintKind::Point, len))
             .map(plain),
     );
-    consider(admissible_fixture(points, tol));
+    if done(&best) {
+        return best;
+    }
+    consider(&mut best, admissible_fixture(points, tol));
+    if done(&best) {
+        return best;
+    }
     consider(
+        &mut best,
         best_line(points, tol)
             .filter(|f| {
                 f.count() >= tol.need(ConstraintKind::Belt, len)
@@ -836,7 +847,11 @@ pub fn select(points: &[Point3<f64>], tol: &Tolerances) -> Option<Selection> {
             })
             .map(plain),
     );
+    if done(&best) {
+        return best;
+    }
     consider(
+        &mut best,
         best_plane(points, tol)
             .filter(|f| {
                 if f.count() < tol.need(ConstraintKind::Table, len) {
@@ -846,16 +861,16 @@ pub fn select(points: &[Point3<f64>], tol: &Tolerances) -> Option<Selection> {
                 // inliers (more than τ apart; one among four members) are
                 // off the best line through the inliers.
                 let mut subset = [Point3::origin(); MAX_MEMBERS];
-                let mut len = 0;
+                let mut n = 0;
                 for (i, p) in points.iter().enumerate() {
                     if f.inliers & (1 << i) != 0 {
-                        subset[len] = *p;
-                        len += 1;
+                        subset[n] = *p;
+                        n += 1;
                     }
                 }
-                let subset = &subset[..len];
+                let subset = &subset[..n];
                 let on_line = best_line(subset, tol).map_or(0, |l| l.inliers);
-                let off = !on_line & ((1u32 << len) - 1);
+                let off = !on_line & ((1u32 << n) - 1);
                 distinct_positions(subset, off, tol.shape) >= prefer_more_inliers(len)
             })
             .map(plain),
