@@ -86,6 +86,8 @@ use crate::stable_pose::{DEFAULT_STABLE_POSE_ANGLE, StablePose, StablePoseId, St
 pub const MAX_EPSILON: f64 = 10.0;
 /// Fraction of a group's support in one stable pose that makes it structured.
 pub const STRUCTURED_FRACTION: f64 = 0.8;
+/// The most retired constraints kept per object type (the oldest go first).
+pub const MAX_RETIRED: usize = 256;
 /// Changes smaller than this (metres, radians) are not reported as updates.
 pub const REPORT_POSITION: f64 = 1e-3;
 pub const REPORT_ANGLE: f64 = 1e-3;
@@ -299,7 +301,20 @@ impl Learned {
         }
     }
 
+    /// Supports the constraint: within its kind's tolerance of the model and
+    /// within the join radius of its bounded extent; a fixture grows by at
+    /// most one row or column at a time.
     fn is_inlier(&self, p: &Point3<f64>, tol: &Tolerances, join: f64) -> bool {
+        if let Model::Lattice(l) = &self.model {
+            let Some(((n, m), r)) = l.nearest(p) else {
+                return false;
+            };
+            return r <= tol.lattice
+                && n >= self.node_lo.0.saturating_sub(1)
+                && n <= self.node_hi.0.saturating_add(1)
+                && m >= self.node_lo.1.saturating_sub(1)
+                && m <= self.node_hi.1.saturating_add(1);
+        }
         self.model.residual(p) <= self.model.tolerance(tol) && self.bounded_distance(p) <= join
     }
 
@@ -1041,6 +1056,9 @@ impl Learner {
                     let mut c = l.constraint;
                     c.retired = true;
                     changes.push(ConstraintChange::Retired(c.clone()));
+                    if state.retired.len() == MAX_RETIRED {
+                        state.retired.remove(0);
+                    }
                     state.retired.push(c);
                 }
             } else {
@@ -1050,7 +1068,7 @@ impl Learner {
     }
 
     /// Every constraint of every object type, active, declared and retired
-    /// (flagged), ordered by object type, then learned (in group order),
+    /// (flagged; the last [`MAX_RETIRED`] per type), ordered by object type, then learned (in group order),
     /// declared and retired.
     pub fn constraints(&self) -> impl Iterator<Item = &Constraint> {
         self.types.values().flat_map(|s| {
@@ -1840,6 +1858,51 @@ mod tests {
             // Beyond the grown extent along the line is outside too.
             let beyond = b.point + b.direction.into_inner() * (b.t_max + outside * c.epsilon);
             prop_assert!(!c.contains(&beyond));
+        }
+
+        #[test]
+        fn a_learned_table_and_point_hold_positions_within_epsilon(
+            seed in 0u64..1000,
+            tilt in -0.1f64..0.1,
+            x in 0.0f64..1.0,
+            y in 0.0f64..1.0,
+            inside in 0.0f64..0.9,
+            outside in 1.1f64..3.0,
+            azimuth in 0.0..std::f64::consts::TAU,
+        ) {
+            let mut cell = Cell::new(seed);
+            let mut learner = Learner::new(LearnerConfig::default());
+            let normal = Unit::new_normalize(Vector3::new(tilt, -0.5 * tilt, 1.0));
+            let (u, w) = plane_axes(&normal);
+            let corner = Point3::new(0.0, 0.0, 0.7);
+            for _ in 0..12 {
+                let at = corner + u.into_inner() * cell.uniform(0.0, 0.5) + w.into_inner() * cell.uniform(0.0, 0.4);
+                learner.observe(&cell.event("rotorcap", Action::Pick, at, lying(), true));
+            }
+            let center = Point3::new(2.0, 2.0, 0.5);
+            for _ in 0..5 {
+                learner.observe(&cell.event("rotorcap", Action::Place, center, lying(), true));
+            }
+            let active = active(&learner);
+            prop_assert_eq!(active.len(), 2);
+            let Geometry::Table(t) = &active[0].geometry else {
+                return Err(TestCaseError::fail(format!("not a table: {:?}", active[0])));
+            };
+            let c = active[0];
+            prop_assert!(t.normal.dot(&normal) > 1f64.to_radians().cos());
+            let on = t.point
+                + t.axis_u.into_inner() * (t.u_min + x * (t.u_max - t.u_min))
+                + t.axis_w.into_inner() * (t.w_min + y * (t.w_max - t.w_min));
+            prop_assert!(c.contains(&(on + t.normal.into_inner() * inside * c.epsilon)));
+            prop_assert!(!c.contains(&(on + t.normal.into_inner() * outside * c.epsilon)));
+            let p = active[1];
+            let Geometry::Point(pc) = &p.geometry else {
+                return Err(TestCaseError::fail(format!("not a point: {p:?}")));
+            };
+            prop_assert!((pc.center - center).norm() < 0.004);
+            let d = Vector3::new(azimuth.cos(), azimuth.sin(), 0.3).normalize();
+            prop_assert!(p.contains(&(pc.center + d * inside * p.epsilon)));
+            prop_assert!(!p.contains(&(pc.center + d * outside * p.epsilon)));
         }
 
         #[test]
