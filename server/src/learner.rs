@@ -5,38 +5,50 @@
 //!
 //! Events are grouped per object type and per action (picks, places,
 //! observations and teleoperated poses never share a group), and within that
-//! by distance: an event joins the nearest group whose region — the bounded
-//! constraint if it has one, else its nearest member — is within
-//! `join_factor`·ε (6ε = 0.72 m by default); otherwise it starts a new group.
-//! Separating by action is what keeps the rotorcap cell's belt (picks) and
-//! fixture (places) apart even though ε (0.12 m) exceeds the slot pitch
-//! (0.1 m); the join radius is a few ε so that the first picks spread along
-//! a belt fall in one group. Stable poses do not split groups: a group's
-//! constraint is *structured* (it carries the stable pose) when at least 80 %
-//! of its supporting events are in one stable pose, and *unstructured*
-//! otherwise (bin picking with several resting orientations).
+//! by distance. An event goes to the group whose constraint it supports (the
+//! nearest, if several); otherwise to the nearest group whose region — the
+//! bounded constraint if it has one, else its nearest member — is within
+//! `join_factor`·ε (6ε = 0.72 m by default), merging on the way the groups
+//! within that radius that are not constraints yet; otherwise it starts a
+//! new group. Separating by action is what keeps the rotorcap cell's belt
+//! (picks) and fixture (places) apart even though ε (0.12 m) exceeds the
+//! slot pitch (0.1 m); the join radius is a few ε so that the first picks
+//! spread along a belt fall in one group. Two regions of one type and action
+//! closer than the join radius become one group (and then, say, one table):
+//! set a smaller ε for such a type. Stable poses do not split groups: a
+//! group's constraint is *structured* (it carries the stable pose) when at
+//! least 80 % of its supporting events are in one stable pose, and
+//! *unstructured* otherwise (bin picking with several resting orientations).
 //!
 //! # Fitting
 //!
 //! Each group keeps its last [`MAX_MEMBERS`] members and, for its current
 //! constraint, sufficient statistics: the moments (count, Σp, scatter matrix
 //! in f64) of its supporting events, and for a fixture the lattice moments
-//! Σaaᵀ, Σapᵀ with a = (1, n, m). An event that is an inlier of the current
+//! Σaaᵀ, Σapᵀ with a = (1, n, m). An event that supports the current
 //! constraint (within τ of it, see [`fit::Tolerances`], and within the join
-//! radius of its bounded extent) updates them in O(1) and the constraint is
-//! refitted from them; a belt or table also tries the fixture hypothesis on
-//! its members. Any other event that joins the group re-runs the model
-//! selection of [`fit`] on the member list: the rule (most specific kind
-//! first, point → fixture → belt → table, with minimum support 2/5/3/4 and a
-//! quarter of outliers tolerated) is documented and tested there. So an
-//! outlier near a group changes nothing unless the members agree with it,
-//! and an outlier far away starts its own group, which only becomes a
-//! constraint with enough support; groups that never do are dropped after
-//! `prune_after_events` events of their action.
+//! radius of its bounded extent; for a fixture within τ_g of a node at most
+//! one row or column beyond its index range) updates them in O(1) and the
+//! constraint is refitted from them (eqs. 1–4 by least squares). A young
+//! table, or a belt with members off its line, also tries the fixture
+//! hypothesis on its members, and every [`MAX_MEMBERS`]-th supporting event
+//! of a belt or table re-runs the selection for a more specific kind. Any
+//! other event that joins the group re-runs the model selection of [`fit`]
+//! on the member list: the rule (most specific kind first, point → fixture
+//! → belt → table, with minimum support 2/5/3/4 and a quarter of outliers
+//! tolerated) is documented and tested there. An established constraint
+//! keeps its kind and place while it still explains half of a full member
+//! list (⌈¾·|M|⌉ while the list fills): a few outliers among the last 12
+//! events do not unmake it. So an outlier near a group changes nothing
+//! unless the members agree with it, and an outlier far away starts its own
+//! group, which only becomes a constraint with enough support; groups that
+//! never do are dropped after `prune_after_events` (100) events of their
+//! action.
 //!
 //! A group whose kind changes (belt → table → fixture while a fixture fills)
-//! gets a new id of its new kind; the old id is reported [`ConstraintChange::
-//! Retired`] and dropped.
+//! gets a new id of its new kind; the old id is reported
+//! [`ConstraintChange::Retired`] and dropped. Ids are `{type}/{kind}-{k}`,
+//! counted per type and kind in order of creation.
 //!
 //! # Aging
 //!
@@ -48,22 +60,21 @@
 //! `retire_after_events` (20) events of that type and action. A moved belt
 //! is thus relearned after 3 events at its new place and the old one retired
 //! 20 events later. A learned constraint with less than twice its kind's
-//! minimum support that has had no support for `retire_after_events` (20)
-//! events of its type and action is unconfirmed and retired too (chance alignments of outliers end
-//! there). A belt moved by less than the join radius stays in its
-//! group: the members of old and new place make it a table for a while, and
-//! the periodic re-selection (every [`MAX_MEMBERS`] supporting events) turns
-//! it back into a belt at the new place once its recent members are all
-//! there; either way the old place stops being cropped. Declared constraints
-//! are never aged; they count as support the events within their ε (and
-//! stable pose, when structured) and their fixture slots fill and free like
-//! learned ones.
+//! minimum support and no support for `retire_after_events` events of its
+//! type and action is unconfirmed and retired too (chance alignments of
+//! outliers end there). A belt moved by less than the join radius stays in
+//! its group: the members of old and new place make it a table for a while,
+//! and the periodic re-selection turns it back into a belt at the new place
+//! once its recent members are all there; either way the old place stops
+//! being cropped. Declared constraints are never aged; they count as support
+//! the events within their ε (and stable pose, when structured), and their
+//! fixture slots fill and free like learned ones.
 //!
 //! # Determinism
 //!
-//! The learner holds only ordered containers (`Vec`, `BTreeMap`) and
-//! consumes events in id order, ignoring ids it has already seen; the same
-//! events always give the same constraints, and a serde snapshot (see
+//! The learner holds only ordered containers (`Vec`, `VecDeque`, `BTreeMap`)
+//! and consumes events in id order, ignoring ids it has already seen; the
+//! same events always give the same constraints, and a serde snapshot (see
 //! [`Learner::last_event_id`]) continued with the tail gives the same result
 //! as never snapshotting.
 

@@ -12,16 +12,17 @@
 //! - its inliers number at least `min_support(k)` (point 2, belt 3, table 4,
 //!   fixture 5) and at least ⌈f·|M|⌉ (f = [`Tolerances::min_fraction`], 0.75:
 //!   a quarter of the recent members may be outliers), and
-//! - the inliers really have the kind's shape: point — all within τ of the
-//!   centre; fixture — within τ_g of the lattice nodes, on ≥ 2 distinct n and
-//!   ≥ 2 distinct m indices, spans ≥ 4·τ_g and ≥ 45° apart, a cell area
-//!   |s₁ × s₂| ≥ 10·π·τ_g² (a random position is within τ_g of a node with
-//!   chance ≤ 1/10) and at least a quarter of the index range's nodes
-//!   occupied, and two rows and two columns each holding two distinct
-//!   occupied nodes (so no collinear set is a fixture); belt — within τ of the line, at ≥ 3
-//!   positions more than τ_g apart; table — within τ of the plane, with at
-//!   least two distinct inliers (more than τ apart; one among at most four
-//!   members) off the best line.
+//! - the inliers really have the kind's shape:
+//!   - point — all within τ of the centre;
+//!   - fixture — within τ_g of the lattice nodes; spans ≥ 4·τ_g and ≥ 45°
+//!     apart; a cell area |s₁ × s₂| ≥ 10·π·τ_g² (a random position is
+//!     within τ_g of a node with chance ≤ 1/10); at least a quarter of the
+//!     index range's nodes occupied; two rows and two columns each holding
+//!     two distinct occupied nodes (so no collinear set is a fixture);
+//!   - belt — within τ of the line, at ≥ 3 positions more than τ_g apart;
+//!   - table — within τ of the plane, with at least two distinct inliers
+//!     (more than τ apart; one among at most four members) off the best
+//!     line through the inliers.
 //!
 //! The chosen kind is the first admissible one in the order point → fixture
 //! → belt → table (most specific first), except that a later admissible kind
@@ -32,9 +33,10 @@
 //! table (the target: a table after 4 events), not a belt with an outlier.
 //!
 //! A group that already has a constraint keeps its kind against a less
-//! specific one as long as its kind still explains ⌈f·|M|⌉ members
-//! (hysteresis, in the learner), so an outlier next to an established belt
-//! does not make it a table.
+//! specific one (and its place against the same kind elsewhere) as long as
+//! it still explains ⌈f·|M|⌉ members, or half of a full member list
+//! (hysteresis, in the learner), so outliers next to an established belt do
+//! not make it a table.
 //!
 //! τ (the shape tolerance) is ε/8 and τ_g (the lattice tolerance) is
 //! max(5 mm, 4σ) for position noise σ; see [`Tolerances`].
