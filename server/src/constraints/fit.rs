@@ -594,28 +594,49 @@ pub fn best_lattice(points: &[Point3<f64>], tol: &Tolerances) -> Option<LatticeF
             }
         }
     }
-    let diffs = &mut storage[..count];
-    diffs.sort_by(|a, b| a.norm_squared().total_cmp(&b.norm_squared()));
-    let diffs = &*diffs;
+    let diffs = &storage[..count];
+    let length = |i: usize| diffs[i].norm_squared();
+    // The three shortest differences (ties: the first), without sorting.
+    let mut shortest = [usize::MAX; 3];
+    for i in 0..diffs.len() {
+        let mut candidate = i;
+        for slot in &mut shortest {
+            if *slot == usize::MAX || length(candidate) < length(*slot) {
+                std::mem::swap(slot, &mut candidate);
+                if candidate == usize::MAX {
+                    break;
+                }
+            }
+        }
+    }
     let loose = 2.0 * tol.lattice;
+    let loose_sq = loose * loose;
     let mut best: Option<(u32, f64, Lattice)> = None;
-    for (a, s1) in diffs.iter().enumerate().take(3) {
+    for &a in shortest.iter().filter(|&&a| a != usize::MAX) {
+        let s1 = &diffs[a];
         // On a lattice with two rows and two columns each of two nodes, a
         // span recurs: some other difference is ±s₁ (within 2τ_g).
-        let recurs = diffs
-            .iter()
-            .enumerate()
-            .any(|(b, d)| b != a && ((d - s1).norm() <= loose || (d + s1).norm() <= loose));
+        let recurs = diffs.iter().enumerate().any(|(b, d)| {
+            b != a && ((d - s1).norm_squared() <= loose_sq || (d + s1).norm_squared() <= loose_sq)
+        });
         if !recurs {
             continue;
         }
         let Some(s1_unit) = Unit::try_new(*s1, 1e-12) else {
             continue;
         };
-        let Some(s2) = diffs.iter().enumerate().find_map(|(b, d)| {
+        // s₂: the shortest difference not parallel to s₁.
+        let mut s2: Option<Vector3<f64>> = None;
+        for (b, d) in diffs.iter().enumerate() {
             let perpendicular = d - s1_unit.into_inner() * d.dot(&s1_unit);
-            (b != a && perpendicular.norm() >= tol.min_span).then_some(*d)
-        }) else {
+            if b != a
+                && perpendicular.norm() >= tol.min_span
+                && s2.is_none_or(|s| d.norm_squared() < s.norm_squared())
+            {
+                s2 = Some(*d);
+            }
+        }
+        let Some(s2) = s2 else {
             continue;
         };
         let (s1, s2) = gauss_reduce(*s1, s2);
