@@ -54,9 +54,9 @@
 //!
 //! A learned constraint is retired — kept in [`Learner::constraints`] with
 //! `retired` set, no longer in [`Learner::constraints_of`], so it stops
-//! cropping — when a newer learned constraint of the same object type,
-//! action and stable pose (or both unstructured) has been supported more
-//! recently, and the old one has had no supporting event for
+//! cropping — when a newer learned constraint of the same kind, object
+//! type, action and stable pose (or both unstructured) has been supported
+//! more recently, and the old one has had no supporting event for
 //! `retire_after_events` (20) events of that type and action. A moved belt
 //! is thus relearned after 3 events at its new place and the old one retired
 //! 20 events later. A learned constraint with less than twice its kind's
@@ -1066,6 +1066,7 @@ impl Learner {
                                     && h.learned.as_ref().is_some_and(|n| {
                                         n.since_seq > l.since_seq
                                             && n.last_support_seq > l.last_support_seq
+                                            && n.model.kind() == l.model.kind()
                                             && n.constraint.stable_pose == l.constraint.stable_pose
                                     })
                             })
@@ -1715,6 +1716,29 @@ mod tests {
         assert!(old.retired);
         assert!(!old.contains(&(belt_point(0.3) + moved)));
         assert!(!learner.constraint(&declared.id).unwrap().retired);
+    }
+
+    #[test]
+    fn emptying_a_large_fixture_by_picks_does_not_retire_the_belt() {
+        let mut cell = Cell::new(12);
+        let mut learner = Learner::new(LearnerConfig::default());
+        for _ in 0..10 {
+            let t = cell.uniform(0.0, 0.6);
+            learner.observe(&cell.event("rotorcap", Action::Pick, belt_point(t), lying(), true));
+        }
+        // 25 picks in a row from a 5 × 5 fixture: a newer pick constraint,
+        // but of another kind.
+        for k in 0..25 {
+            let at = slot_point(k % 5, k / 5);
+            learner.observe(&cell.event("rotorcap", Action::Pick, at, lying(), false));
+        }
+        let kinds: Vec<_> = active(&learner).iter().map(|c| c.kind()).collect();
+        assert_eq!(kinds, vec![ConstraintKind::Belt, ConstraintKind::Fixture]);
+        assert!(
+            learner
+                .constraints()
+                .all(|c| !c.retired || c.kind() != ConstraintKind::Belt)
+        );
     }
 
     #[test]
