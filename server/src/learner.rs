@@ -1854,6 +1854,58 @@ mod tests {
         assert_eq!(learner.constraints().count(), 0);
     }
 
+    #[test]
+    fn declared_fixture_slots_fill_and_free_and_count_support() {
+        let mut learner = Learner::new(LearnerConfig::default());
+        let declared = learner
+            .declare(
+                rotorcap(),
+                Geometry::Fixture(FixtureConstraint {
+                    origin: slot_point(0, 0),
+                    span1: Vector3::new(0.1, 0.0, 0.0),
+                    span2: Vector3::new(0.0, 0.1, 0.0),
+                    n_min: 0,
+                    n_max: 1,
+                    m_min: 0,
+                    m_max: 1,
+                    slots: Vec::new(),
+                }),
+                Some(0.05),
+                None,
+                Timestamp(0),
+            )
+            .unwrap();
+        let mut cell = Cell::new(4);
+        let occupied = |learner: &Learner| -> Vec<(i32, i32)> {
+            let Some(Geometry::Fixture(f)) = learner.constraint(&declared.id).map(|c| &c.geometry)
+            else {
+                panic!("no declared fixture")
+            };
+            f.slots
+                .iter()
+                .filter(|s| s.occupied)
+                .map(|s| (s.n, s.m))
+                .collect()
+        };
+        let changes = learner.observe(&cell.event(
+            "rotorcap",
+            Action::Place,
+            slot_point(1, 0),
+            lying(),
+            false,
+        ));
+        assert!(matches!(&changes[..], [ConstraintChange::Updated(c)] if c.id == declared.id));
+        assert_eq!(occupied(&learner), vec![(1, 0)]);
+        learner.observe(&cell.event("rotorcap", Action::Place, slot_point(0, 1), lying(), false));
+        learner.observe(&cell.event("rotorcap", Action::Pick, slot_point(1, 0), lying(), false));
+        assert_eq!(occupied(&learner), vec![(0, 1)]);
+        let c = learner.constraint(&declared.id).unwrap();
+        assert_eq!(c.support, 3);
+        assert_eq!(c.epsilon, 0.05);
+        learner.set_epsilon(&rotorcap(), 0.2).unwrap();
+        assert_eq!(learner.constraint(&declared.id).unwrap().epsilon, 0.05);
+    }
+
     fn learned_belt(seed: u64, direction: Vector3<f64>) -> (Learner, Constraint) {
         let mut cell = Cell::new(seed);
         let mut learner = Learner::new(LearnerConfig::default());
