@@ -425,6 +425,22 @@ impl Learned {
                 })
             }
             Model::Lattice(l) => {
+                let range = (
+                    self.node_lo.0,
+                    self.node_hi.0,
+                    self.node_lo.1,
+                    self.node_hi.1,
+                );
+                if let Geometry::Fixture(g) = &mut self.constraint.geometry
+                    && (g.n_min, g.n_max, g.m_min, g.m_max) == range
+                {
+                    // The same slots: update in place, no allocation.
+                    g.origin = l.origin;
+                    g.span1 = l.span1;
+                    g.span2 = l.span2;
+                    self.constraint.stable_pose = self.structured_pose();
+                    return;
+                }
                 let old: &[FixtureSlot] = match &self.constraint.geometry {
                     Geometry::Fixture(f) => &f.slots,
                     _ => &[],
@@ -439,13 +455,8 @@ impl Learned {
                     m_max: self.node_hi.1,
                     slots: Vec::new(),
                 };
-                let same_range = matches!(&self.constraint.geometry, Geometry::Fixture(g)
-                    if (g.n_min, g.n_max, g.m_min, g.m_max) == (f.n_min, f.n_max, f.m_min, f.m_max));
-                f.slots = if same_range {
-                    old.to_vec()
-                } else {
-                    f.slots_in_range(|n, m| old.iter().any(|s| s.n == n && s.m == m && s.occupied))
-                };
+                f.slots =
+                    f.slots_in_range(|n, m| old.iter().any(|s| s.n == n && s.m == m && s.occupied));
                 Geometry::Fixture(f)
             }
         };
