@@ -43,7 +43,8 @@
 //! unless the members agree with it, and an outlier far away starts its own
 //! group, which only becomes a constraint with enough support; groups that
 //! never do are dropped after `prune_after_events` (100) events of their
-//! action.
+//! action, and a group whose full member list is still no constraint
+//! (scattered outliers) re-runs the selection at every fourth member only.
 //!
 //! A group whose kind changes (belt → table → fixture while a fixture fills)
 //! gets a new id of its new kind; the old id is reported
@@ -200,6 +201,8 @@ struct Member {
 struct Group {
     action: Action,
     last_joined_seq: u64,
+    /// Members ever joined (merged ones not counted).
+    joins: u64,
     /// The last [`MAX_MEMBERS`] members, oldest first.
     members: VecDeque<Member>,
     learned: Option<Learned>,
@@ -732,6 +735,7 @@ impl Learner {
                 state.groups.push(Group {
                     action,
                     last_joined_seq: seq,
+                    joins: 1,
                     members,
                     learned: None,
                 });
@@ -805,6 +809,7 @@ impl Learner {
     ) {
         let group = &mut state.groups[i];
         group.last_joined_seq = seq;
+        group.joins += 1;
         if group.members.len() == MAX_MEMBERS {
             group.members.pop_front();
         }
@@ -843,7 +848,7 @@ impl Learner {
             // at every event, it is cheap), or to have become more specific
             // (a moved belt first makes a table across old and new place):
             // a full selection every MAX_MEMBERS-th supporting event.
-            let periodic = l.constraint.support % MAX_MEMBERS as u64 == 0;
+            let periodic = l.constraint.support.is_multiple_of(MAX_MEMBERS as u64);
             let structured = matches!(l.model, Model::Line { .. } | Model::Plane { .. });
             let current = points
                 .iter()
@@ -866,6 +871,13 @@ impl Learner {
             } else {
                 None
             }
+        } else if group.learned.is_none()
+            && group.members.len() == MAX_MEMBERS
+            && !group.joins.is_multiple_of(4)
+        {
+            // A full member list that is still no constraint is mostly
+            // scattered outliers: re-select at every fourth member only.
+            None
         } else {
             fit::select(points, tol)
         };
