@@ -36,7 +36,10 @@
 //! other event that joins the group re-runs the model selection of [`fit`]
 //! on the member list: the rule (most specific kind first, point → fixture
 //! → belt → table, with minimum support 2/5/3/4 and a quarter of outliers
-//! tolerated) is documented and tested there. An established constraint
+//! tolerated, and tables, belts and fixtures lying in the support plane of
+//! the event's stable pose within `max_support_tilt`, 20°, doubled while
+//! its support normal is still the assumed world up) is documented and
+//! tested there. An established constraint
 //! keeps its kind and place while it still explains half of a full member
 //! list (⌈¾·|M|⌉ while the list fills): a few outliers among the last 12
 //! events do not unmake it. So an outlier near a group changes nothing
@@ -116,6 +119,10 @@ pub struct LearnerConfig {
     pub position_noise: f64,
     /// An event joins a group within `join_factor`·ε of its region.
     pub join_factor: f64,
+    /// The largest tilt of a table, belt or fixture from the support plane
+    /// of its parts' stable pose (doubled while the support normal is the
+    /// assumed world up), radians; 0 disables the check.
+    pub max_support_tilt: f64,
     /// A learned constraint superseded by a newer one is retired after this
     /// many events of its type and action without support.
     pub retire_after_events: u64,
@@ -131,6 +138,7 @@ impl Default for LearnerConfig {
             stable_pose_angle: DEFAULT_STABLE_POSE_ANGLE,
             position_noise: 0.002,
             join_factor: 6.0,
+            max_support_tilt: 20f64.to_radians(),
             retire_after_events: 20,
             prune_after_events: 100,
         }
@@ -680,7 +688,22 @@ impl Learner {
             *s
         };
         let epsilon = state.epsilon.unwrap_or(config.default_epsilon);
-        let tol = Tolerances::new(epsilon, config.position_noise);
+        // The support normal of the event's stable pose; the tilt allowed
+        // is doubled while n is still the assumed world up.
+        let tol = {
+            let tol = Tolerances::new(epsilon, config.position_noise);
+            match state.stable_poses.poses().get(stable_pose.0 as usize) {
+                Some(sp) if config.max_support_tilt > 0.0 => {
+                    let tilt = if sp.normal_estimated {
+                        config.max_support_tilt
+                    } else {
+                        2.0 * config.max_support_tilt
+                    };
+                    tol.with_support(sp.support_normal, tilt)
+                }
+                _ => tol,
+            }
+        };
         let join = config.join_factor * epsilon;
         let member = Member {
             position,

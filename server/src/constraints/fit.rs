@@ -22,7 +22,11 @@
 //!   - belt — within τ of the line, at ≥ 3 positions more than τ_g apart;
 //!   - table — within τ of the plane, with at least two distinct inliers
 //!     (more than τ apart; one among at most four members) off the best
-//!     line through the inliers.
+//!     line through the inliers;
+//!   - and, given the support normal n ([`Tolerances::support`]): a table's
+//!     normal within the tilt of ±n, a belt's direction and a fixture's
+//!     spans within the tilt of the plane ⟂ n (parts rest on what they lie
+//!     on; a chance plane or line of scattered outliers rarely is).
 //!
 //! The chosen kind is the first admissible one in the order point → fixture
 //! → belt → table (most specific first), except that a later admissible kind
@@ -85,6 +89,12 @@ pub struct Tolerances {
     pub min_span: f64,
     /// The least fraction of the members a kind must explain.
     pub min_fraction: f64,
+    /// The support normal n (world frame) and the largest tilt, radians, of
+    /// a structure from the support: a table's normal within it of ±n, a
+    /// belt's direction and a fixture's spans within it of the plane ⟂ n.
+    /// Parts rest on what they lie on, so a random set of positions (a
+    /// chance plane of outliers) rarely passes. `None`: no check.
+    pub support: Option<(Unit<Vector3<f64>>, f64)>,
 }
 
 impl Tolerances {
@@ -97,7 +107,29 @@ impl Tolerances {
             lattice,
             min_span: 4.0 * lattice,
             min_fraction: 0.75,
+            support: None,
         }
+    }
+
+    /// With the support check of [`Tolerances::support`].
+    #[must_use]
+    pub fn with_support(mut self, normal: Unit<Vector3<f64>>, max_tilt: f64) -> Self {
+        self.support = Some((normal, max_tilt));
+        self
+    }
+
+    /// True when `v` lies within the tilt of the support plane (⟂ n).
+    fn along_support(&self, v: &Vector3<f64>) -> bool {
+        self.support.is_none_or(|(n, tilt)| {
+            let norm = v.norm();
+            norm > 0.0 && (v.dot(&n) / norm).abs() <= tilt.sin()
+        })
+    }
+
+    /// True when `normal` is within the tilt of ±n.
+    fn facing_support(&self, normal: &Unit<Vector3<f64>>) -> bool {
+        self.support
+            .is_none_or(|(n, tilt)| normal.dot(&n).abs() >= tilt.cos())
     }
 
     /// The inliers kind `kind` needs among `members` members.
@@ -781,6 +813,9 @@ pub fn admissible_fixture(points: &[Point3<f64>], tol: &Tolerances) -> Option<Se
     // τ_g of a node with chance π·τ_g²/|s₁ × s₂|. Require that chance to be
     // at most 1/10, and the spans to be at least 45° apart.
     let (s1, s2) = (&fit.lattice.span1, &fit.lattice.span2);
+    if !(tol.along_support(s1) && tol.along_support(s2)) {
+        return None;
+    }
     let area = s1.cross(s2).norm();
     if area < 10.0 * std::f64::consts::PI * tol.lattice * tol.lattice
         || area < MIN_SPAN_SINE * s1.norm() * s2.norm()
@@ -867,6 +902,8 @@ pub fn select(points: &[Point3<f64>], tol: &Tolerances) -> Option<Selection> {
             .filter(|f| {
                 f.count() >= tol.need(ConstraintKind::Belt, len)
                     && distinct_positions(points, f.inliers, tol.lattice) >= 3
+                    && matches!(&f.model, Model::Line { direction, .. }
+                        if tol.along_support(direction))
             })
             .map(plain),
     );
@@ -878,6 +915,9 @@ pub fn select(points: &[Point3<f64>], tol: &Tolerances) -> Option<Selection> {
         best_plane(points, tol)
             .filter(|f| {
                 if f.count() < tol.need(ConstraintKind::Table, len) {
+                    return false;
+                }
+                if !matches!(&f.model, Model::Plane { normal, .. } if tol.facing_support(normal)) {
                     return false;
                 }
                 // Not all within τ of one line: at least two distinct
@@ -960,6 +1000,30 @@ mod tests {
         belt_and_outlier.push(Point3::new(0.2, 0.4, 0.8));
         assert_eq!(kind_of(&belt_and_outlier), Some(ConstraintKind::Belt));
         assert_eq!(kind_of(&grid), Some(ConstraintKind::Fixture));
+    }
+
+    #[test]
+    fn a_wall_is_no_table_and_a_vertical_line_no_belt_given_the_support() {
+        let up = Tolerances::new(0.12, 0.002).with_support(Vector3::z_axis(), 0.35);
+        let wall: Vec<_> = [(0.0, 0.0), (0.3, 0.05), (0.1, 0.4), (0.45, 0.35)]
+            .iter()
+            .enumerate()
+            .map(|(i, (x, z))| Point3::new(*x, 0.5, 0.5 + *z) + jitter(i))
+            .collect();
+        assert_eq!(kind_of(&wall), Some(ConstraintKind::Table));
+        assert_eq!(select(&wall, &up).map(|s| s.model.kind()), None);
+        let pole: Vec<_> = [0.0, 0.13, 0.41]
+            .iter()
+            .enumerate()
+            .map(|(i, z)| Point3::new(0.2, 0.1, 0.5 + z) + jitter(i))
+            .collect();
+        assert_eq!(kind_of(&pole), Some(ConstraintKind::Belt));
+        assert_eq!(select(&pole, &up).map(|s| s.model.kind()), None);
+        let floor: Vec<_> = wall.iter().map(|p| Point3::new(p.x, p.z, 0.7)).collect();
+        assert_eq!(
+            select(&floor, &up).map(|s| s.model.kind()),
+            Some(ConstraintKind::Table)
+        );
     }
 
     #[test]
