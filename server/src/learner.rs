@@ -131,6 +131,63 @@ pub struct LearnerConfig {
     pub prune_after_events: u64,
 }
 
+impl LearnerConfig {
+    /// Checks each setting's range; the error names the field and value.
+    pub fn validate(&self) -> Result<(), LearnerError> {
+        let half_turn = std::f64::consts::FRAC_PI_2;
+        let checks: [(&'static str, f64, bool, &'static str); 7] = [
+            (
+                "default_epsilon",
+                self.default_epsilon,
+                self.default_epsilon > 0.0 && self.default_epsilon <= MAX_EPSILON,
+                "(0, 10] m",
+            ),
+            (
+                "stable_pose_angle",
+                self.stable_pose_angle,
+                self.stable_pose_angle > 0.0 && self.stable_pose_angle <= half_turn,
+                "(0, π/2] rad",
+            ),
+            (
+                "position_noise",
+                self.position_noise,
+                (0.0..=0.1).contains(&self.position_noise),
+                "[0, 0.1] m",
+            ),
+            (
+                "join_factor",
+                self.join_factor,
+                (1.0..=100.0).contains(&self.join_factor),
+                "[1, 100]",
+            ),
+            (
+                "max_support_tilt",
+                self.max_support_tilt,
+                (0.0..=half_turn).contains(&self.max_support_tilt),
+                "[0, π/2] rad (0 disables)",
+            ),
+            (
+                "retire_after_events",
+                self.retire_after_events as f64,
+                self.retire_after_events >= 1,
+                "≥ 1",
+            ),
+            (
+                "prune_after_events",
+                self.prune_after_events as f64,
+                self.prune_after_events >= 1,
+                "≥ 1",
+            ),
+        ];
+        for (field, value, ok, rule) in checks {
+            if !ok || !value.is_finite() {
+                return Err(LearnerError::InvalidConfig { field, value, rule });
+            }
+        }
+        Ok(())
+    }
+}
+
 impl Default for LearnerConfig {
     fn default() -> Self {
         Self {
@@ -166,6 +223,12 @@ pub enum LearnerError {
     UnknownStablePose(u32, String),
     #[error("geometry: {0}")]
     Geometry(#[from] GeometryError),
+    #[error("config {field} is {value}, outside {rule}")]
+    InvalidConfig {
+        field: &'static str,
+        value: f64,
+        rule: &'static str,
+    },
 }
 
 /// The learner of all object types.
@@ -645,6 +708,12 @@ impl Learner {
             types: BTreeMap::new(),
             last_event_id: None,
         }
+    }
+
+    /// A learner after checking the settings ([`LearnerConfig::validate`]).
+    pub fn try_new(config: LearnerConfig) -> Result<Self, LearnerError> {
+        config.validate()?;
+        Ok(Self::new(config))
     }
 
     #[must_use]
@@ -1878,6 +1947,13 @@ mod tests {
             .unwrap_err();
         assert_eq!(err, LearnerError::UnknownStablePose(3, "rotorcap".into()));
         assert!(learner.set_epsilon(&rotorcap(), f64::NAN).is_err());
+        let bad = LearnerConfig {
+            join_factor: -1.0,
+            ..LearnerConfig::default()
+        };
+        let err = Learner::try_new(bad).unwrap_err();
+        assert!(err.to_string().contains("join_factor is -1"), "{err}");
+        assert!(Learner::try_new(LearnerConfig::default()).is_ok());
         let c = learner
             .declare(
                 rotorcap(),
