@@ -12,21 +12,35 @@
 //! - its inliers number at least `min_support(k)` (point 2, belt 3, table 4,
 //!   fixture 5) and at least ⌈f·|M|⌉ (f = [`Tolerances::min_fraction`], 0.75:
 //!   a quarter of the recent members may be outliers), and
-//! - the inliers really have the kind's shape: point — all within τ of the
-//!   centre; fixture — within τ_g of the lattice nodes, on ≥ 2 distinct n and
-//!   ≥ 2 distinct m indices, spans ≥ 4·τ_g and ≥ 45° apart, a cell area
-//!   |s₁ × s₂| ≥ 10·π·τ_g² (a random position is within τ_g of a node with
-//!   chance ≤ 1/10) and at least a quarter of the index range's nodes
-//!   occupied, and two rows and two columns each holding two distinct
-//!   occupied nodes (so no collinear set is a fixture); belt — within τ of the line, at ≥ 3
-//!   positions more than τ_g apart; table — within τ of the plane, with at
-//!   least two distinct inliers (more than τ apart) off the best line.
+//! - the inliers really have the kind's shape:
+//!   - point — all within τ of the centre;
+//!   - fixture — within τ_g of the lattice nodes; spans ≥ 4·τ_g and ≥ 45°
+//!     apart; a cell area |s₁ × s₂| ≥ 10·π·τ_g² (a random position is
+//!     within τ_g of a node with chance ≤ 1/10); at least a quarter of the
+//!     index range's nodes occupied; two rows and two columns each holding
+//!     two distinct occupied nodes (so no collinear set is a fixture);
+//!   - belt — within τ of the line, at ≥ 3 positions more than τ_g apart;
+//!   - table — within τ of the plane, with at least two distinct inliers
+//!     (more than τ apart; one among at most four members) off the best
+//!     line through the inliers;
+//!   - and, given the support normal n ([`Tolerances::support`]): a table's
+//!     normal within the tilt of ±n, a belt's direction and a fixture's
+//!     spans within the tilt of the plane ⟂ n (parts rest on what they lie
+//!     on; a chance plane or line of scattered outliers rarely is).
 //!
 //! The chosen kind is the first admissible one in the order point → fixture
 //! → belt → table (most specific first), except that a later admissible kind
 //! replaces it when it explains at least [`PREFER_MORE_INLIERS`] (2) more
-//! members: a single off-model member is treated as an outlier, two make the
-//! less specific kind.
+//! members — one more while the group has at most four members: with five
+//! or more, a single off-model member is treated as an outlier and two make
+//! the less specific kind; four positions of which three are in a row are a
+//! table (the target: a table after 4 events), not a belt with an outlier.
+//!
+//! A group that already has a constraint keeps its kind against a less
+//! specific one (and its place against the same kind elsewhere) as long as
+//! it still explains ⌈f·|M|⌉ members, or half of a full member list
+//! (hysteresis, in the learner), so outliers next to an established belt do
+//! not make it a table.
 //!
 //! τ (the shape tolerance) is ε/8 and τ_g (the lattice tolerance) is
 //! max(5 mm, 4σ) for position noise σ; see [`Tolerances`].
@@ -42,8 +56,15 @@ pub const MAX_MEMBERS: usize = 12;
 /// The least sine of the angle between a fixture's spans.
 pub const MIN_SPAN_SINE: f64 = 0.7;
 
-/// A less specific kind wins when it explains this many more members.
+/// A less specific kind wins when it explains this many more members (one
+/// more among at most four members).
 pub const PREFER_MORE_INLIERS: usize = 2;
+
+/// The margin of [`PREFER_MORE_INLIERS`] for a group of `members`.
+#[must_use]
+pub fn prefer_more_inliers(members: usize) -> usize {
+    if members <= 4 { 1 } else { PREFER_MORE_INLIERS }
+}
 
 /// The least number of members that make each kind.
 #[must_use]
@@ -68,6 +89,12 @@ pub struct Tolerances {
     pub min_span: f64,
     /// The least fraction of the members a kind must explain.
     pub min_fraction: f64,
+    /// The support normal n (world frame) and the largest tilt, radians, of
+    /// a structure from the support: a table's normal within it of ±n, a
+    /// belt's direction and a fixture's spans within it of the plane ⟂ n.
+    /// Parts rest on what they lie on, so a random set of positions (a
+    /// chance plane of outliers) rarely passes. `None`: no check.
+    pub support: Option<(Unit<Vector3<f64>>, f64)>,
 }
 
 impl Tolerances {
@@ -80,7 +107,29 @@ impl Tolerances {
             lattice,
             min_span: 4.0 * lattice,
             min_fraction: 0.75,
+            support: None,
         }
+    }
+
+    /// With the support check of [`Tolerances::support`].
+    #[must_use]
+    pub fn with_support(mut self, normal: Unit<Vector3<f64>>, max_tilt: f64) -> Self {
+        self.support = Some((normal, max_tilt));
+        self
+    }
+
+    /// True when `v` lies within the tilt of the support plane (⟂ n).
+    fn along_support(&self, v: &Vector3<f64>) -> bool {
+        self.support.is_none_or(|(n, tilt)| {
+            let norm = v.norm();
+            norm > 0.0 && (v.dot(&n) / norm).abs() <= tilt.sin()
+        })
+    }
+
+    /// True when `normal` is within the tilt of ±n.
+    fn facing_support(&self, normal: &Unit<Vector3<f64>>) -> bool {
+        self.support
+            .is_none_or(|(n, tilt)| normal.dot(&n).abs() >= tilt.cos())
     }
 
     /// The inliers kind `kind` needs among `members` members.
@@ -248,25 +297,45 @@ pub struct Lattice {
 }
 
 impl Lattice {
-    /// The index (n, m) of the node nearest `p` (rounded lattice
-    /// coordinates, exact for a reduced basis near the nodes) and the
-    /// distance to it.
+    /// The dual basis (d₁, d₂) with dᵢ·sⱼ = δᵢⱼ in the lattice plane: the
+    /// lattice coordinates of p are (d₁·(p − v), d₂·(p − v)).
     #[must_use]
-    pub fn nearest(&self, p: &Point3<f64>) -> Option<((i32, i32), f64)> {
-        let d = p - self.origin;
+    pub fn dual(&self) -> Option<(Vector3<f64>, Vector3<f64>)> {
         let gram = Matrix2::new(
             self.span1.norm_squared(),
             self.span1.dot(&self.span2),
             self.span1.dot(&self.span2),
             self.span2.norm_squared(),
         );
-        let ab = gram.try_inverse()? * Vector2::new(self.span1.dot(&d), self.span2.dot(&d));
+        let inv = gram.try_inverse()?;
+        let d1 = self.span1 * inv[(0, 0)] + self.span2 * inv[(0, 1)];
+        let d2 = self.span1 * inv[(1, 0)] + self.span2 * inv[(1, 1)];
+        Some((d1, d2))
+    }
+
+    /// [`Lattice::nearest`] with a precomputed [`Lattice::dual`].
+    #[must_use]
+    pub fn nearest_with(
+        &self,
+        dual: &(Vector3<f64>, Vector3<f64>),
+        p: &Point3<f64>,
+    ) -> Option<((i32, i32), f64)> {
+        let d = p - self.origin;
+        let ab = Vector2::new(dual.0.dot(&d), dual.1.dot(&d));
         if !(ab.x.is_finite() && ab.y.is_finite()) || ab.x.abs() > 1e6 || ab.y.abs() > 1e6 {
             return None;
         }
         let (n, m) = (ab.x.round() as i32, ab.y.round() as i32);
         let node = self.origin + self.span1 * f64::from(n) + self.span2 * f64::from(m);
         Some(((n, m), (p - node).norm()))
+    }
+
+    /// The index (n, m) of the node nearest `p` (rounded lattice
+    /// coordinates, exact for a reduced basis near the nodes) and the
+    /// distance to it.
+    #[must_use]
+    pub fn nearest(&self, p: &Point3<f64>) -> Option<((i32, i32), f64)> {
+        self.nearest_with(&self.dual()?, p)
     }
 }
 
@@ -405,6 +474,9 @@ pub fn best_point(points: &[Point3<f64>], tol: &Tolerances) -> Option<Fit> {
         let mask = inliers(&Model::Point { center: *c }, points, tol.shape);
         if mask.count_ones() > best.count_ones() {
             best = mask;
+            if best.count_ones() as usize == points.len() {
+                break;
+            }
         }
     }
     refine(ConstraintKind::Point, best, points, tol.shape)
@@ -415,7 +487,8 @@ pub fn best_point(points: &[Point3<f64>], tol: &Tolerances) -> Option<Fit> {
 #[must_use]
 pub fn best_line(points: &[Point3<f64>], tol: &Tolerances) -> Option<Fit> {
     let mut best = 0u32;
-    for (i, a) in points.iter().enumerate() {
+    let all = points.len() as u32;
+    'search: for (i, a) in points.iter().enumerate() {
         for b in &points[i + 1..] {
             let Some(direction) = Unit::try_new(b - a, tol.shape) else {
                 continue;
@@ -430,6 +503,9 @@ pub fn best_line(points: &[Point3<f64>], tol: &Tolerances) -> Option<Fit> {
             );
             if mask.count_ones() > best.count_ones() {
                 best = mask;
+                if best.count_ones() == all {
+                    break 'search;
+                }
             }
         }
     }
@@ -441,7 +517,8 @@ pub fn best_line(points: &[Point3<f64>], tol: &Tolerances) -> Option<Fit> {
 #[must_use]
 pub fn best_plane(points: &[Point3<f64>], tol: &Tolerances) -> Option<Fit> {
     let mut best = 0u32;
-    for (i, a) in points.iter().enumerate() {
+    let all = points.len() as u32;
+    'search: for (i, a) in points.iter().enumerate() {
         for (j, b) in points.iter().enumerate().skip(i + 1) {
             let ab = b - a;
             let ab_len = ab.norm();
@@ -464,6 +541,9 @@ pub fn best_plane(points: &[Point3<f64>], tol: &Tolerances) -> Option<Fit> {
                 );
                 if mask.count_ones() > best.count_ones() {
                     best = mask;
+                    if best.count_ones() == all {
+                        break 'search;
+                    }
                 }
             }
         }
@@ -505,8 +585,11 @@ fn assign(
     let mut mask = 0u32;
     let mut indices = [(0, 0); MAX_MEMBERS];
     let mut residual_sum = 0.0;
+    let Some(dual) = lattice.dual() else {
+        return (mask, indices, residual_sum);
+    };
     for (i, p) in points.iter().enumerate().take(MAX_MEMBERS) {
-        if let Some((nm, r)) = lattice.nearest(p) {
+        if let Some((nm, r)) = lattice.nearest_with(&dual, p) {
             indices[i] = nm;
             if r <= tolerance {
                 mask |= 1 << i;
@@ -532,26 +615,60 @@ pub fn best_lattice(points: &[Point3<f64>], tol: &Tolerances) -> Option<LatticeF
         return None;
     }
     let min_span_sq = tol.min_span * tol.min_span;
-    let mut diffs: Vec<Vector3<f64>> = Vec::with_capacity(points.len() * points.len() / 2);
+    let mut storage = [Vector3::zeros(); MAX_MEMBERS * (MAX_MEMBERS - 1) / 2];
+    let mut count = 0;
     for (i, a) in points.iter().enumerate() {
         for b in &points[i + 1..] {
             let d = b - a;
             if d.norm_squared() >= min_span_sq {
-                diffs.push(d);
+                storage[count] = d;
+                count += 1;
             }
         }
     }
-    diffs.sort_by(|a, b| a.norm_squared().total_cmp(&b.norm_squared()));
+    let diffs = &storage[..count];
+    let length = |i: usize| diffs[i].norm_squared();
+    // The three shortest differences (ties: the first), without sorting.
+    let mut shortest = [usize::MAX; 3];
+    for i in 0..diffs.len() {
+        let mut candidate = i;
+        for slot in &mut shortest {
+            if *slot == usize::MAX || length(candidate) < length(*slot) {
+                std::mem::swap(slot, &mut candidate);
+                if candidate == usize::MAX {
+                    break;
+                }
+            }
+        }
+    }
     let loose = 2.0 * tol.lattice;
+    let loose_sq = loose * loose;
     let mut best: Option<(u32, f64, Lattice)> = None;
-    for (a, s1) in diffs.iter().enumerate().take(3) {
+    for &a in shortest.iter().filter(|&&a| a != usize::MAX) {
+        let s1 = &diffs[a];
+        // On a lattice with two rows and two columns each of two nodes, a
+        // span recurs: some other difference is ±s₁ (within 2τ_g).
+        let recurs = diffs.iter().enumerate().any(|(b, d)| {
+            b != a && ((d - s1).norm_squared() <= loose_sq || (d + s1).norm_squared() <= loose_sq)
+        });
+        if !recurs {
+            continue;
+        }
         let Some(s1_unit) = Unit::try_new(*s1, 1e-12) else {
             continue;
         };
-        let Some(s2) = diffs.iter().enumerate().find_map(|(b, d)| {
+        // s₂: the shortest difference not parallel to s₁.
+        let mut s2: Option<Vector3<f64>> = None;
+        for (b, d) in diffs.iter().enumerate() {
             let perpendicular = d - s1_unit.into_inner() * d.dot(&s1_unit);
-            (b != a && perpendicular.norm() >= tol.min_span).then_some(*d)
-        }) else {
+            if b != a
+                && perpendicular.norm() >= tol.min_span
+                && s2.is_none_or(|s| d.norm_squared() < s.norm_squared())
+            {
+                s2 = Some(*d);
+            }
+        }
+        let Some(s2) = s2 else {
             continue;
         };
         let (s1, s2) = gauss_reduce(*s1, s2);
@@ -696,6 +813,9 @@ pub fn admissible_fixture(points: &[Point3<f64>], tol: &Tolerances) -> Option<Se
     // τ_g of a node with chance π·τ_g²/|s₁ × s₂|. Require that chance to be
     // at most 1/10, and the spans to be at least 45° apart.
     let (s1, s2) = (&fit.lattice.span1, &fit.lattice.span2);
+    if !(tol.along_support(s1) && tol.along_support(s2)) {
+        return None;
+    }
     let area = s1.cross(s2).norm();
     if area < 10.0 * std::f64::consts::PI * tol.lattice * tol.lattice
         || area < MIN_SPAN_SINE * s1.norm() * s2.norm()
@@ -750,51 +870,71 @@ pub fn select(points: &[Point3<f64>], tol: &Tolerances) -> Option<Selection> {
         indices: None,
     };
     let mut best: Option<Selection> = None;
-    let mut consider = |candidate: Option<Selection>| {
+    // Once a kind explains every member no later kind can explain more, so
+    // the remaining fits are skipped.
+    let done = |best: &Option<Selection>| best.as_ref().is_some_and(|b| b.count() == len);
+    let consider = |best: &mut Option<Selection>, candidate: Option<Selection>| {
         if let Some(c) = candidate {
             let replace = best
                 .as_ref()
-                .is_none_or(|b| c.count() >= b.count() + PREFER_MORE_INLIERS);
+                .is_none_or(|b| c.count() >= b.count() + prefer_more_inliers(len));
             if replace {
-                best = Some(c);
+                *best = Some(c);
             }
         }
     };
     consider(
+        &mut best,
         best_point(points, tol)
             .filter(|f| f.count() >= tol.need(ConstraintKind::Point, len))
             .map(plain),
     );
-    consider(admissible_fixture(points, tol));
+    if done(&best) {
+        return best;
+    }
+    consider(&mut best, admissible_fixture(points, tol));
+    if done(&best) {
+        return best;
+    }
     consider(
+        &mut best,
         best_line(points, tol)
             .filter(|f| {
                 f.count() >= tol.need(ConstraintKind::Belt, len)
                     && distinct_positions(points, f.inliers, tol.lattice) >= 3
+                    && matches!(&f.model, Model::Line { direction, .. }
+                        if tol.along_support(direction))
             })
             .map(plain),
     );
+    if done(&best) {
+        return best;
+    }
     consider(
+        &mut best,
         best_plane(points, tol)
             .filter(|f| {
                 if f.count() < tol.need(ConstraintKind::Table, len) {
                     return false;
                 }
+                if !matches!(&f.model, Model::Plane { normal, .. } if tol.facing_support(normal)) {
+                    return false;
+                }
                 // Not all within τ of one line: at least two distinct
-                // inliers (more than τ apart) are off the best line through
-                // the inliers.
+                // inliers (more than τ apart; one among four members) are
+                // off the best line through the inliers.
                 let mut subset = [Point3::origin(); MAX_MEMBERS];
-                let mut len = 0;
+                let mut n = 0;
                 for (i, p) in points.iter().enumerate() {
                     if f.inliers & (1 << i) != 0 {
-                        subset[len] = *p;
-                        len += 1;
+                        subset[n] = *p;
+                        n += 1;
                     }
                 }
-                let subset = &subset[..len];
+                let subset = &subset[..n];
                 let on_line = best_line(subset, tol).map_or(0, |l| l.inliers);
-                let off = !on_line & ((1u32 << len) - 1);
-                distinct_positions(subset, off, tol.shape) >= 2
+                let off = !on_line & ((1u32 << n) - 1);
+                distinct_positions(subset, off, tol.shape) >= prefer_more_inliers(len)
             })
             .map(plain),
     );
@@ -848,10 +988,42 @@ mod tests {
             })
             .collect();
         assert_eq!(kind_of(&grid[..3]), Some(ConstraintKind::Belt));
-        // Three in a row and one off it: the belt with one outlier is preferred
-        // to a table explaining just one more member.
-        assert_eq!(kind_of(&grid[..4]), Some(ConstraintKind::Belt));
+        // Three in a row and one off it: among four members one more is
+        // enough for the table.
+        assert_eq!(kind_of(&grid[..4]), Some(ConstraintKind::Table));
+        // Among five, a single member off the belt is an outlier.
+        let mut belt_and_outlier: Vec<_> = [0.0, 0.13, 0.41, 0.3]
+            .iter()
+            .enumerate()
+            .map(|(i, t)| Point3::new(*t, 0.3 * t, 0.8) + jitter(i))
+            .collect();
+        belt_and_outlier.push(Point3::new(0.2, 0.4, 0.8));
+        assert_eq!(kind_of(&belt_and_outlier), Some(ConstraintKind::Belt));
         assert_eq!(kind_of(&grid), Some(ConstraintKind::Fixture));
+    }
+
+    #[test]
+    fn a_wall_is_no_table_and_a_vertical_line_no_belt_given_the_support() {
+        let up = Tolerances::new(0.12, 0.002).with_support(Vector3::z_axis(), 0.35);
+        let wall: Vec<_> = [(0.0, 0.0), (0.3, 0.05), (0.1, 0.4), (0.45, 0.35)]
+            .iter()
+            .enumerate()
+            .map(|(i, (x, z))| Point3::new(*x, 0.5, 0.5 + *z) + jitter(i))
+            .collect();
+        assert_eq!(kind_of(&wall), Some(ConstraintKind::Table));
+        assert_eq!(select(&wall, &up).map(|s| s.model.kind()), None);
+        let pole: Vec<_> = [0.0, 0.13, 0.41]
+            .iter()
+            .enumerate()
+            .map(|(i, z)| Point3::new(0.2, 0.1, 0.5 + z) + jitter(i))
+            .collect();
+        assert_eq!(kind_of(&pole), Some(ConstraintKind::Belt));
+        assert_eq!(select(&pole, &up).map(|s| s.model.kind()), None);
+        let floor: Vec<_> = wall.iter().map(|p| Point3::new(p.x, p.z, 0.7)).collect();
+        assert_eq!(
+            select(&floor, &up).map(|s| s.model.kind()),
+            Some(ConstraintKind::Table)
+        );
     }
 
     #[test]
