@@ -35,7 +35,12 @@ pub async fn shutdown_signal() {
 
 fn init_tracing(format: LogFormat) {
     let filter = EnvFilter::try_from_env("LOCUS_LOG").unwrap_or_else(|_| EnvFilter::new("info"));
-    let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
+    // Colour only on a terminal: container logs and files get plain text.
+    let ansi = std::io::IsTerminal::is_terminal(&std::io::stderr());
+    let builder = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .with_ansi(ansi);
     let _ = match format {
         LogFormat::Text => builder.try_init(),
         LogFormat::Json => builder.json().try_init(),
@@ -47,7 +52,10 @@ fn init_tracing(format: LogFormat) {
 pub fn main() -> ExitCode {
     let config = Config::parse();
     init_tracing(config.log_format);
-    let runtime = match tokio::runtime::Builder::new_multi_thread().enable_all().build() {
+    let runtime = match tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+    {
         Ok(rt) => rt,
         Err(e) => {
             eprintln!("locus-server: cannot start the runtime: {e}");
@@ -57,7 +65,10 @@ pub fn main() -> ExitCode {
     let result = runtime.block_on(async {
         let listener = tokio::net::TcpListener::bind(config.listen)
             .await
-            .map_err(|source| crate::service::ServeError::Bind { addr: config.listen, source })?;
+            .map_err(|source| crate::service::ServeError::Bind {
+                addr: config.listen,
+                source,
+            })?;
         crate::service::serve(config, listener, shutdown_signal()).await
     });
     match result {

@@ -77,24 +77,39 @@ pub struct Engine {
     writer: Mutex<Option<EventWriter>>,
     writer_thread: Mutex<Option<JoinHandle<()>>>,
     startup: StartupReport,
+    /// Cancelled when the server starts shutting down, so long-lived streams
+    /// (WatchConstraints) end and the graceful drain can finish.
+    shutdown: tokio_util::sync::CancellationToken,
 }
 
 /// Serialises the learner into the store.
 fn write_snapshot(store: &dyn Store, learner: &Learner) -> Result<(), EngineError> {
-    let bytes = serde_json::to_vec(&SnapshotRef { version: SNAPSHOT_VERSION, learner })
-        .map_err(|e| StoreError::Io(format!("cannot serialise the learner: {e}")))?;
+    let bytes = serde_json::to_vec(&SnapshotRef {
+        version: SNAPSHOT_VERSION,
+        learner,
+    })
+    .map_err(|e| StoreError::Io(format!("cannot serialise the learner: {e}")))?;
     store.put_blob(SNAPSHOT_KEY, Some(&bytes))?;
     Ok(())
 }
 
-fn load_learner(store: &dyn Store, config: &LearnerConfig) -> Result<(Learner, u64, Option<EventId>), EngineError> {
+fn load_learner(
+    store: &dyn Store,
+    config: &LearnerConfig,
+) -> Result<(Learner, u64, Option<EventId>), EngineError> {
     let mut learner = match store.get_blob(SNAPSHOT_KEY)? {
         Some(bytes) => match serde_json::from_slice::<SnapshotOwned>(&bytes) {
-            Ok(s) if s.version == SNAPSHOT_VERSION && s.learner.last_event_id() <= store.last_event_id() => {
+            Ok(s)
+                if s.version == SNAPSHOT_VERSION
+                    && s.learner.last_event_id() <= store.last_event_id() =>
+            {
                 s.learner
             }
             Ok(s) => {
-                tracing::warn!(version = s.version, "learner snapshot does not match; rebuilding from events");
+                tracing::warn!(
+                    version = s.version,
+                    "learner snapshot does not match; rebuilding from events"
+                );
                 Learner::new(config.clone())
             }
             Err(e) => {
@@ -128,24 +143,29 @@ impl Engine {
         let sink_changes = changes.clone();
         let snapshot_every = config.snapshot_every.max(1);
         let mut since_snapshot = 0u64;
-        let (writer, thread) = EventWriter::spawn(store.clone(), move |events: &[StoredEvent]| {
-            let Ok(mut learner) = sink_learner.write() else { return };
-            let mut changed = Vec::new();
-            for e in events {
-                changed.extend(learner.observe(e));
-            }
-            since_snapshot += events.len() as u64;
-            if since_snapshot >= snapshot_every {
-                since_snapshot = 0;
-                if let Err(e) = write_snapshot(sink_store.as_ref(), &learner) {
-                    tracing::error!(error = %e, "learner snapshot failed; a restart replays more events");
+        let (writer, thread) = EventWriter::spawn(
+            store.clone(),
+            move |events: &[StoredEvent]| {
+                let Ok(mut learner) = sink_learner.write() else {
+                    return;
+                };
+                let mut changed = Vec::new();
+                for e in events {
+                    changed.extend(learner.observe(e));
                 }
-            }
-            drop(learner);
-            for c in changed {
-                let _ = sink_changes.send(c);
-            }
-        });
+                since_snapshot += events.len() as u64;
+                if since_snapshot >= snapshot_every {
+                    since_snapshot = 0;
+                    if let Err(e) = write_snapshot(sink_store.as_ref(), &learner) {
+                        tracing::error!(error = %e, "learner snapshot failed; a restart replays more events");
+                    }
+                }
+                drop(learner);
+                for c in changed {
+                    let _ = sink_changes.send(c);
+                }
+            },
+        );
         let startup = StartupReport {
             events_stored: store.event_count(),
             snapshot_event_id,
@@ -159,7 +179,14 @@ impl Engine {
             writer: Mutex::new(Some(writer)),
             writer_thread: Mutex::new(Some(thread)),
             startup,
+            shutdown: tokio_util::sync::CancellationToken::new(),
         })
+    }
+
+    /// Cancelled once shutdown begins.
+    #[must_use]
+    pub fn shutdown_token(&self) -> tokio_util::sync::CancellationToken {
+        self.shutdown.clone()
     }
 
     #[must_use]
@@ -227,13 +254,23 @@ impl Engine {
         stable_pose: Option<StablePoseId>,
     ) -> Result<Constraint, EngineError> {
         self.mutate_learner(|l| {
-            let c = l.declare(object_type, geometry, epsilon, stable_pose, Timestamp::now())?;
+            let c = l.declare(
+                object_type,
+                geometry,
+                epsilon,
+                stable_pose,
+                Timestamp::now(),
+            )?;
             Ok((c.clone(), vec![ConstraintChange::Created(c)]))
         })
     }
 
     /// Sets ε for an object type; returns the value in force.
-    pub fn configure(&self, object_type: &ObjectType, epsilon: Option<f64>) -> Result<f64, EngineError> {
+    pub fn configure(
+        &self,
+        object_type: &ObjectType,
+        epsilon: Option<f64>,
+    ) -> Result<f64, EngineError> {
         match epsilon {
             None => Ok(self.learner()?.epsilon(object_type)),
             Some(e) => self.mutate_learner(|l| {
@@ -253,7 +290,9 @@ impl Engine {
         };
         let events = self.store.delete_object_type(object_type)?;
         if events == 0 && !known {
-            return Err(EngineError::UnknownObjectType(object_type.as_str().to_owned()));
+            return Err(EngineError::UnknownObjectType(
+                object_type.as_str().to_owned(),
+            ));
         }
         let removed = self.mutate_learner(|l| {
             let changes = l.forget(object_type);

@@ -31,7 +31,10 @@ async fn run(url: &str, rpc: Rpc, clients: usize, seconds: f64) -> (u64, Histogr
                 let start = Instant::now();
                 match rpc {
                     Rpc::Record => {
-                        client.record_event(&sample_event(c, i)).await.expect("record");
+                        client
+                            .record_event(&sample_event(c, i))
+                            .await
+                            .expect("record");
                     }
                     Rpc::Ping => {
                         client.ping().await.expect("ping");
@@ -45,16 +48,24 @@ async fn run(url: &str, rpc: Rpc, clients: usize, seconds: f64) -> (u64, Histogr
     }
     let mut total = Histogram::<u64>::new_with_bounds(1, 60_000_000, 3).expect("histogram");
     for t in tasks {
-        total.add(t.await.expect("client task")).expect("same bounds");
+        total
+            .add(t.await.expect("client task"))
+            .expect("same bounds");
     }
     (total.len(), total)
 }
 
 fn main() {
-    let args: Vec<String> = std::env::args().skip(1).filter(|a| a != "--bench").collect();
+    let args: Vec<String> = std::env::args()
+        .skip(1)
+        .filter(|a| a != "--bench")
+        .collect();
     let seconds: f64 = args.first().and_then(|s| s.parse().ok()).unwrap_or(5.0);
     let url = args.get(1).cloned();
-    let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build().expect("runtime");
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .expect("runtime");
     runtime.block_on(async {
         let dir = tempfile::tempdir().expect("temp dir");
         let (url, server) = match url {
@@ -68,7 +79,10 @@ fn main() {
             "server {url}, {seconds} s per row, {} cores",
             std::thread::available_parallelism().map_or(0, |n| n.get())
         );
-        println!("{:<12} {:>8} {:>12} {:>10} {:>10} {:>10}", "rpc", "clients", "req/s", "p50 µs", "p99 µs", "max µs");
+        println!(
+            "{:<12} {:>8} {:>12} {:>10} {:>10} {:>10}",
+            "rpc", "clients", "req/s", "p50 µs", "p99 µs", "max µs"
+        );
         for clients in [1, 8, 64] {
             for (name, rpc) in [("RecordEvent", Rpc::Record), ("Ping", Rpc::Ping)] {
                 let (n, h) = run(&url, rpc, clients, seconds).await;

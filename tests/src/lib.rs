@@ -15,11 +15,15 @@ use nalgebra::{Isometry3, Vector3};
 
 /// Starts a server in this process on 127.0.0.1:0 over `data_dir`.
 pub async fn start_server(data_dir: &Path) -> RunningServer {
-    RunningServer::start(Config::for_data_dir(data_dir)).await.expect("server starts")
+    RunningServer::start(Config::for_data_dir(data_dir))
+        .await
+        .expect("server starts")
 }
 
 pub async fn connect(url: &str) -> LocusClient {
-    LocusClient::connect(url.to_owned()).await.expect("client connects")
+    LocusClient::connect(url.to_owned())
+        .await
+        .expect("client connects")
 }
 
 /// A deterministic, valid event: client `c`, sequence `i`.
@@ -46,7 +50,13 @@ impl ServerProcess {
     /// bound address.
     pub fn start(binary: &str, data_dir: &Path) -> Self {
         let mut child = Command::new(binary)
-            .args(["--listen", "127.0.0.1:0", "--log-format", "json", "--data-dir"])
+            .args([
+                "--listen",
+                "127.0.0.1:0",
+                "--log-format",
+                "json",
+                "--data-dir",
+            ])
             .arg(data_dir)
             .stdin(Stdio::null())
             .stdout(Stdio::null())
@@ -56,8 +66,13 @@ impl ServerProcess {
         let stderr = child.stderr.take().expect("stderr is piped");
         let mut lines = BufReader::new(stderr).lines();
         let addr = loop {
-            let line = lines.next().expect("server exited before serving").expect("stderr is UTF-8");
-            let Ok(json) = serde_json_line(&line) else { continue };
+            let line = lines
+                .next()
+                .expect("server exited before serving")
+                .expect("stderr is UTF-8");
+            let Ok(json) = serde_json_line(&line) else {
+                continue;
+            };
             if let Some(addr) = json {
                 break addr;
             }
@@ -92,7 +107,10 @@ fn wait_with_timeout(child: &mut Child, timeout: Duration) -> std::process::Exit
         if let Some(status) = child.try_wait().expect("wait works") {
             return status;
         }
-        assert!(std::time::Instant::now() < deadline, "server did not exit within {timeout:?}");
+        assert!(
+            std::time::Instant::now() < deadline,
+            "server did not exit within {timeout:?}"
+        );
         std::thread::sleep(Duration::from_millis(20));
     }
 }

@@ -2,10 +2,10 @@
 
 use futures::StreamExt;
 use locus_tests::{ServerProcess, connect, sample_event, start_server};
+use tonic_reflection::pb::v1::ServerReflectionRequest;
 use tonic_reflection::pb::v1::server_reflection_client::ServerReflectionClient;
 use tonic_reflection::pb::v1::server_reflection_request::MessageRequest;
 use tonic_reflection::pb::v1::server_reflection_response::MessageResponse;
-use tonic_reflection::pb::v1::ServerReflectionRequest;
 
 const SERVER: &str = env!("CARGO_BIN_EXE_locus-server-under-test");
 
@@ -19,20 +19,35 @@ async fn health_is_serving_and_reflection_lists_both_services() {
         tonic_health::pb::health_check_response::ServingStatus::Serving
     );
 
-    let channel = tonic::transport::Endpoint::from_shared(server.url()).unwrap().connect().await.unwrap();
+    let channel = tonic::transport::Endpoint::from_shared(server.url())
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
     let mut reflection = ServerReflectionClient::new(channel);
     let request = ServerReflectionRequest {
         host: String::new(),
         message_request: Some(MessageRequest::ListServices(String::new())),
     };
-    let mut responses = reflection.server_reflection_info(tokio_stream::iter([request])).await.unwrap().into_inner();
+    let mut responses = reflection
+        .server_reflection_info(tokio_stream::iter([request]))
+        .await
+        .unwrap()
+        .into_inner();
     let response = responses.next().await.unwrap().unwrap();
     let Some(MessageResponse::ListServicesResponse(list)) = response.message_response else {
         panic!("expected a service list, got {response:?}");
     };
     let names: Vec<String> = list.service.into_iter().map(|s| s.name).collect();
-    for expected in ["locus.v1.Context", "locus.v1.Perception", "grpc.health.v1.Health"] {
-        assert!(names.iter().any(|n| n == expected), "{expected} missing from {names:?}");
+    for expected in [
+        "locus.v1.Context",
+        "locus.v1.Perception",
+        "grpc.health.v1.Health",
+    ] {
+        assert!(
+            names.iter().any(|n| n == expected),
+            "{expected} missing from {names:?}"
+        );
     }
     server.stop().await.unwrap();
 }
@@ -65,7 +80,9 @@ async fn sigterm_during_writes_loses_no_acknowledged_event() {
     while acknowledged.len() < 200 {
         acknowledged.push(acked_rx.recv().await.unwrap());
     }
-    let status = tokio::task::spawn_blocking(move || process.terminate()).await.unwrap();
+    let status = tokio::task::spawn_blocking(move || process.terminate())
+        .await
+        .unwrap();
     assert!(status.success(), "clean exit after SIGTERM, got {status:?}");
     for w in writers {
         w.await.unwrap();
@@ -76,10 +93,23 @@ async fn sigterm_during_writes_loses_no_acknowledged_event() {
 
     let process = ServerProcess::start(SERVER, dir.path());
     let mut client = connect(&process.url()).await;
-    let stored: std::collections::HashSet<u64> =
-        client.list_all_events(None).await.unwrap().iter().map(|e| e.event_id).collect();
-    let lost: Vec<&u64> = acknowledged.iter().filter(|id| !stored.contains(id)).collect();
-    assert!(lost.is_empty(), "{} acknowledged events lost, e.g. {:?}", lost.len(), &lost[..lost.len().min(5)]);
+    let stored: std::collections::HashSet<u64> = client
+        .list_all_events(None)
+        .await
+        .unwrap()
+        .iter()
+        .map(|e| e.event_id)
+        .collect();
+    let lost: Vec<&u64> = acknowledged
+        .iter()
+        .filter(|id| !stored.contains(id))
+        .collect();
+    assert!(
+        lost.is_empty(),
+        "{} acknowledged events lost, e.g. {:?}",
+        lost.len(),
+        &lost[..lost.len().min(5)]
+    );
     process.terminate();
 }
 
@@ -110,10 +140,18 @@ async fn kill_9_during_writes_recovers_every_acknowledged_event() {
 
     let process = ServerProcess::start(SERVER, dir.path());
     let mut client = connect(&process.url()).await;
-    let stored: std::collections::HashSet<u64> =
-        client.list_all_events(Some("part-0")).await.unwrap().iter().map(|e| e.event_id).collect();
+    let stored: std::collections::HashSet<u64> = client
+        .list_all_events(Some("part-0"))
+        .await
+        .unwrap()
+        .iter()
+        .map(|e| e.event_id)
+        .collect();
     for id in &acknowledged {
-        assert!(stored.contains(id), "acknowledged event {id} lost after kill -9");
+        assert!(
+            stored.contains(id),
+            "acknowledged event {id} lost after kill -9"
+        );
     }
     // And it keeps accepting writes with fresh ids.
     let next = client.record_event(&sample_event(2, 0)).await.unwrap();

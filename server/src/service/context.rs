@@ -180,11 +180,18 @@ impl Context for ContextService {
         &self,
         request: Request<pb::ListConstraintsRequest>,
     ) -> Result<Response<pb::ListConstraintsResponse>, Status> {
-        let pb::ListConstraintsRequest { object_type, kind, include_retired } = request.into_inner();
+        let pb::ListConstraintsRequest {
+            object_type,
+            kind,
+            include_retired,
+        } = request.into_inner();
         let object_type = if object_type.is_empty() {
             None
         } else {
-            Some(convert::object_type(&object_type, "locus.v1.ListConstraintsRequest.object_type")?)
+            Some(convert::object_type(
+                &object_type,
+                "locus.v1.ListConstraintsRequest.object_type",
+            )?)
         };
         let kind = convert::kind_filter(kind, "locus.v1.ListConstraintsRequest.kind")?;
         let learner = self.engine.learner()?;
@@ -203,7 +210,8 @@ impl Context for ContextService {
         request: Request<pb::GetStablePosesRequest>,
     ) -> Result<Response<pb::GetStablePosesResponse>, Status> {
         let pb::GetStablePosesRequest { object_type } = request.into_inner();
-        let object_type = convert::object_type(&object_type, "locus.v1.GetStablePosesRequest.object_type")?;
+        let object_type =
+            convert::object_type(&object_type, "locus.v1.GetStablePosesRequest.object_type")?;
         record_span_object_type(object_type.as_str());
         let learner = self.engine.learner()?;
         let stable_poses = learner
@@ -214,18 +222,25 @@ impl Context for ContextService {
         Ok(Response::new(pb::GetStablePosesResponse { stable_poses }))
     }
 
-    type WatchConstraintsStream =
-        std::pin::Pin<Box<dyn tokio_stream::Stream<Item = Result<pb::ConstraintChange, Status>> + Send>>;
+    type WatchConstraintsStream = std::pin::Pin<
+        Box<dyn tokio_stream::Stream<Item = Result<pb::ConstraintChange, Status>> + Send>,
+    >;
 
     async fn watch_constraints(
         &self,
         request: Request<pb::WatchConstraintsRequest>,
     ) -> Result<Response<Self::WatchConstraintsStream>, Status> {
-        let pb::WatchConstraintsRequest { object_type, send_initial } = request.into_inner();
+        let pb::WatchConstraintsRequest {
+            object_type,
+            send_initial,
+        } = request.into_inner();
         let object_type = if object_type.is_empty() {
             None
         } else {
-            Some(convert::object_type(&object_type, "locus.v1.WatchConstraintsRequest.object_type")?)
+            Some(convert::object_type(
+                &object_type,
+                "locus.v1.WatchConstraintsRequest.object_type",
+            )?)
         };
         // Subscribe before reading the initial state, so no change falls in
         // between (a change may then arrive twice, never not at all).
@@ -244,6 +259,7 @@ impl Context for ContextService {
             Vec::new()
         };
         let (tx, rx) = tokio::sync::mpsc::channel(64);
+        let shutdown = self.engine.shutdown_token();
         tokio::spawn(async move {
             for change in initial {
                 if tx.send(Ok(change)).await.is_err() {
@@ -254,6 +270,11 @@ impl Context for ContextService {
                 let change = tokio::select! {
                     // Stop as soon as the client goes away.
                     () = tx.closed() => return,
+                    // End the stream so the server's graceful drain can finish.
+                    () = shutdown.cancelled() => {
+                        let _ = tx.send(Err(Status::unavailable("the server is shutting down; watch again"))).await;
+                        return;
+                    }
                     c = changes.recv() => c,
                 };
                 let (kind, constraint) = match change {
@@ -270,7 +291,10 @@ impl Context for ContextService {
                     }
                     Err(tokio::sync::broadcast::error::RecvError::Closed) => return,
                 };
-                if object_type.as_ref().is_some_and(|t| &constraint.object_type != t) {
+                if object_type
+                    .as_ref()
+                    .is_some_and(|t| &constraint.object_type != t)
+                {
                     continue;
                 }
                 let message = pb::ConstraintChange {
@@ -282,7 +306,9 @@ impl Context for ContextService {
                 }
             }
         });
-        Ok(Response::new(Box::pin(tokio_stream::wrappers::ReceiverStream::new(rx))))
+        Ok(Response::new(Box::pin(
+            tokio_stream::wrappers::ReceiverStream::new(rx),
+        )))
     }
 
     async fn declare_constraint(
@@ -294,10 +320,14 @@ impl Context for ContextService {
         let d = convert::declaration(convert::required(&constraint, parent)?, parent)?;
         record_span_object_type(d.object_type.as_str());
         let engine = self.engine.clone();
-        let c = tokio::task::spawn_blocking(move || engine.declare(d.object_type, d.geometry, d.epsilon, d.stable_pose))
-            .await
-            .map_err(|e| Status::internal(format!("declare task failed: {e}")))??;
-        Ok(Response::new(pb::DeclareConstraintResponse { constraint: Some(convert::constraint_to_proto(&c)) }))
+        let c = tokio::task::spawn_blocking(move || {
+            engine.declare(d.object_type, d.geometry, d.epsilon, d.stable_pose)
+        })
+        .await
+        .map_err(|e| Status::internal(format!("declare task failed: {e}")))??;
+        Ok(Response::new(pb::DeclareConstraintResponse {
+            constraint: Some(convert::constraint_to_proto(&c)),
+        }))
     }
 
     async fn forget_object(
@@ -305,21 +335,30 @@ impl Context for ContextService {
         request: Request<pb::ForgetObjectRequest>,
     ) -> Result<Response<pb::ForgetObjectResponse>, Status> {
         let pb::ForgetObjectRequest { object_type } = request.into_inner();
-        let object_type = convert::object_type(&object_type, "locus.v1.ForgetObjectRequest.object_type")?;
+        let object_type =
+            convert::object_type(&object_type, "locus.v1.ForgetObjectRequest.object_type")?;
         record_span_object_type(object_type.as_str());
         let engine = self.engine.clone();
-        let (events_removed, constraints_removed) = tokio::task::spawn_blocking(move || engine.forget(&object_type))
-            .await
-            .map_err(|e| Status::internal(format!("forget task failed: {e}")))??;
-        Ok(Response::new(pb::ForgetObjectResponse { events_removed, constraints_removed }))
+        let (events_removed, constraints_removed) =
+            tokio::task::spawn_blocking(move || engine.forget(&object_type))
+                .await
+                .map_err(|e| Status::internal(format!("forget task failed: {e}")))??;
+        Ok(Response::new(pb::ForgetObjectResponse {
+            events_removed,
+            constraints_removed,
+        }))
     }
 
     async fn configure_object(
         &self,
         request: Request<pb::ConfigureObjectRequest>,
     ) -> Result<Response<pb::ConfigureObjectResponse>, Status> {
-        let pb::ConfigureObjectRequest { object_type, epsilon } = request.into_inner();
-        let object_type = convert::object_type(&object_type, "locus.v1.ConfigureObjectRequest.object_type")?;
+        let pb::ConfigureObjectRequest {
+            object_type,
+            epsilon,
+        } = request.into_inner();
+        let object_type =
+            convert::object_type(&object_type, "locus.v1.ConfigureObjectRequest.object_type")?;
         let epsilon = if epsilon == 0.0 {
             None
         } else if !(epsilon.is_finite() && epsilon > 0.0 && epsilon <= 10.0) {

@@ -192,6 +192,249 @@ pub fn pose_event_to_proto(event: &PoseEvent) -> pb::PoseEvent {
     }
 }
 
+// ---- constraints and stable poses -------------------------------------------
+
+use crate::constraints::{
+    BeltConstraint, Constraint, ConstraintKind, FixtureConstraint, Geometry, Origin,
+    PointConstraint, TableConstraint,
+};
+use crate::stable_pose::{StablePose, StablePoseId};
+use nalgebra::{Point3, Unit, Vector3};
+
+fn vec3(v: &Vector3<f64>) -> pb::Vec3 {
+    pb::Vec3 {
+        x: v.x,
+        y: v.y,
+        z: v.z,
+    }
+}
+
+fn point3(p: &Point3<f64>) -> pb::Vec3 {
+    vec3(&p.coords)
+}
+
+pub fn kind_to_proto(kind: ConstraintKind) -> pb::ConstraintKind {
+    match kind {
+        ConstraintKind::Point => pb::ConstraintKind::Point,
+        ConstraintKind::Belt => pb::ConstraintKind::Belt,
+        ConstraintKind::Table => pb::ConstraintKind::Table,
+        ConstraintKind::Fixture => pb::ConstraintKind::Fixture,
+    }
+}
+
+/// `None` for UNSPECIFIED (all kinds).
+pub fn kind_filter(code: i32, field: &str) -> Checked<Option<ConstraintKind>> {
+    match pb::ConstraintKind::try_from(code) {
+        Ok(pb::ConstraintKind::Unspecified) => Ok(None),
+        Ok(pb::ConstraintKind::Point) => Ok(Some(ConstraintKind::Point)),
+        Ok(pb::ConstraintKind::Belt) => Ok(Some(ConstraintKind::Belt)),
+        Ok(pb::ConstraintKind::Table) => Ok(Some(ConstraintKind::Table)),
+        Ok(pb::ConstraintKind::Fixture) => Ok(Some(ConstraintKind::Fixture)),
+        Err(_) => Err(FieldViolation::new(
+            field,
+            format!("{code} is not a known ConstraintKind"),
+        )),
+    }
+}
+
+pub fn constraint_to_proto(c: &Constraint) -> pb::Constraint {
+    use pb::constraint::Geometry as G;
+    let Constraint {
+        id,
+        object_type,
+        geometry,
+        stable_pose,
+        epsilon,
+        support,
+        first_seen,
+        last_seen,
+        origin,
+        rms_residual,
+        retired: _,
+    } = c;
+    let geometry = match geometry {
+        Geometry::Point(p) => G::Point(pb::PointGeometry {
+            center: Some(point3(&p.center)),
+        }),
+        Geometry::Belt(b) => G::Belt(pb::BeltGeometry {
+            point: Some(point3(&b.point)),
+            direction: Some(vec3(&b.direction)),
+            t_min: b.t_min,
+            t_max: b.t_max,
+        }),
+        Geometry::Table(t) => G::Table(pb::TableGeometry {
+            point: Some(point3(&t.point)),
+            normal: Some(vec3(&t.normal)),
+            axis_u: Some(vec3(&t.axis_u)),
+            axis_w: Some(vec3(&t.axis_w)),
+            u_min: t.u_min,
+            u_max: t.u_max,
+            w_min: t.w_min,
+            w_max: t.w_max,
+        }),
+        Geometry::Fixture(f) => G::Fixture(pb::FixtureGeometry {
+            origin: Some(point3(&f.origin)),
+            span1: Some(vec3(&f.span1)),
+            span2: Some(vec3(&f.span2)),
+            n_min: f.n_min,
+            n_max: f.n_max,
+            m_min: f.m_min,
+            m_max: f.m_max,
+            slots: f
+                .slots
+                .iter()
+                .enumerate()
+                .map(|(order, s)| pb::FixtureSlot {
+                    n: s.n,
+                    m: s.m,
+                    position: Some(point3(&f.node(s.n, s.m))),
+                    occupied: s.occupied,
+                    order: u32::try_from(order).unwrap_or(u32::MAX),
+                })
+                .collect(),
+        }),
+    };
+    pb::Constraint {
+        id: id.0.clone(),
+        object_type: object_type.as_str().to_owned(),
+        kind: kind_to_proto(c.kind()).into(),
+        structured: stable_pose.is_some(),
+        stable_pose_id: stable_pose.map_or(0, |s| s.0),
+        epsilon: *epsilon,
+        support: *support,
+        first_seen: Some(timestamp_to_proto(*first_seen)),
+        last_seen: Some(timestamp_to_proto(*last_seen)),
+        origin: match origin {
+            Origin::Learned => pb::ConstraintOrigin::Learned,
+            Origin::Declared => pb::ConstraintOrigin::Declared,
+        }
+        .into(),
+        rms_residual: *rms_residual,
+        geometry: Some(geometry),
+    }
+}
+
+pub fn stable_pose_to_proto(object_type: &str, p: &StablePose) -> pb::StablePose {
+    let StablePose {
+        id,
+        axis_in_object,
+        support_normal,
+        normal_estimated,
+        count,
+        spread,
+        example,
+    } = p;
+    pb::StablePose {
+        id: id.0,
+        object_type: object_type.to_owned(),
+        axis_in_object: Some(vec3(axis_in_object)),
+        support_normal: Some(vec3(support_normal)),
+        count: *count,
+        spread: *spread,
+        normal_estimated: *normal_estimated,
+        example: Some(pose_to_proto(example)),
+    }
+}
+
+fn required_vec(v: &Option<pb::Vec3>, field: &str) -> Checked<Vector3<f64>> {
+    let v = required(v, field)?;
+    let out = Vector3::new(v.x, v.y, v.z);
+    if let Some(bad) = out.iter().find(|c| !c.is_finite()) {
+        return Err(FieldViolation::new(
+            field,
+            format!("component {bad} is not a finite number"),
+        ));
+    }
+    Ok(out)
+}
+
+fn unit(v: &Option<pb::Vec3>, field: &str) -> Checked<Unit<Vector3<f64>>> {
+    let v = required_vec(v, field)?;
+    let norm = v.norm();
+    if (norm - 1.0).abs() > 1e-3 {
+        return Err(FieldViolation::new(
+            field,
+            format!("has norm {norm}, not within 0.001 of 1"),
+        ));
+    }
+    Ok(Unit::new_normalize(v))
+}
+
+/// What a DeclareConstraint asks for.
+pub struct Declaration {
+    pub object_type: ObjectType,
+    pub geometry: Geometry,
+    pub epsilon: Option<f64>,
+    pub stable_pose: Option<StablePoseId>,
+}
+
+/// Validates a declared constraint. The server sets id, support, times,
+/// origin and slot occupancy; those fields are ignored.
+pub fn declaration(c: &pb::Constraint, parent: &str) -> Checked<Declaration> {
+    use pb::constraint::Geometry as G;
+    let object_type = object_type(&c.object_type, &format!("{parent}.object_type"))?;
+    let f = |name: &str| format!("{parent}.{name}");
+    let geometry = match &c.geometry {
+        None => {
+            return Err(FieldViolation::new(
+                f("geometry"),
+                "is required (point, belt, table or fixture)",
+            ));
+        }
+        Some(G::Point(p)) => Geometry::Point(PointConstraint {
+            center: Point3::from(required_vec(&p.center, &f("point.center"))?),
+        }),
+        Some(G::Belt(b)) => Geometry::Belt(BeltConstraint {
+            point: Point3::from(required_vec(&b.point, &f("belt.point"))?),
+            direction: unit(&b.direction, &f("belt.direction"))?,
+            t_min: b.t_min,
+            t_max: b.t_max,
+        }),
+        Some(G::Table(t)) => Geometry::Table(TableConstraint {
+            point: Point3::from(required_vec(&t.point, &f("table.point"))?),
+            normal: unit(&t.normal, &f("table.normal"))?,
+            axis_u: unit(&t.axis_u, &f("table.axis_u"))?,
+            axis_w: unit(&t.axis_w, &f("table.axis_w"))?,
+            u_min: t.u_min,
+            u_max: t.u_max,
+            w_min: t.w_min,
+            w_max: t.w_max,
+        }),
+        Some(G::Fixture(x)) => Geometry::Fixture(FixtureConstraint {
+            origin: Point3::from(required_vec(&x.origin, &f("fixture.origin"))?),
+            span1: required_vec(&x.span1, &f("fixture.span1"))?,
+            span2: required_vec(&x.span2, &f("fixture.span2"))?,
+            n_min: x.n_min,
+            n_max: x.n_max,
+            m_min: x.m_min,
+            m_max: x.m_max,
+            slots: Vec::new(),
+        }),
+    };
+    let declared_kind = kind_filter(c.kind, &f("kind"))?;
+    if declared_kind.is_some_and(|k| k != geometry.kind()) {
+        return Err(FieldViolation::new(
+            f("kind"),
+            format!(
+                "says {:?} but the geometry is a {}",
+                c.kind(),
+                geometry.kind().as_str()
+            ),
+        ));
+    }
+    let epsilon = match c.epsilon {
+        0.0 => None,
+        e => Some(e),
+    };
+    let stable_pose = c.structured.then_some(StablePoseId(c.stable_pose_id));
+    Ok(Declaration {
+        object_type,
+        geometry,
+        epsilon,
+        stable_pose,
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -271,210 +514,4 @@ mod tests {
         let back = pose_event(&pose_event_to_proto(&domain), P, Timestamp(0)).unwrap();
         assert_eq!(back, domain);
     }
-}
-
-// ---- constraints and stable poses -------------------------------------------
-
-use crate::constraints::{
-    BeltConstraint, Constraint, ConstraintKind, FixtureConstraint, Geometry, Origin, PointConstraint,
-    TableConstraint,
-};
-use crate::stable_pose::{StablePose, StablePoseId};
-use nalgebra::{Point3, Unit, Vector3};
-
-fn vec3(v: &Vector3<f64>) -> pb::Vec3 {
-    pb::Vec3 { x: v.x, y: v.y, z: v.z }
-}
-
-fn point3(p: &Point3<f64>) -> pb::Vec3 {
-    vec3(&p.coords)
-}
-
-pub fn kind_to_proto(kind: ConstraintKind) -> pb::ConstraintKind {
-    match kind {
-        ConstraintKind::Point => pb::ConstraintKind::Point,
-        ConstraintKind::Belt => pb::ConstraintKind::Belt,
-        ConstraintKind::Table => pb::ConstraintKind::Table,
-        ConstraintKind::Fixture => pb::ConstraintKind::Fixture,
-    }
-}
-
-/// `None` for UNSPECIFIED (all kinds).
-pub fn kind_filter(code: i32, field: &str) -> Checked<Option<ConstraintKind>> {
-    match pb::ConstraintKind::try_from(code) {
-        Ok(pb::ConstraintKind::Unspecified) => Ok(None),
-        Ok(pb::ConstraintKind::Point) => Ok(Some(ConstraintKind::Point)),
-        Ok(pb::ConstraintKind::Belt) => Ok(Some(ConstraintKind::Belt)),
-        Ok(pb::ConstraintKind::Table) => Ok(Some(ConstraintKind::Table)),
-        Ok(pb::ConstraintKind::Fixture) => Ok(Some(ConstraintKind::Fixture)),
-        Err(_) => Err(FieldViolation::new(field, format!("{code} is not a known ConstraintKind"))),
-    }
-}
-
-pub fn constraint_to_proto(c: &Constraint) -> pb::Constraint {
-    use pb::constraint::Geometry as G;
-    let Constraint {
-        id,
-        object_type,
-        geometry,
-        stable_pose,
-        epsilon,
-        support,
-        first_seen,
-        last_seen,
-        origin,
-        rms_residual,
-        retired: _,
-    } = c;
-    let geometry = match geometry {
-        Geometry::Point(p) => G::Point(pb::PointGeometry { center: Some(point3(&p.center)) }),
-        Geometry::Belt(b) => G::Belt(pb::BeltGeometry {
-            point: Some(point3(&b.point)),
-            direction: Some(vec3(&b.direction)),
-            t_min: b.t_min,
-            t_max: b.t_max,
-        }),
-        Geometry::Table(t) => G::Table(pb::TableGeometry {
-            point: Some(point3(&t.point)),
-            normal: Some(vec3(&t.normal)),
-            axis_u: Some(vec3(&t.axis_u)),
-            axis_w: Some(vec3(&t.axis_w)),
-            u_min: t.u_min,
-            u_max: t.u_max,
-            w_min: t.w_min,
-            w_max: t.w_max,
-        }),
-        Geometry::Fixture(f) => G::Fixture(pb::FixtureGeometry {
-            origin: Some(point3(&f.origin)),
-            span1: Some(vec3(&f.span1)),
-            span2: Some(vec3(&f.span2)),
-            n_min: f.n_min,
-            n_max: f.n_max,
-            m_min: f.m_min,
-            m_max: f.m_max,
-            slots: f
-                .slots
-                .iter()
-                .enumerate()
-                .map(|(order, s)| pb::FixtureSlot {
-                    n: s.n,
-                    m: s.m,
-                    position: Some(point3(&f.node(s.n, s.m))),
-                    occupied: s.occupied,
-                    order: u32::try_from(order).unwrap_or(u32::MAX),
-                })
-                .collect(),
-        }),
-    };
-    pb::Constraint {
-        id: id.0.clone(),
-        object_type: object_type.as_str().to_owned(),
-        kind: kind_to_proto(c.kind()).into(),
-        structured: stable_pose.is_some(),
-        stable_pose_id: stable_pose.map_or(0, |s| s.0),
-        epsilon: *epsilon,
-        support: *support,
-        first_seen: Some(timestamp_to_proto(*first_seen)),
-        last_seen: Some(timestamp_to_proto(*last_seen)),
-        origin: match origin {
-            Origin::Learned => pb::ConstraintOrigin::Learned,
-            Origin::Declared => pb::ConstraintOrigin::Declared,
-        }
-        .into(),
-        rms_residual: *rms_residual,
-        geometry: Some(geometry),
-    }
-}
-
-pub fn stable_pose_to_proto(object_type: &str, p: &StablePose) -> pb::StablePose {
-    let StablePose { id, axis_in_object, support_normal, normal_estimated, count, spread, example } = p;
-    pb::StablePose {
-        id: id.0,
-        object_type: object_type.to_owned(),
-        axis_in_object: Some(vec3(axis_in_object)),
-        support_normal: Some(vec3(support_normal)),
-        count: *count,
-        spread: *spread,
-        normal_estimated: *normal_estimated,
-        example: Some(pose_to_proto(example)),
-    }
-}
-
-fn required_vec(v: &Option<pb::Vec3>, field: &str) -> Checked<Vector3<f64>> {
-    let v = required(v, field)?;
-    let out = Vector3::new(v.x, v.y, v.z);
-    if let Some(bad) = out.iter().find(|c| !c.is_finite()) {
-        return Err(FieldViolation::new(field, format!("component {bad} is not a finite number")));
-    }
-    Ok(out)
-}
-
-fn unit(v: &Option<pb::Vec3>, field: &str) -> Checked<Unit<Vector3<f64>>> {
-    let v = required_vec(v, field)?;
-    let norm = v.norm();
-    if (norm - 1.0).abs() > 1e-3 {
-        return Err(FieldViolation::new(field, format!("has norm {norm}, not within 0.001 of 1")));
-    }
-    Ok(Unit::new_normalize(v))
-}
-
-/// What a DeclareConstraint asks for.
-pub struct Declaration {
-    pub object_type: ObjectType,
-    pub geometry: Geometry,
-    pub epsilon: Option<f64>,
-    pub stable_pose: Option<StablePoseId>,
-}
-
-/// Validates a declared constraint. The server sets id, support, times,
-/// origin and slot occupancy; those fields are ignored.
-pub fn declaration(c: &pb::Constraint, parent: &str) -> Checked<Declaration> {
-    use pb::constraint::Geometry as G;
-    let object_type = object_type(&c.object_type, &format!("{parent}.object_type"))?;
-    let f = |name: &str| format!("{parent}.{name}");
-    let geometry = match &c.geometry {
-        None => return Err(FieldViolation::new(f("geometry"), "is required (point, belt, table or fixture)")),
-        Some(G::Point(p)) => Geometry::Point(PointConstraint {
-            center: Point3::from(required_vec(&p.center, &f("point.center"))?),
-        }),
-        Some(G::Belt(b)) => Geometry::Belt(BeltConstraint {
-            point: Point3::from(required_vec(&b.point, &f("belt.point"))?),
-            direction: unit(&b.direction, &f("belt.direction"))?,
-            t_min: b.t_min,
-            t_max: b.t_max,
-        }),
-        Some(G::Table(t)) => Geometry::Table(TableConstraint {
-            point: Point3::from(required_vec(&t.point, &f("table.point"))?),
-            normal: unit(&t.normal, &f("table.normal"))?,
-            axis_u: unit(&t.axis_u, &f("table.axis_u"))?,
-            axis_w: unit(&t.axis_w, &f("table.axis_w"))?,
-            u_min: t.u_min,
-            u_max: t.u_max,
-            w_min: t.w_min,
-            w_max: t.w_max,
-        }),
-        Some(G::Fixture(x)) => Geometry::Fixture(FixtureConstraint {
-            origin: Point3::from(required_vec(&x.origin, &f("fixture.origin"))?),
-            span1: required_vec(&x.span1, &f("fixture.span1"))?,
-            span2: required_vec(&x.span2, &f("fixture.span2"))?,
-            n_min: x.n_min,
-            n_max: x.n_max,
-            m_min: x.m_min,
-            m_max: x.m_max,
-            slots: Vec::new(),
-        }),
-    };
-    let declared_kind = kind_filter(c.kind, &f("kind"))?;
-    if declared_kind.is_some_and(|k| k != geometry.kind()) {
-        return Err(FieldViolation::new(
-            f("kind"),
-            format!("says {:?} but the geometry is a {}", c.kind(), geometry.kind().as_str()),
-        ));
-    }
-    let epsilon = match c.epsilon {
-        0.0 => None,
-        e => Some(e),
-    };
-    let stable_pose = c.structured.then_some(StablePoseId(c.stable_pose_id));
-    Ok(Declaration { object_type, geometry, epsilon, stable_pose })
 }

@@ -104,6 +104,11 @@ pub async fn serve(
         .max_decoding_message_size(limit)
         .max_encoding_message_size(limit);
 
+    let token = engine.shutdown_token();
+    let shutdown = async move {
+        shutdown.await;
+        token.cancel();
+    };
     let result = tonic::transport::Server::builder()
         .tcp_nodelay(true)
         .trace_fn(|request| {
