@@ -7,4 +7,5 @@
 
 pub mod constraints;
 pub mod events;
+pub mod locate;
 pub mod stable_pose;

@@ -1,0 +1,444 @@
+//! CAD-based detection and 6D pose of every instance of a rigid part in a
+//! (cropped) point cloud (paper Section IV, step "estimate"; plan in
+//! `POSE_ESTIMATION.md`).
+//!
+//! Pipeline: voxelise at s ≈ 0.05 D with PCA normals toward the sensor →
+//! remove large support planes → 26-connected blobs → point-pair-feature
+//! voting (Drost et al. 2010) for axis and centre with a symmetry-reduced
+//! model reference set → symmetry-aware clustering per blob → point-to-plane
+//! ICP → yaw sweep on the distinctive points → verification against a range
+//! map projected from the cloud → instance suppression.
+//!
+//! All poses are world_from_object: object coordinates are the mesh's.
+
+mod cluster;
+mod icp;
+mod model;
+mod ppf;
+mod scene;
+mod util;
+mod verify;
+mod yaw;
+
+#[cfg(test)]
+mod tests;
+
+use std::time::Instant;
+
+use nalgebra::{Isometry3, Point3, Rotation3, Translation3, Unit, Vector3};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+pub use model::{ModelError, ModelParams, PreparedModel};
+
+use cluster::{Cluster, Hypothesis};
+use ppf::{Peak, SceneRef, VoteScratch};
+use scene::{CoarseGrid, Scene, SceneParams};
+use verify::{DepthMap, PoseView, Tolerances, tally};
+
+/// A known support plane (a table constraint): a point on it and its normal,
+/// world frame.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SupportPlane {
+    pub point: Point3<f32>,
+    pub normal: Unit<Vector3<f32>>,
+}
+
+/// Thresholds of `locate`. Distances in metres.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LocateParams {
+    /// At most this many detections, best first.
+    pub max_instances: usize,
+    /// Every n-th voxel of a blob is a voting reference point…
+    pub reference_stride: usize,
+    /// …and every 2nd when the blobs hold fewer voxels than this.
+    pub dense_below_voxels: usize,
+    /// Clusters refined per expected instance in a blob.
+    pub hypotheses_per_instance: usize,
+    /// Accept: inliers ÷ seen visible model points.
+    pub min_coverage: f64,
+    /// Accept: inliers ÷ (inliers + violations).
+    pub min_inlier_ratio: f64,
+    /// Accept: violations ÷ seen visible model points.
+    pub max_violation_ratio: f64,
+    /// Accept: when enough distinctive points are seen, this fraction of
+    /// them must be supported.
+    pub min_distinctive_support: f64,
+    /// |observed − model range| below this is an inlier.
+    pub inlier_tolerance: f32,
+    /// The model standing this far in front of the observed surface is a
+    /// free-space violation.
+    pub free_space_tolerance: f32,
+    /// Support-plane inlier distance and normal angle (radians).
+    pub plane_distance: f32,
+    pub plane_angle: f32,
+    /// Large planes removed by RANSAC (besides the hint).
+    pub max_planes: usize,
+}
+
+impl Default for LocateParams {
+    fn default() -> Self {
+        Self {
+            max_instances: 32,
+            reference_stride: 5,
+            dense_below_voxels: 1500,
+            hypotheses_per_instance: 3,
+            min_coverage: 0.5,
+            min_inlier_ratio: 0.85,
+            max_violation_ratio: 0.08,
+            min_distinctive_support: 0.5,
+            inlier_tolerance: 0.003,
+            free_space_tolerance: 0.005,
+            plane_distance: 0.003,
+            plane_angle: 15f32.to_radians(),
+            max_planes: 3,
+        }
+    }
+}
+
+/// One verified instance.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Detection {
+    pub world_from_object: Isometry3<f64>,
+    /// Verification score in [0, 1]: the fraction of the visible model
+    /// surface supported by the scene.
+    pub score: f64,
+    /// False when too few symmetry-breaking points were seen to fix the
+    /// rotation about the symmetry axis (the yaw is then a guess).
+    pub yaw_observable: bool,
+}
+
+/// What `locate` found and how long it took.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Estimate {
+    pub detections: Vec<Detection>,
+    /// Scene preparation + voting + clustering, milliseconds.
+    pub estimate_ms: f64,
+    /// ICP + yaw + verification, milliseconds.
+    pub refine_ms: f64,
+    pub stats: LocateStats,
+}
+
+/// Counters for logs and benchmarks.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct LocateStats {
+    pub voxels: usize,
+    pub planes_removed: usize,
+    pub blobs: usize,
+    pub reference_points: usize,
+    pub hypotheses: usize,
+    pub clusters: usize,
+    pub refined: usize,
+}
+
+/// Finds every instance of `model` in world-frame points seen from
+/// `sensor_origin_world`. Non-finite points are ignored.
+pub fn locate(
+    model: &PreparedModel,
+    scene_points_world: &[[f32; 3]],
+    sensor_origin_world: Point3<f32>,
+    support_plane: Option<&SupportPlane>,
+    params: &LocateParams,
+) -> Estimate {
+    let t0 = Instant::now();
+    let d = model.diameter;
+    let expected_visible = (model.vote_pts.len() as f32 * 0.3).max(10.0);
+    let sp = SceneParams {
+        step: model.step,
+        plane_dist: params.plane_distance,
+        plane_cos: params.plane_angle.cos(),
+        plane_min_patch: (std::f32::consts::FRAC_PI_2 * (d / model.step).powi(2)) as usize,
+        max_planes: params.max_planes,
+        min_blob: (model.vote_pts.len() / 20).max(8),
+    };
+    let scene = Scene::build(scene_points_world, sensor_origin_world, support_plane, &sp);
+    let mut stats = LocateStats {
+        voxels: scene.pts.len(),
+        planes_removed: scene.planes_removed,
+        blobs: scene.blobs.len(),
+        ..LocateStats::default()
+    };
+    if scene.blobs.is_empty() {
+        return Estimate {
+            estimate_ms: ms(t0),
+            stats,
+            ..Estimate::default()
+        };
+    }
+
+    // Voting.
+    let grid = CoarseGrid::new(&scene, d);
+    let blob_voxels: usize = scene.blobs.iter().map(Vec::len).sum();
+    let stride = if blob_voxels < params.dense_below_voxels {
+        2
+    } else {
+        params.reference_stride.max(1)
+    };
+    let refs: Vec<u32> = scene
+        .blobs
+        .iter()
+        .flat_map(|b| b.iter().step_by(stride).copied())
+        .collect();
+    stats.reference_points = refs.len();
+    let model_frames: Vec<Isometry3<f32>> = model
+        .ref_pts
+        .iter()
+        .zip(&model.ref_nrm)
+        .map(|(p, n)| util::frame_to_x(&Point3::from(*p), &Vector3::from(*n)))
+        .collect();
+    let max_dist2 = d * d;
+    let peaks: Vec<([Peak; 3], usize, u32)> = refs
+        .par_iter()
+        .map_init(
+            || VoteScratch::new(&model.table, model.ref_pts.len()),
+            |scratch, &v| {
+                let v = v as usize;
+                let sref = SceneRef::new(scene.pts[v], scene.nrm[v]);
+                let mut ranges: [std::ops::Range<usize>; 27] = std::array::from_fn(|_| 0..0);
+                let k = grid.ranges(&scene.pts[v], &mut ranges);
+                let mut out = [Peak::default(); 3];
+                let n = ppf::vote(
+                    &model.table,
+                    &sref,
+                    &grid.pts,
+                    &grid.nrm,
+                    &grid.blob,
+                    scene.blob[v],
+                    &ranges[..k],
+                    max_dist2,
+                    0.9,
+                    scratch,
+                    &mut out,
+                );
+                (out, n, v as u32)
+            },
+        )
+        .collect();
+    let mut per_blob: Vec<Vec<Hypothesis>> = vec![Vec::new(); scene.blobs.len()];
+    for (out, n, v) in &peaks {
+        let v = *v as usize;
+        let t_s = util::frame_to_x(&Point3::from(scene.pts[v]), &Vector3::from(scene.nrm[v]));
+        let t_s_inv = t_s.inverse();
+        for pk in &out[..*n] {
+            let rx = Rotation3::from_axis_angle(&Vector3::x_axis(), pk.alpha);
+            let pose = t_s_inv
+                * Isometry3::from_parts(Translation3::identity(), rx.into())
+                * model_frames[pk.model_ref as usize];
+            per_blob[scene.blob[v] as usize].push(Hypothesis {
+                pose,
+                votes: pk.votes,
+            });
+        }
+    }
+    stats.hypotheses = per_blob.iter().map(Vec::len).sum();
+    let clusters: Vec<Vec<Cluster>> = per_blob
+        .par_iter_mut()
+        .enumerate()
+        .map(|(b, hyps)| {
+            let instances = 1 + (scene.blobs[b].len() as f32 / expected_visible) as usize;
+            let keep = params.hypotheses_per_instance.max(1) * instances;
+            cluster::cluster(model, hyps, 0.1 * d, 15f32.to_radians(), keep)
+        })
+        .collect();
+    stats.clusters = clusters.iter().map(Vec::len).sum();
+    let estimate_ms = ms(t0);
+
+    // Refinement and verification.
+    let t1 = Instant::now();
+    let pixel_angle =
+        model.fine_step / median_range(scene_points_world, &sensor_origin_world).max(1e-3);
+    let depth = DepthMap::build(scene_points_world, sensor_origin_world, pixel_angle);
+    let ctx = Refiner {
+        model,
+        scene: &scene,
+        depth: &depth,
+        sensor: sensor_origin_world,
+        params,
+        tol: Tolerances {
+            inlier: params.inlier_tolerance,
+            free_space: params.free_space_tolerance,
+        },
+    };
+    let refined: Vec<(Vec<Detection>, usize)> = clusters
+        .par_iter()
+        .map(|cl| {
+            let mut found: Vec<Detection> = Vec::new();
+            let mut tried = 0;
+            for c in cl {
+                if found
+                    .iter()
+                    .any(|f| near(&f.world_from_object, &c.centre, model, 0.5 * d))
+                {
+                    continue;
+                }
+                tried += 1;
+                if let Some(det) = ctx.refine(c) {
+                    found.push(det);
+                }
+            }
+            (found, tried)
+        })
+        .collect();
+    stats.refined = refined.iter().map(|r| r.1).sum();
+    let mut all: Vec<Detection> = refined.into_iter().flat_map(|r| r.0).collect();
+    all.sort_by(|a, b| b.score.total_cmp(&a.score));
+    let mut detections: Vec<Detection> = Vec::new();
+    let c_obj = Point3::from(model.centroid);
+    for det in all {
+        if detections.len() >= params.max_instances {
+            break;
+        }
+        let c = (det.world_from_object.cast::<f32>()) * c_obj;
+        if detections
+            .iter()
+            .any(|k| near(&k.world_from_object, &c, model, 0.5 * d))
+        {
+            continue;
+        }
+        detections.push(det);
+    }
+    Estimate {
+        detections,
+        estimate_ms,
+        refine_ms: ms(t1),
+        stats,
+    }
+}
+
+fn ms(t: Instant) -> f64 {
+    t.elapsed().as_secs_f64() * 1e3
+}
+
+fn near(pose: &Isometry3<f64>, centre: &Point3<f32>, model: &PreparedModel, dist: f32) -> bool {
+    let c = pose.cast::<f32>() * Point3::from(model.centroid);
+    (c - centre).norm_squared() < dist * dist
+}
+
+fn median_range(points: &[[f32; 3]], sensor: &Point3<f32>) -> f32 {
+    let stride = (points.len() / 2048).max(1);
+    let mut r: Vec<f32> = points
+        .iter()
+        .step_by(stride)
+        .map(|p| (Point3::from(*p) - sensor).norm())
+        .filter(|r| r.is_finite())
+        .collect();
+    if r.is_empty() {
+        return 1.0;
+    }
+    let mid = r.len() / 2;
+    r.select_nth_unstable_by(mid, f32::total_cmp);
+    r[mid]
+}
+
+struct Refiner<'a> {
+    model: &'a PreparedModel,
+    scene: &'a Scene,
+    depth: &'a DepthMap,
+    sensor: Point3<f32>,
+    params: &'a LocateParams,
+    tol: Tolerances,
+}
+
+/// Distinctive points that must be seen for the yaw to count as observed.
+const MIN_DISTINCTIVE_SEEN: u32 = 8;
+
+impl Refiner<'_> {
+    fn refine(&self, c: &Cluster) -> Option<Detection> {
+        let m = self.model;
+        let cos45 = std::f32::consts::FRAC_1_SQRT_2;
+        let mut pose = c.pose;
+        let coarse_stride = (m.fine_pts.len() / 700).max(1);
+        let pairs = icp::refine(
+            m,
+            self.scene,
+            &self.sensor,
+            &mut pose,
+            &[0.01, 0.005],
+            4,
+            coarse_stride,
+            cos45,
+        );
+        if pairs < 12 {
+            return None;
+        }
+        // A cheap early rejection before the yaw sweep.
+        let quick = tally(
+            m,
+            &PoseView::new(m, &pose, &self.sensor),
+            self.depth,
+            &self.tol,
+            None,
+            4,
+        );
+        if quick.seen() < 10 || (quick.inliers as f64) < 0.3 * quick.seen() as f64 {
+            return None;
+        }
+        let mut yaw_observable = m.symmetry.is_none();
+        if m.symmetry.is_some() && !m.distinctive.is_empty() {
+            let y = yaw::sweep(m, &pose, &self.sensor, self.depth, &self.tol, 10.0, 2.0);
+            pose = y.pose;
+            yaw_observable = y.seen >= MIN_DISTINCTIVE_SEEN;
+        }
+        let fine_stride = (m.fine_pts.len() / 2500).max(1);
+        icp::refine(
+            m,
+            self.scene,
+            &self.sensor,
+            &mut pose,
+            &[0.005, 0.0025],
+            4,
+            fine_stride,
+            cos45,
+        );
+        let pv = PoseView::new(m, &pose, &self.sensor);
+        let t = tally(m, &pv, self.depth, &self.tol, None, 1);
+        let seen = t.seen() as f64;
+        if seen < 20.0 || seen < 0.25 * t.visible as f64 {
+            return None;
+        }
+        let coverage = t.inliers as f64 / seen;
+        let inlier_ratio = t.inliers as f64 / (t.inliers + t.violations).max(1) as f64;
+        let violation_ratio = t.violations as f64 / seen;
+        if coverage < self.params.min_coverage
+            || inlier_ratio < self.params.min_inlier_ratio
+            || violation_ratio > self.params.max_violation_ratio
+        {
+            return None;
+        }
+        if !m.distinctive.is_empty() {
+            let b = tally(m, &pv, self.depth, &self.tol, Some(&m.distinctive), 1);
+            if b.seen() >= MIN_DISTINCTIVE_SEEN
+                && (b.inliers as f64) < self.params.min_distinctive_support * b.seen() as f64
+            {
+                return None;
+            }
+        }
+        Some(Detection {
+            world_from_object: pose,
+            score: coverage,
+            yaw_observable,
+        })
+    }
+}
+
+/// ADD: mean distance between the model's surface points under two poses.
+#[must_use]
+pub fn add_error(model: &PreparedModel, a: &Isometry3<f64>, b: &Isometry3<f64>) -> f64 {
+    let n = model.fine_pts.len().max(1) as f64;
+    model
+        .fine_pts
+        .iter()
+        .map(|p| {
+            let p = Point3::new(p[0] as f64, p[1] as f64, p[2] as f64);
+            (a * p - b * p).norm()
+        })
+        .sum::<f64>()
+        / n
+}
+
+/// A rotation of `angle` about the model's symmetry axis, as a pose change
+/// in the object frame (identity for an asymmetric model).
+#[must_use]
+pub fn symmetry_rotation(model: &PreparedModel, angle: f64) -> Isometry3<f64> {
+    yaw::about_axis(model, &Isometry3::identity(), angle)
+}

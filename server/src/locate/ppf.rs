@@ -1,0 +1,449 @@
+//! Point pair features (Drost et al. 2010): quantisation into one dense key,
+//! the model's CSR table, and voting for one scene reference point.
+//!
+//! For oriented points (p₁, n₁), (p₂, n₂) with d = p₂ − p₁ the feature is
+//! F = (‖d‖, ∠(n₁, d), ∠(n₂, d), ∠(n₁, n₂)). With T the rigid frame that sends
+//! p₁ to the origin and n₁ to +x, α = atan2(z, y) of T·p₂. A scene pair that
+//! matches a model pair gives world_from_object = T_s⁻¹ · Rₓ(α_s − α_m) · T_m.
+
+use serde::{Deserialize, Serialize};
+
+use super::util::{dot, frame_to_x, norm2, sub};
+use nalgebra::{Point3, Vector3};
+
+/// Bins of α over [0, 2π) (12°).
+pub(crate) const ALPHA_BINS: usize = 30;
+const ALPHA_BIN: f32 = std::f32::consts::TAU / ALPHA_BINS as f32;
+const LUT_SIZE: usize = 1024;
+
+/// Maps a pair feature to a dense key in `0..n_keys()`.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub(crate) struct Quantizer {
+    pub(crate) dist_step: f32,
+    pub(crate) n_dist: u32,
+    pub(crate) n_angle: u32,
+    /// cos(k·π/n_angle), k = 0..=n_angle, decreasing.
+    edges: Vec<f32>,
+    /// Angle bin guessed from the cosine, corrected against `edges`.
+    lut: Vec<u8>,
+}
+
+impl Quantizer {
+    pub(crate) fn new(dist_step: f32, max_dist: f32, n_angle: u32) -> Self {
+        let n_dist = (max_dist / dist_step).ceil() as u32 + 1;
+        let step = std::f32::consts::PI / n_angle as f32;
+        let edges = (0..=n_angle).map(|k| (k as f32 * step).cos()).collect();
+        let lut = (0..LUT_SIZE)
+            .map(|j| {
+                let c = -1.0 + (j as f32 + 0.5) * 2.0 / LUT_SIZE as f32;
+                ((c.clamp(-1.0, 1.0).acos() / step) as u32).min(n_angle - 1) as u8
+            })
+            .collect();
+        Self {
+            dist_step,
+            n_dist,
+            n_angle,
+            edges,
+            lut,
+        }
+    }
+
+    pub(crate) fn n_keys(&self) -> usize {
+        (self.n_dist * self.n_angle * self.n_angle * self.n_angle) as usize
+    }
+
+    /// Angle bin of θ = acos(c) without calling `acos`.
+    #[inline]
+    pub(crate) fn angle_bin(&self, c: f32) -> u32 {
+        let j = (((c + 1.0) * 0.5 * LUT_SIZE as f32) as usize).min(LUT_SIZE - 1);
+        let mut b = self.lut[j] as u32;
+        while b + 1 < self.n_angle && c <= self.edges[b as usize + 1] {
+            b += 1;
+        }
+        while b > 0 && c > self.edges[b as usize] {
+            b -= 1;
+        }
+        b
+    }
+
+    #[inline]
+    fn coplanar(&self, b1: u32, b2: u32, b3: u32) -> bool {
+        let b90 = self.n_angle / 2;
+        b1 == b90 && b2 == b90 && b3 == 0
+    }
+
+    #[inline]
+    fn pack(&self, bd: u32, b1: u32, b2: u32, b3: u32) -> u32 {
+        ((bd * self.n_angle + b1) * self.n_angle + b2) * self.n_angle + b3
+    }
+
+    /// The key of a feature given by its length and three cosines; `None`
+    /// when the pair is too short, too long, or coplanar.
+    #[inline]
+    pub(crate) fn key(&self, len: f32, c1: f32, c2: f32, c3: f32) -> Option<u32> {
+        let bd = (len / self.dist_step) as u32;
+        if bd >= self.n_dist || len < 0.5 * self.dist_step {
+            return None;
+        }
+        let (b1, b2, b3) = (self.angle_bin(c1), self.angle_bin(c2), self.angle_bin(c3));
+        if self.coplanar(b1, b2, b3) {
+            return None;
+        }
+        Some(self.pack(bd, b1, b2, b3))
+    }
+
+    /// Keys of the bins a model feature is spread into: its own bin and, on
+    /// each axis, the neighbour whose edge lies within a quarter bin.
+    fn spread_keys(&self, len: f32, c1: f32, c2: f32, c3: f32, out: &mut Vec<u32>) {
+        out.clear();
+        if len < 0.5 * self.dist_step {
+            return;
+        }
+        let astep = std::f32::consts::PI / self.n_angle as f32;
+        let axis = |pos: f32, n: u32| -> ([u32; 2], usize) {
+            let b = (pos as u32).min(n - 1);
+            let frac = pos - b as f32;
+            if frac < 0.25 && b > 0 {
+                ([b, b - 1], 2)
+            } else if frac > 0.75 && b + 1 < n {
+                ([b, b + 1], 2)
+            } else {
+                ([b, b], 1)
+            }
+        };
+        let (dd, nd) = axis(len / self.dist_step, self.n_dist);
+        if len / self.dist_step >= self.n_dist as f32 {
+            return;
+        }
+        let (a1, n1) = axis(c1.clamp(-1.0, 1.0).acos() / astep, self.n_angle);
+        let (a2, n2) = axis(c2.clamp(-1.0, 1.0).acos() / astep, self.n_angle);
+        let (a3, n3) = axis(c3.clamp(-1.0, 1.0).acos() / astep, self.n_angle);
+        for &bd in &dd[..nd] {
+            for &b1 in &a1[..n1] {
+                for &b2 in &a2[..n2] {
+                    for &b3 in &a3[..n3] {
+                        if !self.coplanar(b1, b2, b3) {
+                            out.push(self.pack(bd, b1, b2, b3));
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// The feature of an oriented pair: (‖d‖, cos∠(n₁,d), cos∠(n₂,d), cos∠(n₁,n₂)).
+#[inline]
+pub(crate) fn feature(p1: &[f32; 3], n1: &[f32; 3], p2: &[f32; 3], n2: &[f32; 3]) -> [f32; 4] {
+    let d = sub(p2, p1);
+    let len = norm2(&d).sqrt();
+    let inv = if len > 0.0 { 1.0 / len } else { 0.0 };
+    [len, dot(n1, &d) * inv, dot(n2, &d) * inv, dot(n1, n2)]
+}
+
+/// α of p₂ in the frame of (p₁, n₁), in (−π, π].
+#[cfg(test)]
+pub(crate) fn alpha(p1: &[f32; 3], n1: &[f32; 3], p2: &[f32; 3]) -> f32 {
+    let t = frame_to_x(&Point3::from(*p1), &Vector3::from(*n1));
+    let w = t * Point3::from(*p2);
+    w.z.atan2(w.y)
+}
+
+/// The model's pair table in CSR layout: for each key, the entries
+/// (model reference point, α_m).
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub(crate) struct PpfTable {
+    pub(crate) quant: Quantizer,
+    offsets: Vec<u32>,
+    entry_ref: Vec<u16>,
+    entry_alpha: Vec<f32>,
+}
+
+impl PpfTable {
+    /// Pairs every reference point with every voting point.
+    pub(crate) fn build(
+        refs: &[[f32; 3]],
+        ref_nrm: &[[f32; 3]],
+        pts: &[[f32; 3]],
+        nrm: &[[f32; 3]],
+        quant: Quantizer,
+    ) -> Self {
+        let mut raw: Vec<(u32, u16, f32)> = Vec::new();
+        let mut keys = Vec::with_capacity(16);
+        for (r, (pr, nr)) in refs.iter().zip(ref_nrm).enumerate() {
+            let t = frame_to_x(&Point3::from(*pr), &Vector3::from(*nr));
+            for (pi, ni) in pts.iter().zip(nrm) {
+                let f = feature(pr, nr, pi, ni);
+                quant.spread_keys(f[0], f[1], f[2], f[3], &mut keys);
+                if keys.is_empty() {
+                    continue;
+                }
+                let w = t * Point3::from(*pi);
+                let a = w.z.atan2(w.y);
+                for &k in &keys {
+                    raw.push((k, r as u16, a));
+                }
+            }
+        }
+        let n_keys = quant.n_keys();
+        let mut offsets = vec![0u32; n_keys + 1];
+        for &(k, _, _) in &raw {
+            offsets[k as usize + 1] += 1;
+        }
+        for i in 0..n_keys {
+            offsets[i + 1] += offsets[i];
+        }
+        let mut fill = offsets.clone();
+        let mut entry_ref = vec![0u16; raw.len()];
+        let mut entry_alpha = vec![0f32; raw.len()];
+        for &(k, r, a) in &raw {
+            let slot = fill[k as usize] as usize;
+            entry_ref[slot] = r;
+            entry_alpha[slot] = a;
+            fill[k as usize] += 1;
+        }
+        Self {
+            quant,
+            offsets,
+            entry_ref,
+            entry_alpha,
+        }
+    }
+
+    pub(crate) fn entries(&self) -> usize {
+        self.entry_ref.len()
+    }
+
+    #[inline]
+    fn bucket(&self, key: u32) -> (&[u16], &[f32]) {
+        let a = self.offsets[key as usize] as usize;
+        let b = self.offsets[key as usize + 1] as usize;
+        (&self.entry_ref[a..b], &self.entry_alpha[a..b])
+    }
+}
+
+/// Per-thread voting scratch: accumulator, duplicate flags, touched keys.
+pub(crate) struct VoteScratch {
+    acc: Vec<u16>,
+    flags: Vec<u32>,
+    touched: Vec<u32>,
+}
+
+impl VoteScratch {
+    pub(crate) fn new(table: &PpfTable, n_model_refs: usize) -> Self {
+        Self {
+            acc: vec![0; n_model_refs * ALPHA_BINS],
+            flags: vec![0; table.quant.n_keys()],
+            touched: Vec::with_capacity(4096),
+        }
+    }
+}
+
+/// A peak of one reference point's accumulator.
+#[derive(Clone, Copy, Debug, Default)]
+pub(crate) struct Peak {
+    pub(crate) model_ref: u16,
+    pub(crate) alpha: f32,
+    pub(crate) votes: f32,
+}
+
+/// The scene side of one reference point: its frame rows for α_s.
+pub(crate) struct SceneRef {
+    pub(crate) p: [f32; 3],
+    pub(crate) n: [f32; 3],
+    row_y: [f32; 3],
+    row_z: [f32; 3],
+}
+
+impl SceneRef {
+    pub(crate) fn new(p: [f32; 3], n: [f32; 3]) -> Self {
+        let t = frame_to_x(&Point3::from(p), &Vector3::from(n));
+        let m = t.rotation.to_rotation_matrix();
+        let m = m.matrix();
+        Self {
+            p,
+            n,
+            row_y: [m[(1, 0)], m[(1, 1)], m[(1, 2)]],
+            row_z: [m[(2, 0)], m[(2, 1)], m[(2, 2)]],
+        }
+    }
+}
+
+/// Votes with every scene point in `points` (already restricted to the
+/// reference's neighbourhood by the caller's ranges) and returns up to three
+/// peaks ≥ `peak_ratio` × the best, best first.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn vote(
+    table: &PpfTable,
+    sref: &SceneRef,
+    pts: &[[f32; 3]],
+    nrm: &[[f32; 3]],
+    labels: &[u32],
+    label: u32,
+    ranges: &[std::ops::Range<usize>],
+    max_dist2: f32,
+    peak_ratio: f32,
+    scratch: &mut VoteScratch,
+    out: &mut [Peak; 3],
+) -> usize {
+    let q = &table.quant;
+    scratch.acc.fill(0);
+    let inv_bin = 1.0 / ALPHA_BIN;
+    for range in ranges {
+        for j in range.clone() {
+            if labels[j] != label {
+                continue;
+            }
+            let d = sub(&pts[j], &sref.p);
+            let l2 = norm2(&d);
+            if l2 > max_dist2 {
+                continue;
+            }
+            let len = l2.sqrt();
+            let inv = 1.0 / len.max(1e-12);
+            let nj = &nrm[j];
+            let Some(key) = q.key(
+                len,
+                dot(&sref.n, &d) * inv,
+                dot(nj, &d) * inv,
+                dot(&sref.n, nj),
+            ) else {
+                continue;
+            };
+            let mut a_s = dot(&sref.row_z, &d).atan2(dot(&sref.row_y, &d));
+            if a_s < 0.0 {
+                a_s += std::f32::consts::TAU;
+            }
+            let sbin = ((a_s * inv_bin) as u32).min(ALPHA_BINS as u32 - 1);
+            let flag = &mut scratch.flags[key as usize];
+            let bit = 1u32 << sbin;
+            if *flag & bit != 0 {
+                continue;
+            }
+            if *flag == 0 {
+                scratch.touched.push(key);
+            }
+            *flag |= bit;
+            let (refs, alphas) = table.bucket(key);
+            for (&r, &a_m) in refs.iter().zip(alphas) {
+                let mut a = a_s - a_m;
+                if a < 0.0 {
+                    a += std::f32::consts::TAU;
+                }
+                let bin = ((a * inv_bin) as usize).min(ALPHA_BINS - 1);
+                let cell = &mut scratch.acc[r as usize * ALPHA_BINS + bin];
+                *cell = cell.saturating_add(1);
+            }
+        }
+    }
+    for &k in &scratch.touched {
+        scratch.flags[k as usize] = 0;
+    }
+    scratch.touched.clear();
+    peaks(&scratch.acc, peak_ratio, out)
+}
+
+/// Up to three local maxima of the α-smoothed accumulator.
+fn peaks(acc: &[u16], ratio: f32, out: &mut [Peak; 3]) -> usize {
+    let n_refs = acc.len() / ALPHA_BINS;
+    let mut best: [(u32, usize, usize); 3] = [(0, 0, 0); 3];
+    for r in 0..n_refs {
+        let row = &acc[r * ALPHA_BINS..(r + 1) * ALPHA_BINS];
+        for b in 0..ALPHA_BINS {
+            let c = row[b] as u32;
+            if c == 0 {
+                continue;
+            }
+            let lo = row[(b + ALPHA_BINS - 1) % ALPHA_BINS] as u32;
+            let hi = row[(b + 1) % ALPHA_BINS] as u32;
+            if c < lo || c < hi {
+                continue;
+            }
+            let s = c + lo + hi;
+            if s > best[2].0 {
+                best[2] = (s, r, b);
+                if best[2].0 > best[1].0 {
+                    best.swap(1, 2);
+                    if best[1].0 > best[0].0 {
+                        best.swap(0, 1);
+                    }
+                }
+            }
+        }
+    }
+    let max = best[0].0;
+    if max == 0 {
+        return 0;
+    }
+    let mut k = 0;
+    for &(s, r, b) in &best {
+        if s == 0 || (s as f32) < ratio * max as f32 {
+            break;
+        }
+        let row = &acc[r * ALPHA_BINS..(r + 1) * ALPHA_BINS];
+        let lo = row[(b + ALPHA_BINS - 1) % ALPHA_BINS] as f32;
+        let c = row[b] as f32;
+        let hi = row[(b + 1) % ALPHA_BINS] as f32;
+        let off = (hi - lo) / (lo + c + hi);
+        out[k] = Peak {
+            model_ref: r as u16,
+            alpha: (b as f32 + 0.5 + off) * ALPHA_BIN,
+            votes: s as f32,
+        };
+        k += 1;
+    }
+    k
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::{Isometry3, Rotation3, Translation3, UnitQuaternion};
+
+    #[test]
+    fn angle_bins_match_acos() {
+        let q = Quantizer::new(0.005, 0.1, 15);
+        for i in 0..=2000 {
+            let c = -1.0 + i as f32 * 0.001;
+            let expect =
+                ((c.clamp(-1.0, 1.0).acos() / (std::f32::consts::PI / 15.0)) as u32).min(14);
+            let got = q.angle_bin(c);
+            // Agree except within float noise of an edge.
+            if got != expect {
+                let e = q.edges[got.max(expect) as usize];
+                assert!((c - e).abs() < 1e-5, "c={c} got={got} expect={expect}");
+            }
+        }
+    }
+
+    /// The sign convention: world_from_object = T_s⁻¹ · Rₓ(α_s − α_m) · T_m.
+    #[test]
+    fn alpha_sign_recovers_a_known_pose() {
+        let m1 = [0.01f32, 0.02, 0.0];
+        let n1 = Vector3::new(0.2f32, -0.3, 0.9).normalize();
+        let m2 = [0.05f32, -0.01, 0.03];
+        let truth = Isometry3::from_parts(
+            Translation3::new(0.4, -0.2, 0.7),
+            UnitQuaternion::from_euler_angles(0.4, -1.1, 2.3),
+        );
+        let s1 = truth * Point3::from(m1);
+        let s2 = truth * Point3::from(m2);
+        let sn1 = truth * n1;
+        let n1a: [f32; 3] = n1.into();
+        let sn1a: [f32; 3] = sn1.into();
+        let a_m = alpha(&m1, &n1a, &m2);
+        let a_s = alpha(&s1.coords.into(), &sn1a, &s2.coords.into());
+        let t_m = frame_to_x(&Point3::from(m1), &n1);
+        let t_s = frame_to_x(&s1, &sn1);
+        let rx = Rotation3::from_axis_angle(&Vector3::x_axis(), a_s - a_m);
+        let est = t_s.inverse() * Isometry3::from_parts(Translation3::identity(), rx.into()) * t_m;
+        let dt = (est.translation.vector - truth.translation.vector).norm();
+        let dr = est.rotation.angle_to(&truth.rotation);
+        assert!(dt < 1e-5 && dr < 1e-4, "dt={dt} dr={dr}");
+        // And the opposite sign would not.
+        let rx = Rotation3::from_axis_angle(&Vector3::x_axis(), a_m - a_s);
+        let wrong =
+            t_s.inverse() * Isometry3::from_parts(Translation3::identity(), rx.into()) * t_m;
+        assert!(wrong.rotation.angle_to(&truth.rotation) > 0.1);
+    }
+}

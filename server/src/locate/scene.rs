@@ -1,0 +1,429 @@
+//! Scene preparation (POSE_ESTIMATION.md stage 1), O(N): voxelisation with
+//! moments in f64, PCA normals toward the sensor, support-plane removal and
+//! 26-connected blobs.
+
+use nalgebra::{Matrix3, Point3, Vector3};
+use rayon::prelude::*;
+
+use super::SupportPlane;
+use super::util::{KeyIndex, SplitMix64, cell_of, dot, norm2, sorted_eigen, sub, voxel_key};
+
+/// Voxel of a block with fewer points than this gets no normal.
+const MIN_BLOCK_POINTS: u32 = 5;
+
+/// A voxelised scene.
+pub(crate) struct Scene {
+    pub(crate) inv_step: f32,
+    /// Voxel means, world frame.
+    pub(crate) pts: Vec<[f32; 3]>,
+    /// Unit normals toward the sensor (zero when unknown).
+    pub(crate) nrm: Vec<[f32; 3]>,
+    pub(crate) cells: Vec<[i32; 3]>,
+    pub(crate) index: KeyIndex,
+    /// Blob of each voxel; `NO_BLOB` for plane, unknown normal or tiny blobs.
+    pub(crate) blob: Vec<u32>,
+    pub(crate) blobs: Vec<Vec<u32>>,
+    pub(crate) planes_removed: usize,
+}
+
+pub(crate) const NO_BLOB: u32 = u32::MAX;
+
+/// Moments of one voxel: count, mean (world, f64), central scatter.
+#[derive(Clone, Copy)]
+struct Moments {
+    n: u32,
+    mean: Vector3<f64>,
+    scatter: Matrix3<f64>,
+}
+
+pub(crate) struct SceneParams {
+    pub(crate) step: f32,
+    pub(crate) plane_dist: f32,
+    pub(crate) plane_cos: f32,
+    /// Connected plane patches at least this many voxels are removed.
+    pub(crate) plane_min_patch: usize,
+    pub(crate) max_planes: usize,
+    pub(crate) min_blob: usize,
+}
+
+impl Scene {
+    pub(crate) fn build(
+        points: &[[f32; 3]],
+        sensor: Point3<f32>,
+        hint: Option<&SupportPlane>,
+        p: &SceneParams,
+    ) -> Self {
+        let inv_step = 1.0 / p.step;
+        let mut keyed: Vec<(u64, u32)> = points
+            .par_iter()
+            .enumerate()
+            .filter_map(|(i, q)| {
+                if !(q[0].is_finite() && q[1].is_finite() && q[2].is_finite()) {
+                    return None;
+                }
+                voxel_key(cell_of(q, inv_step)).map(|k| (k, i as u32))
+            })
+            .collect();
+        keyed.par_sort_unstable_by_key(|e| e.0);
+        let mut starts = Vec::with_capacity(keyed.len() / 4 + 1);
+        for j in 0..keyed.len() {
+            if j == 0 || keyed[j - 1].0 != keyed[j].0 {
+                starts.push(j);
+            }
+        }
+        starts.push(keyed.len());
+        let n_vox = starts.len() - 1;
+        let step = p.step as f64;
+        let moments: Vec<(Moments, [i32; 3])> = (0..n_vox)
+            .into_par_iter()
+            .map(|v| {
+                let run = &keyed[starts[v]..starts[v + 1]];
+                let c = cell_of(&points[run[0].1 as usize], inv_step);
+                let corner =
+                    Vector3::new(c[0] as f64 * step, c[1] as f64 * step, c[2] as f64 * step);
+                let mut s = Vector3::<f64>::zeros();
+                let mut ss = Matrix3::<f64>::zeros();
+                for &(_, i) in run {
+                    let q = points[i as usize];
+                    let d = Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64) - corner;
+                    s += d;
+                    ss += d * d.transpose();
+                }
+                let n = run.len() as f64;
+                let m = s / n;
+                (
+                    Moments {
+                        n: run.len() as u32,
+                        mean: corner + m,
+                        scatter: ss - m * s.transpose(),
+                    },
+                    c,
+                )
+            })
+            .collect();
+        let mut index = KeyIndex::with_capacity(n_vox);
+        for (v, &s) in starts[..n_vox].iter().enumerate() {
+            index.insert(keyed[s].0, v as u32);
+        }
+        let cells: Vec<[i32; 3]> = moments.iter().map(|m| m.1).collect();
+        let origin = sensor.coords.cast::<f64>();
+        let (pts, nrm): (Vec<[f32; 3]>, Vec<[f32; 3]>) = (0..n_vox)
+            .into_par_iter()
+            .map(|v| {
+                let c = cells[v];
+                let mut nb = [0u32; 27];
+                let mut k = 0;
+                let mut total = 0u32;
+                let mut sum = Vector3::<f64>::zeros();
+                for dx in -1..=1 {
+                    for dy in -1..=1 {
+                        for dz in -1..=1 {
+                            if let Some(j) = index.get_cell([c[0] + dx, c[1] + dy, c[2] + dz]) {
+                                nb[k] = j;
+                                k += 1;
+                                let m = &moments[j as usize].0;
+                                total += m.n;
+                                sum += m.mean * m.n as f64;
+                            }
+                        }
+                    }
+                }
+                let own = moments[v].0.mean;
+                let p = [own.x as f32, own.y as f32, own.z as f32];
+                if total < MIN_BLOCK_POINTS {
+                    return (p, [0.0; 3]);
+                }
+                let mean = sum / total as f64;
+                let mut cov = Matrix3::<f64>::zeros();
+                for &j in &nb[..k] {
+                    let m = &moments[j as usize].0;
+                    let d = m.mean - mean;
+                    cov += m.scatter + d * d.transpose() * m.n as f64;
+                }
+                let (_, vecs) = sorted_eigen(&cov);
+                let mut n = vecs.column(0).into_owned();
+                if n.dot(&(origin - own)) < 0.0 {
+                    n = -n;
+                }
+                (p, [n.x as f32, n.y as f32, n.z as f32])
+            })
+            .unzip();
+        let mut scene = Self {
+            inv_step,
+            pts,
+            nrm,
+            cells,
+            index,
+            blob: vec![NO_BLOB; n_vox],
+            blobs: Vec::new(),
+            planes_removed: 0,
+        };
+        let mut active: Vec<bool> = scene.nrm.iter().map(|n| norm2(n) > 0.5).collect();
+        scene.planes_removed = scene.remove_planes(&mut active, hint, p);
+        scene.label_blobs(&active, p.min_blob);
+        scene
+    }
+
+    fn plane_inlier(&self, v: usize, point: &[f32; 3], normal: &[f32; 3], p: &SceneParams) -> bool {
+        let dist = dot(&sub(&self.pts[v], point), normal).abs();
+        dist < p.plane_dist
+            && (dot(&self.nrm[v], normal).abs() > p.plane_cos || dist < 0.3 * p.plane_dist)
+    }
+
+    /// Removes the hinted plane, then up to `max_planes` large planar
+    /// patches found by normal-aided RANSAC. Returns how many planes.
+    fn remove_planes(
+        &self,
+        active: &mut [bool],
+        hint: Option<&SupportPlane>,
+        p: &SceneParams,
+    ) -> usize {
+        let mut removed = 0;
+        if let Some(h) = hint {
+            let point = [h.point.x, h.point.y, h.point.z];
+            let n = h.normal.into_inner();
+            let normal = [n.x, n.y, n.z];
+            let mut any = false;
+            for (v, a) in active.iter_mut().enumerate() {
+                if *a && self.plane_inlier(v, &point, &normal, p) {
+                    *a = false;
+                    any = true;
+                }
+            }
+            removed += usize::from(any);
+        }
+        let mut rng = SplitMix64::new(0x9a11_7ab1e);
+        let mut sampleable: Vec<bool> = active.to_vec();
+        for _ in 0..p.max_planes + 2 {
+            if removed >= p.max_planes + usize::from(hint.is_some()) {
+                break;
+            }
+            let cand: Vec<u32> = (0..active.len())
+                .filter(|&v| sampleable[v])
+                .map(|v| v as u32)
+                .collect();
+            if cand.len() < p.plane_min_patch {
+                break;
+            }
+            let probe: Vec<u32> = (0..cand.len().min(3000))
+                .map(|_| cand[rng.below(cand.len())])
+                .collect();
+            let mut best = (0usize, [0f32; 3], [0f32; 3]);
+            for _ in 0..200 {
+                let s = cand[rng.below(cand.len())] as usize;
+                let (point, normal) = (self.pts[s], self.nrm[s]);
+                let count = probe
+                    .iter()
+                    .filter(|&&v| self.plane_inlier(v as usize, &point, &normal, p))
+                    .count();
+                if count > best.0 {
+                    best = (count, point, normal);
+                }
+            }
+            if best.0 == 0 {
+                break;
+            }
+            let (_, mut point, mut normal) = best;
+            // Least-squares refit on the inliers, twice.
+            for _ in 0..2 {
+                let inl: Vec<usize> = (0..active.len())
+                    .filter(|&v| active[v] && self.plane_inlier(v, &point, &normal, p))
+                    .collect();
+                if inl.len() < 3 {
+                    break;
+                }
+                let mut c = Vector3::<f64>::zeros();
+                for &v in &inl {
+                    c += Vector3::from(self.pts[v]).cast::<f64>();
+                }
+                c /= inl.len() as f64;
+                let mut cov = Matrix3::<f64>::zeros();
+                for &v in &inl {
+                    let d = Vector3::from(self.pts[v]).cast::<f64>() - c;
+                    cov += d * d.transpose();
+                }
+                let (_, vecs) = sorted_eigen(&cov);
+                let mut n = vecs.column(0).into_owned().cast::<f32>();
+                if n.dot(&Vector3::from(normal)) < 0.0 {
+                    n = -n;
+                }
+                point = [c.x as f32, c.y as f32, c.z as f32];
+                normal = n.into();
+            }
+            let inliers: Vec<bool> = (0..active.len())
+                .map(|v| active[v] && self.plane_inlier(v, &point, &normal, p))
+                .collect();
+            let (labels, sizes) = self.components(&inliers);
+            let mut any = false;
+            for v in 0..active.len() {
+                if inliers[v] {
+                    sampleable[v] = false;
+                    if sizes[labels[v] as usize] as usize >= p.plane_min_patch {
+                        active[v] = false;
+                        any = true;
+                    }
+                }
+            }
+            removed += usize::from(any);
+        }
+        removed
+    }
+
+    /// 26-connected components of the voxels in `mask`.
+    fn components(&self, mask: &[bool]) -> (Vec<u32>, Vec<u32>) {
+        let mut labels = vec![NO_BLOB; mask.len()];
+        let mut sizes = Vec::new();
+        let mut stack = Vec::new();
+        for seed in 0..mask.len() {
+            if !mask[seed] || labels[seed] != NO_BLOB {
+                continue;
+            }
+            let id = sizes.len() as u32;
+            let mut size = 0u32;
+            labels[seed] = id;
+            stack.push(seed as u32);
+            while let Some(v) = stack.pop() {
+                size += 1;
+                let c = self.cells[v as usize];
+                for dx in -1..=1 {
+                    for dy in -1..=1 {
+                        for dz in -1..=1 {
+                            if let Some(j) = self.index.get_cell([c[0] + dx, c[1] + dy, c[2] + dz])
+                            {
+                                let j = j as usize;
+                                if mask[j] && labels[j] == NO_BLOB {
+                                    labels[j] = id;
+                                    stack.push(j as u32);
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+            sizes.push(size);
+        }
+        (labels, sizes)
+    }
+
+    fn label_blobs(&mut self, active: &[bool], min_blob: usize) {
+        let (labels, sizes) = self.components(active);
+        let mut remap = vec![NO_BLOB; sizes.len()];
+        for (i, &s) in sizes.iter().enumerate() {
+            if s as usize >= min_blob {
+                remap[i] = self.blobs.len() as u32;
+                self.blobs.push(Vec::with_capacity(s as usize));
+            }
+        }
+        for (v, &l) in labels.iter().enumerate() {
+            if l != NO_BLOB && remap[l as usize] != NO_BLOB {
+                let b = remap[l as usize];
+                self.blob[v] = b;
+                self.blobs[b as usize].push(v as u32);
+            }
+        }
+    }
+
+    /// The nearest voxel with a known normal among the 27 around `q`
+    /// (`wide`) or the 8 toward `q`'s nearest corner.
+    #[inline]
+    pub(crate) fn nearest(&self, q: &[f32; 3], wide: bool) -> Option<(usize, f32)> {
+        let f = [
+            q[0] * self.inv_step,
+            q[1] * self.inv_step,
+            q[2] * self.inv_step,
+        ];
+        let c = [
+            f[0].floor() as i32,
+            f[1].floor() as i32,
+            f[2].floor() as i32,
+        ];
+        let mut best: Option<(usize, f32)> = None;
+        let mut visit = |cell: [i32; 3]| {
+            if let Some(j) = self.index.get_cell(cell) {
+                let j = j as usize;
+                let d2 = norm2(&sub(&self.pts[j], q));
+                if best.is_none_or(|b| d2 < b.1) {
+                    best = Some((j, d2));
+                }
+            }
+        };
+        if wide {
+            for dx in -1..=1 {
+                for dy in -1..=1 {
+                    for dz in -1..=1 {
+                        visit([c[0] + dx, c[1] + dy, c[2] + dz]);
+                    }
+                }
+            }
+        } else {
+            let o = [0, 1, 2].map(|a| if f[a] - c[a] as f32 >= 0.5 { 1 } else { -1 });
+            for mx in [0, o[0]] {
+                for my in [0, o[1]] {
+                    for mz in [0, o[2]] {
+                        visit([c[0] + mx, c[1] + my, c[2] + mz]);
+                    }
+                }
+            }
+        }
+        best
+    }
+}
+
+/// Blob voxels sorted into cells of edge ≥ the model diameter, for the
+/// pairing radius query of voting.
+pub(crate) struct CoarseGrid {
+    inv_cell: f32,
+    pub(crate) pts: Vec<[f32; 3]>,
+    pub(crate) nrm: Vec<[f32; 3]>,
+    pub(crate) blob: Vec<u32>,
+    starts: Vec<u32>,
+    index: KeyIndex,
+}
+
+impl CoarseGrid {
+    pub(crate) fn new(scene: &Scene, cell: f32) -> Self {
+        let inv_cell = 1.0 / cell;
+        let mut keyed: Vec<(u64, u32)> = scene
+            .blobs
+            .iter()
+            .flatten()
+            .filter_map(|&v| voxel_key(cell_of(&scene.pts[v as usize], inv_cell)).map(|k| (k, v)))
+            .collect();
+        keyed.sort_unstable();
+        let mut index = KeyIndex::with_capacity(keyed.len() / 8 + 8);
+        let mut starts = Vec::new();
+        for (j, &(k, _)) in keyed.iter().enumerate() {
+            if j == 0 || keyed[j - 1].0 != k {
+                index.insert(k, starts.len() as u32);
+                starts.push(j as u32);
+            }
+        }
+        starts.push(keyed.len() as u32);
+        Self {
+            inv_cell,
+            pts: keyed.iter().map(|&(_, v)| scene.pts[v as usize]).collect(),
+            nrm: keyed.iter().map(|&(_, v)| scene.nrm[v as usize]).collect(),
+            blob: keyed.iter().map(|&(_, v)| scene.blob[v as usize]).collect(),
+            starts,
+            index,
+        }
+    }
+
+    /// Ranges of the (up to 27) cells around `p`; returns how many.
+    pub(crate) fn ranges(&self, p: &[f32; 3], out: &mut [std::ops::Range<usize>; 27]) -> usize {
+        let c = cell_of(p, self.inv_cell);
+        let mut k = 0;
+        for dx in -1..=1 {
+            for dy in -1..=1 {
+                for dz in -1..=1 {
+                    if let Some(i) = self.index.get_cell([c[0] + dx, c[1] + dy, c[2] + dz]) {
+                        out[k] =
+                            self.starts[i as usize] as usize..self.starts[i as usize + 1] as usize;
+                        k += 1;
+                    }
+                }
+            }
+        }
+        k
+    }
+}

@@ -1,0 +1,390 @@
+//! Synthetic fixtures: a procedural rotorcap-like mesh, a plain cylinder, a
+//! table, and a ray-cast depth camera with 1 mm noise.
+
+use std::sync::OnceLock;
+
+use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
+use parry3d::query::{Ray, RayCast};
+use parry3d::shape::TriMesh;
+use rand::SeedableRng;
+use rand_distr::{Distribution, Normal};
+use rayon::prelude::*;
+
+use super::*;
+
+type Mesh = (Vec<Point3<f32>>, Vec<[u32; 3]>);
+
+/// A surface of revolution about z from a (r, z) profile (metres), closed
+/// where the profile touches the axis, centred at (cx, cy).
+fn revolve(profile: &[(f32, f32)], cx: f32, cy: f32, segments: usize) -> Mesh {
+    let mut v = Vec::new();
+    let mut rings: Vec<Vec<u32>> = Vec::new();
+    for &(r, z) in profile {
+        if r == 0.0 {
+            v.push(Point3::new(cx, cy, z));
+            rings.push(vec![(v.len() - 1) as u32; segments]);
+        } else {
+            let ring = (0..segments)
+                .map(|k| {
+                    let a = k as f32 / segments as f32 * std::f32::consts::TAU;
+                    v.push(Point3::new(cx + r * a.cos(), cy + r * a.sin(), z));
+                    (v.len() - 1) as u32
+                })
+                .collect();
+            rings.push(ring);
+        }
+    }
+    let mut t = Vec::new();
+    for w in rings.windows(2) {
+        for k in 0..segments {
+            let k1 = (k + 1) % segments;
+            let (a, b, c, d) = (w[0][k], w[0][k1], w[1][k1], w[1][k]);
+            if a != b {
+                t.push([a, b, c]);
+            }
+            if c != d {
+                t.push([a, c, d]);
+            }
+        }
+    }
+    (v, t)
+}
+
+fn merge(meshes: &[Mesh]) -> Mesh {
+    let mut v = Vec::new();
+    let mut t = Vec::new();
+    for (mv, mt) in meshes {
+        let base = v.len() as u32;
+        v.extend_from_slice(mv);
+        t.extend(mt.iter().map(|tri| tri.map(|i| i + base)));
+    }
+    (v, t)
+}
+
+fn transformed(mesh: &Mesh, pose: &Isometry3<f32>) -> Mesh {
+    (mesh.0.iter().map(|p| pose * p).collect(), mesh.1.clone())
+}
+
+/// 80 mm body, 96 mm flange 6 mm thick, 40 mm tall, and a 20 mm boss
+/// 22 mm off axis standing 8 mm above the top.
+fn cap_mesh() -> Mesh {
+    let body = revolve(
+        &[
+            (0.0, 0.0),
+            (0.048, 0.0),
+            (0.048, 0.006),
+            (0.040, 0.006),
+            (0.040, 0.040),
+            (0.0, 0.040),
+        ],
+        0.0,
+        0.0,
+        72,
+    );
+    let boss = revolve(
+        &[(0.0, 0.038), (0.010, 0.038), (0.010, 0.048), (0.0, 0.048)],
+        0.022,
+        0.0,
+        32,
+    );
+    merge(&[body, boss])
+}
+
+fn plain_cylinder_mesh() -> Mesh {
+    revolve(
+        &[(0.0, 0.0), (0.040, 0.0), (0.040, 0.040), (0.0, 0.040)],
+        0.0,
+        0.0,
+        72,
+    )
+}
+
+fn table_mesh() -> Mesh {
+    let (x0, x1, y0, y1, z0, z1) = (-0.4f32, 0.4, -0.3, 0.3, -0.02, 0.0);
+    let v: Vec<Point3<f32>> = (0..8)
+        .map(|i| {
+            Point3::new(
+                if i & 1 == 0 { x0 } else { x1 },
+                if i & 2 == 0 { y0 } else { y1 },
+                if i & 4 == 0 { z0 } else { z1 },
+            )
+        })
+        .collect();
+    let t = vec![
+        [4, 5, 7],
+        [4, 7, 6],
+        [0, 2, 3],
+        [0, 3, 1],
+        [0, 1, 5],
+        [0, 5, 4],
+        [2, 6, 7],
+        [2, 7, 3],
+        [0, 4, 6],
+        [0, 6, 2],
+        [1, 3, 7],
+        [1, 7, 5],
+    ];
+    (v, t)
+}
+
+fn model() -> &'static PreparedModel {
+    static MODEL: OnceLock<PreparedModel> = OnceLock::new();
+    MODEL.get_or_init(|| {
+        let (v, t) = cap_mesh();
+        PreparedModel::prepare(&v, &t, &ModelParams::default()).expect("cap prepares")
+    })
+}
+
+const EYE: [f32; 3] = [0.05, -0.35, 0.75];
+
+/// Ray casts a pinhole camera at EYE looking at the origin, 1 mm noise
+/// along the ray.
+fn render(mesh: &Mesh, w: usize, h: usize, seed: u64) -> Vec<[f32; 3]> {
+    let tm = TriMesh::new(mesh.0.clone(), mesh.1.clone()).expect("scene mesh");
+    let eye = Point3::from(EYE);
+    let fwd = (Point3::origin() - eye).normalize();
+    let right = fwd.cross(&Vector3::z()).normalize();
+    let up = right.cross(&fwd);
+    let f = (w as f32 / 2.0) / (25f32.to_radians()).tan();
+    let noise = Normal::new(0.0f32, 0.001).expect("normal");
+    (0..h)
+        .into_par_iter()
+        .flat_map_iter(|y| {
+            let mut rng = rand_pcg::Pcg64::seed_from_u64(seed ^ (y as u64 * 7919));
+            let mut out = Vec::with_capacity(w);
+            for x in 0..w {
+                let dir = (fwd * f + right * (x as f32 - w as f32 / 2.0)
+                    - up * (y as f32 - h as f32 / 2.0))
+                    .normalize();
+                if let Some(toi) = tm.cast_local_ray(&Ray::new(eye, dir), 10.0, false) {
+                    let p = eye + dir * (toi + noise.sample(&mut rng));
+                    out.push([p.x, p.y, p.z]);
+                }
+            }
+            out
+        })
+        .collect()
+}
+
+fn pose(x: f32, y: f32, yaw_deg: f32) -> Isometry3<f32> {
+    Isometry3::from_parts(
+        Translation3::new(x, y, 0.0),
+        UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw_deg.to_radians()),
+    )
+}
+
+fn scene_with(parts: &[(Mesh, Isometry3<f32>)]) -> Vec<[f32; 3]> {
+    let mut meshes = vec![table_mesh()];
+    meshes.extend(parts.iter().map(|(m, p)| transformed(m, p)));
+    render(&merge(&meshes), 320, 240, 7)
+}
+
+/// Matches detections to truths by ADD; returns per-truth ADD ÷ D and the
+/// number of unmatched detections.
+fn score(est: &Estimate, truths: &[Isometry3<f32>]) -> (Vec<f64>, usize) {
+    let m = model();
+    let d = m.diameter() as f64;
+    let mut used = vec![false; est.detections.len()];
+    let errs = truths
+        .iter()
+        .map(|t| {
+            let t = t.cast::<f64>();
+            let mut best = (f64::INFINITY, usize::MAX);
+            for (i, det) in est.detections.iter().enumerate() {
+                let e = add_error(m, &det.world_from_object, &t) / d;
+                if e < best.0 {
+                    best = (e, i);
+                }
+            }
+            if best.1 != usize::MAX {
+                used[best.1] = true;
+            }
+            best.0
+        })
+        .collect();
+    (errs, used.iter().filter(|u| !**u).count())
+}
+
+#[test]
+fn model_finds_its_symmetry_axis_and_boss() {
+    let m = model();
+    assert!(
+        (m.diameter() - 0.0965).abs() < 0.005,
+        "diameter {}",
+        m.diameter()
+    );
+    let axis = m.symmetry_axis().expect("the cap is nearly symmetric");
+    assert!(axis.z.abs() > 0.99, "axis {axis:?}");
+    let c = m.symmetry_axis_point().expect("axis point");
+    assert!(c.x.abs() < 0.002 && c.y.abs() < 0.002, "axis point {c:?}");
+    assert!(m.distinctive_points() > 20);
+    // Distinctive points lie on the boss (or the top around its foot).
+    for &i in &m.distinctive {
+        let p = m.fine_pts[i as usize];
+        let on_boss = ((p[0] - 0.022).powi(2) + p[1].powi(2)).sqrt() < 0.016 && p[2] > 0.034;
+        assert!(on_boss, "distinctive point {p:?} off the boss");
+    }
+    assert!(m.reference_points() < m.voting_points() / 2);
+    let json = serde_json::to_vec(m).expect("serialises");
+    let back: PreparedModel = serde_json::from_slice(&json).expect("deserialises");
+    assert_eq!(back.voting_points(), m.voting_points());
+}
+
+#[test]
+fn a_plain_cylinder_has_no_distinctive_points() {
+    let (v, t) = plain_cylinder_mesh();
+    let m = PreparedModel::prepare(&v, &t, &ModelParams::default()).expect("prepares");
+    assert!(m.symmetry_axis().is_some());
+    assert_eq!(m.distinctive_points(), 0);
+}
+
+#[test]
+fn bad_meshes_are_rejected() {
+    let p = ModelParams::default();
+    assert_eq!(
+        PreparedModel::prepare(&[], &[], &p).err(),
+        Some(ModelError::Empty)
+    );
+    let v = vec![
+        Point3::new(0.0, 0.0, 0.0),
+        Point3::new(f32::NAN, 0.0, 0.0),
+        Point3::new(0.0, 1.0, 0.0),
+    ];
+    assert!(matches!(
+        PreparedModel::prepare(&v, &[[0, 1, 2]], &p),
+        Err(ModelError::NonFiniteVertex { index: 1 })
+    ));
+    let v = vec![
+        Point3::new(0.0, 0.0, 0.0),
+        Point3::new(0.1, 0.0, 0.0),
+        Point3::new(0.0, 0.1, 0.0),
+    ];
+    assert!(matches!(
+        PreparedModel::prepare(&v, &[[0, 1, 3]], &p),
+        Err(ModelError::BadIndex { .. })
+    ));
+}
+
+#[test]
+fn single_cap_is_located_with_its_yaw() {
+    let truth = pose(0.02, 0.03, 63.0);
+    let pts = scene_with(&[(cap_mesh(), truth)]);
+    let est = locate(
+        model(),
+        &pts,
+        Point3::from(EYE),
+        None,
+        &LocateParams::default(),
+    );
+    let (errs, extra) = score(&est, &[truth]);
+    assert!(
+        errs[0] < 0.1,
+        "ADD/D {errs:?} stats {:?} dets {:?}",
+        est.stats,
+        est.detections
+    );
+    assert_eq!(extra, 0, "false positives: {:?}", est.detections);
+    assert!(est.detections[0].yaw_observable);
+}
+
+#[test]
+fn several_caps_side_by_side_are_all_found() {
+    let truths = [
+        pose(-0.105, 0.0, 10.0),
+        pose(0.0, 0.0, 150.0),
+        pose(0.102, 0.01, 275.0),
+        pose(0.0, 0.13, 200.0),
+    ];
+    let parts: Vec<(Mesh, Isometry3<f32>)> = truths.iter().map(|t| (cap_mesh(), *t)).collect();
+    let pts = scene_with(&parts);
+    let est = locate(
+        model(),
+        &pts,
+        Point3::from(EYE),
+        None,
+        &LocateParams::default(),
+    );
+    let (errs, extra) = score(&est, &truths);
+    assert!(
+        errs.iter().all(|e| *e < 0.1),
+        "ADD/D {errs:?} stats {:?}",
+        est.stats
+    );
+    assert_eq!(extra, 0, "false positives: {:?}", est.detections);
+}
+
+#[test]
+fn the_support_plane_hint_gives_the_same_answer() {
+    let truth = pose(-0.05, 0.05, 200.0);
+    let pts = scene_with(&[(cap_mesh(), truth)]);
+    let plane = SupportPlane {
+        point: Point3::origin(),
+        normal: Vector3::z_axis(),
+    };
+    let est = locate(
+        model(),
+        &pts,
+        Point3::from(EYE),
+        Some(&plane),
+        &LocateParams::default(),
+    );
+    let (errs, extra) = score(&est, &[truth]);
+    assert!(
+        errs[0] < 0.1 && extra == 0,
+        "ADD/D {errs:?}, {} extra",
+        extra
+    );
+}
+
+#[test]
+fn an_empty_table_gives_no_detections() {
+    let pts = scene_with(&[]);
+    let est = locate(
+        model(),
+        &pts,
+        Point3::from(EYE),
+        None,
+        &LocateParams::default(),
+    );
+    assert!(est.detections.is_empty(), "{:?}", est.detections);
+    assert!(est.stats.planes_removed >= 1);
+}
+
+#[test]
+fn a_plain_cylinder_alone_gives_no_detections() {
+    let pts = scene_with(&[(plain_cylinder_mesh(), pose(0.0, 0.0, 0.0))]);
+    let est = locate(
+        model(),
+        &pts,
+        Point3::from(EYE),
+        None,
+        &LocateParams::default(),
+    );
+    assert!(
+        est.detections.is_empty(),
+        "{:?} stats {:?}",
+        est.detections,
+        est.stats
+    );
+}
+
+#[test]
+fn no_points_and_non_finite_points_give_nothing() {
+    let est = locate(
+        model(),
+        &[],
+        Point3::from(EYE),
+        None,
+        &LocateParams::default(),
+    );
+    assert!(est.detections.is_empty());
+    let pts = vec![[f32::NAN, 0.0, 0.0]; 100];
+    let est = locate(
+        model(),
+        &pts,
+        Point3::from(EYE),
+        None,
+        &LocateParams::default(),
+    );
+    assert!(est.detections.is_empty());
+}

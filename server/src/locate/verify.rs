@@ -1,0 +1,278 @@
+//! Verification (POSE_ESTIMATION.md stage 6) against a min-range map
+//! projected from the cloud: each visible model point is an inlier, a
+//! free-space violation (the camera saw through where the model would be),
+//! or occluded.
+
+use nalgebra::{Isometry3, Matrix3, Point3, Vector3};
+
+use super::PreparedModel;
+
+/// A pinhole min-range image of the cloud around the sensor.
+pub(crate) struct DepthMap {
+    origin: [f32; 3],
+    /// Rows: camera x, y, z (optical axis) in world coordinates.
+    rot: [[f32; 3]; 3],
+    f: f32,
+    u0: f32,
+    v0: f32,
+    w: usize,
+    h: usize,
+    range: Vec<f32>,
+}
+
+const MAX_PIXELS: usize = 4_000_000;
+
+impl DepthMap {
+    pub(crate) fn build(points: &[[f32; 3]], sensor: Point3<f32>, pixel_angle: f32) -> Self {
+        let o = [sensor.x, sensor.y, sensor.z];
+        // Optical axis: mean viewing direction of a subsample.
+        let stride = (points.len() / 4096).max(1);
+        let mut axis = Vector3::<f64>::zeros();
+        for p in points.iter().step_by(stride) {
+            let d = Vector3::new(
+                (p[0] - o[0]) as f64,
+                (p[1] - o[1]) as f64,
+                (p[2] - o[2]) as f64,
+            );
+            let n = d.norm();
+            if n > 1e-9 && n.is_finite() {
+                axis += d / n;
+            }
+        }
+        let z = if axis.norm() > 1e-9 {
+            axis.normalize().cast::<f32>()
+        } else {
+            Vector3::z()
+        };
+        let x = z
+            .cross(&if z.x.abs() < 0.9 {
+                Vector3::x()
+            } else {
+                Vector3::y()
+            })
+            .normalize();
+        let y = z.cross(&x);
+        let rot: [[f32; 3]; 3] = [x.into(), y.into(), z.into()];
+        let project = |p: &[f32; 3]| -> Option<(f32, f32, f32)> {
+            let d = [p[0] - o[0], p[1] - o[1], p[2] - o[2]];
+            let cz = rot[2][0] * d[0] + rot[2][1] * d[1] + rot[2][2] * d[2];
+            if cz.is_nan() || cz <= 1e-3 {
+                return None;
+            }
+            let cx = rot[0][0] * d[0] + rot[0][1] * d[1] + rot[0][2] * d[2];
+            let cy = rot[1][0] * d[0] + rot[1][1] * d[1] + rot[1][2] * d[2];
+            let r = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+            Some((cx / cz, cy / cz, r))
+        };
+        let (mut umin, mut umax, mut vmin, mut vmax) = (
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+        );
+        for p in points {
+            if let Some((u, v, _)) = project(p)
+                && u.is_finite()
+                && v.is_finite()
+            {
+                umin = umin.min(u);
+                umax = umax.max(u);
+                vmin = vmin.min(v);
+                vmax = vmax.max(v);
+            }
+        }
+        if !umin.is_finite() {
+            return Self {
+                origin: o,
+                rot,
+                f: 1.0,
+                u0: 0.0,
+                v0: 0.0,
+                w: 0,
+                h: 0,
+                range: Vec::new(),
+            };
+        }
+        // Widen by a margin so model points just outside the cloud project.
+        let margin = 0.05 * ((umax - umin).max(vmax - vmin)).max(0.05);
+        umin -= margin;
+        vmin -= margin;
+        umax += margin;
+        vmax += margin;
+        let mut pix = pixel_angle.max(1e-5);
+        while ((umax - umin) / pix) as usize * ((vmax - vmin) / pix) as usize > MAX_PIXELS {
+            pix *= 1.25;
+        }
+        let f = 1.0 / pix;
+        let w = ((umax - umin) * f) as usize + 1;
+        let h = ((vmax - vmin) * f) as usize + 1;
+        let mut range = vec![f32::INFINITY; w * h];
+        for p in points {
+            if let Some((u, v, r)) = project(p) {
+                let (x, y) = ((u - umin) * f, (v - vmin) * f);
+                if x >= 0.0 && y >= 0.0 && (x as usize) < w && (y as usize) < h {
+                    let cell = &mut range[y as usize * w + x as usize];
+                    if r < *cell {
+                        *cell = r;
+                    }
+                }
+            }
+        }
+        Self {
+            origin: o,
+            rot,
+            f,
+            u0: umin,
+            v0: vmin,
+            w,
+            h,
+            range,
+        }
+    }
+
+    /// (observed range along the ray through q, range of q). The pixel's own
+    /// value, or the nearest of the 3×3 around it when it is empty.
+    #[inline]
+    pub(crate) fn lookup(&self, q: &[f32; 3]) -> Option<(f32, f32)> {
+        let o = self.origin;
+        let d = [q[0] - o[0], q[1] - o[1], q[2] - o[2]];
+        let r = &self.rot;
+        let cz = r[2][0] * d[0] + r[2][1] * d[1] + r[2][2] * d[2];
+        if cz <= 1e-3 {
+            return None;
+        }
+        let cx = r[0][0] * d[0] + r[0][1] * d[1] + r[0][2] * d[2];
+        let cy = r[1][0] * d[0] + r[1][1] * d[1] + r[1][2] * d[2];
+        let x = (cx / cz - self.u0) * self.f;
+        let y = (cy / cz - self.v0) * self.f;
+        if !(x >= 0.0 && y >= 0.0) || x as usize >= self.w || y as usize >= self.h {
+            return None;
+        }
+        let (x, y) = (x as usize, y as usize);
+        let range = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+        let own = self.range[y * self.w + x];
+        if own.is_finite() {
+            return Some((own, range));
+        }
+        let mut best = f32::INFINITY;
+        let mut best_diff = f32::INFINITY;
+        for yy in y.saturating_sub(1)..(y + 2).min(self.h) {
+            for xx in x.saturating_sub(1)..(x + 2).min(self.w) {
+                let v = self.range[yy * self.w + xx];
+                if v.is_finite() && (v - range).abs() < best_diff {
+                    best_diff = (v - range).abs();
+                    best = v;
+                }
+            }
+        }
+        best.is_finite().then_some((best, range))
+    }
+}
+
+/// Classification thresholds, metres.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Tolerances {
+    pub(crate) inlier: f32,
+    pub(crate) free_space: f32,
+}
+
+/// Counts over visible model points.
+#[derive(Clone, Copy, Debug, Default)]
+pub(crate) struct Tally {
+    pub(crate) visible: u32,
+    pub(crate) inliers: u32,
+    pub(crate) violations: u32,
+    pub(crate) occluded: u32,
+    pub(crate) unknown: u32,
+}
+
+impl Tally {
+    /// Visible points the camera could have seen (not occluded, not unknown).
+    pub(crate) fn seen(&self) -> u32 {
+        self.visible - self.occluded - self.unknown
+    }
+}
+
+/// The world-frame view of a pose: the object-frame direction to the sensor,
+/// the rotation and translation as f32.
+pub(crate) struct PoseView {
+    pub(crate) rot: Matrix3<f32>,
+    pub(crate) trans: Vector3<f32>,
+    pub(crate) view: usize,
+    pub(crate) dir_obj: [f32; 3],
+}
+
+impl PoseView {
+    pub(crate) fn new(model: &PreparedModel, pose: &Isometry3<f64>, sensor: &Point3<f32>) -> Self {
+        let pose = pose.cast::<f32>();
+        let rot = *pose.rotation.to_rotation_matrix().matrix();
+        let trans = pose.translation.vector;
+        let c = pose * Point3::from(model.centroid);
+        let d = rot.transpose() * (sensor - c);
+        let d = d.normalize();
+        let dir_obj: [f32; 3] = d.into();
+        Self {
+            rot,
+            trans,
+            view: model.nearest_view(&dir_obj),
+            dir_obj,
+        }
+    }
+
+    #[inline]
+    pub(crate) fn world(&self, p: &[f32; 3]) -> [f32; 3] {
+        let q = self.rot * Vector3::from(*p) + self.trans;
+        [q.x, q.y, q.z]
+    }
+
+    /// Whether fine point i is visible and faces the sensor at more than
+    /// `min_cos` (object-frame approximation of the view ray).
+    #[inline]
+    pub(crate) fn sees(&self, model: &PreparedModel, i: usize, min_cos: f32) -> bool {
+        model.visible(self.view, i) && super::util::dot(&model.fine_nrm[i], &self.dir_obj) > min_cos
+    }
+}
+
+/// Classifies the fine points `indices` (or all, when `None`) at a pose.
+pub(crate) fn tally(
+    model: &PreparedModel,
+    pv: &PoseView,
+    depth: &DepthMap,
+    tol: &Tolerances,
+    indices: Option<&[u32]>,
+    stride: usize,
+) -> Tally {
+    let mut t = Tally::default();
+    let mut visit = |i: usize| {
+        if !pv.sees(model, i, 0.2) {
+            return;
+        }
+        t.visible += 1;
+        let q = pv.world(&model.fine_pts[i]);
+        match depth.lookup(&q) {
+            None => t.unknown += 1,
+            Some((obs, r)) => {
+                let delta = obs - r;
+                if delta.abs() < tol.inlier {
+                    t.inliers += 1;
+                } else if delta > tol.free_space {
+                    t.violations += 1;
+                } else if delta < -tol.inlier {
+                    t.occluded += 1;
+                } else {
+                    t.unknown += 1;
+                }
+            }
+        }
+    };
+    match indices {
+        Some(idx) => idx
+            .iter()
+            .step_by(stride.max(1))
+            .for_each(|&i| visit(i as usize)),
+        None => (0..model.fine_pts.len())
+            .step_by(stride.max(1))
+            .for_each(visit),
+    }
+    t
+}

@@ -1,0 +1,81 @@
+//! Yaw search (POSE_ESTIMATION.md stage 5): with axis and centre known, sweep
+//! the rotation about the symmetry axis and score each yaw by the visible
+//! distinctive points: +1 supported, −1 in free space.
+
+use nalgebra::{Isometry3, Point3, Translation3, Unit, UnitQuaternion, Vector3};
+
+use super::PreparedModel;
+use super::verify::{DepthMap, PoseView, Tolerances, tally};
+
+/// The pose rotated by `angle` about the model's symmetry axis (object
+/// frame): world_from_object · T(c) · R(a, angle) · T(−c).
+pub(crate) fn about_axis(
+    model: &PreparedModel,
+    pose: &Isometry3<f64>,
+    angle: f64,
+) -> Isometry3<f64> {
+    let Some(sym) = &model.symmetry else {
+        return *pose;
+    };
+    let c = Vector3::from(sym.point).cast::<f64>();
+    let a = Unit::new_normalize(Vector3::from(sym.axis).cast::<f64>());
+    let r = UnitQuaternion::from_axis_angle(&a, angle);
+    pose * (Translation3::from(c) * r * Translation3::from(-c))
+}
+
+/// Outcome of a sweep.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct YawResult {
+    pub(crate) pose: Isometry3<f64>,
+    /// Distinctive points the camera could see at the best yaw.
+    pub(crate) seen: u32,
+}
+
+fn score(
+    model: &PreparedModel,
+    pose: &Isometry3<f64>,
+    sensor: &Point3<f32>,
+    depth: &DepthMap,
+    tol: &Tolerances,
+) -> (i32, u32, u32) {
+    let pv = PoseView::new(model, pose, sensor);
+    let t = tally(model, &pv, depth, tol, Some(&model.distinctive), 1);
+    (t.inliers as i32 - t.violations as i32, t.seen(), t.inliers)
+}
+
+/// Coarse sweep in `coarse_deg` steps, then `fine_deg` steps around the best.
+pub(crate) fn sweep(
+    model: &PreparedModel,
+    pose: &Isometry3<f64>,
+    sensor: &Point3<f32>,
+    depth: &DepthMap,
+    tol: &Tolerances,
+    coarse_deg: f64,
+    fine_deg: f64,
+) -> YawResult {
+    let mut best = (i32::MIN, 0.0f64, 0u32, 0u32);
+    let n = (360.0 / coarse_deg).round().max(1.0) as usize;
+    for k in 0..n {
+        let a = (k as f64 * coarse_deg).to_radians();
+        let (s, seen, sup) = score(model, &about_axis(model, pose, a), sensor, depth, tol);
+        if s > best.0 {
+            best = (s, a, seen, sup);
+        }
+    }
+    let centre = best.1;
+    let m = (coarse_deg / fine_deg).ceil() as i32;
+    for k in -m..=m {
+        if k == 0 {
+            continue;
+        }
+        let a = centre + (k as f64 * fine_deg).to_radians();
+        let (s, seen, sup) = score(model, &about_axis(model, pose, a), sensor, depth, tol);
+        if s > best.0 {
+            best = (s, a, seen, sup);
+        }
+    }
+    YawResult {
+        pose: about_axis(model, pose, best.1),
+        seen: best.2,
+    }
+}
