@@ -129,6 +129,16 @@ pub struct LocateStats {
     pub hypotheses: usize,
     pub clusters: usize,
     pub refined: usize,
+    /// Refined hypotheses rejected by: too few ICP pairs, the quick check
+    /// after coarse ICP, too little of the model seen, the verification
+    /// thresholds, unsupported distinctive points.
+    pub rejected: [usize; 5],
+    /// Stage times, milliseconds: voxels + normals, planes + blobs, voting,
+    /// clustering.
+    pub voxel_ms: f64,
+    pub plane_ms: f64,
+    pub vote_ms: f64,
+    pub cluster_ms: f64,
 }
 
 /// Finds every instance of `model` in world-frame points seen from
@@ -156,6 +166,8 @@ pub fn locate(
         voxels: scene.pts.len(),
         planes_removed: scene.planes_removed,
         blobs: scene.blobs.len(),
+        voxel_ms: scene.voxel_ms,
+        plane_ms: ms(t0) - scene.voxel_ms,
         ..LocateStats::default()
     };
     if scene.blobs.is_empty() {
@@ -167,6 +179,7 @@ pub fn locate(
     }
 
     // Voting.
+    let t_vote = Instant::now();
     let grid = CoarseGrid::new(&scene, d);
     let blob_voxels: usize = scene.blobs.iter().map(Vec::len).sum();
     let stride = if blob_voxels < params.dense_below_voxels {
@@ -214,6 +227,8 @@ pub fn locate(
             },
         )
         .collect();
+    stats.vote_ms = ms(t_vote);
+    let t_cluster = Instant::now();
     let mut per_blob: Vec<Vec<Hypothesis>> = vec![Vec::new(); scene.blobs.len()];
     for (out, n, v) in &peaks {
         let v = *v as usize;
@@ -241,6 +256,7 @@ pub fn locate(
         })
         .collect();
     stats.clusters = clusters.iter().map(Vec::len).sum();
+    stats.cluster_ms = ms(t_cluster);
     let estimate_ms = ms(t0);
 
     // Refinement and verification.
@@ -259,11 +275,11 @@ pub fn locate(
             free_space: params.free_space_tolerance,
         },
     };
-    let refined: Vec<(Vec<Detection>, usize)> = clusters
+    let refined: Vec<(Vec<Detection>, [usize; 5])> = clusters
         .par_iter()
         .map(|cl| {
             let mut found: Vec<Detection> = Vec::new();
-            let mut tried = 0;
+            let mut rejected = [0usize; 5];
             for c in cl {
                 if found
                     .iter()
@@ -271,15 +287,21 @@ pub fn locate(
                 {
                     continue;
                 }
-                tried += 1;
-                if let Some(det) = ctx.refine(c) {
-                    found.push(det);
+                match ctx.refine(c) {
+                    Ok(det) => found.push(det),
+                    Err(r) => rejected[r as usize] += 1,
                 }
             }
-            (found, tried)
+            (found, rejected)
         })
         .collect();
-    stats.refined = refined.iter().map(|r| r.1).sum();
+    for (_, r) in &refined {
+        for (total, n) in stats.rejected.iter_mut().zip(r) {
+            *total += n;
+        }
+    }
+    stats.refined =
+        stats.rejected.iter().sum::<usize>() + refined.iter().map(|r| r.0.len()).sum::<usize>();
     let mut all: Vec<Detection> = refined.into_iter().flat_map(|r| r.0).collect();
     all.sort_by(|a, b| b.score.total_cmp(&a.score));
     let mut detections: Vec<Detection> = Vec::new();
@@ -339,11 +361,21 @@ struct Refiner<'a> {
     tol: Tolerances,
 }
 
+/// Why a hypothesis was rejected (indexes `LocateStats::rejected`).
+#[derive(Clone, Copy, Debug)]
+enum Reject {
+    Icp,
+    Quick,
+    Seen,
+    Verify,
+    Distinctive,
+}
+
 /// Distinctive points that must be seen for the yaw to count as observed.
 const MIN_DISTINCTIVE_SEEN: u32 = 8;
 
 impl Refiner<'_> {
-    fn refine(&self, c: &Cluster) -> Option<Detection> {
+    fn refine(&self, c: &Cluster) -> Result<Detection, Reject> {
         let m = self.model;
         let cos45 = std::f32::consts::FRAC_1_SQRT_2;
         let mut pose = c.pose;
@@ -359,7 +391,7 @@ impl Refiner<'_> {
             cos45,
         );
         if pairs < 12 {
-            return None;
+            return Err(Reject::Icp);
         }
         // A cheap early rejection before the yaw sweep.
         let quick = tally(
@@ -371,7 +403,7 @@ impl Refiner<'_> {
             4,
         );
         if quick.seen() < 10 || (quick.inliers as f64) < 0.3 * quick.seen() as f64 {
-            return None;
+            return Err(Reject::Quick);
         }
         let mut yaw_observable = m.symmetry.is_none();
         if m.symmetry.is_some() && !m.distinctive.is_empty() {
@@ -394,26 +426,29 @@ impl Refiner<'_> {
         let t = tally(m, &pv, self.depth, &self.tol, None, 1);
         let seen = t.seen() as f64;
         if seen < 20.0 || seen < 0.25 * t.visible as f64 {
-            return None;
+            return Err(Reject::Seen);
         }
         let coverage = t.inliers as f64 / seen;
         let inlier_ratio = t.inliers as f64 / (t.inliers + t.violations).max(1) as f64;
         let violation_ratio = t.violations as f64 / seen;
+        tracing::trace!(
+            centre = ?c.centre, ?t, coverage, inlier_ratio, violation_ratio, "verified hypothesis"
+        );
         if coverage < self.params.min_coverage
             || inlier_ratio < self.params.min_inlier_ratio
             || violation_ratio > self.params.max_violation_ratio
         {
-            return None;
+            return Err(Reject::Verify);
         }
         if !m.distinctive.is_empty() {
             let b = tally(m, &pv, self.depth, &self.tol, Some(&m.distinctive), 1);
             if b.seen() >= MIN_DISTINCTIVE_SEEN
                 && (b.inliers as f64) < self.params.min_distinctive_support * b.seen() as f64
             {
-                return None;
+                return Err(Reject::Distinctive);
             }
         }
-        Some(Detection {
+        Ok(Detection {
             world_from_object: pose,
             score: coverage,
             yaw_observable,

@@ -15,6 +15,9 @@ use nalgebra::{Point3, Vector3};
 pub(crate) const ALPHA_BINS: usize = 30;
 const ALPHA_BIN: f32 = std::f32::consts::TAU / ALPHA_BINS as f32;
 const LUT_SIZE: usize = 1024;
+/// A model feature within this fraction of a bin edge also goes into the
+/// neighbouring bin.
+const SPREAD: f32 = 0.0;
 
 /// Maps a pair feature to a dense key in `0..n_keys()`.
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -103,9 +106,9 @@ impl Quantizer {
         let axis = |pos: f32, n: u32| -> ([u32; 2], usize) {
             let b = (pos as u32).min(n - 1);
             let frac = pos - b as f32;
-            if frac < 0.25 && b > 0 {
+            if frac < SPREAD && b > 0 {
                 ([b, b - 1], 2)
-            } else if frac > 0.75 && b + 1 < n {
+            } else if frac > 1.0 - SPREAD && b + 1 < n {
                 ([b, b + 1], 2)
             } else {
                 ([b, b], 1)
@@ -132,6 +135,17 @@ impl Quantizer {
     }
 }
 
+/// The bin of an angle in (−π, π] over [0, 2π).
+#[inline]
+pub(crate) fn alpha_bin(a: f32) -> u32 {
+    let a = if a < 0.0 {
+        a + std::f32::consts::TAU
+    } else {
+        a
+    };
+    ((a * (1.0 / ALPHA_BIN)) as u32).min(ALPHA_BINS as u32 - 1)
+}
+
 /// The feature of an oriented pair: (‖d‖, cos∠(n₁,d), cos∠(n₂,d), cos∠(n₁,n₂)).
 #[inline]
 pub(crate) fn feature(p1: &[f32; 3], n1: &[f32; 3], p2: &[f32; 3], n2: &[f32; 3]) -> [f32; 4] {
@@ -155,8 +169,8 @@ pub(crate) fn alpha(p1: &[f32; 3], n1: &[f32; 3], p2: &[f32; 3]) -> f32 {
 pub(crate) struct PpfTable {
     pub(crate) quant: Quantizer,
     offsets: Vec<u32>,
-    entry_ref: Vec<u16>,
-    entry_alpha: Vec<f32>,
+    /// (model reference × ALPHA_BINS) << 5 | α_m bin.
+    entries: Vec<u32>,
 }
 
 impl PpfTable {
@@ -168,7 +182,7 @@ impl PpfTable {
         nrm: &[[f32; 3]],
         quant: Quantizer,
     ) -> Self {
-        let mut raw: Vec<(u32, u16, f32)> = Vec::new();
+        let mut raw: Vec<(u32, u32)> = Vec::new();
         let mut keys = Vec::with_capacity(16);
         for (r, (pr, nr)) in refs.iter().zip(ref_nrm).enumerate() {
             let t = frame_to_x(&Point3::from(*pr), &Vector3::from(*nr));
@@ -179,46 +193,44 @@ impl PpfTable {
                     continue;
                 }
                 let w = t * Point3::from(*pi);
-                let a = w.z.atan2(w.y);
+                let abin = alpha_bin(w.z.atan2(w.y));
+                let e = ((r * ALPHA_BINS) as u32) << 5 | abin;
                 for &k in &keys {
-                    raw.push((k, r as u16, a));
+                    raw.push((k, e));
                 }
             }
         }
         let n_keys = quant.n_keys();
         let mut offsets = vec![0u32; n_keys + 1];
-        for &(k, _, _) in &raw {
+        for &(k, _) in &raw {
             offsets[k as usize + 1] += 1;
         }
         for i in 0..n_keys {
             offsets[i + 1] += offsets[i];
         }
         let mut fill = offsets.clone();
-        let mut entry_ref = vec![0u16; raw.len()];
-        let mut entry_alpha = vec![0f32; raw.len()];
-        for &(k, r, a) in &raw {
+        let mut entries = vec![0u32; raw.len()];
+        for &(k, e) in &raw {
             let slot = fill[k as usize] as usize;
-            entry_ref[slot] = r;
-            entry_alpha[slot] = a;
+            entries[slot] = e;
             fill[k as usize] += 1;
         }
         Self {
             quant,
             offsets,
-            entry_ref,
-            entry_alpha,
+            entries,
         }
     }
 
     pub(crate) fn entries(&self) -> usize {
-        self.entry_ref.len()
+        self.entries.len()
     }
 
     #[inline]
-    fn bucket(&self, key: u32) -> (&[u16], &[f32]) {
+    fn bucket(&self, key: u32) -> &[u32] {
         let a = self.offsets[key as usize] as usize;
         let b = self.offsets[key as usize + 1] as usize;
-        (&self.entry_ref[a..b], &self.entry_alpha[a..b])
+        &self.entries[a..b]
     }
 }
 
@@ -227,6 +239,9 @@ pub(crate) struct VoteScratch {
     acc: Vec<u16>,
     flags: Vec<u32>,
     touched: Vec<u32>,
+    /// Scene pairs looked up and votes cast, for statistics.
+    pub(crate) pairs: u64,
+    pub(crate) votes: u64,
 }
 
 impl VoteScratch {
@@ -235,6 +250,8 @@ impl VoteScratch {
             acc: vec![0; n_model_refs * ALPHA_BINS],
             flags: vec![0; table.quant.n_keys()],
             touched: Vec::with_capacity(4096),
+            pairs: 0,
+            votes: 0,
         }
     }
 }
@@ -288,7 +305,6 @@ pub(crate) fn vote(
 ) -> usize {
     let q = &table.quant;
     scratch.acc.fill(0);
-    let inv_bin = 1.0 / ALPHA_BIN;
     for range in ranges {
         for j in range.clone() {
             if labels[j] != label {
@@ -310,11 +326,7 @@ pub(crate) fn vote(
             ) else {
                 continue;
             };
-            let mut a_s = dot(&sref.row_z, &d).atan2(dot(&sref.row_y, &d));
-            if a_s < 0.0 {
-                a_s += std::f32::consts::TAU;
-            }
-            let sbin = ((a_s * inv_bin) as u32).min(ALPHA_BINS as u32 - 1);
+            let sbin = alpha_bin(dot(&sref.row_z, &d).atan2(dot(&sref.row_y, &d)));
             let flag = &mut scratch.flags[key as usize];
             let bit = 1u32 << sbin;
             if *flag & bit != 0 {
@@ -324,14 +336,17 @@ pub(crate) fn vote(
                 scratch.touched.push(key);
             }
             *flag |= bit;
-            let (refs, alphas) = table.bucket(key);
-            for (&r, &a_m) in refs.iter().zip(alphas) {
-                let mut a = a_s - a_m;
-                if a < 0.0 {
-                    a += std::f32::consts::TAU;
+            let bucket = table.bucket(key);
+            scratch.pairs += 1;
+            scratch.votes += bucket.len() as u64;
+            // α = α_s − α_m, in bins: (sbin − abin) mod ALPHA_BINS.
+            let shifted = sbin + ALPHA_BINS as u32;
+            for &e in bucket {
+                let mut b = shifted - (e & 31);
+                if b >= ALPHA_BINS as u32 {
+                    b -= ALPHA_BINS as u32;
                 }
-                let bin = ((a * inv_bin) as usize).min(ALPHA_BINS - 1);
-                let cell = &mut scratch.acc[r as usize * ALPHA_BINS + bin];
+                let cell = &mut scratch.acc[((e >> 5) + b) as usize];
                 *cell = cell.saturating_add(1);
             }
         }
@@ -387,7 +402,8 @@ fn peaks(acc: &[u16], ratio: f32, out: &mut [Peak; 3]) -> usize {
         let off = (hi - lo) / (lo + c + hi);
         out[k] = Peak {
             model_ref: r as u16,
-            alpha: (b as f32 + 0.5 + off) * ALPHA_BIN,
+            // Bins of α_s and α_m both truncate, so bin k centres on k·w.
+            alpha: (b as f32 + off) * ALPHA_BIN,
             votes: s as f32,
         };
         k += 1;

@@ -6,10 +6,15 @@ use nalgebra::{Matrix3, Point3, Vector3};
 use rayon::prelude::*;
 
 use super::SupportPlane;
-use super::util::{KeyIndex, SplitMix64, cell_of, dot, norm2, sorted_eigen, sub, voxel_key};
+use super::util::{
+    KeyIndex, SplitMix64, cell_of, dot, norm2, smallest_eigenvector, sorted_eigen, sub, voxel_key,
+};
 
 /// Voxel of a block with fewer points than this gets no normal.
 const MIN_BLOCK_POINTS: u32 = 5;
+/// Plane hypotheses per RANSAC round, each scored on a probe of voxels.
+const RANSAC_HYPOTHESES: usize = 128;
+const RANSAC_PROBE: usize = 2000;
 
 /// A voxelised scene.
 pub(crate) struct Scene {
@@ -24,6 +29,7 @@ pub(crate) struct Scene {
     pub(crate) blob: Vec<u32>,
     pub(crate) blobs: Vec<Vec<u32>>,
     pub(crate) planes_removed: usize,
+    pub(crate) voxel_ms: f64,
 }
 
 pub(crate) const NO_BLOB: u32 = u32::MAX;
@@ -53,6 +59,7 @@ impl Scene {
         hint: Option<&SupportPlane>,
         p: &SceneParams,
     ) -> Self {
+        let t0 = std::time::Instant::now();
         let inv_step = 1.0 / p.step;
         let mut keyed: Vec<(u64, u32)> = points
             .par_iter()
@@ -140,8 +147,9 @@ impl Scene {
                     let d = m.mean - mean;
                     cov += m.scatter + d * d.transpose() * m.n as f64;
                 }
-                let (_, vecs) = sorted_eigen(&cov);
-                let mut n = vecs.column(0).into_owned();
+                let Some(mut n) = smallest_eigenvector(&cov) else {
+                    return (p, [0.0; 3]);
+                };
                 if n.dot(&(origin - own)) < 0.0 {
                     n = -n;
                 }
@@ -157,6 +165,7 @@ impl Scene {
             blob: vec![NO_BLOB; n_vox],
             blobs: Vec::new(),
             planes_removed: 0,
+            voxel_ms: t0.elapsed().as_secs_f64() * 1e3,
         };
         let mut active: Vec<bool> = scene.nrm.iter().map(|n| norm2(n) > 0.5).collect();
         scene.planes_removed = scene.remove_planes(&mut active, hint, p);
@@ -205,21 +214,24 @@ impl Scene {
             if cand.len() < p.plane_min_patch {
                 break;
             }
-            let probe: Vec<u32> = (0..cand.len().min(3000))
+            let probe: Vec<u32> = (0..cand.len().min(RANSAC_PROBE))
                 .map(|_| cand[rng.below(cand.len())])
                 .collect();
-            let mut best = (0usize, [0f32; 3], [0f32; 3]);
-            for _ in 0..200 {
-                let s = cand[rng.below(cand.len())] as usize;
-                let (point, normal) = (self.pts[s], self.nrm[s]);
-                let count = probe
-                    .iter()
-                    .filter(|&&v| self.plane_inlier(v as usize, &point, &normal, p))
-                    .count();
-                if count > best.0 {
-                    best = (count, point, normal);
-                }
-            }
+            let seeds: Vec<usize> = (0..RANSAC_HYPOTHESES)
+                .map(|_| cand[rng.below(cand.len())] as usize)
+                .collect();
+            let best = seeds
+                .par_iter()
+                .map(|&s| {
+                    let (point, normal) = (self.pts[s], self.nrm[s]);
+                    let count = probe
+                        .iter()
+                        .filter(|&&v| self.plane_inlier(v as usize, &point, &normal, p))
+                        .count();
+                    (count, point, normal)
+                })
+                .max_by_key(|b| b.0)
+                .unwrap_or((0, [0.0; 3], [0.0; 3]));
             if best.0 == 0 {
                 break;
             }

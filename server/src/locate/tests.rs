@@ -208,6 +208,15 @@ fn score(est: &Estimate, truths: &[Isometry3<f32>]) -> (Vec<f64>, usize) {
 #[test]
 fn model_finds_its_symmetry_axis_and_boss() {
     let m = model();
+    eprintln!(
+        "model: D {} fine {} vote {} refs {} entries {} distinctive {}",
+        m.diameter(),
+        m.surface_points(),
+        m.voting_points(),
+        m.reference_points(),
+        m.table_entries(),
+        m.distinctive_points()
+    );
     assert!(
         (m.diameter() - 0.0965).abs() < 0.005,
         "diameter {}",
@@ -277,6 +286,14 @@ fn single_cap_is_located_with_its_yaw() {
         &LocateParams::default(),
     );
     let (errs, extra) = score(&est, &[truth]);
+    eprintln!(
+        "dets {:?}\nADD/D {errs:?} {} pts stats {:?} {:.1}+{:.1} ms",
+        est.detections,
+        pts.len(),
+        est.stats,
+        est.estimate_ms,
+        est.refine_ms
+    );
     assert!(
         errs[0] < 0.1,
         "ADD/D {errs:?} stats {:?} dets {:?}",
@@ -305,6 +322,13 @@ fn several_caps_side_by_side_are_all_found() {
         &LocateParams::default(),
     );
     let (errs, extra) = score(&est, &truths);
+    eprintln!(
+        "ADD/D {errs:?} {} pts stats {:?} {:.1}+{:.1} ms",
+        pts.len(),
+        est.stats,
+        est.estimate_ms,
+        est.refine_ms
+    );
     assert!(
         errs.iter().all(|e| *e < 0.1),
         "ADD/D {errs:?} stats {:?}",
@@ -329,6 +353,7 @@ fn the_support_plane_hint_gives_the_same_answer() {
         &LocateParams::default(),
     );
     let (errs, extra) = score(&est, &[truth]);
+    eprintln!("hint ADD/D {errs:?} stats {:?}", est.stats);
     assert!(
         errs[0] < 0.1 && extra == 0,
         "ADD/D {errs:?}, {} extra",
@@ -387,4 +412,46 @@ fn no_points_and_non_finite_points_give_nothing() {
         &LocateParams::default(),
     );
     assert!(est.detections.is_empty());
+}
+
+#[test]
+#[ignore = "timing probe, run by hand"]
+fn timing_probe() {
+    let truths = [
+        pose(-0.105, 0.0, 10.0),
+        pose(0.0, 0.0, 150.0),
+        pose(0.102, 0.01, 275.0),
+        pose(0.0, 0.13, 200.0),
+    ];
+    let parts: Vec<(Mesh, Isometry3<f32>)> = truths.iter().map(|t| (cap_mesh(), *t)).collect();
+    let pts = scene_with(&parts);
+    let cpu = || -> f64 {
+        let stat = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
+        let f: Vec<&str> = stat
+            .rsplit(')')
+            .next()
+            .unwrap_or("")
+            .split_whitespace()
+            .collect();
+        (f[11].parse::<f64>().unwrap_or(0.0) + f[12].parse::<f64>().unwrap_or(0.0)) * 10.0
+    };
+    let n = 20;
+    let (c0, t0) = (cpu(), std::time::Instant::now());
+    let mut last = None;
+    for _ in 0..n {
+        last = Some(locate(
+            model(),
+            &pts,
+            Point3::from(EYE),
+            None,
+            &LocateParams::default(),
+        ));
+    }
+    let est = last.unwrap();
+    eprintln!(
+        "mean wall {:.1} ms, cpu {:.1} ms per call; last {:?}",
+        t0.elapsed().as_secs_f64() * 1e3 / n as f64,
+        (cpu() - c0) / n as f64,
+        est.stats
+    );
 }

@@ -149,6 +149,35 @@ pub(crate) fn sorted_eigen(c: &Matrix3<f64>) -> ([f64; 3], Matrix3<f64>) {
     (vals, vecs)
 }
 
+/// The unit eigenvector of the smallest eigenvalue of a symmetric 3×3
+/// (closed form: trigonometric eigenvalues, then the widest cross product of
+/// the rows of A − λI). `None` for a (near) zero or isotropic matrix.
+pub(crate) fn smallest_eigenvector(a: &Matrix3<f64>) -> Option<Vector3<f64>> {
+    let p1 = a[(0, 1)].powi(2) + a[(0, 2)].powi(2) + a[(1, 2)].powi(2);
+    let q = a.trace() / 3.0;
+    let p2 = (a[(0, 0)] - q).powi(2) + (a[(1, 1)] - q).powi(2) + (a[(2, 2)] - q).powi(2) + 2.0 * p1;
+    let p = (p2 / 6.0).sqrt();
+    if p.is_nan() || p <= 1e-12 * q.abs() || !p.is_finite() {
+        return None;
+    }
+    let b = (a - Matrix3::identity() * q) / p;
+    let r = (b.determinant() / 2.0).clamp(-1.0, 1.0);
+    let phi = r.acos() / 3.0;
+    let lambda = q + 2.0 * p * (phi + 2.0 * std::f64::consts::FRAC_PI_3).cos();
+    let m = a - Matrix3::identity() * lambda;
+    let (r0, r1, r2) = (
+        m.row(0).transpose(),
+        m.row(1).transpose(),
+        m.row(2).transpose(),
+    );
+    let c = [r0.cross(&r1), r0.cross(&r2), r1.cross(&r2)];
+    let best = c
+        .iter()
+        .max_by(|x, y| x.norm_squared().total_cmp(&y.norm_squared()))?;
+    let n2 = best.norm_squared();
+    (n2 > 0.0 && n2.is_finite()).then(|| best / n2.sqrt())
+}
+
 #[inline]
 pub(crate) fn sub(a: &[f32; 3], b: &[f32; 3]) -> [f32; 3] {
     [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
@@ -246,6 +275,18 @@ mod tests {
             let t = frame_to_x(&p, &n);
             assert!((t * p).coords.norm() < 1e-6);
             assert!((t * n - Vector3::x()).norm() < 1e-5);
+        }
+    }
+
+    #[test]
+    fn closed_form_eigenvector_matches_nalgebra() {
+        let mut rng = SplitMix64::new(3);
+        for _ in 0..200 {
+            let m = Matrix3::from_fn(|_, _| rng.next_f32() as f64 - 0.5);
+            let a = m * m.transpose() * 1e-5;
+            let (_, vecs) = sorted_eigen(&a);
+            let e = smallest_eigenvector(&a).unwrap();
+            assert!(e.dot(&vecs.column(0)).abs() > 0.999, "{a}");
         }
     }
 
