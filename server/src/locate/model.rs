@@ -156,15 +156,21 @@ impl PreparedModel {
                 limit: u16::MAX as usize,
             });
         }
-        let quant = Quantizer::new(step, diameter, params.angle_bins.max(3));
-        let table = PpfTable::build(&ref_pts, &ref_nrm, &vote_pts, &vote_nrm, quant);
-
         let mesh =
             TriMesh::new(vertices.to_vec(), tris).map_err(|e| ModelError::Mesh(e.to_string()))?;
         let views: Vec<[f32; 3]> = icosphere(params.view_subdivisions.min(4))
             .into_iter()
             .map(Into::into)
             .collect();
+        // Keep only pairs that some view sees together.
+        let ref_views = view_masks(&mesh, &views, &ref_pts, &ref_nrm, fine_step, diameter);
+        let vote_views = view_masks(&mesh, &views, &vote_pts, &vote_nrm, fine_step, diameter);
+        let vw = views.len().div_ceil(64);
+        let co_visible = |r: usize, i: usize| {
+            (0..vw).any(|w| ref_views[r * vw + w] & vote_views[i * vw + w] != 0)
+        };
+        let quant = Quantizer::new(step, diameter, params.angle_bins.max(3));
+        let table = PpfTable::build(&ref_pts, &ref_nrm, &vote_pts, &vote_nrm, quant, co_visible);
         let words = fine_pts.len().div_ceil(64);
         let visibility: Vec<u64> = views
             .par_iter()
@@ -776,6 +782,42 @@ fn symmetric_references(
         }
     }
     (out_p, out_n)
+}
+
+/// Per point, a bitset of the views that see it (`views.len()` bits,
+/// rounded up to words).
+fn view_masks(
+    mesh: &TriMesh,
+    views: &[[f32; 3]],
+    pts: &[[f32; 3]],
+    nrm: &[[f32; 3]],
+    fine_step: f32,
+    diameter: f32,
+) -> Vec<u64> {
+    let vw = views.len().div_ceil(64);
+    let per_view: Vec<Vec<u64>> = views
+        .par_iter()
+        .map(|v| {
+            view_bits(
+                mesh,
+                v,
+                pts,
+                nrm,
+                fine_step,
+                diameter,
+                pts.len().div_ceil(64),
+            )
+        })
+        .collect();
+    let mut out = vec![0u64; pts.len() * vw];
+    for (v, bits) in per_view.iter().enumerate() {
+        for i in 0..pts.len() {
+            if bits[i / 64] >> (i % 64) & 1 == 1 {
+                out[i * vw + v / 64] |= 1 << (v % 64);
+            }
+        }
+    }
+    out
 }
 
 /// Visibility bits of the fine points from direction `v` (orthographic).

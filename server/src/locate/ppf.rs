@@ -181,12 +181,16 @@ impl PpfTable {
         pts: &[[f32; 3]],
         nrm: &[[f32; 3]],
         quant: Quantizer,
+        keep: impl Fn(usize, usize) -> bool,
     ) -> Self {
         let mut raw: Vec<(u32, u32)> = Vec::new();
         let mut keys = Vec::with_capacity(16);
         for (r, (pr, nr)) in refs.iter().zip(ref_nrm).enumerate() {
             let t = frame_to_x(&Point3::from(*pr), &Vector3::from(*nr));
-            for (pi, ni) in pts.iter().zip(nrm) {
+            for (i, (pi, ni)) in pts.iter().zip(nrm).enumerate() {
+                if !keep(r, i) {
+                    continue;
+                }
                 let f = feature(pr, nr, pi, ni);
                 quant.spread_keys(f[0], f[1], f[2], f[3], &mut keys);
                 if keys.is_empty() {
