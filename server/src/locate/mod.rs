@@ -91,7 +91,7 @@ impl Default for LocateParams {
             free_space_tolerance: 0.005,
             plane_distance: 0.003,
             plane_angle: 15f32.to_radians(),
-            max_planes: 3,
+            max_planes: 6,
         }
     }
 }
@@ -160,6 +160,7 @@ pub fn locate(
         plane_min_patch: (std::f32::consts::FRAC_PI_2 * (d / model.step).powi(2)) as usize,
         max_planes: params.max_planes,
         min_blob: (model.vote_pts.len() / 20).max(8),
+        min_blob_spread: 0.1 * d,
     };
     let scene = Scene::build(scene_points_world, sensor_origin_world, support_plane, &sp);
     let mut stats = LocateStats {

@@ -50,6 +50,8 @@ pub(crate) struct SceneParams {
     pub(crate) plane_min_patch: usize,
     pub(crate) max_planes: usize,
     pub(crate) min_blob: usize,
+    /// Second principal standard deviation a blob needs, metres.
+    pub(crate) min_blob_spread: f32,
 }
 
 impl Scene {
@@ -169,7 +171,7 @@ impl Scene {
         };
         let mut active: Vec<bool> = scene.nrm.iter().map(|n| norm2(n) > 0.5).collect();
         scene.planes_removed = scene.remove_planes(&mut active, hint, p);
-        scene.label_blobs(&active, p.min_blob);
+        scene.label_blobs(&active, p.min_blob, p.min_blob_spread);
         scene
     }
 
@@ -317,14 +319,41 @@ impl Scene {
         (labels, sizes)
     }
 
-    fn label_blobs(&mut self, active: &[bool], min_blob: usize) {
+    /// Blobs of at least `min_blob` voxels whose second principal spread
+    /// is at least `min_spread` (drops rails, edges and wires that cannot
+    /// hold the model).
+    fn label_blobs(&mut self, active: &[bool], min_blob: usize, min_spread: f32) {
         let (labels, sizes) = self.components(active);
+        // Per component: Σp, Σppᵀ about the first voxel (f64).
+        let mut first = vec![u32::MAX; sizes.len()];
+        let mut sums = vec![(Vector3::<f64>::zeros(), Matrix3::<f64>::zeros()); sizes.len()];
+        for (v, &l) in labels.iter().enumerate() {
+            if l == NO_BLOB || (sizes[l as usize] as usize) < min_blob {
+                continue;
+            }
+            let l = l as usize;
+            if first[l] == u32::MAX {
+                first[l] = v as u32;
+            }
+            let o = Vector3::from(self.pts[first[l] as usize]).cast::<f64>();
+            let d = Vector3::from(self.pts[v]).cast::<f64>() - o;
+            sums[l].0 += d;
+            sums[l].1 += d * d.transpose();
+        }
         let mut remap = vec![NO_BLOB; sizes.len()];
         for (i, &s) in sizes.iter().enumerate() {
-            if s as usize >= min_blob {
-                remap[i] = self.blobs.len() as u32;
-                self.blobs.push(Vec::with_capacity(s as usize));
+            if (s as usize) < min_blob {
+                continue;
             }
+            let n = s as f64;
+            let m = sums[i].0 / n;
+            let cov = sums[i].1 / n - m * m.transpose();
+            let (vals, _) = sorted_eigen(&cov);
+            if vals[1].max(0.0).sqrt() < min_spread as f64 {
+                continue;
+            }
+            remap[i] = self.blobs.len() as u32;
+            self.blobs.push(Vec::with_capacity(s as usize));
         }
         for (v, &l) in labels.iter().enumerate() {
             if l != NO_BLOB && remap[l as usize] != NO_BLOB {
