@@ -18,6 +18,7 @@ pub(crate) struct Hypothesis {
 #[derive(Clone, Copy, Debug)]
 pub(crate) struct Cluster {
     pub(crate) pose: Isometry3<f64>,
+    pub(crate) votes: f32,
     pub(crate) centre: Point3<f32>,
 }
 
@@ -85,6 +86,7 @@ pub(crate) fn cluster(
             let pose = Translation3::from(shift) * c.pose;
             Cluster {
                 pose: pose.cast::<f64>(),
+                votes: c.votes,
                 centre: Point3::from(mean),
             }
         })

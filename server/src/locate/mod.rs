@@ -64,6 +64,9 @@ pub struct LocateParams {
     /// Accept: when enough distinctive points are seen, this fraction of
     /// them must be supported.
     pub min_distinctive_support: f64,
+    /// Accept: the inliers' smallest principal spread ÷ D (rejects a flat
+    /// face matched to a plane).
+    pub min_support_thickness: f32,
     /// |observed − model range| below this is an inlier.
     pub inlier_tolerance: f32,
     /// The model standing this far in front of the observed surface is a
@@ -87,6 +90,7 @@ impl Default for LocateParams {
             min_inlier_ratio: 0.85,
             max_violation_ratio: 0.08,
             min_distinctive_support: 0.5,
+            min_support_thickness: 0.07,
             inlier_tolerance: 0.003,
             free_space_tolerance: 0.005,
             plane_distance: 0.003,
@@ -131,8 +135,8 @@ pub struct LocateStats {
     pub refined: usize,
     /// Refined hypotheses rejected by: too few ICP pairs, the quick check
     /// after coarse ICP, too little of the model seen, the verification
-    /// thresholds, unsupported distinctive points.
-    pub rejected: [usize; 5],
+    /// thresholds, unsupported distinctive points, support in one plane.
+    pub rejected: [usize; 6],
     /// Stage times, milliseconds: voxels + normals, planes + blobs, voting,
     /// clustering.
     pub voxel_ms: f64,
@@ -276,12 +280,16 @@ pub fn locate(
             free_space: params.free_space_tolerance,
         },
     };
-    let refined: Vec<(Vec<Detection>, [usize; 5])> = clusters
+    let refined: Vec<(Vec<Detection>, [usize; 6])> = clusters
         .par_iter()
         .map(|cl| {
             let mut found: Vec<Detection> = Vec::new();
-            let mut rejected = [0usize; 5];
+            let mut rejected = [0usize; 6];
+            let best_votes = cl.first().map_or(0.0, |c| c.votes);
             for c in cl {
+                if c.votes < MIN_RELATIVE_VOTES * best_votes {
+                    break;
+                }
                 if found
                     .iter()
                     .any(|f| near(&f.world_from_object, &c.centre, model, 0.5 * d))
@@ -370,7 +378,12 @@ enum Reject {
     Seen,
     Verify,
     Distinctive,
+    Flat,
 }
+
+/// Clusters of a blob with fewer votes than this fraction of its best are
+/// not refined.
+const MIN_RELATIVE_VOTES: f32 = 0.25;
 
 /// Distinctive points that must be seen for the yaw to count as observed.
 const MIN_DISTINCTIVE_SEEN: u32 = 8;
@@ -403,7 +416,13 @@ impl Refiner<'_> {
             None,
             4,
         );
-        if quick.seen() < 10 || (quick.inliers as f64) < 0.3 * quick.seen() as f64 {
+        // The final criteria, relaxed: the yaw and fine ICP are still to come.
+        let seen = quick.seen().max(1) as f64;
+        if quick.seen() < 10
+            || (quick.inliers as f64) < 0.6 * self.params.min_coverage * seen
+            || (quick.violations as f64) > 3.0 * self.params.max_violation_ratio * seen
+            || quick.thickness() < 0.6 * (self.params.min_support_thickness * m.diameter) as f64
+        {
             return Err(Reject::Quick);
         }
         let mut yaw_observable = m.symmetry.is_none();
@@ -440,6 +459,11 @@ impl Refiner<'_> {
             || violation_ratio > self.params.max_violation_ratio
         {
             return Err(Reject::Verify);
+        }
+        // Support confined to one plane (a flat face lying on a table) does
+        // not fix a pose.
+        if t.thickness() < self.params.min_support_thickness as f64 * m.diameter as f64 {
+            return Err(Reject::Flat);
         }
         if !m.distinctive.is_empty() {
             let b = tally(m, &pv, self.depth, &self.tol, Some(&m.distinctive), 1);

@@ -24,6 +24,8 @@ pub(crate) struct Scene {
     /// Unit normals toward the sensor (zero when unknown).
     pub(crate) nrm: Vec<[f32; 3]>,
     pub(crate) cells: Vec<[i32; 3]>,
+    /// Voxel keys, ascending (x, then y, then z).
+    keys: Vec<u64>,
     pub(crate) index: KeyIndex,
     /// Blob of each voxel; `NO_BLOB` for plane, unknown normal or tiny blobs.
     pub(crate) blob: Vec<u32>,
@@ -116,46 +118,47 @@ impl Scene {
         }
         let cells: Vec<[i32; 3]> = moments.iter().map(|m| m.1).collect();
         let origin = sensor.coords.cast::<f64>();
-        let (pts, nrm): (Vec<[f32; 3]>, Vec<[f32; 3]>) = (0..n_vox)
+        let keys: Vec<u64> = starts[..n_vox].iter().map(|&s| keyed[s].0).collect();
+        let normal_of = |v: usize, nb: &[u32]| -> ([f32; 3], [f32; 3]) {
+            let mut total = 0u32;
+            let mut sum = Vector3::<f64>::zeros();
+            for &j in nb {
+                let m = &moments[j as usize].0;
+                total += m.n;
+                sum += m.mean * m.n as f64;
+            }
+            let own = moments[v].0.mean;
+            let p = [own.x as f32, own.y as f32, own.z as f32];
+            if total < MIN_BLOCK_POINTS {
+                return (p, [0.0; 3]);
+            }
+            let mean = sum / total as f64;
+            let mut cov = Matrix3::<f64>::zeros();
+            for &j in nb {
+                let m = &moments[j as usize].0;
+                let d = m.mean - mean;
+                cov += m.scatter + d * d.transpose() * m.n as f64;
+            }
+            let Some(mut n) = smallest_eigenvector(&cov) else {
+                return (p, [0.0; 3]);
+            };
+            if n.dot(&(origin - own)) < 0.0 {
+                n = -n;
+            }
+            (p, [n.x as f32, n.y as f32, n.z as f32])
+        };
+        let chunk = 4096;
+        let (pts, nrm): (Vec<[f32; 3]>, Vec<[f32; 3]>) = (0..n_vox.div_ceil(chunk))
             .into_par_iter()
-            .map(|v| {
-                let c = cells[v];
-                let mut nb = [0u32; 27];
-                let mut k = 0;
-                let mut total = 0u32;
-                let mut sum = Vector3::<f64>::zeros();
-                for dx in -1..=1 {
-                    for dy in -1..=1 {
-                        for dz in -1..=1 {
-                            if let Some(j) = index.get_cell([c[0] + dx, c[1] + dy, c[2] + dz]) {
-                                nb[k] = j;
-                                k += 1;
-                                let m = &moments[j as usize].0;
-                                total += m.n;
-                                sum += m.mean * m.n as f64;
-                            }
-                        }
-                    }
+            .flat_map_iter(|c| {
+                let range = c * chunk..((c + 1) * chunk).min(n_vox);
+                let mut out = Vec::with_capacity(range.len());
+                let mut walk = BlockWalk::new(&keys, &cells, range.start);
+                for v in range {
+                    let nb = walk.neighbours(&keys, &cells, v);
+                    out.push(normal_of(v, nb));
                 }
-                let own = moments[v].0.mean;
-                let p = [own.x as f32, own.y as f32, own.z as f32];
-                if total < MIN_BLOCK_POINTS {
-                    return (p, [0.0; 3]);
-                }
-                let mean = sum / total as f64;
-                let mut cov = Matrix3::<f64>::zeros();
-                for &j in &nb[..k] {
-                    let m = &moments[j as usize].0;
-                    let d = m.mean - mean;
-                    cov += m.scatter + d * d.transpose() * m.n as f64;
-                }
-                let Some(mut n) = smallest_eigenvector(&cov) else {
-                    return (p, [0.0; 3]);
-                };
-                if n.dot(&(origin - own)) < 0.0 {
-                    n = -n;
-                }
-                (p, [n.x as f32, n.y as f32, n.z as f32])
+                out
             })
             .unzip();
         let mut scene = Self {
@@ -163,6 +166,7 @@ impl Scene {
             pts,
             nrm,
             cells,
+            keys,
             index,
             blob: vec![NO_BLOB; n_vox],
             blobs: Vec::new(),
@@ -285,36 +289,47 @@ impl Scene {
 
     /// 26-connected components of the voxels in `mask`.
     fn components(&self, mask: &[bool]) -> (Vec<u32>, Vec<u32>) {
-        let mut labels = vec![NO_BLOB; mask.len()];
-        let mut sizes = Vec::new();
-        let mut stack = Vec::new();
-        for seed in 0..mask.len() {
-            if !mask[seed] || labels[seed] != NO_BLOB {
+        // Union-find over the sorted voxels; each voxel joins its 26
+        // neighbours found by a monotone walk (no hashing).
+        let n = mask.len();
+        let mut parent: Vec<u32> = (0..n as u32).collect();
+        fn find(parent: &mut [u32], mut x: u32) -> u32 {
+            while parent[x as usize] != x {
+                let p = parent[x as usize];
+                parent[x as usize] = parent[p as usize];
+                x = p;
+            }
+            x
+        }
+        let mut walk = BlockWalk::new(&self.keys, &self.cells, 0);
+        for v in 0..n {
+            if !mask[v] {
                 continue;
             }
-            let id = sizes.len() as u32;
-            let mut size = 0u32;
-            labels[seed] = id;
-            stack.push(seed as u32);
-            while let Some(v) = stack.pop() {
-                size += 1;
-                let c = self.cells[v as usize];
-                for dx in -1..=1 {
-                    for dy in -1..=1 {
-                        for dz in -1..=1 {
-                            if let Some(j) = self.index.get_cell([c[0] + dx, c[1] + dy, c[2] + dz])
-                            {
-                                let j = j as usize;
-                                if mask[j] && labels[j] == NO_BLOB {
-                                    labels[j] = id;
-                                    stack.push(j as u32);
-                                }
-                            }
-                        }
+            let nb = walk.neighbours(&self.keys, &self.cells, v);
+            for &j in nb {
+                if (j as usize) < v && mask[j as usize] {
+                    let (a, b) = (find(&mut parent, v as u32), find(&mut parent, j));
+                    if a != b {
+                        parent[a.max(b) as usize] = a.min(b);
                     }
                 }
             }
-            sizes.push(size);
+        }
+        let mut labels = vec![NO_BLOB; n];
+        let mut sizes: Vec<u32> = Vec::new();
+        let mut root_label = vec![NO_BLOB; n];
+        for v in 0..n {
+            if !mask[v] {
+                continue;
+            }
+            let r = find(&mut parent, v as u32) as usize;
+            if root_label[r] == NO_BLOB {
+                root_label[r] = sizes.len() as u32;
+                sizes.push(0);
+            }
+            labels[v] = root_label[r];
+            sizes[root_label[r] as usize] += 1;
         }
         (labels, sizes)
     }
@@ -466,5 +481,59 @@ impl CoarseGrid {
             }
         }
         k
+    }
+}
+
+/// The 3×3×3 block around each voxel, visited in key order: for each of the
+/// nine (dx, dy) columns a cursor only moves forward, so a pass over sorted
+/// voxels reads memory sequentially.
+struct BlockWalk {
+    cursors: [usize; 9],
+    buf: [u32; 27],
+}
+
+impl BlockWalk {
+    fn column_key(cell: [i32; 3], c: usize, dz: i32) -> Option<u64> {
+        let (dx, dy) = ((c / 3) as i32 - 1, (c % 3) as i32 - 1);
+        voxel_key([cell[0] + dx, cell[1] + dy, cell[2] + dz])
+    }
+
+    fn new(keys: &[u64], cells: &[[i32; 3]], start: usize) -> Self {
+        let mut cursors = [0usize; 9];
+        if let Some(cell) = cells.get(start) {
+            for (c, cur) in cursors.iter_mut().enumerate() {
+                let lo = Self::column_key(*cell, c, -1).unwrap_or(0);
+                *cur = keys.partition_point(|&k| k < lo);
+            }
+        }
+        Self {
+            cursors,
+            buf: [0; 27],
+        }
+    }
+
+    /// Neighbours of voxel `v` (itself included); `v` must not decrease
+    /// between calls.
+    fn neighbours(&mut self, keys: &[u64], cells: &[[i32; 3]], v: usize) -> &[u32] {
+        let cell = cells[v];
+        let mut k = 0;
+        for c in 0..9 {
+            let (Some(lo), Some(hi)) =
+                (Self::column_key(cell, c, -1), Self::column_key(cell, c, 1))
+            else {
+                continue;
+            };
+            let cur = &mut self.cursors[c];
+            while *cur < keys.len() && keys[*cur] < lo {
+                *cur += 1;
+            }
+            let mut j = *cur;
+            while j < keys.len() && keys[j] <= hi {
+                self.buf[k] = j as u32;
+                k += 1;
+                j += 1;
+            }
+        }
+        &self.buf[..k]
     }
 }

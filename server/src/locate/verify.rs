@@ -184,12 +184,35 @@ pub(crate) struct Tally {
     pub(crate) violations: u32,
     pub(crate) occluded: u32,
     pub(crate) unknown: u32,
+    /// Σp and Σppᵀ (xx, xy, xz, yy, yz, zz) of the inliers, object frame.
+    sum: [f64; 3],
+    sum2: [f64; 6],
 }
 
 impl Tally {
     /// Visible points the camera could have seen (not occluded, not unknown).
     pub(crate) fn seen(&self) -> u32 {
         self.visible - self.occluded - self.unknown
+    }
+
+    /// The smallest principal standard deviation of the inliers (metres):
+    /// near zero when all the support lies in one plane.
+    pub(crate) fn thickness(&self) -> f64 {
+        let n = self.inliers.max(1) as f64;
+        let m = [self.sum[0] / n, self.sum[1] / n, self.sum[2] / n];
+        let s = &self.sum2;
+        let c = nalgebra::Matrix3::new(
+            s[0] / n - m[0] * m[0],
+            s[1] / n - m[0] * m[1],
+            s[2] / n - m[0] * m[2],
+            s[1] / n - m[0] * m[1],
+            s[3] / n - m[1] * m[1],
+            s[4] / n - m[1] * m[2],
+            s[2] / n - m[0] * m[2],
+            s[4] / n - m[1] * m[2],
+            s[5] / n - m[2] * m[2],
+        );
+        super::util::sorted_eigen(&c).0[0].max(0.0).sqrt()
     }
 }
 
@@ -255,6 +278,17 @@ pub(crate) fn tally(
                 let delta = obs - r;
                 if delta.abs() < tol.inlier {
                     t.inliers += 1;
+                    let p = &model.fine_pts[i];
+                    let (x, y, z) = (p[0] as f64, p[1] as f64, p[2] as f64);
+                    t.sum[0] += x;
+                    t.sum[1] += y;
+                    t.sum[2] += z;
+                    t.sum2[0] += x * x;
+                    t.sum2[1] += x * y;
+                    t.sum2[2] += x * z;
+                    t.sum2[3] += y * y;
+                    t.sum2[4] += y * z;
+                    t.sum2[5] += z * z;
                 } else if delta > tol.free_space {
                     t.violations += 1;
                 } else if delta < -tol.inlier {

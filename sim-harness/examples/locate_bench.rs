@@ -1,0 +1,241 @@
+//! Accuracy and speed of `locus_server::locate` on the paper's cell: the
+//! full 640×480 scene against the constraint crop (points within 0.12 m of the
+//! belt line), and the cell with no parts.
+//!
+//! `cargo run --release -p sim-harness --example locate_bench -- [seeds] [runs]`
+//!
+//! For each seed it renders the cell (8 rotorcaps on the belt, table,
+//! fixture, boxes, two plain cylinders; 1 mm noise), locates the rotorcap and
+//! matches detections to the ground truth by ADD. An instance is *visible*
+//! when at least 25 % of the points it shows when rendered alone… here
+//! approximated by ≥ 400 labelled points. Times are the median of `runs`
+//! calls after one warm-up; CPU time is the process's user + system time
+//! per call, which the machine's load inflates less than wall time.
+
+use std::time::Instant;
+
+use anyhow::Context;
+use locus_server::locate::{Estimate, LocateParams, ModelParams, PreparedModel, add_error, locate};
+use nalgebra::{Isometry3, Point3};
+use sim_harness::camera::{RenderOptions, render};
+use sim_harness::cell::{CellLayout, paper_cell_scene};
+use sim_harness::rotorcap::rotorcap_mesh;
+
+const VISIBLE_POINTS: usize = 400;
+const CROP_RADIUS: f64 = 0.12;
+
+fn cpu_ms() -> f64 {
+    let stat = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
+    let f: Vec<&str> = stat
+        .rsplit(')')
+        .next()
+        .unwrap_or("")
+        .split_whitespace()
+        .collect();
+    let ticks = |i: usize| f.get(i).and_then(|s| s.parse::<f64>().ok()).unwrap_or(0.0);
+    (ticks(11) + ticks(12)) * 10.0
+}
+
+struct Timed {
+    est: Estimate,
+    wall_ms: f64,
+    cpu_ms: f64,
+}
+
+fn timed(model: &PreparedModel, pts: &[[f32; 3]], sensor: Point3<f32>, runs: usize) -> Timed {
+    let params = LocateParams::default();
+    let mut est = locate(model, pts, sensor, None, &params);
+    let mut walls = Vec::with_capacity(runs);
+    let c0 = cpu_ms();
+    for _ in 0..runs {
+        let t = Instant::now();
+        est = locate(model, pts, sensor, None, &params);
+        walls.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    let cpu = (cpu_ms() - c0) / runs.max(1) as f64;
+    walls.sort_by(f64::total_cmp);
+    Timed {
+        est,
+        wall_ms: walls[walls.len() / 2],
+        cpu_ms: cpu,
+    }
+}
+
+/// (found, worst ADD ÷ D over found, mean ADD ÷ D, false positives,
+/// yaw-unobservable among found)
+fn score(
+    model: &PreparedModel,
+    est: &Estimate,
+    visible: &[Isometry3<f64>],
+) -> (usize, f64, f64, usize, usize) {
+    let d = f64::from(model.diameter());
+    let mut matched = vec![false; est.detections.len()];
+    let mut found = 0;
+    let mut worst: f64 = 0.0;
+    let mut sum = 0.0;
+    let mut unobservable = 0;
+    for truth in visible {
+        let best = est
+            .detections
+            .iter()
+            .enumerate()
+            .filter(|(i, _)| !matched[*i])
+            .map(|(i, det)| (i, add_error(model, &det.world_from_object, truth) / d))
+            .min_by(|a, b| a.1.total_cmp(&b.1));
+        if let Some((i, e)) = best
+            && e < 0.1
+        {
+            matched[i] = true;
+            found += 1;
+            worst = worst.max(e);
+            sum += e;
+            if !est.detections[i].yaw_observable {
+                unobservable += 1;
+            }
+        }
+    }
+    // A detection matching no visible truth within 10 % D is a false positive.
+    let fp = matched.iter().filter(|m| !**m).count();
+    (found, worst, sum / found.max(1) as f64, fp, unobservable)
+}
+
+fn main() -> anyhow::Result<()> {
+    let mut args = std::env::args().skip(1);
+    let seeds: u64 = args.next().map(|s| s.parse()).transpose()?.unwrap_or(5);
+    let runs: usize = args.next().map(|s| s.parse()).transpose()?.unwrap_or(10);
+
+    let mesh = rotorcap_mesh();
+    let t = Instant::now();
+    let model = PreparedModel::prepare(&mesh.vertices, &mesh.indices, &ModelParams::default())
+        .context("preparing the rotorcap")?;
+    println!(
+        "model: prepared in {:.0} ms; D {:.1} mm, {} surface points, {} voting points, {} reference points, {} table entries, {} distinctive points, symmetry axis {:?}; {} threads",
+        t.elapsed().as_secs_f64() * 1e3,
+        model.diameter() * 1e3,
+        model.surface_points(),
+        model.voting_points(),
+        model.reference_points(),
+        model.table_entries(),
+        model.distinctive_points(),
+        model.symmetry_axis().map(|a| [a.x, a.y, a.z]),
+        rayon::current_num_threads()
+    );
+
+    let layout = CellLayout::paper();
+    let camera = layout.camera();
+    let belt = layout.belt;
+    println!(
+        "| seed | path | points | found / visible | worst ADD / D | mean ADD / D | false pos. | yaw unobs. | wall ms (median) | cpu ms | estimate + refine ms |"
+    );
+    println!("|---|---|---|---|---|---|---|---|---|---|---|");
+    let mut totals = [(0usize, 0usize, 0usize, 0.0f64, 0.0f64, 0.0f64); 2];
+    for seed in 1..=seeds {
+        let (scene, truth) = paper_cell_scene(seed);
+        let frame = render(
+            &scene,
+            &camera,
+            &RenderOptions {
+                seed,
+                ..RenderOptions::default()
+            },
+        );
+        let sensor_t = frame.world_from_sensor.translation.vector;
+        let sensor = Point3::new(sensor_t.x as f32, sensor_t.y as f32, sensor_t.z as f32);
+        let world: Vec<[f32; 3]> = frame
+            .world_points()
+            .iter()
+            .map(|p| [p.x as f32, p.y as f32, p.z as f32])
+            .collect();
+        let counts = frame.points_per_object();
+        let visible: Vec<Isometry3<f64>> = truth
+            .parts
+            .iter()
+            .filter(|(id, _)| counts.get(id).copied().unwrap_or(0) >= VISIBLE_POINTS)
+            .map(|(_, p)| *p)
+            .collect();
+        // The constraint crop: within 0.12 m of the belt's centre line, bounded
+        // by the belt's length grown by the same radius.
+        let (c, half) = (belt.top_centre, 0.5 * belt.length + CROP_RADIUS);
+        let crop: Vec<[f32; 3]> = world
+            .iter()
+            .filter(|p| {
+                let (x, y, z) = (
+                    f64::from(p[0]) - c.x,
+                    f64::from(p[1]) - c.y,
+                    f64::from(p[2]) - c.z,
+                );
+                x.abs() <= half && y * y + z * z <= CROP_RADIUS * CROP_RADIUS
+            })
+            .copied()
+            .collect();
+        for (k, (name, pts)) in [("full", &world), ("crop", &crop)].into_iter().enumerate() {
+            let r = timed(&model, pts, sensor, runs);
+            let (found, worst, mean, fp, unobs) = score(&model, &r.est, &visible);
+            println!(
+                "| {seed} | {name} | {} | {found} / {} | {worst:.3} | {mean:.3} | {fp} | {unobs} | {:.1} | {:.1} | {:.1} + {:.1} |",
+                pts.len(),
+                visible.len(),
+                r.wall_ms,
+                r.cpu_ms,
+                r.est.estimate_ms,
+                r.est.refine_ms
+            );
+            if std::env::var_os("LOCATE_BENCH_VERBOSE").is_some() {
+                println!("    stats {:?}", r.est.stats);
+                for det in &r.est.detections {
+                    let t = det.world_from_object.translation.vector;
+                    println!(
+                        "    det ({:.3}, {:.3}, {:.3}) score {:.2} yaw_obs {}",
+                        t.x, t.y, t.z, det.score, det.yaw_observable
+                    );
+                }
+            }
+            let tot = &mut totals[k];
+            tot.0 += found;
+            tot.1 += visible.len();
+            tot.2 += fp;
+            tot.3 = tot.3.max(worst);
+            tot.4 += r.wall_ms;
+            tot.5 += r.cpu_ms;
+        }
+    }
+    // The cell with no parts: every detection is a false positive.
+    let (scene, _) = layout.static_scene();
+    let frame = render(&scene, &camera, &RenderOptions::default());
+    let t = frame.world_from_sensor.translation.vector;
+    let sensor = Point3::new(t.x as f32, t.y as f32, t.z as f32);
+    let world: Vec<[f32; 3]> = frame
+        .world_points()
+        .iter()
+        .map(|p| [p.x as f32, p.y as f32, p.z as f32])
+        .collect();
+    let r = timed(&model, &world, sensor, runs);
+    println!(
+        "| - | empty cell | {} | 0 / 0 | - | - | {} | - | {:.1} | {:.1} | {:.1} + {:.1} |",
+        world.len(),
+        r.est.detections.len(),
+        r.wall_ms,
+        r.cpu_ms,
+        r.est.estimate_ms,
+        r.est.refine_ms
+    );
+    let n = seeds.max(1) as f64;
+    for (k, name) in ["full", "crop"].into_iter().enumerate() {
+        let t = totals[k];
+        println!(
+            "{name}: found {} / {} visible, worst ADD/D {:.3}, {} false positives, mean wall {:.1} ms, mean cpu {:.1} ms",
+            t.0,
+            t.1,
+            t.3,
+            t.2,
+            t.4 / n,
+            t.5 / n
+        );
+    }
+    println!(
+        "crop speed-up: wall {:.1}x, cpu {:.1}x",
+        totals[0].4 / totals[1].4.max(1e-9),
+        totals[0].5 / totals[1].5.max(1e-9)
+    );
+    Ok(())
+}
