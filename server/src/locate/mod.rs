@@ -83,7 +83,7 @@ impl Default for LocateParams {
     fn default() -> Self {
         Self {
             max_instances: 32,
-            reference_stride: 5,
+            reference_stride: 10,
             dense_below_voxels: 1500,
             hypotheses_per_instance: 3,
             min_coverage: 0.5,
@@ -95,7 +95,7 @@ impl Default for LocateParams {
             free_space_tolerance: 0.005,
             plane_distance: 0.003,
             plane_angle: 15f32.to_radians(),
-            max_planes: 6,
+            max_planes: 10,
         }
     }
 }
