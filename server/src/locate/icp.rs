@@ -26,7 +26,7 @@ pub(crate) fn refine(
 ) -> usize {
     let mut stats = 0;
     let n_pts = model.fine_pts.len();
-    for (s, &reject) in stages.iter().enumerate() {
+    for &reject in stages {
         let reject2 = reject * reject;
         let huber = (reject / 3.0) as f64;
         for _ in 0..iters {
@@ -44,7 +44,7 @@ pub(crate) fn refine(
                     continue;
                 }
                 let q = pv.world(&model.fine_pts[k]);
-                let Some((j, d2)) = scene.nearest(&q, s == 0) else {
+                let Some((j, d2)) = scene.nearest(&q, false) else {
                     continue;
                 };
                 if d2 > reject2 {

@@ -51,12 +51,18 @@ pub struct LocateParams {
     pub max_instances: usize,
     /// Every n-th voxel of a blob is a voting reference point…
     pub reference_stride: usize,
+    /// Each reference pairs with every n-th voxel within D of it.
+    pub pair_stride: usize,
     /// …and every 2nd when the blobs hold fewer voxels than this.
     pub dense_below_voxels: usize,
     /// Clusters refined per expected instance in a blob.
     pub hypotheses_per_instance: usize,
     /// Accept: inliers ÷ seen visible model points.
     pub min_coverage: f64,
+    /// Accept: at least this fraction of the model points facing the camera
+    /// must be seen (not occluded). A pose mostly hidden inside other
+    /// surfaces (a cap sunk into a look-alike cylinder) explains nothing.
+    pub min_seen_fraction: f64,
     /// Accept: inliers ÷ (inliers + violations).
     pub min_inlier_ratio: f64,
     /// Accept: violations ÷ seen visible model points.
@@ -84,9 +90,11 @@ impl Default for LocateParams {
         Self {
             max_instances: 32,
             reference_stride: 10,
+            pair_stride: 2,
             dense_below_voxels: 1500,
             hypotheses_per_instance: 3,
             min_coverage: 0.5,
+            min_seen_fraction: 0.5,
             min_inlier_ratio: 0.85,
             max_violation_ratio: 0.08,
             min_distinctive_support: 0.5,
@@ -224,6 +232,7 @@ pub fn locate(
                     scene.blob[v],
                     &ranges[..k],
                     max_dist2,
+                    params.pair_stride.max(1),
                     0.9,
                     scratch,
                     &mut out,
@@ -400,7 +409,7 @@ impl Refiner<'_> {
             &self.sensor,
             &mut pose,
             &[0.01, 0.005],
-            4,
+            3,
             coarse_stride,
             cos45,
         );
@@ -431,21 +440,21 @@ impl Refiner<'_> {
             pose = y.pose;
             yaw_observable = y.seen >= MIN_DISTINCTIVE_SEEN;
         }
-        let fine_stride = (m.fine_pts.len() / 2500).max(1);
+        let fine_stride = (m.fine_pts.len() / 1300).max(1);
         icp::refine(
             m,
             self.scene,
             &self.sensor,
             &mut pose,
             &[0.005, 0.0025],
-            4,
+            3,
             fine_stride,
             cos45,
         );
         let pv = PoseView::new(m, &pose, &self.sensor);
         let t = tally(m, &pv, self.depth, &self.tol, None, 1);
         let seen = t.seen() as f64;
-        if seen < 20.0 || seen < 0.25 * t.visible as f64 {
+        if seen < 20.0 || seen < self.params.min_seen_fraction * t.visible as f64 {
             return Err(Reject::Seen);
         }
         let coverage = t.inliers as f64 / seen;

@@ -303,6 +303,7 @@ pub(crate) fn vote(
     label: u32,
     ranges: &[std::ops::Range<usize>],
     max_dist2: f32,
+    pair_stride: usize,
     peak_ratio: f32,
     scratch: &mut VoteScratch,
     out: &mut [Peak; 3],
@@ -310,7 +311,7 @@ pub(crate) fn vote(
     let q = &table.quant;
     scratch.acc.fill(0);
     for range in ranges {
-        for j in range.clone() {
+        for j in range.clone().step_by(pair_stride) {
             if labels[j] != label {
                 continue;
             }

@@ -13,8 +13,8 @@ use super::util::{
 /// Voxel of a block with fewer points than this gets no normal.
 const MIN_BLOCK_POINTS: u32 = 5;
 /// Plane hypotheses per RANSAC round, each scored on a probe of voxels.
-const RANSAC_HYPOTHESES: usize = 128;
-const RANSAC_PROBE: usize = 2000;
+const RANSAC_HYPOTHESES: usize = 64;
+const RANSAC_PROBE: usize = 1500;
 
 /// A voxelised scene.
 pub(crate) struct Scene {
