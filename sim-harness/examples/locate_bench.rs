@@ -168,7 +168,11 @@ fn main() -> anyhow::Result<()> {
             })
             .copied()
             .collect();
+        let only = std::env::var("LOCATE_BENCH_ONLY").unwrap_or_default();
         for (k, (name, pts)) in [("full", &world), ("crop", &crop)].into_iter().enumerate() {
+            if !only.is_empty() && only != name {
+                continue;
+            }
             let r = timed(&model, pts, sensor, runs);
             let (found, worst, mean, fp, unobs) = score(&model, &r.est, &visible);
             println!(

@@ -7,7 +7,8 @@ use rayon::prelude::*;
 
 use super::SupportPlane;
 use super::util::{
-    KeyIndex, SplitMix64, cell_of, dot, norm2, smallest_eigenvector, sorted_eigen, sub, voxel_key,
+    KEY_BITS, KeyIndex, SplitMix64, cell_of, dot, norm2, smallest_eigenvector, sorted_eigen, sub,
+    voxel_key,
 };
 
 /// Voxel of a block with fewer points than this gets no normal.
@@ -23,7 +24,6 @@ pub(crate) struct Scene {
     pub(crate) pts: Vec<[f32; 3]>,
     /// Unit normals toward the sensor (zero when unknown).
     pub(crate) nrm: Vec<[f32; 3]>,
-    pub(crate) cells: Vec<[i32; 3]>,
     /// Voxel keys, ascending (x, then y, then z).
     keys: Vec<u64>,
     pub(crate) index: KeyIndex,
@@ -116,7 +116,6 @@ impl Scene {
         for (v, &s) in starts[..n_vox].iter().enumerate() {
             index.insert(keyed[s].0, v as u32);
         }
-        let cells: Vec<[i32; 3]> = moments.iter().map(|m| m.1).collect();
         let origin = sensor.coords.cast::<f64>();
         let keys: Vec<u64> = starts[..n_vox].iter().map(|&s| keyed[s].0).collect();
         let normal_of = |v: usize, nb: &[u32]| -> ([f32; 3], [f32; 3]) {
@@ -153,9 +152,9 @@ impl Scene {
             .flat_map_iter(|c| {
                 let range = c * chunk..((c + 1) * chunk).min(n_vox);
                 let mut out = Vec::with_capacity(range.len());
-                let mut walk = BlockWalk::new(&keys, &cells, range.start);
+                let mut walk = BlockWalk::new(&keys, range.start);
                 for v in range {
-                    let nb = walk.neighbours(&keys, &cells, v);
+                    let nb = walk.neighbours(&keys, v);
                     out.push(normal_of(v, nb));
                 }
                 out
@@ -165,7 +164,6 @@ impl Scene {
             inv_step,
             pts,
             nrm,
-            cells,
             keys,
             index,
             blob: vec![NO_BLOB; n_vox],
@@ -238,7 +236,8 @@ impl Scene {
                 })
                 .max_by_key(|b| b.0)
                 .unwrap_or((0, [0.0; 3], [0.0; 3]));
-            if best.0 == 0 {
+            // Stop when the best plane cannot hold a patch worth removing.
+            if best.0 == 0 || best.0 * cand.len() < p.plane_min_patch * probe.len() {
                 break;
             }
             let (_, mut point, mut normal) = best;
@@ -301,12 +300,12 @@ impl Scene {
             }
             x
         }
-        let mut walk = BlockWalk::new(&self.keys, &self.cells, 0);
+        let mut walk = BlockWalk::new(&self.keys, 0);
         for v in 0..n {
             if !mask[v] {
                 continue;
             }
-            let nb = walk.neighbours(&self.keys, &self.cells, v);
+            let nb = walk.neighbours(&self.keys, v);
             for &j in nb {
                 if (j as usize) < v && mask[j as usize] {
                     let (a, b) = (find(&mut parent, v as u32), find(&mut parent, j));
@@ -493,16 +492,18 @@ struct BlockWalk {
 }
 
 impl BlockWalk {
-    fn column_key(cell: [i32; 3], c: usize, dz: i32) -> Option<u64> {
-        let (dx, dy) = ((c / 3) as i32 - 1, (c % 3) as i32 - 1);
-        voxel_key([cell[0] + dx, cell[1] + dy, cell[2] + dz])
+    /// Key offset of column c (dx = c / 3 − 1, dy = c % 3 − 1) at dz = −1.
+    #[inline]
+    fn column_offset(c: usize) -> i64 {
+        let (dx, dy) = ((c / 3) as i64 - 1, (c % 3) as i64 - 1);
+        (dx << (2 * KEY_BITS)) + (dy << KEY_BITS) - 1
     }
 
-    fn new(keys: &[u64], cells: &[[i32; 3]], start: usize) -> Self {
+    fn new(keys: &[u64], start: usize) -> Self {
         let mut cursors = [0usize; 9];
-        if let Some(cell) = cells.get(start) {
+        if let Some(&key) = keys.get(start) {
             for (c, cur) in cursors.iter_mut().enumerate() {
-                let lo = Self::column_key(*cell, c, -1).unwrap_or(0);
+                let lo = (key as i64 + Self::column_offset(c)).max(0) as u64;
                 *cur = keys.partition_point(|&k| k < lo);
             }
         }
@@ -513,16 +514,18 @@ impl BlockWalk {
     }
 
     /// Neighbours of voxel `v` (itself included); `v` must not decrease
-    /// between calls.
-    fn neighbours(&mut self, keys: &[u64], cells: &[[i32; 3]], v: usize) -> &[u32] {
-        let cell = cells[v];
+    /// between calls. Keys are offsets of the packed coordinates, so a cell
+    /// at the edge of the key range (±2²⁰ voxels) may miss neighbours.
+    #[inline]
+    fn neighbours(&mut self, keys: &[u64], v: usize) -> &[u32] {
+        let key = keys[v] as i64;
         let mut k = 0;
         for c in 0..9 {
-            let (Some(lo), Some(hi)) =
-                (Self::column_key(cell, c, -1), Self::column_key(cell, c, 1))
-            else {
+            let lo = key + Self::column_offset(c);
+            if lo < 0 {
                 continue;
-            };
+            }
+            let (lo, hi) = (lo as u64, (lo + 2) as u64);
             let cur = &mut self.cursors[c];
             while *cur < keys.len() && keys[*cur] < lo {
                 *cur += 1;

@@ -31,7 +31,7 @@ impl SplitMix64 {
     }
 }
 
-const KEY_BITS: u32 = 21;
+pub(crate) const KEY_BITS: u32 = 21;
 const KEY_OFFSET: i64 = 1 << (KEY_BITS - 1);
 const KEY_MASK: u64 = (1 << KEY_BITS) - 1;
 
