@@ -37,11 +37,14 @@ pub(crate) struct Scene {
 pub(crate) const NO_BLOB: u32 = u32::MAX;
 
 /// Moments of one voxel: count, mean (world, f64), central scatter.
+/// Raw moments of one voxel relative to the scene origin O (f64): count,
+/// Σq and Σqqᵀ (xx, xy, xz, yy, yz, zz) with q = p − O. Sums of blocks are
+/// plain adds.
 #[derive(Clone, Copy)]
 struct Moments {
     n: u32,
-    mean: Vector3<f64>,
-    scatter: Matrix3<f64>,
+    s: [f64; 3],
+    s2: [f64; 6],
 }
 
 pub(crate) struct SceneParams {
@@ -84,32 +87,32 @@ impl Scene {
         }
         starts.push(keyed.len());
         let n_vox = starts.len() - 1;
-        let step = p.step as f64;
-        let moments: Vec<(Moments, [i32; 3])> = (0..n_vox)
+        let o = keyed
+            .first()
+            .map_or([0.0f64; 3], |&(_, i)| points[i as usize].map(f64::from));
+        let moments: Vec<Moments> = (0..n_vox)
             .into_par_iter()
             .map(|v| {
-                let run = &keyed[starts[v]..starts[v + 1]];
-                let c = cell_of(&points[run[0].1 as usize], inv_step);
-                let corner =
-                    Vector3::new(c[0] as f64 * step, c[1] as f64 * step, c[2] as f64 * step);
-                let mut s = Vector3::<f64>::zeros();
-                let mut ss = Matrix3::<f64>::zeros();
-                for &(_, i) in run {
+                let mut m = Moments {
+                    n: 0,
+                    s: [0.0; 3],
+                    s2: [0.0; 6],
+                };
+                for &(_, i) in &keyed[starts[v]..starts[v + 1]] {
                     let q = points[i as usize];
-                    let d = Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64) - corner;
-                    s += d;
-                    ss += d * d.transpose();
+                    let (x, y, z) = (q[0] as f64 - o[0], q[1] as f64 - o[1], q[2] as f64 - o[2]);
+                    m.n += 1;
+                    m.s[0] += x;
+                    m.s[1] += y;
+                    m.s[2] += z;
+                    m.s2[0] += x * x;
+                    m.s2[1] += x * y;
+                    m.s2[2] += x * z;
+                    m.s2[3] += y * y;
+                    m.s2[4] += y * z;
+                    m.s2[5] += z * z;
                 }
-                let n = run.len() as f64;
-                let m = s / n;
-                (
-                    Moments {
-                        n: run.len() as u32,
-                        mean: corner + m,
-                        scatter: ss - m * s.transpose(),
-                    },
-                    c,
-                )
+                m
             })
             .collect();
         let mut index = KeyIndex::with_capacity(n_vox);
@@ -119,32 +122,45 @@ impl Scene {
         let origin = sensor.coords.cast::<f64>();
         let keys: Vec<u64> = starts[..n_vox].iter().map(|&s| keyed[s].0).collect();
         let normal_of = |v: usize, nb: &[u32]| -> ([f32; 3], [f32; 3]) {
-            let mut total = 0u32;
-            let mut sum = Vector3::<f64>::zeros();
+            let own = &moments[v];
+            let inv = 1.0 / own.n as f64;
+            let p = [
+                (o[0] + own.s[0] * inv) as f32,
+                (o[1] + own.s[1] * inv) as f32,
+                (o[2] + own.s[2] * inv) as f32,
+            ];
+            let mut n = 0u32;
+            let mut s = [0.0f64; 3];
+            let mut s2 = [0.0f64; 6];
             for &j in nb {
-                let m = &moments[j as usize].0;
-                total += m.n;
-                sum += m.mean * m.n as f64;
+                let m = &moments[j as usize];
+                n += m.n;
+                for a in 0..3 {
+                    s[a] += m.s[a];
+                }
+                for a in 0..6 {
+                    s2[a] += m.s2[a];
+                }
             }
-            let own = moments[v].0.mean;
-            let p = [own.x as f32, own.y as f32, own.z as f32];
-            if total < MIN_BLOCK_POINTS {
+            if n < MIN_BLOCK_POINTS {
                 return (p, [0.0; 3]);
             }
-            let mean = sum / total as f64;
-            let mut cov = Matrix3::<f64>::zeros();
-            for &j in nb {
-                let m = &moments[j as usize].0;
-                let d = m.mean - mean;
-                cov += m.scatter + d * d.transpose() * m.n as f64;
-            }
-            let Some(mut n) = smallest_eigenvector(&cov) else {
+            let k = 1.0 / n as f64;
+            let c = |a: usize, i: usize, j: usize| s2[a] - s[i] * s[j] * k;
+            let (xy, xz, yz) = (c(1, 0, 1), c(2, 0, 2), c(4, 1, 2));
+            let cov = Matrix3::new(c(0, 0, 0), xy, xz, xy, c(3, 1, 1), yz, xz, yz, c(5, 2, 2));
+            let Some(mut nv) = smallest_eigenvector(&cov) else {
                 return (p, [0.0; 3]);
             };
-            if n.dot(&(origin - own)) < 0.0 {
-                n = -n;
+            let to_sensor = Vector3::new(
+                origin.x - p[0] as f64,
+                origin.y - p[1] as f64,
+                origin.z - p[2] as f64,
+            );
+            if nv.dot(&to_sensor) < 0.0 {
+                nv = -nv;
             }
-            (p, [n.x as f32, n.y as f32, n.z as f32])
+            (p, [nv.x as f32, nv.y as f32, nv.z as f32])
         };
         let chunk = 4096;
         let (pts, nrm): (Vec<[f32; 3]>, Vec<[f32; 3]>) = (0..n_vox.div_ceil(chunk))
