@@ -89,7 +89,7 @@ impl Default for LocateParams {
     fn default() -> Self {
         Self {
             max_instances: 32,
-            reference_stride: 10,
+            reference_stride: 20,
             pair_stride: 2,
             dense_below_voxels: 1500,
             hypotheses_per_instance: 3,

@@ -135,11 +135,11 @@ impl Scene {
             for &j in nb {
                 let m = &moments[j as usize];
                 n += m.n;
-                for a in 0..3 {
-                    s[a] += m.s[a];
+                for (acc, x) in s.iter_mut().zip(&m.s) {
+                    *acc += x;
                 }
-                for a in 0..6 {
-                    s2[a] += m.s2[a];
+                for (acc, x) in s2.iter_mut().zip(&m.s2) {
+                    *acc += x;
                 }
             }
             if n < MIN_BLOCK_POINTS {
