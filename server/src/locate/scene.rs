@@ -16,6 +16,8 @@ const MIN_BLOCK_POINTS: u32 = 5;
 /// Plane hypotheses per RANSAC round, each scored on a probe of voxels.
 const RANSAC_HYPOTHESES: usize = 64;
 const RANSAC_PROBE: usize = 1500;
+/// A plane with this many minimum patches of inliers is removed whole.
+const HUGE_PLANE_PATCHES: usize = 10;
 
 /// A voxelised scene.
 pub(crate) struct Scene {
@@ -286,12 +288,21 @@ impl Scene {
             let inliers: Vec<bool> = (0..active.len())
                 .map(|v| active[v] && self.plane_inlier(v, &point, &normal, p))
                 .collect();
-            let (labels, sizes) = self.components(&inliers);
+            // A plane this large is a support: remove all of it. Smaller
+            // ones lose only their large connected patches, so that the
+            // coplanar tops of parts standing side by side survive.
+            let count = inliers.iter().filter(|&&i| i).count();
+            let whole = count >= HUGE_PLANE_PATCHES * p.plane_min_patch;
+            let (labels, sizes) = if whole {
+                (Vec::new(), Vec::new())
+            } else {
+                self.components(&inliers)
+            };
             let mut any = false;
             for v in 0..active.len() {
                 if inliers[v] {
                     sampleable[v] = false;
-                    if sizes[labels[v] as usize] as usize >= p.plane_min_patch {
+                    if whole || sizes[labels[v] as usize] as usize >= p.plane_min_patch {
                         active[v] = false;
                         any = true;
                     }
