@@ -62,18 +62,19 @@ fn timed(model: &PreparedModel, pts: &[[f32; 3]], sensor: Point3<f32>, runs: usi
 }
 
 /// (found, worst ADD ÷ D over found, mean ADD ÷ D, false positives,
-/// yaw-unobservable among found)
+/// yaw-unobservable among found, worst rotation error over found in degrees)
 fn score(
     model: &PreparedModel,
     est: &Estimate,
     visible: &[Isometry3<f64>],
-) -> (usize, f64, f64, usize, usize) {
+) -> (usize, f64, f64, usize, usize, f64) {
     let d = f64::from(model.diameter());
     let mut matched = vec![false; est.detections.len()];
     let mut found = 0;
     let mut worst: f64 = 0.0;
     let mut sum = 0.0;
     let mut unobservable = 0;
+    let mut worst_deg: f64 = 0.0;
     for truth in visible {
         let best = est
             .detections
@@ -89,6 +90,8 @@ fn score(
             found += 1;
             worst = worst.max(e);
             sum += e;
+            let rot = &est.detections[i].world_from_object.rotation;
+            worst_deg = worst_deg.max(rot.angle_to(&truth.rotation).to_degrees());
             if !est.detections[i].yaw_observable {
                 unobservable += 1;
             }
@@ -96,7 +99,14 @@ fn score(
     }
     // A detection matching no visible truth within 10 % D is a false positive.
     let fp = matched.iter().filter(|m| !**m).count();
-    (found, worst, sum / found.max(1) as f64, fp, unobservable)
+    (
+        found,
+        worst,
+        sum / found.max(1) as f64,
+        fp,
+        unobservable,
+        worst_deg,
+    )
 }
 
 fn main() -> anyhow::Result<()> {
@@ -125,10 +135,10 @@ fn main() -> anyhow::Result<()> {
     let camera = layout.camera();
     let belt = layout.belt;
     println!(
-        "| seed | path | points | found / visible | worst ADD / D | mean ADD / D | false pos. | yaw unobs. | wall ms (median) | cpu ms | estimate + refine ms |"
+        "| seed | path | points | found / visible | worst ADD / D | mean ADD / D | worst rot. err. (deg) | false pos. | yaw unobs. | wall ms (median) | cpu ms | estimate + refine ms |"
     );
-    println!("|---|---|---|---|---|---|---|---|---|---|---|");
-    let mut totals = [(0usize, 0usize, 0usize, 0.0f64, 0.0f64, 0.0f64); 2];
+    println!("|---|---|---|---|---|---|---|---|---|---|---|---|");
+    let mut totals = [(0usize, 0usize, 0usize, 0.0f64, 0.0f64, 0.0f64, 0.0f64); 2];
     for seed in 1..=seeds {
         let (scene, truth) = paper_cell_scene(seed);
         let frame = render(
@@ -174,9 +184,9 @@ fn main() -> anyhow::Result<()> {
                 continue;
             }
             let r = timed(&model, pts, sensor, runs);
-            let (found, worst, mean, fp, unobs) = score(&model, &r.est, &visible);
+            let (found, worst, mean, fp, unobs, deg) = score(&model, &r.est, &visible);
             println!(
-                "| {seed} | {name} | {} | {found} / {} | {worst:.3} | {mean:.3} | {fp} | {unobs} | {:.1} | {:.1} | {:.1} + {:.1} |",
+                "| {seed} | {name} | {} | {found} / {} | {worst:.3} | {mean:.3} | {deg:.1} | {fp} | {unobs} | {:.1} | {:.1} | {:.1} + {:.1} |",
                 pts.len(),
                 visible.len(),
                 r.wall_ms,
@@ -199,6 +209,7 @@ fn main() -> anyhow::Result<()> {
             tot.1 += visible.len();
             tot.2 += fp;
             tot.3 = tot.3.max(worst);
+            tot.6 = tot.6.max(deg);
             tot.4 += r.wall_ms;
             tot.5 += r.cpu_ms;
         }
@@ -215,7 +226,7 @@ fn main() -> anyhow::Result<()> {
         .collect();
     let r = timed(&model, &world, sensor, runs);
     println!(
-        "| - | empty cell | {} | 0 / 0 | - | - | {} | - | {:.1} | {:.1} | {:.1} + {:.1} |",
+        "| - | empty cell | {} | 0 / 0 | - | - | - | {} | - | {:.1} | {:.1} | {:.1} + {:.1} |",
         world.len(),
         r.est.detections.len(),
         r.wall_ms,
@@ -227,10 +238,11 @@ fn main() -> anyhow::Result<()> {
     for (k, name) in ["full", "crop"].into_iter().enumerate() {
         let t = totals[k];
         println!(
-            "{name}: found {} / {} visible, worst ADD/D {:.3}, {} false positives, mean wall {:.1} ms, mean cpu {:.1} ms",
+            "{name}: found {} / {} visible, worst ADD/D {:.3}, worst rotation error {:.1} deg, {} false positives, mean wall {:.1} ms, mean cpu {:.1} ms",
             t.0,
             t.1,
             t.3,
+            t.6,
             t.2,
             t.4 / n,
             t.5 / n

@@ -10,6 +10,34 @@
 //! map projected from the cloud → instance suppression.
 //!
 //! All poses are world_from_object: object coordinates are the mesh's.
+//!
+//! ```text
+//! let model = PreparedModel::prepare(&vertices, &triangles, &ModelParams::default())?; // once, store it
+//! let est = locate(&model, &world_points, sensor_origin, None, &LocateParams::default());
+//! for d in &est.detections { /* d.world_from_object, d.score, d.yaw_observable */ }
+//! ```
+//!
+//! Stages and where they live:
+//! - `model`: surface samples (fine ≈ 0.025 D, voting s = 0.05 D) with
+//!   outward normals, the diameter, the symmetry axis found by testing each
+//!   principal axis for rotational self-similarity, the distinctive points
+//!   that break it, the symmetry-reduced reference set, the CSR pair table
+//!   (pairs never seen together from any of 162 views dropped) and per-view
+//!   visibility bitsets.
+//! - `scene`: voxels (sorted packed keys, f64 moments), block PCA normals
+//!   toward the sensor (a monotone walk over sorted keys, no hashing),
+//!   normal-aided RANSAC that removes large planar patches (or the hinted
+//!   support), blobs that are large and wide enough to hold the model.
+//! - `ppf`: dense keys, duplicate-vote flags per (key, α_s bin), integer α
+//!   bins, a per-thread L1-sized accumulator, rayon over reference points.
+//! - `cluster`, `icp`, `yaw`, `verify`: as named.
+//!
+//! Verification rejects a pose unless the visible model surface is mostly
+//! seen (`min_seen_fraction`), mostly supported (`min_coverage`), seldom in
+//! free space (`min_inlier_ratio`, `max_violation_ratio`), supported off a
+//! single plane (`min_support_thickness`: a flat face lying on a table is not
+//! a part), and, when the symmetry-breaking points are in view, supported
+//! there too (`min_distinctive_support`).
 
 mod cluster;
 mod icp;
