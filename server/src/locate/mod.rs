@@ -479,6 +479,9 @@ impl Refiner<'_> {
             fine_stride,
             cos45,
         );
+        if m.symmetry.is_some() && !m.distinctive.is_empty() {
+            pose = yaw::refine_local(m, &pose, &self.sensor, self.depth, &self.tol, 4.0, 0.5);
+        }
         let pv = PoseView::new(m, &pose, &self.sensor);
         let t = tally(m, &pv, self.depth, &self.tol, None, 1);
         let seen = t.seen() as f64;

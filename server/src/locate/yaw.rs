@@ -79,3 +79,31 @@ pub(crate) fn sweep(
         seen: best.2,
     }
 }
+
+/// The best yaw within ±`half_range_deg` of the current pose, in `step_deg`
+/// steps (the current yaw wins ties).
+pub(crate) fn refine_local(
+    model: &PreparedModel,
+    pose: &Isometry3<f64>,
+    sensor: &Point3<f32>,
+    depth: &DepthMap,
+    tol: &Tolerances,
+    half_range_deg: f64,
+    step_deg: f64,
+) -> Isometry3<f64> {
+    let (mut best_score, ..) = score(model, pose, sensor, depth, tol);
+    let mut best = 0.0;
+    let m = (half_range_deg / step_deg).round() as i32;
+    for k in -m..=m {
+        if k == 0 {
+            continue;
+        }
+        let a = (k as f64 * step_deg).to_radians();
+        let (s, ..) = score(model, &about_axis(model, pose, a), sensor, depth, tol);
+        if s > best_score {
+            best_score = s;
+            best = a;
+        }
+    }
+    about_axis(model, pose, best)
+}
