@@ -455,3 +455,74 @@ fn timing_probe() {
         est.stats
     );
 }
+
+/// A puck (⌀100 mm, 12 mm tall) on the table: its top matches the cap's flat
+/// bottom face alone, and support in one plane must not be a detection.
+#[test]
+fn a_flat_puck_gives_no_detections() {
+    let disc = revolve(
+        &[(0.0, 0.0), (0.050, 0.0), (0.050, 0.012), (0.0, 0.012)],
+        0.0,
+        0.0,
+        72,
+    );
+    let pts = scene_with(&[(disc, pose(0.0, 0.0, 0.0))]);
+    let est = locate(
+        model(),
+        &pts,
+        Point3::from(EYE),
+        None,
+        &LocateParams::default(),
+    );
+    assert!(
+        est.detections.is_empty(),
+        "{:?} stats {:?}",
+        est.detections,
+        est.stats
+    );
+}
+
+/// The same code on a crop (points within 0.1 m of the cap) finds the same
+/// pose.
+#[test]
+fn a_crop_around_the_part_gives_the_same_pose() {
+    let truth = pose(0.03, -0.02, 300.0);
+    let pts = scene_with(&[
+        (cap_mesh(), truth),
+        (plain_cylinder_mesh(), pose(-0.15, 0.1, 0.0)),
+    ]);
+    let c = truth.translation.vector;
+    let crop: Vec<[f32; 3]> = pts
+        .iter()
+        .filter(|p| (Vector3::from(**p) - c).norm() < 0.1)
+        .copied()
+        .collect();
+    assert!(crop.len() < pts.len() / 4);
+    let full = locate(
+        model(),
+        &pts,
+        Point3::from(EYE),
+        None,
+        &LocateParams::default(),
+    );
+    let part = locate(
+        model(),
+        &crop,
+        Point3::from(EYE),
+        None,
+        &LocateParams::default(),
+    );
+    let (e_full, x_full) = score(&full, &[truth]);
+    let (e_crop, x_crop) = score(&part, &[truth]);
+    assert!(
+        e_full[0] < 0.1 && e_crop[0] < 0.1,
+        "ADD/D full {e_full:?} crop {e_crop:?}"
+    );
+    assert_eq!(
+        (x_full, x_crop),
+        (0, 0),
+        "false positives: {:?} / {:?}",
+        full.detections,
+        part.detections
+    );
+}
