@@ -12,6 +12,7 @@ pub mod constraints;
 pub mod engine;
 pub mod events;
 pub mod learner;
+pub mod locate;
 pub mod mesh;
 pub mod segment;
 pub mod service;
