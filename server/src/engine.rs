@@ -13,7 +13,13 @@ use std::thread::JoinHandle;
 use serde::{Deserialize, Serialize};
 use tokio::sync::broadcast;
 
+use crate::blacklist::{Blacklist, BlacklistEntry};
+use crate::cloud::CloudView;
 use crate::constraints::{Constraint, Geometry};
+use crate::mesh::{MeshFormat, Units};
+use crate::models::{ModelInfo, ModelRegistry, ModelRegistryError};
+use crate::perception::{self, LocateMode, LocateOutcome, Verdict};
+use crate::segment::{Segmentation, Segmenter};
 use crate::events::{EventId, ObjectType, PoseEvent, StoredEvent, Timestamp};
 use crate::learner::{ConstraintChange, Learner, LearnerConfig, LearnerError};
 use crate::stable_pose::StablePoseId;
@@ -38,6 +44,10 @@ pub enum EngineError {
     UnknownObjectType(String),
     #[error("the learner's state is unavailable after a panic")]
     Poisoned,
+    #[error(transparent)]
+    Model(#[from] ModelRegistryError),
+    #[error("object type {0:?} has no constraints yet: record pose events or declare one")]
+    NoConstraints(String),
 }
 
 /// What the engine needs at start.
@@ -72,6 +82,8 @@ pub struct StartupReport {
 
 pub struct Engine {
     store: Arc<dyn Store>,
+    models: ModelRegistry,
+    blacklist: Blacklist,
     learner: Arc<RwLock<Learner>>,
     changes: broadcast::Sender<ConstraintChange>,
     writer: Mutex<Option<EventWriter>>,
@@ -172,7 +184,11 @@ impl Engine {
             replayed,
             seconds: started.elapsed().as_secs_f64(),
         };
+        let models = ModelRegistry::open(store.clone())?;
+        let blacklist = Blacklist::open(store.clone())?;
         Ok(Self {
+            models,
+            blacklist,
             store,
             learner,
             changes,
@@ -298,7 +314,88 @@ impl Engine {
             let changes = l.forget(object_type);
             Ok((changes.len() as u32, changes))
         })?;
+        self.models.remove(object_type)?;
+        self.blacklist.forget(object_type)?;
         Ok((events, removed))
+    }
+
+    /// Parses, prepares and stores an object type's CAD model.
+    pub fn register_model(
+        &self,
+        object_type: ObjectType,
+        mesh: &[u8],
+        format: MeshFormat,
+        units: Units,
+    ) -> Result<ModelInfo, EngineError> {
+        Ok(self.models.register(object_type, mesh, format, units)?)
+    }
+
+    #[must_use]
+    pub fn list_models(&self) -> Vec<ModelInfo> {
+        self.models.list()
+    }
+
+    fn active_constraints(&self, object_type: &ObjectType) -> Result<Vec<Constraint>, EngineError> {
+        Ok(self.learner()?.constraints_of(object_type).cloned().collect())
+    }
+
+    /// Crops a cloud to the object type's constraints.
+    pub fn segment(
+        &self,
+        object_type: &ObjectType,
+        cloud: &CloudView<'_>,
+        world_from_sensor: &nalgebra::Isometry3<f64>,
+    ) -> Result<Segmentation, EngineError> {
+        let constraints = self.active_constraints(object_type)?;
+        if constraints.is_empty() {
+            return Err(EngineError::NoConstraints(object_type.as_str().to_owned()));
+        }
+        Ok(Segmenter::new(&constraints).segment(cloud, world_from_sensor))
+    }
+
+    /// Segment-and-locate: every instance of the object type in the cloud,
+    /// outside the blacklist and in a known stable pose (when the type has
+    /// any).
+    pub fn locate(
+        &self,
+        object_type: &ObjectType,
+        cloud: &CloudView<'_>,
+        world_from_sensor: &nalgebra::Isometry3<f64>,
+        mode: LocateMode,
+        max_instances: usize,
+    ) -> Result<LocateOutcome, EngineError> {
+        let model = self.models.get(object_type)?;
+        let constraints = self.active_constraints(object_type)?;
+        let now = Timestamp::now();
+        let filter = |pose: &nalgebra::Isometry3<f64>| -> Verdict {
+            let position = nalgebra::Point3::from(pose.translation.vector);
+            if self.blacklist.contains(object_type, &position, now) {
+                return Verdict::Blacklisted;
+            }
+            let Ok(learner) = self.learner() else { return Verdict::Keep(None) };
+            if learner.stable_poses(object_type).is_empty() {
+                return Verdict::Keep(None);
+            }
+            match learner.classify_stable_pose(object_type, &pose.rotation) {
+                Some(id) => Verdict::Keep(Some(id)),
+                None => Verdict::OutsideStablePoses,
+            }
+        };
+        Ok(perception::segment_and_locate(
+            &model.prepared,
+            &constraints,
+            cloud,
+            world_from_sensor,
+            mode,
+            max_instances,
+            &filter,
+        ))
+    }
+
+    /// A failed action: detections near `position` are dropped until
+    /// `expires`.
+    pub fn blacklist(&self, entry: BlacklistEntry) -> Result<(), EngineError> {
+        Ok(self.blacklist.add(entry, Timestamp::now())?)
     }
 
     #[must_use]

@@ -6,6 +6,7 @@
 //! → locate → detections → outcome → event. Only [`service`] knows gRPC.
 
 pub mod app;
+pub mod blacklist;
 pub mod cloud;
 pub mod config;
 pub mod constraints;
@@ -14,6 +15,8 @@ pub mod events;
 pub mod learner;
 pub mod locate;
 pub mod mesh;
+pub mod models;
+pub mod perception;
 pub mod segment;
 pub mod service;
 pub mod stable_pose;

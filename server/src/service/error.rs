@@ -3,6 +3,7 @@
 use tonic::Status;
 
 use crate::engine::EngineError;
+use crate::models::ModelRegistryError;
 use crate::store::StoreError;
 
 impl From<EngineError> for Status {
@@ -11,6 +12,14 @@ impl From<EngineError> for Status {
             EngineError::Learner(l) => Status::invalid_argument(l.to_string()),
             EngineError::UnknownObjectType(_) => Status::not_found(e.to_string()),
             EngineError::Poisoned => Status::internal(e.to_string()),
+            EngineError::NoConstraints(_) => Status::failed_precondition(e.to_string()),
+            EngineError::Model(m) => match m {
+                ModelRegistryError::Unknown(_) => Status::not_found(m.to_string()),
+                ModelRegistryError::Mesh(_) | ModelRegistryError::Model(_) => {
+                    Status::invalid_argument(format!("locus.v1.RegisterModelRequest.mesh: {m}"))
+                }
+                ModelRegistryError::Store(s) => Status::from(EngineError::Store(s)),
+            },
             EngineError::Store(s) => match s {
                 StoreError::Closed => Status::unavailable(s.to_string()),
                 StoreError::Corrupt(_) => Status::data_loss(s.to_string()),

@@ -100,7 +100,7 @@ pub async fn serve(
     let context = ContextServer::new(ContextService::new(engine.clone()))
         .max_decoding_message_size(limit)
         .max_encoding_message_size(limit);
-    let perception = PerceptionServer::new(PerceptionService::new(engine.clone()))
+    let perception = PerceptionServer::new(PerceptionService::new(engine.clone(), config.max_points))
         .max_decoding_message_size(limit)
         .max_encoding_message_size(limit);
 
