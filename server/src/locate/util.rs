@@ -149,33 +149,43 @@ pub(crate) fn sorted_eigen(c: &Matrix3<f64>) -> ([f64; 3], Matrix3<f64>) {
     (vals, vecs)
 }
 
-/// The unit eigenvector of the smallest eigenvalue of a symmetric 3×3
-/// (closed form: trigonometric eigenvalues, then the widest cross product of
-/// the rows of A − λI). `None` for a (near) zero or isotropic matrix.
+/// The unit eigenvector of the smallest eigenvalue of a symmetric positive
+/// semi-definite 3×3 (a scatter matrix). adj(A) = det(A)·A⁻¹ has the same
+/// eigenvectors with eigenvalues λ₁λ₂ ≥ λ₀λ₂ ≥ λ₀λ₁, so its widest column,
+/// refined by three power steps, is the normal of a surface patch. `None`
+/// when A has rank ≤ 1 (points on a line or at one spot).
 pub(crate) fn smallest_eigenvector(a: &Matrix3<f64>) -> Option<Vector3<f64>> {
-    let p1 = a[(0, 1)].powi(2) + a[(0, 2)].powi(2) + a[(1, 2)].powi(2);
-    let q = a.trace() / 3.0;
-    let p2 = (a[(0, 0)] - q).powi(2) + (a[(1, 1)] - q).powi(2) + (a[(2, 2)] - q).powi(2) + 2.0 * p1;
-    let p = (p2 / 6.0).sqrt();
-    if p.is_nan() || p <= 1e-12 * q.abs() || !p.is_finite() {
-        return None;
-    }
-    let b = (a - Matrix3::identity() * q) / p;
-    let r = (b.determinant() / 2.0).clamp(-1.0, 1.0);
-    let phi = r.acos() / 3.0;
-    let lambda = q + 2.0 * p * (phi + 2.0 * std::f64::consts::FRAC_PI_3).cos();
-    let m = a - Matrix3::identity() * lambda;
-    let (r0, r1, r2) = (
-        m.row(0).transpose(),
-        m.row(1).transpose(),
-        m.row(2).transpose(),
+    let (a00, a01, a02, a11, a12, a22) = (
+        a[(0, 0)],
+        a[(0, 1)],
+        a[(0, 2)],
+        a[(1, 1)],
+        a[(1, 2)],
+        a[(2, 2)],
     );
-    let c = [r0.cross(&r1), r0.cross(&r2), r1.cross(&r2)];
-    let best = c
-        .iter()
+    let adj = Matrix3::new(
+        a11 * a22 - a12 * a12,
+        a02 * a12 - a01 * a22,
+        a01 * a12 - a02 * a11,
+        a02 * a12 - a01 * a22,
+        a00 * a22 - a02 * a02,
+        a01 * a02 - a00 * a12,
+        a01 * a12 - a02 * a11,
+        a01 * a02 - a00 * a12,
+        a00 * a11 - a01 * a01,
+    );
+    let mut v = (0..3)
+        .map(|c| adj.column(c).into_owned())
         .max_by(|x, y| x.norm_squared().total_cmp(&y.norm_squared()))?;
-    let n2 = best.norm_squared();
-    (n2 > 0.0 && n2.is_finite()).then(|| best / n2.sqrt())
+    for _ in 0..3 {
+        let n = v.norm();
+        if !(n > 0.0 && n.is_finite()) {
+            return None;
+        }
+        v = adj * (v / n);
+    }
+    let n = v.norm();
+    (n > 0.0 && n.is_finite()).then(|| v / n)
 }
 
 #[inline]
@@ -279,11 +289,19 @@ mod tests {
     }
 
     #[test]
-    fn closed_form_eigenvector_matches_nalgebra() {
+    fn adjugate_eigenvector_matches_nalgebra() {
         let mut rng = SplitMix64::new(3);
         for _ in 0..200 {
-            let m = Matrix3::from_fn(|_, _| rng.next_f32() as f64 - 0.5);
-            let a = m * m.transpose() * 1e-5;
+            // A surface patch: one principal spread at most a fifth of the others.
+            let r = nalgebra::Rotation3::from_scaled_axis(Vector3::from_fn(|_, _| {
+                rng.next_f32() as f64 * 3.0
+            }));
+            let l = Vector3::new(
+                0.2 * rng.next_f32() as f64,
+                0.5 + rng.next_f32() as f64,
+                1.0 + rng.next_f32() as f64,
+            );
+            let a = r.matrix() * Matrix3::from_diagonal(&l) * r.matrix().transpose() * 1e-5;
             let (_, vecs) = sorted_eigen(&a);
             let e = smallest_eigenvector(&a).unwrap();
             assert!(e.dot(&vecs.column(0)).abs() > 0.999, "{a}");
