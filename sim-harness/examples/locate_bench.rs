@@ -214,6 +214,44 @@ fn main() -> anyhow::Result<()> {
             tot.5 += r.cpu_ms;
         }
     }
+    // Belt and fixture: the first seed's belt plus rotorcaps in five of the
+    // fixture's slots (inside their collars), full scene.
+    {
+        let (mut scene, mut truth) = paper_cell_scene(1);
+        for (k, (row, col)) in [(0, 0), (0, 3), (1, 1), (2, 2), (2, 0)]
+            .into_iter()
+            .enumerate()
+        {
+            let pose = layout.slot_pose(row, col, 0.7 * k as f64 + 0.2);
+            truth.parts.push((scene.add_part(pose), pose));
+        }
+        let frame = render(&scene, &camera, &RenderOptions::default());
+        let t = frame.world_from_sensor.translation.vector;
+        let sensor = Point3::new(t.x as f32, t.y as f32, t.z as f32);
+        let world: Vec<[f32; 3]> = frame
+            .world_points()
+            .iter()
+            .map(|p| [p.x as f32, p.y as f32, p.z as f32])
+            .collect();
+        let counts = frame.points_per_object();
+        let visible: Vec<Isometry3<f64>> = truth
+            .parts
+            .iter()
+            .filter(|(id, _)| counts.get(id).copied().unwrap_or(0) >= VISIBLE_POINTS)
+            .map(|(_, p)| *p)
+            .collect();
+        let r = timed(&model, &world, sensor, runs);
+        let (found, worst, mean, fp, unobs, deg) = score(&model, &r.est, &visible);
+        println!(
+            "| 1+fixture | full | {} | {found} / {} | {worst:.3} | {mean:.3} | {deg:.1} | {fp} | {unobs} | {:.1} | {:.1} | {:.1} + {:.1} |",
+            world.len(),
+            visible.len(),
+            r.wall_ms,
+            r.cpu_ms,
+            r.est.estimate_ms,
+            r.est.refine_ms
+        );
+    }
     // The cell with no parts: every detection is a false positive.
     let (scene, _) = layout.static_scene();
     let frame = render(&scene, &camera, &RenderOptions::default());
