@@ -38,7 +38,10 @@ impl Blacklist {
             }),
             None => Vec::new(),
         };
-        Ok(Self { store, entries: Mutex::new(entries) })
+        Ok(Self {
+            store,
+            entries: Mutex::new(entries),
+        })
     }
 
     fn persist(&self, entries: &[BlacklistEntry]) -> Result<(), StoreError> {
@@ -49,7 +52,11 @@ impl Blacklist {
     /// Adds an entry durably; expired entries are dropped on the way.
     pub fn add(&self, entry: BlacklistEntry, now: Timestamp) -> Result<(), StoreError> {
         let mut entries = self.entries.lock().map_err(|_| StoreError::Closed)?;
-        let mut next: Vec<BlacklistEntry> = entries.iter().filter(|e| e.expires > now).cloned().collect();
+        let mut next: Vec<BlacklistEntry> = entries
+            .iter()
+            .filter(|e| e.expires > now)
+            .cloned()
+            .collect();
         next.push(entry);
         if next.len() > MAX_ENTRIES {
             let excess = next.len() - MAX_ENTRIES;
@@ -62,10 +69,17 @@ impl Blacklist {
 
     /// True when `position` falls in a live entry of `object_type`.
     #[must_use]
-    pub fn contains(&self, object_type: &ObjectType, position: &Point3<f64>, now: Timestamp) -> bool {
+    pub fn contains(
+        &self,
+        object_type: &ObjectType,
+        position: &Point3<f64>,
+        now: Timestamp,
+    ) -> bool {
         self.entries.lock().is_ok_and(|entries| {
             entries.iter().any(|e| {
-                e.expires > now && &e.object_type == object_type && (e.position - position).norm() < e.radius
+                e.expires > now
+                    && &e.object_type == object_type
+                    && (e.position - position).norm() < e.radius
             })
         })
     }
@@ -73,7 +87,11 @@ impl Blacklist {
     /// Drops an object type's entries (ForgetObject).
     pub fn forget(&self, object_type: &ObjectType) -> Result<(), StoreError> {
         let mut entries = self.entries.lock().map_err(|_| StoreError::Closed)?;
-        let next: Vec<BlacklistEntry> = entries.iter().filter(|e| &e.object_type != object_type).cloned().collect();
+        let next: Vec<BlacklistEntry> = entries
+            .iter()
+            .filter(|e| &e.object_type != object_type)
+            .cloned()
+            .collect();
         self.persist(&next)?;
         *entries = next;
         Ok(())
@@ -103,10 +121,19 @@ mod tests {
         let store: Arc<dyn Store> = Arc::new(SledStore::open(dir.path()).unwrap());
         let b = Blacklist::open(store).unwrap();
         assert!(b.contains(&cap, &Point3::new(1.01, 0.0, 0.0), Timestamp(50)));
-        assert!(!b.contains(&cap, &Point3::new(1.03, 0.0, 0.0), Timestamp(50)), "outside the radius");
-        assert!(!b.contains(&cap, &Point3::new(1.0, 0.0, 0.0), Timestamp(100)), "expired");
+        assert!(
+            !b.contains(&cap, &Point3::new(1.03, 0.0, 0.0), Timestamp(50)),
+            "outside the radius"
+        );
+        assert!(
+            !b.contains(&cap, &Point3::new(1.0, 0.0, 0.0), Timestamp(100)),
+            "expired"
+        );
         let other = ObjectType::try_new("gear").unwrap();
-        assert!(!b.contains(&other, &Point3::new(1.0, 0.0, 0.0), Timestamp(50)), "another type");
+        assert!(
+            !b.contains(&other, &Point3::new(1.0, 0.0, 0.0), Timestamp(50)),
+            "another type"
+        );
         b.forget(&cap).unwrap();
         assert!(!b.contains(&cap, &Point3::new(1.0, 0.0, 0.0), Timestamp(50)));
     }

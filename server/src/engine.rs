@@ -16,12 +16,12 @@ use tokio::sync::broadcast;
 use crate::blacklist::{Blacklist, BlacklistEntry};
 use crate::cloud::CloudView;
 use crate::constraints::{Constraint, Geometry};
+use crate::events::{EventId, ObjectType, PoseEvent, StoredEvent, Timestamp};
+use crate::learner::{ConstraintChange, Learner, LearnerConfig, LearnerError};
 use crate::mesh::{MeshFormat, Units};
 use crate::models::{ModelInfo, ModelRegistry, ModelRegistryError};
 use crate::perception::{self, LocateMode, LocateOutcome, Verdict};
 use crate::segment::{Segmentation, Segmenter};
-use crate::events::{EventId, ObjectType, PoseEvent, StoredEvent, Timestamp};
-use crate::learner::{ConstraintChange, Learner, LearnerConfig, LearnerError};
 use crate::stable_pose::StablePoseId;
 use crate::store::writer::EventWriter;
 use crate::store::{EventPage, EventQuery, SledStore, Store, StoreError};
@@ -336,7 +336,11 @@ impl Engine {
     }
 
     fn active_constraints(&self, object_type: &ObjectType) -> Result<Vec<Constraint>, EngineError> {
-        Ok(self.learner()?.constraints_of(object_type).cloned().collect())
+        Ok(self
+            .learner()?
+            .constraints_of(object_type)
+            .cloned()
+            .collect())
     }
 
     /// Crops a cloud to the object type's constraints.
@@ -372,7 +376,9 @@ impl Engine {
             if self.blacklist.contains(object_type, &position, now) {
                 return Verdict::Blacklisted;
             }
-            let Ok(learner) = self.learner() else { return Verdict::Keep(None) };
+            let Ok(learner) = self.learner() else {
+                return Verdict::Keep(None);
+            };
             if learner.stable_poses(object_type).is_empty() {
                 return Verdict::Keep(None);
             }

@@ -66,10 +66,15 @@ impl ModelRegistry {
                 Ok(m) if m.version == MODEL_VERSION => {
                     models.insert(m.info.object_type.clone(), Arc::new(m));
                 }
-                Ok(_) | Err(_) => tracing::warn!(%key, "stored model unreadable by this build; register it again"),
+                Ok(_) | Err(_) => {
+                    tracing::warn!(%key, "stored model unreadable by this build; register it again")
+                }
             }
         }
-        Ok(Self { store, models: RwLock::new(models) })
+        Ok(Self {
+            store,
+            models: RwLock::new(models),
+        })
     }
 
     /// Parses, validates and prepares a mesh, stores it and makes it current.
@@ -82,7 +87,8 @@ impl ModelRegistry {
     ) -> Result<ModelInfo, ModelRegistryError> {
         let started = Instant::now();
         let mesh = mesh::parse(bytes, format, units)?;
-        let prepared = PreparedModel::prepare(&mesh.vertices, &mesh.triangles, &ModelParams::default())?;
+        let prepared =
+            PreparedModel::prepare(&mesh.vertices, &mesh.triangles, &ModelParams::default())?;
         let info = ModelInfo {
             object_type: object_type.clone(),
             diameter: f64::from(prepared.diameter()),
@@ -95,10 +101,15 @@ impl ModelRegistry {
                 .symmetry_axis()
                 .map(|a| [f64::from(a.x), f64::from(a.y), f64::from(a.z)]),
         };
-        let stored = StoredModel { version: MODEL_VERSION, info: info.clone(), prepared };
+        let stored = StoredModel {
+            version: MODEL_VERSION,
+            info: info.clone(),
+            prepared,
+        };
         let encoded = postcard::to_stdvec(&stored)
             .map_err(|e| StoreError::Io(format!("cannot encode the model: {e}")))?;
-        self.store.put_blob(&format!("{PREFIX}{object_type}"), Some(&encoded))?;
+        self.store
+            .put_blob(&format!("{PREFIX}{object_type}"), Some(&encoded))?;
         if let Ok(mut models) = self.models.write() {
             models.insert(object_type, Arc::new(stored));
         }
@@ -115,12 +126,20 @@ impl ModelRegistry {
 
     #[must_use]
     pub fn list(&self) -> Vec<ModelInfo> {
-        self.models.read().map(|m| m.values().map(|s| s.info.clone()).collect()).unwrap_or_default()
+        self.models
+            .read()
+            .map(|m| m.values().map(|s| s.info.clone()).collect())
+            .unwrap_or_default()
     }
 
     /// Removes an object type's model (ForgetObject).
     pub fn remove(&self, object_type: &ObjectType) -> Result<bool, StoreError> {
-        self.store.put_blob(&format!("{PREFIX}{object_type}"), None)?;
-        Ok(self.models.write().map(|mut m| m.remove(object_type).is_some()).unwrap_or(false))
+        self.store
+            .put_blob(&format!("{PREFIX}{object_type}"), None)?;
+        Ok(self
+            .models
+            .write()
+            .map(|mut m| m.remove(object_type).is_some())
+            .unwrap_or(false))
     }
 }

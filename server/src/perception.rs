@@ -101,7 +101,9 @@ fn suppress_duplicates(parts: &mut Vec<LocatedPart>, diameter: f64) {
     let mut kept: Vec<LocatedPart> = Vec::with_capacity(parts.len());
     for p in parts.drain(..) {
         let c = p.world_from_object.translation.vector;
-        if kept.iter().all(|k| (k.world_from_object.translation.vector - c).norm() >= SAME_INSTANCE * diameter) {
+        if kept.iter().all(|k| {
+            (k.world_from_object.translation.vector - c).norm() >= SAME_INSTANCE * diameter
+        }) {
             kept.push(p);
         }
     }
@@ -124,7 +126,10 @@ pub fn segment_and_locate(
     let mut search = Search {
         model,
         sensor: Point3::new(t.x as f32, t.y as f32, t.z as f32),
-        params: LocateParams { max_instances: max_instances.max(1) * 2, ..LocateParams::default() },
+        params: LocateParams {
+            max_instances: max_instances.max(1) * 2,
+            ..LocateParams::default()
+        },
         filter,
         out: LocateOutcome {
             detections: Vec::new(),
@@ -156,7 +161,11 @@ pub fn segment_and_locate(
     if search.out.detections.is_empty() && mode != LocateMode::ConstraintsOnly {
         let world = cloud::to_world(cloud, world_from_sensor);
         search.run(&world.points, None);
-        search.out.path = if use_crops { LocatePath::Fallback } else { LocatePath::FullScene };
+        search.out.path = if use_crops {
+            LocatePath::Fallback
+        } else {
+            LocatePath::FullScene
+        };
     }
     let mut out = search.out;
     suppress_duplicates(&mut out.detections, f64::from(model.diameter()));

@@ -42,7 +42,8 @@
 //! (hysteresis, in the learner), so outliers next to an established belt do
 //! not make it a table.
 //!
-//! τ (the shape tolerance) is ε/8 and τ_g (the lattice tolerance) is
+//! τ (the shape tolerance) is ε/3 — parts spread across a belt
+//! (±27 mm on the simulated 0.18 m belt) must still make a line — and τ_g (the lattice tolerance) is
 //! max(5 mm, 4σ) for position noise σ; see [`Tolerances`].
 
 use nalgebra::{Matrix2, Matrix3, Point3, SymmetricEigen, Unit, Vector2, Vector3};
@@ -98,12 +99,12 @@ pub struct Tolerances {
 }
 
 impl Tolerances {
-    /// τ = ε/8, τ_g = max(5 mm, 4σ), spans ≥ 4τ_g, f = 0.75.
+    /// τ = ε/3, τ_g = max(5 mm, 4σ), spans ≥ 4τ_g, f = 0.75.
     #[must_use]
     pub fn new(epsilon: f64, position_noise: f64) -> Self {
         let lattice = (4.0 * position_noise).max(0.005);
         Self {
-            shape: epsilon / 8.0,
+            shape: epsilon / 3.0,
             lattice,
             min_span: 4.0 * lattice,
             min_fraction: 0.75,

@@ -100,9 +100,10 @@ pub async fn serve(
     let context = ContextServer::new(ContextService::new(engine.clone()))
         .max_decoding_message_size(limit)
         .max_encoding_message_size(limit);
-    let perception = PerceptionServer::new(PerceptionService::new(engine.clone(), config.max_points))
-        .max_decoding_message_size(limit)
-        .max_encoding_message_size(limit);
+    let perception =
+        PerceptionServer::new(PerceptionService::new(engine.clone(), config.max_points))
+            .max_decoding_message_size(limit)
+            .max_encoding_message_size(limit);
 
     let token = engine.shutdown_token();
     let shutdown = async move {

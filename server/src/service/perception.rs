@@ -34,17 +34,37 @@ impl PerceptionService {
 }
 
 /// Validates the cloud's layout; the view borrows the request's bytes.
-fn cloud_view<'a>(cloud: &'a Option<pb::PointCloud>, parent: &str, max_points: usize) -> Result<CloudView<'a>, Status> {
+fn cloud_view<'a>(
+    cloud: &'a Option<pb::PointCloud>,
+    parent: &str,
+    max_points: usize,
+) -> Result<CloudView<'a>, Status> {
     let field = format!("{parent}.cloud");
     let c = convert::required(cloud, &field)?;
-    let pb::PointCloud { data, point_step, width, height, frame_id: _ } = c;
+    let pb::PointCloud {
+        data,
+        point_step,
+        width,
+        height,
+        frame_id: _,
+    } = c;
     if data.is_empty() {
-        return Err(FieldViolation::new(format!("{field}.data"), "is empty: a cloud needs at least one point").into());
+        return Err(FieldViolation::new(
+            format!("{field}.data"),
+            "is empty: a cloud needs at least one point",
+        )
+        .into());
     }
     CloudView::try_new(data, *point_step, *width, *height, max_points).map_err(|e| match e {
-        CloudError::TooManyPoints { .. } => Status::resource_exhausted(format!("{field}.data: {e}")),
-        CloudError::PointStepTooSmall { .. } => FieldViolation::new(format!("{field}.point_step"), e).into(),
-        CloudError::LengthNotMultiple { .. } => FieldViolation::new(format!("{field}.data"), e).into(),
+        CloudError::TooManyPoints { .. } => {
+            Status::resource_exhausted(format!("{field}.data: {e}"))
+        }
+        CloudError::PointStepTooSmall { .. } => {
+            FieldViolation::new(format!("{field}.point_step"), e).into()
+        }
+        CloudError::LengthNotMultiple { .. } => {
+            FieldViolation::new(format!("{field}.data"), e).into()
+        }
         CloudError::ShapeMismatch { .. } => FieldViolation::new(format!("{field}.width"), e).into(),
     })
 }
@@ -89,10 +109,18 @@ impl Perception for PerceptionService {
         &self,
         request: Request<pb::RegisterModelRequest>,
     ) -> Result<Response<pb::RegisterModelResponse>, Status> {
-        let pb::RegisterModelRequest { object_type, mesh, format, units } = request.into_inner();
-        let object_type = convert::object_type(&object_type, "locus.v1.RegisterModelRequest.object_type")?;
+        let pb::RegisterModelRequest {
+            object_type,
+            mesh,
+            format,
+            units,
+        } = request.into_inner();
+        let object_type =
+            convert::object_type(&object_type, "locus.v1.RegisterModelRequest.object_type")?;
         if mesh.is_empty() {
-            return Err(FieldViolation::new("locus.v1.RegisterModelRequest.mesh", "is empty").into());
+            return Err(
+                FieldViolation::new("locus.v1.RegisterModelRequest.mesh", "is empty").into(),
+            );
         }
         let format = match pb::MeshFormat::try_from(format) {
             Ok(pb::MeshFormat::Unspecified) => MeshFormat::Detect,
@@ -119,18 +147,27 @@ impl Perception for PerceptionService {
         };
         tracing::Span::current().record("object_type", object_type.as_str());
         let engine = self.engine.clone();
-        let info = tokio::task::spawn_blocking(move || engine.register_model(object_type, &mesh, format, units))
-            .await
-            .map_err(join_error)??;
+        let info = tokio::task::spawn_blocking(move || {
+            engine.register_model(object_type, &mesh, format, units)
+        })
+        .await
+        .map_err(join_error)??;
         tracing::info!(object_type = %info.object_type, diameter = info.diameter, preparation_ms = info.preparation_ms, "model registered");
-        Ok(Response::new(pb::RegisterModelResponse { model: Some(model_to_proto(&info)) }))
+        Ok(Response::new(pb::RegisterModelResponse {
+            model: Some(model_to_proto(&info)),
+        }))
     }
 
     async fn list_models(
         &self,
         _request: Request<pb::ListModelsRequest>,
     ) -> Result<Response<pb::ListModelsResponse>, Status> {
-        let models = self.engine.list_models().iter().map(model_to_proto).collect();
+        let models = self
+            .engine
+            .list_models()
+            .iter()
+            .map(model_to_proto)
+            .collect();
         Ok(Response::new(pb::ListModelsResponse { models }))
     }
 
@@ -140,43 +177,51 @@ impl Perception for PerceptionService {
     ) -> Result<Response<pb::SegmentResponse>, Status> {
         let request = request.into_inner();
         let parent = "locus.v1.SegmentRequest";
-        let object_type = convert::object_type(&request.object_type, &format!("{parent}.object_type"))?;
+        let object_type =
+            convert::object_type(&request.object_type, &format!("{parent}.object_type"))?;
         // Validate everything before the blocking work.
         cloud_view(&request.cloud, parent, self.max_points)?;
-        let world_from_sensor = convert::pose(&request.sensor_pose, &format!("{parent}.sensor_pose"))?;
+        let world_from_sensor =
+            convert::pose(&request.sensor_pose, &format!("{parent}.sensor_pose"))?;
         let engine = self.engine.clone();
         let max_points = self.max_points;
-        let response = tokio::task::spawn_blocking(move || -> Result<pb::SegmentResponse, Status> {
-            let cloud = cloud_view(&request.cloud, parent, max_points)?;
-            let started = std::time::Instant::now();
-            let s = engine.segment(&object_type, &cloud, &world_from_sensor)?;
-            let segment_ms = started.elapsed().as_secs_f64() * 1e3;
-            record_span(object_type.as_str(), s.points_in, s.points_kept);
-            Ok(pb::SegmentResponse {
-                regions: s
-                    .regions
-                    .iter()
-                    .map(|r| pb::Region {
-                        constraint_id: r.constraint_id.0.clone(),
-                        kind: convert::kind_to_proto(r.kind).into(),
-                        point_count: r.points.len() as u64,
-                        points: request.return_points.then(|| pb::PointCloud {
-                            data: r.points.iter().flatten().flat_map(|c| c.to_le_bytes()).collect(),
-                            point_step: 12,
-                            width: u32::try_from(r.points.len()).unwrap_or(u32::MAX),
-                            height: 1,
-                            frame_id: "world".into(),
-                        }),
-                    })
-                    .collect(),
-                points_in: s.points_in as u64,
-                points_kept: s.points_kept as u64,
-                points_nonfinite: s.non_finite as u64,
-                segment_ms,
+        let response =
+            tokio::task::spawn_blocking(move || -> Result<pb::SegmentResponse, Status> {
+                let cloud = cloud_view(&request.cloud, parent, max_points)?;
+                let started = std::time::Instant::now();
+                let s = engine.segment(&object_type, &cloud, &world_from_sensor)?;
+                let segment_ms = started.elapsed().as_secs_f64() * 1e3;
+                record_span(object_type.as_str(), s.points_in, s.points_kept);
+                Ok(pb::SegmentResponse {
+                    regions: s
+                        .regions
+                        .iter()
+                        .map(|r| pb::Region {
+                            constraint_id: r.constraint_id.0.clone(),
+                            kind: convert::kind_to_proto(r.kind).into(),
+                            point_count: r.points.len() as u64,
+                            points: request.return_points.then(|| pb::PointCloud {
+                                data: r
+                                    .points
+                                    .iter()
+                                    .flatten()
+                                    .flat_map(|c| c.to_le_bytes())
+                                    .collect(),
+                                point_step: 12,
+                                width: u32::try_from(r.points.len()).unwrap_or(u32::MAX),
+                                height: 1,
+                                frame_id: "world".into(),
+                            }),
+                        })
+                        .collect(),
+                    points_in: s.points_in as u64,
+                    points_kept: s.points_kept as u64,
+                    points_nonfinite: s.non_finite as u64,
+                    segment_ms,
+                })
             })
-        })
-        .await
-        .map_err(join_error)??;
+            .await
+            .map_err(join_error)??;
         Ok(Response::new(response))
     }
 
@@ -186,15 +231,21 @@ impl Perception for PerceptionService {
     ) -> Result<Response<pb::LocateResponse>, Status> {
         let request = request.into_inner();
         let parent = "locus.v1.LocateRequest";
-        let object_type = convert::object_type(&request.object_type, &format!("{parent}.object_type"))?;
+        let object_type =
+            convert::object_type(&request.object_type, &format!("{parent}.object_type"))?;
         cloud_view(&request.cloud, parent, self.max_points)?;
-        let world_from_sensor = convert::pose(&request.sensor_pose, &format!("{parent}.sensor_pose"))?;
+        let world_from_sensor =
+            convert::pose(&request.sensor_pose, &format!("{parent}.sensor_pose"))?;
         let mode = match pb::LocateMode::try_from(request.mode) {
             Ok(pb::LocateMode::Unspecified | pb::LocateMode::Auto) => LocateMode::Auto,
             Ok(pb::LocateMode::FullScene) => LocateMode::FullScene,
             Ok(pb::LocateMode::ConstraintsOnly) => LocateMode::ConstraintsOnly,
             Err(_) => {
-                return Err(FieldViolation::new(format!("{parent}.mode"), format!("{} is not a known LocateMode", request.mode)).into());
+                return Err(FieldViolation::new(
+                    format!("{parent}.mode"),
+                    format!("{} is not a known LocateMode", request.mode),
+                )
+                .into());
             }
         };
         let max_instances = match request.max_instances {
@@ -210,52 +261,63 @@ impl Perception for PerceptionService {
         };
         let engine = self.engine.clone();
         let max_points = self.max_points;
-        let response = tokio::task::spawn_blocking(move || -> Result<pb::LocateResponse, Status> {
-            let cloud = cloud_view(&request.cloud, parent, max_points)?;
-            let o = engine.locate(&object_type, &cloud, &world_from_sensor, mode, max_instances as usize)?;
-            record_span(object_type.as_str(), o.points_in, o.points_searched);
-            tracing::info!(
-                object_type = %object_type,
-                path = ?o.path,
-                detections = o.detections.len(),
-                points_in = o.points_in,
-                points_searched = o.points_searched,
-                total_ms = o.total_ms,
-                "located"
-            );
-            Ok(pb::LocateResponse {
-                detections: o
-                    .detections
-                    .iter()
-                    .map(|d| pb::Detection {
-                        pose: Some(convert::pose_to_proto(&d.world_from_object)),
-                        score: d.score,
-                        has_stable_pose: d.stable_pose.is_some(),
-                        stable_pose_id: d.stable_pose.map_or(0, |s| s.0),
-                        constraint_id: d.constraint_id.as_ref().map(|c| c.0.clone()).unwrap_or_default(),
-                        yaw_observable: d.yaw_observable,
-                    })
-                    .collect(),
-                path: match o.path {
-                    LocatePath::Constraint => pb::LocatePath::Constraint,
-                    LocatePath::Fallback => pb::LocatePath::Fallback,
-                    LocatePath::FullScene => pb::LocatePath::FullScene,
-                }
-                .into(),
-                timings: Some(pb::Timings {
-                    segment_ms: o.segment_ms,
-                    estimate_ms: o.estimate_ms,
-                    refine_ms: o.refine_ms,
-                    total_ms: o.total_ms,
-                }),
-                points_in: o.points_in as u64,
-                points_searched: o.points_searched as u64,
-                dropped_stable_pose: o.dropped_stable_pose,
-                dropped_blacklist: o.dropped_blacklist,
+        let response =
+            tokio::task::spawn_blocking(move || -> Result<pb::LocateResponse, Status> {
+                let cloud = cloud_view(&request.cloud, parent, max_points)?;
+                let o = engine.locate(
+                    &object_type,
+                    &cloud,
+                    &world_from_sensor,
+                    mode,
+                    max_instances as usize,
+                )?;
+                record_span(object_type.as_str(), o.points_in, o.points_searched);
+                tracing::info!(
+                    object_type = %object_type,
+                    path = ?o.path,
+                    detections = o.detections.len(),
+                    points_in = o.points_in,
+                    points_searched = o.points_searched,
+                    total_ms = o.total_ms,
+                    "located"
+                );
+                Ok(pb::LocateResponse {
+                    detections: o
+                        .detections
+                        .iter()
+                        .map(|d| pb::Detection {
+                            pose: Some(convert::pose_to_proto(&d.world_from_object)),
+                            score: d.score,
+                            has_stable_pose: d.stable_pose.is_some(),
+                            stable_pose_id: d.stable_pose.map_or(0, |s| s.0),
+                            constraint_id: d
+                                .constraint_id
+                                .as_ref()
+                                .map(|c| c.0.clone())
+                                .unwrap_or_default(),
+                            yaw_observable: d.yaw_observable,
+                        })
+                        .collect(),
+                    path: match o.path {
+                        LocatePath::Constraint => pb::LocatePath::Constraint,
+                        LocatePath::Fallback => pb::LocatePath::Fallback,
+                        LocatePath::FullScene => pb::LocatePath::FullScene,
+                    }
+                    .into(),
+                    timings: Some(pb::Timings {
+                        segment_ms: o.segment_ms,
+                        estimate_ms: o.estimate_ms,
+                        refine_ms: o.refine_ms,
+                        total_ms: o.total_ms,
+                    }),
+                    points_in: o.points_in as u64,
+                    points_searched: o.points_searched as u64,
+                    dropped_stable_pose: o.dropped_stable_pose,
+                    dropped_blacklist: o.dropped_blacklist,
+                })
             })
-        })
-        .await
-        .map_err(join_error)??;
+            .await
+            .map_err(join_error)??;
         Ok(Response::new(response))
     }
 
@@ -285,9 +347,19 @@ impl Perception for PerceptionService {
                 } else {
                     convert::action(action, &format!("{parent}.action"))?
                 };
-                let time = time.map(|t| convert::timestamp(&t, &format!("{parent}.time"))).transpose()?.unwrap_or(now);
-                crate::events::check_source(&source).map_err(|e| FieldViolation::new(format!("{parent}.source"), e))?;
-                let event = PoseEvent { object_type, world_from_object, action, time, source };
+                let time = time
+                    .map(|t| convert::timestamp(&t, &format!("{parent}.time")))
+                    .transpose()?
+                    .unwrap_or(now);
+                crate::events::check_source(&source)
+                    .map_err(|e| FieldViolation::new(format!("{parent}.source"), e))?;
+                let event = PoseEvent {
+                    object_type,
+                    world_from_object,
+                    action,
+                    time,
+                    source,
+                };
                 let ids = self.engine.record(vec![event]).await?;
                 Ok(Response::new(pb::ReportOutcomeResponse {
                     event_id: ids.first().map_or(0, |id| id.0),
@@ -299,7 +371,11 @@ impl Perception for PerceptionService {
                     0.0 => DEFAULT_BLACKLIST_RADIUS,
                     r if r.is_finite() && r > 0.0 && r <= 1.0 => r,
                     r => {
-                        return Err(FieldViolation::new(format!("{parent}.blacklist_radius"), format!("{r} is not in (0, 1] m")).into());
+                        return Err(FieldViolation::new(
+                            format!("{parent}.blacklist_radius"),
+                            format!("{r} is not in (0, 1] m"),
+                        )
+                        .into());
                     }
                 };
                 let ttl = match blacklist_ttl {
@@ -324,7 +400,9 @@ impl Perception for PerceptionService {
                     expires,
                 };
                 let engine = self.engine.clone();
-                tokio::task::spawn_blocking(move || engine.blacklist(entry)).await.map_err(join_error)??;
+                tokio::task::spawn_blocking(move || engine.blacklist(entry))
+                    .await
+                    .map_err(join_error)??;
                 Ok(Response::new(pb::ReportOutcomeResponse {
                     event_id: 0,
                     blacklisted_until: Some(convert::timestamp_to_proto(expires)),
