@@ -42,10 +42,6 @@ pub struct Config {
     /// restart replays only the tail.
     #[arg(long, env = "LOCUS_SNAPSHOT_EVERY", default_value_t = 10_000)]
     pub snapshot_every: u64,
-
-    /// Serve Prometheus metrics on this address (off when unset).
-    #[arg(long, env = "LOCUS_METRICS_LISTEN")]
-    pub metrics_listen: Option<SocketAddr>,
 }
 
 impl Config {
@@ -60,7 +56,6 @@ impl Config {
             max_message_bytes: 64 * 1024 * 1024,
             max_points: 2_000_000,
             snapshot_every: 10_000,
-            metrics_listen: None,
         }
     }
 
