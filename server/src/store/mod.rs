@@ -6,6 +6,7 @@
 
 mod codec;
 mod sled_store;
+mod wal;
 pub mod writer;
 
 pub use sled_store::{SCHEMA_VERSION, SledStore};

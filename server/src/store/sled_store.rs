@@ -16,6 +16,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 
 use crate::events::{EventId, ObjectType, PoseEvent, StoredEvent};
 
+use super::wal::Wal;
 use super::codec::{decode_event, decode_key, encode_event, event_key, peek_type_and_time};
 use super::{EventPage, EventQuery, Store, StoreError};
 
@@ -23,6 +24,8 @@ use super::{EventPage, EventQuery, Store, StoreError};
 pub const SCHEMA_VERSION: u32 = 1;
 
 const META_SCHEMA: &[u8] = b"schema_version";
+/// The write-ahead log, beside sled's files.
+const WAL_FILE: &str = "locus.wal";
 
 pub struct SledStore {
     path: PathBuf,
@@ -33,8 +36,9 @@ pub struct SledStore {
     data_file: File,
     next_id: AtomicU64,
     count: AtomicU64,
-    /// Serialises appends and fsyncs; there is one writer anyway.
-    write_lock: Mutex<()>,
+    /// Serialises appends and fsyncs (there is one writer anyway) and owns
+    /// the write-ahead log that makes appends durable.
+    write_lock: Mutex<Wal>,
 }
 
 fn io(e: impl std::fmt::Display) -> StoreError {
@@ -89,6 +93,22 @@ impl SledStore {
         }
         let events = db.open_tree("events").map_err(io)?;
         let blobs = db.open_tree("blobs").map_err(io)?;
+        // Re-apply what the log holds: events acknowledged after the last
+        // checkpoint. Inserting the same bytes again is harmless.
+        let (wal, records) = Wal::open(&path.join(WAL_FILE)).map_err(|e| StoreError::Open {
+            path: shown.clone(),
+            reason: format!("cannot read the write-ahead log: {e}"),
+        })?;
+        if !records.is_empty() {
+            let mut batch = sled::Batch::default();
+            for (id, payload) in &records {
+                decode_event(*id, payload)?;
+                batch.insert(&event_key(*id), payload.as_slice());
+            }
+            events.apply_batch(batch).map_err(io)?;
+            db.flush().map_err(io)?;
+            tracing::info!(events = records.len(), "replayed the write-ahead log");
+        }
         let last = match events.last().map_err(io)? {
             Some((k, _)) => decode_key(&k)?.0,
             None => 0,
@@ -105,8 +125,9 @@ impl SledStore {
             db,
             events,
             blobs,
-            write_lock: Mutex::new(()),
+            write_lock: Mutex::new(wal),
         };
+        // Checkpoint: sled now holds the replayed records durably.
         store.sync()?;
         Ok(store)
     }
@@ -171,19 +192,27 @@ fn move_aside_unfinished_snapshots(path: &Path) -> usize {
 
 impl Store for SledStore {
     fn append(&self, events: &[PoseEvent]) -> Result<Vec<EventId>, StoreError> {
-        let _guard = self.write_lock.lock().map_err(|_| StoreError::Closed)?;
+        let mut wal = self.write_lock.lock().map_err(|_| StoreError::Closed)?;
         let first = self.next_id.load(Ordering::Acquire);
-        let mut batch = sled::Batch::default();
-        let mut buf = Vec::with_capacity(128);
-        let mut ids = Vec::with_capacity(events.len());
+        let mut encoded: Vec<(EventId, Vec<u8>)> = Vec::with_capacity(events.len());
         for (i, event) in events.iter().enumerate() {
-            let id = EventId(first + i as u64);
+            let mut buf = Vec::with_capacity(96);
             encode_event(event, &mut buf);
-            batch.insert(&event_key(id), buf.as_slice());
+            encoded.push((EventId(first + i as u64), buf));
+        }
+        // Durable once the log is fsynced; sled is flushed at checkpoints.
+        wal.append(encoded.iter().map(|(id, b)| (*id, b.as_slice()))).map_err(io)?;
+        let mut batch = sled::Batch::default();
+        let mut ids = Vec::with_capacity(events.len());
+        for (id, bytes) in encoded {
+            batch.insert(&event_key(id), bytes);
             ids.push(id);
         }
         self.events.apply_batch(batch).map_err(io)?;
-        self.flush_and_fsync()?;
+        if wal.needs_checkpoint() {
+            self.flush_and_fsync()?;
+            wal.reset().map_err(io)?;
+        }
         self.next_id
             .store(first + events.len() as u64, Ordering::Release);
         self.count.fetch_add(events.len() as u64, Ordering::AcqRel);
@@ -239,7 +268,7 @@ impl Store for SledStore {
     }
 
     fn delete_object_type(&self, object_type: &ObjectType) -> Result<u64, StoreError> {
-        let _guard = self.write_lock.lock().map_err(|_| StoreError::Closed)?;
+        let mut wal = self.write_lock.lock().map_err(|_| StoreError::Closed)?;
         let wanted = object_type.as_str().as_bytes();
         let mut batch = sled::Batch::default();
         let mut n = 0u64;
@@ -252,6 +281,9 @@ impl Store for SledStore {
         }
         self.events.apply_batch(batch).map_err(io)?;
         self.flush_and_fsync()?;
+        // The log may hold the deleted events: empty it now that sled has
+        // everything, or a replay would bring them back.
+        wal.reset().map_err(io)?;
         self.count.fetch_sub(n, Ordering::AcqRel);
         Ok(n)
     }
@@ -288,8 +320,9 @@ impl Store for SledStore {
     }
 
     fn sync(&self) -> Result<(), StoreError> {
-        let _guard = self.write_lock.lock().map_err(|_| StoreError::Closed)?;
-        self.fsync_all()
+        let mut wal = self.write_lock.lock().map_err(|_| StoreError::Closed)?;
+        self.fsync_all()?;
+        wal.reset().map_err(io)
     }
 }
 
