@@ -59,6 +59,23 @@ impl Fixture {
         self.top_centre + Vector3::new(dx, dy, 0.0)
     }
 
+    /// Every slot centre, row-major: index `row * cols + col`.
+    #[must_use]
+    pub fn slot_centres(&self) -> Vec<Point3<f64>> {
+        (0..self.rows)
+            .flat_map(|row| (0..self.cols).map(move |col| self.slot_centre(row, col)))
+            .collect()
+    }
+
+    /// Whether a world point lies over the plate (x, y inside its outline,
+    /// within 0.1 m above or below its top).
+    #[must_use]
+    pub fn covers(&self, p: &Point3<f64>) -> bool {
+        let h = self.plate_half_extents();
+        let d = p - self.top_centre;
+        d.x.abs() <= h.x && d.y.abs() <= h.y && d.z.abs() < 0.1
+    }
+
     /// Half extents of the plate (m): the slot grid plus a margin.
     #[must_use]
     pub fn plate_half_extents(&self) -> Vector3<f64> {
@@ -131,6 +148,28 @@ impl CellLayout {
                 thickness: 0.015,
                 collar_height: 0.01,
             },
+        }
+    }
+
+    /// The paper's cell with a wide belt (0.30 m across, centred at
+    /// y = 0.2 m) on which parts lie anywhere, not in a row: the `wide-belt`
+    /// and `bin` scenarios, learned as a table constraint.
+    #[must_use]
+    pub fn wide_belt() -> Self {
+        let mut layout = Self::paper();
+        layout.belt.width = 0.30;
+        layout.belt.top_centre.y = 0.2;
+        layout
+    }
+
+    /// A second 3 × 4 fixture, the source of the `fixture-to-fixture`
+    /// scenario: where the belt is in the paper's cell, shifted to clear the
+    /// clutter.
+    #[must_use]
+    pub fn source_fixture(&self) -> Fixture {
+        Fixture {
+            top_centre: Point3::new(0.2, 0.26, self.table_top + 0.015),
+            ..self.fixture
         }
     }
 
@@ -232,35 +271,7 @@ impl CellLayout {
             ));
         }
 
-        let f = &self.fixture;
-        let plate_half = f.plate_half_extents();
-        let mut fixture = vec![scene.add(
-            ObjectKind::Fixture,
-            "fixture plate",
-            cuboid(plate_half),
-            Isometry3::translation(
-                f.top_centre.x,
-                f.top_centre.y,
-                f.top_centre.z - plate_half.z,
-            ),
-        )];
-        let collar = mesh_shape(&tube_mesh(
-            FLANGE_RADIUS + 0.002,
-            FLANGE_RADIUS + 0.008,
-            f.collar_height,
-            96,
-        ));
-        for row in 0..f.rows {
-            for col in 0..f.cols {
-                let c = f.slot_centre(row, col);
-                fixture.push(scene.add(
-                    ObjectKind::Fixture,
-                    format!("slot collar {row},{col}"),
-                    collar.clone(),
-                    Isometry3::translation(c.x, c.y, c.z),
-                ));
-            }
-        }
+        let fixture = add_fixture(&mut scene, &self.fixture, "");
 
         let mut distractors = Vec::new();
         let mut plain_cylinders = Vec::new();
@@ -346,6 +357,102 @@ pub fn upright(origin: Point3<f64>, yaw: f64) -> Isometry3<f64> {
         Translation3::from(origin.coords),
         UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw),
     )
+}
+
+/// An upside-down pose (object z along world −z) whose top face (the boss,
+/// [`HEIGHT`](crate::rotorcap::HEIGHT) above the object origin) rests on a
+/// support at `support`, turned by `yaw` about world z. The rotorcap's second
+/// stable pose in the bin scenario.
+#[must_use]
+pub fn upside_down(support: Point3<f64>, yaw: f64) -> Isometry3<f64> {
+    let flip = UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI);
+    let turn = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw);
+    Isometry3::from_parts(
+        Translation3::new(support.x, support.y, support.z + crate::rotorcap::HEIGHT),
+        turn * flip,
+    )
+}
+
+/// Adds a fixture's plate and slot collars to `scene`; their names start
+/// with `prefix` (`""` for the cell's fixture, `"source "` for a second one).
+/// Returns the plate's id first, then the collars' row-major.
+pub fn add_fixture(scene: &mut Scene, f: &Fixture, prefix: &str) -> Vec<ObjectId> {
+    let plate_half = f.plate_half_extents();
+    let mut ids = vec![scene.add(
+        ObjectKind::Fixture,
+        format!("{prefix}fixture plate"),
+        SharedShape::cuboid(
+            plate_half.x as f32,
+            plate_half.y as f32,
+            plate_half.z as f32,
+        ),
+        Isometry3::translation(
+            f.top_centre.x,
+            f.top_centre.y,
+            f.top_centre.z - plate_half.z,
+        ),
+    )];
+    let collar = mesh_shape(&tube_mesh(
+        FLANGE_RADIUS + 0.002,
+        FLANGE_RADIUS + 0.008,
+        f.collar_height,
+        96,
+    ));
+    for row in 0..f.rows {
+        for col in 0..f.cols {
+            let c = f.slot_centre(row, col);
+            ids.push(scene.add(
+                ObjectKind::Fixture,
+                format!("{prefix}slot collar {row},{col}"),
+                collar.clone(),
+                Isometry3::translation(c.x, c.y, c.z),
+            ));
+        }
+    }
+    ids
+}
+
+/// `n` poses scattered uniformly over the rectangle `centre ± half` (world
+/// x, y; the support at `centre.z`), no two flanges closer than 4 mm, each
+/// upright or — with probability `p_upside_down` — upside down, random yaw.
+/// Fewer than `n` when the rectangle is too crowded to place them.
+pub fn scatter_poses(
+    rng: &mut impl Rng,
+    centre: Point3<f64>,
+    half: [f64; 2],
+    n: usize,
+    p_upside_down: f64,
+) -> Vec<Isometry3<f64>> {
+    let min_distance = 2.0 * FLANGE_RADIUS + 0.004;
+    let (hx, hy) = (
+        (half[0] - FLANGE_RADIUS).max(0.0),
+        (half[1] - FLANGE_RADIUS).max(0.0),
+    );
+    let mut centres: Vec<Point3<f64>> = Vec::with_capacity(n);
+    for _ in 0..200 * n {
+        if centres.len() == n {
+            break;
+        }
+        let c = Point3::new(
+            centre.x + rng.random_range(-hx..=hx),
+            centre.y + rng.random_range(-hy..=hy),
+            centre.z,
+        );
+        if centres.iter().all(|o| (o - c).norm() >= min_distance) {
+            centres.push(c);
+        }
+    }
+    centres
+        .into_iter()
+        .map(|c| {
+            let yaw = rng.random_range(0.0..TAU);
+            if rng.random::<f64>() < p_upside_down {
+                upside_down(c, yaw)
+            } else {
+                upright(c, yaw)
+            }
+        })
+        .collect()
 }
 
 /// The paper's cell after its first refill: the fixed geometry of

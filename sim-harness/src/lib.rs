@@ -4,7 +4,12 @@
 
 pub mod camera;
 pub mod cell;
+pub mod experiment;
+pub mod load;
 pub mod mesh;
 pub mod output;
+pub mod plots;
 pub mod rotorcap;
+pub mod scenario;
 pub mod scene;
+pub mod sim;

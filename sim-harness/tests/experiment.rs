@@ -1,0 +1,105 @@
+//! A short experiment against an embedded server: the paper's cell at
+//! 320 × 240, one fill each way. Nothing here is timed.
+
+use locus_client::pb;
+use locus_server::config::Config;
+use locus_server::service::RunningServer;
+use sim_harness::experiment::{ExperimentConfig, ITERATIONS_HEADER, run_experiment};
+use sim_harness::scenario::Scenario;
+use sim_harness::sim::{Category, Mode};
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_short_experiment_learns_belt_and_fixture_crops_the_cloud_and_fills_the_fixture() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = RunningServer::start(Config::for_data_dir(dir.path().join("store")))
+        .await
+        .unwrap();
+    let config = ExperimentConfig {
+        scenario: Scenario::Paper,
+        repetitions: 1,
+        width: 320,
+        height: 240,
+        seed: 1,
+        max_iterations: 40,
+    };
+    let experiment = run_experiment(&server.url(), &config, |_| {})
+        .await
+        .unwrap();
+    assert_eq!(experiment.runs.len(), 2);
+
+    for run in &experiment.runs {
+        assert!(
+            run.fixture_full,
+            "{}: fixture not full after {} attempts",
+            run.mode,
+            run.iterations.len()
+        );
+        assert_eq!(run.iterations.iter().filter(|i| i.success).count(), 12);
+    }
+
+    let with = experiment
+        .runs
+        .iter()
+        .find(|r| r.mode == Mode::WithConstraints)
+        .unwrap();
+    let kinds: Vec<pb::ConstraintKind> = with.constraints.iter().map(|c| c.kind()).collect();
+    assert!(
+        kinds.contains(&pb::ConstraintKind::Belt),
+        "the belt is learned as a belt: {kinds:?}"
+    );
+    assert!(
+        kinds.contains(&pb::ConstraintKind::Fixture),
+        "the fixture is learned as a fixture: {kinds:?}"
+    );
+
+    // Once learned, the constraint path crops the cloud to a fraction of its
+    // points and still finds the parts.
+    let crop: Vec<_> = with
+        .locates
+        .iter()
+        .filter(|l| l.path == pb::LocatePath::Constraint)
+        .collect();
+    assert!(!crop.is_empty(), "no locate took the constraint path");
+    for l in &crop {
+        assert!(
+            l.points_searched < l.points_in / 2,
+            "searched {} of {} points",
+            l.points_searched,
+            l.points_in
+        );
+    }
+    let crop_successes = crop
+        .iter()
+        .filter(|l| l.category == Category::ConstraintSuccess)
+        .count();
+    assert!(
+        crop_successes >= 6,
+        "{crop_successes} of 12 picks came from the crops"
+    );
+
+    // Without constraints, every locate searches the whole scene.
+    let without = experiment
+        .runs
+        .iter()
+        .find(|r| r.mode == Mode::WithoutConstraints)
+        .unwrap();
+    assert!(
+        without
+            .locates
+            .iter()
+            .all(|l| l.path == pb::LocatePath::FullScene)
+    );
+
+    // The CSV has a row per attempt, and the plots are written.
+    let out = tempfile::tempdir().unwrap();
+    let files = experiment.write(out.path()).unwrap();
+    let csv = std::fs::read_to_string(out.path().join("iterations.csv")).unwrap();
+    let attempts: usize = experiment.runs.iter().map(|r| r.iterations.len()).sum();
+    assert_eq!(csv.lines().count(), attempts + 1);
+    assert_eq!(csv.lines().next(), Some(ITERATIONS_HEADER));
+    for f in &files {
+        assert!(std::fs::metadata(f).unwrap().len() > 100, "{}", f.display());
+    }
+
+    server.stop().await.unwrap();
+}
