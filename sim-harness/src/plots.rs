@@ -170,19 +170,20 @@ where
     chart
         .configure_mesh()
         .disable_x_mesh()
-        .x_labels(3)
-        .x_label_formatter(&|x| {
-            if (x - 0.5).abs() < 0.26 {
-                "without constraints".into()
-            } else if (x - 1.5).abs() < 0.26 {
-                "with constraints".into()
-            } else {
-                String::new()
-            }
-        })
+        .x_labels(0)
         .y_desc("locate time (s, mean per fill)")
         .label_style(("sans-serif", 14))
         .draw()?;
+    let label = TextStyle::from(("sans-serif", 16).into_font()).pos(
+        plotters::style::text_anchor::Pos::new(
+            plotters::style::text_anchor::HPos::Center,
+            plotters::style::text_anchor::VPos::Top,
+        ),
+    );
+    for (k, (mode, _)) in data.iter().enumerate() {
+        let (x, y) = chart.backend_coord(&(k as f64 + 0.5, 0.0));
+        root.draw(&Text::new(mode.to_string(), (x, y + 10), label.clone()))?;
+    }
     for category in Category::ALL {
         let c = category_colour(category);
         let bars: Vec<Rectangle<(f64, f64)>> = data
