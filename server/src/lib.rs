@@ -10,6 +10,7 @@ pub mod config;
 pub mod constraints;
 pub mod engine;
 pub mod events;
+pub mod learner;
 pub mod service;
 pub mod stable_pose;
 pub mod store;
