@@ -330,13 +330,15 @@ pub async fn register_rotorcap(
 ///
 /// Generic vision, knowing only the fixture's drawing (slot grid and collar
 /// height): a slot is free when fewer than 10 points within 30 mm of its
-/// axis stand more than 12 mm above its collar's top. A rotorcap is 40 mm
-/// tall; an empty slot shows only the plate and the collar.
+/// axis stand more than 28 mm above the plate. A rotorcap's body top is
+/// 32 mm above it (its boss 40 mm); an empty slot shows only the plate, the
+/// 10 mm collar and, at slot (0, 0), the edge of a 40 mm box of clutter
+/// standing on the table beside the plate.
 #[must_use]
 pub fn free_slots_by_vision(frame: &DepthFrame, fixture: &Fixture) -> Vec<bool> {
     let centres = fixture.slot_centres();
     let mut counts = vec![0_usize; centres.len()];
-    let top = fixture.top_centre.z + fixture.collar_height + 0.012;
+    let top = fixture.top_centre.z + 0.028;
     let r2 = 0.03_f64 * 0.03;
     for p in frame.world_points() {
         if p.z <= top
@@ -668,13 +670,20 @@ impl CellSim {
             robot_s += PICK_S;
             match hit {
                 Some((id, _)) => {
-                    self.scene.remove(id);
+                    let picked = self.scene.remove_part(id);
                     self.report(&detection, pb::Outcome::Success, pb::Action::Pick)
                         .await?;
                     let (place_s, method) = self.place(&located.frame).await?;
                     robot_s += place_s;
                     record.place = method;
                     record.success = method.is_some();
+                    if method.is_none()
+                        && let Some(pose) = picked
+                    {
+                        // No free slot seen: the robot puts the part back.
+                        self.scene.add_part(pose);
+                        robot_s += PLACE_S;
+                    }
                 }
                 None => {
                     robot_s += FAILED_PICK_PENALTY_S;
@@ -822,7 +831,7 @@ mod tests {
         let layout = CellLayout::paper();
         let (mut scene, _) = layout.static_scene();
         let f = layout.fixture;
-        let filled = [0, 1, 2, 5, 11];
+        let filled = [1, 2, 5, 11];
         for &i in &filled {
             scene.add_part(layout.slot_pose(i / f.cols, i % f.cols, 0.3 * i as f64));
         }
