@@ -158,6 +158,9 @@ pub struct LoadReport {
     pub rpcs: BTreeMap<&'static str, RpcStats>,
     /// Why Locate was left out, when it was.
     pub locate_skipped: Option<String>,
+    /// The constraints the server learned from the cells' events (or why
+    /// they could not be listed).
+    pub learned: Result<Vec<String>, String>,
 }
 
 impl LoadReport {
@@ -200,6 +203,14 @@ impl LoadReport {
                 let _ = writeln!(out, "  {code}: {n}");
             }
         }
+        match &self.learned {
+            Ok(list) => {
+                let _ = writeln!(out, "learned from the events: {}", list.join(", "));
+            }
+            Err(e) => {
+                let _ = writeln!(out, "ListConstraints failed: {e}");
+            }
+        }
         out
     }
 }
@@ -223,7 +234,10 @@ pub async fn run_load(url: &str, config: &LoadConfig) -> Result<LoadReport, Load
         register_rotorcap(&mut setup, &object_type)
             .await
             .err()
-            .map(|e| format!("RegisterModel failed ({e})"))
+            .map(|e| match e {
+                crate::sim::SimError::Rpc { source, .. } => format!("RegisterModel: {source}"),
+                other => other.to_string(),
+            })
     };
     // A few frames, rendered once and shared.
     let layout = CellLayout::paper();
@@ -299,12 +313,29 @@ pub async fn run_load(url: &str, config: &LoadConfig) -> Result<LoadReport, Load
         }
     }
     let elapsed = start.elapsed();
+    let learned = setup
+        .list_constraints(Some(&object_type), pb::ConstraintKind::Unspecified, false)
+        .await
+        .map(|cs| {
+            cs.iter()
+                .map(|c| {
+                    format!(
+                        "{} ({}, support {})",
+                        c.id,
+                        crate::experiment::kind_name(c.kind()),
+                        c.support
+                    )
+                })
+                .collect()
+        })
+        .map_err(|e| e.to_string());
     let _ = setup.forget_object(&object_type).await;
     Ok(LoadReport {
         config: config.clone(),
         elapsed,
         rpcs,
         locate_skipped,
+        learned,
     })
 }
 
