@@ -183,6 +183,19 @@ impl ScenarioCell {
         }
     }
 
+    /// The blacklist radius a failed pick reports (m; 0: the service's
+    /// default, 2 cm). A feeder presents every part at the same point and a
+    /// source fixture holds them at fixed slots, so a 2 cm blacklist there
+    /// would hide the next part at that place too (for the blacklist's 10
+    /// minutes): 1 mm keeps only the wrong pose itself out.
+    #[must_use]
+    pub fn blacklist_radius(&self) -> f64 {
+        match self.scenario {
+            Scenario::Feeder | Scenario::FixtureToFixture => 0.001,
+            _ => 0.0,
+        }
+    }
+
     /// Whether a refill replaces the leftovers (a belt advancing) rather
     /// than adding to them.
     #[must_use]

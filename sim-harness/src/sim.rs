@@ -621,8 +621,15 @@ impl CellSim {
             if refills >= MAX_REFILLS_PER_ITERATION {
                 break None;
             }
-            if self.cell.refill_policy() == RefillPolicy::WhenNoneFound {
-                self.refill();
+            match self.cell.refill_policy() {
+                RefillPolicy::WhenNoneFound => self.refill(),
+                // The feeder's part is there but not seen (or blacklisted):
+                // it ejects it and presents the next.
+                RefillPolicy::WhenEmpty => {
+                    for (id, _) in self.cell.source_parts(&self.scene) {
+                        self.scene.remove(id);
+                    }
+                }
             }
             refills += 1;
         };
@@ -721,7 +728,7 @@ impl CellSim {
             action: action.into(),
             time: None,
             source: "locus-sim".into(),
-            blacklist_radius: 0.0,
+            blacklist_radius: self.cell.blacklist_radius(),
             blacklist_ttl: None,
         };
         self.client

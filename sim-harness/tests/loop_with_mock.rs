@@ -24,12 +24,15 @@ use sim_harness::scenario::Scenario;
 use sim_harness::sim::{Mode, PlaceMethod};
 use tonic::{Request, Response, Status};
 
+/// A blacklisted position and its radius (m).
+type Blacklisted = (Point3<f64>, f64);
+
 /// Per object type (each fill of the experiment has its own): places and
 /// blacklisted positions reported.
 #[derive(Default, Clone)]
 struct Mock {
     places: Arc<Mutex<HashMap<String, Vec<Point3<f64>>>>>,
-    blacklist: Arc<Mutex<HashMap<String, Vec<Point3<f64>>>>>,
+    blacklist: Arc<Mutex<HashMap<String, Vec<Blacklisted>>>>,
 }
 
 fn no<T>() -> Result<T, Status> {
@@ -146,7 +149,10 @@ impl Context for Mock {
 /// the yaw from the boss (points > 36 mm up).
 fn detect(cloud: &pb::PointCloud, sensor: &pb::Pose) -> Vec<pb::Detection> {
     let world_from_sensor = isometry_from_pose(sensor).unwrap();
-    let layout = CellLayout::paper();
+    // Every scenario's supports: the wide belt covers the narrow one, and
+    // the source fixture of fixture-to-fixture.
+    let layout = CellLayout::wide_belt();
+    let source = layout.source_fixture();
     let supports = [layout.belt.top_centre.z, layout.fixture.top_centre.z];
     let step = cloud.point_step as usize;
     let mut clusters: Vec<(f64, Vec<Point3<f64>>)> = Vec::new();
@@ -162,7 +168,7 @@ fn detect(cloud: &pb::PointCloud, sensor: &pb::Pose) -> Vec<pb::Detection> {
             && d.x.abs() < 0.5 * layout.belt.length
         {
             supports[0]
-        } else if layout.fixture.covers(&w) {
+        } else if layout.fixture.covers(&w) || source.covers(&w) {
             supports[1]
         } else {
             continue;
@@ -248,7 +254,7 @@ impl Perception for Mock {
             .filter(|d| {
                 let p = isometry_from_pose(d.pose.as_ref().unwrap()).unwrap();
                 let p = Point3::from(p.translation.vector);
-                blacklist.iter().all(|b| (b - p).norm() > 0.02)
+                blacklist.iter().all(|(b, r)| (b - p).norm() > *r)
             })
             .collect();
         let ms = start.elapsed().as_secs_f64() * 1e3;
@@ -271,6 +277,11 @@ impl Perception for Mock {
     ) -> Result<Response<pb::ReportOutcomeResponse>, Status> {
         let r = request.into_inner();
         let pose = isometry_from_pose(r.pose.as_ref().unwrap()).unwrap();
+        let radius = if r.blacklist_radius > 0.0 {
+            r.blacklist_radius
+        } else {
+            0.02
+        };
         match (r.outcome(), r.action()) {
             (pb::Outcome::Success, pb::Action::Place) => self
                 .places
@@ -285,15 +296,15 @@ impl Perception for Mock {
                 .unwrap()
                 .entry(r.object_type.clone())
                 .or_default()
-                .push(Point3::from(pose.translation.vector)),
+                .push((Point3::from(pose.translation.vector), radius)),
             _ => {}
         }
         Ok(Response::new(pb::ReportOutcomeResponse::default()))
     }
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn the_loop_fills_the_fixture_refilling_the_belt_and_placing_by_vision_then_by_the_grid() {
+/// Serves the stand-in on a loopback port; returns its URL.
+async fn serve_mock() -> (String, tokio::task::JoinHandle<()>) {
     let mock = Mock::default();
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
     let url = format!("http://{}", listener.local_addr().unwrap());
@@ -301,8 +312,15 @@ async fn the_loop_fills_the_fixture_refilling_the_belt_and_placing_by_vision_the
         .add_service(ContextServer::new(mock.clone()))
         .add_service(PerceptionServer::new(mock.clone()).max_decoding_message_size(64 << 20))
         .serve_with_incoming(tokio_stream::wrappers::TcpListenerStream::new(listener));
-    let server = tokio::spawn(server);
+    let server = tokio::spawn(async move {
+        let _ = server.await;
+    });
+    (url, server)
+}
 
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_loop_fills_the_fixture_refilling_the_belt_and_placing_by_vision_then_by_the_grid() {
+    let (url, server) = serve_mock().await;
     let config = ExperimentConfig {
         scenario: Scenario::Paper,
         repetitions: 1,
@@ -347,5 +365,45 @@ async fn the_loop_fills_the_fixture_refilling_the_belt_and_placing_by_vision_the
             .all(|i| i.place != Some(PlaceMethod::Learned))
     );
     print!("{}", experiment.report());
+    server.abort();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_feeder_wide_belt_and_fixture_to_fixture_cells_run_and_place_parts() {
+    let (url, server) = serve_mock().await;
+    for scenario in [
+        Scenario::Feeder,
+        Scenario::WideBelt,
+        Scenario::FixtureToFixture,
+    ] {
+        let config = ExperimentConfig {
+            scenario,
+            repetitions: 1,
+            width: 640,
+            height: 480,
+            seed: 2,
+            max_iterations: 40,
+        };
+        let experiment = run_experiment(&url, &config, |_| {}).await.unwrap();
+        for run in &experiment.runs {
+            let placed = run.iterations.iter().filter(|i| i.success).count();
+            // The stand-in's crude detector is biased off the camera's axis
+            // (the feed point, the source fixture): many picks there fail
+            // verification, and the loop must recover from each (eject and
+            // present the next; a 1 mm blacklist at fixed places).
+            let enough = if scenario == Scenario::WideBelt {
+                12
+            } else {
+                4
+            };
+            assert!(
+                placed >= enough,
+                "{scenario} {}: {placed} placed in {} attempts",
+                run.mode,
+                run.iterations.len()
+            );
+        }
+        print!("{}", experiment.report());
+    }
     server.abort();
 }
