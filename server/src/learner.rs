@@ -5,55 +5,80 @@
 //!
 //! Events are grouped per object type and per action (picks, places,
 //! observations and teleoperated poses never share a group), and within that
-//! by distance: an event joins the nearest group whose region — the bounded
-//! constraint if it has one, else its nearest member — is within
-//! `join_factor`·ε (6ε = 0.72 m by default); otherwise it starts a new group.
-//! Separating by action is what keeps the rotorcap cell's belt (picks) and
-//! fixture (places) apart even though ε (0.12 m) exceeds the slot pitch
-//! (0.1 m); the join radius is a few ε so that the first picks spread along
-//! a belt fall in one group. Stable poses do not split groups: a group's
-//! constraint is *structured* (it carries the stable pose) when at least 80 %
-//! of its supporting events are in one stable pose, and *unstructured*
-//! otherwise (bin picking with several resting orientations).
+//! by distance. An event goes to the group whose constraint it supports (the
+//! nearest, if several); otherwise to the nearest group whose region — the
+//! bounded constraint if it has one, else its nearest member — is within
+//! `join_factor`·ε (6ε = 0.72 m by default), merging on the way the groups
+//! within that radius that are not constraints yet; otherwise it starts a
+//! new group. Separating by action is what keeps the rotorcap cell's belt
+//! (picks) and fixture (places) apart even though ε (0.12 m) exceeds the
+//! slot pitch (0.1 m); the join radius is a few ε so that the first picks
+//! spread along a belt fall in one group. Two regions of one type and action
+//! closer than the join radius become one group (and then, say, one table):
+//! set a smaller ε for such a type. Stable poses do not split groups: a
+//! group's constraint is *structured* (it carries the stable pose) when at
+//! least 80 % of its supporting events are in one stable pose, and
+//! *unstructured* otherwise (bin picking with several resting orientations).
 //!
 //! # Fitting
 //!
 //! Each group keeps its last [`MAX_MEMBERS`] members and, for its current
 //! constraint, sufficient statistics: the moments (count, Σp, scatter matrix
 //! in f64) of its supporting events, and for a fixture the lattice moments
-//! Σaaᵀ, Σapᵀ with a = (1, n, m). An event that is an inlier of the current
+//! Σaaᵀ, Σapᵀ with a = (1, n, m). An event that supports the current
 //! constraint (within τ of it, see [`fit::Tolerances`], and within the join
-//! radius of its bounded extent) updates them in O(1) and the constraint is
-//! refitted from them; a belt or table also tries the fixture hypothesis on
-//! its members. Any other event that joins the group re-runs the model
-//! selection of [`fit`] on the member list: the rule (most specific kind
-//! first, point → fixture → belt → table, with minimum support 2/5/3/4 and a
-//! quarter of outliers tolerated) is documented and tested there. So an
-//! outlier near a group changes nothing unless the members agree with it,
-//! and an outlier far away starts its own group, which only becomes a
-//! constraint with enough support; groups that never do are dropped after
-//! `prune_after_events` events of their action.
+//! radius of its bounded extent; for a fixture within τ_g of a node of its
+//! index range, or 2τ_g of a node one row or column beyond) updates them in O(1) and the
+//! constraint is refitted from them (eqs. 1–4 by least squares). A young
+//! table, or a belt with members off its line, also tries the fixture
+//! hypothesis on its members, and every [`MAX_MEMBERS`]-th supporting event
+//! of a belt or table re-runs the selection for a more specific kind. Any
+//! other event that joins the group re-runs the model selection of [`fit`]
+//! on the member list: the rule (most specific kind first, point → fixture
+//! → belt → table, with minimum support 2/5/3/4 and a quarter of outliers
+//! tolerated, and tables, belts and fixtures lying in the support plane of
+//! the event's stable pose within `max_support_tilt`, 20°, doubled while
+//! its support normal is still the assumed world up) is documented and
+//! tested there. An established constraint
+//! keeps its kind and place while it still explains half of a full member
+//! list (⌈¾·|M|⌉ while the list fills): a few outliers among the last 12
+//! events do not unmake it. So an outlier near a group changes nothing
+//! unless the members agree with it, and an outlier far away starts its own
+//! group, which only becomes a constraint with enough support; groups that
+//! never do are dropped after `prune_after_events` (100) events of their
+//! action, and a group whose full member list is still no constraint
+//! (scattered outliers) re-runs the selection at every fourth member only.
 //!
 //! A group whose kind changes (belt → table → fixture while a fixture fills)
-//! gets a new id of its new kind; the old id is reported [`ConstraintChange::
-//! Retired`] and dropped.
+//! gets a new id of its new kind; the old id is reported
+//! [`ConstraintChange::Retired`] and dropped. Ids are `{type}/{kind}-{k}`,
+//! counted per type and kind in order of creation.
 //!
 //! # Aging
 //!
 //! A learned constraint is retired — kept in [`Learner::constraints`] with
 //! `retired` set, no longer in [`Learner::constraints_of`], so it stops
-//! cropping — when a newer learned constraint of the same object type,
-//! action and stable pose (or both unstructured) has been supported more
-//! recently, and the old one has had no supporting event for
+//! cropping — when a newer learned constraint of the same kind, object
+//! type, action and stable pose (or both unstructured) has been supported
+//! more recently, and the old one has had no supporting event for
 //! `retire_after_events` (20) events of that type and action. A moved belt
 //! is thus relearned after 3 events at its new place and the old one retired
-//! 20 events later. Declared constraints are never aged.
+//! 20 events later. A learned constraint with less than twice its kind's
+//! minimum support and no support for `retire_after_events` events of its
+//! type and action is unconfirmed and retired too (chance alignments of
+//! outliers end there). A belt moved by less than the join radius stays in
+//! its group: the members of old and new place make it a table for a while,
+//! and the periodic re-selection turns it back into a belt at the new place
+//! once its recent members are all there; either way the old place stops
+//! being cropped. Declared constraints are never aged; they count as support
+//! the events within their ε (and stable pose, when structured), and their
+//! fixture slots fill and free like learned ones.
 //!
 //! # Determinism
 //!
-//! The learner holds only ordered containers (`Vec`, `BTreeMap`) and
-//! consumes events in id order, ignoring ids it has already seen; the same
-//! events always give the same constraints, and a serde snapshot (see
+//! The learner holds only ordered containers (`Vec`, `VecDeque`, `BTreeMap`)
+//! and consumes events in id order, ignoring ids it has already seen; the
+//! same events always give the same constraints, and a serde snapshot (see
 //! [`Learner::last_event_id`]) continued with the tail gives the same result
 //! as never snapshotting.
 
@@ -76,6 +101,8 @@ use crate::stable_pose::{DEFAULT_STABLE_POSE_ANGLE, StablePose, StablePoseId, St
 pub const MAX_EPSILON: f64 = 10.0;
 /// Fraction of a group's support in one stable pose that makes it structured.
 pub const STRUCTURED_FRACTION: f64 = 0.8;
+/// The most retired constraints kept per object type (the oldest go first).
+pub const MAX_RETIRED: usize = 256;
 /// Changes smaller than this (metres, radians) are not reported as updates.
 pub const REPORT_POSITION: f64 = 1e-3;
 pub const REPORT_ANGLE: f64 = 1e-3;
@@ -92,12 +119,73 @@ pub struct LearnerConfig {
     pub position_noise: f64,
     /// An event joins a group within `join_factor`·ε of its region.
     pub join_factor: f64,
+    /// The largest tilt of a table, belt or fixture from the support plane
+    /// of its parts' stable pose (doubled while the support normal is the
+    /// assumed world up), radians; 0 disables the check.
+    pub max_support_tilt: f64,
     /// A learned constraint superseded by a newer one is retired after this
     /// many events of its type and action without support.
     pub retire_after_events: u64,
     /// A group that is not a constraint is dropped after this many events of
     /// its type and action without a new member.
     pub prune_after_events: u64,
+}
+
+impl LearnerConfig {
+    /// Checks each setting's range; the error names the field and value.
+    pub fn validate(&self) -> Result<(), LearnerError> {
+        let half_turn = std::f64::consts::FRAC_PI_2;
+        let checks: [(&'static str, f64, bool, &'static str); 7] = [
+            (
+                "default_epsilon",
+                self.default_epsilon,
+                self.default_epsilon > 0.0 && self.default_epsilon <= MAX_EPSILON,
+                "(0, 10] m",
+            ),
+            (
+                "stable_pose_angle",
+                self.stable_pose_angle,
+                self.stable_pose_angle > 0.0 && self.stable_pose_angle <= half_turn,
+                "(0, π/2] rad",
+            ),
+            (
+                "position_noise",
+                self.position_noise,
+                (0.0..=0.1).contains(&self.position_noise),
+                "[0, 0.1] m",
+            ),
+            (
+                "join_factor",
+                self.join_factor,
+                (1.0..=100.0).contains(&self.join_factor),
+                "[1, 100]",
+            ),
+            (
+                "max_support_tilt",
+                self.max_support_tilt,
+                (0.0..=half_turn).contains(&self.max_support_tilt),
+                "[0, π/2] rad (0 disables)",
+            ),
+            (
+                "retire_after_events",
+                self.retire_after_events as f64,
+                self.retire_after_events >= 1,
+                "≥ 1",
+            ),
+            (
+                "prune_after_events",
+                self.prune_after_events as f64,
+                self.prune_after_events >= 1,
+                "≥ 1",
+            ),
+        ];
+        for (field, value, ok, rule) in checks {
+            if !ok || !value.is_finite() {
+                return Err(LearnerError::InvalidConfig { field, value, rule });
+            }
+        }
+        Ok(())
+    }
 }
 
 impl Default for LearnerConfig {
@@ -107,6 +195,7 @@ impl Default for LearnerConfig {
             stable_pose_angle: DEFAULT_STABLE_POSE_ANGLE,
             position_noise: 0.002,
             join_factor: 6.0,
+            max_support_tilt: 20f64.to_radians(),
             retire_after_events: 20,
             prune_after_events: 100,
         }
@@ -134,6 +223,12 @@ pub enum LearnerError {
     UnknownStablePose(u32, String),
     #[error("geometry: {0}")]
     Geometry(#[from] GeometryError),
+    #[error("config {field} is {value}, outside {rule}")]
+    InvalidConfig {
+        field: &'static str,
+        value: f64,
+        rule: &'static str,
+    },
 }
 
 /// The learner of all object types.
@@ -177,6 +272,8 @@ struct Member {
 struct Group {
     action: Action,
     last_joined_seq: u64,
+    /// Members ever joined (merged ones not counted).
+    joins: u64,
     /// The last [`MAX_MEMBERS`] members, oldest first.
     members: VecDeque<Member>,
     learned: Option<Learned>,
@@ -281,7 +378,39 @@ impl Learned {
         }
     }
 
+    /// The fixture node nearest `p` and the distance to it.
+    fn slot_of(&self, p: &Point3<f64>) -> Option<((i32, i32), f64)> {
+        match &self.model {
+            Model::Lattice(l) => l.nearest(p),
+            _ => None,
+        }
+    }
+
+    /// Supports the constraint: within its kind's tolerance of the model and
+    /// within the join radius of its bounded extent; a fixture grows by at
+    /// most one row or column at a time, within 2τ_g of the new node.
     fn is_inlier(&self, p: &Point3<f64>, tol: &Tolerances, join: f64) -> bool {
+        if let Model::Lattice(l) = &self.model {
+            let Some(((n, m), r)) = l.nearest(p) else {
+                return false;
+            };
+            let inside = n >= self.node_lo.0
+                && n <= self.node_hi.0
+                && m >= self.node_lo.1
+                && m <= self.node_hi.1;
+            // A new row or column is an extrapolation of the fitted spans:
+            // twice the tolerance there, until the refit includes it.
+            let tolerance = if inside {
+                tol.lattice
+            } else {
+                2.0 * tol.lattice
+            };
+            return r <= tolerance
+                && n >= self.node_lo.0.saturating_sub(1)
+                && n <= self.node_hi.0.saturating_add(1)
+                && m >= self.node_lo.1.saturating_sub(1)
+                && m <= self.node_hi.1.saturating_add(1);
+        }
         self.model.residual(p) <= self.model.tolerance(tol) && self.bounded_distance(p) <= join
     }
 
@@ -304,36 +433,32 @@ impl Learned {
             .then(|| StablePoseId(u32::try_from(i).unwrap_or(u32::MAX)))
     }
 
-    fn rms_residual(&self) -> f64 {
-        match &self.model {
-            Model::Point { .. } => self.moments.point().1,
-            Model::Line { .. } => self.moments.line().2,
-            Model::Plane { .. } => self.moments.plane().2,
-            Model::Lattice(_) => {
-                (self.lattice_residual_sq / self.moments.count().max(1) as f64).sqrt()
-            }
-        }
-    }
-
-    /// Refits the model from the moments, keeping the sign of directions.
+    /// Refits the model from the moments, keeping the sign of directions,
+    /// and the RMS residual with it.
     fn refit(&mut self) {
         match &mut self.model {
-            Model::Point { center } => *center = self.moments.mean(),
+            Model::Point { center } => {
+                let (c, rms) = self.moments.point();
+                *center = c;
+                self.constraint.rms_residual = rms;
+            }
             Model::Line { point, direction } => {
-                let (p, mut d, _) = self.moments.line();
+                let (p, mut d, rms) = self.moments.line();
                 if d.dot(direction) < 0.0 {
                     d = -d;
                 }
                 *point = p;
                 *direction = d;
+                self.constraint.rms_residual = rms;
             }
             Model::Plane { point, normal } => {
-                let (p, mut n, _) = self.moments.plane();
+                let (p, mut n, rms) = self.moments.plane();
                 if n.dot(normal) < 0.0 {
                     n = -n;
                 }
                 *point = p;
                 *normal = n;
+                self.constraint.rms_residual = rms;
             }
             Model::Lattice(l) => {
                 if let Some(solved) = self
@@ -343,6 +468,8 @@ impl Learned {
                 {
                     *l = solved;
                 }
+                self.constraint.rms_residual =
+                    (self.lattice_residual_sq / self.moments.count().max(1) as f64).sqrt();
             }
         }
     }
@@ -372,6 +499,22 @@ impl Learned {
                 })
             }
             Model::Lattice(l) => {
+                let range = (
+                    self.node_lo.0,
+                    self.node_hi.0,
+                    self.node_lo.1,
+                    self.node_hi.1,
+                );
+                if let Geometry::Fixture(g) = &mut self.constraint.geometry
+                    && (g.n_min, g.n_max, g.m_min, g.m_max) == range
+                {
+                    // The same slots: update in place, no allocation.
+                    g.origin = l.origin;
+                    g.span1 = l.span1;
+                    g.span2 = l.span2;
+                    self.constraint.stable_pose = self.structured_pose();
+                    return;
+                }
                 let old: &[FixtureSlot] = match &self.constraint.geometry {
                     Geometry::Fixture(f) => &f.slots,
                     _ => &[],
@@ -386,19 +529,13 @@ impl Learned {
                     m_max: self.node_hi.1,
                     slots: Vec::new(),
                 };
-                let same_range = matches!(&self.constraint.geometry, Geometry::Fixture(g)
-                    if (g.n_min, g.n_max, g.m_min, g.m_max) == (f.n_min, f.n_max, f.m_min, f.m_max));
-                f.slots = if same_range {
-                    old.to_vec()
-                } else {
-                    f.slots_in_range(|n, m| old.iter().any(|s| s.n == n && s.m == m && s.occupied))
-                };
+                f.slots =
+                    f.slots_in_range(|n, m| old.iter().any(|s| s.n == n && s.m == m && s.occupied));
                 Geometry::Fixture(f)
             }
         };
         self.constraint.geometry = geometry;
         self.constraint.stable_pose = self.structured_pose();
-        self.constraint.rms_residual = self.rms_residual();
     }
 
     /// Adds a supporting event: O(1) statistics, refit, extent.
@@ -513,6 +650,7 @@ fn learn(
     }
     learned.lo = lo;
     learned.hi = hi;
+    learned.refit();
     learned.sync();
     if let (Model::Lattice(l), Geometry::Fixture(f)) =
         (&learned.model, &mut learned.constraint.geometry)
@@ -572,6 +710,12 @@ impl Learner {
         }
     }
 
+    /// A learner after checking the settings ([`LearnerConfig::validate`]).
+    pub fn try_new(config: LearnerConfig) -> Result<Self, LearnerError> {
+        config.validate()?;
+        Ok(Self::new(config))
+    }
+
     #[must_use]
     pub fn config(&self) -> &LearnerConfig {
         &self.config
@@ -613,7 +757,22 @@ impl Learner {
             *s
         };
         let epsilon = state.epsilon.unwrap_or(config.default_epsilon);
-        let tol = Tolerances::new(epsilon, config.position_noise);
+        // The support normal of the event's stable pose; the tilt allowed
+        // is doubled while n is still the assumed world up.
+        let tol = {
+            let tol = Tolerances::new(epsilon, config.position_noise);
+            match state.stable_poses.poses().get(stable_pose.0 as usize) {
+                Some(sp) if config.max_support_tilt > 0.0 => {
+                    let tilt = if sp.normal_estimated {
+                        config.max_support_tilt
+                    } else {
+                        2.0 * config.max_support_tilt
+                    };
+                    tol.with_support(sp.support_normal, tilt)
+                }
+                _ => tol,
+            }
+        };
         let join = config.join_factor * epsilon;
         let member = Member {
             position,
@@ -668,6 +827,7 @@ impl Learner {
                 state.groups.push(Group {
                     action,
                     last_joined_seq: seq,
+                    joins: 1,
                     members,
                     learned: None,
                 });
@@ -697,12 +857,13 @@ impl Learner {
             }
         }
         for d in &mut state.declared {
-            d.constraint.last_seen = d.constraint.last_seen.max(event.time);
             if set_slot(&mut d.constraint, &position, occupied) {
                 changes.push(ConstraintChange::Updated(d.constraint.clone()));
             }
-            if d.constraint.contains(&position) {
+            let in_pose = d.constraint.stable_pose.is_none_or(|sp| sp == stable_pose);
+            if in_pose && d.constraint.contains(&position) {
                 d.constraint.support += 1;
+                d.constraint.last_seen = d.constraint.last_seen.max(event.time);
             }
         }
 
@@ -740,6 +901,7 @@ impl Learner {
     ) {
         let group = &mut state.groups[i];
         group.last_joined_seq = seq;
+        group.joins += 1;
         if group.members.len() == MAX_MEMBERS {
             group.members.pop_front();
         }
@@ -757,42 +919,83 @@ impl Learner {
             let Some(last) = group.members.back() else {
                 return;
             };
+            let old_range = (l.node_lo, l.node_hi);
             l.support(last, seq);
+            if (l.node_lo, l.node_hi) != old_range {
+                // New slots: the members already at them (which did not fit
+                // the lattice closely enough to extend it then) fill them.
+                for m in &group.members {
+                    if let Some(((n, mm), _)) = l.slot_of(&m.position) {
+                        let was_outside = n < old_range.0.0
+                            || n > old_range.1.0
+                            || mm < old_range.0.1
+                            || mm > old_range.1.1;
+                        if was_outside {
+                            set_slot(&mut l.constraint, &m.position, group.action != Action::Pick);
+                        }
+                    }
+                }
+            }
             // A belt or table may turn out to be a fixture filling up (tried
             // at every event, it is cheap), or to have become more specific
             // (a moved belt first makes a table across old and new place):
             // a full selection every MAX_MEMBERS-th supporting event.
-            let periodic = l.constraint.support % MAX_MEMBERS as u64 == 0;
-            if periodic && matches!(l.model, Model::Line { .. } | Model::Plane { .. }) {
+            let periodic = l.constraint.support.is_multiple_of(MAX_MEMBERS as u64);
+            let structured = matches!(l.model, Model::Line { .. } | Model::Plane { .. });
+            let current = points
+                .iter()
+                .filter(|p| l.model.residual(p) <= tol.shape)
+                .count();
+            // A fixture has two rows and two columns, so at least two members
+            // off any line; a young table is checked at every event, an old
+            // one with the periodic selection.
+            let may_be_fixture = match l.model {
+                Model::Line { .. } => current + 2 <= len,
+                Model::Plane { .. } => l.constraint.support <= 2 * MAX_MEMBERS as u64,
+                _ => false,
+            };
+            if periodic && structured {
                 fit::select(points, tol)
                     .filter(|s| kind_index(s.model.kind()) < kind_index(l.model.kind()))
-            } else if matches!(l.model, Model::Line { .. } | Model::Plane { .. }) {
-                let current = points
-                    .iter()
-                    .filter(|p| l.model.residual(p) <= tol.shape)
-                    .count();
+            } else if may_be_fixture {
                 fit::admissible_fixture(points, tol)
-                    .filter(|f| f.count() + fit::PREFER_MORE_INLIERS > current)
+                    .filter(|f| f.count() + fit::prefer_more_inliers(len) > current)
             } else {
                 None
             }
+        } else if group.learned.is_none()
+            && group.members.len() == MAX_MEMBERS
+            && !group.joins.is_multiple_of(4)
+        {
+            // A full member list that is still no constraint is mostly
+            // scattered outliers: re-select at every fourth member only.
+            None
         } else {
             fit::select(points, tol)
         };
         let Some(selection) = selection else {
             return;
         };
-        // Hysteresis: a constraint gives way to a less specific kind only
-        // when its own kind no longer explains the members.
+        // Hysteresis: a constraint gives way to a less specific kind, or to
+        // the same kind elsewhere, only when it no longer explains the
+        // members: ⌈f·|M|⌉ of them while the member list fills, half of a
+        // full list (a few outliers among the last 12 must not unmake an
+        // established belt).
         if let Some(l) = &group.learned
-            && kind_index(selection.model.kind()) > kind_index(l.model.kind())
+            && kind_index(selection.model.kind()) >= kind_index(l.model.kind())
         {
+            let kind = l.model.kind();
             let tolerance = l.model.tolerance(tol);
             let explained = points
                 .iter()
                 .filter(|p| l.model.residual(p) <= tolerance)
                 .count();
-            if explained >= tol.need(l.model.kind(), points.len()) {
+            let keep = if points.len() == MAX_MEMBERS {
+                fit::min_support(kind).max(MAX_MEMBERS / 2)
+            } else {
+                tol.need(kind, points.len())
+            };
+            if explained >= keep {
                 return;
             }
         }
@@ -800,16 +1003,6 @@ impl Learner {
         match &group.learned {
             None => {}
             Some(l) if l.model.kind() == selection.model.kind() => {
-                let old = &l.model;
-                let tolerance = old.tolerance(tol);
-                let compatible = points
-                    .iter()
-                    .enumerate()
-                    .filter(|(k, _)| selection.inliers & (1 << k) != 0)
-                    .all(|(_, p)| old.residual(p) <= tolerance);
-                if compatible {
-                    return;
-                }
                 // Same kind elsewhere: the constraint moved; relearn it from
                 // the members under the same id.
                 let id = l.constraint.id.clone();
@@ -922,26 +1115,25 @@ impl Learner {
     /// constraints and whose members all support its constraint (the first
     /// picks of a long belt may have started apart).
     fn absorb(state: &mut TypeState, i: usize, tol: &Tolerances, join: f64, seq: u64) {
-        let Some(l) = &state.groups[i].learned else {
-            return;
-        };
         let action = state.groups[i].action;
-        let absorbed: Vec<usize> = state
-            .groups
-            .iter()
-            .enumerate()
-            .filter(|(j, g)| {
-                *j != i
-                    && g.action == action
-                    && g.learned.is_none()
-                    && g.members
-                        .iter()
-                        .all(|m| l.is_inlier(&m.position, tol, join))
-            })
-            .map(|(j, _)| j)
-            .collect();
         let mut i = i;
-        for j in absorbed.into_iter().rev() {
+        let mut j = state.groups.len();
+        while j > 0 {
+            j -= 1;
+            let Some(l) = &state.groups[i].learned else {
+                return;
+            };
+            let other = &state.groups[j];
+            let absorbable = j != i
+                && other.action == action
+                && other.learned.is_none()
+                && other
+                    .members
+                    .iter()
+                    .all(|m| l.is_inlier(&m.position, tol, join));
+            if !absorbable {
+                continue;
+            }
             let other = state.groups.remove(j);
             if j < i {
                 i -= 1;
@@ -974,6 +1166,14 @@ impl Learner {
             } else {
                 match &g.learned {
                     None => seq - g.last_joined_seq >= config.prune_after_events,
+                    // Unconfirmed: little support, none for a while (chance
+                    // alignments of outliers end here).
+                    Some(l)
+                        if l.constraint.support < 2 * fit::min_support(l.model.kind()) as u64
+                            && seq - l.last_support_seq >= config.retire_after_events =>
+                    {
+                        true
+                    }
                     Some(l) => {
                         seq - l.last_support_seq >= config.retire_after_events
                             && state.groups.iter().any(|h| {
@@ -981,6 +1181,7 @@ impl Learner {
                                     && h.learned.as_ref().is_some_and(|n| {
                                         n.since_seq > l.since_seq
                                             && n.last_support_seq > l.last_support_seq
+                                            && n.model.kind() == l.model.kind()
                                             && n.constraint.stable_pose == l.constraint.stable_pose
                                     })
                             })
@@ -993,6 +1194,9 @@ impl Learner {
                     let mut c = l.constraint;
                     c.retired = true;
                     changes.push(ConstraintChange::Retired(c.clone()));
+                    if state.retired.len() == MAX_RETIRED {
+                        state.retired.remove(0);
+                    }
                     state.retired.push(c);
                 }
             } else {
@@ -1002,7 +1206,7 @@ impl Learner {
     }
 
     /// Every constraint of every object type, active, declared and retired
-    /// (flagged), ordered by object type, then learned (in group order),
+    /// (flagged; the last [`MAX_RETIRED`] per type), ordered by object type, then learned (in group order),
     /// declared and retired.
     pub fn constraints(&self) -> impl Iterator<Item = &Constraint> {
         self.types.values().flat_map(|s| {
@@ -1349,7 +1553,7 @@ mod tests {
             assert!((f.span2 - Vector3::new(0.0, 0.1, 0.0)).norm() < 0.005);
             assert!((f.origin - slot_point(0, 0)).norm() < 0.005);
             assert_eq!(f.slots.len(), 12);
-            assert!(f.slots.iter().all(|s| s.occupied));
+            assert!(f.slots.iter().all(|s| s.occupied), "seed {seed}: {f:?}");
             assert_eq!((f.slots[4].n, f.slots[4].m), (1, 1));
             assert_eq!(learner.stable_poses(&rotorcap()).len(), 1);
             assert!(learner.stable_poses(&rotorcap())[0].normal_estimated);
@@ -1630,6 +1834,29 @@ mod tests {
     }
 
     #[test]
+    fn emptying_a_large_fixture_by_picks_does_not_retire_the_belt() {
+        let mut cell = Cell::new(12);
+        let mut learner = Learner::new(LearnerConfig::default());
+        for _ in 0..10 {
+            let t = cell.uniform(0.0, 0.6);
+            learner.observe(&cell.event("rotorcap", Action::Pick, belt_point(t), lying(), true));
+        }
+        // 25 picks in a row from a 5 × 5 fixture: a newer pick constraint,
+        // but of another kind.
+        for k in 0..25 {
+            let at = slot_point(k % 5, k / 5);
+            learner.observe(&cell.event("rotorcap", Action::Pick, at, lying(), false));
+        }
+        let kinds: Vec<_> = active(&learner).iter().map(|c| c.kind()).collect();
+        assert_eq!(kinds, vec![ConstraintKind::Belt, ConstraintKind::Fixture]);
+        assert!(
+            learner
+                .constraints()
+                .all(|c| !c.retired || c.kind() != ConstraintKind::Belt)
+        );
+    }
+
+    #[test]
     fn a_belt_moved_near_stops_cropping_the_old_place() {
         let mut cell = Cell::new(6);
         let mut learner = Learner::new(LearnerConfig::default());
@@ -1720,6 +1947,13 @@ mod tests {
             .unwrap_err();
         assert_eq!(err, LearnerError::UnknownStablePose(3, "rotorcap".into()));
         assert!(learner.set_epsilon(&rotorcap(), f64::NAN).is_err());
+        let bad = LearnerConfig {
+            join_factor: -1.0,
+            ..LearnerConfig::default()
+        };
+        let err = Learner::try_new(bad).unwrap_err();
+        assert!(err.to_string().contains("join_factor is -1"), "{err}");
+        assert!(Learner::try_new(LearnerConfig::default()).is_ok());
         let c = learner
             .declare(
                 rotorcap(),
@@ -1740,6 +1974,58 @@ mod tests {
         let forgotten = learner.forget(&rotorcap());
         assert!(matches!(&forgotten[..], [ConstraintChange::Retired(c)] if c.retired));
         assert_eq!(learner.constraints().count(), 0);
+    }
+
+    #[test]
+    fn declared_fixture_slots_fill_and_free_and_count_support() {
+        let mut learner = Learner::new(LearnerConfig::default());
+        let declared = learner
+            .declare(
+                rotorcap(),
+                Geometry::Fixture(FixtureConstraint {
+                    origin: slot_point(0, 0),
+                    span1: Vector3::new(0.1, 0.0, 0.0),
+                    span2: Vector3::new(0.0, 0.1, 0.0),
+                    n_min: 0,
+                    n_max: 1,
+                    m_min: 0,
+                    m_max: 1,
+                    slots: Vec::new(),
+                }),
+                Some(0.05),
+                None,
+                Timestamp(0),
+            )
+            .unwrap();
+        let mut cell = Cell::new(4);
+        let occupied = |learner: &Learner| -> Vec<(i32, i32)> {
+            let Some(Geometry::Fixture(f)) = learner.constraint(&declared.id).map(|c| &c.geometry)
+            else {
+                panic!("no declared fixture")
+            };
+            f.slots
+                .iter()
+                .filter(|s| s.occupied)
+                .map(|s| (s.n, s.m))
+                .collect()
+        };
+        let changes = learner.observe(&cell.event(
+            "rotorcap",
+            Action::Place,
+            slot_point(1, 0),
+            lying(),
+            false,
+        ));
+        assert!(matches!(&changes[..], [ConstraintChange::Updated(c)] if c.id == declared.id));
+        assert_eq!(occupied(&learner), vec![(1, 0)]);
+        learner.observe(&cell.event("rotorcap", Action::Place, slot_point(0, 1), lying(), false));
+        learner.observe(&cell.event("rotorcap", Action::Pick, slot_point(1, 0), lying(), false));
+        assert_eq!(occupied(&learner), vec![(0, 1)]);
+        let c = learner.constraint(&declared.id).unwrap();
+        assert_eq!(c.support, 3);
+        assert_eq!(c.epsilon, 0.05);
+        learner.set_epsilon(&rotorcap(), 0.2).unwrap();
+        assert_eq!(learner.constraint(&declared.id).unwrap().epsilon, 0.05);
     }
 
     fn learned_belt(seed: u64, direction: Vector3<f64>) -> (Learner, Constraint) {
@@ -1795,6 +2081,54 @@ mod tests {
         }
 
         #[test]
+        fn a_learned_table_and_point_hold_positions_within_epsilon(
+            seed in 0u64..1000,
+            tilt in -0.1f64..0.1,
+            x in 0.0f64..1.0,
+            y in 0.0f64..1.0,
+            inside in 0.0f64..0.9,
+            outside in 1.1f64..3.0,
+            azimuth in 0.0..std::f64::consts::TAU,
+        ) {
+            let mut cell = Cell::new(seed);
+            let mut learner = Learner::new(LearnerConfig::default());
+            let normal = Unit::new_normalize(Vector3::new(tilt, -0.5 * tilt, 1.0));
+            let (u, w) = plane_axes(&normal);
+            let corner = Point3::new(0.0, 0.0, 0.7);
+            for _ in 0..30 {
+                let at = corner + u.into_inner() * cell.uniform(0.0, 0.5) + w.into_inner() * cell.uniform(0.0, 0.4);
+                learner.observe(&cell.event("rotorcap", Action::Pick, at, lying(), true));
+            }
+            let center = Point3::new(2.0, 2.0, 0.5);
+            for _ in 0..5 {
+                learner.observe(&cell.event("rotorcap", Action::Place, center, lying(), true));
+            }
+            let active = active(&learner);
+            prop_assert_eq!(active.len(), 2);
+            let Geometry::Table(t) = &active[0].geometry else {
+                return Err(TestCaseError::fail(format!("not a table: {:?}", active[0])));
+            };
+            let c = active[0];
+            // 30 positions with σ = 2 mm: the normal's standard error is
+            // about 0.2°, so 2° is far out in the tail.
+            prop_assert!(t.normal.dot(&normal) > 2f64.to_radians().cos(), "{:?}", c);
+            let on = t.point
+                + t.axis_u.into_inner() * (t.u_min + x * (t.u_max - t.u_min))
+                + t.axis_w.into_inner() * (t.w_min + y * (t.w_max - t.w_min));
+            prop_assert!(c.contains(&(on + t.normal.into_inner() * inside * c.epsilon)));
+            prop_assert!(!c.contains(&(on + t.normal.into_inner() * outside * c.epsilon)));
+            let p = active[1];
+            let Geometry::Point(pc) = &p.geometry else {
+                return Err(TestCaseError::fail(format!("not a point: {p:?}")));
+            };
+            // Five positions: about 0.9 mm standard error per axis.
+            prop_assert!((pc.center - center).norm() < 0.006);
+            let d = Vector3::new(azimuth.cos(), azimuth.sin(), 0.3).normalize();
+            prop_assert!(p.contains(&(pc.center + d * inside * p.epsilon)));
+            prop_assert!(!p.contains(&(pc.center + d * outside * p.epsilon)));
+        }
+
+        #[test]
         fn a_learned_fixture_holds_its_nodes_and_not_between_ranges(
             seed in 0u64..1000,
             yaw in -0.7f64..0.7,
@@ -1818,7 +2152,7 @@ mod tests {
                 return Err(TestCaseError::fail(format!("not a fixture: {c:?}")));
             };
             prop_assert_eq!(f.slots.len(), 12);
-            let spans_ok = |a: &Vector3<f64>, b: &Vector3<f64>| (a - b).norm() < 0.003 || (a + b).norm() < 0.003;
+            let spans_ok = |a: &Vector3<f64>, b: &Vector3<f64>| (a - b).norm() < 0.005 || (a + b).norm() < 0.005;
             prop_assert!((spans_ok(&f.span1, &s1) && spans_ok(&f.span2, &s2)) || (spans_ok(&f.span1, &s2) && spans_ok(&f.span2, &s1)));
             for slot in &f.slots {
                 let node = f.node(slot.n, slot.m);

@@ -1,0 +1,569 @@
+//! Scene preparation (POSE_ESTIMATION.md stage 1), O(N): voxelisation with
+//! moments in f64, PCA normals toward the sensor, support-plane removal and
+//! 26-connected blobs.
+
+use nalgebra::{Matrix3, Point3, Vector3};
+use rayon::prelude::*;
+
+use super::SupportPlane;
+use super::util::{
+    KEY_BITS, KeyIndex, SplitMix64, cell_of, dot, norm2, smallest_eigenvector, sorted_eigen, sub,
+    voxel_key,
+};
+
+/// Voxel of a block with fewer points than this gets no normal.
+const MIN_BLOCK_POINTS: u32 = 5;
+/// Plane hypotheses per RANSAC round, each scored on a probe of voxels.
+const RANSAC_HYPOTHESES: usize = 64;
+const RANSAC_PROBE: usize = 1500;
+/// A plane with this many minimum patches of inliers is removed whole.
+const HUGE_PLANE_PATCHES: usize = 10;
+
+/// A voxelised scene.
+pub(crate) struct Scene {
+    pub(crate) inv_step: f32,
+    /// Voxel means, world frame.
+    pub(crate) pts: Vec<[f32; 3]>,
+    /// Unit normals toward the sensor (zero when unknown).
+    pub(crate) nrm: Vec<[f32; 3]>,
+    /// Voxel keys, ascending (x, then y, then z).
+    keys: Vec<u64>,
+    pub(crate) index: KeyIndex,
+    /// Blob of each voxel; `NO_BLOB` for plane, unknown normal or tiny blobs.
+    pub(crate) blob: Vec<u32>,
+    pub(crate) blobs: Vec<Vec<u32>>,
+    pub(crate) planes_removed: usize,
+    pub(crate) voxel_ms: f64,
+}
+
+pub(crate) const NO_BLOB: u32 = u32::MAX;
+
+/// Moments of one voxel: count, mean (world, f64), central scatter.
+/// Raw moments of one voxel relative to the scene origin O (f64): count,
+/// Σq and Σqqᵀ (xx, xy, xz, yy, yz, zz) with q = p − O. Sums of blocks are
+/// plain adds.
+#[derive(Clone, Copy)]
+struct Moments {
+    n: u32,
+    s: [f64; 3],
+    s2: [f64; 6],
+}
+
+pub(crate) struct SceneParams {
+    pub(crate) step: f32,
+    pub(crate) plane_dist: f32,
+    pub(crate) plane_cos: f32,
+    /// Connected plane patches at least this many voxels are removed.
+    pub(crate) plane_min_patch: usize,
+    pub(crate) max_planes: usize,
+    pub(crate) min_blob: usize,
+    /// Second principal standard deviation a blob needs, metres.
+    pub(crate) min_blob_spread: f32,
+}
+
+impl Scene {
+    pub(crate) fn build(
+        points: &[[f32; 3]],
+        sensor: Point3<f32>,
+        hint: Option<&SupportPlane>,
+        p: &SceneParams,
+    ) -> Self {
+        let t0 = std::time::Instant::now();
+        let inv_step = 1.0 / p.step;
+        let mut keyed: Vec<(u64, u32)> = points
+            .par_iter()
+            .enumerate()
+            .filter_map(|(i, q)| {
+                if !(q[0].is_finite() && q[1].is_finite() && q[2].is_finite()) {
+                    return None;
+                }
+                voxel_key(cell_of(q, inv_step)).map(|k| (k, i as u32))
+            })
+            .collect();
+        keyed.par_sort_unstable_by_key(|e| e.0);
+        let mut starts = Vec::with_capacity(keyed.len() / 4 + 1);
+        for j in 0..keyed.len() {
+            if j == 0 || keyed[j - 1].0 != keyed[j].0 {
+                starts.push(j);
+            }
+        }
+        starts.push(keyed.len());
+        let n_vox = starts.len() - 1;
+        let o = keyed
+            .first()
+            .map_or([0.0f64; 3], |&(_, i)| points[i as usize].map(f64::from));
+        let moments: Vec<Moments> = (0..n_vox)
+            .into_par_iter()
+            .map(|v| {
+                let mut m = Moments {
+                    n: 0,
+                    s: [0.0; 3],
+                    s2: [0.0; 6],
+                };
+                for &(_, i) in &keyed[starts[v]..starts[v + 1]] {
+                    let q = points[i as usize];
+                    let (x, y, z) = (q[0] as f64 - o[0], q[1] as f64 - o[1], q[2] as f64 - o[2]);
+                    m.n += 1;
+                    m.s[0] += x;
+                    m.s[1] += y;
+                    m.s[2] += z;
+                    m.s2[0] += x * x;
+                    m.s2[1] += x * y;
+                    m.s2[2] += x * z;
+                    m.s2[3] += y * y;
+                    m.s2[4] += y * z;
+                    m.s2[5] += z * z;
+                }
+                m
+            })
+            .collect();
+        let mut index = KeyIndex::with_capacity(n_vox);
+        for (v, &s) in starts[..n_vox].iter().enumerate() {
+            index.insert(keyed[s].0, v as u32);
+        }
+        let origin = sensor.coords.cast::<f64>();
+        let keys: Vec<u64> = starts[..n_vox].iter().map(|&s| keyed[s].0).collect();
+        let normal_of = |v: usize, nb: &[u32]| -> ([f32; 3], [f32; 3]) {
+            let own = &moments[v];
+            let inv = 1.0 / own.n as f64;
+            let p = [
+                (o[0] + own.s[0] * inv) as f32,
+                (o[1] + own.s[1] * inv) as f32,
+                (o[2] + own.s[2] * inv) as f32,
+            ];
+            let mut n = 0u32;
+            let mut s = [0.0f64; 3];
+            let mut s2 = [0.0f64; 6];
+            for &j in nb {
+                let m = &moments[j as usize];
+                n += m.n;
+                for (acc, x) in s.iter_mut().zip(&m.s) {
+                    *acc += x;
+                }
+                for (acc, x) in s2.iter_mut().zip(&m.s2) {
+                    *acc += x;
+                }
+            }
+            if n < MIN_BLOCK_POINTS {
+                return (p, [0.0; 3]);
+            }
+            let k = 1.0 / n as f64;
+            let c = |a: usize, i: usize, j: usize| s2[a] - s[i] * s[j] * k;
+            let (xy, xz, yz) = (c(1, 0, 1), c(2, 0, 2), c(4, 1, 2));
+            let cov = Matrix3::new(c(0, 0, 0), xy, xz, xy, c(3, 1, 1), yz, xz, yz, c(5, 2, 2));
+            let Some(mut nv) = smallest_eigenvector(&cov) else {
+                return (p, [0.0; 3]);
+            };
+            let to_sensor = Vector3::new(
+                origin.x - p[0] as f64,
+                origin.y - p[1] as f64,
+                origin.z - p[2] as f64,
+            );
+            if nv.dot(&to_sensor) < 0.0 {
+                nv = -nv;
+            }
+            (p, [nv.x as f32, nv.y as f32, nv.z as f32])
+        };
+        let chunk = 4096;
+        let (pts, nrm): (Vec<[f32; 3]>, Vec<[f32; 3]>) = (0..n_vox.div_ceil(chunk))
+            .into_par_iter()
+            .flat_map_iter(|c| {
+                let range = c * chunk..((c + 1) * chunk).min(n_vox);
+                let mut out = Vec::with_capacity(range.len());
+                let mut walk = BlockWalk::new(&keys, range.start);
+                for v in range {
+                    let nb = walk.neighbours(&keys, v);
+                    out.push(normal_of(v, nb));
+                }
+                out
+            })
+            .unzip();
+        let mut scene = Self {
+            inv_step,
+            pts,
+            nrm,
+            keys,
+            index,
+            blob: vec![NO_BLOB; n_vox],
+            blobs: Vec::new(),
+            planes_removed: 0,
+            voxel_ms: t0.elapsed().as_secs_f64() * 1e3,
+        };
+        let mut active: Vec<bool> = scene.nrm.iter().map(|n| norm2(n) > 0.5).collect();
+        scene.planes_removed = scene.remove_planes(&mut active, hint, p);
+        scene.label_blobs(&active, p.min_blob, p.min_blob_spread);
+        scene
+    }
+
+    fn plane_inlier(&self, v: usize, point: &[f32; 3], normal: &[f32; 3], p: &SceneParams) -> bool {
+        let dist = dot(&sub(&self.pts[v], point), normal).abs();
+        dist < p.plane_dist
+            && (dot(&self.nrm[v], normal).abs() > p.plane_cos || dist < 0.3 * p.plane_dist)
+    }
+
+    /// Removes the hinted plane, then up to `max_planes` large planar
+    /// patches found by normal-aided RANSAC. Returns how many planes.
+    fn remove_planes(
+        &self,
+        active: &mut [bool],
+        hint: Option<&SupportPlane>,
+        p: &SceneParams,
+    ) -> usize {
+        let mut removed = 0;
+        if let Some(h) = hint {
+            let point = [h.point.x, h.point.y, h.point.z];
+            let n = h.normal.into_inner();
+            let normal = [n.x, n.y, n.z];
+            let mut any = false;
+            for (v, a) in active.iter_mut().enumerate() {
+                if *a && self.plane_inlier(v, &point, &normal, p) {
+                    *a = false;
+                    any = true;
+                }
+            }
+            removed += usize::from(any);
+        }
+        let mut rng = SplitMix64::new(0x9a11_7ab1e);
+        let mut sampleable: Vec<bool> = active.to_vec();
+        for _ in 0..p.max_planes + 2 {
+            if removed >= p.max_planes + usize::from(hint.is_some()) {
+                break;
+            }
+            let cand: Vec<u32> = (0..active.len())
+                .filter(|&v| sampleable[v])
+                .map(|v| v as u32)
+                .collect();
+            if cand.len() < p.plane_min_patch {
+                break;
+            }
+            let probe: Vec<u32> = (0..cand.len().min(RANSAC_PROBE))
+                .map(|_| cand[rng.below(cand.len())])
+                .collect();
+            let seeds: Vec<usize> = (0..RANSAC_HYPOTHESES)
+                .map(|_| cand[rng.below(cand.len())] as usize)
+                .collect();
+            let best = seeds
+                .par_iter()
+                .map(|&s| {
+                    let (point, normal) = (self.pts[s], self.nrm[s]);
+                    let count = probe
+                        .iter()
+                        .filter(|&&v| self.plane_inlier(v as usize, &point, &normal, p))
+                        .count();
+                    (count, point, normal)
+                })
+                .max_by_key(|b| b.0)
+                .unwrap_or((0, [0.0; 3], [0.0; 3]));
+            // Stop when the best plane cannot hold a patch worth removing.
+            if best.0 == 0 || best.0 * cand.len() < p.plane_min_patch * probe.len() {
+                break;
+            }
+            let (_, mut point, mut normal) = best;
+            // Least-squares refit on the inliers, twice.
+            for _ in 0..2 {
+                let inl: Vec<usize> = (0..active.len())
+                    .filter(|&v| active[v] && self.plane_inlier(v, &point, &normal, p))
+                    .collect();
+                if inl.len() < 3 {
+                    break;
+                }
+                let mut c = Vector3::<f64>::zeros();
+                for &v in &inl {
+                    c += Vector3::from(self.pts[v]).cast::<f64>();
+                }
+                c /= inl.len() as f64;
+                let mut cov = Matrix3::<f64>::zeros();
+                for &v in &inl {
+                    let d = Vector3::from(self.pts[v]).cast::<f64>() - c;
+                    cov += d * d.transpose();
+                }
+                let (_, vecs) = sorted_eigen(&cov);
+                let mut n = vecs.column(0).into_owned().cast::<f32>();
+                if n.dot(&Vector3::from(normal)) < 0.0 {
+                    n = -n;
+                }
+                point = [c.x as f32, c.y as f32, c.z as f32];
+                normal = n.into();
+            }
+            let inliers: Vec<bool> = (0..active.len())
+                .map(|v| active[v] && self.plane_inlier(v, &point, &normal, p))
+                .collect();
+            // A plane this large is a support: remove all of it. Smaller
+            // ones lose only their large connected patches, so that the
+            // coplanar tops of parts standing side by side survive.
+            let count = inliers.iter().filter(|&&i| i).count();
+            let whole = count >= HUGE_PLANE_PATCHES * p.plane_min_patch;
+            let (labels, sizes) = if whole {
+                (Vec::new(), Vec::new())
+            } else {
+                self.components(&inliers)
+            };
+            let mut any = false;
+            for v in 0..active.len() {
+                if inliers[v] {
+                    sampleable[v] = false;
+                    if whole || sizes[labels[v] as usize] as usize >= p.plane_min_patch {
+                        active[v] = false;
+                        any = true;
+                    }
+                }
+            }
+            removed += usize::from(any);
+        }
+        removed
+    }
+
+    /// 26-connected components of the voxels in `mask`.
+    fn components(&self, mask: &[bool]) -> (Vec<u32>, Vec<u32>) {
+        // Union-find over the sorted voxels; each voxel joins its 26
+        // neighbours found by a monotone walk (no hashing).
+        let n = mask.len();
+        let mut parent: Vec<u32> = (0..n as u32).collect();
+        fn find(parent: &mut [u32], mut x: u32) -> u32 {
+            while parent[x as usize] != x {
+                let p = parent[x as usize];
+                parent[x as usize] = parent[p as usize];
+                x = p;
+            }
+            x
+        }
+        let mut walk = BlockWalk::new(&self.keys, 0);
+        for v in 0..n {
+            if !mask[v] {
+                continue;
+            }
+            let nb = walk.neighbours(&self.keys, v);
+            for &j in nb {
+                if (j as usize) < v && mask[j as usize] {
+                    let (a, b) = (find(&mut parent, v as u32), find(&mut parent, j));
+                    if a != b {
+                        parent[a.max(b) as usize] = a.min(b);
+                    }
+                }
+            }
+        }
+        let mut labels = vec![NO_BLOB; n];
+        let mut sizes: Vec<u32> = Vec::new();
+        let mut root_label = vec![NO_BLOB; n];
+        for v in 0..n {
+            if !mask[v] {
+                continue;
+            }
+            let r = find(&mut parent, v as u32) as usize;
+            if root_label[r] == NO_BLOB {
+                root_label[r] = sizes.len() as u32;
+                sizes.push(0);
+            }
+            labels[v] = root_label[r];
+            sizes[root_label[r] as usize] += 1;
+        }
+        (labels, sizes)
+    }
+
+    /// Blobs of at least `min_blob` voxels whose second principal spread
+    /// is at least `min_spread` (drops rails, edges and wires that cannot
+    /// hold the model).
+    fn label_blobs(&mut self, active: &[bool], min_blob: usize, min_spread: f32) {
+        let (labels, sizes) = self.components(active);
+        // Per component: Σp, Σppᵀ about the first voxel (f64).
+        let mut first = vec![u32::MAX; sizes.len()];
+        let mut sums = vec![(Vector3::<f64>::zeros(), Matrix3::<f64>::zeros()); sizes.len()];
+        for (v, &l) in labels.iter().enumerate() {
+            if l == NO_BLOB || (sizes[l as usize] as usize) < min_blob {
+                continue;
+            }
+            let l = l as usize;
+            if first[l] == u32::MAX {
+                first[l] = v as u32;
+            }
+            let o = Vector3::from(self.pts[first[l] as usize]).cast::<f64>();
+            let d = Vector3::from(self.pts[v]).cast::<f64>() - o;
+            sums[l].0 += d;
+            sums[l].1 += d * d.transpose();
+        }
+        let mut remap = vec![NO_BLOB; sizes.len()];
+        for (i, &s) in sizes.iter().enumerate() {
+            if (s as usize) < min_blob {
+                continue;
+            }
+            let n = s as f64;
+            let m = sums[i].0 / n;
+            let cov = sums[i].1 / n - m * m.transpose();
+            let (vals, _) = sorted_eigen(&cov);
+            if vals[1].max(0.0).sqrt() < min_spread as f64 {
+                continue;
+            }
+            remap[i] = self.blobs.len() as u32;
+            self.blobs.push(Vec::with_capacity(s as usize));
+        }
+        for (v, &l) in labels.iter().enumerate() {
+            if l != NO_BLOB && remap[l as usize] != NO_BLOB {
+                let b = remap[l as usize];
+                self.blob[v] = b;
+                self.blobs[b as usize].push(v as u32);
+            }
+        }
+    }
+
+    /// The nearest voxel with a known normal among the 27 around `q`
+    /// (`wide`) or the 8 toward `q`'s nearest corner.
+    #[inline]
+    pub(crate) fn nearest(&self, q: &[f32; 3], wide: bool) -> Option<(usize, f32)> {
+        let f = [
+            q[0] * self.inv_step,
+            q[1] * self.inv_step,
+            q[2] * self.inv_step,
+        ];
+        let c = [
+            f[0].floor() as i32,
+            f[1].floor() as i32,
+            f[2].floor() as i32,
+        ];
+        let mut best: Option<(usize, f32)> = None;
+        let mut visit = |cell: [i32; 3]| {
+            if let Some(j) = self.index.get_cell(cell) {
+                let j = j as usize;
+                let d2 = norm2(&sub(&self.pts[j], q));
+                if best.is_none_or(|b| d2 < b.1) {
+                    best = Some((j, d2));
+                }
+            }
+        };
+        if wide {
+            for dx in -1..=1 {
+                for dy in -1..=1 {
+                    for dz in -1..=1 {
+                        visit([c[0] + dx, c[1] + dy, c[2] + dz]);
+                    }
+                }
+            }
+        } else {
+            let o = [0, 1, 2].map(|a| if f[a] - c[a] as f32 >= 0.5 { 1 } else { -1 });
+            for mx in [0, o[0]] {
+                for my in [0, o[1]] {
+                    for mz in [0, o[2]] {
+                        visit([c[0] + mx, c[1] + my, c[2] + mz]);
+                    }
+                }
+            }
+        }
+        best
+    }
+}
+
+/// Blob voxels sorted into cells of edge ≥ the model diameter, for the
+/// pairing radius query of voting.
+pub(crate) struct CoarseGrid {
+    inv_cell: f32,
+    pub(crate) pts: Vec<[f32; 3]>,
+    pub(crate) nrm: Vec<[f32; 3]>,
+    pub(crate) blob: Vec<u32>,
+    starts: Vec<u32>,
+    index: KeyIndex,
+}
+
+impl CoarseGrid {
+    pub(crate) fn new(scene: &Scene, cell: f32) -> Self {
+        let inv_cell = 1.0 / cell;
+        let mut keyed: Vec<(u64, u32)> = scene
+            .blobs
+            .iter()
+            .flatten()
+            .filter_map(|&v| voxel_key(cell_of(&scene.pts[v as usize], inv_cell)).map(|k| (k, v)))
+            .collect();
+        keyed.sort_unstable();
+        let mut index = KeyIndex::with_capacity(keyed.len() / 8 + 8);
+        let mut starts = Vec::new();
+        for (j, &(k, _)) in keyed.iter().enumerate() {
+            if j == 0 || keyed[j - 1].0 != k {
+                index.insert(k, starts.len() as u32);
+                starts.push(j as u32);
+            }
+        }
+        starts.push(keyed.len() as u32);
+        Self {
+            inv_cell,
+            pts: keyed.iter().map(|&(_, v)| scene.pts[v as usize]).collect(),
+            nrm: keyed.iter().map(|&(_, v)| scene.nrm[v as usize]).collect(),
+            blob: keyed.iter().map(|&(_, v)| scene.blob[v as usize]).collect(),
+            starts,
+            index,
+        }
+    }
+
+    /// Ranges of the (up to 27) cells around `p`; returns how many.
+    pub(crate) fn ranges(&self, p: &[f32; 3], out: &mut [std::ops::Range<usize>; 27]) -> usize {
+        let c = cell_of(p, self.inv_cell);
+        let mut k = 0;
+        for dx in -1..=1 {
+            for dy in -1..=1 {
+                for dz in -1..=1 {
+                    if let Some(i) = self.index.get_cell([c[0] + dx, c[1] + dy, c[2] + dz]) {
+                        out[k] =
+                            self.starts[i as usize] as usize..self.starts[i as usize + 1] as usize;
+                        k += 1;
+                    }
+                }
+            }
+        }
+        k
+    }
+}
+
+/// The 3×3×3 block around each voxel, visited in key order: for each of the
+/// nine (dx, dy) columns a cursor only moves forward, so a pass over sorted
+/// voxels reads memory sequentially.
+struct BlockWalk {
+    cursors: [usize; 9],
+    buf: [u32; 27],
+}
+
+impl BlockWalk {
+    /// Key offset of column c (dx = c / 3 − 1, dy = c % 3 − 1) at dz = −1.
+    #[inline]
+    fn column_offset(c: usize) -> i64 {
+        let (dx, dy) = ((c / 3) as i64 - 1, (c % 3) as i64 - 1);
+        (dx << (2 * KEY_BITS)) + (dy << KEY_BITS) - 1
+    }
+
+    fn new(keys: &[u64], start: usize) -> Self {
+        let mut cursors = [0usize; 9];
+        if let Some(&key) = keys.get(start) {
+            for (c, cur) in cursors.iter_mut().enumerate() {
+                let lo = (key as i64 + Self::column_offset(c)).max(0) as u64;
+                *cur = keys.partition_point(|&k| k < lo);
+            }
+        }
+        Self {
+            cursors,
+            buf: [0; 27],
+        }
+    }
+
+    /// Neighbours of voxel `v` (itself included); `v` must not decrease
+    /// between calls. Keys are offsets of the packed coordinates, so a cell
+    /// at the edge of the key range (±2²⁰ voxels) may miss neighbours.
+    #[inline]
+    fn neighbours(&mut self, keys: &[u64], v: usize) -> &[u32] {
+        let key = keys[v] as i64;
+        let mut k = 0;
+        for c in 0..9 {
+            let lo = key + Self::column_offset(c);
+            if lo < 0 {
+                continue;
+            }
+            let (lo, hi) = (lo as u64, (lo + 2) as u64);
+            let cur = &mut self.cursors[c];
+            while *cur < keys.len() && keys[*cur] < lo {
+                *cur += 1;
+            }
+            let mut j = *cur;
+            while j < keys.len() && keys[j] <= hi {
+                self.buf[k] = j as u32;
+                k += 1;
+                j += 1;
+            }
+        }
+        &self.buf[..k]
+    }
+}
