@@ -20,6 +20,9 @@ use crate::scene::{ObjectId, ObjectKind, Scene, mesh_shape};
 /// Rotorcaps per belt refill (paper V-C).
 pub const PARTS_PER_REFILL: usize = 8;
 
+/// The largest offset of a part from the belt's centre line across it (m).
+pub const MAX_LATERAL_OFFSET: f64 = 0.010;
+
 /// A box-shaped conveyor belt whose top surface carries the parts.
 #[derive(Copy, Clone, Debug, PartialEq)]
 pub struct Belt {
@@ -192,7 +195,8 @@ impl CellLayout {
 
     /// Poses for one belt refill: [`PARTS_PER_REFILL`] upright rotorcaps
     /// (one stable pose), random yaw, random spacing along the belt with no
-    /// two flanges overlapping, a little random offset across it.
+    /// two flanges overlapping, a random offset across it of at most
+    /// [`MAX_LATERAL_OFFSET`].
     pub fn belt_refill_poses(&self, rng: &mut impl Rng) -> Vec<Isometry3<f64>> {
         let belt = &self.belt;
         let margin = 0.02;
@@ -203,7 +207,10 @@ impl CellLayout {
         // Share the free length among the n + 1 gaps at random.
         let weights: Vec<f64> = (0..=n).map(|_| rng.random::<f64>() + 0.05).collect();
         let total: f64 = weights.iter().sum();
-        let lateral = 0.5 * belt.width - FLANGE_RADIUS - 0.015;
+        // The belt's guide rails keep the parts within ±10 mm of its centre
+        // line (and clear of the rails on a narrower belt): a line the
+        // learner fits within its shape tolerance (ε/8 = 15 mm).
+        let lateral = (0.5 * belt.width - FLANGE_RADIUS - 0.015).min(MAX_LATERAL_OFFSET);
         let mut x = belt.top_centre.x - 0.5 * belt.length + margin;
         weights[..n]
             .iter()
@@ -481,6 +488,7 @@ mod tests {
                 assert!(layout.is_on_belt(p), "seed {seed} part {i}");
                 let edge = (p.translation.y - layout.belt.top_centre.y).abs() + FLANGE_RADIUS;
                 assert!(edge < 0.5 * layout.belt.width);
+                assert!((p.translation.y - layout.belt.top_centre.y).abs() <= MAX_LATERAL_OFFSET);
                 let up = p.rotation * Vector3::z();
                 assert!((up - Vector3::z()).norm() < 1e-12);
                 for q in &poses[..i] {
