@@ -107,7 +107,8 @@ points_in,points_searched,path,found,success,pick_place_s,category,rtt_ms,add_mm
 
 /// The header of `locates.csv`.
 pub const LOCATES_HEADER: &str = "repetition,mode,iteration,path,locate_ms,rtt_ms,segment_ms,\
-estimate_ms,refine_ms,points_in,points_searched,detections,pickable,category";
+estimate_ms,refine_ms,points_in,points_searched,detections,pickable,category,\
+dropped_stable_pose,dropped_blacklist";
 
 impl Experiment {
     /// Every attempt as CSV (`estimate_ms` is estimate + refine).
@@ -148,7 +149,7 @@ impl Experiment {
         for l in self.runs.iter().flat_map(|r| &r.locates) {
             let _ = writeln!(
                 out,
-                "{},{},{},{},{:.3},{:.3},{:.3},{:.3},{:.3},{},{},{},{},{}",
+                "{},{},{},{},{:.3},{:.3},{:.3},{:.3},{:.3},{},{},{},{},{},{},{}",
                 l.repetition,
                 l.mode.name(),
                 l.iteration,
@@ -163,6 +164,8 @@ impl Experiment {
                 l.detections,
                 l.pickable,
                 l.category.name(),
+                l.dropped_stable_pose,
+                l.dropped_blacklist,
             );
         }
         out

@@ -66,6 +66,13 @@ where
         .iter()
         .flat_map(|r| r.iterations.iter().map(|i| i.pick_place_s))
         .fold(1.0_f64, f64::max);
+    // The robot's 4 s of pick and place are in every attempt: start the axis
+    // just below the fastest so the locate's share shows.
+    let min_s = runs
+        .iter()
+        .flat_map(|r| r.iterations.iter().map(|i| i.pick_place_s))
+        .fold(max_s, f64::min);
+    let min_s = (min_s - 0.25 * (max_s - min_s).max(0.4)).max(0.0);
     let mut chart = ChartBuilder::on(root)
         .caption(
             "Time of each pick-and-place (cf. paper Fig. 8)",
@@ -74,9 +81,13 @@ where
         .margin(12)
         .x_label_area_size(40)
         .y_label_area_size(55)
-        .build_cartesian_2d(0.5_f64..max_len as f64 + 0.5, 0.0_f64..max_s * 1.1)?;
+        .build_cartesian_2d(
+            0.5_f64..max_len as f64 + 0.5,
+            min_s..max_s + 0.1 * (max_s - min_s),
+        )?;
     chart
         .configure_mesh()
+        .x_label_formatter(&|x| format!("{x:.0}"))
         .x_desc("iteration (pick-and-place attempt)")
         .y_desc("time (s)")
         .label_style(("sans-serif", 14))
@@ -308,6 +319,8 @@ mod tests {
                 points_searched: 200,
                 detections: 3,
                 pickable: 3,
+                dropped_stable_pose: 0,
+                dropped_blacklist: 0,
                 category: i.category,
             })
             .collect();

@@ -184,6 +184,10 @@ pub struct LocateRecord {
     pub detections: usize,
     /// Of them, outside the destination fixture (parts the cell may pick).
     pub pickable: usize,
+    /// Detections the service dropped by its stable-pose filter.
+    pub dropped_stable_pose: u32,
+    /// Detections the service dropped by its blacklist.
+    pub dropped_blacklist: u32,
     /// Fig. 9 category, once the pick (if any) is verified.
     pub category: Category,
 }
@@ -557,6 +561,8 @@ impl CellSim {
             points_searched: response.points_searched,
             detections: response.detections.len(),
             pickable: pickable.len(),
+            dropped_stable_pose: response.dropped_stable_pose,
+            dropped_blacklist: response.dropped_blacklist,
             category: Category::of_path(path, false),
         };
         Ok(Located {
