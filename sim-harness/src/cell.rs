@@ -20,6 +20,9 @@ use crate::scene::{ObjectId, ObjectKind, Scene, mesh_shape};
 /// Rotorcaps per belt refill (paper V-C).
 pub const PARTS_PER_REFILL: usize = 8;
 
+/// The largest offset of a part from the belt's centre line across it (m).
+pub const MAX_LATERAL_OFFSET: f64 = 0.010;
+
 /// A box-shaped conveyor belt whose top surface carries the parts.
 #[derive(Copy, Clone, Debug, PartialEq)]
 pub struct Belt {
@@ -57,6 +60,23 @@ impl Fixture {
         let dx = (col as f64 - 0.5 * (self.cols as f64 - 1.0)) * self.pitch;
         let dy = (row as f64 - 0.5 * (self.rows as f64 - 1.0)) * self.pitch;
         self.top_centre + Vector3::new(dx, dy, 0.0)
+    }
+
+    /// Every slot centre, row-major: index `row * cols + col`.
+    #[must_use]
+    pub fn slot_centres(&self) -> Vec<Point3<f64>> {
+        (0..self.rows)
+            .flat_map(|row| (0..self.cols).map(move |col| self.slot_centre(row, col)))
+            .collect()
+    }
+
+    /// Whether a world point lies over the plate (x, y inside its outline,
+    /// within 0.1 m above or below its top).
+    #[must_use]
+    pub fn covers(&self, p: &Point3<f64>) -> bool {
+        let h = self.plate_half_extents();
+        let d = p - self.top_centre;
+        d.x.abs() <= h.x && d.y.abs() <= h.y && d.z.abs() < 0.1
     }
 
     /// Half extents of the plate (m): the slot grid plus a margin.
@@ -134,6 +154,28 @@ impl CellLayout {
         }
     }
 
+    /// The paper's cell with a wide belt (0.30 m across, centred at
+    /// y = 0.2 m) on which parts lie anywhere, not in a row: the `wide-belt`
+    /// and `bin` scenarios, learned as a table constraint.
+    #[must_use]
+    pub fn wide_belt() -> Self {
+        let mut layout = Self::paper();
+        layout.belt.width = 0.30;
+        layout.belt.top_centre.y = 0.2;
+        layout
+    }
+
+    /// A second 3 × 4 fixture, the source of the `fixture-to-fixture`
+    /// scenario: where the belt is in the paper's cell, shifted to clear the
+    /// clutter.
+    #[must_use]
+    pub fn source_fixture(&self) -> Fixture {
+        Fixture {
+            top_centre: Point3::new(0.2, 0.26, self.table_top + 0.015),
+            ..self.fixture
+        }
+    }
+
     /// The pose of an upright rotorcap in slot `(row, col)`, turned by `yaw`
     /// (rad) about world z.
     #[must_use]
@@ -153,7 +195,8 @@ impl CellLayout {
 
     /// Poses for one belt refill: [`PARTS_PER_REFILL`] upright rotorcaps
     /// (one stable pose), random yaw, random spacing along the belt with no
-    /// two flanges overlapping, a little random offset across it.
+    /// two flanges overlapping, a random offset across it of at most
+    /// [`MAX_LATERAL_OFFSET`].
     pub fn belt_refill_poses(&self, rng: &mut impl Rng) -> Vec<Isometry3<f64>> {
         let belt = &self.belt;
         let margin = 0.02;
@@ -164,7 +207,10 @@ impl CellLayout {
         // Share the free length among the n + 1 gaps at random.
         let weights: Vec<f64> = (0..=n).map(|_| rng.random::<f64>() + 0.05).collect();
         let total: f64 = weights.iter().sum();
-        let lateral = 0.5 * belt.width - FLANGE_RADIUS - 0.015;
+        // The belt's guide rails keep the parts within ±10 mm of its centre
+        // line (and clear of the rails on a narrower belt): a line the
+        // learner fits within its shape tolerance (ε/8 = 15 mm).
+        let lateral = (0.5 * belt.width - FLANGE_RADIUS - 0.015).min(MAX_LATERAL_OFFSET);
         let mut x = belt.top_centre.x - 0.5 * belt.length + margin;
         weights[..n]
             .iter()
@@ -232,35 +278,7 @@ impl CellLayout {
             ));
         }
 
-        let f = &self.fixture;
-        let plate_half = f.plate_half_extents();
-        let mut fixture = vec![scene.add(
-            ObjectKind::Fixture,
-            "fixture plate",
-            cuboid(plate_half),
-            Isometry3::translation(
-                f.top_centre.x,
-                f.top_centre.y,
-                f.top_centre.z - plate_half.z,
-            ),
-        )];
-        let collar = mesh_shape(&tube_mesh(
-            FLANGE_RADIUS + 0.002,
-            FLANGE_RADIUS + 0.008,
-            f.collar_height,
-            96,
-        ));
-        for row in 0..f.rows {
-            for col in 0..f.cols {
-                let c = f.slot_centre(row, col);
-                fixture.push(scene.add(
-                    ObjectKind::Fixture,
-                    format!("slot collar {row},{col}"),
-                    collar.clone(),
-                    Isometry3::translation(c.x, c.y, c.z),
-                ));
-            }
-        }
+        let fixture = add_fixture(&mut scene, &self.fixture, "");
 
         let mut distractors = Vec::new();
         let mut plain_cylinders = Vec::new();
@@ -348,6 +366,102 @@ pub fn upright(origin: Point3<f64>, yaw: f64) -> Isometry3<f64> {
     )
 }
 
+/// An upside-down pose (object z along world −z) whose top face (the boss,
+/// [`HEIGHT`](crate::rotorcap::HEIGHT) above the object origin) rests on a
+/// support at `support`, turned by `yaw` about world z. The rotorcap's second
+/// stable pose in the bin scenario.
+#[must_use]
+pub fn upside_down(support: Point3<f64>, yaw: f64) -> Isometry3<f64> {
+    let flip = UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI);
+    let turn = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw);
+    Isometry3::from_parts(
+        Translation3::new(support.x, support.y, support.z + crate::rotorcap::HEIGHT),
+        turn * flip,
+    )
+}
+
+/// Adds a fixture's plate and slot collars to `scene`; their names start
+/// with `prefix` (`""` for the cell's fixture, `"source "` for a second one).
+/// Returns the plate's id first, then the collars' row-major.
+pub fn add_fixture(scene: &mut Scene, f: &Fixture, prefix: &str) -> Vec<ObjectId> {
+    let plate_half = f.plate_half_extents();
+    let mut ids = vec![scene.add(
+        ObjectKind::Fixture,
+        format!("{prefix}fixture plate"),
+        SharedShape::cuboid(
+            plate_half.x as f32,
+            plate_half.y as f32,
+            plate_half.z as f32,
+        ),
+        Isometry3::translation(
+            f.top_centre.x,
+            f.top_centre.y,
+            f.top_centre.z - plate_half.z,
+        ),
+    )];
+    let collar = mesh_shape(&tube_mesh(
+        FLANGE_RADIUS + 0.002,
+        FLANGE_RADIUS + 0.008,
+        f.collar_height,
+        96,
+    ));
+    for row in 0..f.rows {
+        for col in 0..f.cols {
+            let c = f.slot_centre(row, col);
+            ids.push(scene.add(
+                ObjectKind::Fixture,
+                format!("{prefix}slot collar {row},{col}"),
+                collar.clone(),
+                Isometry3::translation(c.x, c.y, c.z),
+            ));
+        }
+    }
+    ids
+}
+
+/// `n` poses scattered uniformly over the rectangle `centre ± half` (world
+/// x, y; the support at `centre.z`), no two flanges closer than 4 mm, each
+/// upright or — with probability `p_upside_down` — upside down, random yaw.
+/// Fewer than `n` when the rectangle is too crowded to place them.
+pub fn scatter_poses(
+    rng: &mut impl Rng,
+    centre: Point3<f64>,
+    half: [f64; 2],
+    n: usize,
+    p_upside_down: f64,
+) -> Vec<Isometry3<f64>> {
+    let min_distance = 2.0 * FLANGE_RADIUS + 0.004;
+    let (hx, hy) = (
+        (half[0] - FLANGE_RADIUS).max(0.0),
+        (half[1] - FLANGE_RADIUS).max(0.0),
+    );
+    let mut centres: Vec<Point3<f64>> = Vec::with_capacity(n);
+    for _ in 0..200 * n {
+        if centres.len() == n {
+            break;
+        }
+        let c = Point3::new(
+            centre.x + rng.random_range(-hx..=hx),
+            centre.y + rng.random_range(-hy..=hy),
+            centre.z,
+        );
+        if centres.iter().all(|o| (o - c).norm() >= min_distance) {
+            centres.push(c);
+        }
+    }
+    centres
+        .into_iter()
+        .map(|c| {
+            let yaw = rng.random_range(0.0..TAU);
+            if rng.random::<f64>() < p_upside_down {
+                upside_down(c, yaw)
+            } else {
+                upright(c, yaw)
+            }
+        })
+        .collect()
+}
+
 /// The paper's cell after its first refill: the fixed geometry of
 /// [`CellLayout::paper`] and 8 rotorcaps on the belt, placed from `seed`.
 #[must_use]
@@ -374,6 +488,7 @@ mod tests {
                 assert!(layout.is_on_belt(p), "seed {seed} part {i}");
                 let edge = (p.translation.y - layout.belt.top_centre.y).abs() + FLANGE_RADIUS;
                 assert!(edge < 0.5 * layout.belt.width);
+                assert!((p.translation.y - layout.belt.top_centre.y).abs() <= MAX_LATERAL_OFFSET);
                 let up = p.rotation * Vector3::z();
                 assert!((up - Vector3::z()).norm() < 1e-12);
                 for q in &poses[..i] {
