@@ -371,22 +371,30 @@ impl Engine {
         let model = self.models.get(object_type)?;
         let constraints = self.active_constraints(object_type)?;
         let now = Timestamp::now();
-        let filter = |pose: &nalgebra::Isometry3<f64>| -> Verdict {
-            let position = nalgebra::Point3::from(pose.translation.vector);
-            if self.blacklist.contains(object_type, &position, now) {
-                return Verdict::Blacklisted;
-            }
-            let Ok(learner) = self.learner() else {
-                return Verdict::Keep(None);
+        // The stable-pose rule (paper IV: detections are filtered by the
+        // expected stable poses): in the crop of a structured constraint a
+        // detection must be in that constraint's stable pose, in an
+        // unstructured crop in any known stable pose of the type. On the full
+        // scene an unknown orientation is kept (verified by the cell's pick),
+        // so a new stable pose — a part that fell over, a bin — can be learned.
+        let filter =
+            |pose: &nalgebra::Isometry3<f64>, constraint: Option<&Constraint>| -> Verdict {
+                let position = nalgebra::Point3::from(pose.translation.vector);
+                if self.blacklist.contains(object_type, &position, now) {
+                    return Verdict::Blacklisted;
+                }
+                let Ok(learner) = self.learner() else {
+                    return Verdict::Keep(None);
+                };
+                let known = !learner.stable_poses(object_type).is_empty();
+                let class = learner.classify_stable_pose(object_type, &pose.rotation);
+                match (constraint.map(|c| c.stable_pose), class) {
+                    (Some(Some(expected)), Some(id)) if id == expected => Verdict::Keep(Some(id)),
+                    (Some(Some(_)), _) => Verdict::OutsideStablePoses,
+                    (Some(None), None) if known => Verdict::OutsideStablePoses,
+                    (_, class) => Verdict::Keep(class),
+                }
             };
-            if learner.stable_poses(object_type).is_empty() {
-                return Verdict::Keep(None);
-            }
-            match learner.classify_stable_pose(object_type, &pose.rotation) {
-                Some(id) => Verdict::Keep(Some(id)),
-                None => Verdict::OutsideStablePoses,
-            }
-        };
         Ok(perception::segment_and_locate(
             &model.prepared,
             &constraints,

@@ -69,23 +69,23 @@ struct Search<'a> {
     model: &'a PreparedModel,
     sensor: Point3<f32>,
     params: LocateParams,
-    filter: &'a dyn Fn(&Isometry3<f64>) -> Verdict,
+    filter: &'a dyn Fn(&Isometry3<f64>, Option<&Constraint>) -> Verdict,
     out: LocateOutcome,
 }
 
 impl Search<'_> {
-    fn run(&mut self, points: &[[f32; 3]], constraint: Option<&ConstraintId>) {
+    fn run(&mut self, points: &[[f32; 3]], constraint: Option<&Constraint>) {
         let estimate = locate::locate(self.model, points, self.sensor, None, &self.params);
         self.out.estimate_ms += estimate.estimate_ms;
         self.out.refine_ms += estimate.refine_ms;
         self.out.points_searched += points.len();
         for d in estimate.detections {
-            match (self.filter)(&d.world_from_object) {
+            match (self.filter)(&d.world_from_object, constraint) {
                 Verdict::Keep(stable_pose) => self.out.detections.push(LocatedPart {
                     world_from_object: d.world_from_object,
                     score: d.score,
                     stable_pose,
-                    constraint_id: constraint.cloned(),
+                    constraint_id: constraint.map(|c| c.id.clone()),
                     yaw_observable: d.yaw_observable,
                 }),
                 Verdict::OutsideStablePoses => self.out.dropped_stable_pose += 1,
@@ -111,7 +111,9 @@ fn suppress_duplicates(parts: &mut Vec<LocatedPart>, diameter: f64) {
 }
 
 /// Segment-and-locate on one cloud. `constraints` are the object type's
-/// active constraints; `filter` applies the stable-pose and blacklist rules.
+/// active constraints; `filter` applies the stable-pose and blacklist rules
+/// to each detection, given the constraint whose crop it came from (`None`
+/// on the full scene).
 pub fn segment_and_locate(
     model: &PreparedModel,
     constraints: &[Constraint],
@@ -119,7 +121,7 @@ pub fn segment_and_locate(
     world_from_sensor: &Isometry3<f64>,
     mode: LocateMode,
     max_instances: usize,
-    filter: &dyn Fn(&Isometry3<f64>) -> Verdict,
+    filter: &dyn Fn(&Isometry3<f64>, Option<&Constraint>) -> Verdict,
 ) -> LocateOutcome {
     let started = Instant::now();
     let t = world_from_sensor.translation.vector;
@@ -150,8 +152,9 @@ pub fn segment_and_locate(
         let segmentation = Segmenter::new(constraints).segment(cloud, world_from_sensor);
         search.out.segment_ms = t0.elapsed().as_secs_f64() * 1e3;
         for region in &segmentation.regions {
+            let constraint = constraints.iter().find(|c| c.id == region.constraint_id);
             if region.points.len() >= MIN_REGION_POINTS {
-                search.run(&region.points, Some(&region.constraint_id));
+                search.run(&region.points, constraint);
             }
         }
         search.out.path = LocatePath::Constraint;

@@ -12,7 +12,7 @@ use locus_client::{Event, LocusClient, pb};
 use nalgebra::{Isometry3, Vector3};
 
 fn cell_event(i: usize) -> Event {
-    let pick = i % 2 == 0;
+    let pick = i.is_multiple_of(2);
     let k = i / 2;
     let p = if pick {
         Vector3::new(

@@ -16,8 +16,8 @@ use std::sync::atomic::{AtomicU64, Ordering};
 
 use crate::events::{EventId, ObjectType, PoseEvent, StoredEvent};
 
-use super::wal::Wal;
 use super::codec::{decode_event, decode_key, encode_event, event_key, peek_type_and_time};
+use super::wal::Wal;
 use super::{EventPage, EventQuery, Store, StoreError};
 
 /// The layout version this build reads and writes.
@@ -201,7 +201,8 @@ impl Store for SledStore {
             encoded.push((EventId(first + i as u64), buf));
         }
         // Durable once the log is fsynced; sled is flushed at checkpoints.
-        wal.append(encoded.iter().map(|(id, b)| (*id, b.as_slice()))).map_err(io)?;
+        wal.append(encoded.iter().map(|(id, b)| (*id, b.as_slice())))
+            .map_err(io)?;
         let mut batch = sled::Batch::default();
         let mut ids = Vec::with_capacity(events.len());
         for (id, bytes) in encoded {
@@ -458,5 +459,48 @@ mod tests {
         assert_eq!(store.blobs_with_prefix("model/").unwrap().len(), 2);
         store.put_blob("model/a", None).unwrap();
         assert_eq!(store.get_blob("model/a").unwrap(), None);
+    }
+}
+
+#[cfg(test)]
+mod wal_tests {
+    use super::*;
+    use crate::events::{Action, Timestamp, try_pose};
+
+    /// An event acknowledged after the last checkpoint lives only in the
+    /// write-ahead log until sled is flushed; opening the store applies it.
+    #[test]
+    fn events_only_in_the_log_are_recovered_on_open() {
+        let dir = tempfile::tempdir().unwrap();
+        drop(SledStore::open(dir.path()).unwrap());
+        let event = PoseEvent {
+            object_type: ObjectType::try_new("cap").unwrap(),
+            world_from_object: try_pose([0.5, 0.0, 0.8], [0.0, 0.0, 0.0, 1.0]).unwrap(),
+            action: Action::Place,
+            time: Timestamp(42),
+            source: "log".into(),
+        };
+        let mut bytes = Vec::new();
+        encode_event(&event, &mut bytes);
+        {
+            let (mut wal, _) = Wal::open(&dir.path().join(WAL_FILE)).unwrap();
+            wal.append(std::iter::once((EventId(1), bytes.as_slice())))
+                .unwrap();
+        }
+        let store = SledStore::open(dir.path()).unwrap();
+        assert_eq!(store.last_event_id(), Some(EventId(1)));
+        let page = store
+            .list(&EventQuery {
+                limit: 10,
+                ..Default::default()
+            })
+            .unwrap();
+        assert_eq!(page.events.len(), 1);
+        assert_eq!(page.events[0].event, event);
+        // The next append continues after it.
+        assert_eq!(
+            store.append(std::slice::from_ref(&event)).unwrap(),
+            vec![EventId(2)]
+        );
     }
 }

@@ -32,7 +32,11 @@ fn crc32(parts: &[&[u8]]) -> u32 {
             let mut c = i as u32;
             let mut k = 0;
             while k < 8 {
-                c = if c & 1 != 0 { 0xEDB8_8320 ^ (c >> 1) } else { c >> 1 };
+                c = if c & 1 != 0 {
+                    0xEDB8_8320 ^ (c >> 1)
+                } else {
+                    c >> 1
+                };
                 k += 1;
             }
             table[i] = c;
@@ -49,6 +53,9 @@ fn crc32(parts: &[&[u8]]) -> u32 {
     !crc
 }
 
+/// The intact records of a log: (id, encoded event).
+pub type Records = Vec<(EventId, Vec<u8>)>;
+
 pub struct Wal {
     file: File,
     len: u64,
@@ -58,8 +65,12 @@ pub struct Wal {
 
 impl Wal {
     /// Opens the log and returns its intact records; a torn tail is cut off.
-    pub fn open(path: &Path) -> std::io::Result<(Self, Vec<(EventId, Vec<u8>)>)> {
-        let mut file = OpenOptions::new().read(true).append(true).create(true).open(path)?;
+    pub fn open(path: &Path) -> std::io::Result<(Self, Records)> {
+        let mut file = OpenOptions::new()
+            .read(true)
+            .append(true)
+            .create(true)
+            .open(path)?;
         let mut bytes = Vec::new();
         file.read_to_end(&mut bytes)?;
         let mut records = Vec::new();
@@ -68,7 +79,9 @@ impl Wal {
             let len = u32::from_le_bytes([header[0], header[1], header[2], header[3]]) as usize;
             let crc = u32::from_le_bytes([header[4], header[5], header[6], header[7]]);
             let id_bytes = &header[8..16];
-            let Some(payload) = bytes.get(at + HEADER..at + HEADER + len) else { break };
+            let Some(payload) = bytes.get(at + HEADER..at + HEADER + len) else {
+                break;
+            };
             if crc32(&[id_bytes, payload]) != crc {
                 break;
             }
@@ -78,21 +91,36 @@ impl Wal {
             at += HEADER + len;
         }
         if at < bytes.len() {
-            tracing::warn!(dropped_bytes = bytes.len() - at, "write-ahead log had a torn tail (a crash mid-write); cut off");
+            tracing::warn!(
+                dropped_bytes = bytes.len() - at,
+                "write-ahead log had a torn tail (a crash mid-write); cut off"
+            );
             file.set_len(at as u64)?;
             file.sync_all()?;
         }
-        Ok((Self { file, len: at as u64, buf: Vec::new(), commits_since_checkpoint: 0 }, records))
+        Ok((
+            Self {
+                file,
+                len: at as u64,
+                buf: Vec::new(),
+                commits_since_checkpoint: 0,
+            },
+            records,
+        ))
     }
 
     /// Appends records with one write and one `fdatasync`.
-    pub fn append<'a>(&mut self, records: impl Iterator<Item = (EventId, &'a [u8])>) -> std::io::Result<()> {
+    pub fn append<'a>(
+        &mut self,
+        records: impl Iterator<Item = (EventId, &'a [u8])>,
+    ) -> std::io::Result<()> {
         self.buf.clear();
         for (id, payload) in records {
             let id = id.0.to_le_bytes();
             let len = u32::try_from(payload.len()).map_err(std::io::Error::other)?;
             self.buf.extend_from_slice(&len.to_le_bytes());
-            self.buf.extend_from_slice(&crc32(&[&id, payload]).to_le_bytes());
+            self.buf
+                .extend_from_slice(&crc32(&[&id, payload]).to_le_bytes());
             self.buf.extend_from_slice(&id);
             self.buf.extend_from_slice(payload);
         }
@@ -137,14 +165,21 @@ mod tests {
             assert!(records.is_empty());
             let a: &[u8] = b"first";
             let b: &[u8] = b"second";
-            wal.append([(EventId(1), a), (EventId(2), b)].into_iter()).unwrap();
+            wal.append([(EventId(1), a), (EventId(2), b)].into_iter())
+                .unwrap();
         }
         // A crash mid-write leaves half a record.
         let mut f = OpenOptions::new().append(true).open(&path).unwrap();
         f.write_all(&[9, 0, 0, 0, 1, 2]).unwrap();
         drop(f);
         let (mut wal, records) = Wal::open(&path).unwrap();
-        assert_eq!(records, vec![(EventId(1), b"first".to_vec()), (EventId(2), b"second".to_vec())]);
+        assert_eq!(
+            records,
+            vec![
+                (EventId(1), b"first".to_vec()),
+                (EventId(2), b"second".to_vec())
+            ]
+        );
         // Appending after the cut continues a valid log.
         let c: &[u8] = b"third";
         wal.append(std::iter::once((EventId(3), c))).unwrap();
@@ -164,7 +199,8 @@ mod tests {
             let (mut wal, _) = Wal::open(&path).unwrap();
             let a: &[u8] = b"aaaa";
             let b: &[u8] = b"bbbb";
-            wal.append([(EventId(1), a), (EventId(2), b)].into_iter()).unwrap();
+            wal.append([(EventId(1), a), (EventId(2), b)].into_iter())
+                .unwrap();
         }
         let mut bytes = std::fs::read(&path).unwrap();
         let last = bytes.len() - 1;
