@@ -127,14 +127,8 @@ impl Context for ContextService {
             since,
             until,
         } = request.into_inner();
-        let object_type = if object_type.is_empty() {
-            None
-        } else {
-            Some(convert::object_type(
-                &object_type,
-                "locus.v1.ListEventsRequest.object_type",
-            )?)
-        };
+        let object_type =
+            convert::optional_object_type(&object_type, "locus.v1.ListEventsRequest.object_type")?;
         let limit = match page_size {
             0 => DEFAULT_PAGE_SIZE,
             n if n <= MAX_PAGE_SIZE => n,
@@ -185,14 +179,10 @@ impl Context for ContextService {
             kind,
             include_retired,
         } = request.into_inner();
-        let object_type = if object_type.is_empty() {
-            None
-        } else {
-            Some(convert::object_type(
-                &object_type,
-                "locus.v1.ListConstraintsRequest.object_type",
-            )?)
-        };
+        let object_type = convert::optional_object_type(
+            &object_type,
+            "locus.v1.ListConstraintsRequest.object_type",
+        )?;
         let kind = convert::kind_filter(kind, "locus.v1.ListConstraintsRequest.kind")?;
         let learner = self.engine.learner()?;
         let constraints = learner
@@ -234,14 +224,10 @@ impl Context for ContextService {
             object_type,
             send_initial,
         } = request.into_inner();
-        let object_type = if object_type.is_empty() {
-            None
-        } else {
-            Some(convert::object_type(
-                &object_type,
-                "locus.v1.WatchConstraintsRequest.object_type",
-            )?)
-        };
+        let object_type = convert::optional_object_type(
+            &object_type,
+            "locus.v1.WatchConstraintsRequest.object_type",
+        )?;
         // Subscribe before reading the initial state, so no change falls in
         // between (a change may then arrive twice, never not at all).
         let mut changes = self.engine.watch();

@@ -52,6 +52,15 @@ pub fn object_type(label: &str, field: &str) -> Checked<ObjectType> {
     ObjectType::try_new(label).map_err(|e| FieldViolation::new(field, e))
 }
 
+/// An optional filter label: empty means "all object types".
+pub fn optional_object_type(label: &str, field: &str) -> Checked<Option<ObjectType>> {
+    if label.is_empty() {
+        Ok(None)
+    } else {
+        object_type(label, field).map(Some)
+    }
+}
+
 /// `parent` is the path of the Pose field, e.g. `locus.v1.PoseEvent.pose`.
 pub fn pose(pose: &Option<pb::Pose>, parent: &str) -> Checked<Isometry3<f64>> {
     let p = required(pose, parent)?;
