@@ -39,14 +39,17 @@ services:
     depends_on:
       locus:
         condition: service_healthy
+    # The load test targets loopback only, so it shares the service's network
+    # namespace and reaches it on 127.0.0.1.
+    network_mode: "service:locus"
     command:
       - load
       - --server
-      - http://locus:50051
+      - http://127.0.0.1:50051
       - --cells
       - "${LOAD_CELLS:-8}"
-      - --duration
-      - "${LOAD_DURATION:-60s}"
+      - --seconds
+      - "${LOAD_SECONDS:-60}"
     restart: "no"
 
 volumes:
