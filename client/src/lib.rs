@@ -66,25 +66,7 @@ pub type Result<T, E = ClientError> = std::result::Result<T, E>;
 /// The largest message the client sends or accepts (a VGA cloud is ~5 MB).
 pub const MAX_MESSAGE_BYTES: usize = 64 * 1024 * 1024;
 
-/// world_from_object → the wire pose (quaternion in x, y, z, w order).
-#[must_use]
-pub fn pose_from_isometry(pose: &Isometry3<f64>) -> pb::Pose {
-    let t = pose.translation.vector;
-    let q = pose.rotation.quaternion().coords;
-    pb::Pose {
-        position: Some(pb::Vec3 {
-            x: t.x,
-            y: t.y,
-            z: t.z,
-        }),
-        orientation: Some(pb::Quaternion {
-            x: q.x,
-            y: q.y,
-            z: q.z,
-            w: q.w,
-        }),
-    }
-}
+pub use locus_proto::pose_from_isometry;
 
 /// The wire pose → an isometry; `None` when a part is missing or the
 /// quaternion is zero.

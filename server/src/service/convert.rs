@@ -78,21 +78,7 @@ pub fn pose(pose: &Option<pb::Pose>, parent: &str) -> Checked<Isometry3<f64>> {
 }
 
 pub fn pose_to_proto(pose: &Isometry3<f64>) -> pb::Pose {
-    let t = pose.translation.vector;
-    let q = pose.rotation.quaternion().coords;
-    pb::Pose {
-        position: Some(pb::Vec3 {
-            x: t.x,
-            y: t.y,
-            z: t.z,
-        }),
-        orientation: Some(pb::Quaternion {
-            x: q.x,
-            y: q.y,
-            z: q.z,
-            w: q.w,
-        }),
-    }
+    locus_proto::pose_from_isometry(pose)
 }
 
 pub fn action(code: i32, field: &str) -> Checked<Action> {
