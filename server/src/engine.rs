@@ -18,11 +18,12 @@ use crate::cloud::CloudView;
 use crate::constraints::{Constraint, Geometry};
 use crate::events::{EventId, ObjectType, PoseEvent, StoredEvent, Timestamp};
 use crate::learner::{ConstraintChange, Learner, LearnerConfig, LearnerError};
+use crate::locate::Prior;
 use crate::mesh::{MeshFormat, Units};
 use crate::models::{ModelInfo, ModelRegistry, ModelRegistryError};
 use crate::perception::{self, LocateMode, LocateOutcome, Verdict};
 use crate::segment::{Segmentation, Segmenter};
-use crate::stable_pose::StablePoseId;
+use crate::stable_pose::{StablePose, StablePoseId};
 use crate::store::writer::EventWriter;
 use crate::store::{EventPage, EventQuery, SledStore, Store, StoreError};
 
@@ -395,6 +396,17 @@ impl Engine {
                     (_, class) => Verdict::Keep(class),
                 }
             };
+        // What a structured crop is known to hold: its stable pose and the
+        // plane its parts rest on.
+        let stable_poses: Vec<StablePose> = self.learner()?.stable_poses(object_type).to_vec();
+        let prior = |constraint: &Constraint| -> Prior {
+            constraint
+                .stable_pose
+                .and_then(|id| stable_poses.iter().find(|s| s.id == id))
+                .map_or(Prior::NONE, |s| {
+                    perception::structured_prior(&model.prepared, constraint, s)
+                })
+        };
         Ok(perception::segment_and_locate(
             &model.prepared,
             &constraints,
@@ -402,6 +414,7 @@ impl Engine {
             world_from_sensor,
             mode,
             max_instances,
+            &prior,
             &filter,
         ))
     }

@@ -7,16 +7,90 @@ use std::time::Instant;
 use nalgebra::{Isometry3, Point3};
 
 use crate::cloud::{self, CloudView};
-use crate::constraints::{Constraint, ConstraintId};
-use crate::locate::{self, LocateParams, PreparedModel};
+use crate::constraints::{Constraint, ConstraintId, Geometry};
+use crate::locate::{self, LocateParams, PreparedModel, Prior, StableUp, SupportPlane};
 use crate::segment::Segmenter;
-use crate::stable_pose::StablePoseId;
+use crate::stable_pose::{StablePose, StablePoseId};
 
 /// Regions with fewer points than this are not searched: no part fits.
 pub const MIN_REGION_POINTS: usize = 30;
 /// Detections whose centres are closer than this fraction of the diameter
 /// are one instance (found in two overlapping crops).
 const SAME_INSTANCE: f64 = 0.5;
+/// How far the predicted support plane may be from the real surface, metres:
+/// the learned poses' noise plus the model's fit to the real part.
+pub const SUPPORT_BAND: f32 = 0.015;
+
+/// What a structured constraint tells the estimator about its crop (paper
+/// IV): the parts are in its stable pose, so they rest on a plane with
+/// normal n at the locus's level lowered by the model's lowest point along
+/// u = Rᵀn (the same for every yaw). The plane is left out when the locus is
+/// not level in n (a tilted belt with parts upright on it); `None` for an
+/// unstructured constraint.
+#[must_use]
+pub fn structured_prior(
+    model: &PreparedModel,
+    constraint: &Constraint,
+    stable_pose: &StablePose,
+) -> Prior {
+    let u = stable_pose.axis_in_object.cast::<f32>();
+    let n = stable_pose.support_normal.cast::<f32>();
+    let stable = Some(StableUp {
+        axis_in_object: nalgebra::Unit::new_normalize(u.into_inner()),
+        support_normal: nalgebra::Unit::new_normalize(n.into_inner()),
+    });
+    let corners: Vec<Point3<f64>> = match &constraint.geometry {
+        Geometry::Point(c) => vec![c.center],
+        Geometry::Belt(b) => vec![
+            b.point + b.direction.into_inner() * b.t_min,
+            b.point + b.direction.into_inner() * b.t_max,
+        ],
+        Geometry::Table(t) => [
+            (t.u_min, t.w_min),
+            (t.u_max, t.w_min),
+            (t.u_min, t.w_max),
+            (t.u_max, t.w_max),
+        ]
+        .into_iter()
+        .map(|(a, b)| t.point + t.axis_u.into_inner() * a + t.axis_w.into_inner() * b)
+        .collect(),
+        Geometry::Fixture(f) => vec![
+            f.node(f.n_min, f.m_min),
+            f.node(f.n_max, f.m_min),
+            f.node(f.n_min, f.m_max),
+            f.node(f.n_max, f.m_max),
+        ],
+    };
+    let n64 = stable_pose.support_normal.into_inner();
+    let heights: Vec<f64> = corners.iter().map(|p| n64.dot(&p.coords)).collect();
+    let (lo, hi) = heights
+        .iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), h| {
+            (lo.min(*h), hi.max(*h))
+        });
+    let level_ok = lo.is_finite() && hi.is_finite() && hi - lo <= f64::from(SUPPORT_BAND);
+    let lowest = model
+        .surface()
+        .iter()
+        .map(|p| u.dot(&nalgebra::Vector3::from(*p)))
+        .fold(f32::INFINITY, f32::min);
+    let support = (level_ok && lowest.is_finite()).then(|| {
+        let centre = corners
+            .iter()
+            .fold(nalgebra::Vector3::zeros(), |a, p| a + p.coords)
+            / corners.len() as f64;
+        let centre = centre.cast::<f32>();
+        SupportPlane {
+            point: Point3::from(centre + n.into_inner() * lowest),
+            normal: nalgebra::Unit::new_normalize(n.into_inner()),
+        }
+    });
+    Prior {
+        support,
+        support_band: SUPPORT_BAND,
+        stable,
+    }
+}
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum LocateMode {
@@ -74,8 +148,8 @@ struct Search<'a> {
 }
 
 impl Search<'_> {
-    fn run(&mut self, points: &[[f32; 3]], constraint: Option<&Constraint>) {
-        let estimate = locate::locate(self.model, points, self.sensor, None, &self.params);
+    fn run(&mut self, points: &[[f32; 3]], constraint: Option<&Constraint>, prior: &Prior) {
+        let estimate = locate::locate(self.model, points, self.sensor, prior, &self.params);
         self.out.estimate_ms += estimate.estimate_ms;
         self.out.refine_ms += estimate.refine_ms;
         self.out.points_searched += points.len();
@@ -111,9 +185,11 @@ fn suppress_duplicates(parts: &mut Vec<LocatedPart>, diameter: f64) {
 }
 
 /// Segment-and-locate on one cloud. `constraints` are the object type's
-/// active constraints; `filter` applies the stable-pose and blacklist rules
-/// to each detection, given the constraint whose crop it came from (`None`
-/// on the full scene).
+/// active constraints; `prior` says what each one's crop is known to hold
+/// ([`structured_prior`], or [`Prior::NONE`]); `filter` applies the
+/// stable-pose and blacklist rules to each detection, given the constraint
+/// whose crop it came from (`None` on the full scene).
+#[allow(clippy::too_many_arguments)]
 pub fn segment_and_locate(
     model: &PreparedModel,
     constraints: &[Constraint],
@@ -121,6 +197,7 @@ pub fn segment_and_locate(
     world_from_sensor: &Isometry3<f64>,
     mode: LocateMode,
     max_instances: usize,
+    prior: &dyn Fn(&Constraint) -> Prior,
     filter: &dyn Fn(&Isometry3<f64>, Option<&Constraint>) -> Verdict,
 ) -> LocateOutcome {
     let started = Instant::now();
@@ -154,7 +231,8 @@ pub fn segment_and_locate(
         for region in &segmentation.regions {
             let constraint = constraints.iter().find(|c| c.id == region.constraint_id);
             if region.points.len() >= MIN_REGION_POINTS {
-                search.run(&region.points, constraint);
+                let known = constraint.map_or(Prior::NONE, prior);
+                search.run(&region.points, constraint, &known);
             }
         }
         search.out.path = LocatePath::Constraint;
@@ -163,7 +241,7 @@ pub fn segment_and_locate(
     }
     if search.out.detections.is_empty() && mode != LocateMode::ConstraintsOnly {
         let world = cloud::to_world(cloud, world_from_sensor);
-        search.run(&world.points, None);
+        search.run(&world.points, None, &Prior::NONE);
         search.out.path = if use_crops {
             LocatePath::Fallback
         } else {
@@ -175,4 +253,106 @@ pub fn segment_and_locate(
     out.detections.truncate(max_instances.max(1));
     out.total_ms = started.elapsed().as_secs_f64() * 1e3;
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use nalgebra::{Isometry3, Point3, UnitQuaternion, Vector3};
+
+    use super::*;
+    use crate::constraints::{BeltConstraint, Origin};
+    use crate::events::{ObjectType, Timestamp};
+    use crate::locate::ModelParams;
+
+    /// A 60 × 60 × 40 mm box whose origin is at its centre.
+    fn box_model() -> PreparedModel {
+        let (x, y, z) = (0.03f32, 0.03, 0.02);
+        let v: Vec<Point3<f32>> = (0..8)
+            .map(|i| {
+                Point3::new(
+                    if i & 1 == 0 { -x } else { x },
+                    if i & 2 == 0 { -y } else { y },
+                    if i & 4 == 0 { -z } else { z },
+                )
+            })
+            .collect();
+        let t = vec![
+            [4, 5, 7],
+            [4, 7, 6],
+            [0, 2, 3],
+            [0, 3, 1],
+            [0, 1, 5],
+            [0, 5, 4],
+            [2, 6, 7],
+            [2, 7, 3],
+            [0, 4, 6],
+            [0, 6, 2],
+            [1, 3, 7],
+            [1, 7, 5],
+        ];
+        PreparedModel::prepare(&v, &t, &ModelParams::default()).expect("a box prepares")
+    }
+
+    fn belt(direction: Vector3<f64>) -> Constraint {
+        Constraint {
+            id: ConstraintId("belt".into()),
+            object_type: ObjectType::try_new("box").expect("a valid type"),
+            geometry: Geometry::Belt(BeltConstraint {
+                point: Point3::new(0.2, 0.1, 0.5),
+                direction: nalgebra::Unit::new_normalize(direction),
+                t_min: -0.3,
+                t_max: 0.3,
+            }),
+            stable_pose: Some(StablePoseId(0)),
+            epsilon: 0.1,
+            support: 5,
+            first_seen: Timestamp::now(),
+            last_seen: Timestamp::now(),
+            origin: Origin::Learned,
+            rms_residual: 0.001,
+            retired: false,
+        }
+    }
+
+    fn stable(axis_in_object: Vector3<f64>) -> StablePose {
+        StablePose {
+            id: StablePoseId(0),
+            axis_in_object: nalgebra::Unit::new_normalize(axis_in_object),
+            support_normal: Vector3::z_axis(),
+            normal_estimated: false,
+            count: 5,
+            spread: 0.0,
+            example: Isometry3::identity(),
+        }
+    }
+
+    #[test]
+    fn a_level_belt_predicts_the_plane_under_the_parts() {
+        let model = box_model();
+        // Resting on its 60 × 60 face: the lowest point is 20 mm below the
+        // origin; on its side (u = x), 30 mm.
+        for (u, depth) in [(Vector3::z(), 0.02f32), (Vector3::x(), 0.03)] {
+            let prior = structured_prior(&model, &belt(Vector3::x()), &stable(u));
+            let plane = prior.support.expect("a level belt has a support plane");
+            assert!(
+                (plane.point.z - (0.5 - depth)).abs() < 0.002,
+                "u {u:?}: support at {}",
+                plane.point.z
+            );
+            assert!((plane.normal.z - 1.0).abs() < 1e-6);
+            let up = prior.stable.expect("the stable pose is known");
+            assert!((up.axis_in_object.into_inner() - u.cast::<f32>()).norm() < 1e-6);
+            assert_eq!(prior.support_band, SUPPORT_BAND);
+        }
+    }
+
+    #[test]
+    fn a_tilted_belt_keeps_the_stable_pose_but_no_plane() {
+        let model = box_model();
+        // Rising 10 cm over its 60 cm: not level in the support normal.
+        let tilt = UnitQuaternion::from_axis_angle(&Vector3::y_axis(), -10f64.to_radians());
+        let prior = structured_prior(&model, &belt(tilt * Vector3::x()), &stable(Vector3::z()));
+        assert!(prior.support.is_none(), "{:?}", prior.support);
+        assert!(prior.stable.is_some());
+    }
 }

@@ -1,6 +1,8 @@
 //! Accuracy and speed of `locus_server::locate` on the paper's cell: the
 //! full 640×480 scene against the constraint crop (points within 0.12 m of the
-//! belt line), and the cell with no parts.
+//! belt line) searched with the belt's structured prior (its stable pose and
+//! support plane, as the service does) and without it, and the cell with no
+//! parts.
 //!
 //! `cargo run --release -p sim-harness --example locate_bench -- [seeds] [runs]`
 //!
@@ -15,8 +17,14 @@
 use std::time::Instant;
 
 use anyhow::Context;
-use locus_server::locate::{Estimate, LocateParams, ModelParams, PreparedModel, add_error, locate};
-use nalgebra::{Isometry3, Point3};
+use locus_server::constraints::{BeltConstraint, Constraint, ConstraintId, Geometry, Origin};
+use locus_server::events::{ObjectType, Timestamp};
+use locus_server::locate::{
+    Estimate, LocateParams, ModelParams, PreparedModel, Prior, add_error, locate,
+};
+use locus_server::perception::structured_prior;
+use locus_server::stable_pose::{StablePose, StablePoseId};
+use nalgebra::{Isometry3, Point3, Vector3};
 use sim_harness::camera::{RenderOptions, render};
 use sim_harness::cell::{CellLayout, paper_cell_scene};
 use sim_harness::rotorcap::rotorcap_mesh;
@@ -42,14 +50,20 @@ struct Timed {
     cpu_ms: f64,
 }
 
-fn timed(model: &PreparedModel, pts: &[[f32; 3]], sensor: Point3<f32>, runs: usize) -> Timed {
+fn timed(
+    model: &PreparedModel,
+    pts: &[[f32; 3]],
+    sensor: Point3<f32>,
+    prior: &Prior,
+    runs: usize,
+) -> Timed {
     let params = LocateParams::default();
-    let mut est = locate(model, pts, sensor, None, &params);
+    let mut est = locate(model, pts, sensor, prior, &params);
     let mut walls = Vec::with_capacity(runs);
     let c0 = cpu_ms();
     for _ in 0..runs {
         let t = Instant::now();
-        est = locate(model, pts, sensor, None, &params);
+        est = locate(model, pts, sensor, prior, &params);
         walls.push(t.elapsed().as_secs_f64() * 1e3);
     }
     let cpu = (cpu_ms() - c0) / runs.max(1) as f64;
@@ -138,7 +152,7 @@ fn main() -> anyhow::Result<()> {
         "| seed | path | points | found / visible | worst ADD / D | mean ADD / D | worst rot. err. (deg) | false pos. | yaw unobs. | wall ms (median) | cpu ms | estimate + refine ms |"
     );
     println!("|---|---|---|---|---|---|---|---|---|---|---|---|");
-    let mut totals = [(0usize, 0usize, 0usize, 0.0f64, 0.0f64, 0.0f64, 0.0f64); 2];
+    let mut totals = [(0usize, 0usize, 0usize, 0.0f64, 0.0f64, 0.0f64, 0.0f64); 3];
     for seed in 1..=seeds {
         let (scene, truth) = paper_cell_scene(seed);
         let frame = render(
@@ -178,12 +192,23 @@ fn main() -> anyhow::Result<()> {
             })
             .copied()
             .collect();
+        // What the service knows of this crop once the belt is learned: the
+        // structured belt constraint through the parts' origins and their
+        // stable pose (the axis that points up in every one of them).
+        let prior = belt_prior(&model, &truth.parts, c, belt.length)?;
         let only = std::env::var("LOCATE_BENCH_ONLY").unwrap_or_default();
-        for (k, (name, pts)) in [("full", &world), ("crop", &crop)].into_iter().enumerate() {
+        for (k, (name, pts, prior)) in [
+            ("full", &world, &Prior::NONE),
+            ("crop", &crop, &prior),
+            ("crop, no prior", &crop, &Prior::NONE),
+        ]
+        .into_iter()
+        .enumerate()
+        {
             if !only.is_empty() && only != name {
                 continue;
             }
-            let r = timed(&model, pts, sensor, runs);
+            let r = timed(&model, pts, sensor, prior, runs);
             let (found, worst, mean, fp, unobs, deg) = score(&model, &r.est, &visible);
             println!(
                 "| {seed} | {name} | {} | {found} / {} | {worst:.3} | {mean:.3} | {deg:.1} | {fp} | {unobs} | {:.1} | {:.1} | {:.1} + {:.1} |",
@@ -240,7 +265,7 @@ fn main() -> anyhow::Result<()> {
             .filter(|(id, _)| counts.get(id).copied().unwrap_or(0) >= VISIBLE_POINTS)
             .map(|(_, p)| *p)
             .collect();
-        let r = timed(&model, &world, sensor, runs);
+        let r = timed(&model, &world, sensor, &Prior::NONE, runs);
         let (found, worst, mean, fp, unobs, deg) = score(&model, &r.est, &visible);
         println!(
             "| 1+fixture | full | {} | {found} / {} | {worst:.3} | {mean:.3} | {deg:.1} | {fp} | {unobs} | {:.1} | {:.1} | {:.1} + {:.1} |",
@@ -262,7 +287,7 @@ fn main() -> anyhow::Result<()> {
         .iter()
         .map(|p| [p.x as f32, p.y as f32, p.z as f32])
         .collect();
-    let r = timed(&model, &world, sensor, runs);
+    let r = timed(&model, &world, sensor, &Prior::NONE, runs);
     println!(
         "| - | empty cell | {} | 0 / 0 | - | - | - | {} | - | {:.1} | {:.1} | {:.1} + {:.1} |",
         world.len(),
@@ -273,7 +298,7 @@ fn main() -> anyhow::Result<()> {
         r.est.refine_ms
     );
     let n = seeds.max(1) as f64;
-    for (k, name) in ["full", "crop"].into_iter().enumerate() {
+    for (k, name) in ["full", "crop", "crop, no prior"].into_iter().enumerate() {
         let t = totals[k];
         println!(
             "{name}: found {} / {} visible, worst ADD/D {:.3}, worst rotation error {:.1} deg, {} false positives, mean wall {:.1} ms, mean cpu {:.1} ms",
@@ -287,9 +312,56 @@ fn main() -> anyhow::Result<()> {
         );
     }
     println!(
-        "crop speed-up: wall {:.1}x, cpu {:.1}x",
+        "crop speed-up: wall {:.1}x, cpu {:.1}x (without the prior: wall {:.1}x, cpu {:.1}x)",
         totals[0].4 / totals[1].4.max(1e-9),
-        totals[0].5 / totals[1].5.max(1e-9)
+        totals[0].5 / totals[1].5.max(1e-9),
+        totals[0].4 / totals[2].4.max(1e-9),
+        totals[0].5 / totals[2].5.max(1e-9)
     );
     Ok(())
+}
+
+/// The structured prior of a belt learned from `parts`: the line along the
+/// belt through their mean origin, and their common stable pose (u = Rᵀ z).
+fn belt_prior(
+    model: &PreparedModel,
+    parts: &[(sim_harness::scene::ObjectId, Isometry3<f64>)],
+    belt_centre: Point3<f64>,
+    belt_length: f64,
+) -> anyhow::Result<Prior> {
+    let first = parts.first().context("no parts on the belt")?.1;
+    let mean = parts
+        .iter()
+        .fold(Vector3::zeros(), |a, (_, p)| a + p.translation.vector)
+        / parts.len() as f64;
+    let now = Timestamp::now();
+    let constraint = Constraint {
+        id: ConstraintId("bench-belt".into()),
+        object_type: ObjectType::try_new("rotorcap")?,
+        geometry: Geometry::Belt(BeltConstraint {
+            point: Point3::new(belt_centre.x, mean.y, mean.z),
+            direction: Vector3::x_axis(),
+            t_min: -0.5 * belt_length,
+            t_max: 0.5 * belt_length,
+        }),
+        stable_pose: Some(StablePoseId(0)),
+        epsilon: CROP_RADIUS,
+        support: parts.len() as u64,
+        first_seen: now,
+        last_seen: now,
+        origin: Origin::Learned,
+        rms_residual: 0.0,
+        retired: false,
+    };
+    let up = Vector3::z_axis();
+    let stable = StablePose {
+        id: StablePoseId(0),
+        axis_in_object: first.rotation.inverse() * up,
+        support_normal: up,
+        normal_estimated: false,
+        count: parts.len() as u64,
+        spread: 0.0,
+        example: first,
+    };
+    Ok(structured_prior(model, &constraint, &stable))
 }

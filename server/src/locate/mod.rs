@@ -13,7 +13,7 @@
 //!
 //! ```text
 //! let model = PreparedModel::prepare(&vertices, &triangles, &ModelParams::default())?; // once, store it
-//! let est = locate(&model, &world_points, sensor_origin, None, &LocateParams::default());
+//! let est = locate(&model, &world_points, sensor_origin, &Prior::NONE, &LocateParams::default());
 //! for d in &est.detections { /* d.world_from_object, d.score, d.yaw_observable */ }
 //! ```
 //!
@@ -65,11 +65,53 @@ use scene::{CoarseGrid, Scene, SceneParams};
 use verify::{DepthMap, PoseView, Tolerances, tally};
 
 /// A known support plane (a table constraint): a point on it and its normal,
-/// world frame.
+/// world frame, the normal pointing toward the side the parts rest on.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct SupportPlane {
     pub point: Point3<f32>,
     pub normal: Unit<Vector3<f32>>,
+}
+
+/// A stable pose (paper III-A): the object axis u that points along the
+/// world support normal n in every resting pose, u = Rᵀn.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct StableUp {
+    pub axis_in_object: Unit<Vector3<f32>>,
+    pub support_normal: Unit<Vector3<f32>>,
+}
+
+/// What the context knows before the search (paper IV: a structured
+/// constraint fixes the stable pose, and with it the plane the part rests on).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Prior {
+    /// The plane the parts rest on, known to within `support_band`: its
+    /// exact level is the densest height of the points in that band, and
+    /// points on or below it are not searched (they cannot be the part's).
+    pub support: Option<SupportPlane>,
+    pub support_band: f32,
+    /// The parts' stable pose: hypotheses more than
+    /// `LocateParams::stable_pose_tolerance` from it are dropped before
+    /// clustering, so fewer voting references suffice
+    /// (`LocateParams::stable_reference_stride`).
+    pub stable: Option<StableUp>,
+}
+
+impl Prior {
+    /// No prior knowledge: the full-scene search.
+    pub const NONE: Prior = Prior {
+        support: None,
+        support_band: 0.0,
+        stable: None,
+    };
+
+    /// A support plane known exactly (a declared table).
+    #[must_use]
+    pub fn support(plane: SupportPlane) -> Self {
+        Self {
+            support: Some(plane),
+            ..Self::NONE
+        }
+    }
 }
 
 /// Thresholds of `locate`. Distances in metres.
@@ -79,6 +121,12 @@ pub struct LocateParams {
     pub max_instances: usize,
     /// Every n-th voxel of a blob is a voting reference point…
     pub reference_stride: usize,
+    /// …every n-th when the stable pose is known: 3 of the 6 degrees of
+    /// freedom are fixed, so a few references per instance give a clear peak.
+    pub stable_reference_stride: usize,
+    /// A hypothesis whose R·u is farther than this from n is not in the
+    /// prior's stable pose (radians).
+    pub stable_pose_tolerance: f32,
     /// Each reference pairs with every n-th voxel within D of it.
     pub pair_stride: usize,
     /// …and every 2nd when the blobs hold fewer voxels than this.
@@ -118,6 +166,8 @@ impl Default for LocateParams {
         Self {
             max_instances: 32,
             reference_stride: 20,
+            stable_reference_stride: 80,
+            stable_pose_tolerance: 15f32.to_radians(),
             pair_stride: 2,
             dense_below_voxels: 1500,
             hypotheses_per_instance: 3,
@@ -187,7 +237,7 @@ pub fn locate(
     model: &PreparedModel,
     scene_points_world: &[[f32; 3]],
     sensor_origin_world: Point3<f32>,
-    support_plane: Option<&SupportPlane>,
+    prior: &Prior,
     params: &LocateParams,
 ) -> Estimate {
     let t0 = Instant::now();
@@ -202,7 +252,20 @@ pub fn locate(
         min_blob: (model.vote_pts.len() / 20).max(8),
         min_blob_spread: 0.1 * d,
     };
-    let scene = Scene::build(scene_points_world, sensor_origin_world, support_plane, &sp);
+    let support = prior.support.map(|plane| {
+        scene::settle_support(
+            scene_points_world,
+            &plane,
+            prior.support_band,
+            params.plane_distance,
+        )
+    });
+    let scene = Scene::build(
+        scene_points_world,
+        sensor_origin_world,
+        support.as_ref(),
+        &sp,
+    );
     let mut stats = LocateStats {
         voxels: scene.pts.len(),
         planes_removed: scene.planes_removed,
@@ -225,6 +288,8 @@ pub fn locate(
     let blob_voxels: usize = scene.blobs.iter().map(Vec::len).sum();
     let stride = if blob_voxels < params.dense_below_voxels {
         2
+    } else if prior.stable.is_some() {
+        params.stable_reference_stride.max(1)
     } else {
         params.reference_stride.max(1)
     };
@@ -272,6 +337,7 @@ pub fn locate(
     stats.vote_ms = ms(t_vote);
     let t_cluster = Instant::now();
     let mut per_blob: Vec<Vec<Hypothesis>> = vec![Vec::new(); scene.blobs.len()];
+    let stable_cos = params.stable_pose_tolerance.cos();
     for (out, n, v) in &peaks {
         let v = *v as usize;
         let t_s = util::frame_to_x(&Point3::from(scene.pts[v]), &Vector3::from(scene.nrm[v]));
@@ -281,6 +347,11 @@ pub fn locate(
             let pose = t_s_inv
                 * Isometry3::from_parts(Translation3::identity(), rx.into())
                 * model_frames[pk.model_ref as usize];
+            if let Some(up) = &prior.stable
+                && (pose.rotation * up.axis_in_object).dot(&up.support_normal) < stable_cos
+            {
+                continue;
+            }
             per_blob[scene.blob[v] as usize].push(Hypothesis {
                 pose,
                 votes: pk.votes,

@@ -19,6 +19,68 @@ const RANSAC_PROBE: usize = 1500;
 /// A plane with this many minimum patches of inliers is removed whole.
 const HUGE_PLANE_PATCHES: usize = 10;
 
+/// Heights of the support histogram, metres per bin.
+const SUPPORT_BIN: f32 = 0.001;
+/// Fewer points than this in the band: the support is not in view, keep the
+/// plane as given.
+const MIN_SUPPORT_POINTS: usize = 64;
+
+/// The support plane `plane` settled onto the data: within `band` of it, the
+/// densest height (3-bin window, 1 mm bins) of `points` is the surface the
+/// parts rest on. `plane` comes from the learned poses (their level and the
+/// model's lowest point), which are good to a few millimetres; the surface
+/// itself is the largest flat thing at about that height.
+pub(crate) fn settle_support(
+    points: &[[f32; 3]],
+    plane: &SupportPlane,
+    band: f32,
+    plane_dist: f32,
+) -> SupportPlane {
+    if !(band.is_finite() && band > 0.0) {
+        return *plane;
+    }
+    let bins = (2.0 * band / SUPPORT_BIN).ceil() as usize + 1;
+    let o = [plane.point.x, plane.point.y, plane.point.z];
+    let n: [f32; 3] = plane.normal.into_inner().into();
+    let stride = (points.len() / 50_000).max(1);
+    let mut hist = vec![0u32; bins];
+    let mut total = 0usize;
+    for q in points.iter().step_by(stride) {
+        let h = dot(&sub(q, &o), &n);
+        if h.is_finite() && h.abs() <= band {
+            hist[(((h + band) / SUPPORT_BIN) as usize).min(bins - 1)] += 1;
+            total += 1;
+        }
+    }
+    if total < MIN_SUPPORT_POINTS {
+        return *plane;
+    }
+    let window = |i: usize| -> u32 { hist[i.saturating_sub(1)..(i + 2).min(bins)].iter().sum() };
+    let best = (0..bins)
+        .max_by_key(|&i| (window(i), std::cmp::Reverse(i)))
+        .unwrap_or(0);
+    // The mean height of the points of the winning window.
+    let lo = best.saturating_sub(1) as f32 * SUPPORT_BIN - band;
+    let hi = (best + 2) as f32 * SUPPORT_BIN - band;
+    let (mut sum, mut count) = (0.0f64, 0usize);
+    for q in points.iter().step_by(stride) {
+        let h = dot(&sub(q, &o), &n);
+        if h >= lo - 0.5 * plane_dist && h < hi + 0.5 * plane_dist {
+            sum += f64::from(h);
+            count += 1;
+        }
+    }
+    let level = if count > 0 {
+        (sum / count as f64) as f32
+    } else {
+        0.0
+    };
+    SupportPlane {
+        point: plane.point + plane.normal.into_inner() * level,
+        normal: plane.normal,
+    }
+}
+
 /// A voxelised scene.
 pub(crate) struct Scene {
     pub(crate) inv_step: f32,
@@ -70,11 +132,25 @@ impl Scene {
     ) -> Self {
         let t0 = std::time::Instant::now();
         let inv_step = 1.0 / p.step;
+        // A part rests on the hinted support: points on or below it are not
+        // the part's, and dropping them here spares their voxels, normals and
+        // the plane search.
+        let (cut_point, cut_normal, cut) = match hint {
+            Some(h) => (
+                [h.point.x, h.point.y, h.point.z],
+                h.normal.into_inner().into(),
+                p.plane_dist,
+            ),
+            None => ([0.0; 3], [0.0; 3], f32::NEG_INFINITY),
+        };
         let mut keyed: Vec<(u64, u32)> = points
             .par_iter()
             .enumerate()
             .filter_map(|(i, q)| {
                 if !(q[0].is_finite() && q[1].is_finite() && q[2].is_finite()) {
+                    return None;
+                }
+                if dot(&sub(q, &cut_point), &cut_normal) <= cut {
                     return None;
                 }
                 voxel_key(cell_of(q, inv_step)).map(|k| (k, i as u32))

@@ -282,7 +282,7 @@ fn single_cap_is_located_with_its_yaw() {
         model(),
         &pts,
         Point3::from(EYE),
-        None,
+        &Prior::NONE,
         &LocateParams::default(),
     );
     let (errs, extra) = score(&est, &[truth]);
@@ -318,7 +318,7 @@ fn several_caps_side_by_side_are_all_found() {
         model(),
         &pts,
         Point3::from(EYE),
-        None,
+        &Prior::NONE,
         &LocateParams::default(),
     );
     let (errs, extra) = score(&est, &truths);
@@ -349,7 +349,7 @@ fn the_support_plane_hint_gives_the_same_answer() {
         model(),
         &pts,
         Point3::from(EYE),
-        Some(&plane),
+        &Prior::support(plane),
         &LocateParams::default(),
     );
     let (errs, extra) = score(&est, &[truth]);
@@ -368,7 +368,7 @@ fn an_empty_table_gives_no_detections() {
         model(),
         &pts,
         Point3::from(EYE),
-        None,
+        &Prior::NONE,
         &LocateParams::default(),
     );
     assert!(est.detections.is_empty(), "{:?}", est.detections);
@@ -382,7 +382,7 @@ fn a_plain_cylinder_alone_gives_no_detections() {
         model(),
         &pts,
         Point3::from(EYE),
-        None,
+        &Prior::NONE,
         &LocateParams::default(),
     );
     assert!(
@@ -399,7 +399,7 @@ fn no_points_and_non_finite_points_give_nothing() {
         model(),
         &[],
         Point3::from(EYE),
-        None,
+        &Prior::NONE,
         &LocateParams::default(),
     );
     assert!(est.detections.is_empty());
@@ -408,7 +408,7 @@ fn no_points_and_non_finite_points_give_nothing() {
         model(),
         &pts,
         Point3::from(EYE),
-        None,
+        &Prior::NONE,
         &LocateParams::default(),
     );
     assert!(est.detections.is_empty());
@@ -443,7 +443,7 @@ fn timing_probe() {
             model(),
             &pts,
             Point3::from(EYE),
-            None,
+            &Prior::NONE,
             &LocateParams::default(),
         ));
     }
@@ -471,7 +471,7 @@ fn a_flat_puck_gives_no_detections() {
         model(),
         &pts,
         Point3::from(EYE),
-        None,
+        &Prior::NONE,
         &LocateParams::default(),
     );
     assert!(
@@ -502,14 +502,14 @@ fn a_crop_around_the_part_gives_the_same_pose() {
         model(),
         &pts,
         Point3::from(EYE),
-        None,
+        &Prior::NONE,
         &LocateParams::default(),
     );
     let part = locate(
         model(),
         &crop,
         Point3::from(EYE),
-        None,
+        &Prior::NONE,
         &LocateParams::default(),
     );
     let (e_full, x_full) = score(&full, &[truth]);
@@ -524,5 +524,109 @@ fn a_crop_around_the_part_gives_the_same_pose() {
         "false positives: {:?} / {:?}",
         full.detections,
         part.detections
+    );
+}
+
+fn up_prior(axis_in_object: Vector3<f32>, guess_height: f32) -> Prior {
+    Prior {
+        support: Some(SupportPlane {
+            point: Point3::new(0.0, 0.0, guess_height),
+            normal: Vector3::z_axis(),
+        }),
+        support_band: 0.015,
+        stable: Some(StableUp {
+            axis_in_object: Unit::new_normalize(axis_in_object),
+            support_normal: Vector3::z_axis(),
+        }),
+    }
+}
+
+/// The predicted support is good to millimetres; the table top (z = 0) is
+/// the densest height near it.
+#[test]
+fn the_support_settles_on_the_table_top() {
+    let pts = scene_with(&[(cap_mesh(), pose(0.0, 0.0, 0.0))]);
+    for guess in [0.006f32, -0.008, 0.0] {
+        let plane = SupportPlane {
+            point: Point3::new(0.1, -0.05, guess),
+            normal: Vector3::z_axis(),
+        };
+        let settled = scene::settle_support(&pts, &plane, 0.015, 0.003);
+        assert!(
+            settled.point.z.abs() < 0.001,
+            "guess {guess} settled at {}",
+            settled.point.z
+        );
+        assert_eq!(settled.normal, plane.normal);
+    }
+    // Nothing in the band: the plane stays as given.
+    let far = SupportPlane {
+        point: Point3::new(0.0, 0.0, 0.5),
+        normal: Vector3::z_axis(),
+    };
+    assert_eq!(scene::settle_support(&pts, &far, 0.015, 0.003), far);
+}
+
+/// A structured crop's prior (stable pose upright, support 4 mm off) finds
+/// the same caps, searching only the points above the table.
+#[test]
+fn a_structured_prior_finds_the_same_caps_above_the_support() {
+    let truths = [
+        pose(-0.105, 0.0, 10.0),
+        pose(0.0, 0.0, 100.0),
+        pose(0.105, 0.0, 250.0),
+        pose(0.0, 0.11, 40.0),
+    ];
+    let parts: Vec<_> = truths.iter().map(|t| (cap_mesh(), *t)).collect();
+    let pts = scene_with(&parts);
+    let plain = locate(
+        model(),
+        &pts,
+        Point3::from(EYE),
+        &Prior::NONE,
+        &LocateParams::default(),
+    );
+    let known = locate(
+        model(),
+        &pts,
+        Point3::from(EYE),
+        &up_prior(Vector3::z(), 0.004),
+        &LocateParams::default(),
+    );
+    let (errs, extra) = score(&known, &truths);
+    assert!(
+        errs.iter().all(|e| *e < 0.1),
+        "ADD/D {errs:?} stats {:?}",
+        known.stats
+    );
+    assert_eq!(extra, 0, "false positives: {:?}", known.detections);
+    assert!(
+        2 * known.stats.voxels < plain.stats.voxels,
+        "the table's points are not searched: {} voxels with the prior, {} without",
+        known.stats.voxels,
+        plain.stats.voxels
+    );
+}
+
+/// The prior of a constraint whose parts lie on their side: upright caps are
+/// not in its stable pose and give no detection.
+#[test]
+fn a_prior_in_another_stable_pose_finds_nothing() {
+    let pts = scene_with(&[
+        (cap_mesh(), pose(-0.06, 0.0, 30.0)),
+        (cap_mesh(), pose(0.06, 0.02, 200.0)),
+    ]);
+    let est = locate(
+        model(),
+        &pts,
+        Point3::from(EYE),
+        &up_prior(Vector3::x(), 0.0),
+        &LocateParams::default(),
+    );
+    assert!(
+        est.detections.is_empty(),
+        "{:?} stats {:?}",
+        est.detections,
+        est.stats
     );
 }
