@@ -34,7 +34,7 @@ const SERVER: &str = env!("CARGO_BIN_EXE_locus-server-under-test");
 /// keep across the kills. The source names the event uniquely.
 fn event(w: usize, cycle: usize, i: usize) -> Event {
     let k = cycle * 100_000 + i * 64 + w;
-    let (object_type, y) = if w % 2 == 0 {
+    let (object_type, y) = if w.is_multiple_of(2) {
         ("rotorcap", 0.22)
     } else {
         ("bracket", -0.6)
