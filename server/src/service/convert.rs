@@ -417,9 +417,23 @@ pub fn declaration(c: &pb::Constraint, parent: &str) -> Checked<Declaration> {
             ),
         ));
     }
+    // The learner checks these again; here the caller learns which field.
+    let kind = geometry.kind();
+    let geometry = geometry
+        .validate()
+        .map_err(|e| FieldViolation::new(f(kind.as_str()), e))?;
     let epsilon = match c.epsilon {
         0.0 => None,
-        e => Some(e),
+        e if e.is_finite() && e > 0.0 && e <= crate::learner::MAX_EPSILON => Some(e),
+        e => {
+            return Err(FieldViolation::new(
+                f("epsilon"),
+                format!(
+                    "is {e}, not 0 (the type's ε) or a finite number in (0, {}] m",
+                    crate::learner::MAX_EPSILON
+                ),
+            ));
+        }
     };
     let stable_pose = c.structured.then_some(StablePoseId(c.stable_pose_id));
     Ok(Declaration {

@@ -1,0 +1,532 @@
+//! Bad input, table-driven: each case is one request a buggy client might
+//! send, with the status code and the start of the message it must get.
+//! After every case the server still serves and what it stores (events,
+//! constraints, stable poses, models) is unchanged.
+
+use std::future::Future;
+use std::pin::Pin;
+
+use locus_client::{LocusClient, pb};
+use locus_proto::pose_from_isometry;
+use locus_server::config::Config;
+use locus_server::service::RunningServer;
+use locus_tests::{connect, sample_event};
+use nalgebra::{Isometry3, Vector3};
+use tonic::Code;
+
+/// A closed binary STL cube of edge 40 mm, in metres.
+fn cube_stl() -> Vec<u8> {
+    let h = 0.02f32;
+    let v = |i: u32| {
+        [
+            if i & 1 == 0 { -h } else { h },
+            if i & 2 == 0 { -h } else { h },
+            if i & 4 == 0 { -h } else { h },
+        ]
+    };
+    let faces: [[u32; 3]; 12] = [
+        [4, 5, 7],
+        [4, 7, 6],
+        [0, 2, 3],
+        [0, 3, 1],
+        [0, 1, 5],
+        [0, 5, 4],
+        [2, 6, 7],
+        [2, 7, 3],
+        [0, 4, 6],
+        [0, 6, 2],
+        [1, 3, 7],
+        [1, 7, 5],
+    ];
+    binary_stl(&faces.map(|f| f.map(v)), faces.len() as u32)
+}
+
+/// A binary STL of `triangles` whose header claims `count` of them.
+fn binary_stl(triangles: &[[[f32; 3]; 3]], count: u32) -> Vec<u8> {
+    let mut out = vec![0u8; 80];
+    out.extend_from_slice(&count.to_le_bytes());
+    for t in triangles {
+        out.extend_from_slice(&[0u8; 12]);
+        for p in t {
+            for c in p {
+                out.extend_from_slice(&c.to_le_bytes());
+            }
+        }
+        out.extend_from_slice(&[0u8; 2]);
+    }
+    out
+}
+
+const PLY_HEADER: &str = "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\nelement face 1\nproperty list uchar int vertex_indices\nend_header\n";
+
+fn cloud(points: usize, width: u32, height: u32) -> pb::PointCloud {
+    let pts: Vec<[f32; 3]> = (0..points)
+        .map(|i| [0.001 * (i % 100) as f32, 0.001 * (i / 100) as f32, 1.0])
+        .collect();
+    let mut c = locus_client::point_cloud(&pts, width, height, "camera");
+    c.width = width;
+    c.height = height;
+    c
+}
+
+fn locate(object_type: &str, cloud: pb::PointCloud) -> pb::LocateRequest {
+    pb::LocateRequest {
+        object_type: object_type.into(),
+        cloud: Some(cloud),
+        sensor_pose: Some(pose_from_isometry(&Isometry3::identity())),
+        mode: pb::LocateMode::FullScene.into(),
+        max_instances: 0,
+    }
+}
+
+fn record(mutate: impl FnOnce(&mut pb::PoseEvent)) -> pb::RecordEventRequest {
+    let mut event = sample_event(0, 1).to_proto();
+    event.object_type = "cube".into();
+    mutate(&mut event);
+    pb::RecordEventRequest { event: Some(event) }
+}
+
+fn belt(mutate: impl FnOnce(&mut pb::Constraint)) -> pb::DeclareConstraintRequest {
+    let v = |x, y, z| Some(pb::Vec3 { x, y, z });
+    let mut c = pb::Constraint {
+        object_type: "cube".into(),
+        kind: pb::ConstraintKind::Belt.into(),
+        epsilon: 0.05,
+        geometry: Some(pb::constraint::Geometry::Belt(pb::BeltGeometry {
+            point: v(0.0, 0.5, 0.8),
+            direction: v(1.0, 0.0, 0.0),
+            t_min: -0.2,
+            t_max: 0.2,
+        })),
+        ..pb::Constraint::default()
+    };
+    mutate(&mut c);
+    pb::DeclareConstraintRequest {
+        constraint: Some(c),
+    }
+}
+
+fn register(mesh: Vec<u8>, format: pb::MeshFormat, units: i32) -> pb::RegisterModelRequest {
+    pb::RegisterModelRequest {
+        object_type: "cube".into(),
+        mesh,
+        format: format.into(),
+        units,
+    }
+}
+
+/// Typed client calls and raw stub calls fail with a status alike.
+trait IntoStatus {
+    fn into_status(self) -> tonic::Status;
+}
+
+impl IntoStatus for tonic::Status {
+    fn into_status(self) -> tonic::Status {
+        self
+    }
+}
+
+impl IntoStatus for locus_client::ClientError {
+    fn into_status(self) -> tonic::Status {
+        match self {
+            locus_client::ClientError::Status(s) => s,
+            other => tonic::Status::unknown(other.to_string()),
+        }
+    }
+}
+
+type Call = Pin<Box<dyn Future<Output = Result<(), tonic::Status>> + Send>>;
+
+/// What the server stores, as seen through its API.
+#[derive(Debug, PartialEq)]
+struct State {
+    events: Vec<pb::StoredEvent>,
+    constraints: Vec<pb::Constraint>,
+    stable_poses: Vec<pb::StablePose>,
+    models: Vec<pb::ModelInfo>,
+}
+
+async fn state(client: &mut LocusClient) -> State {
+    State {
+        events: client.list_all_events(None).await.unwrap(),
+        constraints: client
+            .list_constraints(None, pb::ConstraintKind::Unspecified, true)
+            .await
+            .unwrap(),
+        stable_poses: client.stable_poses("cube").await.unwrap(),
+        models: client.list_models().await.unwrap(),
+    }
+}
+
+const MAX_MESSAGE: usize = 8 * 1024 * 1024;
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn every_kind_of_bad_input_gets_its_status_and_changes_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = RunningServer::start(Config {
+        max_points: 50_000,
+        max_message_bytes: MAX_MESSAGE,
+        ..Config::for_data_dir(dir.path())
+    })
+    .await
+    .unwrap();
+    let mut client = connect(&server.url()).await;
+    // Something to keep: a model, a learned belt, a declared point.
+    client
+        .perception()
+        .register_model(register(cube_stl(), pb::MeshFormat::Stl, 1))
+        .await
+        .unwrap();
+    for i in 0..6 {
+        let pose = Isometry3::new(
+            Vector3::new(-0.3 + 0.1 * i as f64, 0.2, 0.8),
+            Vector3::zeros(),
+        );
+        let event = locus_client::Event::new("cube", pose, pb::Action::Pick);
+        client.record_event(&event).await.unwrap();
+    }
+    client
+        .context()
+        .declare_constraint(belt(|c| {
+            c.kind = pb::ConstraintKind::Point.into();
+            c.geometry = Some(pb::constraint::Geometry::Point(pb::PointGeometry {
+                center: Some(pb::Vec3 {
+                    x: 0.3,
+                    y: -0.3,
+                    z: 0.8,
+                }),
+            }));
+        }))
+        .await
+        .unwrap();
+    let before = state(&mut client).await;
+    assert_eq!(before.events.len(), 6);
+    assert!(!before.constraints.is_empty());
+
+    let url = server.url();
+    let ev = "locus.v1.RecordEventRequest.event";
+    let dc = "locus.v1.DeclareConstraintRequest.constraint";
+    let lr = "locus.v1.LocateRequest";
+    let rm = "locus.v1.RegisterModelRequest";
+    // (name, expected code, expected message prefix, the call)
+    let mut cases: Vec<(&str, Code, String, Call)> = Vec::new();
+    macro_rules! case {
+        ($name:expr, $code:expr, $prefix:expr, |$c:ident| $body:expr) => {{
+            let url = url.clone();
+            let call: Call = Box::pin(async move {
+                let mut $c = LocusClient::connect(url).await.unwrap();
+                $body.await.map(|_| ()).map_err(IntoStatus::into_status)
+            });
+            cases.push(($name, $code, $prefix.to_string(), call));
+        }};
+    }
+    let nan = f64::NAN;
+    let inf = f64::INFINITY;
+    let ia = Code::InvalidArgument;
+
+    // Events: every numeric field non-finite, bad quaternions, labels, enums.
+    for (name, field, value) in [
+        ("NaN position.x", "pose.position.x", nan),
+        ("inf position.y", "pose.position.y", inf),
+        ("-inf position.z", "pose.position.z", -inf),
+    ] {
+        case!(name, ia, format!("{ev}.{field}"), |c| c
+            .context()
+            .record_event(record(|e| {
+                let p = e.pose.as_mut().unwrap().position.as_mut().unwrap();
+                match field {
+                    "pose.position.x" => p.x = value,
+                    "pose.position.y" => p.y = value,
+                    _ => p.z = value,
+                }
+            })));
+    }
+    for (name, field, value) in [
+        ("NaN orientation.x", "pose.orientation.x", nan),
+        ("inf orientation.w", "pose.orientation.w", inf),
+        ("non-unit quaternion", "pose.orientation", 2.0),
+        ("zero quaternion", "pose.orientation", 0.0),
+    ] {
+        case!(name, ia, format!("{ev}.{field}"), |c| c
+            .context()
+            .record_event(record(|e| {
+                let q = e.pose.as_mut().unwrap().orientation.as_mut().unwrap();
+                if field.ends_with(".x") {
+                    q.x = value;
+                } else {
+                    *q = pb::Quaternion {
+                        x: 0.0,
+                        y: 0.0,
+                        z: 0.0,
+                        w: value,
+                    };
+                }
+            })));
+    }
+    case!("empty object type", ia, format!("{ev}.object_type"), |c| c
+        .context()
+        .record_event(record(|e| e.object_type.clear())));
+    case!("huge object type", ia, format!("{ev}.object_type"), |c| c
+        .context()
+        .record_event(record(|e| e.object_type = "x".repeat(100_000))));
+    case!(
+        "object type with a newline",
+        ia,
+        format!("{ev}.object_type"),
+        |c| c
+            .context()
+            .record_event(record(|e| e.object_type = "cu\nbe".into()))
+    );
+    case!("unknown action", ia, format!("{ev}.action"), |c| c
+        .context()
+        .record_event(record(|e| e.action = 99)));
+    case!("negative nanos", ia, format!("{ev}.time"), |c| c
+        .context()
+        .record_event(record(|e| e.time =
+            Some(prost_types::Timestamp {
+                seconds: 1,
+                nanos: -1
+            }))));
+    case!("no event", ia, ev, |c| c
+        .context()
+        .record_event(pb::RecordEventRequest { event: None }));
+
+    // Declared constraints and configuration.
+    case!("negative epsilon", ia, format!("{dc}.epsilon"), |c| c
+        .context()
+        .declare_constraint(belt(|b| b.epsilon = -0.01)));
+    case!("NaN epsilon", ia, format!("{dc}.epsilon"), |c| c
+        .context()
+        .declare_constraint(belt(|b| b.epsilon = nan)));
+    case!(
+        "NaN belt direction",
+        ia,
+        format!("{dc}.belt.direction"),
+        |c| c.context().declare_constraint(belt(|b| {
+            if let Some(pb::constraint::Geometry::Belt(g)) = b.geometry.as_mut() {
+                g.direction = Some(pb::Vec3 {
+                    x: nan,
+                    y: 0.0,
+                    z: 0.0,
+                });
+            }
+        }))
+    );
+    case!("inf belt extent", ia, format!("{dc}.belt"), |c| c
+        .context()
+        .declare_constraint(belt(|b| {
+            if let Some(pb::constraint::Geometry::Belt(g)) = b.geometry.as_mut() {
+                g.t_max = inf;
+            }
+        })));
+    case!("unknown constraint kind", ia, format!("{dc}.kind"), |c| c
+        .context()
+        .declare_constraint(belt(|b| b.kind = 42)));
+    case!(
+        "configure: epsilon over 10 m",
+        ia,
+        "locus.v1.ConfigureObjectRequest.epsilon",
+        |c| c.configure_object("cube", 11.0)
+    );
+    case!(
+        "configure: negative epsilon",
+        ia,
+        "locus.v1.ConfigureObjectRequest.epsilon",
+        |c| c.configure_object("cube", -1.0)
+    );
+    case!(
+        "configure: NaN epsilon",
+        ia,
+        "locus.v1.ConfigureObjectRequest.epsilon",
+        |c| c.configure_object("cube", nan)
+    );
+
+    // Clouds.
+    case!(
+        "point_step < 12",
+        ia,
+        format!("{lr}.cloud.point_step"),
+        |c| c.locate({
+            let mut cl = cloud(100, 100, 1);
+            cl.point_step = 8;
+            locate("cube", cl)
+        })
+    );
+    case!(
+        "data not a multiple of point_step",
+        ia,
+        format!("{lr}.cloud.data"),
+        |c| c.locate({
+            let mut cl = cloud(100, 100, 1);
+            cl.data.truncate(cl.data.len() - 3);
+            locate("cube", cl)
+        })
+    );
+    case!(
+        "width × height ≠ points",
+        ia,
+        format!("{lr}.cloud"),
+        |c| c.locate(locate("cube", cloud(100, 7, 3)))
+    );
+    case!(
+        "a declared count far beyond the data",
+        ia,
+        format!("{lr}.cloud"),
+        |c| c.locate(locate("cube", cloud(100, 1_000_000, 1_000)))
+    );
+    case!("empty cloud", ia, format!("{lr}.cloud"), |c| c
+        .locate(locate("cube", cloud(0, 0, 0))));
+    case!(
+        "more points than --max-points",
+        Code::ResourceExhausted,
+        format!("{lr}.cloud"),
+        |c| c.locate(locate("cube", cloud(50_001, 50_001, 1)))
+    );
+    case!(
+        "NaN sensor pose",
+        ia,
+        format!("{lr}.sensor_pose.position.x"),
+        |c| c.locate({
+            let mut r = locate("cube", cloud(100, 100, 1));
+            r.sensor_pose.as_mut().unwrap().position.as_mut().unwrap().x = nan;
+            r
+        })
+    );
+    case!("unknown locate mode", ia, format!("{lr}.mode"), |c| c
+        .locate({
+            let mut r = locate("cube", cloud(100, 100, 1));
+            r.mode = 42;
+            r
+        }));
+    case!("unknown object type", Code::NotFound, "", |c| c
+        .locate(locate("gear", cloud(100, 100, 1))));
+
+    // Meshes.
+    let one = [[[0.0f32, 0.0, 0.0], [0.01, 0.0, 0.0], [0.0, 0.01, 0.0]]];
+    case!(
+        "STL truncated (header says 1000 triangles)",
+        ia,
+        format!("{rm}.mesh"),
+        |c| c
+            .perception()
+            .register_model(register(binary_stl(&one, 1000), pb::MeshFormat::Stl, 1))
+    );
+    case!(
+        "STL header says 0 triangles",
+        ia,
+        format!("{rm}.mesh"),
+        |c| c
+            .perception()
+            .register_model(register(binary_stl(&one, 0), pb::MeshFormat::Stl, 1))
+    );
+    case!("STL with a NaN vertex", ia, format!("{rm}.mesh"), |c| c
+        .perception()
+        .register_model(register(
+            binary_stl(
+                &[[[f32::NAN, 0.0, 0.0], [0.01, 0.0, 0.0], [0.0, 0.01, 0.0]]],
+                1
+            ),
+            pb::MeshFormat::Stl,
+            1
+        )));
+    case!("mesh of zero area", ia, format!("{rm}.mesh"), |c| c
+        .perception()
+        .register_model(register(
+            binary_stl(
+                &[[[0.0, 0.0, 0.0], [0.01, 0.0, 0.0], [0.02, 0.0, 0.0]]; 4],
+                4
+            ),
+            pb::MeshFormat::Stl,
+            1
+        )));
+    case!("PLY with a wrong header", ia, format!("{rm}.mesh"), |c| c
+        .perception()
+        .register_model(register(
+            b"ply\nformat klingon 1.0\nend_header\n".to_vec(),
+            pb::MeshFormat::Ply,
+            1
+        )));
+    case!(
+        "PLY face pointing at a missing vertex",
+        ia,
+        format!("{rm}.mesh"),
+        |c| c.perception().register_model(register(
+            format!("{PLY_HEADER}0 0 0\n0.01 0 0\n0 0.01 0\n3 0 1 7\n").into_bytes(),
+            pb::MeshFormat::Ply,
+            1
+        ))
+    );
+    case!("empty mesh", ia, format!("{rm}.mesh"), |c| c
+        .perception()
+        .register_model(register(Vec::new(), pb::MeshFormat::Stl, 1)));
+    case!("unknown units", ia, format!("{rm}.units"), |c| c
+        .perception()
+        .register_model(register(cube_stl(), pb::MeshFormat::Stl, 7)));
+
+    // Paging and size limits.
+    case!(
+        "a page token from nowhere",
+        ia,
+        "locus.v1.ListEventsRequest.page_token",
+        |c| c.list_events(None, 10, "not-a-token")
+    );
+    case!(
+        "a page larger than 1000",
+        ia,
+        "locus.v1.ListEventsRequest.page_size",
+        |c| c.list_events(None, 5000, "")
+    );
+    case!(
+        "a message over --max-message-bytes",
+        Code::OutOfRange,
+        "",
+        |c| c.perception().register_model(register(
+            vec![0u8; MAX_MESSAGE + 1],
+            pb::MeshFormat::Stl,
+            1
+        ))
+    );
+    case!(
+        "segment for a type with no constraints",
+        Code::FailedPrecondition,
+        "",
+        |c| c.segment(pb::SegmentRequest {
+            object_type: "gear".into(),
+            cloud: Some(cloud(100, 100, 1)),
+            sensor_pose: Some(pose_from_isometry(&Isometry3::identity())),
+            return_points: false,
+        })
+    );
+
+    let total = cases.len();
+    let mut failures = Vec::new();
+    for (name, code, prefix, call) in cases {
+        let result = call.await;
+        match result {
+            Err(s) if s.code() == code && s.message().starts_with(&prefix) => {}
+            Err(s) => failures.push(format!(
+                "{name}: expected {code:?} '{prefix}…', got {:?} '{}'",
+                s.code(),
+                s.message()
+            )),
+            Ok(()) => failures.push(format!("{name}: expected {code:?}, got OK")),
+        }
+        assert_eq!(
+            client.health().await.unwrap(),
+            tonic_health::pb::health_check_response::ServingStatus::Serving,
+            "{name}: the server still serves"
+        );
+        let after = state(&mut client).await;
+        if after != before {
+            failures.push(format!("{name}: the stored state changed"));
+        }
+    }
+    assert!(total >= 30, "{total} cases");
+    assert!(
+        failures.is_empty(),
+        "{} of {total} cases failed:\n{}",
+        failures.len(),
+        failures.join("\n")
+    );
+    server.stop().await.unwrap();
+}
