@@ -148,13 +148,16 @@ struct State {
 
 async fn state(client: &mut LocusClient) -> State {
     State {
-        events: client.list_all_events(None).await.unwrap(),
+        events: client.list_all_events(None).await.expect("lists events"),
         constraints: client
             .list_constraints(None, pb::ConstraintKind::Unspecified, true)
             .await
-            .unwrap(),
-        stable_poses: client.stable_poses("cube").await.unwrap(),
-        models: client.list_models().await.unwrap(),
+            .expect("lists constraints"),
+        stable_poses: client
+            .stable_poses("cube")
+            .await
+            .expect("lists stable poses"),
+        models: client.list_models().await.expect("lists models"),
     }
 }
 
