@@ -42,6 +42,11 @@ pub struct Config {
     /// restart replays only the tail.
     #[arg(long, env = "LOCUS_SNAPSHOT_EVERY", default_value_t = 10_000)]
     pub snapshot_every: u64,
+
+    /// Serve Prometheus metrics (`GET /metrics`, plain HTTP) on this address,
+    /// e.g. 0.0.0.0:9090. Off when unset.
+    #[arg(long, env = "LOCUS_METRICS_LISTEN")]
+    pub metrics_listen: Option<SocketAddr>,
 }
 
 impl Config {
@@ -56,6 +61,7 @@ impl Config {
             max_message_bytes: 64 * 1024 * 1024,
             max_points: 2_000_000,
             snapshot_every: 10_000,
+            metrics_listen: None,
         }
     }
 

@@ -15,6 +15,7 @@ pub mod events;
 pub mod learner;
 pub mod locate;
 pub mod mesh;
+pub mod metrics;
 pub mod models;
 pub mod perception;
 pub mod segment;

@@ -42,6 +42,9 @@ pub fn sample_event(c: usize, i: usize) -> Event {
 pub struct ServerProcess {
     pub child: Child,
     pub addr: SocketAddr,
+    /// The `/metrics` address, when the server was started with
+    /// `--metrics-listen`.
+    pub metrics_addr: Option<SocketAddr>,
 }
 
 impl ServerProcess {
@@ -49,6 +52,11 @@ impl ServerProcess {
     /// on 127.0.0.1:0 and waits for its "serving" log line, which names the
     /// bound address.
     pub fn start(binary: &str, data_dir: &Path) -> Self {
+        Self::start_with_args(binary, data_dir, &[])
+    }
+
+    /// [`ServerProcess::start`] with more flags.
+    pub fn start_with_args(binary: &str, data_dir: &Path, extra: &[&str]) -> Self {
         let mut child = Command::new(binary)
             .args([
                 "--listen",
@@ -58,6 +66,7 @@ impl ServerProcess {
                 "--data-dir",
             ])
             .arg(data_dir)
+            .args(extra)
             .stdin(Stdio::null())
             .stdout(Stdio::null())
             .stderr(Stdio::piped())
@@ -65,21 +74,25 @@ impl ServerProcess {
             .expect("server process starts");
         let stderr = child.stderr.take().expect("stderr is piped");
         let mut lines = BufReader::new(stderr).lines();
-        let addr = loop {
+        let (addr, metrics_addr) = loop {
             let line = lines
                 .next()
                 .expect("server exited before serving")
                 .expect("stderr is UTF-8");
-            let Ok(json) = serde_json_line(&line) else {
+            if !line.contains("locus-server serving") {
                 continue;
-            };
-            if let Some(addr) = json {
-                break addr;
+            }
+            if let Some(addr) = json_addr(&line, "addr") {
+                break (addr, json_addr(&line, "metrics_addr"));
             }
         };
         // Keep draining stderr so the child never blocks on a full pipe.
         std::thread::spawn(move || for _ in lines {});
-        Self { child, addr }
+        Self {
+            child,
+            addr,
+            metrics_addr,
+        }
     }
 
     #[must_use]
@@ -115,15 +128,33 @@ fn wait_with_timeout(child: &mut Child, timeout: Duration) -> std::process::Exit
     }
 }
 
-/// Finds `"addr":"…"` in a JSON log line whose message is the serving line.
-fn serde_json_line(line: &str) -> Result<Option<SocketAddr>, ()> {
-    if !line.contains("locus-server serving") {
-        return Ok(None);
-    }
-    let key = "\"addr\":\"";
-    let start = line.find(key).ok_or(())? + key.len();
-    let end = line[start..].find('"').ok_or(())? + start;
-    line[start..end].parse().map(Some).map_err(|_| ())
+/// Finds `"{field}":"…"` in a JSON log line and parses it as an address.
+fn json_addr(line: &str, field: &str) -> Option<SocketAddr> {
+    let key = format!("\"{field}\":\"");
+    let start = line.find(&key)? + key.len();
+    let end = line[start..].find('"')? + start;
+    line[start..end].parse().ok()
+}
+
+/// `GET path` over plain HTTP/1.1 on a fresh connection: (status, body).
+pub async fn http_get(addr: SocketAddr, path: &str) -> std::io::Result<(u16, String)> {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let mut stream = tokio::net::TcpStream::connect(addr).await?;
+    stream
+        .write_all(
+            format!("GET {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n").as_bytes(),
+        )
+        .await?;
+    let mut response = String::new();
+    stream.read_to_string(&mut response).await?;
+    let bad = || std::io::Error::new(std::io::ErrorKind::InvalidData, "not an HTTP response");
+    let (head, body) = response.split_once("\r\n\r\n").ok_or_else(bad)?;
+    let status = head
+        .split_whitespace()
+        .nth(1)
+        .and_then(|s| s.parse().ok())
+        .ok_or_else(bad)?;
+    Ok((status, body.to_owned()))
 }
 
 impl Drop for ServerProcess {

@@ -20,6 +20,7 @@ use tokio_stream::wrappers::TcpListenerStream;
 use crate::config::Config;
 use crate::engine::{Engine, EngineConfig, EngineError};
 use crate::learner::LearnerConfig;
+use crate::metrics::{Metrics, RpcMetricsLayer};
 
 pub use context::ContextService;
 pub use perception::PerceptionService;
@@ -42,11 +43,35 @@ pub enum ServeError {
     Transport(#[from] tonic::transport::Error),
 }
 
+/// Binds `--metrics-listen`, when set.
+async fn bind_metrics(config: &Config) -> Result<Option<TcpListener>, ServeError> {
+    let Some(addr) = config.metrics_listen else {
+        return Ok(None);
+    };
+    TcpListener::bind(addr)
+        .await
+        .map(Some)
+        .map_err(|source| ServeError::Bind { addr, source })
+}
+
 /// Opens the store and serves until `shutdown` resolves; then stops taking
-/// requests, drains those in flight, flushes the store and returns.
+/// requests, drains those in flight, flushes the store and returns. Serves
+/// metrics too when `config.metrics_listen` is set.
 pub async fn serve(
     config: Config,
     listener: TcpListener,
+    shutdown: impl Future<Output = ()> + Send,
+) -> Result<(), ServeError> {
+    let metrics_listener = bind_metrics(&config).await?;
+    serve_with_listeners(config, listener, metrics_listener, shutdown).await
+}
+
+/// [`serve`] on listeners bound by the caller: `metrics_listener` serves
+/// `GET /metrics` (and `config.metrics_listen` is then ignored).
+pub async fn serve_with_listeners(
+    config: Config,
+    listener: TcpListener,
+    metrics_listener: Option<TcpListener>,
     shutdown: impl Future<Output = ()> + Send,
 ) -> Result<(), ServeError> {
     config.validate().map_err(ServeError::Config)?;
@@ -63,9 +88,19 @@ pub async fn serve(
         addr: config.listen,
         source,
     })?;
+    let metrics_addr = metrics_listener
+        .as_ref()
+        .map(|l| {
+            l.local_addr().map_err(|source| ServeError::Bind {
+                addr: config.metrics_listen.unwrap_or(addr),
+                source,
+            })
+        })
+        .transpose()?;
     tracing::info!(
         version = env!("CARGO_PKG_VERSION"),
         %addr,
+        metrics_addr = metrics_addr.map(|a| a.to_string()),
         data_dir = %config.data_dir.display(),
         events = engine.event_count(),
         snapshot_event = engine.startup().snapshot_event_id.map_or(0, |id| id.0),
@@ -96,14 +131,34 @@ pub async fn serve(
         .build_v1alpha()
         .map_err(|e| ServeError::Reflection(e.to_string()))?;
 
+    let metrics = metrics_listener.as_ref().map(|_| {
+        Arc::new(Metrics::new(&[
+            locus_proto::FILE_DESCRIPTOR_SET,
+            tonic_health::pb::FILE_DESCRIPTOR_SET,
+            tonic_reflection::pb::v1::FILE_DESCRIPTOR_SET,
+            tonic_reflection::pb::v1alpha::FILE_DESCRIPTOR_SET,
+        ]))
+    });
+    let metrics_stop = tokio_util::sync::CancellationToken::new();
+    let metrics_task = match (metrics_listener, &metrics) {
+        (Some(l), Some(m)) => Some(tokio::spawn(crate::metrics::http::serve(
+            l,
+            m.clone(),
+            engine.clone(),
+            metrics_stop.clone(),
+        ))),
+        _ => None,
+    };
+
     let limit = config.max_message_bytes;
     let context = ContextServer::new(ContextService::new(engine.clone()))
         .max_decoding_message_size(limit)
         .max_encoding_message_size(limit);
-    let perception =
-        PerceptionServer::new(PerceptionService::new(engine.clone(), config.max_points))
-            .max_decoding_message_size(limit)
-            .max_encoding_message_size(limit);
+    let perception = PerceptionServer::new(
+        PerceptionService::new(engine.clone(), config.max_points).with_metrics(metrics.clone()),
+    )
+    .max_decoding_message_size(limit)
+    .max_encoding_message_size(limit);
 
     let token = engine.shutdown_token();
     let shutdown = async move {
@@ -121,6 +176,7 @@ pub async fn serve(
                 points_out = tracing::field::Empty,
             )
         })
+        .layer(RpcMetricsLayer::new(metrics))
         .add_service(health_service)
         .add_service(reflection_v1)
         .add_service(reflection_v1alpha)
@@ -129,6 +185,10 @@ pub async fn serve(
         .serve_with_incoming_shutdown(TcpListenerStream::new(listener), shutdown)
         .await;
     tracing::info!("stopped taking requests; flushing the store");
+    metrics_stop.cancel();
+    if let Some(task) = metrics_task {
+        let _ = task.await;
+    }
     let closing = engine.clone();
     tokio::task::spawn_blocking(move || closing.close())
         .await
@@ -141,6 +201,8 @@ pub async fn serve(
 /// harness's embedded mode and benchmarks.
 pub struct RunningServer {
     pub addr: SocketAddr,
+    /// Where `/metrics` is served, when `config.metrics_listen` was set.
+    pub metrics_addr: Option<SocketAddr>,
     stop: Option<oneshot::Sender<()>>,
     task: tokio::task::JoinHandle<Result<(), ServeError>>,
 }
@@ -159,12 +221,20 @@ impl RunningServer {
             addr: config.listen,
             source,
         })?;
+        let metrics_listener = bind_metrics(&config).await?;
+        let metrics_addr = metrics_listener.as_ref().and_then(|l| l.local_addr().ok());
         let (stop, stopped) = oneshot::channel::<()>();
-        let task = tokio::spawn(serve(config, listener, async {
-            let _ = stopped.await;
-        }));
+        let task = tokio::spawn(serve_with_listeners(
+            config,
+            listener,
+            metrics_listener,
+            async {
+                let _ = stopped.await;
+            },
+        ));
         Ok(Self {
             addr,
+            metrics_addr,
             stop: Some(stop),
             task,
         })

@@ -11,6 +11,7 @@ use crate::cloud::{CloudError, CloudView};
 use crate::engine::Engine;
 use crate::events::{Action, PoseEvent, Timestamp};
 use crate::mesh::{MeshFormat, Units};
+use crate::metrics::{LocateTimings, Metrics};
 use crate::models::ModelInfo;
 use crate::perception::{LocateMode, LocatePath};
 
@@ -25,11 +26,23 @@ const MAX_BLACKLIST_TTL_S: f64 = 7.0 * 24.0 * 3600.0;
 pub struct PerceptionService {
     engine: Arc<Engine>,
     max_points: usize,
+    metrics: Option<Arc<Metrics>>,
 }
 
 impl PerceptionService {
     pub fn new(engine: Arc<Engine>, max_points: usize) -> Self {
-        Self { engine, max_points }
+        Self {
+            engine,
+            max_points,
+            metrics: None,
+        }
+    }
+
+    /// Records every Locate's timings and crop ratio in `metrics`.
+    #[must_use]
+    pub fn with_metrics(mut self, metrics: Option<Arc<Metrics>>) -> Self {
+        self.metrics = metrics;
+        self
     }
 }
 
@@ -261,6 +274,7 @@ impl Perception for PerceptionService {
         };
         let engine = self.engine.clone();
         let max_points = self.max_points;
+        let metrics = self.metrics.clone();
         let response =
             tokio::task::spawn_blocking(move || -> Result<pb::LocateResponse, Status> {
                 let cloud = cloud_view(&request.cloud, parent, max_points)?;
@@ -272,6 +286,19 @@ impl Perception for PerceptionService {
                     max_instances as usize,
                 )?;
                 record_span(object_type.as_str(), o.points_in, o.points_searched);
+                if let Some(metrics) = &metrics {
+                    metrics.locate(
+                        o.path,
+                        LocateTimings {
+                            segment_ms: o.segment_ms,
+                            estimate_ms: o.estimate_ms,
+                            refine_ms: o.refine_ms,
+                            total_ms: o.total_ms,
+                            points_in: o.points_in,
+                            points_searched: o.points_searched,
+                        },
+                    );
+                }
                 tracing::info!(
                     object_type = %object_type,
                     path = ?o.path,

@@ -1,0 +1,382 @@
+//! Prometheus metrics: the registry, the per-RPC tower layer ([`layer`]), the
+//! locate timings the Perception service records, the store gauges refreshed
+//! at every scrape, and the plain-HTTP `GET /metrics` endpoint ([`http`]).
+//!
+//! The domain modules know nothing of this module: the gRPC layer records
+//! what it sees, and the store gauges are read from the [`Engine`] when
+//! Prometheus scrapes. Metric names and labels are listed in the README
+//! ("Metrics").
+
+pub mod http;
+pub mod layer;
+
+use std::collections::HashSet;
+
+use prometheus_client::encoding::text::encode;
+use prometheus_client::metrics::counter::Counter;
+use prometheus_client::metrics::family::Family;
+use prometheus_client::metrics::gauge::Gauge;
+use prometheus_client::metrics::histogram::{Histogram, exponential_buckets};
+use prometheus_client::registry::Registry;
+
+use crate::constraints::{ConstraintKind, Origin};
+use crate::engine::Engine;
+use crate::perception::LocatePath;
+
+pub use layer::RpcMetricsLayer;
+
+/// `method` label of an RPC outside the served services (a bad path).
+const OTHER_METHOD: &str = "other";
+
+/// Every label set is a short list of (name, value) pairs.
+type Labels = Vec<(&'static str, String)>;
+type HistogramFamily = Family<Labels, Histogram, fn() -> Histogram>;
+
+fn rpc_seconds() -> Histogram {
+    // 0.25 ms … 8 s, doubling.
+    Histogram::new(exponential_buckets(0.000_25, 2.0, 16))
+}
+
+fn locate_seconds() -> Histogram {
+    // 1 ms … 16 s, doubling.
+    Histogram::new(exponential_buckets(0.001, 2.0, 15))
+}
+
+fn crop_ratio() -> Histogram {
+    Histogram::new([0.01, 0.02, 0.05, 0.1, 0.2, 0.3, 0.5, 0.75, 0.9, 1.0])
+}
+
+/// Every metric of one server, with its registry.
+pub struct Metrics {
+    registry: Registry,
+    /// gRPC methods served, as `/package.Service/Method`: the only values of
+    /// the `method` label, so a client cannot grow the label set.
+    methods: HashSet<String>,
+    rpc_requests: Family<Labels, Counter>,
+    rpc_seconds: HistogramFamily,
+    locate_segment_seconds: HistogramFamily,
+    locate_estimate_seconds: HistogramFamily,
+    locate_refine_seconds: HistogramFamily,
+    locate_total_seconds: HistogramFamily,
+    locate_crop_ratio: HistogramFamily,
+    events_stored: Gauge,
+    store_bytes: Gauge,
+    constraints: Family<Labels, Gauge>,
+}
+
+impl std::fmt::Debug for Metrics {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Metrics")
+            .field("methods", &self.methods.len())
+            .finish_non_exhaustive()
+    }
+}
+
+/// `/package.Service/Method` of every method in encoded file descriptor sets.
+fn methods_of(descriptor_sets: &[&[u8]]) -> HashSet<String> {
+    use prost::Message as _;
+    let mut methods = HashSet::new();
+    for bytes in descriptor_sets {
+        let Ok(set) = prost_types::FileDescriptorSet::decode(*bytes) else {
+            continue;
+        };
+        for file in set.file {
+            let package = file.package.unwrap_or_default();
+            for service in file.service {
+                let service_name = service.name.unwrap_or_default();
+                for method in service.method {
+                    methods.insert(format!(
+                        "/{package}.{service_name}/{}",
+                        method.name.unwrap_or_default()
+                    ));
+                }
+            }
+        }
+    }
+    methods
+}
+
+impl Metrics {
+    /// The metrics of a server serving the methods described in
+    /// `descriptor_sets` (encoded `FileDescriptorSet`s).
+    #[must_use]
+    pub fn new(descriptor_sets: &[&[u8]]) -> Self {
+        let mut registry = Registry::default();
+        let rpc_requests = Family::<Labels, Counter>::default();
+        registry.register(
+            "locus_rpc_requests",
+            "gRPC requests finished, by method and gRPC status code",
+            rpc_requests.clone(),
+        );
+        let rpc_seconds_family = HistogramFamily::new_with_constructor(rpc_seconds);
+        registry.register(
+            "locus_rpc_duration_seconds",
+            "gRPC latency from request to response headers, by method",
+            rpc_seconds_family.clone(),
+        );
+        let locate = |registry: &mut Registry, name: &str, help: &str, make: fn() -> Histogram| {
+            let family = HistogramFamily::new_with_constructor(make);
+            registry.register(name, help, family.clone());
+            family
+        };
+        let locate_segment_seconds = locate(
+            &mut registry,
+            "locus_locate_segment_seconds",
+            "Locate: time cropping the cloud to the constraints, by path",
+            locate_seconds,
+        );
+        let locate_estimate_seconds = locate(
+            &mut registry,
+            "locus_locate_estimate_seconds",
+            "Locate: scene preparation, voting and clustering, by path",
+            locate_seconds,
+        );
+        let locate_refine_seconds = locate(
+            &mut registry,
+            "locus_locate_refine_seconds",
+            "Locate: ICP, yaw search and verification, by path",
+            locate_seconds,
+        );
+        let locate_total_seconds = locate(
+            &mut registry,
+            "locus_locate_total_seconds",
+            "Locate: whole segment-and-locate, by path",
+            locate_seconds,
+        );
+        let locate_crop_ratio = locate(
+            &mut registry,
+            "locus_locate_crop_ratio",
+            "Locate: points searched / points in the cloud, by path",
+            crop_ratio,
+        );
+        let events_stored = Gauge::default();
+        registry.register(
+            "locus_events_stored",
+            "Pose events in the store",
+            events_stored.clone(),
+        );
+        let store_bytes = Gauge::default();
+        registry.register(
+            "locus_store_size_bytes",
+            "Size of the sled store on disk",
+            store_bytes.clone(),
+        );
+        let constraints = Family::<Labels, Gauge>::default();
+        registry.register(
+            "locus_constraints",
+            "Active (not retired) constraints, by kind and origin",
+            constraints.clone(),
+        );
+        Self {
+            registry,
+            methods: methods_of(descriptor_sets),
+            rpc_requests,
+            rpc_seconds: rpc_seconds_family,
+            locate_segment_seconds,
+            locate_estimate_seconds,
+            locate_refine_seconds,
+            locate_total_seconds,
+            locate_crop_ratio,
+            events_stored,
+            store_bytes,
+            constraints,
+        }
+    }
+
+    /// The `method` label of a request path: the path itself when it names a
+    /// served method, [`OTHER_METHOD`] otherwise.
+    #[must_use]
+    pub fn method_label(&self, path: &str) -> String {
+        if self.methods.contains(path) {
+            path.to_owned()
+        } else {
+            OTHER_METHOD.to_owned()
+        }
+    }
+
+    fn rpc_finished(&self, method: &str, code: &'static str) {
+        self.rpc_requests
+            .get_or_create(&vec![
+                ("method", method.to_owned()),
+                ("code", code.to_owned()),
+            ])
+            .inc();
+    }
+
+    fn rpc_headers(&self, method: &str, seconds: f64) {
+        self.rpc_seconds
+            .get_or_create(&vec![("method", method.to_owned())])
+            .observe(seconds);
+    }
+
+    /// Records one Locate's timings (milliseconds, as the engine reports
+    /// them) and its crop ratio.
+    pub fn locate(&self, path: LocatePath, timings: LocateTimings) {
+        let labels = vec![("path", path_label(path).to_owned())];
+        let LocateTimings {
+            segment_ms,
+            estimate_ms,
+            refine_ms,
+            total_ms,
+            points_in,
+            points_searched,
+        } = timings;
+        self.locate_segment_seconds
+            .get_or_create(&labels)
+            .observe(segment_ms * 1e-3);
+        self.locate_estimate_seconds
+            .get_or_create(&labels)
+            .observe(estimate_ms * 1e-3);
+        self.locate_refine_seconds
+            .get_or_create(&labels)
+            .observe(refine_ms * 1e-3);
+        self.locate_total_seconds
+            .get_or_create(&labels)
+            .observe(total_ms * 1e-3);
+        if points_in > 0 {
+            self.locate_crop_ratio
+                .get_or_create(&labels)
+                .observe(points_searched as f64 / points_in as f64);
+        }
+    }
+
+    /// Reads the store gauges from the engine (at scrape time).
+    pub fn refresh(&self, engine: &Engine) {
+        self.events_stored
+            .set(i64::try_from(engine.event_count()).unwrap_or(i64::MAX));
+        self.store_bytes
+            .set(i64::try_from(engine.store_size()).unwrap_or(i64::MAX));
+        const KINDS: [ConstraintKind; 4] = [
+            ConstraintKind::Point,
+            ConstraintKind::Belt,
+            ConstraintKind::Table,
+            ConstraintKind::Fixture,
+        ];
+        let mut counts = [[0i64; 2]; 4];
+        if let Ok(learner) = engine.learner() {
+            for c in learner.constraints().filter(|c| !c.retired) {
+                let k = KINDS.iter().position(|k| *k == c.kind()).unwrap_or(0);
+                let o = usize::from(c.origin == Origin::Declared);
+                counts[k][o] += 1;
+            }
+        }
+        for (kind, row) in KINDS.iter().zip(counts) {
+            for (origin, n) in ["learned", "declared"].into_iter().zip(row) {
+                self.constraints
+                    .get_or_create(&vec![
+                        ("kind", kind.as_str().to_owned()),
+                        ("origin", origin.to_owned()),
+                    ])
+                    .set(n);
+            }
+        }
+    }
+
+    /// The exposition text (OpenMetrics 1.0, which Prometheus scrapes).
+    pub fn encode(&self) -> Result<String, std::fmt::Error> {
+        let mut text = String::new();
+        encode(&mut text, &self.registry)?;
+        Ok(text)
+    }
+}
+
+/// What one Locate took, as the engine reports it.
+#[derive(Clone, Copy, Debug)]
+pub struct LocateTimings {
+    pub segment_ms: f64,
+    pub estimate_ms: f64,
+    pub refine_ms: f64,
+    pub total_ms: f64,
+    pub points_in: usize,
+    pub points_searched: usize,
+}
+
+fn path_label(path: LocatePath) -> &'static str {
+    match path {
+        LocatePath::Constraint => "constraint",
+        LocatePath::Fallback => "fallback",
+        LocatePath::FullScene => "full_scene",
+    }
+}
+
+/// The canonical name of a gRPC status code number, e.g. `INVALID_ARGUMENT`.
+#[must_use]
+pub fn code_name(code: i32) -> &'static str {
+    match code {
+        0 => "OK",
+        1 => "CANCELLED",
+        3 => "INVALID_ARGUMENT",
+        4 => "DEADLINE_EXCEEDED",
+        5 => "NOT_FOUND",
+        6 => "ALREADY_EXISTS",
+        7 => "PERMISSION_DENIED",
+        8 => "RESOURCE_EXHAUSTED",
+        9 => "FAILED_PRECONDITION",
+        10 => "ABORTED",
+        11 => "OUT_OF_RANGE",
+        12 => "UNIMPLEMENTED",
+        13 => "INTERNAL",
+        14 => "UNAVAILABLE",
+        15 => "DATA_LOSS",
+        16 => "UNAUTHENTICATED",
+        _ => "UNKNOWN",
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn methods_come_from_the_descriptor_sets_and_others_are_folded() {
+        let m = Metrics::new(&[locus_proto::FILE_DESCRIPTOR_SET]);
+        assert_eq!(
+            m.method_label("/locus.v1.Context/RecordEvent"),
+            "/locus.v1.Context/RecordEvent"
+        );
+        assert_eq!(
+            m.method_label("/locus.v1.Perception/Locate"),
+            "/locus.v1.Perception/Locate"
+        );
+        assert_eq!(m.method_label("/locus.v1.Context/Nope"), "other");
+        assert_eq!(m.method_label("/"), "other");
+    }
+
+    #[test]
+    fn locate_timings_are_seconds_by_path_and_the_ratio_is_a_fraction() {
+        let m = Metrics::new(&[]);
+        m.locate(
+            LocatePath::Constraint,
+            LocateTimings {
+                segment_ms: 2.0,
+                estimate_ms: 30.0,
+                refine_ms: 10.0,
+                total_ms: 42.0,
+                points_in: 1000,
+                points_searched: 250,
+            },
+        );
+        let text = m.encode().unwrap();
+        assert!(
+            text.contains(r#"locus_locate_total_seconds_sum{path="constraint"} 0.042"#),
+            "{text}"
+        );
+        assert!(
+            text.contains(r#"locus_locate_crop_ratio_sum{path="constraint"} 0.25"#),
+            "{text}"
+        );
+        assert!(
+            text.contains(r#"locus_locate_crop_ratio_bucket{le="0.3",path="constraint"} 1"#)
+                || text.contains(r#"locus_locate_crop_ratio_bucket{path="constraint",le="0.3"} 1"#),
+            "{text}"
+        );
+    }
+
+    #[test]
+    fn code_names_are_canonical() {
+        assert_eq!(code_name(0), "OK");
+        assert_eq!(code_name(3), "INVALID_ARGUMENT");
+        assert_eq!(code_name(2), "UNKNOWN");
+        assert_eq!(code_name(99), "UNKNOWN");
+    }
+}
