@@ -9,6 +9,7 @@ const PROTOS: &[&str] = &[
     "proto/locus/v1/types.proto",
     "proto/locus/v1/context.proto",
     "proto/locus/v1/perception.proto",
+    "proto/locus/v1/backup.proto",
 ];
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {

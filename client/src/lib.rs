@@ -2,6 +2,8 @@
 //! and `locus.v1.Perception`, health, and conversions between nalgebra and the
 //! wire types.
 
+pub mod backup;
+
 use std::time::{Duration, SystemTime};
 
 use locus_proto::v1::context_client::ContextClient;
@@ -355,6 +357,24 @@ impl LocusClient {
             .await?
             .into_inner()
             .epsilon)
+    }
+
+    /// Every object type's ConfigureObject settings.
+    pub async fn list_object_configs(&mut self) -> Result<Vec<pb::ObjectConfig>> {
+        Ok(self
+            .context
+            .list_object_configs(pb::ListObjectConfigsRequest {})
+            .await?
+            .into_inner()
+            .configs)
+    }
+
+    /// The mesh an object type's model was registered from.
+    pub async fn export_model(&mut self, object_type: &str) -> Result<pb::ExportModelResponse> {
+        let request = pb::ExportModelRequest {
+            object_type: object_type.to_owned(),
+        };
+        Ok(self.perception.export_model(request).await?.into_inner())
     }
 
     pub async fn register_model(

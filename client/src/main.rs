@@ -49,6 +49,26 @@ enum Command {
     /// CAD models.
     #[command(subcommand)]
     Models(ModelsCommand),
+    /// Back the running server up into a file: object configs, models,
+    /// every event with its time, declared constraints. The server keeps
+    /// serving.
+    Backup {
+        /// The backup file (written as FILE.partial, renamed when complete).
+        #[arg(long)]
+        out: std::path::PathBuf,
+    },
+    /// Restore a backup into the running server. The file is checked whole
+    /// before anything is imported; learned constraints are learned again
+    /// from the events.
+    Restore {
+        /// The backup file.
+        #[arg(long = "in")]
+        input: std::path::PathBuf,
+        /// Restore even though the server already holds events, models,
+        /// constraints or configs (the backup is added to them).
+        #[arg(long)]
+        force: bool,
+    },
 }
 
 #[derive(Subcommand)]
@@ -492,6 +512,52 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Models(ModelsCommand::List) => {
             let models = client.list_models().await?;
             print_models(&models, cli.json)?;
+        }
+        Command::Backup { out } => {
+            let s = locus_client::backup::backup(&mut client, &cli.server, &out).await?;
+            for (object_type, reason) in &s.skipped_models {
+                eprintln!("locus: warning: model {object_type:?} skipped: {reason}");
+            }
+            if cli.json {
+                println!(
+                    "{}",
+                    serde_json::json!({
+                        "path": s.path, "events": s.events, "models": s.models,
+                        "skipped_models": s.skipped_models.iter().map(|(t, _)| t).collect::<Vec<_>>(),
+                        "declared_constraints": s.declared_constraints, "configs": s.configs,
+                        "bytes": s.bytes, "seconds": s.seconds,
+                    })
+                );
+            } else {
+                println!(
+                    "backed up {} events, {} models, {} declared constraints, {} configs to {} ({} bytes) in {:.2} s",
+                    s.events,
+                    s.models,
+                    s.declared_constraints,
+                    s.configs,
+                    s.path.display(),
+                    s.bytes,
+                    s.seconds
+                );
+            }
+        }
+        Command::Restore { input, force } => {
+            let s = locus_client::backup::restore(&mut client, &input, force).await?;
+            if cli.json {
+                println!(
+                    "{}",
+                    serde_json::json!({
+                        "events": s.events, "models": s.models,
+                        "declared_constraints": s.declared_constraints, "configs": s.configs,
+                        "seconds": s.seconds,
+                    })
+                );
+            } else {
+                println!(
+                    "restored {} events, {} models, {} declared constraints, {} configs in {:.2} s",
+                    s.events, s.models, s.declared_constraints, s.configs, s.seconds
+                );
+            }
         }
     }
     Ok(ExitCode::SUCCESS)

@@ -19,7 +19,7 @@ use crate::constraints::{Constraint, Geometry};
 use crate::events::{EventId, ObjectType, PoseEvent, StoredEvent, Timestamp};
 use crate::learner::{ConstraintChange, Learner, LearnerConfig, LearnerError};
 use crate::mesh::{MeshFormat, Units};
-use crate::models::{ModelInfo, ModelRegistry, ModelRegistryError};
+use crate::models::{ModelInfo, ModelRegistry, ModelRegistryError, ModelSource};
 use crate::perception::{self, LocateMode, LocateOutcome, Verdict};
 use crate::segment::{Segmentation, Segmenter};
 use crate::stable_pose::StablePoseId;
@@ -328,6 +328,11 @@ impl Engine {
         units: Units,
     ) -> Result<ModelInfo, EngineError> {
         Ok(self.models.register(object_type, mesh, format, units)?)
+    }
+
+    /// The mesh a model was registered from (ExportModel).
+    pub fn model_source(&self, t: &ObjectType) -> Result<ModelSource, EngineError> {
+        Ok(self.models.source(t)?)
     }
 
     #[must_use]

@@ -1266,6 +1266,14 @@ impl Learner {
             .unwrap_or(self.config.default_epsilon)
     }
 
+    /// The object types whose ε was set with [`Learner::set_epsilon`], and
+    /// that ε, in label order.
+    pub fn configured_epsilons(&self) -> impl Iterator<Item = (&ObjectType, f64)> {
+        self.types
+            .iter()
+            .filter_map(|(t, s)| s.epsilon.map(|e| (t, e)))
+    }
+
     /// Sets ε for an object type; its learned constraints, and declared ones
     /// without their own ε, take it at once (reported as updates).
     pub fn set_epsilon(

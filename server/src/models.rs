@@ -13,6 +13,11 @@ use crate::mesh::{self, MeshError, MeshFormat, Units};
 use crate::store::{Store, StoreError};
 
 const PREFIX: &str = "model/";
+/// The mesh as uploaded, kept beside the prepared model so it can be
+/// exported (backups) and prepared again by a newer build.
+const SOURCE_PREFIX: &str = "model-source/";
+/// Bumped when [`StoredSource`]'s encoding changes.
+const SOURCE_VERSION: u32 = 1;
 /// Bumped when [`StoredModel`]'s encoding changes; older models must be
 /// registered again.
 const MODEL_VERSION: u32 = 1;
@@ -28,6 +33,65 @@ pub enum ModelRegistryError {
     Store(#[from] StoreError),
     #[error("no model is registered for object type {0:?}; RegisterModel first")]
     Unknown(String),
+    #[error(
+        "the model of object type {0:?} was registered before meshes were kept, so it cannot be exported; register it again"
+    )]
+    NoSource(String),
+}
+
+/// The mesh an object type's model was prepared from, as uploaded.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ModelSource {
+    pub mesh: Vec<u8>,
+    pub format: MeshFormat,
+    pub units: Units,
+}
+
+#[derive(Serialize, Deserialize)]
+struct StoredSource {
+    version: u32,
+    /// 0 detect, 1 STL, 2 PLY.
+    format: u8,
+    /// 0 metres, 1 millimetres.
+    units: u8,
+    mesh: Vec<u8>,
+}
+
+impl StoredSource {
+    fn new(mesh: &[u8], format: MeshFormat, units: Units) -> Self {
+        Self {
+            version: SOURCE_VERSION,
+            format: match format {
+                MeshFormat::Detect => 0,
+                MeshFormat::Stl => 1,
+                MeshFormat::Ply => 2,
+            },
+            units: match units {
+                Units::Metres => 0,
+                Units::Millimetres => 1,
+            },
+            mesh: mesh.to_vec(),
+        }
+    }
+
+    fn into_source(self) -> Option<ModelSource> {
+        let format = match self.format {
+            0 => MeshFormat::Detect,
+            1 => MeshFormat::Stl,
+            2 => MeshFormat::Ply,
+            _ => return None,
+        };
+        let units = match self.units {
+            0 => Units::Metres,
+            1 => Units::Millimetres,
+            _ => return None,
+        };
+        (self.version == SOURCE_VERSION).then_some(ModelSource {
+            mesh: self.mesh,
+            format,
+            units,
+        })
+    }
 }
 
 /// What ListModels shows of a model.
@@ -108,6 +172,11 @@ impl ModelRegistry {
         };
         let encoded = postcard::to_stdvec(&stored)
             .map_err(|e| StoreError::Io(format!("cannot encode the model: {e}")))?;
+        // The source first: a model in the store always has its source.
+        let source = postcard::to_stdvec(&StoredSource::new(bytes, format, units))
+            .map_err(|e| StoreError::Io(format!("cannot encode the model's mesh: {e}")))?;
+        self.store
+            .put_blob(&format!("{SOURCE_PREFIX}{object_type}"), Some(&source))?;
         self.store
             .put_blob(&format!("{PREFIX}{object_type}"), Some(&encoded))?;
         if let Ok(mut models) = self.models.write() {
@@ -124,6 +193,20 @@ impl ModelRegistry {
             .ok_or_else(|| ModelRegistryError::Unknown(object_type.as_str().to_owned()))
     }
 
+    /// The mesh the object type's model was prepared from, read from the
+    /// store.
+    pub fn source(&self, object_type: &ObjectType) -> Result<ModelSource, ModelRegistryError> {
+        self.get(object_type)?;
+        let bytes = self
+            .store
+            .get_blob(&format!("{SOURCE_PREFIX}{object_type}"))?
+            .ok_or_else(|| ModelRegistryError::NoSource(object_type.as_str().to_owned()))?;
+        postcard::from_bytes::<StoredSource>(&bytes)
+            .ok()
+            .and_then(StoredSource::into_source)
+            .ok_or_else(|| ModelRegistryError::NoSource(object_type.as_str().to_owned()))
+    }
+
     #[must_use]
     pub fn list(&self) -> Vec<ModelInfo> {
         self.models
@@ -136,6 +219,8 @@ impl ModelRegistry {
     pub fn remove(&self, object_type: &ObjectType) -> Result<bool, StoreError> {
         self.store
             .put_blob(&format!("{PREFIX}{object_type}"), None)?;
+        self.store
+            .put_blob(&format!("{SOURCE_PREFIX}{object_type}"), None)?;
         Ok(self
             .models
             .write()

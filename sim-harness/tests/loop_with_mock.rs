@@ -136,6 +136,12 @@ impl Context for Mock {
     ) -> Result<Response<pb::ConfigureObjectResponse>, Status> {
         no()
     }
+    async fn list_object_configs(
+        &self,
+        _: Request<pb::ListObjectConfigsRequest>,
+    ) -> Result<Response<pb::ListObjectConfigsResponse>, Status> {
+        no()
+    }
     async fn ping(
         &self,
         _: Request<pb::PingRequest>,
@@ -226,6 +232,12 @@ impl Perception for Mock {
         &self,
         _: Request<pb::ListModelsRequest>,
     ) -> Result<Response<pb::ListModelsResponse>, Status> {
+        no()
+    }
+    async fn export_model(
+        &self,
+        _: Request<pb::ExportModelRequest>,
+    ) -> Result<Response<pb::ExportModelResponse>, Status> {
         no()
     }
     async fn segment(

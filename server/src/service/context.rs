@@ -363,6 +363,22 @@ impl Context for ContextService {
         Ok(Response::new(pb::ConfigureObjectResponse { epsilon }))
     }
 
+    async fn list_object_configs(
+        &self,
+        request: Request<pb::ListObjectConfigsRequest>,
+    ) -> Result<Response<pb::ListObjectConfigsResponse>, Status> {
+        let pb::ListObjectConfigsRequest {} = request.into_inner();
+        let learner = self.engine.learner()?;
+        let configs = learner
+            .configured_epsilons()
+            .map(|(object_type, epsilon)| pb::ObjectConfig {
+                object_type: object_type.as_str().to_owned(),
+                epsilon,
+            })
+            .collect();
+        Ok(Response::new(pb::ListObjectConfigsResponse { configs }))
+    }
+
     async fn ping(
         &self,
         _request: Request<pb::PingRequest>,

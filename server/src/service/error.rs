@@ -15,6 +15,7 @@ impl From<EngineError> for Status {
             EngineError::NoConstraints(_) => Status::failed_precondition(e.to_string()),
             EngineError::Model(m) => match m {
                 ModelRegistryError::Unknown(_) => Status::not_found(m.to_string()),
+                ModelRegistryError::NoSource(_) => Status::failed_precondition(m.to_string()),
                 ModelRegistryError::Mesh(_) | ModelRegistryError::Model(_) => {
                     Status::invalid_argument(format!("locus.v1.RegisterModelRequest.mesh: {m}"))
                 }

@@ -12,7 +12,7 @@ use crate::engine::Engine;
 use crate::events::{Action, PoseEvent, Timestamp};
 use crate::mesh::{MeshFormat, Units};
 use crate::metrics::{LocateTimings, Metrics};
-use crate::models::ModelInfo;
+use crate::models::{ModelInfo, ModelSource};
 use crate::perception::{LocateMode, LocatePath};
 
 use super::convert::{self, FieldViolation};
@@ -182,6 +182,41 @@ impl Perception for PerceptionService {
             .map(model_to_proto)
             .collect();
         Ok(Response::new(pb::ListModelsResponse { models }))
+    }
+
+    async fn export_model(
+        &self,
+        request: Request<pb::ExportModelRequest>,
+    ) -> Result<Response<pb::ExportModelResponse>, Status> {
+        let pb::ExportModelRequest { object_type } = request.into_inner();
+        let object_type =
+            convert::object_type(&object_type, "locus.v1.ExportModelRequest.object_type")?;
+        tracing::Span::current().record("object_type", object_type.as_str());
+        let engine = self.engine.clone();
+        let label = object_type.as_str().to_owned();
+        let source = tokio::task::spawn_blocking(move || engine.model_source(&object_type))
+            .await
+            .map_err(join_error)??;
+        let ModelSource {
+            mesh,
+            format,
+            units,
+        } = source;
+        Ok(Response::new(pb::ExportModelResponse {
+            object_type: label,
+            mesh,
+            format: match format {
+                MeshFormat::Detect => pb::MeshFormat::Unspecified,
+                MeshFormat::Stl => pb::MeshFormat::Stl,
+                MeshFormat::Ply => pb::MeshFormat::Ply,
+            }
+            .into(),
+            units: match units {
+                Units::Metres => pb::LengthUnit::Metres,
+                Units::Millimetres => pb::LengthUnit::Millimetres,
+            }
+            .into(),
+        }))
     }
 
     async fn segment(
