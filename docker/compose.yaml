@@ -16,10 +16,14 @@ services:
     restart: unless-stopped
     environment:
       LOCUS_LOG_FORMAT: json
+      # Prometheus metrics (GET /metrics); off unless set.
+      LOCUS_METRICS_LISTEN: 0.0.0.0:9090
     ports:
       # The cell controller's side: all interfaces by default. LOCUS_PUBLISH
       # picks the host side, e.g. LOCUS_PUBLISH=127.0.0.1:50051 for this host only.
       - "${LOCUS_PUBLISH:-50051}:50051"
+      # Metrics for this host's Prometheus only, unless LOCUS_METRICS_PUBLISH says otherwise.
+      - "${LOCUS_METRICS_PUBLISH:-127.0.0.1:9090}:9090"
     volumes:
       - locus-data:/var/lib/locus
     # locus-server drains and flushes the store on SIGTERM and exits 0; it

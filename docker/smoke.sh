@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # Container smoke test: build the image, run it on a named volume, check health
-# from the host over gRPC, record an event, replace the container on the same
-# volume, list the event back, and stop cleanly (exit 0 on SIGTERM, no SIGKILL).
+# from the host over gRPC, record an event, scrape its Prometheus metrics,
+# replace the container on the same volume, list the event back, back it up
+# from inside the container, restore the backup into a fresh container on a new
+# volume, and stop each cleanly (exit 0 on SIGTERM, no SIGKILL).
 #
 # Runs as root with podman (Debian's 4.3; no Docker engine here). Installs what
 # it needs, makes the base images when missing (docker/bootstrap-images.sh), and
@@ -17,6 +19,8 @@ die() { echo "smoke: FAIL: $*" >&2; exit 1; }
 IMAGE=${IMAGE:-localhost/locus:latest}
 RUN_ID=smoke-$$
 VOLUME=locus-$RUN_ID-data
+VOLUME2=locus-$RUN_ID-restored
+WORK=$(mktemp -d)
 CONTAINER=
 STOP_TIMEOUT=10
 
@@ -27,7 +31,8 @@ cleanup() {
     podman logs --tail 40 "$CONTAINER" >&2 || true
   fi
   podman ps -a --filter "label=locus.smoke=$RUN_ID" -q 2>/dev/null | xargs -r podman rm -f -t 0 >/dev/null 2>&1 || true
-  podman volume rm -f "$VOLUME" >/dev/null 2>&1 || true
+  podman volume rm -f "$VOLUME" "$VOLUME2" >/dev/null 2>&1 || true
+  rm -rf "$WORK"
   exit $rc
 }
 trap cleanup EXIT
@@ -106,14 +111,16 @@ fi
 # (`podman healthcheck run`). Drop only those lines.
 quiet() { "$@" 2> >(grep -v 'unable to get systemd connection' >&2); }
 
-start_container() { # start_container NAME: run, find the port, wait for SERVING
+start_container() { # start_container NAME [VOLUME]: run, find the ports, wait for SERVING
   CONTAINER=$1
   quiet podman run -d --name "$CONTAINER" --label "locus.smoke=$RUN_ID" \
-    -v "$VOLUME:/var/lib/locus" -p 127.0.0.1::50051 "$IMAGE" >/dev/null
+    -v "${2:-$VOLUME}:/var/lib/locus" -p 127.0.0.1::50051 -p 127.0.0.1::9090 \
+    -e LOCUS_METRICS_LISTEN=0.0.0.0:9090 "$IMAGE" >/dev/null
   local hostport
   hostport=$(podman port "$CONTAINER" 50051/tcp | head -1)
   [[ $hostport == 127.0.0.1:* ]] || die "no loopback port published: $hostport"
   URL=http://$hostport
+  METRICS=http://$(podman port "$CONTAINER" 9090/tcp | head -1)/metrics
   local i
   for i in $(seq 1 60); do
     if "$LOCUS_CLI" --server "$URL" health >/dev/null 2>&1; then
@@ -152,6 +159,12 @@ id=$("$LOCUS_CLI" --server "$URL" --json events record --type smoke-part \
   sed -n 's/.*"event_id": *\([0-9]*\).*/\1/p')
 [[ -n $id ]] || die "recording an event gave no event_id"
 echo "recorded event $id"
+scrape=$(curl -sf "$METRICS") || die "no metrics at $METRICS"
+grep -qx 'locus_events_stored 1' <<<"$scrape" || { echo "$scrape" >&2; die "metrics: events stored is not 1"; }
+grep -q '^locus_rpc_requests_total{method="/locus.v1.Context/RecordEvent",code="OK"} 1$' <<<"$scrape" ||
+  { echo "$scrape" >&2; die "metrics: the RecordEvent is not counted"; }
+echo "metrics at $METRICS: $(grep -c '^locus_' <<<"$scrape") locus_ samples, e.g.:"
+grep -E '^locus_(events_stored|store_size_bytes|rpc_requests_total)' <<<"$scrape" | sed 's/^/  /'
 stop_container
 
 step "second container, same volume"
@@ -164,6 +177,21 @@ sys.exit(0 if any(r["event_id"] == int(sys.argv[1]) and r["source"] == sys.argv[
                   and r["position"] == [0.25, -0.5, 0.125] for r in rows) else 1)' "$id" "$RUN_ID" ||
   { echo "$listed" >&2; die "event $id not listed after the restart"; }
 echo "event $id listed back after the restart"
+step "backup inside the container, restore into a fresh one"
+podman exec "$CONTAINER" locus backup --out /var/lib/locus/smoke-backup.bin
+podman cp "$CONTAINER:/var/lib/locus/smoke-backup.bin" "$WORK/backup.bin"
+stop_container
+podman volume create "$VOLUME2" >/dev/null
+start_container "locus-$RUN_ID-3" "$VOLUME2"
+"$LOCUS_CLI" --server "$URL" restore --in "$WORK/backup.bin"
+listed=$("$LOCUS_CLI" --server "$URL" --json events list --type smoke-part --limit 100000)
+echo "$listed" | python3 -c '
+import json, sys
+rows = json.load(sys.stdin)
+sys.exit(0 if len(rows) == 1 and rows[0]["source"] == sys.argv[1]
+                  and rows[0]["position"] == [0.25, -0.5, 0.125] else 1)' "$RUN_ID" ||
+  { echo "$listed" >&2; die "the restored container does not hold the event"; }
+echo "the restored container holds the event"
 stop_container
 CONTAINER=
 
