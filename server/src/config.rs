@@ -38,6 +38,27 @@ pub struct Config {
     #[arg(long, env = "LOCUS_MAX_POINTS", default_value_t = 2_000_000)]
     pub max_points: usize,
 
+    /// Locate and Segment calls run at once (CPU-heavy); 0 means one per core.
+    #[arg(long, env = "LOCUS_MAX_CONCURRENT_LOCATES", default_value_t = 0)]
+    pub max_concurrent_locates: usize,
+
+    /// Locate and Segment calls queued behind those; more are refused at once
+    /// with RESOURCE_EXHAUSTED.
+    #[arg(long, env = "LOCUS_LOCATE_QUEUE", default_value_t = 16)]
+    pub locate_queue: usize,
+
+    /// Most CAD models in the store.
+    #[arg(long, env = "LOCUS_MAX_MODELS", default_value_t = 64)]
+    pub max_models: usize,
+
+    /// Most object types in the store (with events, settings or a model).
+    #[arg(long, env = "LOCUS_MAX_OBJECT_TYPES", default_value_t = 1024)]
+    pub max_object_types: usize,
+
+    /// Most triangles in a registered mesh (at most 1 000 000).
+    #[arg(long, env = "LOCUS_MAX_MESH_TRIANGLES", default_value_t = crate::mesh::MAX_TRIANGLES)]
+    pub max_mesh_triangles: usize,
+
     /// Write a snapshot of the learned state every this many events, so a
     /// restart replays only the tail.
     #[arg(long, env = "LOCUS_SNAPSHOT_EVERY", default_value_t = 10_000)]
@@ -50,6 +71,25 @@ pub struct Config {
 }
 
 impl Config {
+    /// Locate/Segment slots: the flag, or one per core.
+    #[must_use]
+    pub fn locate_slots(&self) -> usize {
+        match self.max_concurrent_locates {
+            0 => std::thread::available_parallelism().map_or(1, std::num::NonZero::get),
+            n => n,
+        }
+    }
+
+    /// The store bounds the engine enforces.
+    #[must_use]
+    pub fn store_limits(&self) -> crate::engine::StoreLimits {
+        crate::engine::StoreLimits {
+            max_models: self.max_models,
+            max_object_types: self.max_object_types,
+            max_mesh_triangles: self.max_mesh_triangles,
+        }
+    }
+
     /// A configuration for tests and embedding: a data dir, loopback port 0,
     /// defaults otherwise.
     #[must_use]
@@ -60,6 +100,11 @@ impl Config {
             log_format: LogFormat::Text,
             max_message_bytes: 64 * 1024 * 1024,
             max_points: 2_000_000,
+            max_concurrent_locates: 0,
+            locate_queue: 16,
+            max_models: 64,
+            max_object_types: 1024,
+            max_mesh_triangles: crate::mesh::MAX_TRIANGLES,
             snapshot_every: 10_000,
             metrics_listen: None,
         }
@@ -78,6 +123,16 @@ impl Config {
         }
         if self.snapshot_every == 0 {
             return Err("--snapshot-every must be at least 1".into());
+        }
+        if self.max_models == 0 || self.max_object_types == 0 {
+            return Err("--max-models and --max-object-types must be at least 1".into());
+        }
+        if !(1..=crate::mesh::MAX_TRIANGLES).contains(&self.max_mesh_triangles) {
+            return Err(format!(
+                "--max-mesh-triangles is {}, not in 1..={}",
+                self.max_mesh_triangles,
+                crate::mesh::MAX_TRIANGLES
+            ));
         }
         Ok(())
     }

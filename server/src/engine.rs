@@ -49,6 +49,31 @@ pub enum EngineError {
     Model(#[from] ModelRegistryError),
     #[error("object type {0:?} has no constraints yet: record pose events or declare one")]
     NoConstraints(String),
+    #[error(transparent)]
+    Cancelled(#[from] perception::Cancelled),
+    /// A bound of [`StoreLimits`] would be crossed.
+    #[error("{0}")]
+    Limit(String),
+}
+
+/// Bounds on what one store holds (flags `--max-models`,
+/// `--max-object-types`, `--max-mesh-triangles`), so a buggy client cannot
+/// grow it without end.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct StoreLimits {
+    pub max_models: usize,
+    pub max_object_types: usize,
+    pub max_mesh_triangles: usize,
+}
+
+impl Default for StoreLimits {
+    fn default() -> Self {
+        Self {
+            max_models: 64,
+            max_object_types: 1024,
+            max_mesh_triangles: crate::mesh::MAX_TRIANGLES,
+        }
+    }
 }
 
 /// What the engine needs at start.
@@ -58,6 +83,7 @@ pub struct EngineConfig {
     /// Snapshot the learner every this many events.
     pub snapshot_every: u64,
     pub learner: LearnerConfig,
+    pub limits: StoreLimits,
 }
 
 #[derive(Serialize)]
@@ -90,6 +116,7 @@ pub struct Engine {
     writer: Mutex<Option<EventWriter>>,
     writer_thread: Mutex<Option<JoinHandle<()>>>,
     startup: StartupReport,
+    limits: StoreLimits,
     /// Cancelled when the server starts shutting down, so long-lived streams
     /// (WatchConstraints) end and the graceful drain can finish.
     shutdown: tokio_util::sync::CancellationToken,
@@ -196,6 +223,7 @@ impl Engine {
             writer: Mutex::new(Some(writer)),
             writer_thread: Mutex::new(Some(thread)),
             startup,
+            limits: config.limits,
             shutdown: tokio_util::sync::CancellationToken::new(),
         })
     }
@@ -249,6 +277,7 @@ impl Engine {
     /// Records events durably, in order; answers with their ids once they
     /// are fsynced and the learner has seen them.
     pub async fn record(&self, events: Vec<PoseEvent>) -> Result<Vec<EventId>, EngineError> {
+        self.check_object_types(events.iter().map(|e| &e.object_type))?;
         Ok(self.writer()?.append(events).await?)
     }
 
@@ -328,7 +357,56 @@ impl Engine {
         format: MeshFormat,
         units: Units,
     ) -> Result<ModelInfo, EngineError> {
-        Ok(self.models.register(object_type, mesh, format, units)?)
+        let models = self.models.list();
+        let max = self.limits.max_models;
+        if models.len() >= max && !models.iter().any(|m| m.object_type == object_type) {
+            return Err(EngineError::Limit(format!(
+                "the store holds {} models, the most --max-models allows ({max}); \
+                 ForgetObject one first",
+                models.len()
+            )));
+        }
+        self.check_object_types([&object_type])?;
+        Ok(self.models.register(
+            object_type,
+            mesh,
+            format,
+            units,
+            self.limits.max_mesh_triangles,
+        )?)
+    }
+
+    /// Refuses object types beyond `--max-object-types` (those the learner
+    /// or the model registry already knows always pass). Concurrent calls
+    /// may overshoot the bound by their own new types, no more.
+    fn check_object_types<'a>(
+        &self,
+        types: impl IntoIterator<Item = &'a ObjectType>,
+    ) -> Result<(), EngineError> {
+        let learner = self.learner()?;
+        let models = self.models.list();
+        let known = |t: &ObjectType| learner.knows(t) || models.iter().any(|m| &m.object_type == t);
+        let mut new: Vec<&ObjectType> = Vec::new();
+        for t in types {
+            if !known(t) && !new.contains(&t) {
+                new.push(t);
+            }
+        }
+        let count = learner.object_type_count()
+            + models
+                .iter()
+                .filter(|m| !learner.knows(&m.object_type))
+                .count();
+        let max = self.limits.max_object_types;
+        match new.first() {
+            Some(first) if count + new.len() > max => Err(EngineError::Limit(format!(
+                "object type {:?} would be type {} of a store limited to {max} \
+                 (--max-object-types); ForgetObject unused types first",
+                first.as_str(),
+                count + 1
+            ))),
+            _ => Ok(()),
+        }
     }
 
     /// The mesh a model was registered from (ExportModel).
@@ -373,6 +451,7 @@ impl Engine {
         world_from_sensor: &nalgebra::Isometry3<f64>,
         mode: LocateMode,
         max_instances: usize,
+        stop: &(dyn Fn() -> bool + Sync),
     ) -> Result<LocateOutcome, EngineError> {
         let model = self.models.get(object_type)?;
         let constraints = self.active_constraints(object_type)?;
@@ -421,7 +500,8 @@ impl Engine {
             max_instances,
             &prior,
             &filter,
-        ))
+            stop,
+        )?)
     }
 
     /// A failed action: detections near `position` are dropped until

@@ -1268,6 +1268,18 @@ impl Learner {
 
     /// The object types whose ε was set with [`Learner::set_epsilon`], and
     /// that ε, in label order.
+    /// Whether the object type has events, constraints or settings.
+    #[must_use]
+    pub fn knows(&self, object_type: &ObjectType) -> bool {
+        self.types.contains_key(object_type)
+    }
+
+    /// Object types with events, constraints or settings.
+    #[must_use]
+    pub fn object_type_count(&self) -> usize {
+        self.types.len()
+    }
+
     pub fn configured_epsilons(&self) -> impl Iterator<Item = (&ObjectType, f64)> {
         self.types
             .iter()

@@ -148,9 +148,17 @@ impl ModelRegistry {
         bytes: &[u8],
         format: MeshFormat,
         units: Units,
+        max_triangles: usize,
     ) -> Result<ModelInfo, ModelRegistryError> {
         let started = Instant::now();
         let mesh = mesh::parse(bytes, format, units)?;
+        if mesh.triangles.len() > max_triangles {
+            return Err(MeshError::TooManyTriangles {
+                count: mesh.triangles.len() as u64,
+                limit: max_triangles,
+            }
+            .into());
+        }
         let prepared =
             PreparedModel::prepare(&mesh.vertices, &mesh.triangles, &ModelParams::default())?;
         let info = ModelInfo {

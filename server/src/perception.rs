@@ -139,8 +139,15 @@ pub struct LocateOutcome {
     pub dropped_blacklist: u32,
 }
 
+/// The caller gave up (its client went away or its deadline passed) and the
+/// search stopped.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, thiserror::Error)]
+#[error("the locate was stopped: the client went away or its deadline passed")]
+pub struct Cancelled;
+
 struct Search<'a> {
     model: &'a PreparedModel,
+    stop: &'a (dyn Fn() -> bool + Sync),
     sensor: Point3<f32>,
     params: LocateParams,
     filter: &'a dyn Fn(&Isometry3<f64>, Option<&Constraint>) -> Verdict,
@@ -148,8 +155,21 @@ struct Search<'a> {
 }
 
 impl Search<'_> {
-    fn run(&mut self, points: &[[f32; 3]], constraint: Option<&Constraint>, prior: &Prior) {
-        let estimate = locate::locate(self.model, points, self.sensor, prior, &self.params);
+    fn run(
+        &mut self,
+        points: &[[f32; 3]],
+        constraint: Option<&Constraint>,
+        prior: &Prior,
+    ) -> Result<(), Cancelled> {
+        let estimate = locate::locate_until(
+            self.model,
+            points,
+            self.sensor,
+            prior,
+            &self.params,
+            self.stop,
+        )
+        .ok_or(Cancelled)?;
         self.out.estimate_ms += estimate.estimate_ms;
         self.out.refine_ms += estimate.refine_ms;
         self.out.points_searched += points.len();
@@ -166,6 +186,7 @@ impl Search<'_> {
                 Verdict::Blacklisted => self.out.dropped_blacklist += 1,
             }
         }
+        Ok(())
     }
 }
 
@@ -188,7 +209,8 @@ fn suppress_duplicates(parts: &mut Vec<LocatedPart>, diameter: f64) {
 /// active constraints; `prior` says what each one's crop is known to hold
 /// ([`structured_prior`], or [`Prior::NONE`]); `filter` applies the
 /// stable-pose and blacklist rules to each detection, given the constraint
-/// whose crop it came from (`None` on the full scene).
+/// whose crop it came from (`None` on the full scene). `stop` is asked
+/// between the stages; once it says so the search ends with [`Cancelled`].
 #[allow(clippy::too_many_arguments)]
 pub fn segment_and_locate(
     model: &PreparedModel,
@@ -199,11 +221,13 @@ pub fn segment_and_locate(
     max_instances: usize,
     prior: &dyn Fn(&Constraint) -> Prior,
     filter: &dyn Fn(&Isometry3<f64>, Option<&Constraint>) -> Verdict,
-) -> LocateOutcome {
+    stop: &(dyn Fn() -> bool + Sync),
+) -> Result<LocateOutcome, Cancelled> {
     let started = Instant::now();
     let t = world_from_sensor.translation.vector;
     let mut search = Search {
         model,
+        stop,
         sensor: Point3::new(t.x as f32, t.y as f32, t.z as f32),
         params: LocateParams {
             max_instances: max_instances.max(1) * 2,
@@ -232,7 +256,7 @@ pub fn segment_and_locate(
             let constraint = constraints.iter().find(|c| c.id == region.constraint_id);
             if region.points.len() >= MIN_REGION_POINTS {
                 let known = constraint.map_or(Prior::NONE, prior);
-                search.run(&region.points, constraint, &known);
+                search.run(&region.points, constraint, &known)?;
             }
         }
         search.out.path = LocatePath::Constraint;
@@ -241,7 +265,10 @@ pub fn segment_and_locate(
     }
     if search.out.detections.is_empty() && mode != LocateMode::ConstraintsOnly {
         let world = cloud::to_world(cloud, world_from_sensor);
-        search.run(&world.points, None, &Prior::NONE);
+        if stop() {
+            return Err(Cancelled);
+        }
+        search.run(&world.points, None, &Prior::NONE)?;
         search.out.path = if use_crops {
             LocatePath::Fallback
         } else {
@@ -252,7 +279,7 @@ pub fn segment_and_locate(
     suppress_duplicates(&mut out.detections, f64::from(model.diameter()));
     out.detections.truncate(max_instances.max(1));
     out.total_ms = started.elapsed().as_secs_f64() * 1e3;
-    out
+    Ok(out)
 }
 
 #[cfg(test)]

@@ -240,6 +240,28 @@ pub fn locate(
     prior: &Prior,
     params: &LocateParams,
 ) -> Estimate {
+    locate_until(
+        model,
+        scene_points_world,
+        sensor_origin_world,
+        prior,
+        params,
+        &|| false,
+    )
+    .unwrap_or_default()
+}
+
+/// [`locate`] that gives up, with `None`, once `stop()` says so: it is asked
+/// between the stages and before each blob's refinement, so a call whose
+/// client went away frees its core within a few milliseconds.
+pub fn locate_until(
+    model: &PreparedModel,
+    scene_points_world: &[[f32; 3]],
+    sensor_origin_world: Point3<f32>,
+    prior: &Prior,
+    params: &LocateParams,
+    stop: &(dyn Fn() -> bool + Sync),
+) -> Option<Estimate> {
     let t0 = Instant::now();
     let d = model.diameter;
     let expected_visible = (model.vote_pts.len() as f32 * 0.3).max(10.0);
@@ -274,12 +296,15 @@ pub fn locate(
         plane_ms: ms(t0) - scene.voxel_ms,
         ..LocateStats::default()
     };
+    if stop() {
+        return None;
+    }
     if scene.blobs.is_empty() {
-        return Estimate {
+        return Some(Estimate {
             estimate_ms: ms(t0),
             stats,
             ..Estimate::default()
-        };
+        });
     }
 
     // Voting.
@@ -335,6 +360,9 @@ pub fn locate(
         )
         .collect();
     stats.vote_ms = ms(t_vote);
+    if stop() {
+        return None;
+    }
     let t_cluster = Instant::now();
     let mut per_blob: Vec<Vec<Hypothesis>> = vec![Vec::new(); scene.blobs.len()];
     let stable_cos = params.stable_pose_tolerance.cos();
@@ -394,6 +422,9 @@ pub fn locate(
             let mut found: Vec<Detection> = Vec::new();
             let mut rejected = [0usize; 6];
             let best_votes = cl.first().map_or(0.0, |c| c.votes);
+            if stop() {
+                return (found, rejected);
+            }
             for c in cl {
                 if c.votes < MIN_RELATIVE_VOTES * best_votes {
                     break;
@@ -419,6 +450,9 @@ pub fn locate(
     }
     stats.refined =
         stats.rejected.iter().sum::<usize>() + refined.iter().map(|r| r.0.len()).sum::<usize>();
+    if stop() {
+        return None;
+    }
     let mut all: Vec<Detection> = refined.into_iter().flat_map(|r| r.0).collect();
     all.sort_by(|a, b| b.score.total_cmp(&a.score));
     let mut detections: Vec<Detection> = Vec::new();
@@ -436,12 +470,12 @@ pub fn locate(
         }
         detections.push(det);
     }
-    Estimate {
+    Some(Estimate {
         detections,
         estimate_ms,
         refine_ms: ms(t1),
         stats,
-    }
+    })
 }
 
 fn ms(t: Instant) -> f64 {

@@ -630,3 +630,23 @@ fn a_prior_in_another_stable_pose_finds_nothing() {
         est.stats
     );
 }
+
+/// A search told to stop gives up with `None` at its next check; one never
+/// told finds the cap.
+#[test]
+fn a_stopped_search_gives_up() {
+    let truth = pose(0.0, 0.02, 120.0);
+    let pts = scene_with(&[(cap_mesh(), truth)]);
+    let params = LocateParams::default();
+    let eye = Point3::from(EYE);
+    assert!(locate_until(model(), &pts, eye, &Prior::NONE, &params, &|| true).is_none());
+    // Stopped after the scene is built: the voting never runs.
+    let asked = std::sync::atomic::AtomicUsize::new(0);
+    let stop = || asked.fetch_add(1, std::sync::atomic::Ordering::Relaxed) >= 1;
+    assert!(locate_until(model(), &pts, eye, &Prior::NONE, &params, &stop).is_none());
+    assert_eq!(asked.load(std::sync::atomic::Ordering::Relaxed), 2);
+    let full =
+        locate_until(model(), &pts, eye, &Prior::NONE, &params, &|| false).expect("not stopped");
+    let (errs, _) = score(&full, &[truth]);
+    assert!(errs[0] < 0.1, "{errs:?}");
+}

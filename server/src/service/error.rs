@@ -3,6 +3,7 @@
 use tonic::Status;
 
 use crate::engine::EngineError;
+use crate::mesh::MeshError;
 use crate::models::ModelRegistryError;
 use crate::store::StoreError;
 
@@ -13,8 +14,13 @@ impl From<EngineError> for Status {
             EngineError::UnknownObjectType(_) => Status::not_found(e.to_string()),
             EngineError::Poisoned => Status::internal(e.to_string()),
             EngineError::NoConstraints(_) => Status::failed_precondition(e.to_string()),
+            EngineError::Cancelled(_) => Status::cancelled(e.to_string()),
+            EngineError::Limit(_) => Status::resource_exhausted(e.to_string()),
             EngineError::Model(m) => match m {
                 ModelRegistryError::Unknown(_) => Status::not_found(m.to_string()),
+                ModelRegistryError::Mesh(MeshError::TooManyTriangles { .. }) => {
+                    Status::resource_exhausted(format!("locus.v1.RegisterModelRequest.mesh: {m}"))
+                }
                 ModelRegistryError::NoSource(_) => Status::failed_precondition(m.to_string()),
                 ModelRegistryError::Mesh(_) | ModelRegistryError::Model(_) => {
                     Status::invalid_argument(format!("locus.v1.RegisterModelRequest.mesh: {m}"))

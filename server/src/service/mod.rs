@@ -2,6 +2,7 @@
 //! reflection on one tonic server. Only this module knows tonic and the proto
 //! types; it validates, converts and calls the [`Engine`].
 
+pub mod admission;
 pub mod context;
 pub mod convert;
 mod error;
@@ -79,6 +80,7 @@ pub async fn serve_with_listeners(
         data_dir: config.data_dir.clone(),
         snapshot_every: config.snapshot_every,
         learner: LearnerConfig::default(),
+        limits: config.store_limits(),
     };
     let engine = tokio::task::spawn_blocking(move || Engine::open(&engine_config))
         .await
@@ -155,7 +157,9 @@ pub async fn serve_with_listeners(
         .max_decoding_message_size(limit)
         .max_encoding_message_size(limit);
     let perception = PerceptionServer::new(
-        PerceptionService::new(engine.clone(), config.max_points).with_metrics(metrics.clone()),
+        PerceptionService::new(engine.clone(), config.max_points)
+            .with_metrics(metrics.clone())
+            .with_admission(config.locate_slots(), config.locate_queue),
     )
     .max_decoding_message_size(limit)
     .max_encoding_message_size(limit);

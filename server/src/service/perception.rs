@@ -15,6 +15,7 @@ use crate::metrics::{LocateTimings, Metrics};
 use crate::models::{ModelInfo, ModelSource};
 use crate::perception::{LocateMode, LocatePath};
 
+use super::admission::{Admission, CancelOnDrop};
 use super::convert::{self, FieldViolation};
 
 const DEFAULT_MAX_INSTANCES: u32 = 16;
@@ -27,15 +28,29 @@ pub struct PerceptionService {
     engine: Arc<Engine>,
     max_points: usize,
     metrics: Option<Arc<Metrics>>,
+    /// Bounds the Locate and Segment calls running and queued.
+    admission: Arc<Admission>,
 }
 
 impl PerceptionService {
+    /// A service admitting one heavy call per core and 16 more queued; see
+    /// [`PerceptionService::with_admission`].
     pub fn new(engine: Arc<Engine>, max_points: usize) -> Self {
+        let cores = std::thread::available_parallelism().map_or(1, std::num::NonZero::get);
         Self {
             engine,
             max_points,
             metrics: None,
+            admission: Arc::new(Admission::new(cores, 16)),
         }
+    }
+
+    /// `slots` Locate/Segment calls at once, `queue` more waiting, the rest
+    /// refused with RESOURCE_EXHAUSTED.
+    #[must_use]
+    pub fn with_admission(mut self, slots: usize, queue: usize) -> Self {
+        self.admission = Arc::new(Admission::new(slots, queue));
+        self
     }
 
     /// Records every Locate's timings and crop ratio in `metrics`.
@@ -233,8 +248,10 @@ impl Perception for PerceptionService {
             convert::pose(&request.sensor_pose, &format!("{parent}.sensor_pose"))?;
         let engine = self.engine.clone();
         let max_points = self.max_points;
+        let permit = self.admission.enter("Segment").await?;
         let response =
             tokio::task::spawn_blocking(move || -> Result<pb::SegmentResponse, Status> {
+                let _slot = permit;
                 let cloud = cloud_view(&request.cloud, parent, max_points)?;
                 let started = std::time::Instant::now();
                 let s = engine.segment(&object_type, &cloud, &world_from_sensor)?;
@@ -310,8 +327,13 @@ impl Perception for PerceptionService {
         let engine = self.engine.clone();
         let max_points = self.max_points;
         let metrics = self.metrics.clone();
+        let permit = self.admission.enter("Locate").await?;
+        // Dropped with this future when the client goes away or its deadline
+        // passes (tonic honours grpc-timeout): the search then stops.
+        let (guard, cancel) = CancelOnDrop::new();
         let response =
             tokio::task::spawn_blocking(move || -> Result<pb::LocateResponse, Status> {
+                let _slot = permit;
                 let cloud = cloud_view(&request.cloud, parent, max_points)?;
                 let o = engine.locate(
                     &object_type,
@@ -319,6 +341,7 @@ impl Perception for PerceptionService {
                     &world_from_sensor,
                     mode,
                     max_instances as usize,
+                    &|| cancel.is_raised(),
                 )?;
                 record_span(object_type.as_str(), o.points_in, o.points_searched);
                 if let Some(metrics) = &metrics {
@@ -380,6 +403,7 @@ impl Perception for PerceptionService {
             })
             .await
             .map_err(join_error)??;
+        guard.finish();
         Ok(Response::new(response))
     }
 

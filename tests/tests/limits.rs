@@ -1,0 +1,190 @@
+//! Load limits: bounded Locate/Segment admission, client deadlines, and the
+//! store's bounds on models, object types and mesh size.
+
+use std::time::Duration;
+
+use locus_client::{ClientError, Event, LocusClient, pb, pose_from_isometry};
+use locus_server::config::Config;
+use locus_server::service::RunningServer;
+use locus_tests::connect;
+use nalgebra::{Isometry3, Vector3};
+use sim_harness::camera::{DepthFrame, RenderOptions, render};
+use sim_harness::cell::{CellLayout, paper_cell_scene};
+use sim_harness::rotorcap::rotorcap_mesh;
+use tonic::Code;
+
+fn frame() -> DepthFrame {
+    let layout = CellLayout::paper();
+    let (scene, _) = paper_cell_scene(3);
+    render(&scene, &layout.camera(), &RenderOptions::default())
+}
+
+fn locate_request(frame: &DepthFrame) -> pb::LocateRequest {
+    pb::LocateRequest {
+        object_type: "rotorcap".into(),
+        cloud: Some(pb::PointCloud {
+            data: frame.to_pointcloud2_bytes(),
+            point_step: 16,
+            width: frame.width,
+            height: frame.height,
+            frame_id: "camera".into(),
+        }),
+        sensor_pose: Some(pose_from_isometry(&frame.world_from_sensor)),
+        mode: pb::LocateMode::FullScene.into(),
+        max_instances: 16,
+    }
+}
+
+async fn register(client: &mut LocusClient, object_type: &str) -> Result<(), ClientError> {
+    client
+        .register_model(
+            object_type,
+            rotorcap_mesh().to_stl_bytes(),
+            pb::MeshFormat::Stl,
+            pb::LengthUnit::Metres,
+        )
+        .await
+        .map(drop)
+}
+
+fn code(e: ClientError) -> (Code, String) {
+    match e {
+        ClientError::Status(s) => (s.code(), s.message().to_owned()),
+        other => panic!("expected a status, got {other}"),
+    }
+}
+
+/// One slot and no queue: of several full-scene locates sent at once, the
+/// ones that find the slot busy are refused at once, the others served.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn locates_beyond_the_slots_and_queue_are_refused_at_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = RunningServer::start(Config {
+        max_concurrent_locates: 1,
+        locate_queue: 0,
+        ..Config::for_data_dir(dir.path())
+    })
+    .await
+    .unwrap();
+    let mut client = connect(&server.url()).await;
+    register(&mut client, "rotorcap").await.unwrap();
+    let frame = frame();
+    let calls = (0..6).map(|_| {
+        let url = server.url();
+        let request = locate_request(&frame);
+        async move {
+            let mut c = LocusClient::connect(url).await.unwrap();
+            c.locate(request).await
+        }
+    });
+    let results = futures::future::join_all(calls).await;
+    let served = results.iter().filter(|r| r.is_ok()).count();
+    let refused: Vec<String> = results
+        .into_iter()
+        .filter_map(Result::err)
+        .map(code)
+        .map(|(c, m)| {
+            assert_eq!(c, Code::ResourceExhausted, "{m}");
+            m
+        })
+        .collect();
+    assert!(served >= 1, "at least the first is served");
+    assert!(!refused.is_empty(), "six at once cannot all get one slot");
+    assert!(
+        refused[0].starts_with("Locate: all 1 slots are busy and 0 calls are queued"),
+        "{}",
+        refused[0]
+    );
+    // The slot is free again once the served ones are done.
+    assert!(client.locate(locate_request(&frame)).await.is_ok());
+    server.stop().await.unwrap();
+}
+
+/// A locate whose deadline passes is answered with DEADLINE_EXCEEDED (or
+/// CANCELLED) and its slot comes back, so the next call is served.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_locate_past_its_deadline_is_cut_short() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = RunningServer::start(Config {
+        max_concurrent_locates: 1,
+        locate_queue: 4,
+        ..Config::for_data_dir(dir.path())
+    })
+    .await
+    .unwrap();
+    let mut client = connect(&server.url()).await;
+    register(&mut client, "rotorcap").await.unwrap();
+    let frame = frame();
+    let mut request = tonic::Request::new(locate_request(&frame));
+    request.set_timeout(Duration::from_millis(5));
+    let e = client.perception().locate(request).await.unwrap_err();
+    assert!(
+        matches!(e.code(), Code::DeadlineExceeded | Code::Cancelled),
+        "{e:?}"
+    );
+    // Queued behind the stopped search, this one is served.
+    let response = client.locate(locate_request(&frame)).await.unwrap();
+    assert!(!response.detections.is_empty());
+    server.stop().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn models_object_types_and_mesh_size_are_bounded() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = RunningServer::start(Config {
+        max_models: 1,
+        max_object_types: 2,
+        ..Config::for_data_dir(dir.path())
+    })
+    .await
+    .unwrap();
+    let mut client = connect(&server.url()).await;
+    register(&mut client, "rotorcap").await.unwrap();
+    // The same type again replaces its model; a second type is refused.
+    register(&mut client, "rotorcap").await.unwrap();
+    let (c, m) = code(register(&mut client, "gear").await.unwrap_err());
+    assert_eq!(c, Code::ResourceExhausted, "{m}");
+    assert!(m.contains("--max-models"), "{m}");
+
+    // "rotorcap" is known (its model); one more type fits, a third does not.
+    let event = |t: &str| {
+        Event::new(
+            t,
+            Isometry3::new(Vector3::new(0.1, 0.2, 0.8), Vector3::zeros()),
+            pb::Action::Pick,
+        )
+    };
+    client.record_event(&event("rotorcap")).await.unwrap();
+    client.record_event(&event("bracket")).await.unwrap();
+    let (c, m) = code(client.record_event(&event("flange")).await.unwrap_err());
+    assert_eq!(c, Code::ResourceExhausted, "{m}");
+    assert!(m.contains("--max-object-types"), "{m}");
+    let (c, _) = code(
+        client
+            .record_events(vec![event("washer")])
+            .await
+            .unwrap_err(),
+    );
+    assert_eq!(c, Code::ResourceExhausted);
+    let stored = client.list_all_events(None).await.unwrap();
+    assert_eq!(stored.len(), 2, "nothing of a refused type is stored");
+    server.stop().await.unwrap();
+
+    // A mesh over --max-mesh-triangles.
+    let dir = tempfile::tempdir().unwrap();
+    let server = RunningServer::start(Config {
+        max_mesh_triangles: 100,
+        ..Config::for_data_dir(dir.path())
+    })
+    .await
+    .unwrap();
+    let mut client = connect(&server.url()).await;
+    let (c, m) = code(register(&mut client, "rotorcap").await.unwrap_err());
+    assert_eq!(c, Code::ResourceExhausted, "{m}");
+    assert!(
+        m.starts_with("locus.v1.RegisterModelRequest.mesh") && m.contains("100"),
+        "{m}"
+    );
+    assert!(client.list_models().await.unwrap().is_empty());
+    server.stop().await.unwrap();
+}
