@@ -135,6 +135,82 @@ impl IntoStatus for locus_client::ClientError {
     }
 }
 
+/// A RecordEventRequest whose event's object_type (field 1 of field 1) is
+/// the bytes ff fe, which no UTF-8 decoder accepts.
+fn non_utf8_record() -> Vec<u8> {
+    let object_type = [0x0a, 0x02, 0xff, 0xfe];
+    let mut out = vec![0x0a, object_type.len() as u8];
+    out.extend_from_slice(&object_type);
+    out
+}
+
+/// Sends `body` as the protobuf of one unary call, bypassing the generated
+/// client's encoding.
+async fn raw_unary(url: String, path: &'static str, body: Vec<u8>) -> Result<(), tonic::Status> {
+    let channel = tonic::transport::Endpoint::from_shared(url)
+        .map_err(|e| tonic::Status::unknown(e.to_string()))?
+        .connect()
+        .await
+        .map_err(|e| tonic::Status::unknown(e.to_string()))?;
+    let mut grpc = tonic::client::Grpc::new(channel);
+    grpc.ready()
+        .await
+        .map_err(|e| tonic::Status::unknown(e.to_string()))?;
+    grpc.unary(
+        tonic::Request::new(body),
+        http::uri::PathAndQuery::from_static(path),
+        RawCodec,
+    )
+    .await
+    .map(drop)
+}
+
+/// Bytes in, bytes out: the codec of [`raw_unary`].
+#[derive(Clone, Copy, Default)]
+struct RawCodec;
+
+impl tonic::codec::Codec for RawCodec {
+    type Encode = Vec<u8>;
+    type Decode = Vec<u8>;
+    type Encoder = RawCodec;
+    type Decoder = RawCodec;
+
+    fn encoder(&mut self) -> Self::Encoder {
+        RawCodec
+    }
+
+    fn decoder(&mut self) -> Self::Decoder {
+        RawCodec
+    }
+}
+
+impl tonic::codec::Encoder for RawCodec {
+    type Item = Vec<u8>;
+    type Error = tonic::Status;
+
+    fn encode(
+        &mut self,
+        item: Vec<u8>,
+        dst: &mut tonic::codec::EncodeBuf<'_>,
+    ) -> Result<(), tonic::Status> {
+        bytes::BufMut::put_slice(dst, &item);
+        Ok(())
+    }
+}
+
+impl tonic::codec::Decoder for RawCodec {
+    type Item = Vec<u8>;
+    type Error = tonic::Status;
+
+    fn decode(
+        &mut self,
+        src: &mut tonic::codec::DecodeBuf<'_>,
+    ) -> Result<Option<Vec<u8>>, tonic::Status> {
+        let n = bytes::Buf::remaining(src);
+        Ok(Some(bytes::Buf::copy_to_bytes(src, n).to_vec()))
+    }
+}
+
 type Call = Pin<Box<dyn Future<Output = Result<(), tonic::Status>> + Send>>;
 
 /// What the server stores, as seen through its API.
@@ -499,6 +575,22 @@ async fn every_kind_of_bad_input_gets_its_status_and_changes_nothing() {
             sensor_pose: Some(pose_from_isometry(&Isometry3::identity())),
             return_points: false,
         })
+    );
+
+    // A string field that is not UTF-8 cannot be decoded at all: gRPC's
+    // status code rules make that INTERNAL, with tonic's message.
+    case!(
+        "non-UTF-8 object type",
+        Code::Internal,
+        "failed to decode Protobuf message",
+        |c| {
+            drop(c);
+            raw_unary(
+                url.clone(),
+                "/locus.v1.Context/RecordEvent",
+                non_utf8_record(),
+            )
+        }
     );
 
     let total = cases.len();
