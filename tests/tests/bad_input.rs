@@ -293,6 +293,7 @@ async fn every_kind_of_bad_input_gets_its_status_and_changes_nothing() {
         ($name:expr, $code:expr, $prefix:expr, |$c:ident| $body:expr) => {{
             let url = url.clone();
             let call: Call = Box::pin(async move {
+                #[allow(unused_mut)]
                 let mut $c = LocusClient::connect(url).await.unwrap();
                 $body.await.map(|_| ()).map_err(IntoStatus::into_status)
             });
