@@ -9,7 +9,10 @@ use std::time::{Duration, SystemTime};
 use locus_proto::v1::context_client::ContextClient;
 use locus_proto::v1::perception_client::PerceptionClient;
 use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
-use tonic::transport::{Channel, Endpoint};
+use tonic::metadata::{Ascii, MetadataValue};
+use tonic::service::Interceptor;
+use tonic::service::interceptor::InterceptedService;
+use tonic::transport::{Certificate, Channel, ClientTlsConfig, Endpoint, Identity};
 use tonic_health::pb::health_check_response::ServingStatus;
 use tonic_health::pb::health_client::HealthClient;
 
@@ -18,6 +21,8 @@ pub use locus_proto::v1 as pb;
 /// Why a client call failed.
 #[derive(Debug, thiserror::Error)]
 pub enum ClientError {
+    #[error("invalid client options: {0}")]
+    Options(String),
     #[error("invalid server address {url}: {reason}")]
     Address { url: String, reason: String },
     #[error("cannot connect to {url}: {source}")]
@@ -147,50 +152,182 @@ impl Event {
 /// connection.
 #[derive(Clone, Debug)]
 pub struct LocusClient {
-    context: ContextClient<Channel>,
-    perception: PerceptionClient<Channel>,
-    health: HealthClient<Channel>,
+    context: ContextClient<Transport>,
+    perception: PerceptionClient<Transport>,
+    health: HealthClient<Transport>,
+}
+
+/// The channel under the generated stubs: adds the bearer token, if any.
+pub type Transport = InterceptedService<Channel, BearerToken>;
+
+/// Adds `authorization: Bearer <token>` to every call; does nothing without
+/// a token.
+#[derive(Clone, Debug, Default)]
+pub struct BearerToken(Option<MetadataValue<Ascii>>);
+
+impl BearerToken {
+    /// `None`: no header. Fails on a token that cannot go in a header.
+    pub fn new(token: Option<&str>) -> Result<Self> {
+        token
+            .map(|t| {
+                let mut value: MetadataValue<Ascii> =
+                    format!("Bearer {}", t.trim()).parse().map_err(|_| {
+                        ClientError::Options("the token holds characters a header cannot".into())
+                    })?;
+                value.set_sensitive(true);
+                Ok(value)
+            })
+            .transpose()
+            .map(Self)
+    }
+}
+
+impl Interceptor for BearerToken {
+    fn call(
+        &mut self,
+        mut request: tonic::Request<()>,
+    ) -> Result<tonic::Request<()>, tonic::Status> {
+        if let Some(value) = &self.0 {
+            request
+                .metadata_mut()
+                .insert("authorization", value.clone());
+        }
+        Ok(request)
+    }
+}
+
+/// How to reach a server that wants TLS or a token; the default is plain
+/// `http://` without a token, like [`LocusClient::connect`].
+#[derive(Clone, Debug, Default)]
+pub struct ClientOptions {
+    /// Sent as `authorization: Bearer <token>` on every call.
+    pub token: Option<String>,
+    /// PEM of the CA that signed the server's certificate (`https://` URLs).
+    pub ca_certificate: Option<Vec<u8>>,
+    /// PEM certificate chain and key presented to a server that requires
+    /// client certificates (mutual TLS).
+    pub identity: Option<(Vec<u8>, Vec<u8>)>,
+    /// The name to verify the server certificate against, when it differs
+    /// from the URL's host.
+    pub domain_name: Option<String>,
+}
+
+impl ClientOptions {
+    /// Options from the CLI's flags: a token and the paths of PEM files.
+    pub fn from_files(
+        token: Option<String>,
+        ca: Option<&std::path::Path>,
+        cert: Option<&std::path::Path>,
+        key: Option<&std::path::Path>,
+    ) -> Result<Self> {
+        let read = |what: &str, p: &std::path::Path| {
+            std::fs::read(p).map_err(|e| {
+                ClientError::Options(format!("cannot read {what} {}: {e}", p.display()))
+            })
+        };
+        let identity = match (cert, key) {
+            (Some(c), Some(k)) => Some((read("--cert", c)?, read("--key", k)?)),
+            (None, None) => None,
+            _ => {
+                return Err(ClientError::Options("--cert and --key go together".into()));
+            }
+        };
+        Ok(Self {
+            token: token.filter(|t| !t.trim().is_empty()),
+            ca_certificate: ca.map(|p| read("--ca", p)).transpose()?,
+            identity,
+            domain_name: None,
+        })
+    }
+
+    fn wants_tls(&self) -> bool {
+        self.ca_certificate.is_some() || self.identity.is_some() || self.domain_name.is_some()
+    }
+
+    /// The rustls settings for an `https://` URL. Without `ca_certificate`
+    /// no server is trusted (this build has no system roots).
+    fn tls(&self) -> ClientTlsConfig {
+        let mut tls = ClientTlsConfig::new();
+        if let Some(ca) = &self.ca_certificate {
+            tls = tls.ca_certificate(Certificate::from_pem(ca));
+        }
+        if let Some((cert, key)) = &self.identity {
+            tls = tls.identity(Identity::from_pem(cert, key));
+        }
+        if let Some(name) = &self.domain_name {
+            tls = tls.domain_name(name.clone());
+        }
+        tls
+    }
 }
 
 impl LocusClient {
     /// Connects to `url`, e.g. `http://127.0.0.1:50051`.
     pub async fn connect(url: impl Into<String>) -> Result<Self> {
+        Self::connect_with(url, &ClientOptions::default()).await
+    }
+
+    /// Connects to `url` with a token and/or TLS, e.g.
+    /// `https://locus.cell3:50051` with the CA that signed its certificate.
+    pub async fn connect_with(url: impl Into<String>, options: &ClientOptions) -> Result<Self> {
         let url = url.into();
-        let endpoint = Endpoint::from_shared(url.clone())
+        let mut endpoint = Endpoint::from_shared(url.clone())
             .map_err(|e| ClientError::Address {
                 url: url.clone(),
                 reason: e.to_string(),
             })?
             .tcp_nodelay(true)
             .connect_timeout(Duration::from_secs(5));
+        if url.starts_with("https://") {
+            endpoint =
+                endpoint
+                    .tls_config(options.tls())
+                    .map_err(|source| ClientError::Connect {
+                        url: url.clone(),
+                        source,
+                    })?;
+        } else if options.wants_tls() {
+            return Err(ClientError::Address {
+                url,
+                reason: "TLS options (a CA or a client certificate) need an https:// URL".into(),
+            });
+        }
+        let token = BearerToken::new(options.token.as_deref())?;
         let channel = endpoint
             .connect()
             .await
             .map_err(|source| ClientError::Connect { url, source })?;
-        Ok(Self::from_channel(channel))
+        Ok(Self::from_intercepted(channel, token))
     }
 
     /// Uses an existing channel.
     #[must_use]
     pub fn from_channel(channel: Channel) -> Self {
+        Self::from_intercepted(channel, BearerToken::default())
+    }
+
+    /// Uses an existing channel, sending `token` on every call.
+    #[must_use]
+    pub fn from_intercepted(channel: Channel, token: BearerToken) -> Self {
+        let transport = InterceptedService::new(channel, token);
         Self {
-            context: ContextClient::new(channel.clone())
+            context: ContextClient::new(transport.clone())
                 .max_decoding_message_size(MAX_MESSAGE_BYTES)
                 .max_encoding_message_size(MAX_MESSAGE_BYTES),
-            perception: PerceptionClient::new(channel.clone())
+            perception: PerceptionClient::new(transport.clone())
                 .max_decoding_message_size(MAX_MESSAGE_BYTES)
                 .max_encoding_message_size(MAX_MESSAGE_BYTES),
-            health: HealthClient::new(channel),
+            health: HealthClient::new(transport),
         }
     }
 
     /// The generated Context stub, for calls this wrapper does not cover.
-    pub fn context(&mut self) -> &mut ContextClient<Channel> {
+    pub fn context(&mut self) -> &mut ContextClient<Transport> {
         &mut self.context
     }
 
     /// The generated Perception stub.
-    pub fn perception(&mut self) -> &mut PerceptionClient<Channel> {
+    pub fn perception(&mut self) -> &mut PerceptionClient<Transport> {
         &mut self.perception
     }
 

@@ -4,7 +4,7 @@ use std::process::ExitCode;
 
 use anyhow::{Context as _, bail};
 use clap::{Parser, Subcommand, ValueEnum};
-use locus_client::{Event, LocusClient, pb};
+use locus_client::{ClientOptions, Event, LocusClient, pb};
 use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
 
 #[derive(Parser)]
@@ -22,6 +22,19 @@ struct Cli {
         default_value = "http://127.0.0.1:50051"
     )]
     server: String,
+    /// Bearer token sent with every call (a server with auth tokens needs
+    /// one for writes).
+    #[arg(long, global = true, env = "LOCUS_TOKEN", hide_env_values = true)]
+    token: Option<String>,
+    /// PEM of the CA that signed the server's certificate (an https:// --server).
+    #[arg(long, global = true, env = "LOCUS_CA")]
+    ca: Option<std::path::PathBuf>,
+    /// Client certificate (PEM) for a server that requires one (mutual TLS).
+    #[arg(long, global = true, env = "LOCUS_CERT")]
+    cert: Option<std::path::PathBuf>,
+    /// The private key of --cert (PEM).
+    #[arg(long, global = true, env = "LOCUS_KEY")]
+    key: Option<std::path::PathBuf>,
     /// Print JSON instead of a table.
     #[arg(long, global = true)]
     json: bool,
@@ -255,7 +268,13 @@ fn geometry(c: &pb::Constraint) -> String {
 }
 
 async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
-    let mut client = LocusClient::connect(cli.server.clone()).await?;
+    let options = ClientOptions::from_files(
+        cli.token.clone(),
+        cli.ca.as_deref(),
+        cli.cert.as_deref(),
+        cli.key.as_deref(),
+    )?;
+    let mut client = LocusClient::connect_with(cli.server.clone(), &options).await?;
     match cli.command {
         Command::Health => {
             let status = client.health().await?;

@@ -47,6 +47,10 @@ pub struct Config {
     /// e.g. 0.0.0.0:9090. Off when unset.
     #[arg(long, env = "LOCUS_METRICS_LISTEN")]
     pub metrics_listen: Option<SocketAddr>,
+
+    /// TLS, bearer tokens and reflection (see [`AccessConfig`]).
+    #[command(flatten)]
+    pub access: AccessConfig,
 }
 
 impl Config {
@@ -62,6 +66,7 @@ impl Config {
             max_points: 2_000_000,
             snapshot_every: 10_000,
             metrics_listen: None,
+            access: AccessConfig::default(),
         }
     }
 
@@ -78,6 +83,66 @@ impl Config {
         }
         if self.snapshot_every == 0 {
             return Err("--snapshot-every must be at least 1".into());
+        }
+        self.access.validate()?;
+        Ok(())
+    }
+}
+
+// --- access: TLS, bearer tokens, reflection (issue 7) ---------------------
+
+/// Who may talk to the server, and over what. Files are read at start by
+/// [`crate::access`]; this only holds and cross-checks the flags.
+#[derive(Clone, Debug, Default, clap::Args)]
+pub struct AccessConfig {
+    /// Serve gRPC over TLS with this certificate chain (PEM). Needs
+    /// --tls-key.
+    #[arg(long, env = "LOCUS_TLS_CERT")]
+    pub tls_cert: Option<PathBuf>,
+
+    /// The private key of --tls-cert (PEM).
+    #[arg(long, env = "LOCUS_TLS_KEY")]
+    pub tls_key: Option<PathBuf>,
+
+    /// Mutual TLS: require a client certificate signed by this CA (PEM).
+    /// Needs --tls-cert.
+    #[arg(long, env = "LOCUS_TLS_CLIENT_CA")]
+    pub tls_client_ca: Option<PathBuf>,
+
+    /// Bearer tokens, one a line (`#` comments and blank lines ignored).
+    /// When any token is configured, writes need one.
+    #[arg(long, env = "LOCUS_AUTH_TOKENS_FILE")]
+    pub auth_tokens_file: Option<PathBuf>,
+
+    /// Bearer tokens, comma-separated. Prefer the environment or
+    /// --auth-tokens-file: a command line is visible to `ps`.
+    #[arg(
+        long,
+        env = "LOCUS_AUTH_TOKENS",
+        value_delimiter = ',',
+        hide_env_values = true
+    )]
+    pub auth_tokens: Vec<String>,
+
+    /// Require a token for reads (and reflection) too; health stays open.
+    #[arg(long, env = "LOCUS_AUTH_READS")]
+    pub auth_reads: bool,
+
+    /// Do not serve gRPC reflection.
+    #[arg(long, env = "LOCUS_NO_REFLECTION")]
+    pub no_reflection: bool,
+}
+
+impl AccessConfig {
+    /// Checks the flags that only make sense together.
+    pub fn validate(&self) -> Result<(), String> {
+        match (&self.tls_cert, &self.tls_key) {
+            (Some(_), None) => return Err("--tls-cert needs --tls-key".into()),
+            (None, Some(_)) => return Err("--tls-key needs --tls-cert".into()),
+            _ => {}
+        }
+        if self.tls_client_ca.is_some() && self.tls_cert.is_none() {
+            return Err("--tls-client-ca needs --tls-cert and --tls-key".into());
         }
         Ok(())
     }

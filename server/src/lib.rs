@@ -5,6 +5,7 @@
 //! Data flows one way: event → store → learner → constraints; cloud → segment
 //! → locate → detections → outcome → event. Only [`service`] knows gRPC.
 
+pub mod access;
 pub mod app;
 pub mod blacklist;
 pub mod cloud;

@@ -17,6 +17,7 @@ use tokio::net::TcpListener;
 use tokio::sync::oneshot;
 use tokio_stream::wrappers::TcpListenerStream;
 
+use crate::access::{Access, AuthLayer, error_chain};
 use crate::config::Config;
 use crate::engine::{Engine, EngineConfig, EngineError};
 use crate::learner::LearnerConfig;
@@ -75,6 +76,21 @@ pub async fn serve_with_listeners(
     shutdown: impl Future<Output = ()> + Send,
 ) -> Result<(), ServeError> {
     config.validate().map_err(ServeError::Config)?;
+    let access = Access::load(&config.access).map_err(ServeError::Config)?;
+    let mut server = tonic::transport::Server::builder();
+    if let Some(tls) = access.tls.clone() {
+        server = server.tls_config(tls).map_err(|e| {
+            ServeError::Config(format!(
+                "TLS setup from --tls-cert/--tls-key{} failed: {}",
+                if access.client_ca {
+                    "/--tls-client-ca"
+                } else {
+                    ""
+                },
+                error_chain(&e)
+            ))
+        })?;
+    }
     let engine_config = EngineConfig {
         data_dir: config.data_dir.clone(),
         snapshot_every: config.snapshot_every,
@@ -109,8 +125,16 @@ pub async fn serve_with_listeners(
         store_bytes = engine.store_size(),
         max_message_bytes = config.max_message_bytes,
         max_points = config.max_points,
+        tls = access.tls.is_some(),
+        mtls = access.client_ca,
+        auth_tokens = access.policy.as_ref().map_or(0, |p| p.tokens.len()),
+        auth_reads = access.policy.as_ref().is_some_and(|p| p.auth_reads),
+        reflection = !config.access.no_reflection,
         "locus-server serving"
     );
+    for warning in access.warnings(addr) {
+        tracing::warn!(%addr, "{warning}");
+    }
 
     let (health_reporter, health_service) = tonic_health::server::health_reporter();
     health_reporter
@@ -120,16 +144,21 @@ pub async fn serve_with_listeners(
         .set_serving::<PerceptionServer<PerceptionService>>()
         .await;
 
-    let reflection_v1 = tonic_reflection::server::Builder::configure()
-        .register_encoded_file_descriptor_set(locus_proto::FILE_DESCRIPTOR_SET)
-        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
-        .build_v1()
-        .map_err(|e| ServeError::Reflection(e.to_string()))?;
-    let reflection_v1alpha = tonic_reflection::server::Builder::configure()
-        .register_encoded_file_descriptor_set(locus_proto::FILE_DESCRIPTOR_SET)
-        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
-        .build_v1alpha()
-        .map_err(|e| ServeError::Reflection(e.to_string()))?;
+    let (reflection_v1, reflection_v1alpha) = if config.access.no_reflection {
+        (None, None)
+    } else {
+        let v1 = tonic_reflection::server::Builder::configure()
+            .register_encoded_file_descriptor_set(locus_proto::FILE_DESCRIPTOR_SET)
+            .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+            .build_v1()
+            .map_err(|e| ServeError::Reflection(e.to_string()))?;
+        let v1alpha = tonic_reflection::server::Builder::configure()
+            .register_encoded_file_descriptor_set(locus_proto::FILE_DESCRIPTOR_SET)
+            .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+            .build_v1alpha()
+            .map_err(|e| ServeError::Reflection(e.to_string()))?;
+        (Some(v1), Some(v1alpha))
+    };
 
     let metrics = metrics_listener.as_ref().map(|_| {
         Arc::new(Metrics::new(&[
@@ -165,7 +194,9 @@ pub async fn serve_with_listeners(
         shutdown.await;
         token.cancel();
     };
-    let result = tonic::transport::Server::builder()
+    // Metrics outermost, so calls the auth layer refuses are counted (as
+    // UNAUTHENTICATED) like any other.
+    let result = server
         .tcp_nodelay(true)
         .trace_fn(|request| {
             tracing::info_span!(
@@ -177,9 +208,10 @@ pub async fn serve_with_listeners(
             )
         })
         .layer(RpcMetricsLayer::new(metrics))
+        .layer(AuthLayer::new(access.policy.clone()))
         .add_service(health_service)
-        .add_service(reflection_v1)
-        .add_service(reflection_v1alpha)
+        .add_optional_service(reflection_v1)
+        .add_optional_service(reflection_v1alpha)
         .add_service(context)
         .add_service(perception)
         .serve_with_incoming_shutdown(TcpListenerStream::new(listener), shutdown)
