@@ -503,3 +503,45 @@ async fn bad_access_files_are_configuration_errors() {
         "{message}"
     );
 }
+
+const SERVER: &str = env!("CARGO_BIN_EXE_locus-server-under-test");
+
+/// The flags as the binary parses them, and refused calls in the metrics.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_binary_takes_the_flags_and_counts_refused_calls() {
+    let dir = tempfile::tempdir().unwrap();
+    let pki = pki(dir.path());
+    let tokens = dir.path().join("tokens");
+    std::fs::write(&tokens, format!("{TOKEN}\n")).unwrap();
+    let path = |p: &Path| p.to_str().unwrap().to_owned();
+    let process = locus_tests::ServerProcess::start_with_args(
+        SERVER,
+        &dir.path().join("data"),
+        &[
+            "--tls-cert",
+            &path(&pki.cert),
+            "--tls-key",
+            &path(&pki.key),
+            "--auth-tokens-file",
+            &path(&tokens),
+            "--metrics-listen",
+            "127.0.0.1:0",
+        ],
+    );
+    let url = format!("https://localhost:{}", process.addr.port());
+    let mut anonymous = connect_with(&url, &trusting(&pki.ca_pem)).await;
+    let (c, m) = status(anonymous.record_event(&sample_event(4, 0)).await);
+    assert_eq!((c, m.as_str()), (Code::Unauthenticated, MISSING));
+    let mut options = trusting(&pki.ca_pem);
+    options.token = Some(TOKEN.into());
+    let mut robot = connect_with(&url, &options).await;
+    robot.record_event(&sample_event(4, 1)).await.unwrap();
+
+    let metrics = process.metrics_addr.expect("metrics address logged");
+    let (code, body) = locus_tests::http_get(metrics, "/metrics").await.unwrap();
+    assert_eq!(code, 200, "metrics stay plain HTTP");
+    let refused = r#"locus_rpc_requests_total{method="/locus.v1.Context/RecordEvent",code="UNAUTHENTICATED"} 1"#;
+    let stored = r#"locus_rpc_requests_total{method="/locus.v1.Context/RecordEvent",code="OK"} 1"#;
+    assert!(body.contains(refused) && body.contains(stored), "{body}");
+    assert!(process.terminate().success());
+}
