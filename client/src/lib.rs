@@ -198,7 +198,7 @@ impl Interceptor for BearerToken {
 
 /// How to reach a server that wants TLS or a token; the default is plain
 /// `http://` without a token, like [`LocusClient::connect`].
-#[derive(Clone, Debug, Default)]
+#[derive(Clone, Default)]
 pub struct ClientOptions {
     /// Sent as `authorization: Bearer <token>` on every call.
     pub token: Option<String>,
@@ -210,6 +210,18 @@ pub struct ClientOptions {
     /// The name to verify the server certificate against, when it differs
     /// from the URL's host.
     pub domain_name: Option<String>,
+}
+
+/// Never shows the token or the key.
+impl std::fmt::Debug for ClientOptions {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ClientOptions")
+            .field("token", &self.token.as_ref().map(|_| "redacted"))
+            .field("ca_certificate", &self.ca_certificate.is_some())
+            .field("identity", &self.identity.is_some())
+            .field("domain_name", &self.domain_name)
+            .finish()
+    }
 }
 
 impl ClientOptions {

@@ -458,6 +458,20 @@ mod tests {
     }
 
     #[test]
+    fn debug_never_shows_tokens() {
+        let config = AccessConfig {
+            auth_tokens: vec!["hunter2".into()],
+            ..AccessConfig::default()
+        };
+        let shown = format!("{config:?}");
+        assert!(
+            !shown.contains("hunter2") && shown.contains("1 redacted"),
+            "{shown}"
+        );
+        assert!(!format!("{:?}", Tokens::new(&["hunter2"])).contains("hunter2"));
+    }
+
+    #[test]
     fn warns_off_loopback() {
         let open = Access::default();
         let any: SocketAddr = "0.0.0.0:50051".parse().expect("addr");

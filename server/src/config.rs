@@ -93,7 +93,7 @@ impl Config {
 
 /// Who may talk to the server, and over what. Files are read at start by
 /// [`crate::access`]; this only holds and cross-checks the flags.
-#[derive(Clone, Debug, Default, clap::Args)]
+#[derive(Clone, Default, clap::Args)]
 pub struct AccessConfig {
     /// Serve gRPC over TLS with this certificate chain (PEM). Needs
     /// --tls-key.
@@ -131,6 +131,24 @@ pub struct AccessConfig {
     /// Do not serve gRPC reflection.
     #[arg(long, env = "LOCUS_NO_REFLECTION")]
     pub no_reflection: bool,
+}
+
+/// Shows how many tokens there are, never the tokens.
+impl std::fmt::Debug for AccessConfig {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("AccessConfig")
+            .field("tls_cert", &self.tls_cert)
+            .field("tls_key", &self.tls_key)
+            .field("tls_client_ca", &self.tls_client_ca)
+            .field("auth_tokens_file", &self.auth_tokens_file)
+            .field(
+                "auth_tokens",
+                &format_args!("[{} redacted]", self.auth_tokens.len()),
+            )
+            .field("auth_reads", &self.auth_reads)
+            .field("no_reflection", &self.no_reflection)
+            .finish()
+    }
 }
 
 impl AccessConfig {
