@@ -38,6 +38,9 @@ pub const WRITE_METHODS: &[&str] = &[
 /// Always open, so orchestrators can probe without a token.
 const HEALTH_PREFIX: &str = "/grpc.health.v1.Health/";
 
+/// How long a client may take over its TLS handshake.
+pub const TLS_HANDSHAKE_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(10);
+
 pub const MISSING_TOKEN: &str = "missing bearer token (authorization: Bearer …)";
 pub const INVALID_TOKEN: &str = "invalid token";
 
@@ -214,7 +217,11 @@ impl Access {
             (Some(cert), Some(key)) => {
                 let identity =
                     Identity::from_pem(read_pem("--tls-cert", cert)?, read_pem("--tls-key", key)?);
-                let mut tls = ServerTlsConfig::new().identity(identity);
+                // A client that stalls its handshake holds a task, not the
+                // listener; the timeout frees it.
+                let mut tls = ServerTlsConfig::new()
+                    .identity(identity)
+                    .timeout(TLS_HANDSHAKE_TIMEOUT);
                 if let Some(ca) = &config.tls_client_ca {
                     tls =
                         tls.client_ca_root(Certificate::from_pem(read_pem("--tls-client-ca", ca)?));
