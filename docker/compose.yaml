@@ -18,6 +18,9 @@ services:
       LOCUS_LOG_FORMAT: json
       # Prometheus metrics (GET /metrics); off unless set.
       LOCUS_METRICS_LISTEN: 0.0.0.0:9090
+      # On a shared network, require tokens for writes (the server warns
+      # loudly without them), e.g. a file of tokens mounted read-only:
+      # LOCUS_AUTH_TOKENS_FILE: /run/secrets/locus-tokens
     ports:
       # The cell controller's side: all interfaces by default. LOCUS_PUBLISH
       # picks the host side, e.g. LOCUS_PUBLISH=127.0.0.1:50051 for this host only.
