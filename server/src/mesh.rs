@@ -24,6 +24,14 @@ pub const MIN_EXTENT_M: f64 = 1e-3;
 /// A twice-area below this (m²) makes a triangle degenerate.
 const DEGENERATE_CROSS: f64 = 1e-14;
 
+/// Coordinates nearer zero than this (metres, after units) are read as zero.
+/// Far below f32 resolution at millimetre scale, so no shape changes; but
+/// triangle centres that differ only by subnormal amounts make parry3d's BVH
+/// build divide by their spread, overflow to infinity and index out of
+/// bounds (a panic in [`Mesh::to_trimesh`]). With every non-zero coordinate
+/// at least 1 nm, centres differ by zero or by more than 1e-17 m.
+const FLUSH_TO_ZERO_M: f64 = 1e-9;
+
 /// The file format of a mesh.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum MeshFormat {
@@ -163,7 +171,10 @@ fn finish(raw: RawMesh, scale: f64) -> Result<Mesh, MeshError> {
     let mut vertices = Vec::with_capacity(raw.vertices.len());
     let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
     for (i, v) in raw.vertices.iter().enumerate() {
-        let m = v.map(|c| c * scale);
+        let m = v.map(|c| {
+            let c = c * scale;
+            if c.abs() < FLUSH_TO_ZERO_M { 0.0 } else { c }
+        });
         for k in 0..3 {
             // Finite in f64 and in f32 after the conversion.
             if !m[k].is_finite() || !(m[k] as f32).is_finite() {

@@ -384,3 +384,35 @@ proptest::proptest! {
         let _ = parse(&bytes, MeshFormat::Detect, Units::Metres);
     }
 }
+
+/// Found by the `mesh` fuzz target: a cube whose triangle centres differ by
+/// subnormal amounts (one corner at (2.4e-38, 1.4e-43, 0)) parsed, and then
+/// parry3d's BVH build panicked with an index out of bounds.
+#[test]
+fn subnormal_coordinates_are_zero_and_the_trimesh_builds() {
+    let (o, h) = (0.0f32, 0.05f32);
+    let tiny = [f32::MIN_POSITIVE, f32::from_bits(100), 0.0];
+    let triangles = [
+        [[o, o, o], [h, o, o], [h, o, h]],
+        [tiny, [h, o, h], [o, o, h]],
+        [[o, o, o], [o, o, h], [o, h, h]],
+        [[o, o, o], [o, h, h], [o, h, o]],
+        [[o, h, o], [o, h, h], [h, h, h]],
+        [[h, o, o], [h, h, o], [h, h, h]],
+    ];
+    let bytes = binary_stl(b"fuzz", triangles.len() as u32, &triangles);
+    let mesh = parse_m(&bytes, MeshFormat::Stl).expect("valid");
+    assert!(
+        mesh.vertices
+            .iter()
+            .flat_map(|v| v.iter())
+            .all(|&c| c == 0.0 || c.abs() >= 1e-9),
+        "{:?}",
+        mesh.vertices
+    );
+    mesh.to_trimesh().expect("parry3d takes it");
+    // Within the units too: 1e-7 mm is 1e-10 m.
+    let ascii = ascii_stl(&[[[1e-7, 0.0, 0.0], [50.0, 0.0, 0.0], [0.0, 50.0, 0.0]]]);
+    let mesh = parse(ascii.as_bytes(), MeshFormat::Stl, Units::Millimetres).expect("valid");
+    assert!(mesh.vertices.iter().any(|v| v == &Point3::origin()));
+}
