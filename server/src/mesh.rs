@@ -693,6 +693,13 @@ fn parse_ply(bytes: &[u8]) -> Result<RawMesh, MeshError> {
             pos: 0,
         },
     };
+    // Several vertex elements add up: check their total before reading any.
+    check_vertex_count(
+        elements
+            .iter()
+            .filter(|e| e.name == "vertex")
+            .fold(0u64, |total, e| total.saturating_add(e.count)),
+    )?;
     let mut vertices: Vec<[f64; 3]> = Vec::new();
     let mut triangles: Vec<[u32; 3]> = Vec::new();
     let mut seen_vertex = false;

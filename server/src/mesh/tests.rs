@@ -416,3 +416,20 @@ fn subnormal_coordinates_are_zero_and_the_trimesh_builds() {
     let mesh = parse(ascii.as_bytes(), MeshFormat::Stl, Units::Millimetres).expect("valid");
     assert!(mesh.vertices.iter().any(|v| v == &Point3::origin()));
 }
+
+/// Found by review while writing the `mesh` fuzz target: each vertex
+/// element was checked against the limit alone, so two of them could hold
+/// twice `MAX_VERTICES`.
+#[test]
+fn several_vertex_elements_count_together() {
+    let ply = "ply\nformat binary_little_endian 1.0\nelement vertex 2000000\nproperty char x\n\
+               property char y\nproperty char z\nelement vertex 2000000\nproperty char x\n\
+               property char y\nproperty char z\nend_header\n";
+    assert_eq!(
+        parse_m(ply.as_bytes(), MeshFormat::Ply),
+        Err(MeshError::TooManyVertices {
+            count: 4_000_000,
+            limit: MAX_VERTICES
+        })
+    );
+}
