@@ -738,6 +738,11 @@ fn parse_ply(bytes: &[u8]) -> Result<RawMesh, MeshError> {
             }
             check_triangle_count(element.count)?;
         }
+        // A row with no property reads nothing: without this, `element foo
+        // 18446744073709551615` alone would spin for centuries.
+        if element.properties.is_empty() {
+            continue;
+        }
         for row in 0..element.count {
             let mut v = [0.0f64; 3];
             for (p, property) in element.properties.iter().enumerate() {

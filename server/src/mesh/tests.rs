@@ -433,3 +433,18 @@ fn several_vertex_elements_count_together() {
         })
     );
 }
+
+/// Found while looking into the `mesh` fuzz target's slow inputs: the rows
+/// of an element with no properties were counted one by one, reading
+/// nothing, so a huge count was a denial of service.
+#[test]
+fn an_element_without_properties_is_skipped_whatever_its_count() {
+    let ply = "ply\nformat ascii 1.0\nelement padding 18446744073709551615\n\
+               element vertex 3\nproperty float x\nproperty float y\nproperty float z\n\
+               element face 1\nproperty list uchar int vertex_indices\nend_header\n\
+               0 0 0\n0.1 0 0\n0 0.1 0\n3 0 1 2\n";
+    let started = std::time::Instant::now();
+    let mesh = parse_m(ply.as_bytes(), MeshFormat::Ply).expect("valid");
+    assert_eq!(mesh.triangles.len(), 1);
+    assert!(started.elapsed().as_secs() < 5);
+}
