@@ -205,12 +205,15 @@ pub(crate) fn is_finite3(p: [f32; 3]) -> bool {
     p[0].is_finite() && p[1].is_finite() && p[2].is_finite()
 }
 
-/// The finite points of a cloud in the world frame, contiguous, in cloud order.
+/// The points of a cloud that are finite in the world frame, contiguous, in
+/// cloud order.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct WorldCloud {
     /// World-frame points, metres.
     pub points: Vec<[f32; 3]>,
-    /// Records skipped because a coordinate was NaN or infinite.
+    /// Records skipped because a coordinate was NaN or infinite, in the
+    /// sensor frame or after the transform (a finite coordinate near
+    /// `f32::MAX` can overflow when rotated).
     pub non_finite: usize,
 }
 
@@ -223,9 +226,9 @@ impl WorldCloud {
 }
 
 /// Transforms every finite point of `cloud` into the world frame,
-/// p_world = world_from_sensor · p_sensor, skipping and counting non-finite
-/// records (the full-scene path). Parallel over chunks for large clouds; the
-/// output keeps cloud order.
+/// p_world = world_from_sensor · p_sensor, skipping and counting the records
+/// that are not finite before or after the transform (the full-scene path).
+/// Parallel over chunks for large clouds; the output keeps cloud order.
 #[must_use]
 pub fn to_world(cloud: &CloudView<'_>, world_from_sensor: &Isometry3<f64>) -> WorldCloud {
     let rigid = RigidF32::new(world_from_sensor);
@@ -234,8 +237,9 @@ pub fn to_world(cloud: &CloudView<'_>, world_from_sensor: &Isometry3<f64>) -> Wo
         let mut skipped = 0;
         for record in bytes.chunks_exact(step) {
             let p = read_xyz(record);
-            if is_finite3(p) {
-                out.push(rigid.apply(p));
+            let q = rigid.apply(p);
+            if is_finite3(p) && is_finite3(q) {
+                out.push(q);
             } else {
                 skipped += 1;
             }
@@ -382,6 +386,22 @@ mod tests {
                 );
             }
         }
+    }
+
+    /// Found by the `cloud` fuzz target: a finite record near `f32::MAX`,
+    /// rotated, overflowed to infinity and was returned as a world point.
+    #[test]
+    fn points_that_overflow_in_the_transform_are_skipped_and_counted() {
+        let big = f32::MAX;
+        let pts = [[big, big, 0.0], [big, 0.0, 0.0], [0.5, 0.25, 1.0]];
+        let data = encode(&pts, 12);
+        let view = CloudView::try_new(&data, 12, 0, 0, 10).expect("valid");
+        // 45° about z: (big, big) goes to (0, √2·big), beyond f32.
+        let world_from_sensor = Isometry3::rotation(Vector3::z() * std::f64::consts::FRAC_PI_4);
+        let world = to_world(&view, &world_from_sensor);
+        assert_eq!(world.non_finite, 1);
+        assert_eq!(world.points.len(), 2);
+        assert!(world.as_flat().iter().all(|c| c.is_finite()), "{world:?}");
     }
 
     #[test]
