@@ -384,3 +384,67 @@ proptest::proptest! {
         let _ = parse(&bytes, MeshFormat::Detect, Units::Metres);
     }
 }
+
+/// Found by the `mesh` fuzz target: a cube whose triangle centres differ by
+/// subnormal amounts (one corner at (2.4e-38, 1.4e-43, 0)) parsed, and then
+/// parry3d's BVH build panicked with an index out of bounds.
+#[test]
+fn subnormal_coordinates_are_zero_and_the_trimesh_builds() {
+    let (o, h) = (0.0f32, 0.05f32);
+    let tiny = [f32::MIN_POSITIVE, f32::from_bits(100), 0.0];
+    let triangles = [
+        [[o, o, o], [h, o, o], [h, o, h]],
+        [tiny, [h, o, h], [o, o, h]],
+        [[o, o, o], [o, o, h], [o, h, h]],
+        [[o, o, o], [o, h, h], [o, h, o]],
+        [[o, h, o], [o, h, h], [h, h, h]],
+        [[h, o, o], [h, h, o], [h, h, h]],
+    ];
+    let bytes = binary_stl(b"fuzz", triangles.len() as u32, &triangles);
+    let mesh = parse_m(&bytes, MeshFormat::Stl).expect("valid");
+    assert!(
+        mesh.vertices
+            .iter()
+            .flat_map(|v| v.iter())
+            .all(|&c| c == 0.0 || c.abs() >= 1e-9),
+        "{:?}",
+        mesh.vertices
+    );
+    mesh.to_trimesh().expect("parry3d takes it");
+    // Within the units too: 1e-7 mm is 1e-10 m.
+    let ascii = ascii_stl(&[[[1e-7, 0.0, 0.0], [50.0, 0.0, 0.0], [0.0, 50.0, 0.0]]]);
+    let mesh = parse(ascii.as_bytes(), MeshFormat::Stl, Units::Millimetres).expect("valid");
+    assert!(mesh.vertices.iter().any(|v| v == &Point3::origin()));
+}
+
+/// Found by review while writing the `mesh` fuzz target: each vertex
+/// element was checked against the limit alone, so two of them could hold
+/// twice `MAX_VERTICES`.
+#[test]
+fn several_vertex_elements_count_together() {
+    let ply = "ply\nformat binary_little_endian 1.0\nelement vertex 2000000\nproperty char x\n\
+               property char y\nproperty char z\nelement vertex 2000000\nproperty char x\n\
+               property char y\nproperty char z\nend_header\n";
+    assert_eq!(
+        parse_m(ply.as_bytes(), MeshFormat::Ply),
+        Err(MeshError::TooManyVertices {
+            count: 4_000_000,
+            limit: MAX_VERTICES
+        })
+    );
+}
+
+/// Found while looking into the `mesh` fuzz target's slow inputs: the rows
+/// of an element with no properties were counted one by one, reading
+/// nothing, so a huge count was a denial of service.
+#[test]
+fn an_element_without_properties_is_skipped_whatever_its_count() {
+    let ply = "ply\nformat ascii 1.0\nelement padding 18446744073709551615\n\
+               element vertex 3\nproperty float x\nproperty float y\nproperty float z\n\
+               element face 1\nproperty list uchar int vertex_indices\nend_header\n\
+               0 0 0\n0.1 0 0\n0 0.1 0\n3 0 1 2\n";
+    let started = std::time::Instant::now();
+    let mesh = parse_m(ply.as_bytes(), MeshFormat::Ply).expect("valid");
+    assert_eq!(mesh.triangles.len(), 1);
+    assert!(started.elapsed().as_secs() < 5);
+}
