@@ -357,14 +357,15 @@ impl Engine {
         format: MeshFormat,
         units: Units,
     ) -> Result<ModelInfo, EngineError> {
-        let models = self.models.list();
         let max = self.limits.max_models;
-        if models.len() >= max && !models.iter().any(|m| m.object_type == object_type) {
-            return Err(EngineError::Limit(format!(
-                "the store holds {} models, the most --max-models allows ({max}); \
-                 ForgetObject one first",
-                models.len()
-            )));
+        if !self.models.contains(&object_type) {
+            let count = self.models.object_types().len();
+            if count >= max {
+                return Err(EngineError::Limit(format!(
+                    "the store holds {count} models, the most --max-models allows ({max}); \
+                     ForgetObject one first"
+                )));
+            }
         }
         self.check_object_types([&object_type])?;
         Ok(self.models.register(
@@ -384,29 +385,33 @@ impl Engine {
         types: impl IntoIterator<Item = &'a ObjectType>,
     ) -> Result<(), EngineError> {
         let learner = self.learner()?;
-        let models = self.models.list();
-        let known = |t: &ObjectType| learner.knows(t) || models.iter().any(|m| &m.object_type == t);
         let mut new: Vec<&ObjectType> = Vec::new();
         for t in types {
-            if !known(t) && !new.contains(&t) {
+            if !learner.knows(t) && !self.models.contains(t) && !new.contains(&t) {
                 new.push(t);
             }
         }
+        // Every type known: the usual case, one lookup per event.
+        let Some(first) = new.first() else {
+            return Ok(());
+        };
         let count = learner.object_type_count()
-            + models
+            + self
+                .models
+                .object_types()
                 .iter()
-                .filter(|m| !learner.knows(&m.object_type))
+                .filter(|t| !learner.knows(t))
                 .count();
         let max = self.limits.max_object_types;
-        match new.first() {
-            Some(first) if count + new.len() > max => Err(EngineError::Limit(format!(
+        if count + new.len() > max {
+            return Err(EngineError::Limit(format!(
                 "object type {:?} would be type {} of a store limited to {max} \
                  (--max-object-types); ForgetObject unused types first",
                 first.as_str(),
                 count + 1
-            ))),
-            _ => Ok(()),
+            )));
         }
+        Ok(())
     }
 
     /// The mesh a model was registered from (ExportModel).

@@ -215,6 +215,23 @@ impl ModelRegistry {
             .ok_or_else(|| ModelRegistryError::NoSource(object_type.as_str().to_owned()))
     }
 
+    /// Whether the object type has a model.
+    #[must_use]
+    pub fn contains(&self, object_type: &ObjectType) -> bool {
+        self.models
+            .read()
+            .is_ok_and(|m| m.contains_key(object_type))
+    }
+
+    /// The object types that have a model, in order.
+    #[must_use]
+    pub fn object_types(&self) -> Vec<ObjectType> {
+        self.models
+            .read()
+            .map(|m| m.keys().cloned().collect())
+            .unwrap_or_default()
+    }
+
     #[must_use]
     pub fn list(&self) -> Vec<ModelInfo> {
         self.models

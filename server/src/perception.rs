@@ -293,30 +293,7 @@ mod tests {
 
     /// A 60 × 60 × 40 mm box whose origin is at its centre.
     fn box_model() -> PreparedModel {
-        let (x, y, z) = (0.03f32, 0.03, 0.02);
-        let v: Vec<Point3<f32>> = (0..8)
-            .map(|i| {
-                Point3::new(
-                    if i & 1 == 0 { -x } else { x },
-                    if i & 2 == 0 { -y } else { y },
-                    if i & 4 == 0 { -z } else { z },
-                )
-            })
-            .collect();
-        let t = vec![
-            [4, 5, 7],
-            [4, 7, 6],
-            [0, 2, 3],
-            [0, 3, 1],
-            [0, 1, 5],
-            [0, 5, 4],
-            [2, 6, 7],
-            [2, 7, 3],
-            [0, 4, 6],
-            [0, 6, 2],
-            [1, 3, 7],
-            [1, 7, 5],
-        ];
+        let (v, t) = crate::locate::tests::box_mesh([-0.03, -0.03, -0.02], [0.03, 0.03, 0.02]);
         PreparedModel::prepare(&v, &t, &ModelParams::default()).expect("a box prepares")
     }
 

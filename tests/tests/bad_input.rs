@@ -16,29 +16,7 @@ use tonic::Code;
 
 /// A closed binary STL cube of edge 40 mm, in metres.
 fn cube_stl() -> Vec<u8> {
-    let h = 0.02f32;
-    let v = |i: u32| {
-        [
-            if i & 1 == 0 { -h } else { h },
-            if i & 2 == 0 { -h } else { h },
-            if i & 4 == 0 { -h } else { h },
-        ]
-    };
-    let faces: [[u32; 3]; 12] = [
-        [4, 5, 7],
-        [4, 7, 6],
-        [0, 2, 3],
-        [0, 3, 1],
-        [0, 1, 5],
-        [0, 5, 4],
-        [2, 6, 7],
-        [2, 7, 3],
-        [0, 4, 6],
-        [0, 6, 2],
-        [1, 3, 7],
-        [1, 7, 5],
-    ];
-    binary_stl(&faces.map(|f| f.map(v)), faces.len() as u32)
+    sim_harness::mesh::box_mesh(Vector3::new(0.02, 0.02, 0.02)).to_stl_bytes()
 }
 
 /// A binary STL of `triangles` whose header claims `count` of them.

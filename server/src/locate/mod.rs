@@ -49,7 +49,7 @@ mod verify;
 mod yaw;
 
 #[cfg(test)]
-mod tests;
+pub(crate) mod tests;
 
 use std::time::Instant;
 

@@ -99,14 +99,14 @@ fn plain_cylinder_mesh() -> Mesh {
     )
 }
 
-fn table_mesh() -> Mesh {
-    let (x0, x1, y0, y1, z0, z1) = (-0.4f32, 0.4, -0.3, 0.3, -0.02, 0.0);
+/// An axis-aligned box from `lo` to `hi`, outward triangles.
+pub(crate) fn box_mesh(lo: [f32; 3], hi: [f32; 3]) -> Mesh {
     let v: Vec<Point3<f32>> = (0..8)
         .map(|i| {
             Point3::new(
-                if i & 1 == 0 { x0 } else { x1 },
-                if i & 2 == 0 { y0 } else { y1 },
-                if i & 4 == 0 { z0 } else { z1 },
+                if i & 1 == 0 { lo[0] } else { hi[0] },
+                if i & 2 == 0 { lo[1] } else { hi[1] },
+                if i & 4 == 0 { lo[2] } else { hi[2] },
             )
         })
         .collect();
@@ -125,6 +125,10 @@ fn table_mesh() -> Mesh {
         [1, 7, 5],
     ];
     (v, t)
+}
+
+fn table_mesh() -> Mesh {
+    box_mesh([-0.4, -0.3, -0.02], [0.4, 0.3, 0.0])
 }
 
 fn model() -> &'static PreparedModel {
