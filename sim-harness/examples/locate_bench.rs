@@ -155,28 +155,11 @@ fn main() -> anyhow::Result<()> {
     let mut totals = [(0usize, 0usize, 0usize, 0.0f64, 0.0f64, 0.0f64, 0.0f64); 3];
     for seed in 1..=seeds {
         let (scene, truth) = paper_cell_scene(seed);
-        let frame = render(
-            &scene,
-            &camera,
-            &RenderOptions {
-                seed,
-                ..RenderOptions::default()
-            },
-        );
-        let sensor_t = frame.world_from_sensor.translation.vector;
-        let sensor = Point3::new(sensor_t.x as f32, sensor_t.y as f32, sensor_t.z as f32);
-        let world: Vec<[f32; 3]> = frame
-            .world_points()
-            .iter()
-            .map(|p| [p.x as f32, p.y as f32, p.z as f32])
-            .collect();
-        let counts = frame.points_per_object();
-        let visible: Vec<Isometry3<f64>> = truth
-            .parts
-            .iter()
-            .filter(|(id, _)| counts.get(id).copied().unwrap_or(0) >= VISIBLE_POINTS)
-            .map(|(_, p)| *p)
-            .collect();
+        let View {
+            sensor,
+            world,
+            visible,
+        } = view(&scene, &camera, seed, &truth.parts);
         // The constraint crop: within 0.12 m of the belt's centre line, bounded
         // by the belt's length grown by the same radius.
         let (c, half) = (belt.top_centre, 0.5 * belt.length + CROP_RADIUS);
@@ -250,21 +233,11 @@ fn main() -> anyhow::Result<()> {
             let pose = layout.slot_pose(row, col, 0.7 * k as f64 + 0.2);
             truth.parts.push((scene.add_part(pose), pose));
         }
-        let frame = render(&scene, &camera, &RenderOptions::default());
-        let t = frame.world_from_sensor.translation.vector;
-        let sensor = Point3::new(t.x as f32, t.y as f32, t.z as f32);
-        let world: Vec<[f32; 3]> = frame
-            .world_points()
-            .iter()
-            .map(|p| [p.x as f32, p.y as f32, p.z as f32])
-            .collect();
-        let counts = frame.points_per_object();
-        let visible: Vec<Isometry3<f64>> = truth
-            .parts
-            .iter()
-            .filter(|(id, _)| counts.get(id).copied().unwrap_or(0) >= VISIBLE_POINTS)
-            .map(|(_, p)| *p)
-            .collect();
+        let View {
+            sensor,
+            world,
+            visible,
+        } = view(&scene, &camera, RenderOptions::default().seed, &truth.parts);
         let r = timed(&model, &world, sensor, &Prior::NONE, runs);
         let (found, worst, mean, fp, unobs, deg) = score(&model, &r.est, &visible);
         println!(
@@ -279,14 +252,7 @@ fn main() -> anyhow::Result<()> {
     }
     // The cell with no parts: every detection is a false positive.
     let (scene, _) = layout.static_scene();
-    let frame = render(&scene, &camera, &RenderOptions::default());
-    let t = frame.world_from_sensor.translation.vector;
-    let sensor = Point3::new(t.x as f32, t.y as f32, t.z as f32);
-    let world: Vec<[f32; 3]> = frame
-        .world_points()
-        .iter()
-        .map(|p| [p.x as f32, p.y as f32, p.z as f32])
-        .collect();
+    let View { sensor, world, .. } = view(&scene, &camera, RenderOptions::default().seed, &[]);
     let r = timed(&model, &world, sensor, &Prior::NONE, runs);
     println!(
         "| - | empty cell | {} | 0 / 0 | - | - | - | {} | - | {:.1} | {:.1} | {:.1} + {:.1} |",
@@ -319,6 +285,46 @@ fn main() -> anyhow::Result<()> {
         totals[0].5 / totals[2].5.max(1e-9)
     );
     Ok(())
+}
+
+/// A rendered cell as the estimator takes it.
+struct View {
+    sensor: Point3<f32>,
+    /// World-frame points, f32.
+    world: Vec<[f32; 3]>,
+    /// The poses of the `parts` seen with at least [`VISIBLE_POINTS`] points.
+    visible: Vec<Isometry3<f64>>,
+}
+
+fn view(
+    scene: &sim_harness::scene::Scene,
+    camera: &sim_harness::camera::Camera,
+    seed: u64,
+    parts: &[(sim_harness::scene::ObjectId, Isometry3<f64>)],
+) -> View {
+    let frame = render(
+        scene,
+        camera,
+        &RenderOptions {
+            seed,
+            ..RenderOptions::default()
+        },
+    );
+    let t = frame.world_from_sensor.translation.vector;
+    let counts = frame.points_per_object();
+    View {
+        sensor: Point3::new(t.x as f32, t.y as f32, t.z as f32),
+        world: frame
+            .world_points()
+            .iter()
+            .map(|p| [p.x as f32, p.y as f32, p.z as f32])
+            .collect(),
+        visible: parts
+            .iter()
+            .filter(|(id, _)| counts.get(id).copied().unwrap_or(0) >= VISIBLE_POINTS)
+            .map(|(_, p)| *p)
+            .collect(),
+    }
 }
 
 /// The structured prior of a belt learned from `parts`: the line along the
