@@ -152,6 +152,9 @@ fn main() -> anyhow::Result<()> {
         "| seed | path | points | found / visible | worst ADD / D | mean ADD / D | worst rot. err. (deg) | false pos. | yaw unobs. | wall ms (median) | cpu ms | estimate + refine ms |"
     );
     println!("|---|---|---|---|---|---|---|---|---|---|---|---|");
+    // LOCATE_BENCH_ONLY=<path> runs one path (for profiling); the
+    // belt-and-fixture and empty-cell scenes are full-scene runs.
+    let only = std::env::var("LOCATE_BENCH_ONLY").unwrap_or_default();
     let mut totals = [(0usize, 0usize, 0usize, 0.0f64, 0.0f64, 0.0f64, 0.0f64); 3];
     for seed in 1..=seeds {
         let (scene, truth) = paper_cell_scene(seed);
@@ -179,7 +182,6 @@ fn main() -> anyhow::Result<()> {
         // structured belt constraint through the parts' origins and their
         // stable pose (the axis that points up in every one of them).
         let prior = belt_prior(&model, &truth.parts, c, belt.length)?;
-        let only = std::env::var("LOCATE_BENCH_ONLY").unwrap_or_default();
         for (k, (name, pts, prior)) in [
             ("full", &world, &Prior::NONE),
             ("crop", &crop, &prior),
@@ -224,7 +226,7 @@ fn main() -> anyhow::Result<()> {
     }
     // Belt and fixture: the first seed's belt plus rotorcaps in five of the
     // fixture's slots (inside their collars), full scene.
-    {
+    if only.is_empty() || only == "full" {
         let (mut scene, mut truth) = paper_cell_scene(1);
         for (k, (row, col)) in [(0, 0), (0, 3), (1, 1), (2, 2), (2, 0)]
             .into_iter()
@@ -251,18 +253,20 @@ fn main() -> anyhow::Result<()> {
         );
     }
     // The cell with no parts: every detection is a false positive.
-    let (scene, _) = layout.static_scene();
-    let View { sensor, world, .. } = view(&scene, &camera, RenderOptions::default().seed, &[]);
-    let r = timed(&model, &world, sensor, &Prior::NONE, runs);
-    println!(
-        "| - | empty cell | {} | 0 / 0 | - | - | - | {} | - | {:.1} | {:.1} | {:.1} + {:.1} |",
-        world.len(),
-        r.est.detections.len(),
-        r.wall_ms,
-        r.cpu_ms,
-        r.est.estimate_ms,
-        r.est.refine_ms
-    );
+    if only.is_empty() || only == "full" {
+        let (scene, _) = layout.static_scene();
+        let View { sensor, world, .. } = view(&scene, &camera, RenderOptions::default().seed, &[]);
+        let r = timed(&model, &world, sensor, &Prior::NONE, runs);
+        println!(
+            "| - | empty cell | {} | 0 / 0 | - | - | - | {} | - | {:.1} | {:.1} | {:.1} + {:.1} |",
+            world.len(),
+            r.est.detections.len(),
+            r.wall_ms,
+            r.cpu_ms,
+            r.est.estimate_ms,
+            r.est.refine_ms
+        );
+    }
     let n = seeds.max(1) as f64;
     for (k, name) in ["full", "crop", "crop, no prior"].into_iter().enumerate() {
         let t = totals[k];
