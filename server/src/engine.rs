@@ -22,7 +22,7 @@ use crate::locate::Prior;
 use crate::mesh::{MeshFormat, Units};
 use crate::models::{ModelInfo, ModelRegistry, ModelRegistryError, ModelSource};
 use crate::perception::{self, LocateMode, LocateOutcome, Verdict};
-use crate::segment::{Segmentation, Segmenter};
+use crate::segment::{Segmentation, SegmenterCache};
 use crate::stable_pose::{StablePose, StablePoseId};
 use crate::store::writer::EventWriter;
 use crate::store::{EventPage, EventQuery, SledStore, Store, StoreError};
@@ -117,6 +117,8 @@ pub struct Engine {
     writer_thread: Mutex<Option<JoinHandle<()>>>,
     startup: StartupReport,
     limits: StoreLimits,
+    /// Each type's prepared segmenter, rebuilt when its regions change.
+    segmenters: SegmenterCache,
     /// Cancelled when the server starts shutting down, so long-lived streams
     /// (WatchConstraints) end and the graceful drain can finish.
     shutdown: tokio_util::sync::CancellationToken,
@@ -224,6 +226,7 @@ impl Engine {
             writer_thread: Mutex::new(Some(thread)),
             startup,
             limits: config.limits,
+            segmenters: SegmenterCache::default(),
             shutdown: tokio_util::sync::CancellationToken::new(),
         })
     }
@@ -340,6 +343,7 @@ impl Engine {
                 object_type.as_str().to_owned(),
             ));
         }
+        self.segmenters.forget(object_type);
         let removed = self.mutate_learner(|l| {
             let changes = l.forget(object_type);
             Ok((changes.len() as u32, changes))
@@ -443,7 +447,10 @@ impl Engine {
         if constraints.is_empty() {
             return Err(EngineError::NoConstraints(object_type.as_str().to_owned()));
         }
-        Ok(Segmenter::new(&constraints).segment(cloud, world_from_sensor))
+        Ok(self
+            .segmenters
+            .get(object_type, &constraints)
+            .segment(cloud, world_from_sensor))
     }
 
     /// Segment-and-locate: every instance of the object type in the cloud,
@@ -496,9 +503,11 @@ impl Engine {
                     perception::structured_prior(&model.prepared, constraint, s)
                 })
         };
+        let segmenter = self.segmenters.get(object_type, &constraints);
         Ok(perception::segment_and_locate(
             &model.prepared,
             &constraints,
+            &segmenter,
             cloud,
             world_from_sensor,
             mode,

@@ -206,7 +206,8 @@ fn suppress_duplicates(parts: &mut Vec<LocatedPart>, diameter: f64) {
 }
 
 /// Segment-and-locate on one cloud. `constraints` are the object type's
-/// active constraints; `prior` says what each one's crop is known to hold
+/// active constraints and `segmenter` is prepared from them (the engine
+/// keeps it between calls); `prior` says what each one's crop is known to hold
 /// ([`structured_prior`], or [`Prior::NONE`]); `filter` applies the
 /// stable-pose and blacklist rules to each detection, given the constraint
 /// whose crop it came from (`None` on the full scene). `stop` is asked
@@ -215,6 +216,7 @@ fn suppress_duplicates(parts: &mut Vec<LocatedPart>, diameter: f64) {
 pub fn segment_and_locate(
     model: &PreparedModel,
     constraints: &[Constraint],
+    segmenter: &Segmenter,
     cloud: &CloudView<'_>,
     world_from_sensor: &Isometry3<f64>,
     mode: LocateMode,
@@ -250,7 +252,7 @@ pub fn segment_and_locate(
     let use_crops = mode != LocateMode::FullScene && !constraints.is_empty();
     if use_crops {
         let t0 = Instant::now();
-        let segmentation = Segmenter::new(constraints).segment(cloud, world_from_sensor);
+        let segmentation = segmenter.segment(cloud, world_from_sensor);
         search.out.segment_ms = t0.elapsed().as_secs_f64() * 1e3;
         for region in &segmentation.regions {
             let constraint = constraints.iter().find(|c| c.id == region.constraint_id);

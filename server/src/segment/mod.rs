@@ -18,6 +18,7 @@
 //! checks it for every kind), for coordinates within tens of metres of the
 //! world origin (f32).
 
+mod cache;
 mod grid;
 mod region;
 
@@ -27,6 +28,7 @@ use rayon::prelude::*;
 use crate::cloud::{CloudView, POINTS_PER_CHUNK, RigidF32, read_xyz};
 use crate::constraints::{Constraint, ConstraintId, ConstraintKind};
 
+pub use cache::SegmenterCache;
 use grid::{ALL_IN, CellGrid, OUTSIDE};
 pub use region::MAX_FIXTURE_NODES;
 use region::RegionTest;
