@@ -157,7 +157,7 @@ pub struct LocateParams {
     /// Support-plane inlier distance and normal angle (radians).
     pub plane_distance: f32,
     pub plane_angle: f32,
-    /// Large planes removed by RANSAC (besides the hint).
+    /// Large planes removed by RANSAC when the prior names no support.
     pub max_planes: usize,
 }
 
@@ -264,13 +264,19 @@ pub fn locate_until(
 ) -> Option<Estimate> {
     let t0 = Instant::now();
     let d = model.diameter;
-    let expected_visible = (model.vote_pts.len() as f32 * 0.3).max(10.0);
     let sp = SceneParams {
         step: model.step,
         plane_dist: params.plane_distance,
         plane_cos: params.plane_angle.cos(),
         plane_min_patch: (std::f32::consts::FRAC_PI_2 * (d / model.step).powi(2)) as usize,
-        max_planes: params.max_planes,
+        // A prior that names the support leaves no plane to search for: the
+        // largest planes left in such a crop are the parts' own coplanar
+        // tops, which must stay.
+        max_planes: if prior.support.is_some() {
+            0
+        } else {
+            params.max_planes
+        },
         min_blob: (model.vote_pts.len() / 20).max(8),
         min_blob_spread: 0.1 * d,
     };
@@ -307,97 +313,12 @@ pub fn locate_until(
         });
     }
 
-    // Voting.
-    let t_vote = Instant::now();
-    let grid = CoarseGrid::new(&scene, d);
-    let blob_voxels: usize = scene.blobs.iter().map(Vec::len).sum();
-    let stride = if blob_voxels < params.dense_below_voxels {
-        2
-    } else if prior.stable.is_some() {
-        params.stable_reference_stride.max(1)
-    } else {
-        params.reference_stride.max(1)
-    };
-    let refs: Vec<u32> = scene
-        .blobs
-        .iter()
-        .flat_map(|b| b.iter().step_by(stride).copied())
-        .collect();
-    stats.reference_points = refs.len();
-    let model_frames: Vec<Isometry3<f32>> = model
-        .ref_pts
-        .iter()
-        .zip(&model.ref_nrm)
-        .map(|(p, n)| util::frame_to_x(&Point3::from(*p), &Vector3::from(*n)))
-        .collect();
-    let max_dist2 = d * d;
-    let peaks: Vec<([Peak; 3], usize, u32)> = refs
-        .par_iter()
-        .map_init(
-            || VoteScratch::new(&model.table, model.ref_pts.len()),
-            |scratch, &v| {
-                let v = v as usize;
-                let sref = SceneRef::new(scene.pts[v], scene.nrm[v]);
-                let mut ranges: [std::ops::Range<usize>; 27] = std::array::from_fn(|_| 0..0);
-                let k = grid.ranges(&scene.pts[v], &mut ranges);
-                let mut out = [Peak::default(); 3];
-                let n = ppf::vote(
-                    &model.table,
-                    &sref,
-                    &grid.pts,
-                    &grid.nrm,
-                    &grid.blob,
-                    scene.blob[v],
-                    &ranges[..k],
-                    max_dist2,
-                    params.pair_stride.max(1),
-                    0.9,
-                    scratch,
-                    &mut out,
-                );
-                (out, n, v as u32)
-            },
-        )
-        .collect();
-    stats.vote_ms = ms(t_vote);
-    if stop() {
-        return None;
-    }
-    let t_cluster = Instant::now();
-    let mut per_blob: Vec<Vec<Hypothesis>> = vec![Vec::new(); scene.blobs.len()];
-    let stable_cos = params.stable_pose_tolerance.cos();
-    for (out, n, v) in &peaks {
-        let v = *v as usize;
-        let t_s = util::frame_to_x(&Point3::from(scene.pts[v]), &Vector3::from(scene.nrm[v]));
-        let t_s_inv = t_s.inverse();
-        for pk in &out[..*n] {
-            let rx = Rotation3::from_axis_angle(&Vector3::x_axis(), pk.alpha);
-            let pose = t_s_inv
-                * Isometry3::from_parts(Translation3::identity(), rx.into())
-                * model_frames[pk.model_ref as usize];
-            if let Some(up) = &prior.stable
-                && (pose.rotation * up.axis_in_object).dot(&up.support_normal) < stable_cos
-            {
-                continue;
-            }
-            per_blob[scene.blob[v] as usize].push(Hypothesis {
-                pose,
-                votes: pk.votes,
-            });
-        }
-    }
-    stats.hypotheses = per_blob.iter().map(Vec::len).sum();
-    let clusters: Vec<Vec<Cluster>> = per_blob
-        .par_iter_mut()
-        .enumerate()
-        .map(|(b, hyps)| {
-            let instances = 1 + (scene.blobs[b].len() as f32 / expected_visible) as usize;
-            let keep = params.hypotheses_per_instance.max(1) * instances;
-            cluster::cluster(model, hyps, 0.1 * d, 15f32.to_radians(), keep)
-        })
-        .collect();
-    stats.clusters = clusters.iter().map(Vec::len).sum();
-    stats.cluster_ms = ms(t_cluster);
+    let (clusters, voted) = vote_and_cluster(model, &scene, prior, params, stop)?;
+    stats.reference_points = voted.reference_points;
+    stats.hypotheses = voted.hypotheses;
+    stats.clusters = voted.clusters;
+    stats.vote_ms = voted.vote_ms;
+    stats.cluster_ms = voted.cluster_ms;
     let estimate_ms = ms(t0);
 
     // Refinement and verification.
@@ -405,8 +326,15 @@ pub fn locate_until(
     let pixel_angle =
         model.fine_step / median_range(scene_points_world, &sensor_origin_world).max(1e-3);
     let depth = DepthMap::build(scene_points_world, sensor_origin_world, pixel_angle);
+    let c_obj = Point3::from(model.centroid);
+    let radius = model
+        .fine_pts
+        .iter()
+        .map(|p| (Point3::from(*p) - c_obj).norm())
+        .fold(0.0f32, f32::max);
     let ctx = Refiner {
         model,
+        radius,
         scene: &scene,
         depth: &depth,
         sensor: sensor_origin_world,
@@ -456,7 +384,6 @@ pub fn locate_until(
     let mut all: Vec<Detection> = refined.into_iter().flat_map(|r| r.0).collect();
     all.sort_by(|a, b| b.score.total_cmp(&a.score));
     let mut detections: Vec<Detection> = Vec::new();
-    let c_obj = Point3::from(model.centroid);
     for det in all {
         if detections.len() >= params.max_instances {
             break;
@@ -476,6 +403,119 @@ pub fn locate_until(
         refine_ms: ms(t1),
         stats,
     })
+}
+
+/// Counters of [`vote_and_cluster`] for [`LocateStats`].
+#[derive(Default)]
+struct Voted {
+    reference_points: usize,
+    hypotheses: usize,
+    clusters: usize,
+    vote_ms: f64,
+    cluster_ms: f64,
+}
+
+/// Point-pair-feature voting from every `stride`-th blob voxel, hypotheses
+/// outside the prior's stable pose dropped, then clusters per blob, best
+/// first. `None` once `stop()` says so.
+fn vote_and_cluster(
+    model: &PreparedModel,
+    scene: &Scene,
+    prior: &Prior,
+    params: &LocateParams,
+    stop: &(dyn Fn() -> bool + Sync),
+) -> Option<(Vec<Vec<Cluster>>, Voted)> {
+    let t_vote = Instant::now();
+    let d = model.diameter;
+    let expected_visible = (model.vote_pts.len() as f32 * 0.3).max(10.0);
+    let mut voted = Voted::default();
+    let grid = CoarseGrid::new(scene, d);
+    let blob_voxels: usize = scene.blobs.iter().map(Vec::len).sum();
+    let stride = if blob_voxels < params.dense_below_voxels {
+        2
+    } else if prior.stable.is_some() {
+        params.stable_reference_stride.max(1)
+    } else {
+        params.reference_stride.max(1)
+    };
+    let refs: Vec<u32> = scene
+        .blobs
+        .iter()
+        .flat_map(|b| b.iter().step_by(stride).copied())
+        .collect();
+    voted.reference_points = refs.len();
+    let model_frames: Vec<Isometry3<f32>> = model
+        .ref_pts
+        .iter()
+        .zip(&model.ref_nrm)
+        .map(|(p, n)| util::frame_to_x(&Point3::from(*p), &Vector3::from(*n)))
+        .collect();
+    let max_dist2 = d * d;
+    let peaks: Vec<([Peak; 3], usize, u32)> = refs
+        .par_iter()
+        .map(|&v| {
+            let v = v as usize;
+            let sref = SceneRef::new(scene.pts[v], scene.nrm[v]);
+            let mut ranges: [std::ops::Range<usize>; 27] = std::array::from_fn(|_| 0..0);
+            let k = grid.ranges(&scene.pts[v], scene.blob[v], &mut ranges);
+            let mut out = [Peak::default(); 3];
+            let n = VoteScratch::with(&model.table, model.ref_pts.len(), |scratch| {
+                ppf::vote(
+                    &model.table,
+                    &sref,
+                    &grid.pts,
+                    &grid.nrm,
+                    &ranges[..k],
+                    max_dist2,
+                    params.pair_stride.max(1),
+                    0.9,
+                    scratch,
+                    &mut out,
+                )
+            });
+            (out, n, v as u32)
+        })
+        .collect();
+    voted.vote_ms = ms(t_vote);
+    if stop() {
+        return None;
+    }
+    let t_cluster = Instant::now();
+    let mut per_blob: Vec<Vec<Hypothesis>> = vec![Vec::new(); scene.blobs.len()];
+    let stable_cos = params.stable_pose_tolerance.cos();
+    for (out, n, v) in &peaks {
+        let v = *v as usize;
+        let t_s = util::frame_to_x(&Point3::from(scene.pts[v]), &Vector3::from(scene.nrm[v]));
+        let t_s_inv = t_s.inverse();
+        for pk in &out[..*n] {
+            let rx = Rotation3::from_axis_angle(&Vector3::x_axis(), pk.alpha);
+            let pose = t_s_inv
+                * Isometry3::from_parts(Translation3::identity(), rx.into())
+                * model_frames[pk.model_ref as usize];
+            if let Some(up) = &prior.stable
+                && (pose.rotation * up.axis_in_object).dot(&up.support_normal) < stable_cos
+            {
+                continue;
+            }
+            per_blob[scene.blob[v] as usize].push(Hypothesis {
+                pose,
+                votes: pk.votes,
+            });
+        }
+    }
+    voted.hypotheses = per_blob.iter().map(Vec::len).sum();
+    let clusters: Vec<Vec<Cluster>> = per_blob
+        .par_iter_mut()
+        .enumerate()
+        .map(|(b, hyps)| {
+            let instances = 1 + (scene.blobs[b].len() as f32 / expected_visible) as usize;
+            let keep = params.hypotheses_per_instance.max(1) * instances;
+            cluster::cluster(model, hyps, 0.1 * d, 15f32.to_radians(), keep)
+        })
+        .collect();
+    voted.clusters = clusters.iter().map(Vec::len).sum();
+    voted.cluster_ms = ms(t_cluster);
+    Some((clusters, voted))
 }
 
 fn ms(t: Instant) -> f64 {
@@ -505,6 +545,8 @@ fn median_range(points: &[[f32; 3]], sensor: &Point3<f32>) -> f32 {
 
 struct Refiner<'a> {
     model: &'a PreparedModel,
+    /// The farthest fine point from the centroid.
+    radius: f32,
     scene: &'a Scene,
     depth: &'a DepthMap,
     sensor: Point3<f32>,
@@ -523,6 +565,10 @@ enum Reject {
     Flat,
 }
 
+/// How far beyond the model's sphere ICP may look (metres): the coarse
+/// rejection distance plus the pose's own drift.
+const ICP_MARGIN: f32 = 0.02;
+
 /// Clusters of a blob with fewer votes than this fraction of its best are
 /// not refined.
 const MIN_RELATIVE_VOTES: f32 = 0.25;
@@ -535,14 +581,22 @@ impl Refiner<'_> {
         let m = self.model;
         let cos45 = std::f32::consts::FRAC_1_SQRT_2;
         let mut pose = c.pose;
+        // ICP's correspondences lie within the model's sphere grown by the
+        // coarse rejection distance and what the pose may still move.
+        let reach = self.radius + ICP_MARGIN;
+        let centre = c.centre;
+        let grid = self.scene.local_grid(
+            &[centre.x - reach, centre.y - reach, centre.z - reach],
+            &[centre.x + reach, centre.y + reach, centre.z + reach],
+        );
         let coarse_stride = (m.fine_pts.len() / 700).max(1);
         let pairs = icp::refine(
             m,
-            self.scene,
+            &grid,
             &self.sensor,
             &mut pose,
             &[0.01, 0.005],
-            3,
+            2,
             coarse_stride,
             cos45,
         );
@@ -573,10 +627,10 @@ impl Refiner<'_> {
             pose = y.pose;
             yaw_observable = y.seen >= MIN_DISTINCTIVE_SEEN;
         }
-        let fine_stride = (m.fine_pts.len() / 1300).max(1);
+        let fine_stride = (m.fine_pts.len() as f32 / 1300.0).round().max(1.0) as usize;
         icp::refine(
             m,
-            self.scene,
+            &grid,
             &self.sensor,
             &mut pose,
             &[0.005, 0.0025],
@@ -585,7 +639,7 @@ impl Refiner<'_> {
             cos45,
         );
         if m.symmetry.is_some() && !m.distinctive.is_empty() {
-            pose = yaw::refine_local(m, &pose, &self.sensor, self.depth, &self.tol, 4.0, 0.5);
+            pose = yaw::refine_local(m, &pose, &self.sensor, self.depth, &self.tol, 2.0, 0.5);
         }
         let pv = PoseView::new(m, &pose, &self.sensor);
         let t = tally(m, &pv, self.depth, &self.tol, None, 1);

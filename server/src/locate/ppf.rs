@@ -248,7 +248,33 @@ pub(crate) struct VoteScratch {
     pub(crate) votes: u64,
 }
 
+thread_local! {
+    /// Each thread's scratch, kept between calls: the flags are sized by the
+    /// table's key space (283 kB for the rotorcap), and allocating them per
+    /// rayon split cost ~20 fresh zeroed allocations per `locate`.
+    static SCRATCH: std::cell::Cell<Option<VoteScratch>> = const { std::cell::Cell::new(None) };
+}
+
 impl VoteScratch {
+    /// Runs `f` with this thread's scratch for `table`, reusing it when the
+    /// sizes match. `vote` leaves the flags clear, and a panic inside `f`
+    /// drops the scratch rather than returning stale flags to the cell.
+    pub(crate) fn with<R>(
+        table: &PpfTable,
+        n_model_refs: usize,
+        f: impl FnOnce(&mut VoteScratch) -> R,
+    ) -> R {
+        let mut scratch = SCRATCH
+            .take()
+            .filter(|s| {
+                s.acc.len() == n_model_refs * ALPHA_BINS && s.flags.len() == table.quant.n_keys()
+            })
+            .unwrap_or_else(|| Self::new(table, n_model_refs));
+        let r = f(&mut scratch);
+        SCRATCH.set(Some(scratch));
+        r
+    }
+
     pub(crate) fn new(table: &PpfTable, n_model_refs: usize) -> Self {
         Self {
             acc: vec![0; n_model_refs * ALPHA_BINS],
@@ -290,17 +316,15 @@ impl SceneRef {
     }
 }
 
-/// Votes with every scene point in `points` (already restricted to the
-/// reference's neighbourhood by the caller's ranges) and returns up to three
-/// peaks ≥ `peak_ratio` × the best, best first.
+/// Votes with every `pair_stride`-th scene point in `ranges` (the caller
+/// restricts them to the reference's blob and neighbourhood) and returns up
+/// to three peaks ≥ `peak_ratio` × the best, best first.
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn vote(
     table: &PpfTable,
     sref: &SceneRef,
     pts: &[[f32; 3]],
     nrm: &[[f32; 3]],
-    labels: &[u32],
-    label: u32,
     ranges: &[std::ops::Range<usize>],
     max_dist2: f32,
     pair_stride: usize,
@@ -312,9 +336,6 @@ pub(crate) fn vote(
     scratch.acc.fill(0);
     for range in ranges {
         for j in range.clone().step_by(pair_stride) {
-            if labels[j] != label {
-                continue;
-            }
             let d = sub(&pts[j], &sref.p);
             let l2 = norm2(&d);
             if l2 > max_dist2 {

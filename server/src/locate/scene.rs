@@ -43,10 +43,11 @@ pub(crate) fn settle_support(
     let o = [plane.point.x, plane.point.y, plane.point.z];
     let n: [f32; 3] = plane.normal.into_inner().into();
     let stride = (points.len() / 50_000).max(1);
+    let height = |q: &[f32; 3]| dot(&sub(q, &o), &n);
     let mut hist = vec![0u32; bins];
     let mut total = 0usize;
     for q in points.iter().step_by(stride) {
-        let h = dot(&sub(q, &o), &n);
+        let h = height(q);
         if h.is_finite() && h.abs() <= band {
             hist[(((h + band) / SUPPORT_BIN) as usize).min(bins - 1)] += 1;
             total += 1;
@@ -60,12 +61,12 @@ pub(crate) fn settle_support(
         .max_by_key(|&i| (window(i), std::cmp::Reverse(i)))
         .unwrap_or(0);
     // The mean height of the points of the winning window.
-    let lo = best.saturating_sub(1) as f32 * SUPPORT_BIN - band;
-    let hi = (best + 2) as f32 * SUPPORT_BIN - band;
+    let lo = best.saturating_sub(1) as f32 * SUPPORT_BIN - band - 0.5 * plane_dist;
+    let hi = (best + 2) as f32 * SUPPORT_BIN - band + 0.5 * plane_dist;
     let (mut sum, mut count) = (0.0f64, 0usize);
     for q in points.iter().step_by(stride) {
-        let h = dot(&sub(q, &o), &n);
-        if h >= lo - 0.5 * plane_dist && h < hi + 0.5 * plane_dist {
+        let h = height(q);
+        if h >= lo && h < hi {
             sum += f64::from(h);
             count += 1;
         }
@@ -299,8 +300,12 @@ impl Scene {
             }
             removed += usize::from(any);
         }
+
         let mut rng = SplitMix64::new(0x9a11_7ab1e);
         let mut sampleable: Vec<bool> = active.to_vec();
+        if p.max_planes == 0 {
+            return removed;
+        }
         for _ in 0..p.max_planes + 2 {
             if removed >= p.max_planes + usize::from(hint.is_some()) {
                 break;
@@ -391,10 +396,15 @@ impl Scene {
 
     /// 26-connected components of the voxels in `mask`.
     fn components(&self, mask: &[bool]) -> (Vec<u32>, Vec<u32>) {
-        // Union-find over the sorted voxels; each voxel joins its 26
-        // neighbours found by a monotone walk (no hashing).
-        let n = mask.len();
-        let mut parent: Vec<u32> = (0..n as u32).collect();
+        // Union-find over the masked voxels only (a plane's inliers are a
+        // fraction of the scene); each joins its 26 neighbours found by a
+        // monotone walk over their sorted keys (no hashing).
+        let members: Vec<u32> = (0..mask.len() as u32)
+            .filter(|&v| mask[v as usize])
+            .collect();
+        let keys: Vec<u64> = members.iter().map(|&v| self.keys[v as usize]).collect();
+        let m = members.len();
+        let mut parent: Vec<u32> = (0..m as u32).collect();
         fn find(parent: &mut [u32], mut x: u32) -> u32 {
             while parent[x as usize] != x {
                 let p = parent[x as usize];
@@ -403,34 +413,25 @@ impl Scene {
             }
             x
         }
-        let mut walk = BlockWalk::new(&self.keys, 0);
-        for v in 0..n {
-            if !mask[v] {
-                continue;
-            }
-            let nb = walk.neighbours(&self.keys, v);
-            for &j in nb {
-                if (j as usize) < v && mask[j as usize] {
-                    let (a, b) = (find(&mut parent, v as u32), find(&mut parent, j));
-                    if a != b {
-                        parent[a.max(b) as usize] = a.min(b);
-                    }
+        let mut walk = BackWalk::default();
+        for i in 0..m {
+            for &j in walk.neighbours(&keys, i) {
+                let (a, b) = (find(&mut parent, i as u32), find(&mut parent, j));
+                if a != b {
+                    parent[a.max(b) as usize] = a.min(b);
                 }
             }
         }
-        let mut labels = vec![NO_BLOB; n];
+        let mut labels = vec![NO_BLOB; mask.len()];
         let mut sizes: Vec<u32> = Vec::new();
-        let mut root_label = vec![NO_BLOB; n];
-        for v in 0..n {
-            if !mask[v] {
-                continue;
-            }
-            let r = find(&mut parent, v as u32) as usize;
+        let mut root_label = vec![NO_BLOB; m];
+        for (i, &v) in members.iter().enumerate() {
+            let r = find(&mut parent, i as u32) as usize;
             if root_label[r] == NO_BLOB {
                 root_label[r] = sizes.len() as u32;
                 sizes.push(0);
             }
-            labels[v] = root_label[r];
+            labels[v as usize] = root_label[r];
             sizes[root_label[r] as usize] += 1;
         }
         (labels, sizes)
@@ -481,22 +482,13 @@ impl Scene {
         }
     }
 
-    /// The nearest voxel with a known normal among the 27 around `q`
-    /// (`wide`) or the 8 toward `q`'s nearest corner.
+    /// The nearest voxel among the 8 toward `q`'s nearest voxel corner
+    /// (hashed lookups; [`LocalGrid`] answers the same query from a dense
+    /// array around one instance).
     #[inline]
-    pub(crate) fn nearest(&self, q: &[f32; 3], wide: bool) -> Option<(usize, f32)> {
-        let f = [
-            q[0] * self.inv_step,
-            q[1] * self.inv_step,
-            q[2] * self.inv_step,
-        ];
-        let c = [
-            f[0].floor() as i32,
-            f[1].floor() as i32,
-            f[2].floor() as i32,
-        ];
+    pub(crate) fn nearest(&self, q: &[f32; 3]) -> Option<(usize, f32)> {
         let mut best: Option<(usize, f32)> = None;
-        let mut visit = |cell: [i32; 3]| {
+        for cell in corner_block(q, self.inv_step) {
             if let Some(j) = self.index.get_cell(cell) {
                 let j = j as usize;
                 let d2 = norm2(&sub(&self.pts[j], q));
@@ -504,22 +496,105 @@ impl Scene {
                     best = Some((j, d2));
                 }
             }
-        };
-        if wide {
-            for dx in -1..=1 {
-                for dy in -1..=1 {
-                    for dz in -1..=1 {
-                        visit([c[0] + dx, c[1] + dy, c[2] + dz]);
-                    }
+        }
+        best
+    }
+
+    /// The voxels in the axis-aligned box `lo..hi` (world, metres) in a
+    /// dense array. Keys sort by x, then y, then z, so each (x, y) column of
+    /// the box is one binary search and one contiguous run.
+    pub(crate) fn local_grid(&self, lo: &[f32; 3], hi: &[f32; 3]) -> LocalGrid<'_> {
+        let c0 = cell_of(lo, self.inv_step);
+        let c1 = cell_of(hi, self.inv_step);
+        let dims = [0, 1, 2].map(|a| (c1[a] - c0[a] + 1).max(0));
+        let n = dims.iter().map(|&d| d as usize).product::<usize>();
+        if n == 0 || n > MAX_LOCAL_CELLS {
+            return LocalGrid {
+                scene: self,
+                lo: c0,
+                dims: [0; 3],
+                cells: Vec::new(),
+            };
+        }
+        let mut cells = vec![u32::MAX; n];
+        for x in 0..dims[0] {
+            for y in 0..dims[1] {
+                let (Some(k0), Some(k1)) = (
+                    voxel_key([c0[0] + x, c0[1] + y, c0[2]]),
+                    voxel_key([c0[0] + x, c0[1] + y, c1[2]]),
+                ) else {
+                    continue;
+                };
+                let base = ((x * dims[1] + y) * dims[2]) as usize;
+                let mut v = self.keys.partition_point(|&k| k < k0);
+                while v < self.keys.len() && self.keys[v] <= k1 {
+                    let z = (self.keys[v] - k0) as usize;
+                    cells[base + z] = v as u32;
+                    v += 1;
                 }
             }
-        } else {
-            let o = [0, 1, 2].map(|a| if f[a] - c[a] as f32 >= 0.5 { 1 } else { -1 });
-            for mx in [0, o[0]] {
-                for my in [0, o[1]] {
-                    for mz in [0, o[2]] {
-                        visit([c[0] + mx, c[1] + my, c[2] + mz]);
-                    }
+        }
+        LocalGrid {
+            scene: self,
+            lo: c0,
+            dims,
+            cells,
+        }
+    }
+}
+
+/// Cells of a [`LocalGrid`] at most (1 MiB of indices); a larger box falls
+/// back to hashed lookups.
+const MAX_LOCAL_CELLS: usize = 1 << 18;
+
+/// The 2×2×2 voxels around the voxel corner nearest `q`: every voxel mean
+/// within half a voxel of `q` is in one of them.
+#[inline]
+fn corner_block(q: &[f32; 3], inv_step: f32) -> impl Iterator<Item = [i32; 3]> {
+    let f = [q[0] * inv_step, q[1] * inv_step, q[2] * inv_step];
+    let c = [
+        f[0].floor() as i32,
+        f[1].floor() as i32,
+        f[2].floor() as i32,
+    ];
+    let o = [0, 1, 2].map(|a| if f[a] - c[a] as f32 >= 0.5 { 1 } else { -1 });
+    (0..8).map(move |k| {
+        [
+            c[0] + if k & 4 != 0 { o[0] } else { 0 },
+            c[1] + if k & 2 != 0 { o[1] } else { 0 },
+            c[2] + if k & 1 != 0 { o[2] } else { 0 },
+        ]
+    })
+}
+
+/// The scene's voxels in a box around one instance, densely indexed: ICP
+/// asks ~5 000 nearest-voxel queries per instance, and 8 array reads are
+/// several times cheaper than 8 hash probes. Queries outside the box go to
+/// the scene's hash.
+pub(crate) struct LocalGrid<'a> {
+    pub(crate) scene: &'a Scene,
+    lo: [i32; 3],
+    dims: [i32; 3],
+    cells: Vec<u32>,
+}
+
+impl LocalGrid<'_> {
+    /// [`Scene::nearest`], from the dense box.
+    #[inline]
+    pub(crate) fn nearest(&self, q: &[f32; 3]) -> Option<(usize, f32)> {
+        let s = self.scene;
+        let mut best: Option<(usize, f32)> = None;
+        for cell in corner_block(q, s.inv_step) {
+            let r = [0, 1, 2].map(|a| cell[a] - self.lo[a]);
+            if (0..3).any(|a| r[a] < 0 || r[a] >= self.dims[a]) {
+                return s.nearest(q);
+            }
+            let j = self.cells[((r[0] * self.dims[1] + r[1]) * self.dims[2] + r[2]) as usize];
+            if j != u32::MAX {
+                let j = j as usize;
+                let d2 = norm2(&sub(&s.pts[j], q));
+                if best.is_none_or(|b| d2 < b.1) {
+                    best = Some((j, d2));
                 }
             }
         }
@@ -541,16 +616,21 @@ pub(crate) struct CoarseGrid {
 impl CoarseGrid {
     pub(crate) fn new(scene: &Scene, cell: f32) -> Self {
         let inv_cell = 1.0 / cell;
-        let mut keyed: Vec<(u64, u32)> = scene
+        // Sorted by cell, then blob: a reference pairs only within its own
+        // blob, and its run in each cell is two binary searches away.
+        let mut keyed: Vec<(u64, u32, u32)> = scene
             .blobs
             .iter()
             .flatten()
-            .filter_map(|&v| voxel_key(cell_of(&scene.pts[v as usize], inv_cell)).map(|k| (k, v)))
+            .filter_map(|&v| {
+                voxel_key(cell_of(&scene.pts[v as usize], inv_cell))
+                    .map(|k| (k, scene.blob[v as usize], v))
+            })
             .collect();
         keyed.sort_unstable();
         let mut index = KeyIndex::with_capacity(keyed.len() / 8 + 8);
         let mut starts = Vec::new();
-        for (j, &(k, _)) in keyed.iter().enumerate() {
+        for (j, &(k, ..)) in keyed.iter().enumerate() {
             if j == 0 || keyed[j - 1].0 != k {
                 index.insert(k, starts.len() as u32);
                 starts.push(j as u32);
@@ -559,30 +639,85 @@ impl CoarseGrid {
         starts.push(keyed.len() as u32);
         Self {
             inv_cell,
-            pts: keyed.iter().map(|&(_, v)| scene.pts[v as usize]).collect(),
-            nrm: keyed.iter().map(|&(_, v)| scene.nrm[v as usize]).collect(),
-            blob: keyed.iter().map(|&(_, v)| scene.blob[v as usize]).collect(),
+            pts: keyed.iter().map(|&(.., v)| scene.pts[v as usize]).collect(),
+            nrm: keyed.iter().map(|&(.., v)| scene.nrm[v as usize]).collect(),
+            blob: keyed.iter().map(|&(_, b, _)| b).collect(),
             starts,
             index,
         }
     }
 
-    /// Ranges of the (up to 27) cells around `p`; returns how many.
-    pub(crate) fn ranges(&self, p: &[f32; 3], out: &mut [std::ops::Range<usize>; 27]) -> usize {
+    /// Ranges of blob `blob`'s voxels in the (up to 27) cells around `p`;
+    /// returns how many.
+    pub(crate) fn ranges(
+        &self,
+        p: &[f32; 3],
+        blob: u32,
+        out: &mut [std::ops::Range<usize>; 27],
+    ) -> usize {
         let c = cell_of(p, self.inv_cell);
         let mut k = 0;
         for dx in -1..=1 {
             for dy in -1..=1 {
                 for dz in -1..=1 {
                     if let Some(i) = self.index.get_cell([c[0] + dx, c[1] + dy, c[2] + dz]) {
-                        out[k] =
-                            self.starts[i as usize] as usize..self.starts[i as usize + 1] as usize;
-                        k += 1;
+                        let (a, b) = (
+                            self.starts[i as usize] as usize,
+                            self.starts[i as usize + 1] as usize,
+                        );
+                        let cell = &self.blob[a..b];
+                        let lo = a + cell.partition_point(|&l| l < blob);
+                        let hi = a + cell.partition_point(|&l| l <= blob);
+                        if lo < hi {
+                            out[k] = lo..hi;
+                            k += 1;
+                        }
                     }
                 }
             }
         }
         k
+    }
+}
+
+/// The 13 voxels of the 3×3×3 block around each voxel that sort before it
+/// (the columns dx = −1 and (0, −1), and the one below it), visited in key
+/// order: each neighbouring pair once, which is all union-find needs, with 4
+/// cursors instead of [`BlockWalk`]'s 9.
+#[derive(Default)]
+struct BackWalk {
+    cursors: [usize; 4],
+    buf: [u32; 13],
+}
+
+impl BackWalk {
+    #[inline]
+    fn neighbours(&mut self, keys: &[u64], v: usize) -> &[u32] {
+        const COLUMNS: [(i64, i64); 4] = [(-1, -1), (-1, 0), (-1, 1), (0, -1)];
+        let key = keys[v] as i64;
+        let mut k = 0;
+        for (c, &(dx, dy)) in COLUMNS.iter().enumerate() {
+            let lo = key + (dx << (2 * KEY_BITS)) + (dy << KEY_BITS) - 1;
+            if lo < 0 {
+                continue;
+            }
+            let (lo, hi) = (lo as u64, (lo + 2) as u64);
+            let cur = &mut self.cursors[c];
+            while *cur < v && keys[*cur] < lo {
+                *cur += 1;
+            }
+            let mut j = *cur;
+            while j < v && keys[j] <= hi {
+                self.buf[k] = j as u32;
+                k += 1;
+                j += 1;
+            }
+        }
+        if v > 0 && keys[v - 1] + 1 == keys[v] {
+            self.buf[k] = (v - 1) as u32;
+            k += 1;
+        }
+        &self.buf[..k]
     }
 }
 
@@ -641,5 +776,111 @@ impl BlockWalk {
             }
         }
         &self.buf[..k]
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::collections::{HashMap, HashSet, VecDeque};
+
+    use rand::{Rng, SeedableRng};
+
+    use super::*;
+
+    const STEP: f32 = 0.005;
+
+    fn params() -> SceneParams {
+        SceneParams {
+            step: STEP,
+            plane_dist: 0.003,
+            plane_cos: 0.96,
+            plane_min_patch: usize::MAX,
+            max_planes: 0,
+            min_blob: 1,
+            min_blob_spread: 0.0,
+        }
+    }
+
+    /// One point at the centre of each of ~35 % of the cells of a 14³ box.
+    fn sparse_scene(seed: u64) -> (Scene, Vec<[i32; 3]>) {
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(seed);
+        let mut cells = Vec::new();
+        let mut pts = Vec::new();
+        for x in -7..7 {
+            for y in -7..7 {
+                for z in -7..7 {
+                    if rng.random_bool(0.35) {
+                        cells.push([x, y, z]);
+                        pts.push([x, y, z].map(|c| (c as f32 + 0.5) * STEP));
+                    }
+                }
+            }
+        }
+        let scene = Scene::build(&pts, Point3::new(0.0, 0.0, 1.0), None, &params());
+        (scene, cells)
+    }
+
+    /// Components from the 13-neighbour back walk partition the voxels as a
+    /// breadth-first flood fill over all 26 neighbours does.
+    #[test]
+    fn components_match_a_flood_fill() {
+        for seed in 0..4 {
+            let (scene, _) = sparse_scene(seed);
+            let mut rng = rand_pcg::Pcg64::seed_from_u64(seed + 100);
+            let mask: Vec<bool> = (0..scene.pts.len()).map(|_| rng.random_bool(0.8)).collect();
+            let (labels, sizes) = scene.components(&mask);
+            let cell = |v: usize| cell_of(&scene.pts[v], scene.inv_step);
+            let by_cell: HashMap<[i32; 3], usize> = (0..scene.pts.len())
+                .filter(|&v| mask[v])
+                .map(|v| (cell(v), v))
+                .collect();
+            let mut seen = HashSet::new();
+            let mut components = 0;
+            for start in (0..scene.pts.len()).filter(|&v| mask[v]) {
+                if !seen.insert(start) {
+                    continue;
+                }
+                components += 1;
+                let mut members = vec![start];
+                let mut queue = VecDeque::from([start]);
+                while let Some(v) = queue.pop_front() {
+                    let c = cell(v);
+                    for d in 0..27 {
+                        let n = [c[0] + d / 9 - 1, c[1] + d / 3 % 3 - 1, c[2] + d % 3 - 1];
+                        if let Some(&j) = by_cell.get(&n)
+                            && seen.insert(j)
+                        {
+                            members.push(j);
+                            queue.push_back(j);
+                        }
+                    }
+                }
+                let label = labels[start];
+                assert!(members.iter().all(|&j| labels[j] == label), "seed {seed}");
+                assert_eq!(sizes[label as usize] as usize, members.len(), "seed {seed}");
+            }
+            assert_eq!(sizes.len(), components, "seed {seed}");
+            assert!(
+                (0..scene.pts.len()).all(|v| mask[v] || labels[v] == NO_BLOB),
+                "unmasked voxels carry no label"
+            );
+        }
+    }
+
+    /// The dense box answers every query as the hash does, inside it, at its
+    /// faces and beyond them.
+    #[test]
+    fn a_local_grid_answers_as_the_hash_does() {
+        let (scene, _) = sparse_scene(7);
+        let grid = scene.local_grid(&[-0.02, -0.015, -0.01], &[0.01, 0.02, 0.025]);
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(9);
+        for _ in 0..20_000 {
+            let q: [f32; 3] = std::array::from_fn(|_| rng.random_range(-0.04f32..0.04));
+            assert_eq!(grid.nearest(&q), scene.nearest(&q), "query {q:?}");
+        }
+        // A box too large to index densely still answers, from the hash.
+        let huge = scene.local_grid(&[-10.0; 3], &[10.0; 3]);
+        assert!(huge.cells.is_empty());
+        assert_eq!(huge.nearest(&[0.001; 3]), scene.nearest(&[0.001; 3]));
     }
 }

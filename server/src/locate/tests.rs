@@ -654,3 +654,72 @@ fn a_stopped_search_gives_up() {
     let (errs, _) = score(&full, &[truth]);
     assert!(errs[0] < 0.1, "{errs:?}");
 }
+
+/// ICP leaves the yaw of a nearly symmetric part to the yaw search: started
+/// 6° off in yaw and 3 mm off in x, it corrects the offset and keeps the yaw.
+#[test]
+fn icp_holds_the_yaw_of_a_symmetric_part() {
+    let m = model();
+    let truth = pose(0.01, -0.02, 40.0);
+    let pts = scene_with(&[(cap_mesh(), truth)]);
+    let sp = SceneParams {
+        step: m.step,
+        plane_dist: 0.003,
+        plane_cos: 15f32.to_radians().cos(),
+        plane_min_patch: usize::MAX,
+        max_planes: 0,
+        min_blob: 8,
+        min_blob_spread: 0.0,
+    };
+    let scene = Scene::build(&pts, Point3::from(EYE), None, &sp);
+    let grid = scene.local_grid(&[-0.15; 3], &[0.15; 3]);
+    let truth = truth.cast::<f64>();
+    let start =
+        Translation3::new(0.003, 0.0, 0.0) * (truth * symmetry_rotation(m, 6f64.to_radians()));
+    let mut refined = start;
+    let pairs = icp::refine(
+        m,
+        &grid,
+        &Point3::from(EYE),
+        &mut refined,
+        &[0.005, 0.0025],
+        3,
+        4,
+        std::f32::consts::FRAC_1_SQRT_2,
+    );
+    assert!(pairs > 100, "{pairs} pairs");
+    // The rotation ICP applied, about the symmetry axis (world frame).
+    let axis_in_object = m.symmetry_axis().expect("the cap is symmetric");
+    let axis = start.rotation * axis_in_object.into_inner().cast::<f64>();
+    let applied = (refined.rotation * start.rotation.inverse()).scaled_axis();
+    let yaw_change = applied.dot(&axis).to_degrees();
+    let c = Point3::from(m.centroid).cast::<f64>();
+    let offset = ((refined * c) - (truth * c)).norm();
+    assert!(
+        yaw_change.abs() < 0.2,
+        "ICP turned the yaw by {yaw_change:.3}°"
+    );
+    assert!(offset < 0.001, "centre still {:.2} mm off", offset * 1e3);
+}
+
+/// The voting scratch is kept per thread between searches: a second search
+/// of the same scene finds exactly what the first did.
+#[test]
+fn a_repeated_search_finds_the_same() {
+    let truths = [pose(-0.06, 0.0, 10.0), pose(0.06, 0.02, 200.0)];
+    let parts: Vec<_> = truths.iter().map(|t| (cap_mesh(), *t)).collect();
+    let pts = scene_with(&parts);
+    let run = || {
+        locate(
+            model(),
+            &pts,
+            Point3::from(EYE),
+            &Prior::NONE,
+            &LocateParams::default(),
+        )
+    };
+    let (first, second) = (run(), run());
+    assert_eq!(first.detections.len(), 2, "{:?}", first.stats);
+    assert_eq!(first.detections, second.detections);
+    assert_eq!(first.stats.hypotheses, second.stats.hypotheses);
+}

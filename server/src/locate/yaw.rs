@@ -37,13 +37,16 @@ fn score(
     sensor: &Point3<f32>,
     depth: &DepthMap,
     tol: &Tolerances,
+    stride: usize,
 ) -> (i32, u32, u32) {
     let pv = PoseView::new(model, pose, sensor);
-    let t = tally(model, &pv, depth, tol, Some(&model.distinctive), 1);
+    let t = tally(model, &pv, depth, tol, Some(&model.distinctive), stride);
     (t.inliers as i32 - t.violations as i32, t.seen(), t.inliers)
 }
 
-/// Coarse sweep in `coarse_deg` steps, then `fine_deg` steps around the best.
+/// Coarse sweep in `coarse_deg` steps on every other distinctive point (the
+/// boss spans several steps, so half its points place it), then `fine_deg`
+/// steps around the best on all of them.
 pub(crate) fn sweep(
     model: &PreparedModel,
     pose: &Isometry3<f64>,
@@ -57,19 +60,18 @@ pub(crate) fn sweep(
     let n = (360.0 / coarse_deg).round().max(1.0) as usize;
     for k in 0..n {
         let a = (k as f64 * coarse_deg).to_radians();
-        let (s, seen, sup) = score(model, &about_axis(model, pose, a), sensor, depth, tol);
+        let (s, seen, sup) = score(model, &about_axis(model, pose, a), sensor, depth, tol, 2);
         if s > best.0 {
             best = (s, a, seen, sup);
         }
     }
     let centre = best.1;
-    let m = (coarse_deg / fine_deg).ceil() as i32;
+    best.0 = i32::MIN;
+    // The truth is within half a coarse step of the best coarse yaw.
+    let m = (0.5 * coarse_deg / fine_deg).ceil() as i32;
     for k in -m..=m {
-        if k == 0 {
-            continue;
-        }
         let a = centre + (k as f64 * fine_deg).to_radians();
-        let (s, seen, sup) = score(model, &about_axis(model, pose, a), sensor, depth, tol);
+        let (s, seen, sup) = score(model, &about_axis(model, pose, a), sensor, depth, tol, 1);
         if s > best.0 {
             best = (s, a, seen, sup);
         }
@@ -91,7 +93,7 @@ pub(crate) fn refine_local(
     half_range_deg: f64,
     step_deg: f64,
 ) -> Isometry3<f64> {
-    let (mut best_score, ..) = score(model, pose, sensor, depth, tol);
+    let (mut best_score, ..) = score(model, pose, sensor, depth, tol, 1);
     let mut best = 0.0;
     let m = (half_range_deg / step_deg).round() as i32;
     for k in -m..=m {
@@ -99,7 +101,7 @@ pub(crate) fn refine_local(
             continue;
         }
         let a = (k as f64 * step_deg).to_radians();
-        let (s, ..) = score(model, &about_axis(model, pose, a), sensor, depth, tol);
+        let (s, ..) = score(model, &about_axis(model, pose, a), sensor, depth, tol, 1);
         if s > best_score {
             best_score = s;
             best = a;
