@@ -568,9 +568,9 @@ fn corner_block(q: &[f32; 3], inv_step: f32) -> impl Iterator<Item = [i32; 3]> {
 }
 
 /// The scene's voxels in a box around one instance, densely indexed: ICP
-/// asks ~5 000 nearest-voxel queries per instance, and 8 array reads are
-/// several times cheaper than 8 hash probes. Queries outside the box go to
-/// the scene's hash.
+/// asks a few thousand nearest-voxel queries per instance, and 8 array
+/// reads are several times cheaper than 8 hash probes. Queries outside the
+/// box go to the scene's hash.
 pub(crate) struct LocalGrid<'a> {
     pub(crate) scene: &'a Scene,
     lo: [i32; 3],
