@@ -60,7 +60,7 @@ use serde::{Deserialize, Serialize};
 pub use model::{ModelError, ModelParams, PreparedModel};
 
 use cluster::{Cluster, Hypothesis};
-use ppf::{Peak, SceneRef, VoteScratch};
+use ppf::{Peak, SceneRef, StableRows, VoteScratch};
 use scene::{CoarseGrid, Scene, SceneParams};
 use verify::{DepthMap, PoseView, Tolerances, tally};
 
@@ -451,6 +451,18 @@ fn vote_and_cluster(
         .map(|(p, n)| util::frame_to_x(&Point3::from(*p), &Vector3::from(*n)))
         .collect();
     let max_dist2 = d * d;
+    let stable_cos = params.stable_pose_tolerance.cos();
+    let model_up_angles: Vec<f32> = prior.stable.map_or_else(Vec::new, |up| {
+        model
+            .ref_nrm
+            .iter()
+            .map(|n| {
+                util::dot(n, &up.axis_in_object.into_inner().into())
+                    .clamp(-1.0, 1.0)
+                    .acos()
+            })
+            .collect()
+    });
     let peaks: Vec<([Peak; 3], usize, u32)> = refs
         .par_iter()
         .map(|&v| {
@@ -459,6 +471,13 @@ fn vote_and_cluster(
             let mut ranges: [std::ops::Range<usize>; 27] = std::array::from_fn(|_| 0..0);
             let k = grid.ranges(&scene.pts[v], scene.blob[v], &mut ranges);
             let mut out = [Peak::default(); 3];
+            let stable = prior.stable.map(|up| StableRows {
+                model_angles: &model_up_angles,
+                scene_angle: util::dot(&scene.nrm[v], &up.support_normal.into_inner().into())
+                    .clamp(-1.0, 1.0)
+                    .acos(),
+                tolerance: params.stable_pose_tolerance,
+            });
             let n = VoteScratch::with(&model.table, model.ref_pts.len(), |scratch| {
                 ppf::vote(
                     &model.table,
@@ -469,6 +488,7 @@ fn vote_and_cluster(
                     max_dist2,
                     params.pair_stride.max(1),
                     0.9,
+                    stable.as_ref(),
                     scratch,
                     &mut out,
                 )
@@ -482,7 +502,6 @@ fn vote_and_cluster(
     }
     let t_cluster = Instant::now();
     let mut per_blob: Vec<Vec<Hypothesis>> = vec![Vec::new(); scene.blobs.len()];
-    let stable_cos = params.stable_pose_tolerance.cos();
     for (out, n, v) in &peaks {
         let v = *v as usize;
         let t_s = util::frame_to_x(&Point3::from(scene.pts[v]), &Vector3::from(scene.nrm[v]));

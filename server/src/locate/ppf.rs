@@ -329,6 +329,7 @@ pub(crate) fn vote(
     max_dist2: f32,
     pair_stride: usize,
     peak_ratio: f32,
+    stable: Option<&StableRows>,
     scratch: &mut VoteScratch,
     out: &mut [Peak; 3],
 ) -> usize {
@@ -381,14 +382,38 @@ pub(crate) fn vote(
         scratch.flags[k as usize] = 0;
     }
     scratch.touched.clear();
-    peaks(&scratch.acc, peak_ratio, out)
+    peaks(&scratch.acc, peak_ratio, stable, out)
 }
 
-/// Up to three local maxima of the α-smoothed accumulator.
-fn peaks(acc: &[u16], ratio: f32, out: &mut [Peak; 3]) -> usize {
+/// The model reference points a scene reference can match in a known stable
+/// pose. A pose R maps the model normal n_m onto the scene normal n_s, so
+/// ∠(n_m, u) = ∠(n_s, R·u); with R·u within `tolerance` of the support normal
+/// n, ∠(n_m, u) is within `tolerance` of ∠(n_s, n). Rows that fail this give
+/// hypotheses the stable-pose test would drop, so their peaks are not taken.
+pub(crate) struct StableRows<'a> {
+    /// ∠(n_m, u) of each model reference point, radians.
+    pub(crate) model_angles: &'a [f32],
+    /// ∠(n_s, n) of the scene reference point, radians.
+    pub(crate) scene_angle: f32,
+    pub(crate) tolerance: f32,
+}
+
+impl StableRows<'_> {
+    #[inline]
+    fn allows(&self, row: usize) -> bool {
+        (self.model_angles[row] - self.scene_angle).abs() <= self.tolerance
+    }
+}
+
+/// Up to three local maxima of the α-smoothed accumulator, in the rows
+/// `stable` allows.
+fn peaks(acc: &[u16], ratio: f32, stable: Option<&StableRows>, out: &mut [Peak; 3]) -> usize {
     let n_refs = acc.len() / ALPHA_BINS;
     let mut best: [(u32, usize, usize); 3] = [(0, 0, 0); 3];
     for r in 0..n_refs {
+        if stable.is_some_and(|s| !s.allows(r)) {
+            continue;
+        }
         let row = &acc[r * ALPHA_BINS..(r + 1) * ALPHA_BINS];
         for b in 0..ALPHA_BINS {
             let c = row[b] as u32;
@@ -456,6 +481,58 @@ mod tests {
                 assert!((c - e).abs() < 1e-5, "c={c} got={got} expect={expect}");
             }
         }
+    }
+
+    /// The row test is necessary for the stable pose: every model normal
+    /// under a pose whose R·u is within the tolerance of n passes it, and a
+    /// pose 40° off fails it for some normals.
+    #[test]
+    fn stable_rows_keep_every_pose_in_the_stable_pose() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(3);
+        let tol = 15f32.to_radians();
+        let u = Vector3::new(0.1f32, -0.2, 0.97).normalize();
+        let n = Vector3::z();
+        let unit = |rng: &mut rand_pcg::Pcg64| {
+            Vector3::new(
+                rng.random_range(-1.0f32..1.0),
+                rng.random_range(-1.0f32..1.0),
+                rng.random_range(-1.0f32..1.0),
+            )
+            .normalize()
+        };
+        let angle = |a: &Vector3<f32>, b: &Vector3<f32>| a.dot(b).clamp(-1.0, 1.0).acos();
+        let mut failed_off_pose = 0;
+        for _ in 0..2000 {
+            // A rotation taking u to within `tol` of n, then any yaw about n.
+            let tilt = rng.random_range(0.0..0.98 * tol);
+            let target = UnitQuaternion::from_axis_angle(
+                &nalgebra::Unit::new_normalize(unit(&mut rng).cross(&n)),
+                tilt,
+            ) * n;
+            let align = UnitQuaternion::rotation_between(&u, &target).expect("not opposite");
+            let yaw = UnitQuaternion::from_axis_angle(
+                &Vector3::z_axis(),
+                rng.random_range(0.0..std::f32::consts::TAU),
+            );
+            let r = yaw * align;
+            assert!(angle(&(r * u), &n) <= tol + 1e-4);
+            let n_m = unit(&mut rng);
+            let rows = StableRows {
+                model_angles: &[angle(&n_m, &u)],
+                scene_angle: angle(&(r * n_m), &n),
+                tolerance: tol,
+            };
+            assert!(rows.allows(0), "tilt {tilt} n_m {n_m:?}");
+            // 40° off the stable pose.
+            let off = UnitQuaternion::from_axis_angle(&Vector3::x_axis(), 40f32.to_radians()) * r;
+            let rows = StableRows {
+                scene_angle: angle(&(off * n_m), &n),
+                ..rows
+            };
+            failed_off_pose += usize::from(!rows.allows(0));
+        }
+        assert!(failed_off_pose > 200, "{failed_off_pose} of 2000");
     }
 
     /// The sign convention: world_from_object = T_s⁻¹ · Rₓ(α_s − α_m) · T_m.
