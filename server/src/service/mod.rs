@@ -16,7 +16,7 @@ use locus_proto::v1::context_server::ContextServer;
 use locus_proto::v1::perception_server::PerceptionServer;
 use tokio::net::TcpListener;
 use tokio::sync::oneshot;
-use tokio_stream::wrappers::TcpListenerStream;
+use tonic::transport::server::TcpIncoming;
 
 use crate::access::{Access, AuthLayer, error_chain};
 use crate::config::Config;
@@ -201,7 +201,6 @@ pub async fn serve_with_listeners(
     // Metrics outermost, so calls the auth layer refuses are counted (as
     // UNAUTHENTICATED) like any other.
     let result = server
-        .tcp_nodelay(true)
         .trace_fn(|request| {
             tracing::info_span!(
                 "rpc",
@@ -218,7 +217,14 @@ pub async fn serve_with_listeners(
         .add_optional_service(reflection_v1alpha)
         .add_service(context)
         .add_service(perception)
-        .serve_with_incoming_shutdown(TcpListenerStream::new(listener), shutdown)
+        // TCP_NODELAY on every accepted connection (the builder's
+        // `tcp_nodelay` is ignored for a listener we bound ourselves):
+        // without it a response's last frames wait for the client's delayed
+        // ACK, ~40 ms on every call.
+        .serve_with_incoming_shutdown(
+            TcpIncoming::from(listener).with_nodelay(Some(true)),
+            shutdown,
+        )
         .await;
     tracing::info!("stopped taking requests; flushing the store");
     metrics_stop.cancel();
