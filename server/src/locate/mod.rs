@@ -139,6 +139,11 @@ pub struct LocateParams {
     /// must be seen (not occluded). A pose mostly hidden inside other
     /// surfaces (a cap sunk into a look-alike cylinder) explains nothing.
     pub min_seen_fraction: f64,
+    /// Accept: at most this fraction of the model points facing the camera
+    /// may fall where the cloud has no data. A part cut by a crop's boundary
+    /// has its far side there: nothing can contradict a wrong pose on it, so
+    /// a wrong yaw would verify as well as the right one.
+    pub max_unknown_fraction: f64,
     /// Accept: inliers ÷ (inliers + violations).
     pub min_inlier_ratio: f64,
     /// Accept: violations ÷ seen visible model points.
@@ -173,6 +178,7 @@ impl Default for LocateParams {
             hypotheses_per_instance: 3,
             min_coverage: 0.5,
             min_seen_fraction: 0.5,
+            max_unknown_fraction: 0.25,
             min_inlier_ratio: 0.85,
             max_violation_ratio: 0.08,
             min_distinctive_support: 0.5,
@@ -663,7 +669,10 @@ impl Refiner<'_> {
         let pv = PoseView::new(m, &pose, &self.sensor);
         let t = tally(m, &pv, self.depth, &self.tol, None, 1);
         let seen = t.seen() as f64;
-        if seen < 20.0 || seen < self.params.min_seen_fraction * t.visible as f64 {
+        if seen < 20.0
+            || seen < self.params.min_seen_fraction * t.visible as f64
+            || t.unknown as f64 > self.params.max_unknown_fraction * t.visible as f64
+        {
             return Err(Reject::Seen);
         }
         let coverage = t.inliers as f64 / seen;

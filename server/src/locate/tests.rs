@@ -723,3 +723,39 @@ fn a_repeated_search_finds_the_same() {
     assert_eq!(first.detections, second.detections);
     assert_eq!(first.stats.hypotheses, second.stats.hypotheses);
 }
+
+/// A part cut by a crop's boundary is found with its pose or not at all:
+/// the cut-away side holds no data to contradict a wrong yaw, so a pose
+/// whose visible surface falls largely there is not accepted.
+#[test]
+fn a_part_cut_by_the_crop_is_not_given_a_wrong_pose() {
+    let mut wrong = Vec::new();
+    let mut found = 0;
+    for yaw in [0.0f32, 60.0, 120.0, 180.0, 240.0, 300.0] {
+        let truth = pose(0.0, 0.0, yaw);
+        let pts = scene_with(&[(cap_mesh(), truth)]);
+        for cut in [-0.01f32, 0.0, 0.01, 0.02] {
+            for axis in [0, 1] {
+                let crop: Vec<[f32; 3]> = pts.iter().filter(|p| p[axis] <= cut).copied().collect();
+                let est = locate(
+                    model(),
+                    &crop,
+                    Point3::from(EYE),
+                    &up_prior(Vector3::z(), 0.0),
+                    &LocateParams::default(),
+                );
+                let (errs, extra) = score(&est, &[truth]);
+                if errs[0] < 0.1 {
+                    found += 1;
+                } else if errs[0].is_finite() || extra > 0 {
+                    wrong.push((yaw, cut, axis, errs[0]));
+                }
+            }
+        }
+    }
+    assert!(
+        wrong.is_empty(),
+        "wrong poses (yaw, cut, axis, ADD/D): {wrong:?}"
+    );
+    eprintln!("{found} of 48 cut parts found with their pose");
+}
