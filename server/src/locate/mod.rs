@@ -33,7 +33,8 @@
 //! - `cluster`, `icp`, `yaw`, `verify`: as named.
 //!
 //! Verification rejects a pose unless the visible model surface is mostly
-//! seen (`min_seen_fraction`), mostly supported (`min_coverage`), seldom in
+//! seen (`min_seen_fraction`), seldom where the cloud has no data (a part cut
+//! by a crop's boundary: `max_unknown_fraction`), mostly supported (`min_coverage`), seldom in
 //! free space (`min_inlier_ratio`, `max_violation_ratio`), supported off a
 //! single plane (`min_support_thickness`: a flat face lying on a table is not
 //! a part), and, when the symmetry-breaking points are in view, supported
