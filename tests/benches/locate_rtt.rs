@@ -11,7 +11,8 @@ use std::time::Instant;
 
 use hdrhistogram::Histogram;
 use locus_client::LocusClient;
-use locus_proto::v1 as pb;
+use locus_proto::{pose_from_isometry, v1 as pb};
+use nalgebra::Isometry3;
 
 const WIDTH: u32 = 640;
 const HEIGHT: u32 = 480;
@@ -27,29 +28,14 @@ fn request(data: &[u8]) -> pb::LocateRequest {
             height: HEIGHT,
             frame_id: "camera".into(),
         }),
-        sensor_pose: Some(pb::Pose {
-            position: Some(pb::Vec3 {
-                x: 0.0,
-                y: 0.0,
-                z: 1.0,
-            }),
-            orientation: Some(pb::Quaternion {
-                x: 0.0,
-                y: 0.0,
-                z: 0.0,
-                w: 1.0,
-            }),
-        }),
+        sensor_pose: Some(pose_from_isometry(&Isometry3::translation(0.0, 0.0, 1.0))),
         mode: pb::LocateMode::Auto.into(),
         max_instances: 0,
     }
 }
 
 fn main() {
-    let args: Vec<String> = std::env::args()
-        .skip(1)
-        .filter(|a| a != "--bench")
-        .collect();
+    let args = locus_tests::bench_args();
     let calls: usize = args.first().and_then(|s| s.parse().ok()).unwrap_or(200);
     let url = args.get(1).cloned();
     let runtime = tokio::runtime::Builder::new_multi_thread()
@@ -58,13 +44,7 @@ fn main() {
         .expect("runtime");
     runtime.block_on(async {
         let dir = tempfile::tempdir().expect("temp dir");
-        let (url, server) = match url {
-            Some(url) => (url, None),
-            None => {
-                let server = locus_tests::start_server(dir.path()).await;
-                (server.url(), Some(server))
-            }
-        };
+        let (url, server) = locus_tests::bench_server(url, dir.path()).await;
         let mut client = LocusClient::connect(url.clone()).await.expect("connects");
         // Points 1 m in front of the camera (the content does not matter).
         let point: Vec<u8> = [0.0f32, 0.0, 1.0, 0.0]

@@ -56,10 +56,7 @@ async fn run(url: &str, rpc: Rpc, clients: usize, seconds: f64) -> (u64, Histogr
 }
 
 fn main() {
-    let args: Vec<String> = std::env::args()
-        .skip(1)
-        .filter(|a| a != "--bench")
-        .collect();
+    let args = locus_tests::bench_args();
     let seconds: f64 = args.first().and_then(|s| s.parse().ok()).unwrap_or(5.0);
     let url = args.get(1).cloned();
     let runtime = tokio::runtime::Builder::new_multi_thread()
@@ -68,13 +65,7 @@ fn main() {
         .expect("runtime");
     runtime.block_on(async {
         let dir = tempfile::tempdir().expect("temp dir");
-        let (url, server) = match url {
-            Some(url) => (url, None),
-            None => {
-                let server = locus_tests::start_server(dir.path()).await;
-                (server.url(), Some(server))
-            }
-        };
+        let (url, server) = locus_tests::bench_server(url, dir.path()).await;
         println!(
             "server {url}, {seconds} s per row, {} cores",
             std::thread::available_parallelism().map_or(0, |n| n.get())

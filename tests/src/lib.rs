@@ -20,6 +20,27 @@ pub async fn start_server(data_dir: &Path) -> RunningServer {
         .expect("server starts")
 }
 
+/// A benchmark's own arguments (cargo adds `--bench`).
+#[must_use]
+pub fn bench_args() -> Vec<String> {
+    std::env::args()
+        .skip(1)
+        .filter(|a| a != "--bench")
+        .collect()
+}
+
+/// The server a benchmark talks to: `url` when given, else one started in
+/// this process over `data_dir` (the caller stops it).
+pub async fn bench_server(url: Option<String>, data_dir: &Path) -> (String, Option<RunningServer>) {
+    match url {
+        Some(url) => (url, None),
+        None => {
+            let server = start_server(data_dir).await;
+            (server.url(), Some(server))
+        }
+    }
+}
+
 pub async fn connect(url: &str) -> LocusClient {
     LocusClient::connect(url.to_owned())
         .await
