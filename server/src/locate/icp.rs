@@ -21,8 +21,8 @@ use super::verify::PoseView;
 /// diagonal of the normal equations.
 const YAW_LOCK: f64 = 1e3;
 
-/// An update below both (radians, metres) ends the stage: 2e-4 rad moves a
-/// point 50 mm from the centre by 0.01 mm.
+/// An update below both (radians, metres) ends the stage: 1e-3 rad moves a
+/// point 50 mm from the centre by 0.05 mm, far below the 1 mm noise.
 const CONVERGED_ROTATION: f64 = 1e-3;
 const CONVERGED_TRANSLATION: f64 = 1e-4;
 
