@@ -8,7 +8,7 @@ use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::time::Duration;
 
-use locus_client::{Event, LocusClient, pb};
+use locus_client::{ClientError, Event, LocusClient, pb};
 use locus_server::config::Config;
 use locus_server::service::RunningServer;
 use nalgebra::{Isometry3, Vector3};
@@ -39,6 +39,21 @@ pub async fn bench_server(url: Option<String>, data_dir: &Path) -> (String, Opti
             (server.url(), Some(server))
         }
     }
+}
+
+/// Registers the harness's rotorcap (binary STL, metres) as `object_type`.
+pub async fn register_rotorcap(
+    client: &mut LocusClient,
+    object_type: &str,
+) -> Result<pb::ModelInfo, ClientError> {
+    client
+        .register_model(
+            object_type,
+            sim_harness::rotorcap::rotorcap_mesh().to_stl_bytes(),
+            pb::MeshFormat::Stl,
+            pb::LengthUnit::Metres,
+        )
+        .await
 }
 
 pub async fn connect(url: &str) -> LocusClient {

@@ -45,13 +45,7 @@ async fn fill(client: &mut LocusClient) {
         .configure_object("rotorcap", 0.05)
         .await
         .expect("the server answers");
-    client
-        .register_model(
-            "rotorcap",
-            rotorcap_mesh().to_stl_bytes(),
-            pb::MeshFormat::Stl,
-            pb::LengthUnit::Metres,
-        )
+    locus_tests::register_rotorcap(client, "rotorcap")
         .await
         .expect("the server answers");
     let mut events = Vec::new();

@@ -10,7 +10,6 @@ use locus_tests::connect;
 use nalgebra::{Isometry3, Vector3};
 use sim_harness::camera::{DepthFrame, RenderOptions, render};
 use sim_harness::cell::{CellLayout, paper_cell_scene};
-use sim_harness::rotorcap::rotorcap_mesh;
 use tonic::Code;
 
 fn frame() -> DepthFrame {
@@ -36,13 +35,7 @@ fn locate_request(frame: &DepthFrame) -> pb::LocateRequest {
 }
 
 async fn register(client: &mut LocusClient, object_type: &str) -> Result<(), ClientError> {
-    client
-        .register_model(
-            object_type,
-            rotorcap_mesh().to_stl_bytes(),
-            pb::MeshFormat::Stl,
-            pb::LengthUnit::Metres,
-        )
+    locus_tests::register_rotorcap(client, object_type)
         .await
         .map(drop)
 }

@@ -9,7 +9,6 @@ use locus_server::config::Config;
 use locus_server::service::RunningServer;
 use locus_tests::{ServerProcess, connect, http_get, sample_event};
 use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
-use sim_harness::rotorcap::rotorcap_mesh;
 
 const SERVER: &str = env!("CARGO_BIN_EXE_locus-server-under-test");
 
@@ -115,13 +114,7 @@ async fn rpcs_codes_locates_and_the_store_are_counted() {
         .await
         .unwrap();
     // One full-scene Locate on a small cloud.
-    client
-        .register_model(
-            "rotorcap",
-            rotorcap_mesh().to_stl_bytes(),
-            pb::MeshFormat::Stl,
-            pb::LengthUnit::Metres,
-        )
+    locus_tests::register_rotorcap(&mut client, "rotorcap")
         .await
         .unwrap();
     let cloud = flat_cloud();

@@ -50,13 +50,7 @@ fn add(a: &Isometry3<f64>, b: &Isometry3<f64>) -> f64 {
 }
 
 async fn register(client: &mut LocusClient) -> pb::ModelInfo {
-    client
-        .register_model(
-            "rotorcap",
-            rotorcap_mesh().to_stl_bytes(),
-            pb::MeshFormat::Stl,
-            pb::LengthUnit::Metres,
-        )
+    locus_tests::register_rotorcap(client, "rotorcap")
         .await
         .expect("the rotorcap registers")
 }
