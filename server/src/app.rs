@@ -8,28 +8,45 @@ use tracing_subscriber::EnvFilter;
 
 use crate::config::{Config, LogFormat};
 
-/// Resolves on SIGINT or SIGTERM.
-pub async fn shutdown_signal() {
-    let ctrl_c = async {
-        let _ = tokio::signal::ctrl_c().await;
-    };
+/// A future that resolves on SIGINT or SIGTERM. The handlers are installed
+/// by this call, not when the future is first polled: the server logs that it
+/// is serving before the gRPC loop polls its shutdown future, and a SIGTERM
+/// in between would otherwise kill the process with the default action
+/// instead of draining it. Call it inside the runtime.
+pub fn shutdown_signal() -> impl std::future::Future<Output = ()> {
     #[cfg(unix)]
-    let term = async {
-        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
-            Ok(mut s) => {
-                s.recv().await;
-            }
-            Err(e) => {
-                tracing::error!(error = %e, "cannot listen for SIGTERM");
-                std::future::pending::<()>().await;
+    {
+        use tokio::signal::unix::{SignalKind, signal};
+        let listen = |kind: SignalKind, name: &'static str| {
+            signal(kind)
+                .inspect_err(|e| tracing::error!(error = %e, "cannot listen for {name}"))
+                .ok()
+        };
+        let mut sigint = listen(SignalKind::interrupt(), "SIGINT");
+        let mut sigterm = listen(SignalKind::terminate(), "SIGTERM");
+        async move {
+            let int = async {
+                match &mut sigint {
+                    Some(s) => drop(s.recv().await),
+                    None => std::future::pending().await,
+                }
+            };
+            let term = async {
+                match &mut sigterm {
+                    Some(s) => drop(s.recv().await),
+                    None => std::future::pending().await,
+                }
+            };
+            tokio::select! {
+                () = int => tracing::info!("SIGINT: shutting down"),
+                () = term => tracing::info!("SIGTERM: shutting down"),
             }
         }
-    };
+    }
     #[cfg(not(unix))]
-    let term = std::future::pending::<()>();
-    tokio::select! {
-        () = ctrl_c => tracing::info!("SIGINT: shutting down"),
-        () = term => tracing::info!("SIGTERM: shutting down"),
+    async {
+        let _ = tokio::signal::ctrl_c().await;
+        tracing::info!("Ctrl-C: shutting down");
     }
 }
 
@@ -63,13 +80,14 @@ pub fn main() -> ExitCode {
         }
     };
     let result = runtime.block_on(async {
+        let shutdown = shutdown_signal();
         let listener = tokio::net::TcpListener::bind(config.listen)
             .await
             .map_err(|source| crate::service::ServeError::Bind {
                 addr: config.listen,
                 source,
             })?;
-        crate::service::serve(config, listener, shutdown_signal()).await
+        crate::service::serve(config, listener, shutdown).await
     });
     match result {
         Ok(()) => ExitCode::SUCCESS,

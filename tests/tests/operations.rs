@@ -158,3 +158,17 @@ async fn kill_9_during_writes_recovers_every_acknowledged_event() {
     assert!(next > *acknowledged.last().unwrap());
     process.terminate();
 }
+
+/// SIGTERM the moment the server says it is serving, before any request:
+/// the handlers are installed before that line, so it drains and exits 0
+/// (they used to be installed only when the gRPC loop first polled its
+/// shutdown future, and 29 of 30 such servers died of the signal).
+#[test]
+fn sigterm_right_after_start_is_a_clean_shutdown() {
+    for _ in 0..5 {
+        let dir = tempfile::tempdir().unwrap();
+        let server = ServerProcess::start(SERVER, dir.path());
+        let status = server.terminate();
+        assert!(status.success(), "{status:?}");
+    }
+}
