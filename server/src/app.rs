@@ -8,45 +8,47 @@ use tracing_subscriber::EnvFilter;
 
 use crate::config::{Config, LogFormat};
 
-/// A future that resolves on SIGINT or SIGTERM. The handlers are installed
-/// by this call, not when the future is first polled: the server logs that it
-/// is serving before the gRPC loop polls its shutdown future, and a SIGTERM
-/// in between would otherwise kill the process with the default action
-/// instead of draining it. Call it inside the runtime.
-pub fn shutdown_signal() -> impl std::future::Future<Output = ()> {
+/// A stream with one item per SIGINT or SIGTERM: the first starts the
+/// drain, a second ends it at once. The handlers are installed by this call,
+/// not when the stream is first polled: the server logs that it is serving
+/// before the gRPC loop polls it, and a SIGTERM in between would otherwise
+/// kill the process with the default action instead of draining it. Call it
+/// inside the runtime.
+pub fn shutdown_signals() -> impl futures::Stream<Item = ()> + Send {
     #[cfg(unix)]
     {
-        use tokio::signal::unix::{SignalKind, signal};
+        use tokio::signal::unix::{Signal, SignalKind, signal};
         let listen = |kind: SignalKind, name: &'static str| {
             signal(kind)
                 .inspect_err(|e| tracing::error!(error = %e, "cannot listen for {name}"))
                 .ok()
         };
-        let mut sigint = listen(SignalKind::interrupt(), "SIGINT");
-        let mut sigterm = listen(SignalKind::terminate(), "SIGTERM");
-        async move {
-            let int = async {
-                match &mut sigint {
-                    Some(s) => drop(s.recv().await),
-                    None => std::future::pending().await,
-                }
-            };
-            let term = async {
-                match &mut sigterm {
-                    Some(s) => drop(s.recv().await),
-                    None => std::future::pending().await,
-                }
-            };
-            tokio::select! {
-                () = int => tracing::info!("SIGINT: shutting down"),
-                () = term => tracing::info!("SIGTERM: shutting down"),
+        async fn recv(signal: &mut Option<Signal>) {
+            match signal {
+                Some(s) => drop(s.recv().await),
+                None => std::future::pending().await,
             }
         }
+        let handlers = (
+            listen(SignalKind::interrupt(), "SIGINT"),
+            listen(SignalKind::terminate(), "SIGTERM"),
+        );
+        futures::stream::unfold(handlers, |(mut int, mut term)| async move {
+            let name = tokio::select! {
+                () = recv(&mut int) => "SIGINT",
+                () = recv(&mut term) => "SIGTERM",
+            };
+            tracing::info!(signal = name, "{name} received");
+            Some(((), (int, term)))
+        })
     }
     #[cfg(not(unix))]
-    async {
-        let _ = tokio::signal::ctrl_c().await;
-        tracing::info!("Ctrl-C: shutting down");
+    {
+        futures::stream::unfold((), |()| async {
+            let _ = tokio::signal::ctrl_c().await;
+            tracing::info!("Ctrl-C received");
+            Some(((), ()))
+        })
     }
 }
 
@@ -64,8 +66,8 @@ fn init_tracing(format: LogFormat) {
     };
 }
 
-/// Parses the command line, serves until SIGINT/SIGTERM, and exits 0 after a
-/// clean shutdown.
+/// Parses the command line, serves until SIGINT/SIGTERM, and exits 0 once
+/// the store is flushed (after a drain, its deadline, or a second signal).
 pub fn main() -> ExitCode {
     let config = Config::parse();
     init_tracing(config.log_format);
@@ -80,7 +82,7 @@ pub fn main() -> ExitCode {
         }
     };
     let result = runtime.block_on(async {
-        let shutdown = shutdown_signal();
+        let shutdown = shutdown_signals();
         let listener = tokio::net::TcpListener::bind(config.listen)
             .await
             .map_err(|source| crate::service::ServeError::Bind {
@@ -89,6 +91,9 @@ pub fn main() -> ExitCode {
             })?;
         crate::service::serve(config, listener, shutdown).await
     });
+    // The store is flushed by now. Connections cut at the drain deadline
+    // may leave tasks (a Locate on the blocking pool): do not wait for them.
+    runtime.shutdown_background();
     match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {

@@ -3,6 +3,7 @@
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
+use std::time::Duration;
 
 use clap::{Parser, ValueEnum};
 
@@ -10,6 +11,36 @@ use clap::{Parser, ValueEnum};
 pub enum LogFormat {
     Text,
     Json,
+}
+
+/// `--drain-timeout`'s default.
+pub const DEFAULT_DRAIN_TIMEOUT: Duration = Duration::from_secs(10);
+
+/// The longest `--drain-timeout`: an orchestrator kills long before.
+const MAX_DRAIN_TIMEOUT: Duration = Duration::from_secs(3600);
+
+/// `10`, `2.5`, `10s` (seconds) or `500ms`, from 0 to an hour.
+fn parse_duration(text: &str) -> Result<Duration, String> {
+    let text = text.trim();
+    let (number, scale) = if let Some(ms) = text.strip_suffix("ms") {
+        (ms, 1e-3)
+    } else if let Some(s) = text.strip_suffix('s') {
+        (s, 1.0)
+    } else {
+        (text, 1.0)
+    };
+    let value: f64 = number
+        .trim()
+        .parse()
+        .map_err(|_| format!("{text:?} is not a duration like 10, 2.5s or 500ms"))?;
+    let seconds = value * scale;
+    if !seconds.is_finite() || seconds < 0.0 || seconds > MAX_DRAIN_TIMEOUT.as_secs_f64() {
+        return Err(format!(
+            "{text:?} is not between 0 and {} s",
+            MAX_DRAIN_TIMEOUT.as_secs()
+        ));
+    }
+    Ok(Duration::from_secs_f64(seconds))
 }
 
 /// The Locus context service: learns where parts occur in a robot cell and
@@ -69,6 +100,14 @@ pub struct Config {
     #[arg(long, env = "LOCUS_METRICS_LISTEN")]
     pub metrics_listen: Option<SocketAddr>,
 
+    /// After SIGTERM/SIGINT, how long in-flight calls may take to finish
+    /// before the server closes every connection left and exits: seconds
+    /// (`10`, `2.5`, `10s`) or milliseconds (`500ms`). Long-lived streams
+    /// (health Watch, WatchConstraints, reflection) end at once; a second
+    /// signal exits at once. Either way the store is flushed.
+    #[arg(long, env = "LOCUS_DRAIN_TIMEOUT", default_value = "10s", value_parser = parse_duration)]
+    pub drain_timeout: Duration,
+
     /// TLS, bearer tokens and reflection (see [`AccessConfig`]).
     #[command(flatten)]
     pub access: AccessConfig,
@@ -111,6 +150,7 @@ impl Config {
             max_mesh_triangles: crate::mesh::MAX_TRIANGLES,
             snapshot_every: 10_000,
             metrics_listen: None,
+            drain_timeout: DEFAULT_DRAIN_TIMEOUT,
             access: AccessConfig::default(),
         }
     }
@@ -218,5 +258,29 @@ impl AccessConfig {
             return Err("--tls-client-ca needs --tls-cert and --tls-key".into());
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn drain_timeout_reads_seconds_and_milliseconds() {
+        assert_eq!(parse_duration("10"), Ok(Duration::from_secs(10)));
+        assert_eq!(parse_duration("2.5s"), Ok(Duration::from_millis(2500)));
+        assert_eq!(parse_duration("500ms"), Ok(Duration::from_millis(500)));
+        assert_eq!(parse_duration("0"), Ok(Duration::ZERO));
+        for bad in ["", "ten", "-1", "NaN", "inf", "3601", "5m"] {
+            assert!(parse_duration(bad).is_err(), "{bad:?} accepted");
+        }
+    }
+
+    #[test]
+    fn drain_timeout_defaults_to_ten_seconds() {
+        let config = Config::try_parse_from(["locus-server"]).unwrap();
+        assert_eq!(config.drain_timeout, DEFAULT_DRAIN_TIMEOUT);
+        let config = Config::try_parse_from(["locus-server", "--drain-timeout", "250ms"]).unwrap();
+        assert_eq!(config.drain_timeout, Duration::from_millis(250));
     }
 }

@@ -452,7 +452,14 @@ async fn startup_error(dir: &Path, access: AccessConfig) -> String {
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
         .await
         .expect("bind");
-    match locus_server::service::serve_with_listeners(config, listener, None, async {}).await {
+    match locus_server::service::serve_with_listeners(
+        config,
+        listener,
+        None,
+        futures::stream::iter([()]),
+    )
+    .await
+    {
         Err(ServeError::Config(message)) => message,
         other => panic!("expected a configuration error, got {other:?}"),
     }

@@ -5,12 +5,18 @@
 pub mod admission;
 pub mod context;
 pub mod convert;
+pub mod drain;
 mod error;
+pub mod health;
 pub mod perception;
 
 use std::future::Future;
 use std::net::SocketAddr;
+use std::pin::Pin;
 use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use futures::{Stream, StreamExt};
 
 use locus_proto::v1::context_server::ContextServer;
 use locus_proto::v1::perception_server::PerceptionServer;
@@ -23,6 +29,8 @@ use crate::config::Config;
 use crate::engine::{Engine, EngineConfig, EngineError};
 use crate::learner::LearnerConfig;
 use crate::metrics::{Metrics, RpcMetricsLayer};
+use drain::{EndStreamsOnShutdown, ForceClosable};
+use health::HealthState;
 
 pub use context::ContextService;
 pub use perception::PerceptionService;
@@ -56,13 +64,14 @@ async fn bind_metrics(config: &Config) -> Result<Option<TcpListener>, ServeError
         .map_err(|source| ServeError::Bind { addr, source })
 }
 
-/// Opens the store and serves until `shutdown` resolves; then stops taking
-/// requests, drains those in flight, flushes the store and returns. Serves
-/// metrics too when `config.metrics_listen` is set.
+/// Opens the store and serves until the first item of `shutdown` (or its
+/// end); then drains (see [`drive`]), flushes the store and returns. A second
+/// item of `shutdown` during the drain cuts it short. Serves metrics too when
+/// `config.metrics_listen` is set.
 pub async fn serve(
     config: Config,
     listener: TcpListener,
-    shutdown: impl Future<Output = ()> + Send,
+    shutdown: impl Stream<Item = ()> + Send,
 ) -> Result<(), ServeError> {
     let metrics_listener = bind_metrics(&config).await?;
     serve_with_listeners(config, listener, metrics_listener, shutdown).await
@@ -74,9 +83,11 @@ pub async fn serve_with_listeners(
     config: Config,
     listener: TcpListener,
     metrics_listener: Option<TcpListener>,
-    shutdown: impl Future<Output = ()> + Send,
+    shutdown: impl Stream<Item = ()> + Send,
 ) -> Result<(), ServeError> {
     config.validate().map_err(ServeError::Config)?;
+    // NOT_SERVING until the store is open and replayed.
+    let health = HealthState::new().await;
     let access = Access::load(&config.access).map_err(ServeError::Config)?;
     let mut server = tonic::transport::Server::builder();
     if let Some(tls) = access.tls.clone() {
@@ -102,6 +113,8 @@ pub async fn serve_with_listeners(
         .await
         .map_err(|e| ServeError::Config(format!("store open task failed: {e}")))??;
     let engine = Arc::new(engine);
+    // Cancelled when the drain begins: every long-lived stream ends on it.
+    let drain = engine.shutdown_token();
     let addr = listener.local_addr().map_err(|source| ServeError::Bind {
         addr: config.listen,
         source,
@@ -138,14 +151,6 @@ pub async fn serve_with_listeners(
         tracing::warn!(%addr, "{warning}");
     }
 
-    let (health_reporter, health_service) = tonic_health::server::health_reporter();
-    health_reporter
-        .set_serving::<ContextServer<ContextService>>()
-        .await;
-    health_reporter
-        .set_serving::<PerceptionServer<PerceptionService>>()
-        .await;
-
     let (reflection_v1, reflection_v1alpha) = if config.access.no_reflection {
         (None, None)
     } else {
@@ -159,7 +164,10 @@ pub async fn serve_with_listeners(
             .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
             .build_v1alpha()
             .map_err(|e| ServeError::Reflection(e.to_string()))?;
-        (Some(v1), Some(v1alpha))
+        (
+            Some(EndStreamsOnShutdown::new(v1, drain.clone())),
+            Some(EndStreamsOnShutdown::new(v1alpha, drain.clone())),
+        )
     };
 
     let metrics = metrics_listener.as_ref().map(|_| {
@@ -193,14 +201,9 @@ pub async fn serve_with_listeners(
     .max_decoding_message_size(limit)
     .max_encoding_message_size(limit);
 
-    let token = engine.shutdown_token();
-    let shutdown = async move {
-        shutdown.await;
-        token.cancel();
-    };
     // Metrics outermost, so calls the auth layer refuses are counted (as
     // UNAUTHENTICATED) like any other.
-    let result = server
+    let router = server
         .trace_fn(|request| {
             tracing::info_span!(
                 "rpc",
@@ -212,20 +215,30 @@ pub async fn serve_with_listeners(
         })
         .layer(RpcMetricsLayer::new(metrics))
         .layer(AuthLayer::new(access.policy.clone()))
-        .add_service(health_service)
+        .add_service(health::health_service(&health, drain.clone()))
         .add_optional_service(reflection_v1)
         .add_optional_service(reflection_v1alpha)
         .add_service(context)
-        .add_service(perception)
-        // TCP_NODELAY on every accepted connection (the builder's
-        // `tcp_nodelay` is ignored for a listener we bound ourselves):
-        // without it a response's last frames wait for the client's delayed
-        // ACK, ~40 ms on every call.
-        .serve_with_incoming_shutdown(
-            TcpIncoming::from(listener).with_nodelay(Some(true)),
-            shutdown,
-        )
-        .await;
+        .add_service(perception);
+    // TCP_NODELAY on every accepted connection (the builder's `tcp_nodelay`
+    // is ignored for a listener we bound ourselves): without it a response's
+    // last frames wait for the client's delayed ACK, ~40 ms on every call.
+    let force = tokio_util::sync::CancellationToken::new();
+    let incoming = TcpIncoming::from(listener).with_nodelay(Some(true)).map({
+        let force = force.clone();
+        move |conn| conn.map(|c| ForceClosable::new(c, &force))
+    });
+    let serving = router.serve_with_incoming_shutdown(incoming, drain.clone().cancelled_owned());
+    health.serving().await;
+    let result = drive(
+        serving,
+        std::pin::pin!(shutdown),
+        &health,
+        &drain,
+        &force,
+        config.drain_timeout,
+    )
+    .await;
     tracing::info!("stopped taking requests; flushing the store");
     metrics_stop.cancel();
     if let Some(task) = metrics_task {
@@ -237,6 +250,64 @@ pub async fn serve_with_listeners(
         .map_err(|e| ServeError::Config(format!("close task failed: {e}")))??;
     tracing::info!("store flushed; bye");
     result.map_err(ServeError::from)
+}
+
+/// How long connections cut at the drain deadline get to go: they fail at
+/// their next poll, so this is only a bound.
+const FORCE_CLOSE_GRACE: Duration = Duration::from_secs(1);
+
+/// Serves until the first signal; then drains:
+/// 1. health goes NOT_SERVING (watchers are told);
+/// 2. the `drain` token is cancelled: the listener closes, every connection
+///    gets a GOAWAY, and the long-lived streams end (each Watch sends
+///    NOT_SERVING, then UNAVAILABLE);
+/// 3. calls in flight finish, for at most `timeout`, or until a second
+///    signal; then `force` closes every connection left.
+async fn drive(
+    serving: impl Future<Output = Result<(), tonic::transport::Error>>,
+    mut signals: Pin<&mut impl Stream<Item = ()>>,
+    health: &HealthState,
+    drain: &tokio_util::sync::CancellationToken,
+    force: &tokio_util::sync::CancellationToken,
+    timeout: Duration,
+) -> Result<(), tonic::transport::Error> {
+    let mut serving = std::pin::pin!(serving);
+    tokio::select! {
+        result = &mut serving => return result,
+        _ = signals.next() => {}
+    }
+    tracing::info!(
+        drain_timeout_s = timeout.as_secs_f64(),
+        "shutting down: health NOT_SERVING, streams ended, draining calls in flight"
+    );
+    health.not_serving().await;
+    drain.cancel();
+    let started = Instant::now();
+    let second_signal = async {
+        if signals.next().await.is_none() {
+            std::future::pending::<()>().await;
+        }
+    };
+    let cut = tokio::select! {
+        result = &mut serving => {
+            tracing::info!(drain_s = started.elapsed().as_secs_f64(), "drained");
+            return result;
+        }
+        () = tokio::time::sleep(timeout) => "drain deadline passed",
+        () = second_signal => "second signal",
+    };
+    tracing::warn!(
+        drain_s = started.elapsed().as_secs_f64(),
+        "{cut}: closing every connection left"
+    );
+    force.cancel();
+    match tokio::time::timeout(FORCE_CLOSE_GRACE, serving).await {
+        Ok(result) => result,
+        Err(_) => {
+            tracing::warn!("connections still open after being closed; leaving them");
+            Ok(())
+        }
+    }
 }
 
 /// A server running in this process on a loopback port, for tests, the
@@ -270,9 +341,9 @@ impl RunningServer {
             config,
             listener,
             metrics_listener,
-            async {
+            futures::stream::once(async {
                 let _ = stopped.await;
-            },
+            }),
         ));
         Ok(Self {
             addr,
