@@ -6,7 +6,8 @@ use std::io::{BufRead, BufReader};
 use std::net::SocketAddr;
 use std::path::Path;
 use std::process::{Child, Command, Stdio};
-use std::time::Duration;
+use std::sync::{Arc, Condvar, Mutex};
+use std::time::{Duration, Instant};
 
 use locus_client::{ClientError, Event, LocusClient, pb};
 use locus_server::config::Config;
@@ -81,6 +82,10 @@ pub struct ServerProcess {
     /// The `/metrics` address, when the server was started with
     /// `--metrics-listen`.
     pub metrics_addr: Option<SocketAddr>,
+    /// The "serving" log line (JSON).
+    pub serving_line: String,
+    /// Every stderr line after the "serving" one, as it comes.
+    logs: Arc<(Mutex<Vec<String>>, Condvar)>,
 }
 
 impl ServerProcess {
@@ -110,7 +115,7 @@ impl ServerProcess {
             .expect("server process starts");
         let stderr = child.stderr.take().expect("stderr is piped");
         let mut lines = BufReader::new(stderr).lines();
-        let (addr, metrics_addr) = loop {
+        let (addr, metrics_addr, serving_line) = loop {
             let line = lines
                 .next()
                 .expect("server exited before serving")
@@ -119,16 +124,56 @@ impl ServerProcess {
                 continue;
             }
             if let Some(addr) = json_addr(&line, "addr") {
-                break (addr, json_addr(&line, "metrics_addr"));
+                break (addr, json_addr(&line, "metrics_addr"), line);
             }
         };
         // Keep draining stderr so the child never blocks on a full pipe.
-        std::thread::spawn(move || for _ in lines {});
+        let logs = Arc::new((Mutex::new(Vec::new()), Condvar::new()));
+        let sink = logs.clone();
+        std::thread::spawn(move || {
+            for line in lines.map_while(Result::ok) {
+                let (lines, changed) = &*sink;
+                lines.lock().expect("log lock").push(line);
+                changed.notify_all();
+            }
+        });
         Self {
             child,
             addr,
             metrics_addr,
+            serving_line,
+            logs,
         }
+    }
+
+    /// Waits, at most `timeout`, for a log line after "serving" that
+    /// contains `needle`, and returns it.
+    pub fn wait_for_log(&self, needle: &str, timeout: Duration) -> String {
+        let deadline = Instant::now() + timeout;
+        let (lines, changed) = &*self.logs;
+        let mut seen = lines.lock().expect("log lock");
+        loop {
+            if let Some(line) = seen.iter().find(|l| l.contains(needle)) {
+                return line.clone();
+            }
+            let left = deadline.saturating_duration_since(Instant::now());
+            assert!(
+                !left.is_zero(),
+                "no log line with {needle:?} within {timeout:?}; got {seen:#?}"
+            );
+            seen = changed.wait_timeout(seen, left).expect("log lock").0;
+        }
+    }
+
+    /// Sends `signal` to the server.
+    pub fn signal(&self, signal: nix::sys::signal::Signal) {
+        let pid = nix::unistd::Pid::from_raw(i32::try_from(self.child.id()).expect("pid fits"));
+        nix::sys::signal::kill(pid, signal).expect("signal sent");
+    }
+
+    /// Waits for the exit status; panics if the server runs past `timeout`.
+    pub fn wait_exit(&mut self, timeout: Duration) -> std::process::ExitStatus {
+        wait_with_timeout(&mut self.child, timeout)
     }
 
     #[must_use]
@@ -138,9 +183,8 @@ impl ServerProcess {
 
     /// Sends SIGTERM and waits for the exit status.
     pub fn terminate(mut self) -> std::process::ExitStatus {
-        let pid = nix::unistd::Pid::from_raw(i32::try_from(self.child.id()).expect("pid fits"));
-        nix::sys::signal::kill(pid, nix::sys::signal::Signal::SIGTERM).expect("SIGTERM sent");
-        wait_with_timeout(&mut self.child, Duration::from_secs(20))
+        self.signal(nix::sys::signal::Signal::SIGTERM);
+        self.wait_exit(Duration::from_secs(20))
     }
 
     /// SIGKILL: no chance to flush anything.
@@ -162,6 +206,18 @@ fn wait_with_timeout(child: &mut Child, timeout: Duration) -> std::process::Exit
         );
         std::thread::sleep(Duration::from_millis(20));
     }
+}
+
+/// Finds `"{field}":123` in a JSON log line.
+#[must_use]
+pub fn json_u64(line: &str, field: &str) -> Option<u64> {
+    let key = format!("\"{field}\":");
+    let start = line.find(&key)? + key.len();
+    let digits: String = line[start..]
+        .chars()
+        .take_while(char::is_ascii_digit)
+        .collect();
+    digits.parse().ok()
 }
 
 /// Finds `"{field}":"…"` in a JSON log line and parses it as an address.
