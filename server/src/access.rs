@@ -187,14 +187,22 @@ impl Access {
             }
             tokens.extend(from_file);
         }
-        tokens.extend(
-            config
-                .auth_tokens
-                .iter()
-                .map(|t| t.trim())
-                .filter(|t| !t.is_empty())
-                .map(str::to_owned),
-        );
+        let listed: Vec<String> = config
+            .auth_tokens
+            .iter()
+            .map(|t| t.trim())
+            .filter(|t| !t.is_empty())
+            .map(str::to_owned)
+            .collect();
+        // Fail closed: a token setting that yields no token would otherwise
+        // start a server with open writes.
+        if !config.auth_tokens.is_empty() && listed.is_empty() {
+            return Err(
+                "--auth-tokens (LOCUS_AUTH_TOKENS) is set but holds no token (only commas and                  blanks); refusing to start with open writes. Give at least one token, or unset                  it to run without tokens"
+                    .into(),
+            );
+        }
+        tokens.extend(listed);
         if tokens.iter().any(|t| {
             t.chars()
                 .any(|c| c.is_whitespace() || c.is_control() || !c.is_ascii())

@@ -3,6 +3,7 @@
 //! test time with rcgen.
 
 use std::path::{Path, PathBuf};
+use std::time::Duration;
 
 use futures::StreamExt;
 use locus_client::{ClientError, ClientOptions, LocusClient, pb};
@@ -544,4 +545,76 @@ async fn the_binary_takes_the_flags_and_counts_refused_calls() {
     let stored = r#"locus_rpc_requests_total{method="/locus.v1.Context/RecordEvent",code="OK"} 1"#;
     assert!(body.contains(refused) && body.contains(stored), "{body}");
     assert!(process.terminate().success());
+}
+
+/// Runs the binary with `env` and `args` until it exits (bounded): its
+/// status and stderr.
+fn run_to_exit(
+    dir: &Path,
+    env: &[(&str, &str)],
+    args: &[&str],
+) -> (std::process::ExitStatus, String) {
+    use std::io::Read;
+    let mut child = std::process::Command::new(SERVER)
+        .args(["--listen", "127.0.0.1:0", "--data-dir"])
+        .arg(dir.join("data"))
+        .args(args)
+        .envs(env.iter().copied())
+        .stdin(std::process::Stdio::null())
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("the server starts");
+    let deadline = std::time::Instant::now() + Duration::from_secs(20);
+    let status = loop {
+        if let Some(status) = child.try_wait().expect("wait works") {
+            break status;
+        }
+        if std::time::Instant::now() > deadline {
+            child.kill().expect("SIGKILL sent");
+            let _ = child.wait();
+            panic!("the server kept running with {env:?} {args:?}");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    let mut stderr = String::new();
+    child
+        .stderr
+        .take()
+        .expect("stderr is piped")
+        .read_to_string(&mut stderr)
+        .expect("stderr is UTF-8");
+    (status, stderr)
+}
+
+/// Fail closed: a token setting that yields no token is a startup error,
+/// not a server with open writes.
+#[test]
+fn a_token_setting_with_no_token_stops_the_binary_at_start() {
+    let dir = tempfile::tempdir().unwrap();
+    for blank in [",, ,", " ", ","] {
+        let (status, stderr) = run_to_exit(dir.path(), &[("LOCUS_AUTH_TOKENS", blank)], &[]);
+        assert!(!status.success(), "LOCUS_AUTH_TOKENS={blank:?}: {status}");
+        assert!(
+            stderr.contains("LOCUS_AUTH_TOKENS") && stderr.contains("holds no token"),
+            "LOCUS_AUTH_TOKENS={blank:?}: {stderr}"
+        );
+        assert!(!stderr.contains("serving"), "{stderr}");
+    }
+    let (status, stderr) = run_to_exit(dir.path(), &[], &["--auth-tokens", ", ,"]);
+    assert!(
+        !status.success() && stderr.contains("holds no token"),
+        "{stderr}"
+    );
+    let comments = dir.path().join("tokens");
+    std::fs::write(&comments, "# nobody yet\n\n").unwrap();
+    let (status, stderr) = run_to_exit(
+        dir.path(),
+        &[],
+        &["--auth-tokens-file", comments.to_str().unwrap()],
+    );
+    assert!(
+        !status.success() && stderr.contains("holds no tokens"),
+        "{stderr}"
+    );
 }
