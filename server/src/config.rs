@@ -59,6 +59,11 @@ pub struct Config {
     #[arg(long, env = "LOCUS_MAX_MESH_TRIANGLES", default_value_t = crate::mesh::MAX_TRIANGLES)]
     pub max_mesh_triangles: usize,
 
+    /// Most blacklist entries kept per object type (failure reports); past
+    /// it the oldest entry goes first.
+    #[arg(long, env = "LOCUS_MAX_BLACKLIST_ENTRIES", default_value_t = crate::blacklist::DEFAULT_MAX_PER_TYPE)]
+    pub max_blacklist_entries: usize,
+
     /// Write a snapshot of the learned state every this many events, so a
     /// restart replays only the tail.
     #[arg(long, env = "LOCUS_SNAPSHOT_EVERY", default_value_t = 10_000)]
@@ -91,6 +96,7 @@ impl Config {
             max_models: self.max_models,
             max_object_types: self.max_object_types,
             max_mesh_triangles: self.max_mesh_triangles,
+            max_blacklist_entries: self.max_blacklist_entries,
         }
     }
 
@@ -109,6 +115,7 @@ impl Config {
             max_models: 64,
             max_object_types: 1024,
             max_mesh_triangles: crate::mesh::MAX_TRIANGLES,
+            max_blacklist_entries: crate::blacklist::DEFAULT_MAX_PER_TYPE,
             snapshot_every: 10_000,
             metrics_listen: None,
             access: AccessConfig::default(),
@@ -129,8 +136,11 @@ impl Config {
         if self.snapshot_every == 0 {
             return Err("--snapshot-every must be at least 1".into());
         }
-        if self.max_models == 0 || self.max_object_types == 0 {
-            return Err("--max-models and --max-object-types must be at least 1".into());
+        if self.max_models == 0 || self.max_object_types == 0 || self.max_blacklist_entries == 0 {
+            return Err(
+                "--max-models, --max-object-types and --max-blacklist-entries must be at least 1"
+                    .into(),
+            );
         }
         if !(1..=crate::mesh::MAX_TRIANGLES).contains(&self.max_mesh_triangles) {
             return Err(format!(

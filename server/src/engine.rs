@@ -13,7 +13,7 @@ use std::thread::JoinHandle;
 use serde::{Deserialize, Serialize};
 use tokio::sync::broadcast;
 
-use crate::blacklist::{Blacklist, BlacklistEntry};
+use crate::blacklist::{Blacklist, BlacklistEntry, PoseSymmetry};
 use crate::cloud::CloudView;
 use crate::constraints::{Constraint, Geometry};
 use crate::events::{EventId, ObjectType, PoseEvent, StoredEvent, Timestamp};
@@ -57,13 +57,15 @@ pub enum EngineError {
 }
 
 /// Bounds on what one store holds (flags `--max-models`,
-/// `--max-object-types`, `--max-mesh-triangles`), so a buggy client cannot
-/// grow it without end.
+/// `--max-object-types`, `--max-mesh-triangles`, `--max-blacklist-entries`),
+/// so a buggy client cannot grow it without end.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct StoreLimits {
     pub max_models: usize,
     pub max_object_types: usize,
     pub max_mesh_triangles: usize,
+    /// Blacklist entries kept per object type; the oldest go first.
+    pub max_blacklist_entries: usize,
 }
 
 impl Default for StoreLimits {
@@ -72,8 +74,17 @@ impl Default for StoreLimits {
             max_models: 64,
             max_object_types: 1024,
             max_mesh_triangles: crate::mesh::MAX_TRIANGLES,
+            max_blacklist_entries: crate::blacklist::DEFAULT_MAX_PER_TYPE,
         }
     }
+}
+
+/// What ForgetObject removed.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Forgotten {
+    pub events: u64,
+    pub constraints: u32,
+    pub blacklist_entries: u32,
 }
 
 /// What the engine needs at start.
@@ -215,7 +226,11 @@ impl Engine {
             seconds: started.elapsed().as_secs_f64(),
         };
         let models = ModelRegistry::open(store.clone())?;
-        let blacklist = Blacklist::open(store.clone())?;
+        let blacklist = Blacklist::open(
+            store.clone(),
+            config.limits.max_blacklist_entries,
+            Timestamp::now(),
+        )?;
         Ok(Self {
             models,
             blacklist,
@@ -302,6 +317,7 @@ impl Engine {
         epsilon: Option<f64>,
         stable_pose: Option<StablePoseId>,
     ) -> Result<Constraint, EngineError> {
+        self.check_object_types([&object_type])?;
         self.mutate_learner(|l| {
             let c = l.declare(
                 object_type,
@@ -322,21 +338,28 @@ impl Engine {
     ) -> Result<f64, EngineError> {
         match epsilon {
             None => Ok(self.learner()?.epsilon(object_type)),
-            Some(e) => self.mutate_learner(|l| {
-                let changes = l.set_epsilon(object_type, e)?;
-                Ok((l.epsilon(object_type), changes))
-            }),
+            Some(e) => {
+                // A setting makes the type known: it counts like an event.
+                self.check_object_types([object_type])?;
+                self.mutate_learner(|l| {
+                    let changes = l.set_epsilon(object_type, e)?;
+                    Ok((l.epsilon(object_type), changes))
+                })
+            }
         }
     }
 
-    /// Deletes an object type's events and everything learned or declared
-    /// about it. Returns (events removed, constraints removed).
-    pub fn forget(&self, object_type: &ObjectType) -> Result<(u64, u32), EngineError> {
+    /// Deletes an object type's events, model, blacklist entries and
+    /// everything learned or declared about it. Unknown when it has none of
+    /// these.
+    pub fn forget(&self, object_type: &ObjectType) -> Result<Forgotten, EngineError> {
         let known = {
             let l = self.learner()?;
-            l.constraints().any(|c| &c.object_type == object_type)
+            l.knows(object_type)
+                || l.constraints().any(|c| &c.object_type == object_type)
                 || !l.stable_poses(object_type).is_empty()
-        };
+        } || self.models.contains(object_type)
+            || self.blacklist.has_type(object_type, Timestamp::now());
         let events = self.store.delete_object_type(object_type)?;
         if events == 0 && !known {
             return Err(EngineError::UnknownObjectType(
@@ -349,8 +372,12 @@ impl Engine {
             Ok((changes.len() as u32, changes))
         })?;
         self.models.remove(object_type)?;
-        self.blacklist.forget(object_type)?;
-        Ok((events, removed))
+        let blacklist_entries = self.blacklist.forget(object_type)?;
+        Ok(Forgotten {
+            events,
+            constraints: removed,
+            blacklist_entries,
+        })
     }
 
     /// Parses, prepares and stores an object type's CAD model.
@@ -381,17 +408,23 @@ impl Engine {
         )?)
     }
 
-    /// Refuses object types beyond `--max-object-types` (those the learner
-    /// or the model registry already knows always pass). Concurrent calls
-    /// may overshoot the bound by their own new types, no more.
+    /// Refuses object types beyond `--max-object-types` (those the learner,
+    /// the model registry or the blacklist already knows always pass).
+    /// Concurrent calls may overshoot the bound by their own new types, no
+    /// more.
     fn check_object_types<'a>(
         &self,
         types: impl IntoIterator<Item = &'a ObjectType>,
     ) -> Result<(), EngineError> {
         let learner = self.learner()?;
+        let now = Timestamp::now();
         let mut new: Vec<&ObjectType> = Vec::new();
         for t in types {
-            if !learner.knows(t) && !self.models.contains(t) && !new.contains(&t) {
+            if !learner.knows(t)
+                && !self.models.contains(t)
+                && !new.contains(&t)
+                && !self.blacklist.has_type(t, now)
+            {
                 new.push(t);
             }
         }
@@ -399,12 +432,14 @@ impl Engine {
         let Some(first) = new.first() else {
             return Ok(());
         };
+        let models = self.models.object_types();
         let count = learner.object_type_count()
+            + models.iter().filter(|t| !learner.knows(t)).count()
             + self
-                .models
-                .object_types()
+                .blacklist
+                .object_types(now)
                 .iter()
-                .filter(|t| !learner.knows(t))
+                .filter(|t| !learner.knows(t) && !self.models.contains(t))
                 .count();
         let max = self.limits.max_object_types;
         if count + new.len() > max {
@@ -468,6 +503,7 @@ impl Engine {
         let model = self.models.get(object_type)?;
         let constraints = self.active_constraints(object_type)?;
         let now = Timestamp::now();
+        let symmetry = PoseSymmetry::of(&model.prepared);
         // The stable-pose rule (paper IV: detections are filtered by the
         // expected stable poses): in the crop of a structured constraint a
         // detection must be in that constraint's stable pose, in an
@@ -476,8 +512,7 @@ impl Engine {
         // so a new stable pose — a part that fell over, a bin — can be learned.
         let filter =
             |pose: &nalgebra::Isometry3<f64>, constraint: Option<&Constraint>| -> Verdict {
-                let position = nalgebra::Point3::from(pose.translation.vector);
-                if self.blacklist.contains(object_type, &position, now) {
+                if self.blacklist.contains(object_type, pose, &symmetry, now) {
                     return Verdict::Blacklisted;
                 }
                 let Ok(learner) = self.learner() else {
@@ -518,9 +553,10 @@ impl Engine {
         )?)
     }
 
-    /// A failed action: detections near `position` are dropped until
-    /// `expires`.
+    /// A failed action: detections near its pose are dropped until it
+    /// expires. A new object type counts against `--max-object-types`.
     pub fn blacklist(&self, entry: BlacklistEntry) -> Result<(), EngineError> {
+        self.check_object_types([&entry.object_type])?;
         Ok(self.blacklist.add(entry, Timestamp::now())?)
     }
 

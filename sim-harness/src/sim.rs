@@ -736,6 +736,8 @@ impl CellSim {
             source: "locus-sim".into(),
             blacklist_radius: self.cell.blacklist_radius(),
             blacklist_ttl: None,
+            // The server's default: the failed pose's orientation within 15°.
+            blacklist_angle: 0.0,
         };
         self.client
             .report_outcome(request)

@@ -223,6 +223,8 @@ async fn every_kind_of_bad_input_gets_its_status_and_changes_nothing() {
     let server = RunningServer::start(Config {
         max_points: 50_000,
         max_message_bytes: MAX_MESSAGE,
+        // "cube" is the one type: any other is over the limit.
+        max_object_types: 1,
         ..Config::for_data_dir(dir.path())
     })
     .await
@@ -399,6 +401,51 @@ async fn every_kind_of_bad_input_gets_its_status_and_changes_nothing() {
         |c| c.configure_object("cube", nan)
     );
 
+    case!(
+        "configure: a type beyond --max-object-types",
+        Code::ResourceExhausted,
+        "object type \"gear\" would be type 2",
+        |c| c.configure_object("gear", 0.05)
+    );
+
+    // Failure reports.
+    let ro = "locus.v1.ReportOutcomeRequest";
+    let failure = |object_type: &str| pb::ReportOutcomeRequest {
+        object_type: object_type.into(),
+        pose: Some(pose_from_isometry(&Isometry3::translation(0.1, 0.2, 0.8))),
+        outcome: pb::Outcome::Failure.into(),
+        ..Default::default()
+    };
+    for (name, angle) in [
+        ("blacklist_angle over π", 3.2),
+        ("negative blacklist_angle", -0.1),
+        ("NaN blacklist_angle", nan),
+    ] {
+        let request = pb::ReportOutcomeRequest {
+            blacklist_angle: angle,
+            ..failure("cube")
+        };
+        case!(name, ia, format!("{ro}.blacklist_angle"), |c| c
+            .report_outcome(request));
+    }
+    let request = pb::ReportOutcomeRequest {
+        blacklist_radius: 2.0,
+        ..failure("cube")
+    };
+    case!(
+        "blacklist_radius over 1 m",
+        ia,
+        format!("{ro}.blacklist_radius"),
+        |c| c.report_outcome(request)
+    );
+    let request = failure("gear");
+    case!(
+        "failure report for a type beyond --max-object-types",
+        Code::ResourceExhausted,
+        "object type \"gear\" would be type 2",
+        |c| c.report_outcome(request)
+    );
+
     // Clouds.
     case!(
         "point_step < 12",
@@ -573,6 +620,7 @@ async fn every_kind_of_bad_input_gets_its_status_and_changes_nothing() {
     );
 
     let total = cases.len();
+    eprintln!("{total} bad-input cases");
     let mut failures = Vec::new();
     for (name, code, prefix, call) in cases {
         let result = call.await;

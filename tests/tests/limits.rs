@@ -181,3 +181,89 @@ async fn models_object_types_and_mesh_size_are_bounded() {
     assert!(client.list_models().await.unwrap().is_empty());
     server.stop().await.unwrap();
 }
+
+/// A failure report at the origin for `object_type`.
+fn failure(object_type: &str) -> pb::ReportOutcomeRequest {
+    pb::ReportOutcomeRequest {
+        object_type: object_type.into(),
+        pose: Some(pose_from_isometry(&Isometry3::translation(0.1, 0.2, 0.8))),
+        outcome: pb::Outcome::Failure.into(),
+        ..Default::default()
+    }
+}
+
+/// ConfigureObject, DeclareConstraint and failure reports make a type known
+/// just as events do, so they count against --max-object-types; ForgetObject
+/// on a type that has only blacklist entries deletes them and frees its
+/// place.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn settings_declarations_and_failure_reports_count_as_object_types() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = RunningServer::start(Config {
+        max_object_types: 2,
+        ..Config::for_data_dir(dir.path())
+    })
+    .await
+    .unwrap();
+    let mut client = connect(&server.url()).await;
+    client.configure_object("bracket", 0.05).await.unwrap();
+    client.report_outcome(failure("ghost")).await.unwrap();
+    // Known types pass: a setting on the blacklisted type, another failure.
+    client.configure_object("ghost", 0.05).await.unwrap();
+    client.report_outcome(failure("bracket")).await.unwrap();
+
+    let refused = |(c, m): (Code, String)| {
+        assert_eq!(c, Code::ResourceExhausted, "{m}");
+        assert!(m.contains("--max-object-types"), "{m}");
+    };
+    refused(code(
+        client.configure_object("flange", 0.05).await.unwrap_err(),
+    ));
+    refused(code(
+        client.report_outcome(failure("flange")).await.unwrap_err(),
+    ));
+    let point = pb::Constraint {
+        object_type: "flange".into(),
+        geometry: Some(pb::constraint::Geometry::Point(pb::PointGeometry {
+            center: Some(pb::Vec3 {
+                x: 0.1,
+                y: 0.2,
+                z: 0.8,
+            }),
+        })),
+        ..pb::Constraint::default()
+    };
+    refused(code(
+        client.declare_constraint(point.clone()).await.unwrap_err(),
+    ));
+    let configs = client.list_object_configs().await.unwrap();
+    assert_eq!(configs.len(), 2, "{configs:?}");
+
+    // Forgetting "ghost" (a setting and a blacklist entry) frees a place.
+    let forgotten = client.forget_object("ghost").await.unwrap();
+    assert_eq!(forgotten.blacklist_entries_removed, 1);
+    let again = client.forget_object("ghost").await.unwrap_err();
+    assert_eq!(code(again).0, Code::NotFound);
+    client.declare_constraint(point).await.unwrap();
+    server.stop().await.unwrap();
+
+    // A type with nothing but a blacklist entry is forgotten, not NOT_FOUND.
+    let dir = tempfile::tempdir().unwrap();
+    let server = locus_tests::start_server(dir.path()).await;
+    let mut client = connect(&server.url()).await;
+    client.report_outcome(failure("ghost")).await.unwrap();
+    client.report_outcome(failure("ghost")).await.unwrap();
+    let forgotten = client.forget_object("ghost").await.unwrap();
+    assert_eq!(
+        (
+            forgotten.events_removed,
+            forgotten.blacklist_entries_removed
+        ),
+        (0, 2)
+    );
+    assert_eq!(
+        code(client.forget_object("ghost").await.unwrap_err()).0,
+        Code::NotFound
+    );
+    server.stop().await.unwrap();
+}

@@ -7,7 +7,7 @@ use locus_client::{ClientError, Event, LocusClient, isometry_from_pose, pb, pose
 use locus_server::config::Config;
 use locus_server::service::RunningServer;
 use locus_tests::{connect, start_server};
-use nalgebra::{Isometry3, Point3};
+use nalgebra::{Isometry3, Point3, UnitQuaternion, Vector3};
 use sim_harness::camera::{DepthFrame, RenderOptions, render};
 use sim_harness::cell::{CellLayout, paper_cell_scene};
 use sim_harness::rotorcap::rotorcap_mesh;
@@ -243,6 +243,109 @@ async fn the_cell_is_located_on_the_full_scene_and_on_learned_crops() {
         .await
         .unwrap();
     assert_eq!(after.dropped_blacklist, 1);
+    server.stop().await.unwrap();
+}
+
+/// The blacklist matches a pose, not a place: a failure reported at the
+/// right spot with the wrong yaw leaves the right detection served; the
+/// failure at the detected pose itself drops it.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_wrong_yaw_is_blacklisted_and_the_right_yaw_at_the_same_spot_is_still_served() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = start_server(dir.path()).await;
+    let mut client = connect(&server.url()).await;
+    register(&mut client).await;
+    let layout = CellLayout::paper();
+    let (scene, _) = paper_cell_scene(3);
+    let frame = render(
+        &scene,
+        &layout.camera(),
+        &RenderOptions {
+            seed: 3,
+            ..RenderOptions::default()
+        },
+    );
+    let mode = pb::LocateMode::FullScene;
+    let first = client.locate(locate_request(&frame, mode)).await.unwrap();
+    assert!(!first.detections.is_empty());
+    let right = isometry_from_pose(first.detections[0].pose.as_ref().unwrap()).unwrap();
+    // Served: a detection within 5 mm and 5° of the right pose.
+    let served = |response: &pb::LocateResponse| {
+        response.detections.iter().any(|d| {
+            let d = isometry_from_pose(d.pose.as_ref().unwrap()).unwrap();
+            (d.translation.vector - right.translation.vector).norm() < 0.005
+                && d.rotation.angle_to(&right.rotation) < 5f64.to_radians()
+        })
+    };
+    assert!(served(&first));
+    let fail = |pose: Isometry3<f64>, angle: f64| pb::ReportOutcomeRequest {
+        object_type: "rotorcap".into(),
+        pose: Some(pose_from_isometry(&pose)),
+        outcome: pb::Outcome::Failure.into(),
+        blacklist_angle: angle,
+        ..Default::default()
+    };
+
+    // The same spot, yawed 60° about the world's up: another pose.
+    let yaw = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 60f64.to_radians());
+    let wrong = Isometry3::from_parts(right.translation, yaw * right.rotation);
+    client.report_outcome(fail(wrong, 0.0)).await.unwrap();
+    let after_wrong = client.locate(locate_request(&frame, mode)).await.unwrap();
+    assert_eq!(after_wrong.dropped_blacklist, 0);
+    assert!(served(&after_wrong), "the right yaw is still served");
+    assert_eq!(after_wrong.detections.len(), first.detections.len());
+
+    // The detected pose itself: dropped, the other parts still served.
+    client.report_outcome(fail(right, 0.0)).await.unwrap();
+    let after_right = client.locate(locate_request(&frame, mode)).await.unwrap();
+    assert_eq!(after_right.dropped_blacklist, 1);
+    assert!(!served(&after_right));
+    assert_eq!(after_right.detections.len(), first.detections.len() - 1);
+
+    // Forgetting the type deletes its blacklist entries (it has no events).
+    let forgotten = client.forget_object("rotorcap").await.unwrap();
+    assert_eq!(forgotten.blacklist_entries_removed, 2);
+    assert_eq!(forgotten.events_removed, 0);
+    server.stop().await.unwrap();
+}
+
+/// A position-only entry (angle π) blacklists the spot at any yaw.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_angle_of_pi_blacklists_the_spot_at_every_orientation() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = start_server(dir.path()).await;
+    let mut client = connect(&server.url()).await;
+    register(&mut client).await;
+    let layout = CellLayout::paper();
+    let (scene, _) = paper_cell_scene(3);
+    let frame = render(
+        &scene,
+        &layout.camera(),
+        &RenderOptions {
+            seed: 3,
+            ..RenderOptions::default()
+        },
+    );
+    let mode = pb::LocateMode::FullScene;
+    let first = client.locate(locate_request(&frame, mode)).await.unwrap();
+    let right = isometry_from_pose(first.detections[0].pose.as_ref().unwrap()).unwrap();
+    let upside_down = Isometry3::from_parts(
+        right.translation,
+        UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI) * right.rotation,
+    );
+    client
+        .report_outcome(pb::ReportOutcomeRequest {
+            object_type: "rotorcap".into(),
+            pose: Some(pose_from_isometry(&upside_down)),
+            outcome: pb::Outcome::Failure.into(),
+            blacklist_angle: std::f64::consts::PI,
+            ..Default::default()
+        })
+        .await
+        .unwrap();
+    let again = client.locate(locate_request(&frame, mode)).await.unwrap();
+    assert_eq!(again.dropped_blacklist, 1);
+    assert_eq!(again.detections.len(), first.detections.len() - 1);
     server.stop().await.unwrap();
 }
 

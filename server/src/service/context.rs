@@ -325,13 +325,18 @@ impl Context for ContextService {
             convert::object_type(&object_type, "locus.v1.ForgetObjectRequest.object_type")?;
         record_span_object_type(object_type.as_str());
         let engine = self.engine.clone();
-        let (events_removed, constraints_removed) =
-            tokio::task::spawn_blocking(move || engine.forget(&object_type))
-                .await
-                .map_err(|e| Status::internal(format!("forget task failed: {e}")))??;
+        let forgotten = tokio::task::spawn_blocking(move || engine.forget(&object_type))
+            .await
+            .map_err(|e| Status::internal(format!("forget task failed: {e}")))??;
+        let crate::engine::Forgotten {
+            events,
+            constraints,
+            blacklist_entries,
+        } = forgotten;
         Ok(Response::new(pb::ForgetObjectResponse {
-            events_removed,
-            constraints_removed,
+            events_removed: events,
+            constraints_removed: constraints,
+            blacklist_entries_removed: blacklist_entries,
         }))
     }
 

@@ -187,6 +187,72 @@ pub fn pose_event_to_proto(event: &PoseEvent) -> pb::PoseEvent {
     }
 }
 
+// ---- blacklist ----------------------------------------------------------------
+
+/// The longest a blacklist entry may last, seconds (a week).
+pub const MAX_BLACKLIST_TTL_S: f64 = 7.0 * 24.0 * 3600.0;
+
+/// How much around a failed pose a ReportOutcome blacklists.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct BlacklistSpec {
+    /// Metres, in (0, 1].
+    pub radius: f64,
+    /// Radians, in (0, π].
+    pub angle: f64,
+    /// Seconds, in (0, a week].
+    pub ttl_s: f64,
+}
+
+/// Validates a failure report's blacklist fields; 0 (or unset) takes the
+/// default. `parent` is the request's path.
+pub fn blacklist_spec(
+    radius: f64,
+    angle: f64,
+    ttl: Option<&prost_types::Duration>,
+    parent: &str,
+) -> Checked<BlacklistSpec> {
+    use crate::blacklist::{DEFAULT_ANGLE, DEFAULT_RADIUS, DEFAULT_TTL_S};
+    use std::f64::consts::PI;
+    let radius = match radius {
+        0.0 => DEFAULT_RADIUS,
+        r if r.is_finite() && r > 0.0 && r <= 1.0 => r,
+        r => {
+            return Err(FieldViolation::new(
+                format!("{parent}.blacklist_radius"),
+                format!("{r} is not in (0, 1] m"),
+            ));
+        }
+    };
+    let angle = match angle {
+        0.0 => DEFAULT_ANGLE,
+        a if a.is_finite() && a > 0.0 && a <= PI => a,
+        a => {
+            return Err(FieldViolation::new(
+                format!("{parent}.blacklist_angle"),
+                format!("{a} is not in (0, π] rad (0 means {DEFAULT_ANGLE:.4})"),
+            ));
+        }
+    };
+    let ttl_s = match ttl {
+        None => DEFAULT_TTL_S,
+        Some(d) => {
+            let s = d.seconds as f64 + f64::from(d.nanos) * 1e-9;
+            if !(s > 0.0 && s <= MAX_BLACKLIST_TTL_S) {
+                return Err(FieldViolation::new(
+                    format!("{parent}.blacklist_ttl"),
+                    format!("{s} s is not in (0, {MAX_BLACKLIST_TTL_S}] s"),
+                ));
+            }
+            s
+        }
+    };
+    Ok(BlacklistSpec {
+        radius,
+        angle,
+        ttl_s,
+    })
+}
+
 // ---- constraints and stable poses -------------------------------------------
 
 use crate::constraints::{
@@ -506,6 +572,29 @@ mod tests {
             nanos: -5,
         });
         assert_eq!(field_of(e), format!("{P}.time"));
+    }
+
+    #[test]
+    fn blacklist_fields_take_defaults_and_name_the_field_they_break() {
+        const R: &str = "locus.v1.ReportOutcomeRequest";
+        let spec = blacklist_spec(0.0, 0.0, None, R).unwrap();
+        assert_eq!(spec.radius, crate::blacklist::DEFAULT_RADIUS);
+        assert_eq!(spec.angle, crate::blacklist::DEFAULT_ANGLE);
+        assert_eq!(spec.ttl_s, crate::blacklist::DEFAULT_TTL_S);
+        let pi = std::f64::consts::PI;
+        assert_eq!(blacklist_spec(0.05, pi, None, R).unwrap().angle, pi);
+        for angle in [-0.1, 3.2, f64::NAN, f64::INFINITY] {
+            let e = blacklist_spec(0.0, angle, None, R).unwrap_err();
+            assert_eq!(e.field, format!("{R}.blacklist_angle"), "{angle}");
+        }
+        let e = blacklist_spec(2.0, 0.0, None, R).unwrap_err();
+        assert_eq!(e.field, format!("{R}.blacklist_radius"));
+        let week_and_a_bit = prost_types::Duration {
+            seconds: 7 * 24 * 3600 + 1,
+            nanos: 0,
+        };
+        let e = blacklist_spec(0.0, 0.0, Some(&week_and_a_bit), R).unwrap_err();
+        assert_eq!(e.field, format!("{R}.blacklist_ttl"));
     }
 
     #[test]

@@ -20,9 +20,6 @@ use super::convert::{self, FieldViolation};
 
 const DEFAULT_MAX_INSTANCES: u32 = 16;
 const MAX_INSTANCES: u32 = 256;
-const DEFAULT_BLACKLIST_RADIUS: f64 = 0.02;
-const DEFAULT_BLACKLIST_TTL_S: f64 = 600.0;
-const MAX_BLACKLIST_TTL_S: f64 = 7.0 * 24.0 * 3600.0;
 
 pub struct PerceptionService {
     engine: Arc<Engine>,
@@ -420,6 +417,7 @@ impl Perception for PerceptionService {
             source,
             blacklist_radius,
             blacklist_ttl,
+            blacklist_angle,
         } = request.into_inner();
         let parent = "locus.v1.ReportOutcomeRequest";
         let object_type = convert::object_type(&object_type, &format!("{parent}.object_type"))?;
@@ -453,36 +451,18 @@ impl Perception for PerceptionService {
                 }))
             }
             Ok(pb::Outcome::Failure) => {
-                let radius = match blacklist_radius {
-                    0.0 => DEFAULT_BLACKLIST_RADIUS,
-                    r if r.is_finite() && r > 0.0 && r <= 1.0 => r,
-                    r => {
-                        return Err(FieldViolation::new(
-                            format!("{parent}.blacklist_radius"),
-                            format!("{r} is not in (0, 1] m"),
-                        )
-                        .into());
-                    }
-                };
-                let ttl = match blacklist_ttl {
-                    None => DEFAULT_BLACKLIST_TTL_S,
-                    Some(d) => {
-                        let s = d.seconds as f64 + f64::from(d.nanos) * 1e-9;
-                        if !(s > 0.0 && s <= MAX_BLACKLIST_TTL_S) {
-                            return Err(FieldViolation::new(
-                                format!("{parent}.blacklist_ttl"),
-                                format!("{s} s is not in (0, {MAX_BLACKLIST_TTL_S}] s"),
-                            )
-                            .into());
-                        }
-                        s
-                    }
-                };
-                let expires = now.plus_seconds(ttl);
+                let spec = convert::blacklist_spec(
+                    blacklist_radius,
+                    blacklist_angle,
+                    blacklist_ttl.as_ref(),
+                    parent,
+                )?;
+                let expires = now.plus_seconds(spec.ttl_s);
                 let entry = BlacklistEntry {
                     object_type,
-                    position: nalgebra::Point3::from(world_from_object.translation.vector),
-                    radius,
+                    world_from_object,
+                    radius: spec.radius,
+                    angle: spec.angle,
                     expires,
                 };
                 let engine = self.engine.clone();

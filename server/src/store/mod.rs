@@ -1,5 +1,6 @@
-//! Durable storage: the event log and a few named blobs (the learner's
-//! snapshot, prepared models, the blacklist, declared settings).
+//! Durable storage: the event log, a few named blobs (the learner's
+//! snapshot, prepared models, declared settings) and the blacklist, one key
+//! per entry.
 //!
 //! The domain talks to the narrow [`Store`] trait; [`SledStore`] is the one
 //! engine today. Writes reach it only through the [`writer`]'s group commit.
@@ -83,6 +84,16 @@ pub trait Store: Send + Sync + 'static {
     fn put_blob(&self, key: &str, value: Option<&[u8]>) -> Result<(), StoreError>;
     /// Blobs whose key starts with `prefix`, in key order.
     fn blobs_with_prefix(&self, prefix: &str) -> Result<Vec<(String, Vec<u8>)>, StoreError>;
+    /// Every blacklist entry, (key, value) in key order. Keys are opaque to
+    /// the store; [`crate::blacklist`] lays them out.
+    fn blacklist_entries(&self) -> Result<Vec<(Vec<u8>, Vec<u8>)>, StoreError>;
+    /// Inserts and removes blacklist entries in one batch, durably (fsynced)
+    /// before it returns.
+    fn update_blacklist(
+        &self,
+        insert: &[(Vec<u8>, Vec<u8>)],
+        remove: &[Vec<u8>],
+    ) -> Result<(), StoreError>;
     /// Bytes on disk.
     fn size_on_disk(&self) -> u64;
     /// Flushes and fsyncs everything (for shutdown).

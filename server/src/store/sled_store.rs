@@ -32,6 +32,9 @@ pub struct SledStore {
     db: sled::Db,
     events: sled::Tree,
     blobs: sled::Tree,
+    /// One key per blacklist entry: a failure report writes one small value
+    /// instead of rewriting the whole list.
+    blacklist: sled::Tree,
     /// sled's data file, kept open so each group commit costs one fsync.
     data_file: File,
     next_id: AtomicU64,
@@ -93,6 +96,7 @@ impl SledStore {
         }
         let events = db.open_tree("events").map_err(io)?;
         let blobs = db.open_tree("blobs").map_err(io)?;
+        let blacklist = db.open_tree("blacklist").map_err(io)?;
         // Re-apply what the log holds: events acknowledged after the last
         // checkpoint. Inserting the same bytes again is harmless.
         let (wal, records) = Wal::open(&path.join(WAL_FILE)).map_err(|e| StoreError::Open {
@@ -125,6 +129,7 @@ impl SledStore {
             db,
             events,
             blobs,
+            blacklist,
             write_lock: Mutex::new(wal),
         };
         // Checkpoint: sled now holds the replayed records durably.
@@ -314,6 +319,33 @@ impl Store for SledStore {
                 Ok((String::from_utf8_lossy(&k).into_owned(), v.to_vec()))
             })
             .collect()
+    }
+
+    fn blacklist_entries(&self) -> Result<Vec<(Vec<u8>, Vec<u8>)>, StoreError> {
+        self.blacklist
+            .iter()
+            .map(|item| {
+                let (k, v) = item.map_err(io)?;
+                Ok((k.to_vec(), v.to_vec()))
+            })
+            .collect()
+    }
+
+    fn update_blacklist(
+        &self,
+        insert: &[(Vec<u8>, Vec<u8>)],
+        remove: &[Vec<u8>],
+    ) -> Result<(), StoreError> {
+        let _guard = self.write_lock.lock().map_err(|_| StoreError::Closed)?;
+        let mut batch = sled::Batch::default();
+        for k in remove {
+            batch.remove(k.as_slice());
+        }
+        for (k, v) in insert {
+            batch.insert(k.as_slice(), v.as_slice());
+        }
+        self.blacklist.apply_batch(batch).map_err(io)?;
+        self.flush_and_fsync()
     }
 
     fn size_on_disk(&self) -> u64 {
