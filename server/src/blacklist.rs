@@ -220,7 +220,7 @@ impl Blacklist {
         let mut insert: Vec<(Vec<u8>, Vec<u8>)> = Vec::new();
         let old_blob = store.get_blob(OLD_BLOB_KEY)?;
         if let Some(bytes) = &old_blob {
-            match serde_json::from_slice::<Vec<OldEntry>>(&bytes) {
+            match serde_json::from_slice::<Vec<OldEntry>>(bytes) {
                 Ok(old) => {
                     let total = old.len();
                     let mut kept = 0usize;

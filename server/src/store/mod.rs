@@ -40,6 +40,9 @@ pub enum StoreError {
     Closed,
 }
 
+/// Raw (key, value) pairs, in key order.
+pub type KeyValues = Vec<(Vec<u8>, Vec<u8>)>;
+
 /// A page of events, in id order.
 #[derive(Debug, Clone, Default)]
 pub struct EventPage {
@@ -86,7 +89,7 @@ pub trait Store: Send + Sync + 'static {
     fn blobs_with_prefix(&self, prefix: &str) -> Result<Vec<(String, Vec<u8>)>, StoreError>;
     /// Every blacklist entry, (key, value) in key order. Keys are opaque to
     /// the store; [`crate::blacklist`] lays them out.
-    fn blacklist_entries(&self) -> Result<Vec<(Vec<u8>, Vec<u8>)>, StoreError>;
+    fn blacklist_entries(&self) -> Result<KeyValues, StoreError>;
     /// Inserts and removes blacklist entries in one batch, durably (fsynced)
     /// before it returns.
     fn update_blacklist(

@@ -18,7 +18,7 @@ use crate::events::{EventId, ObjectType, PoseEvent, StoredEvent};
 
 use super::codec::{decode_event, decode_key, encode_event, event_key, peek_type_and_time};
 use super::wal::Wal;
-use super::{EventPage, EventQuery, Store, StoreError};
+use super::{EventPage, EventQuery, KeyValues, Store, StoreError};
 
 /// The layout version this build reads and writes.
 pub const SCHEMA_VERSION: u32 = 1;
@@ -321,7 +321,7 @@ impl Store for SledStore {
             .collect()
     }
 
-    fn blacklist_entries(&self) -> Result<Vec<(Vec<u8>, Vec<u8>)>, StoreError> {
+    fn blacklist_entries(&self) -> Result<KeyValues, StoreError> {
         self.blacklist
             .iter()
             .map(|item| {
