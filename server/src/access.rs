@@ -198,7 +198,9 @@ impl Access {
         // start a server with open writes.
         if !config.auth_tokens.is_empty() && listed.is_empty() {
             return Err(
-                "--auth-tokens (LOCUS_AUTH_TOKENS) is set but holds no token (only commas and                  blanks); refusing to start with open writes. Give at least one token, or unset                  it to run without tokens"
+                "--auth-tokens (LOCUS_AUTH_TOKENS) is set but holds no token (only commas and \
+                 blanks); refusing to start with open writes. Give at least one token, or unset \
+                 it to run without tokens"
                     .into(),
             );
         }

@@ -592,7 +592,7 @@ fn run_to_exit(
 #[test]
 fn a_token_setting_with_no_token_stops_the_binary_at_start() {
     let dir = tempfile::tempdir().unwrap();
-    for blank in [",, ,", " ", ","] {
+    for blank in [",, ,", " ", ",", ""] {
         let (status, stderr) = run_to_exit(dir.path(), &[("LOCUS_AUTH_TOKENS", blank)], &[]);
         assert!(!status.success(), "LOCUS_AUTH_TOKENS={blank:?}: {status}");
         assert!(
