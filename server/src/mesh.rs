@@ -7,6 +7,12 @@
 //! corners are welded by exact coordinates, and degenerate triangles (a
 //! repeated index or zero area) are dropped.
 
+pub mod hull;
+pub mod mass;
+#[cfg(test)]
+pub(crate) mod shapes;
+pub mod symmetry;
+
 use std::collections::HashMap;
 
 use nalgebra::{Point3, Vector3};

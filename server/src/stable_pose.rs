@@ -1,6 +1,8 @@
 //! Stable poses (paper III-A): resting orientations of a part on a planar
 //! support, told apart by the support normal seen in object coordinates.
 
+pub mod predicted;
+
 use nalgebra::{Isometry3, Matrix3, SymmetricEigen, Unit, UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
 
