@@ -457,6 +457,18 @@ impl LocusClient {
             .stable_poses)
     }
 
+    /// The learned stable poses and those predicted from the CAD model, with
+    /// the model's symmetry.
+    pub async fn stable_poses_with_predicted(
+        &mut self,
+        object_type: &str,
+    ) -> Result<pb::GetStablePosesResponse> {
+        let request = pb::GetStablePosesRequest {
+            object_type: object_type.to_owned(),
+        };
+        Ok(self.context.get_stable_poses(request).await?.into_inner())
+    }
+
     /// A stream of constraint changes.
     pub async fn watch_constraints(
         &mut self,

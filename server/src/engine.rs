@@ -423,6 +423,16 @@ impl Engine {
         Ok(self.models.source(t)?)
     }
 
+    /// The object type's model, whose `predicted` stable poses come from its
+    /// mesh; `None` without a model.
+    #[must_use]
+    pub fn predicted_stable_poses(
+        &self,
+        object_type: &ObjectType,
+    ) -> Option<Arc<crate::models::StoredModel>> {
+        self.models.get(object_type).ok()
+    }
+
     #[must_use]
     pub fn list_models(&self) -> Vec<ModelInfo> {
         self.models.list()

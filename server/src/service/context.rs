@@ -203,13 +203,46 @@ impl Context for ContextService {
         let object_type =
             convert::object_type(&object_type, "locus.v1.GetStablePosesRequest.object_type")?;
         record_span_object_type(object_type.as_str());
+        let predicted = self.engine.predicted_stable_poses(&object_type);
         let learner = self.engine.learner()?;
+        let tolerance = learner.config().stable_pose_angle;
         let stable_poses = learner
             .stable_poses(&object_type)
             .iter()
-            .map(|p| convert::stable_pose_to_proto(object_type.as_str(), p))
+            .map(|p| {
+                let matched = predicted
+                    .as_ref()
+                    .and_then(|m| m.predicted.matches_axis(&p.axis_in_object, tolerance));
+                convert::stable_pose_to_proto(object_type.as_str(), p, matched)
+            })
             .collect();
-        Ok(Response::new(pb::GetStablePosesResponse { stable_poses }))
+        drop(learner);
+        let (predicted_stable_poses, symmetry, prediction_note) = match &predicted {
+            Some(m) => (
+                (0..m.predicted.poses().len())
+                    .filter_map(|i| {
+                        convert::predicted_stable_pose_to_proto(
+                            object_type.as_str(),
+                            &m.predicted,
+                            i,
+                        )
+                    })
+                    .collect(),
+                Some(convert::symmetry_to_proto(m.predicted.symmetry())),
+                m.predicted.note().unwrap_or_default().to_owned(),
+            ),
+            None => (
+                Vec::new(),
+                None,
+                format!("no model is registered for object type {object_type:?}"),
+            ),
+        };
+        Ok(Response::new(pb::GetStablePosesResponse {
+            stable_poses,
+            predicted_stable_poses,
+            symmetry,
+            prediction_note,
+        }))
     }
 
     type WatchConstraintsStream = std::pin::Pin<

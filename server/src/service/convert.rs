@@ -193,6 +193,8 @@ use crate::constraints::{
     BeltConstraint, Constraint, ConstraintKind, FixtureConstraint, Geometry, Origin,
     PointConstraint, TableConstraint,
 };
+use crate::mesh::symmetry::PartSymmetry;
+use crate::stable_pose::predicted::{PredictedStablePose, PredictedStablePoses};
 use crate::stable_pose::{StablePose, StablePoseId};
 use nalgebra::{Point3, Unit, Vector3};
 
@@ -309,7 +311,12 @@ pub fn constraint_to_proto(c: &Constraint) -> pb::Constraint {
     }
 }
 
-pub fn stable_pose_to_proto(object_type: &str, p: &StablePose) -> pb::StablePose {
+/// A learned stable pose; `predicted_id` is the predicted one it matches.
+pub fn stable_pose_to_proto(
+    object_type: &str,
+    p: &StablePose,
+    predicted_id: Option<usize>,
+) -> pb::StablePose {
     let StablePose {
         id,
         axis_in_object,
@@ -328,6 +335,57 @@ pub fn stable_pose_to_proto(object_type: &str, p: &StablePose) -> pb::StablePose
         spread: *spread,
         normal_estimated: *normal_estimated,
         example: Some(pose_to_proto(example)),
+        source: pb::StablePoseSource::Learned.into(),
+        probability: 0.0,
+        com_height: 0.0,
+        equivalent_axes: Vec::new(),
+        matches_predicted: predicted_id.is_some(),
+        predicted_id: predicted_id.map_or(0, |i| u32::try_from(i).unwrap_or(u32::MAX)),
+    }
+}
+
+/// The predicted stable pose `index` of `predicted` (its id is its rank).
+pub fn predicted_stable_pose_to_proto(
+    object_type: &str,
+    predicted: &PredictedStablePoses,
+    index: usize,
+) -> Option<pb::StablePose> {
+    let PredictedStablePose {
+        axis_in_object,
+        probability,
+        com_height,
+        equivalent_axes,
+    } = predicted.poses().get(index)?;
+    Some(pb::StablePose {
+        id: u32::try_from(index).unwrap_or(u32::MAX),
+        object_type: object_type.to_owned(),
+        axis_in_object: Some(vec3(axis_in_object)),
+        support_normal: Some(vec3(&crate::stable_pose::world_up())),
+        count: 0,
+        spread: 0.0,
+        normal_estimated: false,
+        example: predicted.resting_pose(index).map(|p| pose_to_proto(&p)),
+        source: pb::StablePoseSource::Predicted.into(),
+        probability: *probability,
+        com_height: *com_height,
+        equivalent_axes: equivalent_axes.iter().map(|u| vec3(u)).collect(),
+        matches_predicted: false,
+        predicted_id: 0,
+    })
+}
+
+pub fn symmetry_to_proto(s: &PartSymmetry) -> pb::Symmetry {
+    let (kind, order) = match s {
+        PartSymmetry::None => (pb::SymmetryKind::None, 0),
+        PartSymmetry::Continuous { .. } => (pb::SymmetryKind::Continuous, 0),
+        PartSymmetry::Discrete { order, .. } => (pb::SymmetryKind::Discrete, *order),
+    };
+    let axis = s.axis();
+    pb::Symmetry {
+        kind: kind.into(),
+        axis: axis.map(|(_, a)| vec3(&a)),
+        axis_point: axis.map(|(p, _)| vec3(&p.coords)),
+        order,
     }
 }
 

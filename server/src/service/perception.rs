@@ -107,6 +107,7 @@ fn model_to_proto(m: &ModelInfo) -> pb::ModelInfo {
         preparation_ms,
         registered_at,
         symmetry_axis,
+        stable_poses,
     } = m;
     pb::ModelInfo {
         object_type: object_type.as_str().to_owned(),
@@ -117,6 +118,10 @@ fn model_to_proto(m: &ModelInfo) -> pb::ModelInfo {
         preparation_ms: *preparation_ms,
         registered_at: Some(convert::timestamp_to_proto(*registered_at)),
         symmetry_axis: symmetry_axis.map(|[x, y, z]| pb::Vec3 { x, y, z }),
+        predicted_stable_poses: u32::try_from(stable_poses.predicted).unwrap_or(u32::MAX),
+        symmetry: Some(convert::symmetry_to_proto(&stable_poses.symmetry)),
+        stable_pose_ms: stable_poses.prediction_ms,
+        stable_pose_note: stable_poses.note.clone().unwrap_or_default(),
     }
 }
 
@@ -180,7 +185,7 @@ impl Perception for PerceptionService {
         })
         .await
         .map_err(join_error)??;
-        tracing::info!(object_type = %info.object_type, diameter = info.diameter, preparation_ms = info.preparation_ms, "model registered");
+        tracing::info!(object_type = %info.object_type, diameter = info.diameter, preparation_ms = info.preparation_ms, predicted_stable_poses = info.stable_poses.predicted, stable_pose_ms = info.stable_poses.prediction_ms, "model registered");
         Ok(Response::new(pb::RegisterModelResponse {
             model: Some(model_to_proto(&info)),
         }))
