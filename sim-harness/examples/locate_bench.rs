@@ -7,7 +7,8 @@
 //! `cargo run --release -p sim-harness --example locate_bench -- [seeds] [runs]`
 //!
 //! For each seed it renders the cell (8 rotorcaps on the belt, table,
-//! fixture, boxes, two plain cylinders; 1 mm noise), locates the rotorcap and
+//! fixture, boxes, two plain cylinders; the structured-light sensor, or
+//! 1 mm Gaussian noise with `LOCUS_SENSOR=ideal`), locates the rotorcap and
 //! matches detections to the ground truth by ADD. An instance is *visible*
 //! when at least 25 % of the points it shows when rendered alone… here
 //! approximated by ≥ 400 labelled points. Times are the median of `runs`
@@ -25,7 +26,7 @@ use locus_server::locate::{
 use locus_server::perception::structured_prior;
 use locus_server::stable_pose::{StablePose, StablePoseId};
 use nalgebra::{Isometry3, Point3, Vector3};
-use sim_harness::camera::{RenderOptions, render};
+use sim_harness::camera::{RenderOptions, Sensor, render};
 use sim_harness::cell::{CellLayout, paper_cell_scene};
 use sim_harness::rotorcap::rotorcap_mesh;
 
@@ -311,6 +312,7 @@ fn view(
         camera,
         &RenderOptions {
             seed,
+            sensor: Sensor::from_env(),
             ..RenderOptions::default()
         },
     );

@@ -9,7 +9,7 @@ use std::collections::HashMap;
 use nalgebra::{Isometry3, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
 use parry3d::bounding_volume::Aabb;
 use parry3d::math::Isometry;
-use parry3d::query::{PointQuery, Ray};
+use parry3d::query::{PointQuery, Ray, RayIntersection};
 use parry3d::shape::Shape;
 use rand_distr::{Distribution, StandardNormal};
 use rand_pcg::Pcg32;
@@ -127,7 +127,8 @@ pub struct Camera {
 /// Sensor model of a render.
 #[derive(Copy, Clone, Debug, PartialEq)]
 pub struct RenderOptions {
-    /// Standard deviation of the Gaussian range noise along each ray (m).
+    /// Standard deviation of the Gaussian range noise along each ray (m), of
+    /// [`Sensor::Ideal`] only.
     pub noise_sigma: f64,
     /// Seed of the noise; the same seed gives the same cloud.
     pub seed: u64,
@@ -135,17 +136,156 @@ pub struct RenderOptions {
     pub min_range: f64,
     /// Returns farther than this are dropped (m, along the ray).
     pub max_range: f64,
+    /// What the sensor does to the ideal ray-cast depth.
+    pub sensor: Sensor,
 }
 
 impl Default for RenderOptions {
-    /// 1 mm noise, seed 0, a 0.2–4 m working range.
+    /// The structured-light sensor ([`StructuredLight::default`]), seed 0,
+    /// a 0.2–4 m working range; 1 mm σ when switched to [`Sensor::Ideal`].
     fn default() -> Self {
         Self {
             noise_sigma: 0.001,
             seed: 0,
             min_range: 0.2,
             max_range: 4.0,
+            sensor: Sensor::default(),
         }
+    }
+}
+
+impl RenderOptions {
+    /// The ideal sensor: every ray returns, with N(0, σ²) range noise of
+    /// [`RenderOptions::noise_sigma`] and nothing else.
+    #[must_use]
+    pub fn ideal() -> Self {
+        Self {
+            sensor: Sensor::Ideal,
+            ..Self::default()
+        }
+    }
+}
+
+/// The depth-sensor model.
+#[derive(Copy, Clone, Debug, PartialEq)]
+pub enum Sensor {
+    /// The ray-cast depth with Gaussian range noise of constant σ.
+    Ideal,
+    /// A structured-light / stereo sensor: see [`StructuredLight`].
+    StructuredLight(StructuredLight),
+}
+
+impl Default for Sensor {
+    fn default() -> Self {
+        Sensor::StructuredLight(StructuredLight::default())
+    }
+}
+
+impl Sensor {
+    /// `ideal` or `realistic` (the structured-light default), as a CLI flag
+    /// or the `LOCUS_SENSOR` variable names it; `None` for anything else.
+    #[must_use]
+    pub fn from_name(name: &str) -> Option<Self> {
+        match name {
+            "ideal" => Some(Sensor::Ideal),
+            "realistic" | "structured-light" => Some(Sensor::default()),
+            _ => None,
+        }
+    }
+
+    /// The sensor `LOCUS_SENSOR` names (`ideal` or `realistic`), the
+    /// realistic one when it is unset or unknown.
+    #[must_use]
+    pub fn from_env() -> Self {
+        std::env::var("LOCUS_SENSOR")
+            .ok()
+            .and_then(|s| Self::from_name(&s))
+            .unwrap_or_default()
+    }
+}
+
+/// A structured-light depth sensor (a projector and a camera with a short
+/// baseline: Kinect v1, RealSense D4xx, Zivid-like), applied per pixel in
+/// this order:
+///
+/// 1. **random dropout** with probability [`dropout`](Self::dropout);
+/// 2. **grazing dropout**: with θ the angle between the ray and the surface
+///    normal, the pixel drops with probability
+///    (θ − θ₀) / (θ₁ − θ₀) clamped to [0, 1]: none below θ₀ = 70°, all
+///    past θ₁ = 82°;
+/// 3. **flying pixels**: a pixel whose 3 × 3 neighbourhood of ideal depths
+///    spans a jump of more than [`edge_jump`](Self::edge_jump) gets, with
+///    probability [`flying`](Self::flying), the depth
+///    z_fg + t (z_bg − z_fg), t ~ U(0, 1), between the neighbourhood's
+///    nearest (foreground) and farthest (background) depth, along its ray;
+/// 4. **range noise** along the ray, N(0, σ(z)²) with
+///    σ(z) = σ₀ + k z² (z the depth along the optical axis, m);
+/// 5. **quantisation** of the disparity: depth is stored as
+///    z = c / round(c / z), a step Δz ≈ z² / c; c is set by the step at
+///    0.5 m (Δz = 0.25 m² / c).
+///
+/// Defaults: σ₀ = 0.2 mm, k = 0.8 mm/m² (σ = 0.4 mm at 0.5 m, 1.35 mm at
+/// 1.2 m), 1 % dropout, θ₀ = 70°, θ₁ = 82°, a 5 mm edge jump, flying
+/// probability 0.5, a 0.05 mm step at 0.5 m (0.29 mm at 1.2 m).
+#[derive(Copy, Clone, Debug, PartialEq)]
+pub struct StructuredLight {
+    /// σ₀ (m).
+    pub sigma0: f64,
+    /// k (m⁻¹: σ in m = σ₀ + k · z², z in m).
+    pub sigma_k: f64,
+    /// Probability that a pixel drops at random.
+    pub dropout: f64,
+    /// θ₀: grazing dropout starts past this angle (rad).
+    pub grazing_start: f64,
+    /// θ₁: every pixel past this angle drops (rad).
+    pub grazing_end: f64,
+    /// Smallest depth jump in a 3 × 3 neighbourhood that gives flying pixels (m).
+    pub edge_jump: f64,
+    /// Probability that a pixel at a depth edge flies.
+    pub flying: f64,
+    /// The depth step at 0.5 m (m); 0 turns quantisation off.
+    pub step_at_half_metre: f64,
+}
+
+impl Default for StructuredLight {
+    fn default() -> Self {
+        Self {
+            sigma0: 0.0002,
+            sigma_k: 0.0008,
+            dropout: 0.01,
+            grazing_start: 70_f64.to_radians(),
+            grazing_end: 82_f64.to_radians(),
+            edge_jump: 0.005,
+            flying: 0.5,
+            step_at_half_metre: 0.000_05,
+        }
+    }
+}
+
+impl StructuredLight {
+    /// σ(z) = σ₀ + k z² (m), z the depth (m).
+    #[must_use]
+    pub fn sigma(&self, z: f64) -> f64 {
+        self.sigma0 + self.sigma_k * z * z
+    }
+
+    /// The probability of a grazing dropout at angle θ (rad) between the
+    /// ray and the surface normal.
+    #[must_use]
+    pub fn grazing_dropout(&self, theta: f64) -> f64 {
+        ((theta - self.grazing_start) / (self.grazing_end - self.grazing_start).max(1e-9))
+            .clamp(0.0, 1.0)
+    }
+
+    /// The depth `z` (m) quantised in disparity: c / round(c / z).
+    #[must_use]
+    pub fn quantise(&self, z: f64) -> f64 {
+        if self.step_at_half_metre <= 0.0 || z <= 0.0 {
+            return z;
+        }
+        let c = 0.25 / self.step_at_half_metre;
+        let d = (c / z).round().max(1.0);
+        c / d
     }
 }
 
@@ -165,9 +305,22 @@ pub struct DepthFrame {
     pub world_from_sensor: Isometry3<f64>,
 }
 
-/// Bytes per point of [`DepthFrame::to_pointcloud2_bytes`]: x y z float32 and
-/// 4 bytes of padding.
+/// Bytes per point of [`DepthFrame::to_pointcloud2_bytes`]: x y z float32
+/// and a packed rgb at offset 12.
 pub const POINT_STEP: usize = 16;
+
+/// Offset of the packed `rgb` field (uint32 0x00RRGGBB, read as the float32
+/// of ROS's `rgb` field) in a [`POINT_STEP`] record.
+pub const RGB_OFFSET: usize = 12;
+
+/// The grey-ish colour of an object in the cloud (0x00RRGGBB): a hash of its
+/// id, so neighbouring objects differ.
+#[must_use]
+pub fn object_rgb(id: ObjectId) -> u32 {
+    let h = id.0.wrapping_mul(0x9E37_79B9).rotate_left(13);
+    let c = |s: u32| 0x40 + ((h >> s) & 0x7F);
+    (c(0) << 16) | (c(8) << 8) | c(16)
+}
 
 impl DepthFrame {
     /// The number of pixels with a return.
@@ -215,24 +368,32 @@ impl DepthFrame {
 
     /// The cloud in the `sensor_msgs/PointCloud2` layout of the
     /// `locus.v1.PointCloud` message: organised (`width × height`),
-    /// little-endian float32 x y z at offsets 0 4 8, zero padding to
-    /// [`POINT_STEP`] bytes; NaN where there is no return.
+    /// little-endian float32 x y z at offsets 0 4 8 and the packed rgb of
+    /// the object hit at [`RGB_OFFSET`] ([`object_rgb`]), [`POINT_STEP`]
+    /// bytes a point; NaN x y z and rgb 0 where there is no return.
     #[must_use]
     pub fn to_pointcloud2_bytes(&self) -> Vec<u8> {
         let mut out = vec![0; self.points.len() * POINT_STEP];
-        for (bytes, p) in out.chunks_exact_mut(POINT_STEP).zip(&self.points) {
+        for ((bytes, p), label) in out
+            .chunks_exact_mut(POINT_STEP)
+            .zip(&self.points)
+            .zip(&self.labels)
+        {
             for (field, c) in bytes.chunks_exact_mut(4).zip(p) {
                 field.copy_from_slice(&c.to_le_bytes());
             }
+            let rgb = label.map_or(0, object_rgb);
+            bytes[RGB_OFFSET..RGB_OFFSET + 4].copy_from_slice(&rgb.to_le_bytes());
         }
         out
     }
 }
 
-/// Renders `scene` from `camera`: one ray per pixel, the first hit wins, its
-/// range perturbed by N(0, σ²) along the ray. Rows run in parallel (rayon);
-/// the noise of row `v` comes from its own PCG stream, so a seed gives the
-/// same frame on any number of threads.
+/// Renders `scene` from `camera`: one ray per pixel, the first hit wins,
+/// then the sensor model of `options` ([`Sensor`]) turns the ideal depth
+/// into what the sensor reports. Rows run in parallel (rayon); the noise of
+/// row `v` comes from its own PCG stream, so a seed gives the same frame on
+/// any number of threads.
 ///
 /// Culling is in image space: each object is cast against only by the pixels
 /// inside the projection of its world AABB, nearest object first.
@@ -240,48 +401,38 @@ impl DepthFrame {
 pub fn render(scene: &Scene, camera: &Camera, options: &RenderOptions) -> DepthFrame {
     let k = camera.intrinsics;
     let (w, h) = (k.width as usize, k.height as usize);
-    let targets = Targets::new(scene, camera);
-    let pose = camera.world_from_camera.cast::<f32>();
-    let origin = Point3::from(pose.translation.vector);
-    let sigma = options.noise_sigma as f32;
-    let (min_range, max_range) = (options.min_range as f32, options.max_range as f32);
-    // Sensor-frame directions ((u − cx)/fx, (v − cy)/fy, 1), normalised per pixel.
-    let xs: Vec<f32> = (0..k.width)
-        .map(|u| ((f64::from(u) - k.cx) / k.fx) as f32)
-        .collect();
+    let hits = cast(scene, camera, options.max_range as f32);
+    let (min_range, max_range) = (options.min_range, options.max_range);
     let mut points = vec![[f32::NAN; 3]; w * h];
     let mut labels = vec![None; w * h];
     points
         .par_chunks_mut(w.max(1))
         .zip(labels.par_chunks_mut(w.max(1)))
         .enumerate()
-        .for_each_init(Vec::new, |row_targets, (v, (row_points, row_labels))| {
+        .for_each(|(v, (row_points, row_labels))| {
             let mut rng = Pcg32::new(options.seed, v as u64);
-            let y = ((v as f64 - k.cy) / k.fy) as f32;
-            row_targets.clear();
-            row_targets.extend(targets.in_row(v as u32));
             for (u, (point, label)) in row_points.iter_mut().zip(row_labels.iter_mut()).enumerate()
             {
-                let dir = Vector3::new(xs[u], y, 1.0).normalize();
-                let ray = Ray::new(origin, pose.rotation * dir);
-                let mut best: Option<(ObjectId, f32)> = None;
-                for t in row_targets.iter().filter(|t| t.covers_column(u as u32)) {
-                    let max_toi = best.map_or(max_range, |b| b.1);
-                    if let Some(toi) = t.shape.cast_ray(&t.pose, &ray, max_toi, false)
-                        && toi < max_toi
-                    {
-                        best = Some((t.id, toi));
-                    }
-                }
-                let Some((id, toi)) = best else {
+                let Some(hit) = hits.hits[v * w + u] else {
                     continue;
                 };
-                let noise: f32 = StandardNormal.sample(&mut rng);
-                let range = toi + sigma * noise;
+                let dir = hits.directions[u + v * w];
+                let (range, id) = match options.sensor {
+                    Sensor::Ideal => {
+                        let noise: f64 = StandardNormal.sample(&mut rng);
+                        (f64::from(hit.range) + options.noise_sigma * noise, hit.id)
+                    }
+                    Sensor::StructuredLight(sl) => {
+                        match structured_light(&sl, &hits, u, v, &hit, dir, &mut rng) {
+                            Some(r) => r,
+                            None => continue,
+                        }
+                    }
+                };
                 if range < min_range || range > max_range {
                     continue;
                 }
-                *point = (dir * range).into();
+                *point = (dir * range as f32).into();
                 *label = Some(id);
             }
         });
@@ -291,6 +442,158 @@ pub fn render(scene: &Scene, camera: &Camera, options: &RenderOptions) -> DepthF
         points,
         labels,
         world_from_sensor: camera.world_from_camera,
+    }
+}
+
+/// The structured-light model at pixel `(u, v)`: the range it reports along
+/// the ray (m) and the object it is labelled with (a flying pixel's is the
+/// surface it lies nearer to), `None` when it drops. See
+/// [`StructuredLight`] for the steps.
+fn structured_light(
+    sl: &StructuredLight,
+    hits: &Hits,
+    u: usize,
+    v: usize,
+    hit: &Hit,
+    dir: Vector3<f32>,
+    rng: &mut Pcg32,
+) -> Option<(f64, ObjectId)> {
+    // Every draw is made whatever the outcome, so one pixel's fate never
+    // shifts the stream of the next.
+    let [d_random, d_grazing, d_fly, t_fly]: [f64; 4] =
+        std::array::from_fn(|_| rand::Rng::random::<f64>(rng));
+    let noise: f64 = StandardNormal.sample(rng);
+    if d_random < sl.dropout {
+        return None;
+    }
+    let cos = f64::from(hit.cos_incidence).clamp(0.0, 1.0);
+    if d_grazing < sl.grazing_dropout(cos.acos()) {
+        return None;
+    }
+    let cos_axis = f64::from(dir.z).max(1e-6);
+    let mut z = f64::from(hit.range) * cos_axis;
+    let mut id = hit.id;
+    if let Some(((near, fg), (far, bg))) = hits.edge(u, v)
+        && far - near > sl.edge_jump
+        && d_fly < sl.flying
+    {
+        z = near + t_fly * (far - near);
+        id = if t_fly < 0.5 { fg } else { bg };
+    }
+    z += sl.sigma(z) * noise;
+    Some((sl.quantise(z) / cos_axis, id))
+}
+
+/// The first hit of one pixel's ray.
+#[derive(Copy, Clone, Debug)]
+struct Hit {
+    id: ObjectId,
+    /// Distance along the ray (m).
+    range: f32,
+    /// |cos| of the angle between the ray and the surface normal.
+    cos_incidence: f32,
+}
+
+/// The ideal ray cast of a whole frame.
+struct Hits {
+    width: usize,
+    height: usize,
+    hits: Vec<Option<Hit>>,
+    /// Unit sensor-frame direction per pixel, row-major.
+    directions: Vec<Vector3<f32>>,
+}
+
+impl Hits {
+    /// The ideal depth (m, along the optical axis) of pixel `(u, v)`.
+    fn depth(&self, u: usize, v: usize) -> Option<f64> {
+        let i = v * self.width + u;
+        self.hits[i].map(|h| f64::from(h.range) * f64::from(self.directions[i].z))
+    }
+
+    /// The nearest and farthest ideal depth in the 3 × 3 neighbourhood of
+    /// `(u, v)` (pixels without a hit left out).
+    #[cfg(test)]
+    fn depth_span(&self, u: usize, v: usize) -> Option<(f64, f64)> {
+        self.edge(u, v).map(|((near, _), (far, _))| (near, far))
+    }
+
+    /// The nearest and farthest ideal depth in the 3 × 3 neighbourhood of
+    /// `(u, v)`, each with the object hit there.
+    #[allow(clippy::type_complexity)]
+    fn edge(&self, u: usize, v: usize) -> Option<((f64, ObjectId), (f64, ObjectId))> {
+        let mut span: Option<((f64, ObjectId), (f64, ObjectId))> = None;
+        for dv in -1_i64..=1 {
+            for du in -1_i64..=1 {
+                let (x, y) = (u as i64 + du, v as i64 + dv);
+                if x < 0 || y < 0 || x >= self.width as i64 || y >= self.height as i64 {
+                    continue;
+                }
+                let (x, y) = (x as usize, y as usize);
+                if let (Some(z), Some(h)) = (self.depth(x, y), self.hits[y * self.width + x]) {
+                    let here = (z, h.id);
+                    span = Some(span.map_or((here, here), |(a, b)| {
+                        (
+                            if z < a.0 { here } else { a },
+                            if z > b.0 { here } else { b },
+                        )
+                    }));
+                }
+            }
+        }
+        span
+    }
+}
+
+/// Casts every pixel's ray: the first hit within `max_range`, its range and
+/// incidence.
+fn cast(scene: &Scene, camera: &Camera, max_range: f32) -> Hits {
+    let k = camera.intrinsics;
+    let (w, h) = (k.width as usize, k.height as usize);
+    let targets = Targets::new(scene, camera);
+    let pose = camera.world_from_camera.cast::<f32>();
+    let origin = Point3::from(pose.translation.vector);
+    // Sensor-frame directions ((u − cx)/fx, (v − cy)/fy, 1), normalised per pixel.
+    let xs: Vec<f32> = (0..k.width)
+        .map(|u| ((f64::from(u) - k.cx) / k.fx) as f32)
+        .collect();
+    let directions: Vec<Vector3<f32>> = (0..h)
+        .flat_map(|v| {
+            let y = ((v as f64 - k.cy) / k.fy) as f32;
+            xs.iter().map(move |&x| Vector3::new(x, y, 1.0).normalize())
+        })
+        .collect();
+    let mut hits = vec![None; w * h];
+    hits.par_chunks_mut(w.max(1))
+        .enumerate()
+        .for_each_init(Vec::new, |row_targets, (v, row)| {
+            row_targets.clear();
+            row_targets.extend(targets.in_row(v as u32));
+            for (u, slot) in row.iter_mut().enumerate() {
+                let dir = directions[v * w + u];
+                let ray = Ray::new(origin, pose.rotation * dir);
+                let mut best: Option<(ObjectId, RayIntersection)> = None;
+                for t in row_targets.iter().filter(|t| t.covers_column(u as u32)) {
+                    let max_toi = best.map_or(max_range, |b| b.1.time_of_impact);
+                    if let Some(hit) = t
+                        .shape
+                        .cast_ray_and_get_normal(&t.pose, &ray, max_toi, false)
+                        && hit.time_of_impact < max_toi
+                    {
+                        best = Some((t.id, hit));
+                    }
+                }
+                *slot = best.map(|(id, hit)| Hit {
+                    id,
+                    range: hit.time_of_impact,
+                    cos_incidence: ray.dir.dot(&hit.normal).abs() / ray.dir.norm().max(1e-12),
+                });
+            }
+        });
+    Hits {
+        width: w,
+        height: h,
+        hits,
+        directions,
     }
 }
 
@@ -444,7 +747,7 @@ mod tests {
         let camera = camera_down(1.5, 64, 48);
         let options = RenderOptions {
             noise_sigma: 0.0,
-            ..RenderOptions::default()
+            ..RenderOptions::ideal()
         };
         let frame = render(&scene, &camera, &options);
         assert_eq!(frame.finite_count(), 64 * 48);
@@ -456,7 +759,7 @@ mod tests {
         let c = frame.points[24 * 64 + 32];
         assert!(c[0].abs() < 0.02 && c[1].abs() < 0.02);
         // Noise along the ray: a 1 mm σ shows in the spread of z.
-        let noisy = render(&scene, &camera, &RenderOptions::default());
+        let noisy = render(&scene, &camera, &RenderOptions::ideal());
         let n = noisy.points.len() as f64;
         let mean_sq = noisy
             .points
@@ -516,5 +819,212 @@ mod tests {
         let p = a.points[100];
         let x = f32::from_le_bytes([bytes[1600], bytes[1601], bytes[1602], bytes[1603]]);
         assert_eq!(x, p[0]);
+    }
+
+    /// Only the one effect under test: no random dropout, no flying pixels,
+    /// no quantisation, no noise, unless set.
+    fn bare() -> StructuredLight {
+        StructuredLight {
+            sigma0: 0.0,
+            sigma_k: 0.0,
+            dropout: 0.0,
+            flying: 0.0,
+            step_at_half_metre: 0.0,
+            ..StructuredLight::default()
+        }
+    }
+
+    fn with(sl: StructuredLight) -> RenderOptions {
+        RenderOptions {
+            sensor: Sensor::StructuredLight(sl),
+            seed: 3,
+            ..RenderOptions::default()
+        }
+    }
+
+    /// RMS of the depth error over the pixels both frames see.
+    fn depth_rms(a: &DepthFrame, b: &DepthFrame) -> f64 {
+        let (mut sum, mut n) = (0.0, 0usize);
+        for (p, q) in a.points.iter().zip(&b.points) {
+            if p[2].is_finite() && q[2].is_finite() {
+                sum += f64::from(p[2] - q[2]).powi(2);
+                n += 1;
+            }
+        }
+        (sum / n.max(1) as f64).sqrt()
+    }
+
+    #[test]
+    fn structured_light_noise_grows_with_depth_squared() {
+        let mut scene = Scene::new();
+        slab(&mut scene, 0.0);
+        let noisy = with(StructuredLight {
+            sigma0: 0.0002,
+            sigma_k: 0.0008,
+            ..bare()
+        });
+        let mut sigmas = Vec::new();
+        for z in [0.5, 1.2] {
+            let camera = camera_down(z, 120, 90);
+            let clean = render(&scene, &camera, &with(bare()));
+            let frame = render(&scene, &camera, &noisy);
+            let got = depth_rms(&frame, &clean);
+            let want = 0.0002 + 0.0008 * z * z;
+            assert!(
+                (got / want - 1.0).abs() < 0.1,
+                "z {z}: σ {got}, model {want}"
+            );
+            sigmas.push(got);
+        }
+        assert!(sigmas[1] > 3.0 * sigmas[0], "{sigmas:?}");
+    }
+
+    #[test]
+    fn grazing_pixels_drop_past_70_degrees_and_all_past_82() {
+        // A narrow view: every ray within 5° of the optical axis.
+        let camera = Camera {
+            intrinsics: Intrinsics::from_hfov(100, 100, 10_f64.to_radians()),
+            ..camera_down(1.0, 100, 100)
+        };
+        let mut seen = Vec::new();
+        for deg in [60.0, 76.0, 88.0] {
+            let mut scene = Scene::new();
+            // A big plane through (0, 0, 0.2) tilted by `deg` about x: its
+            // normal makes about `deg` with the (near-vertical) rays.
+            let tilt = UnitQuaternion::from_axis_angle(&Vector3::x_axis(), f64::to_radians(deg));
+            scene.add(
+                ObjectKind::Table,
+                "tilted",
+                SharedShape::cuboid(3.0, 3.0, 0.001),
+                Isometry3::from_parts(Translation3::new(0.0, 0.0, 0.2), tilt),
+            );
+            let ideal = render(&scene, &camera, &RenderOptions::ideal()).finite_count();
+            let real = render(&scene, &camera, &with(bare())).finite_count();
+            seen.push(real as f64 / ideal as f64);
+        }
+        assert!(seen[0] > 0.99, "60°: {seen:?}");
+        assert!(seen[1] > 0.2 && seen[1] < 0.8, "76°: {seen:?}");
+        assert!(seen[2] < 0.01, "88°: {seen:?}");
+    }
+
+    #[test]
+    fn flying_pixels_appear_only_at_depth_edges_and_between_the_surfaces() {
+        let mut scene = Scene::new();
+        slab(&mut scene, 0.0);
+        scene.add(
+            ObjectKind::Distractor,
+            "block",
+            SharedShape::cuboid(0.05, 0.05, 0.05),
+            Isometry3::translation(0.0, 0.0, 0.05),
+        );
+        let camera = camera_down(0.8, 160, 120);
+        let clean = render(&scene, &camera, &with(bare()));
+        let flying = render(
+            &scene,
+            &camera,
+            &with(StructuredLight {
+                flying: 1.0,
+                ..bare()
+            }),
+        );
+        let hits = cast(&scene, &camera, 4.0);
+        let (w, h) = (160, 120);
+        let mut moved = 0;
+        for v in 0..h {
+            for u in 0..w {
+                let (a, b) = (clean.points[v * w + u][2], flying.points[v * w + u][2]);
+                if (a - b).abs() > 1e-4 {
+                    moved += 1;
+                    let (near, far) = hits.depth_span(u, v).expect("a neighbourhood");
+                    assert!(far - near > 0.005, "({u}, {v}) moved off an edge");
+                    let b = f64::from(b);
+                    assert!(
+                        b >= near - 1e-4 && b <= far + 1e-4,
+                        "({u}, {v}): {b} outside"
+                    );
+                }
+            }
+        }
+        // The block's outline is about 4 × 60 pixels long, two pixels wide.
+        assert!(moved > 100, "{moved} flying pixels");
+        assert!(moved < 1000, "{moved} flying pixels");
+    }
+
+    #[test]
+    fn random_dropout_gives_nan_and_the_cloud_keeps_its_layout() {
+        let mut scene = Scene::new();
+        let table = slab(&mut scene, 0.0);
+        let camera = camera_down(0.7, 200, 150);
+        let frame = render(
+            &scene,
+            &camera,
+            &with(StructuredLight {
+                dropout: 0.01,
+                ..bare()
+            }),
+        );
+        let n = 200 * 150;
+        let missing = n - frame.finite_count();
+        assert!(
+            missing > n / 200 && missing < n * 3 / 200,
+            "{missing} of {n}"
+        );
+        let bytes = frame.to_pointcloud2_bytes();
+        assert_eq!(bytes.len(), n * POINT_STEP);
+        let f = |at: usize| {
+            f32::from_le_bytes([bytes[at], bytes[at + 1], bytes[at + 2], bytes[at + 3]])
+        };
+        let u = |at: usize| {
+            u32::from_le_bytes([bytes[at], bytes[at + 1], bytes[at + 2], bytes[at + 3]])
+        };
+        let mut nan = 0;
+        for (i, label) in frame.labels.iter().enumerate() {
+            let at = i * POINT_STEP;
+            match label {
+                None => {
+                    assert!(f(at).is_nan() && f(at + 4).is_nan() && f(at + 8).is_nan());
+                    assert_eq!(u(at + RGB_OFFSET), 0);
+                    nan += 1;
+                }
+                Some(id) => {
+                    assert_eq!(f(at + 8), frame.points[i][2]);
+                    assert_eq!(u(at + RGB_OFFSET), object_rgb(*id));
+                    assert_eq!(*id, table);
+                }
+            }
+        }
+        assert_eq!(nan, missing);
+    }
+
+    #[test]
+    fn depth_is_quantised_in_disparity() {
+        let sl = StructuredLight::default();
+        // Neighbouring levels near 0.5 m and 1.2 m.
+        let c = 0.25 / sl.step_at_half_metre;
+        let gap = |z: f64| {
+            let d = (c / z).round();
+            c / (d - 1.0) - c / d
+        };
+        assert!((gap(0.5) - 0.000_05).abs() < 2e-6, "{}", gap(0.5));
+        assert!((gap(1.2) - 0.000_288).abs() < 1e-5, "{}", gap(1.2));
+        let mut scene = Scene::new();
+        slab(&mut scene, 0.0);
+        let frame = render(
+            &scene,
+            &camera_down(0.5, 64, 48),
+            &with(StructuredLight {
+                step_at_half_metre: 0.000_05,
+                sigma0: 0.0005,
+                ..bare()
+            }),
+        );
+        for p in frame.points.iter().filter(|p| p[2].is_finite()) {
+            let z = f64::from(p[2]);
+            let d = c / z;
+            assert!(
+                (d - d.round()).abs() < 0.01,
+                "z {z} is off the disparity grid"
+            );
+        }
     }
 }

@@ -540,7 +540,9 @@ mod tests {
     fn the_paper_cell_renders_like_a_real_sensor_with_every_part_seen() {
         let (scene, truth) = paper_cell_scene(1);
         let layout = CellLayout::paper();
-        let frame = render(&scene, &layout.camera(), &RenderOptions::default());
+        // The ideal sensor: the structured-light one's flying pixels lie
+        // off every surface.
+        let frame = render(&scene, &layout.camera(), &RenderOptions::ideal());
         let finite = frame.finite_count();
         assert_eq!(frame.world_points().len(), finite);
         // Each part's points, taken to its object frame through the sensor
@@ -584,9 +586,9 @@ mod tests {
         let again = render(
             &paper_cell_scene(1).0,
             &layout.camera(),
-            &RenderOptions::default(),
+            &RenderOptions::ideal(),
         );
-        assert_eq!(frame.to_pointcloud2_bytes(), again.to_pointcloud2_bytes());
+        assert!(frame.to_pointcloud2_bytes() == again.to_pointcloud2_bytes());
         assert_eq!(frame.labels, again.labels);
     }
 }

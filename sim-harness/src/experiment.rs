@@ -29,6 +29,8 @@ pub struct ExperimentConfig {
     pub seed: u64,
     /// Attempts before a fill gives up.
     pub max_iterations: usize,
+    /// The depth-sensor model (the structured-light one by default).
+    pub sensor: crate::camera::Sensor,
 }
 
 impl ExperimentConfig {
@@ -82,6 +84,7 @@ pub async fn run_experiment(
                 height: config.height,
                 seed: config.seed + repetition as u64,
                 max_iterations: config.max_iterations,
+                sensor: config.sensor,
             };
             let sim = CellSim::new(client, &cell, mode, repetition, object_type, model);
             runs.push(sim.run(&mut on_iteration).await?);

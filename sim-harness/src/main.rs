@@ -10,6 +10,7 @@ use clap::{Args, Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 use locus_server::config::Config;
 use locus_server::service::RunningServer;
+use sim_harness::camera::Sensor;
 use sim_harness::experiment::{ExperimentConfig, run_experiment};
 use sim_harness::load::{LoadConfig, run_load};
 use sim_harness::scenario::Scenario;
@@ -63,6 +64,21 @@ struct ExperimentArgs {
     /// Attempts before a fill gives up.
     #[arg(long, default_value_t = 40)]
     max_iterations: usize,
+    #[command(flatten)]
+    sensor: SensorArgs,
+}
+
+#[derive(Args, Debug, Clone)]
+struct SensorArgs {
+    /// The depth-sensor model: `realistic` (structured light: depth-squared
+    /// noise, dropouts, flying pixels, quantisation) or `ideal` (1 mm
+    /// Gaussian noise only).
+    #[arg(long, env = "LOCUS_SENSOR", default_value = "realistic", value_parser = parse_sensor)]
+    sensor: Sensor,
+}
+
+fn parse_sensor(s: &str) -> Result<Sensor, String> {
+    Sensor::from_name(s).ok_or_else(|| format!("{s:?} is not a sensor: ideal or realistic"))
 }
 
 #[derive(Args, Debug)]
@@ -75,6 +91,8 @@ struct DemoArgs {
     /// Output directory.
     #[arg(long, default_value = "out")]
     out: PathBuf,
+    #[command(flatten)]
+    sensor: SensorArgs,
 }
 
 #[derive(Args, Debug)]
@@ -218,6 +236,7 @@ async fn main() -> anyhow::Result<()> {
                 height: a.camera.1,
                 seed: a.seed,
                 max_iterations: a.max_iterations,
+                sensor: a.sensor.sensor,
             };
             experiment(&a.server, config, a.out).await
         }
@@ -229,6 +248,7 @@ async fn main() -> anyhow::Result<()> {
                 height: 480,
                 seed: 1,
                 max_iterations: 40,
+                sensor: a.sensor.sensor,
             };
             experiment(&a.server, config, a.out).await
         }

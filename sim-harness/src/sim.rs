@@ -373,6 +373,8 @@ pub struct CellConfig {
     pub seed: u64,
     /// Attempts before a run gives up on filling the fixture.
     pub max_iterations: usize,
+    /// The depth-sensor model of the cell's camera.
+    pub sensor: crate::camera::Sensor,
 }
 
 /// A simulated cell: the scene, its ground truth, and the client.
@@ -383,6 +385,7 @@ pub struct CellSim {
     camera: Camera,
     rng: Pcg64,
     noise_seed: u64,
+    sensor: crate::camera::Sensor,
     frames: u64,
     /// Ground truth of the destination fixture, row-major.
     slots: Vec<Option<ObjectId>>,
@@ -428,6 +431,7 @@ impl CellSim {
             camera,
             rng,
             noise_seed: config.seed,
+            sensor: config.sensor,
             frames: 0,
             slots: vec![None; f.rows * f.cols],
             cell,
@@ -504,6 +508,7 @@ impl CellSim {
                 .noise_seed
                 .wrapping_mul(1_000_003)
                 .wrapping_add(self.frames),
+            sensor: self.sensor,
             ..RenderOptions::default()
         };
         self.frames += 1;

@@ -4,6 +4,7 @@
 use locus_client::pb;
 use locus_server::config::Config;
 use locus_server::service::RunningServer;
+use sim_harness::camera::Sensor;
 use sim_harness::experiment::{ExperimentConfig, ITERATIONS_HEADER, run_experiment};
 use sim_harness::scenario::Scenario;
 use sim_harness::sim::{Category, Mode};
@@ -21,6 +22,7 @@ async fn a_short_experiment_learns_belt_and_fixture_crops_the_cloud_and_fills_th
         height: 240,
         seed: 1,
         max_iterations: 40,
+        sensor: Sensor::default(),
     };
     let experiment = run_experiment(&server.url(), &config, |_| {})
         .await

@@ -18,6 +18,7 @@ use locus_client::{isometry_from_pose, pb, pose_from_isometry};
 use locus_proto::v1::context_server::{Context, ContextServer};
 use locus_proto::v1::perception_server::{Perception, PerceptionServer};
 use nalgebra::{Point3, Vector3};
+use sim_harness::camera::Sensor;
 use sim_harness::cell::{CellLayout, upright};
 use sim_harness::experiment::{ExperimentConfig, run_experiment};
 use sim_harness::scenario::Scenario;
@@ -340,6 +341,7 @@ async fn the_loop_fills_the_fixture_refilling_the_belt_and_placing_by_vision_the
         height: 480,
         seed: 4,
         max_iterations: 30,
+        sensor: Sensor::default(),
     };
     let experiment = run_experiment(&url, &config, |_| {}).await.unwrap();
     for run in &experiment.runs {
@@ -395,6 +397,7 @@ async fn the_feeder_wide_belt_and_fixture_to_fixture_cells_run_and_place_parts()
             height: 480,
             seed: 2,
             max_iterations: 40,
+            sensor: Sensor::default(),
         };
         let experiment = run_experiment(&url, &config, |_| {}).await.unwrap();
         for run in &experiment.runs {
