@@ -16,11 +16,12 @@
 //! ```text
 //! cargo run --release -p sim-harness --example generality_bench -- \
 //!     [--seeds N] [--category NAME] [--part NAME] [--sensor ideal|realistic] \
-//!     [--csv PATH] [--held-out-seeds true|false]
+//!     [--held-out-seeds M] [--csv PATH]
 //! ```
 //!
-//! Tuning seeds are 1..=N, held-out seeds 1001..=1000+N; the held-out part
-//! is reported in its own table. The CSV has one row per instance and one
+//! Tuning seeds are 1..=N (N = 10 by default), held-out seeds
+//! 1001..=1000+M (M = 5 by default, 0 for none); the held-out part is
+//! reported in its own tables. The CSV has one row per instance and one
 //! per unmatched detection.
 
 use std::collections::BTreeMap;
@@ -49,7 +50,7 @@ struct Args {
     part: Option<String>,
     sensor: Sensor,
     csv: String,
-    held_out_seeds: bool,
+    held_out_seeds: u64,
 }
 
 fn args() -> anyhow::Result<Args> {
@@ -59,7 +60,7 @@ fn args() -> anyhow::Result<Args> {
         part: None,
         sensor: Sensor::from_env(),
         csv: "generality_bench.csv".into(),
-        held_out_seeds: true,
+        held_out_seeds: 5,
     };
     let mut it = std::env::args().skip(1);
     while let Some(flag) = it.next() {
@@ -397,7 +398,7 @@ fn main() -> anyhow::Result<()> {
         ..RenderOptions::default()
     };
     println!(
-        "generality bench: {} parts × {} categories × {} seeds (+ held-out seeds: {}), sensor {:?}, {} threads",
+        "generality bench: {} parts × {} categories × ({} tuning + {} held-out seeds), sensor {:?}, {} threads",
         chosen.len(),
         categories.len(),
         a.seeds,
@@ -427,12 +428,10 @@ fn main() -> anyhow::Result<()> {
             model.symmetry_axis().map(|v| [v.x, v.y, v.z])
         );
         let pts = samples(part);
-        let seed_sets: Vec<(bool, Vec<u64>)> = std::iter::once((false, (1..=a.seeds).collect()))
-            .chain(
-                a.held_out_seeds
-                    .then(|| (true, (1001..=1000 + a.seeds).collect())),
-            )
-            .collect();
+        let seed_sets: Vec<(bool, Vec<u64>)> = vec![
+            (false, (1..=a.seeds).collect()),
+            (true, (1001..=1000 + a.held_out_seeds).collect()),
+        ];
         for (held_seeds, seeds) in &seed_sets {
             for (ci, category) in categories.iter().enumerate() {
                 for &seed in seeds {

@@ -341,7 +341,9 @@ async fn the_loop_fills_the_fixture_refilling_the_belt_and_placing_by_vision_the
         height: 480,
         seed: 4,
         max_iterations: 30,
-        sensor: Sensor::default(),
+        // The stand-in detector is a crude height filter, not the
+        // estimator: the loop is under test, not the sensor.
+        sensor: Sensor::Ideal,
     };
     let experiment = run_experiment(&url, &config, |_| {}).await.unwrap();
     for run in &experiment.runs {
@@ -397,7 +399,9 @@ async fn the_feeder_wide_belt_and_fixture_to_fixture_cells_run_and_place_parts()
             height: 480,
             seed: 2,
             max_iterations: 40,
-            sensor: Sensor::default(),
+            // The stand-in detector is a crude height filter, not the
+            // estimator: the loop is under test, not the sensor.
+            sensor: Sensor::Ideal,
         };
         let experiment = run_experiment(&url, &config, |_| {}).await.unwrap();
         for run in &experiment.runs {
