@@ -36,6 +36,7 @@ use locus_server::perception::{LocateMode, LocateOutcome, Verdict, segment_and_l
 use locus_server::segment::Segmenter;
 use nalgebra::{Isometry3, Point3};
 use sim_harness::camera::{POINT_STEP, RenderOptions, Sensor};
+use sim_harness::output::process_cpu_ms;
 use sim_harness::parts::{FileFormat, FileUnits, Part, corpus};
 use sim_harness::scenes::{Category, SceneCase, generate};
 
@@ -87,18 +88,6 @@ fn args() -> anyhow::Result<Args> {
         }
     }
     Ok(a)
-}
-
-fn cpu_ms() -> f64 {
-    let stat = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
-    let f: Vec<&str> = stat
-        .rsplit(')')
-        .next()
-        .unwrap_or("")
-        .split_whitespace()
-        .collect();
-    let ticks = |i: usize| f.get(i).and_then(|s| s.parse::<f64>().ok()).unwrap_or(0.0);
-    (ticks(11) + ticks(12)) * 10.0
 }
 
 /// The part registered as RegisterModel registers it.
@@ -245,7 +234,7 @@ fn run_case(
         usize::MAX,
     )?;
     let segmenter = Segmenter::new(&[]);
-    let c0 = cpu_ms();
+    let c0 = process_cpu_ms();
     let t0 = Instant::now();
     let outcome: LocateOutcome = segment_and_locate(
         model,
@@ -261,7 +250,7 @@ fn run_case(
     )
     .map_err(|e| anyhow::anyhow!("{e}"))?;
     let wall = t0.elapsed().as_secs_f64() * 1e3;
-    let cpu = cpu_ms() - c0;
+    let cpu = process_cpu_ms() - c0;
     let symmetric = part.symmetry.is_symmetric();
     let min_visible = case.category.min_visible();
     let mut taken = vec![false; case.instances.len()];

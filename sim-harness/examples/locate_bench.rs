@@ -28,22 +28,11 @@ use locus_server::stable_pose::{StablePose, StablePoseId};
 use nalgebra::{Isometry3, Point3, Vector3};
 use sim_harness::camera::{RenderOptions, Sensor, render};
 use sim_harness::cell::{CellLayout, paper_cell_scene};
+use sim_harness::output::process_cpu_ms;
 use sim_harness::rotorcap::rotorcap_mesh;
 
 const VISIBLE_POINTS: usize = 400;
 const CROP_RADIUS: f64 = 0.12;
-
-fn cpu_ms() -> f64 {
-    let stat = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
-    let f: Vec<&str> = stat
-        .rsplit(')')
-        .next()
-        .unwrap_or("")
-        .split_whitespace()
-        .collect();
-    let ticks = |i: usize| f.get(i).and_then(|s| s.parse::<f64>().ok()).unwrap_or(0.0);
-    (ticks(11) + ticks(12)) * 10.0
-}
 
 struct Timed {
     est: Estimate,
@@ -61,13 +50,13 @@ fn timed(
     let params = LocateParams::default();
     let mut est = locate(model, pts, sensor, prior, &params);
     let mut walls = Vec::with_capacity(runs);
-    let c0 = cpu_ms();
+    let c0 = process_cpu_ms();
     for _ in 0..runs {
         let t = Instant::now();
         est = locate(model, pts, sensor, prior, &params);
         walls.push(t.elapsed().as_secs_f64() * 1e3);
     }
-    let cpu = (cpu_ms() - c0) / runs.max(1) as f64;
+    let cpu = (process_cpu_ms() - c0) / runs.max(1) as f64;
     walls.sort_by(f64::total_cmp);
     Timed {
         est,

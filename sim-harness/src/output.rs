@@ -1,5 +1,5 @@
 //! Debug output of rendered frames: depth and label images (PNG) and the
-//! cloud as a binary PLY.
+//! cloud as a binary PLY; and the process CPU time the benches report.
 
 use std::io::Write;
 use std::path::Path;
@@ -124,4 +124,20 @@ fn write_png(
         }
     }
     backend.present().map_err(|e| image(&e))
+}
+
+/// This process's user + system CPU time so far, milliseconds (Linux
+/// `/proc/self/stat`, 10 ms ticks; 0 where it cannot be read). Benches
+/// report it beside wall time, which a loaded machine inflates more.
+#[must_use]
+pub fn process_cpu_ms() -> f64 {
+    let stat = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
+    let f: Vec<&str> = stat
+        .rsplit(')')
+        .next()
+        .unwrap_or("")
+        .split_whitespace()
+        .collect();
+    let ticks = |i: usize| f.get(i).and_then(|s| s.parse::<f64>().ok()).unwrap_or(0.0);
+    (ticks(11) + ticks(12)) * 10.0
 }

@@ -323,14 +323,7 @@ mod tests {
 
     #[test]
     fn a_flat_triangle_has_no_hull() {
-        let mesh = Mesh {
-            vertices: vec![
-                Point3::new(0.0, 0.0, 0.0),
-                Point3::new(0.1, 0.0, 0.0),
-                Point3::new(0.0, 0.1, 0.0),
-            ],
-            triangles: vec![[0, 1, 2]],
-        };
+        let mesh = shapes::flat_triangle();
         assert_eq!(
             hull_facets(&mesh, tolerance()),
             Err(HullError::TooFewPoints { count: 3 })

@@ -113,3 +113,26 @@ pub(crate) fn cone(radius: f64, height: f64, n: usize) -> Mesh {
         triangles,
     }
 }
+
+/// The largest distance between two vertices (metres): the server's D.
+pub(crate) fn diameter(mesh: &Mesh) -> f64 {
+    let mut d = 0.0f64;
+    for a in &mesh.vertices {
+        for b in &mesh.vertices {
+            d = d.max(f64::from((a - b).norm()));
+        }
+    }
+    d
+}
+
+/// A single 0.1 m right triangle in the xy plane: a mesh with no volume.
+pub(crate) fn flat_triangle() -> Mesh {
+    Mesh {
+        vertices: vec![
+            Point3::new(0.0, 0.0, 0.0),
+            Point3::new(0.1, 0.0, 0.0),
+            Point3::new(0.0, 0.1, 0.0),
+        ],
+        triangles: vec![[0, 1, 2]],
+    }
+}

@@ -241,18 +241,13 @@ mod tests {
     use super::*;
     use crate::mesh::shapes;
 
-    fn diameter(mesh: &Mesh) -> f64 {
-        let mut d = 0.0f64;
-        for a in &mesh.vertices {
-            for b in &mesh.vertices {
-                d = d.max(f64::from((a - b).norm()));
-            }
-        }
-        d
-    }
-
     fn symmetry(mesh: &Mesh) -> PartSymmetry {
-        detect(mesh, diameter(mesh), None, &SymmetryParams::default())
+        detect(
+            mesh,
+            shapes::diameter(mesh),
+            None,
+            &SymmetryParams::default(),
+        )
     }
 
     fn order(s: &PartSymmetry) -> Option<u32> {

@@ -269,18 +269,8 @@ mod tests {
     use crate::mesh::shapes;
     use crate::mesh::symmetry::{SymmetryParams, detect};
 
-    fn diameter(mesh: &Mesh) -> f64 {
-        let mut d = 0.0f64;
-        for a in &mesh.vertices {
-            for b in &mesh.vertices {
-                d = d.max(f64::from((a - b).norm()));
-            }
-        }
-        d
-    }
-
     fn predict(mesh: &Mesh) -> PredictedStablePoses {
-        let d = diameter(mesh);
+        let d = shapes::diameter(mesh);
         let symmetry = detect(mesh, d, None, &SymmetryParams::default());
         PredictedStablePoses::predict(mesh, d, symmetry, &PredictionParams::default())
     }
@@ -415,14 +405,7 @@ mod tests {
 
     #[test]
     fn a_flat_triangle_has_no_stable_pose_and_says_why() {
-        let mesh = Mesh {
-            vertices: vec![
-                Point3::new(0.0, 0.0, 0.0),
-                Point3::new(0.1, 0.0, 0.0),
-                Point3::new(0.0, 0.1, 0.0),
-            ],
-            triangles: vec![[0, 1, 2]],
-        };
+        let mesh = shapes::flat_triangle();
         let p = predict(&mesh);
         assert!(p.poses().is_empty());
         assert!(
