@@ -1,0 +1,140 @@
+"""Point clouds: numpy arrays and ROS 2 ``sensor_msgs/PointCloud2`` into
+Locus's layout (float32 x, y, z at offsets 0, 4, 8, little-endian)."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any, Union
+
+import numpy as np
+import numpy.typing as npt
+
+from locus.v1 import types_pb2
+
+#: A numpy (N, 3) or (H, W, 3) array of sensor-frame points in metres (NaN
+#: marks no return), or a `locus.v1.PointCloud` passed on as it is.
+PointsLike = Union[npt.ArrayLike, types_pb2.PointCloud]
+
+# sensor_msgs/PointField datatypes.
+INT8, UINT8, INT16, UINT16, INT32, UINT32, FLOAT32, FLOAT64 = range(1, 9)
+_DTYPES: dict[int, str] = {
+    INT8: "i1",
+    UINT8: "u1",
+    INT16: "i2",
+    UINT16: "u2",
+    INT32: "i4",
+    UINT32: "u4",
+    FLOAT32: "f4",
+    FLOAT64: "f8",
+}
+_NAMES: dict[int, str] = {
+    INT8: "INT8",
+    UINT8: "UINT8",
+    INT16: "INT16",
+    UINT16: "UINT16",
+    INT32: "INT32",
+    UINT32: "UINT32",
+    FLOAT32: "FLOAT32",
+    FLOAT64: "FLOAT64",
+}
+
+
+class CloudLayoutError(ValueError):
+    """A PointCloud2 whose layout cannot be read (the message says what is wrong)."""
+
+
+def to_proto(points: PointsLike, frame_id: str = "") -> types_pb2.PointCloud:
+    """The wire cloud of a numpy (N, 3) or (H, W, 3) array (kept organised)."""
+    if isinstance(points, types_pb2.PointCloud):
+        return points
+    a = np.asarray(points)
+    if a.dtype.kind not in "fiu":
+        raise ValueError(f"points: expected a numeric array, got dtype {a.dtype}")
+    if a.ndim == 2 and a.shape[1] == 3:
+        height, width = 1, a.shape[0]
+    elif a.ndim == 3 and a.shape[2] == 3:
+        height, width = a.shape[0], a.shape[1]
+    else:
+        raise ValueError(f"points: expected shape (N, 3) or (H, W, 3), got {a.shape}")
+    data = np.ascontiguousarray(a, dtype="<f4").tobytes()
+    return types_pb2.PointCloud(data=data, point_step=12, width=width, height=height, frame_id=frame_id)
+
+
+def from_proto(cloud: types_pb2.PointCloud) -> npt.NDArray[np.float32]:
+    """The (N, 3) float32 points of a wire cloud (e.g. a Segment region)."""
+    step = cloud.point_step or 12
+    if step < 12 or len(cloud.data) % step:
+        raise CloudLayoutError(f"point_step {step} does not divide {len(cloud.data)} bytes")
+    n = len(cloud.data) // step
+    out = np.ndarray((n, 3), dtype="<f4", buffer=cloud.data, strides=(step, 4))
+    return out.astype(np.float32)
+
+
+def _get(obj: Any, name: str) -> Any:
+    if isinstance(obj, Mapping):
+        if name not in obj:
+            raise CloudLayoutError(f"PointCloud2 has no {name!r}")
+        return obj[name]
+    if not hasattr(obj, name):
+        raise CloudLayoutError(f"PointCloud2 has no {name!r}")
+    return getattr(obj, name)
+
+
+def cloud_from_pointcloud2(msg: Any) -> npt.NDArray[np.float32]:
+    """The x, y, z of anything shaped like ROS 2 ``sensor_msgs/PointCloud2``.
+
+    Reads `fields` (each with `name`, `offset`, `datatype`, `count`),
+    `point_step`, `row_step` (rows may be padded), `is_bigendian`, `height`,
+    `width` and `data` (bytes, bytearray, array.array, memoryview or a list
+    of ints); attributes or mapping keys both work. x, y and z may be FLOAT32
+    or FLOAT64 at any offsets, in either byte order; other fields (rgb,
+    intensity, padding) are dropped.
+
+    Returns float32 points of shape (height, width, 3) for an organised cloud
+    (height > 1), else (width, 3). Raises `CloudLayoutError` for a layout it
+    cannot read.
+    """
+    height = int(_get(msg, "height"))
+    width = int(_get(msg, "width"))
+    point_step = int(_get(msg, "point_step"))
+    row_step = int(_get(msg, "row_step"))
+    big = bool(_get(msg, "is_bigendian"))
+    raw = _get(msg, "data")
+    try:
+        data = np.frombuffer(memoryview(raw).cast("B"), dtype=np.uint8)
+    except TypeError:
+        data = np.asarray(raw, dtype=np.uint8)
+    if height < 0 or width < 0:
+        raise CloudLayoutError(f"height {height} and width {width} must not be negative")
+    fields: dict[str, tuple[int, int, int]] = {}
+    for f in _get(msg, "fields"):
+        name = str(_get(f, "name"))
+        count = int(f["count"] if isinstance(f, Mapping) and "count" in f else getattr(f, "count", 1))
+        fields[name] = (int(_get(f, "offset")), int(_get(f, "datatype")), count)
+    order = ">" if big else "<"
+    dtypes = []
+    for axis in ("x", "y", "z"):
+        if axis not in fields:
+            raise CloudLayoutError(f"PointCloud2 has no {axis!r} field (fields: {sorted(fields)})")
+        offset, datatype, count = fields[axis]
+        if datatype not in (FLOAT32, FLOAT64):
+            raise CloudLayoutError(
+                f"field {axis!r} is {_NAMES.get(datatype, f'datatype {datatype}')}; x, y and z must be FLOAT32 or FLOAT64"
+            )
+        if count != 1:
+            raise CloudLayoutError(f"field {axis!r} has count {count}; expected 1")
+        size = 4 if datatype == FLOAT32 else 8
+        if offset < 0 or offset + size > point_step:
+            raise CloudLayoutError(f"field {axis!r} at offset {offset} ({size} bytes) does not fit point_step {point_step}")
+        dtypes.append(np.dtype(order + _DTYPES[datatype]))
+    if width and row_step < width * point_step:
+        raise CloudLayoutError(f"row_step {row_step} is less than width {width} x point_step {point_step}")
+    if data.size < height * row_step:
+        raise CloudLayoutError(f"data holds {data.size} bytes; height {height} x row_step {row_step} needs {height * row_step}")
+    out = np.empty((height, width, 3), dtype=np.float32)
+    if height and width:
+        for i, axis in enumerate(("x", "y", "z")):
+            offset = fields[axis][0]
+            view = np.ndarray((height, width), dtype=dtypes[i], buffer=data, offset=offset, strides=(row_step, point_step))
+            out[:, :, i] = view
+    return out if height > 1 else out.reshape(width * height, 3)
