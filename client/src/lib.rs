@@ -3,6 +3,7 @@
 //! wire types.
 
 pub mod backup;
+pub mod cloud_file;
 
 use std::time::{Duration, SystemTime};
 

@@ -62,6 +62,28 @@ enum Command {
     /// CAD models.
     #[command(subcommand)]
     Models(ModelsCommand),
+    /// Locate an object type in a recorded point cloud (PCD: ascii, binary
+    /// or binary_compressed, any fields; or PLY), e.g. one saved from the
+    /// cell's camera.
+    Locate {
+        #[arg(long = "type")]
+        object_type: String,
+        #[command(flatten)]
+        cloud: CloudArgs,
+        #[arg(long, value_enum, default_value = "auto")]
+        mode: ModeArg,
+        /// At most this many detections, best first; 0 means the server's 16.
+        #[arg(long, default_value_t = 0)]
+        max_instances: u32,
+    },
+    /// Crop a recorded point cloud (PCD or PLY) to the object type's
+    /// constraints and count the points of each region.
+    Segment {
+        #[arg(long = "type")]
+        object_type: String,
+        #[command(flatten)]
+        cloud: CloudArgs,
+    },
     /// Back the running server up into a file: object configs, models,
     /// every event with its time, declared constraints. The server keeps
     /// serving.
@@ -141,6 +163,60 @@ enum ModelsCommand {
     List,
 }
 
+/// A recorded cloud and where the sensor was.
+#[derive(clap::Args)]
+struct CloudArgs {
+    /// The cloud file, sensor frame: .pcd or .ply (told apart by content).
+    #[arg(long)]
+    cloud: std::path::PathBuf,
+    /// world_from_sensor: x,y,z (metres) and quaternion qx,qy,qz,qw.
+    #[arg(long, value_parser = parse_floats::<7>, allow_hyphen_values = true)]
+    sensor_pose: [f64; 7],
+    /// Units of the file's coordinates.
+    #[arg(long, value_enum, default_value = "m")]
+    cloud_units: UnitsArg,
+}
+
+impl CloudArgs {
+    /// The file's points as a wire cloud (organisation kept), and the pose.
+    fn load(&self) -> anyhow::Result<(pb::PointCloud, pb::Pose)> {
+        let mut file = locus_client::cloud_file::read_cloud_file(&self.cloud)
+            .with_context(|| format!("reading {}", self.cloud.display()))?;
+        if matches!(self.cloud_units, UnitsArg::Mm) {
+            for p in &mut file.points {
+                for c in p.iter_mut() {
+                    *c *= 1e-3;
+                }
+            }
+        }
+        let frame = self
+            .cloud
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        let cloud = locus_client::point_cloud(&file.points, file.width, file.height, &frame);
+        let [x, y, z, qx, qy, qz, qw] = self.sensor_pose;
+        // Sent as given: the server checks |q| ≈ 1 and names the field.
+        let pose = pb::Pose {
+            position: Some(pb::Vec3 { x, y, z }),
+            orientation: Some(pb::Quaternion {
+                x: qx,
+                y: qy,
+                z: qz,
+                w: qw,
+            }),
+        };
+        Ok((cloud, pose))
+    }
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum ModeArg {
+    Auto,
+    FullScene,
+    ConstraintsOnly,
+}
+
 #[derive(Clone, Copy, ValueEnum)]
 enum ActionArg {
     Pick,
@@ -194,6 +270,15 @@ fn action_name(action: i32) -> &'static str {
         Ok(pb::Action::Place) => "place",
         Ok(pb::Action::Observe) => "observe",
         Ok(pb::Action::Teleop) => "teleop",
+        _ => "?",
+    }
+}
+
+fn path_name(path: i32) -> &'static str {
+    match pb::LocatePath::try_from(path) {
+        Ok(pb::LocatePath::Constraint) => "constraint",
+        Ok(pb::LocatePath::Fallback) => "fallback",
+        Ok(pb::LocatePath::FullScene) => "full_scene",
         _ => "?",
     }
 }
@@ -532,6 +617,42 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             let models = client.list_models().await?;
             print_models(&models, cli.json)?;
         }
+        Command::Locate {
+            object_type,
+            cloud,
+            mode,
+            max_instances,
+        } => {
+            let (cloud, sensor_pose) = cloud.load()?;
+            let mode = match mode {
+                ModeArg::Auto => pb::LocateMode::Auto,
+                ModeArg::FullScene => pb::LocateMode::FullScene,
+                ModeArg::ConstraintsOnly => pb::LocateMode::ConstraintsOnly,
+            };
+            let start = std::time::Instant::now();
+            let r = client
+                .locate(pb::LocateRequest {
+                    object_type,
+                    cloud: Some(cloud),
+                    sensor_pose: Some(sensor_pose),
+                    mode: mode.into(),
+                    max_instances,
+                })
+                .await?;
+            print_locate(&r, start.elapsed().as_secs_f64() * 1e3, cli.json)?;
+        }
+        Command::Segment { object_type, cloud } => {
+            let (cloud, sensor_pose) = cloud.load()?;
+            let r = client
+                .segment(pb::SegmentRequest {
+                    object_type,
+                    cloud: Some(cloud),
+                    sensor_pose: Some(sensor_pose),
+                    return_points: false,
+                })
+                .await?;
+            print_segment(&r, cli.json)?;
+        }
         Command::Backup { out } => {
             let s = locus_client::backup::backup(&mut client, &cli.server, &out).await?;
             for (object_type, reason) in &s.skipped_models {
@@ -580,6 +701,126 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         }
     }
     Ok(ExitCode::SUCCESS)
+}
+
+fn print_locate(r: &pb::LocateResponse, rtt_ms: f64, json: bool) -> anyhow::Result<()> {
+    let t = r.timings.unwrap_or_default();
+    if json {
+        let detections: Vec<_> = r
+            .detections
+            .iter()
+            .map(|d| {
+                let pose = d.pose.unwrap_or_default();
+                let p = pose.position.unwrap_or_default();
+                let q = pose.orientation.unwrap_or_default();
+                serde_json::json!({
+                    "position": [p.x, p.y, p.z], "orientation": [q.x, q.y, q.z, q.w],
+                    "score": d.score, "stable_pose_id": d.has_stable_pose.then_some(d.stable_pose_id),
+                    "constraint_id": d.constraint_id, "yaw_observable": d.yaw_observable,
+                })
+            })
+            .collect();
+        let out = serde_json::json!({
+            "detections": detections, "path": path_name(r.path),
+            "points_in": r.points_in, "points_searched": r.points_searched,
+            "dropped_stable_pose": r.dropped_stable_pose, "dropped_blacklist": r.dropped_blacklist,
+            "timings": { "segment_ms": t.segment_ms, "estimate_ms": t.estimate_ms,
+                         "refine_ms": t.refine_ms, "total_ms": t.total_ms },
+            "rtt_ms": rtt_ms,
+        });
+        println!("{}", serde_json::to_string_pretty(&out)?);
+        return Ok(());
+    }
+    let rows: Vec<Vec<String>> = r
+        .detections
+        .iter()
+        .enumerate()
+        .map(|(i, d)| {
+            let pose = d.pose.unwrap_or_default();
+            let q = pose.orientation.unwrap_or_default();
+            vec![
+                i.to_string(),
+                format!("{:.3}", d.score),
+                v3(&pose.position),
+                format!("({:.3}, {:.3}, {:.3}, {:.3})", q.x, q.y, q.z, q.w),
+                if d.has_stable_pose {
+                    d.stable_pose_id.to_string()
+                } else {
+                    "-".into()
+                },
+                if d.constraint_id.is_empty() {
+                    "-".into()
+                } else {
+                    d.constraint_id.clone()
+                },
+                if d.yaw_observable { "yes" } else { "no" }.into(),
+            ]
+        })
+        .collect();
+    table(
+        &[
+            "#",
+            "SCORE",
+            "POSITION (m)",
+            "ORIENTATION (xyzw)",
+            "STABLE POSE",
+            "CONSTRAINT",
+            "YAW SEEN",
+        ],
+        &rows,
+    );
+    println!(
+        "{} detections, path {}, {} of {} points searched, dropped {} (stable pose) {} (blacklist); \
+         server {:.1} ms (segment {:.1}, estimate {:.1}, refine {:.1}), round trip {rtt_ms:.1} ms",
+        r.detections.len(),
+        path_name(r.path),
+        r.points_searched,
+        r.points_in,
+        r.dropped_stable_pose,
+        r.dropped_blacklist,
+        t.total_ms,
+        t.segment_ms,
+        t.estimate_ms,
+        t.refine_ms
+    );
+    Ok(())
+}
+
+fn print_segment(r: &pb::SegmentResponse, json: bool) -> anyhow::Result<()> {
+    if json {
+        let regions: Vec<_> = r
+            .regions
+            .iter()
+            .map(|g| {
+                serde_json::json!({
+                    "constraint_id": g.constraint_id, "kind": kind_name(g.kind), "point_count": g.point_count,
+                })
+            })
+            .collect();
+        let out = serde_json::json!({
+            "regions": regions, "points_in": r.points_in, "points_kept": r.points_kept,
+            "points_nonfinite": r.points_nonfinite, "segment_ms": r.segment_ms,
+        });
+        println!("{}", serde_json::to_string_pretty(&out)?);
+        return Ok(());
+    }
+    let rows: Vec<Vec<String>> = r
+        .regions
+        .iter()
+        .map(|g| {
+            vec![
+                g.constraint_id.clone(),
+                kind_name(g.kind).into(),
+                g.point_count.to_string(),
+            ]
+        })
+        .collect();
+    table(&["CONSTRAINT", "KIND", "POINTS"], &rows);
+    println!(
+        "{} points in ({} not finite), {} kept, {:.1} ms",
+        r.points_in, r.points_nonfinite, r.points_kept, r.segment_ms
+    );
+    Ok(())
 }
 
 fn print_models(models: &[pb::ModelInfo], json: bool) -> anyhow::Result<()> {
