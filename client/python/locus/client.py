@@ -38,6 +38,9 @@ from locus.types import (
 from locus.v1 import context_pb2, context_pb2_grpc, perception_pb2, perception_pb2_grpc, types_pb2
 
 T = TypeVar("T")
+# The number of the `cloud` field of LocateRequest and SegmentRequest.
+LOCATE_CLOUD_FIELD = perception_pb2.LocateRequest.DESCRIPTOR.fields_by_name["cloud"].number
+SEGMENT_CLOUD_FIELD = perception_pb2.SegmentRequest.DESCRIPTOR.fields_by_name["cloud"].number
 PathOrBytes = Union[str, Path, bytes]
 EventLike = Union[Event, tuple[Any, ...]]
 
@@ -124,6 +127,15 @@ class Locus:
         self._timeout = timeout
         self._context = context_pb2_grpc.ContextStub(self._channel)
         self._perception = perception_pb2_grpc.PerceptionStub(self._channel)
+        # Locate and Segment take requests serialized by cloud.encode_request.
+        self._locate_bytes = self._channel.unary_unary(
+            "/locus.v1.Perception/Locate", request_serializer=None, response_deserializer=perception_pb2.LocateResponse.FromString
+        )
+        self._segment_bytes = self._channel.unary_unary(
+            "/locus.v1.Perception/Segment",
+            request_serializer=None,
+            response_deserializer=perception_pb2.SegmentResponse.FromString,
+        )
 
     # --- plumbing ------------------------------------------------------------
 
@@ -281,13 +293,13 @@ class Locus:
         return_points: bool = False,
     ) -> SegmentResult:
         """Crops a sensor-frame cloud to the type's constraints, per region."""
-        request = perception_pb2.SegmentRequest(
+        head = perception_pb2.SegmentRequest(
             object_type=object_type,
-            cloud=cloud.to_proto(points),
             sensor_pose=poses.to_proto(sensor_pose, "sensor_pose"),
             return_points=return_points,
         )
-        r = self._call(self._perception.Segment, request)
+        request = cloud.encode_request(head.SerializeToString(), SEGMENT_CLOUD_FIELD, points)
+        r: perception_pb2.SegmentResponse = self._call(self._segment_bytes, request)
         regions = [
             Region(
                 constraint_id=g.constraint_id,
@@ -315,14 +327,15 @@ class Locus:
         `mode`: "auto", "full_scene" or "constraints_only". `max_instances`
         0 means 16.
         """
-        request = perception_pb2.LocateRequest(
+        head = perception_pb2.LocateRequest(
             object_type=object_type,
-            cloud=cloud.to_proto(points),
             sensor_pose=poses.to_proto(sensor_pose, "sensor_pose"),
             mode=wire_enum(LocateMode, mode, "LOCATE_MODE", perception_pb2.LocateMode, "mode"),
             max_instances=max_instances,
         )
-        return LocateResult.from_proto(self._call(self._perception.Locate, request))
+        request = cloud.encode_request(head.SerializeToString(), LOCATE_CLOUD_FIELD, points)
+        r: perception_pb2.LocateResponse = self._call(self._locate_bytes, request)
+        return LocateResult.from_proto(r)
 
     def report_outcome(
         self,

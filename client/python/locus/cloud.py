@@ -47,17 +47,54 @@ def to_proto(points: PointsLike, frame_id: str = "") -> types_pb2.PointCloud:
     """The wire cloud of a numpy (N, 3) or (H, W, 3) array (kept organised)."""
     if isinstance(points, types_pb2.PointCloud):
         return points
+    a, height, width = _checked(points)
+    data = np.ascontiguousarray(a, dtype="<f4").tobytes()
+    return types_pb2.PointCloud(data=data, point_step=12, width=width, height=height, frame_id=frame_id)
+
+
+def _varint(n: int) -> bytes:
+    out = bytearray()
+    while True:
+        low, n = n & 0x7F, n >> 7
+        if n:
+            out.append(low | 0x80)
+        else:
+            out.append(low)
+            return bytes(out)
+
+
+def encode_request(head: bytes, field_number: int, points: PointsLike, frame_id: str = "") -> bytes:
+    """A serialized request: `head` (the request without its cloud, serialized)
+    followed by the cloud as field `field_number`.
+
+    Protobuf parses concatenated fields as one message, so the points are
+    copied once, from the array into the request's bytes, instead of into a
+    message, then into its serialization (4.7 ms more for a 640x480 cloud).
+    """
+    if isinstance(points, types_pb2.PointCloud):
+        data: Union[bytes, memoryview] = points.data
+        rest = types_pb2.PointCloud(
+            point_step=points.point_step, width=points.width, height=points.height, frame_id=points.frame_id
+        ).SerializeToString()
+    else:
+        a, height, width = _checked(points)
+        data = np.ascontiguousarray(a, dtype="<f4").data.cast("B")
+        rest = types_pb2.PointCloud(point_step=12, width=width, height=height, frame_id=frame_id).SerializeToString()
+    data_field = b"\x0a" + _varint(len(data))  # PointCloud.data = 1, length-delimited
+    cloud_len = len(data_field) + len(data) + len(rest)
+    tag = _varint(field_number << 3 | 2)
+    return b"".join([head, tag, _varint(cloud_len), data_field, data, rest])
+
+
+def _checked(points: npt.ArrayLike) -> tuple[npt.NDArray[Any], int, int]:
     a = np.asarray(points)
     if a.dtype.kind not in "fiu":
         raise ValueError(f"points: expected a numeric array, got dtype {a.dtype}")
     if a.ndim == 2 and a.shape[1] == 3:
-        height, width = 1, a.shape[0]
-    elif a.ndim == 3 and a.shape[2] == 3:
-        height, width = a.shape[0], a.shape[1]
-    else:
-        raise ValueError(f"points: expected shape (N, 3) or (H, W, 3), got {a.shape}")
-    data = np.ascontiguousarray(a, dtype="<f4").tobytes()
-    return types_pb2.PointCloud(data=data, point_step=12, width=width, height=height, frame_id=frame_id)
+        return a, 1, a.shape[0]
+    if a.ndim == 3 and a.shape[2] == 3:
+        return a, a.shape[0], a.shape[1]
+    raise ValueError(f"points: expected shape (N, 3) or (H, W, 3), got {a.shape}")
 
 
 def from_proto(cloud: types_pb2.PointCloud) -> npt.NDArray[np.float32]:
