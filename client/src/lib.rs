@@ -71,8 +71,9 @@ pub fn code_name(code: tonic::Code) -> &'static str {
 
 pub type Result<T, E = ClientError> = std::result::Result<T, E>;
 
-/// The largest message the client sends or accepts (a VGA cloud is ~5 MB).
-pub const MAX_MESSAGE_BYTES: usize = 64 * 1024 * 1024;
+/// The largest message the client sends or accepts (a VGA cloud is ~5 MB, a
+/// 5 MP one with colour 80 MB): the server's default limit.
+pub const MAX_MESSAGE_BYTES: usize = 128 * 1024 * 1024;
 
 pub use locus_proto::pose_from_isometry;
 

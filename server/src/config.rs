@@ -61,12 +61,12 @@ pub struct Config {
     pub log_format: LogFormat,
 
     /// Largest gRPC message accepted, bytes (a 640x480 cloud at 16 bytes a
-    /// point is 4.9 MB).
-    #[arg(long, env = "LOCUS_MAX_MESSAGE_BYTES", default_value_t = 64 * 1024 * 1024)]
+    /// point is 4.9 MB; a 5 MP one, 2448x2048 with colour, is 80 MB).
+    #[arg(long, env = "LOCUS_MAX_MESSAGE_BYTES", default_value_t = DEFAULT_MAX_MESSAGE_BYTES)]
     pub max_message_bytes: usize,
 
-    /// Most points accepted in one cloud.
-    #[arg(long, env = "LOCUS_MAX_POINTS", default_value_t = 2_000_000)]
+    /// Most points accepted in one cloud (a 5 MP camera gives 5.0 M).
+    #[arg(long, env = "LOCUS_MAX_POINTS", default_value_t = DEFAULT_MAX_POINTS)]
     pub max_points: usize,
 
     /// Locate and Segment calls run at once (CPU-heavy); 0 means one per core.
@@ -147,8 +147,8 @@ impl Config {
             listen: SocketAddr::from(([127, 0, 0, 1], 0)),
             data_dir: data_dir.into(),
             log_format: LogFormat::Text,
-            max_message_bytes: 64 * 1024 * 1024,
-            max_points: 2_000_000,
+            max_message_bytes: DEFAULT_MAX_MESSAGE_BYTES,
+            max_points: DEFAULT_MAX_POINTS,
             max_concurrent_locates: 0,
             locate_queue: 16,
             max_models: 64,
@@ -271,9 +271,30 @@ impl AccessConfig {
     }
 }
 
+/// The default `--max-message-bytes`: 128 MiB, a 5 MP cloud of 16-byte
+/// points (x y z + rgb, 80 MB) with room to spare.
+pub const DEFAULT_MAX_MESSAGE_BYTES: usize = 128 * 1024 * 1024;
+
+/// The default `--max-points`: 6 M, above a 5 MP camera's 2448 x 2048.
+pub const DEFAULT_MAX_POINTS: usize = 6_000_000;
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_defaults_accept_a_5_mp_camera_with_colour() {
+        let config = Config::try_parse_from(["locus-server"]).unwrap();
+        let (width, height, point_step) = (2448, 2048, 16);
+        assert!(config.max_points >= width * height);
+        // The cloud's bytes plus the request's other fields.
+        assert!(config.max_message_bytes >= width * height * point_step + 4096);
+        assert_eq!(Config::for_data_dir("x").max_points, config.max_points);
+        assert_eq!(
+            Config::for_data_dir("x").max_message_bytes,
+            config.max_message_bytes
+        );
+    }
 
     #[test]
     fn drain_timeout_reads_seconds_and_milliseconds() {

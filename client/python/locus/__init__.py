@@ -10,7 +10,7 @@ cover.
 """
 
 from locus.client import ConstraintWatch, Locus
-from locus.cloud import CloudLayoutError, cloud_from_pointcloud2
+from locus.cloud import CloudLayoutError, cloud_from_depth, cloud_from_pointcloud2
 from locus.errors import (
     Cancelled,
     DeadlineExceeded,
@@ -95,6 +95,7 @@ __all__ = [
     "Unauthenticated",
     "Unavailable",
     "Units",
+    "cloud_from_depth",
     "cloud_from_pointcloud2",
     "matrix_from_quaternion",
     "quaternion_from_matrix",

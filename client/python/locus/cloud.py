@@ -175,3 +175,67 @@ def cloud_from_pointcloud2(msg: Any) -> npt.NDArray[np.float32]:
             view = np.ndarray((height, width), dtype=dtypes[i], buffer=data, offset=offset, strides=(row_step, point_step))
             out[:, :, i] = view
     return out if height > 1 else out.reshape(width * height, 3)
+
+
+def cloud_from_depth(image: Any, camera_info: Any) -> npt.NDArray[np.float32]:
+    """Sensor-frame points (height, width, 3) of a depth image and its intrinsics.
+
+    `image` is shaped like ROS ``sensor_msgs/Image``: `height`, `width`,
+    `encoding` ("16UC1" in millimetres or "32FC1" in metres), `is_bigendian`,
+    `step` (bytes a row, rows may be padded) and `data`. `camera_info` like
+    ``sensor_msgs/CameraInfo``: `k` (or `K`), the row-major 3×3 with fx, fy,
+    cx, cy, and `d` with `distortion_model`. The image must be rectified:
+    non-zero distortion coefficients raise `CloudLayoutError` rather than
+    being silently ignored. A depth of 0 (or NaN) is no return: NaN.
+
+    The pinhole model, optical frame (x right, y down, z forward):
+    x = (u − cx)·z / fx, y = (v − cy)·z / fy.
+    """
+    height, width = int(_get(image, "height")), int(_get(image, "width"))
+    encoding = str(_get(image, "encoding")).upper()
+    step = int(_get(image, "step"))
+    big = bool(_get(image, "is_bigendian"))
+    if encoding in ("16UC1", "MONO16"):
+        dtype, scale = np.dtype((">" if big else "<") + "u2"), 1e-3
+    elif encoding == "32FC1":
+        dtype, scale = np.dtype((">" if big else "<") + "f4"), 1.0
+    else:
+        raise CloudLayoutError(f"depth encoding {encoding!r}: expected 16UC1 (mm) or 32FC1 (m)")
+    if step < width * dtype.itemsize:
+        raise CloudLayoutError(f"step {step} is less than width {width} x {dtype.itemsize} bytes")
+    raw = _get(image, "data")
+    try:
+        data = np.frombuffer(memoryview(raw).cast("B"), dtype=np.uint8)
+    except TypeError:
+        data = np.asarray(raw, dtype=np.uint8)
+    if data.size < height * step:
+        raise CloudLayoutError(f"data holds {data.size} bytes; height {height} x step {step} needs {height * step}")
+    k = camera_info["k"] if isinstance(camera_info, Mapping) and "k" in camera_info else getattr(camera_info, "k", None)
+    if k is None:
+        k = _get(camera_info, "K")
+    k = np.asarray(k, dtype=np.float64).reshape(-1)
+    if k.size != 9:
+        raise CloudLayoutError(f"camera_info.k has {k.size} values; expected the 9 of a 3x3")
+    fx, cx, fy, cy = k[0], k[2], k[4], k[5]
+    if not (np.isfinite([fx, fy, cx, cy]).all() and fx > 0 and fy > 0):
+        raise CloudLayoutError(f"camera_info.k: fx {fx} and fy {fy} must be positive and finite")
+    d = camera_info.get("d", ()) if isinstance(camera_info, Mapping) else getattr(camera_info, "d", getattr(camera_info, "D", ()))
+    if np.any(np.asarray(d, dtype=np.float64) != 0):
+        model = (
+            camera_info.get("distortion_model", "")
+            if isinstance(camera_info, Mapping)
+            else getattr(camera_info, "distortion_model", "")
+        )
+        raise CloudLayoutError(
+            f"camera_info has {model or 'a'} distortion {list(d)}, which is not applied: rectify the image first"
+        )
+    depth = np.ndarray((height, width), dtype=dtype, buffer=data, strides=(step, dtype.itemsize)).astype(np.float32) * np.float32(
+        scale
+    )
+    depth[depth <= 0] = np.nan
+    v, u = np.mgrid[0:height, 0:width].astype(np.float32)
+    out = np.empty((height, width, 3), dtype=np.float32)
+    out[..., 0] = (u - np.float32(cx)) * depth / np.float32(fx)
+    out[..., 1] = (v - np.float32(cy)) * depth / np.float32(fy)
+    out[..., 2] = depth
+    return out

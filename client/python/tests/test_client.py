@@ -245,6 +245,54 @@ def test_tokens_are_sent_and_refusals_are_typed(auth_server: Server) -> None:
 
 
 def test_a_deadline_is_a_typed_error(server: Server) -> None:
-    with locus.Locus(server.url, timeout=1e-6) as hasty, pytest.raises(locus.DeadlineExceeded) as e:
-        hasty.ping()
+    # 24 MB cannot even be sent within the 1 ms deadline.
+    points = np.zeros((2_000_000, 3), np.float32)
+    with locus.Locus(server.url, timeout=1e-3) as hasty, pytest.raises(locus.DeadlineExceeded) as e:
+        hasty.segment("deadline", points, np.eye(4))
     assert e.value.code_name == "DEADLINE_EXCEEDED"
+
+
+def test_a_5_mp_cloud_with_colour_passes_the_default_limits(client: locus.Locus) -> None:
+    # 2448 x 2048 points of 16 bytes (x y z rgb), 80 MB: over the old 64 MiB
+    # and 2 M point defaults.
+    width, height = 2448, 2048
+    point = np.array([0.0, 0.0, 1.0], "<f4").tobytes() + bytes([10, 20, 30, 0])
+    cloud = types_pb2.PointCloud(data=point * (width * height), point_step=16, width=width, height=height)
+    client.declare_constraint(
+        types_pb2.Constraint(
+            object_type="camera-5mp",
+            kind=types_pb2.CONSTRAINT_KIND_POINT,
+            epsilon=0.1,
+            point=types_pb2.PointGeometry(center=types_pb2.Vec3(x=0, y=0, z=1)),
+        )
+    )
+    r = client.segment("camera-5mp", cloud, np.eye(4))
+    assert (r.points_in, r.points_kept, r.points_nonfinite) == (width * height, width * height, 0)
+
+
+class Image:
+    def __init__(self, depth: np.ndarray, encoding: str, big_endian: bool = False, padding: int = 6) -> None:
+        h, w = depth.shape
+        dtype = np.dtype((">" if big_endian else "<") + ("u2" if encoding == "16UC1" else "f4"))
+        self.height, self.width, self.encoding, self.is_bigendian = h, w, encoding, big_endian
+        self.step = w * dtype.itemsize + padding
+        rows = np.zeros((h, self.step), np.uint8)
+        rows[:, : w * dtype.itemsize] = np.frombuffer(depth.astype(dtype).tobytes(), np.uint8).reshape(h, -1)
+        self.data = rows.tobytes()
+
+
+@pytest.mark.parametrize("encoding,big_endian", [("16UC1", False), ("16UC1", True), ("32FC1", False)])
+def test_a_depth_image_with_intrinsics_is_unprojected(encoding: str, big_endian: bool) -> None:
+    metres = np.full((4, 6), 0.8, np.float32)
+    metres[1, 2] = 0.0  # no return
+    metres[3, 5] = 1.25
+    depth = metres * 1000 if encoding == "16UC1" else metres
+    info = {"k": [500.0, 0, 2.5, 0, 400.0, 1.5, 0, 0, 1], "d": [0.0] * 5, "distortion_model": "plumb_bob"}
+    out = locus.cloud_from_depth(Image(depth, encoding, big_endian), info)
+    assert out.shape == (4, 6, 3) and np.isnan(out[1, 2]).all()
+    np.testing.assert_allclose(out[3, 5], [(5 - 2.5) * 1.25 / 500, (3 - 1.5) * 1.25 / 400, 1.25], rtol=1e-6)
+    np.testing.assert_allclose(out[0, 0], [-2.5 * 0.8 / 500, -1.5 * 0.8 / 400, 0.8], rtol=1e-6)
+    with pytest.raises(locus.CloudLayoutError, match="plumb_bob distortion"):
+        locus.cloud_from_depth(Image(depth, encoding), {**info, "d": [0.1, 0, 0, 0, 0]})
+    with pytest.raises(locus.CloudLayoutError, match="expected 16UC1"):
+        locus.cloud_from_depth({**vars(Image(depth, encoding)), "encoding": "rgb8"}, info)
