@@ -44,8 +44,8 @@ def generate(out_root: Path) -> Path:
         f"-I{well_known}",
         f"--python_out={out_root}",
         f"--grpc_python_out={out_root}",
-        f"--mypy_out={out_root}",
-        f"--mypy_grpc_out={out_root}",
+        f"--mypy_out=quiet:{out_root}",
+        f"--mypy_grpc_out=quiet:{out_root}",
         *protos,
     ]
     if protoc.main(args) != 0:
@@ -74,7 +74,8 @@ def main() -> int:
                     old = a.read_text().splitlines(keepends=True) if a.exists() else []
                     new = b.read_text().splitlines(keepends=True) if b.exists() else []
                     sys.stdout.writelines(list(difflib.unified_diff(old, new, f"committed/{name}", f"generated/{name}"))[:40])
-                print(f"stale stubs in {OUT_PACKAGE}: {', '.join(stale)}; run: python {Path(__file__).relative_to(REPO)}")
+                script = Path(__file__).relative_to(REPO)
+                print(f"stale stubs in {OUT_PACKAGE.relative_to(REPO)}: {', '.join(stale)}; run: python {script}")
                 return 1
             print(f"stubs up to date ({len(names)} files)")
             return 0
