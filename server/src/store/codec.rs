@@ -21,6 +21,35 @@ pub fn event_key(id: EventId) -> [u8; 8] {
     id.0.to_be_bytes()
 }
 
+/// The key of an event in the per-type index: `type ‖ 0x00 ‖ id` (id
+/// big-endian). A type holds no control characters, so the zero ends it: one
+/// type's keys never fall inside another's prefix, and within a type they are
+/// in id order.
+#[must_use]
+pub fn type_index_key(object_type: &[u8], id: EventId) -> Vec<u8> {
+    let mut key = type_index_prefix(object_type);
+    key.extend_from_slice(&event_key(id));
+    key
+}
+
+/// The prefix every index key of `object_type` starts with.
+#[must_use]
+pub fn type_index_prefix(object_type: &[u8]) -> Vec<u8> {
+    let mut key = Vec::with_capacity(object_type.len() + 9);
+    key.extend_from_slice(object_type);
+    key.push(0);
+    key
+}
+
+/// The event id at the end of a per-type index key.
+pub fn decode_type_index_key(key: &[u8]) -> Result<EventId, StoreError> {
+    let at = key
+        .len()
+        .checked_sub(8)
+        .ok_or_else(|| StoreError::Corrupt(format!("type index key of {} bytes", key.len())))?;
+    decode_key(&key[at..])
+}
+
 pub fn decode_key(key: &[u8]) -> Result<EventId, StoreError> {
     let bytes: [u8; 8] = key.try_into().map_err(|_| {
         StoreError::Corrupt(format!("event key of {} bytes, expected 8", key.len()))
@@ -156,5 +185,18 @@ mod tests {
             assert!(decode_event(EventId(1), &buf[..n]).is_err());
         }
         assert_eq!(decode_key(&event_key(EventId(42))).unwrap(), EventId(42));
+    }
+
+    #[test]
+    fn type_index_keys_sort_by_type_then_id_and_never_overlap() {
+        let a1 = type_index_key(b"a", EventId(1));
+        let a300 = type_index_key(b"a", EventId(300));
+        let ab0 = type_index_key(b"ab", EventId(0));
+        assert!(a1 < a300, "id order within a type");
+        assert!(a300 < ab0, "every key of \"a\" sorts before \"ab\"");
+        assert!(a300.starts_with(&type_index_prefix(b"a")));
+        assert!(!ab0.starts_with(&type_index_prefix(b"a")));
+        assert_eq!(decode_type_index_key(&a300).unwrap(), EventId(300));
+        assert!(decode_type_index_key(b"short").is_err());
     }
 }

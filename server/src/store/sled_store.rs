@@ -8,6 +8,11 @@
 //! - after an abrupt stop sled can refuse to open with `Corruption` and a
 //!   leftover `snap.*.generating` file (sled #1527, #1533): we move such files
 //!   aside and retry once, and otherwise fail with what to do.
+//!
+//! Layout (schema version 2): `events` maps the big-endian event id to the
+//! encoded event; `events_by_type` maps `type ‖ 0 ‖ id` to the event's time,
+//! so a list of one type walks only that type's keys. A version-1 store (no
+//! index) gets its index built on open, before it is marked version 2.
 
 use std::fs::File;
 use std::path::{Path, PathBuf};
@@ -16,12 +21,19 @@ use std::sync::atomic::{AtomicU64, Ordering};
 
 use crate::events::{EventId, ObjectType, PoseEvent, StoredEvent};
 
-use super::codec::{decode_event, decode_key, encode_event, event_key, peek_type_and_time};
+use super::codec::{
+    decode_event, decode_key, decode_type_index_key, encode_event, event_key, peek_type_and_time,
+    type_index_key, type_index_prefix,
+};
 use super::wal::Wal;
 use super::{EventPage, EventQuery, KeyValues, Store, StoreError};
 
 /// The layout version this build reads and writes.
-pub const SCHEMA_VERSION: u32 = 1;
+pub const SCHEMA_VERSION: u32 = 2;
+/// The version before the per-type index; migrated on open.
+const SCHEMA_WITHOUT_TYPE_INDEX: u32 = 1;
+/// Index entries per batch while building the index of an old store.
+const INDEX_BUILD_BATCH: usize = 100_000;
 
 const META_SCHEMA: &[u8] = b"schema_version";
 /// The write-ahead log, beside sled's files.
@@ -31,6 +43,9 @@ pub struct SledStore {
     path: PathBuf,
     db: sled::Db,
     events: sled::Tree,
+    /// The per-type index: `type ‖ 0 ‖ id` → time (i64 LE). Written with
+    /// the events, from the same log record, so replay restores both.
+    by_type: sled::Tree,
     blobs: sled::Tree,
     /// One key per blacklist entry: a failure report writes one small value
     /// instead of rewriting the whole list.
@@ -46,6 +61,37 @@ pub struct SledStore {
 
 fn io(e: impl std::fmt::Display) -> StoreError {
     StoreError::Io(e.to_string())
+}
+
+/// The index entry of an encoded event.
+fn index_entry(id: EventId, bytes: &[u8]) -> Result<(Vec<u8>, [u8; 8]), StoreError> {
+    let (ty, time) = peek_type_and_time(bytes)
+        .ok_or_else(|| StoreError::Corrupt(format!("event {} is truncated", id.0)))?;
+    Ok((type_index_key(ty, id), time.0.to_le_bytes()))
+}
+
+/// Builds the per-type index from every stored event (a version-1 store).
+/// Inserting an entry twice is harmless, so an interrupted build simply runs
+/// again at the next open.
+fn build_type_index(events: &sled::Tree, by_type: &sled::Tree) -> Result<u64, StoreError> {
+    let mut batch = sled::Batch::default();
+    let mut in_batch = 0;
+    let mut n = 0u64;
+    for item in events.iter() {
+        let (k, v) = item.map_err(io)?;
+        let (key, time) = index_entry(decode_key(&k)?, &v)?;
+        batch.insert(key, &time);
+        in_batch += 1;
+        n += 1;
+        if in_batch == INDEX_BUILD_BATCH {
+            by_type
+                .apply_batch(std::mem::take(&mut batch))
+                .map_err(io)?;
+            in_batch = 0;
+        }
+    }
+    by_type.apply_batch(batch).map_err(io)?;
+    Ok(n)
 }
 
 impl SledStore {
@@ -76,25 +122,31 @@ impl SledStore {
             }
         };
         let meta = db.open_tree("meta").map_err(io)?;
-        match meta.get(META_SCHEMA).map_err(io)? {
+        let build_index = match meta.get(META_SCHEMA).map_err(io)? {
             Some(v) => {
                 let found = <[u8; 4]>::try_from(v.as_ref())
                     .map(u32::from_le_bytes)
                     .map_err(|_| StoreError::Corrupt("schema version is not 4 bytes".into()))?;
-                if found != SCHEMA_VERSION {
-                    return Err(StoreError::SchemaVersion {
-                        path: shown,
-                        found,
-                        expected: SCHEMA_VERSION,
-                    });
+                match found {
+                    SCHEMA_VERSION => false,
+                    SCHEMA_WITHOUT_TYPE_INDEX => true,
+                    _ => {
+                        return Err(StoreError::SchemaVersion {
+                            path: shown,
+                            found,
+                            expected: SCHEMA_VERSION,
+                        });
+                    }
                 }
             }
             None => {
                 meta.insert(META_SCHEMA, &SCHEMA_VERSION.to_le_bytes())
                     .map_err(io)?;
+                false
             }
-        }
+        };
         let events = db.open_tree("events").map_err(io)?;
+        let by_type = db.open_tree("events_by_type").map_err(io)?;
         let blobs = db.open_tree("blobs").map_err(io)?;
         let blacklist = db.open_tree("blacklist").map_err(io)?;
         // Re-apply what the log holds: events acknowledged after the last
@@ -105,13 +157,32 @@ impl SledStore {
         })?;
         if !records.is_empty() {
             let mut batch = sled::Batch::default();
+            let mut index = sled::Batch::default();
             for (id, payload) in &records {
                 decode_event(*id, payload)?;
                 batch.insert(&event_key(*id), payload.as_slice());
+                let (key, time) = index_entry(*id, payload)?;
+                index.insert(key, &time);
             }
             events.apply_batch(batch).map_err(io)?;
+            by_type.apply_batch(index).map_err(io)?;
             db.flush().map_err(io)?;
             tracing::info!(events = records.len(), "replayed the write-ahead log");
+        }
+        if build_index {
+            let started = std::time::Instant::now();
+            let n = build_type_index(&events, &by_type)?;
+            // The index is on disk before the version says it exists.
+            db.flush().map_err(io)?;
+            meta.insert(META_SCHEMA, &SCHEMA_VERSION.to_le_bytes())
+                .map_err(io)?;
+            tracing::info!(
+                events = n,
+                seconds = started.elapsed().as_secs_f64(),
+                from = SCHEMA_WITHOUT_TYPE_INDEX,
+                to = SCHEMA_VERSION,
+                "built the per-type event index"
+            );
         }
         let last = match events.last().map_err(io)? {
             Some((k, _)) => decode_key(&k)?.0,
@@ -128,6 +199,7 @@ impl SledStore {
             path,
             db,
             events,
+            by_type,
             blobs,
             blacklist,
             write_lock: Mutex::new(wal),
@@ -195,6 +267,47 @@ fn move_aside_unfinished_snapshots(path: &Path) -> usize {
     moved
 }
 
+/// Whether an event's time is inside the query's `[since, until)`.
+fn in_window(query: &EventQuery, time: crate::events::Timestamp) -> bool {
+    !(query.since.is_some_and(|s| time < s) || query.until.is_some_and(|u| time >= u))
+}
+
+impl SledStore {
+    /// A page of one type's events, walking only its index entries.
+    fn list_by_type(
+        &self,
+        object_type: &ObjectType,
+        query: &EventQuery,
+    ) -> Result<EventPage, StoreError> {
+        let ty = object_type.as_str().as_bytes();
+        let start = query.after.map_or(0, |id| id.0.saturating_add(1));
+        let from = type_index_key(ty, EventId(start));
+        let to = type_index_key(ty, EventId(u64::MAX));
+        let mut page = EventPage::default();
+        for item in self.by_type.range(from..=to) {
+            let (k, v) = item.map_err(io)?;
+            let id = decode_type_index_key(&k)?;
+            let time = <[u8; 8]>::try_from(v.as_ref())
+                .map(|b| crate::events::Timestamp(i64::from_le_bytes(b)))
+                .map_err(|_| {
+                    StoreError::Corrupt(format!("index entry of event {} is not a time", id.0))
+                })?;
+            if !in_window(query, time) {
+                continue;
+            }
+            let Some(bytes) = self.events.get(event_key(id)).map_err(io)? else {
+                continue; // left by a crash mid-forget
+            };
+            if page.events.len() == query.limit {
+                page.next_after = page.events.last().map(|e| e.id);
+                break;
+            }
+            page.events.push(decode_event(id, &bytes)?);
+        }
+        Ok(page)
+    }
+}
+
 impl Store for SledStore {
     fn append(&self, events: &[PoseEvent]) -> Result<Vec<EventId>, StoreError> {
         let mut wal = self.write_lock.lock().map_err(|_| StoreError::Closed)?;
@@ -209,12 +322,18 @@ impl Store for SledStore {
         wal.append(encoded.iter().map(|(id, b)| (*id, b.as_slice())))
             .map_err(io)?;
         let mut batch = sled::Batch::default();
+        let mut index = sled::Batch::default();
         let mut ids = Vec::with_capacity(events.len());
         for (id, bytes) in encoded {
+            let (key, time) = index_entry(id, &bytes)?;
+            index.insert(key, &time);
             batch.insert(&event_key(id), bytes);
             ids.push(id);
         }
+        // Events first: a crash between the two leaves index entries missing
+        // (the log restores them), never an entry without its event.
         self.events.apply_batch(batch).map_err(io)?;
+        self.by_type.apply_batch(index).map_err(io)?;
         if wal.needs_checkpoint() {
             self.flush_and_fsync()?;
             wal.reset().map_err(io)?;
@@ -226,18 +345,17 @@ impl Store for SledStore {
     }
 
     fn list(&self, query: &EventQuery) -> Result<EventPage, StoreError> {
+        if let Some(object_type) = &query.object_type {
+            return self.list_by_type(object_type, query);
+        }
         let start = query.after.map_or(0, |id| id.0.saturating_add(1));
-        let wanted = query.object_type.as_ref().map(|t| t.as_str().as_bytes());
         let mut page = EventPage::default();
         for item in self.events.range(event_key(EventId(start))..) {
             let (k, v) = item.map_err(io)?;
             let id = decode_key(&k)?;
-            let (ty, time) = peek_type_and_time(&v)
+            let (_, time) = peek_type_and_time(&v)
                 .ok_or_else(|| StoreError::Corrupt(format!("event {} is truncated", id.0)))?;
-            if wanted.is_some_and(|w| w != ty)
-                || query.since.is_some_and(|s| time < s)
-                || query.until.is_some_and(|u| time >= u)
-            {
+            if !in_window(query, time) {
                 continue;
             }
             if page.events.len() == query.limit {
@@ -275,17 +393,27 @@ impl Store for SledStore {
 
     fn delete_object_type(&self, object_type: &ObjectType) -> Result<u64, StoreError> {
         let mut wal = self.write_lock.lock().map_err(|_| StoreError::Closed)?;
-        let wanted = object_type.as_str().as_bytes();
         let mut batch = sled::Batch::default();
+        let mut index = sled::Batch::default();
         let mut n = 0u64;
-        for item in self.events.iter() {
-            let (k, v) = item.map_err(io)?;
-            if peek_type_and_time(&v).is_some_and(|(ty, _)| ty == wanted) {
-                batch.remove(k);
+        for item in self
+            .by_type
+            .scan_prefix(type_index_prefix(object_type.as_str().as_bytes()))
+        {
+            let (k, _) = item.map_err(io)?;
+            let key = event_key(decode_type_index_key(&k)?);
+            // An entry whose event is gone (a crash mid-forget) is only
+            // cleaned up.
+            if self.events.contains_key(key).map_err(io)? {
+                batch.remove(&key);
                 n += 1;
             }
+            index.remove(k);
         }
+        // Events first, as in `append`: a crash between the two leaves index
+        // entries without events, which lists skip, never the reverse.
         self.events.apply_batch(batch).map_err(io)?;
+        self.by_type.apply_batch(index).map_err(io)?;
         self.flush_and_fsync()?;
         // The log may hold the deleted events: empty it now that sled has
         // everything, or a replay would bring them back.
@@ -444,7 +572,7 @@ mod tests {
                 err,
                 StoreError::SchemaVersion {
                     found: 99,
-                    expected: 1,
+                    expected: SCHEMA_VERSION,
                     ..
                 }
             ),
@@ -475,6 +603,147 @@ mod tests {
         assert_eq!(all.events.len(), 1);
         assert_eq!(all.events[0].event.object_type.as_str(), "b");
         assert_eq!(store.event_count(), 1);
+    }
+
+    /// Every id of `ty` in `[since, until)`, following pages of `page_size`;
+    /// also how many pages it took.
+    fn ids_by_pages(
+        store: &SledStore,
+        ty: &str,
+        page_size: usize,
+        since: Option<i64>,
+        until: Option<i64>,
+    ) -> (Vec<u64>, usize) {
+        let mut query = EventQuery {
+            object_type: Some(ObjectType::try_new(ty).unwrap()),
+            since: since.map(Timestamp),
+            until: until.map(Timestamp),
+            limit: page_size,
+            ..Default::default()
+        };
+        let (mut ids, mut pages) = (Vec::new(), 0);
+        loop {
+            let page = store.list(&query).unwrap();
+            pages += 1;
+            assert!(page.events.len() <= page_size);
+            assert!(
+                page.events
+                    .iter()
+                    .all(|e| e.event.object_type.as_str() == ty)
+            );
+            ids.extend(page.events.iter().map(|e| e.id.0));
+            match page.next_after {
+                Some(after) => query.after = Some(after),
+                None => return (ids, pages),
+            }
+        }
+    }
+
+    #[test]
+    fn lists_by_type_page_like_a_filtered_scan() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = SledStore::open(dir.path()).unwrap();
+        // Four types, one of them rare, with times out of id order.
+        let types = ["a", "ab", "b", "rare"];
+        let events: Vec<PoseEvent> = (0..200)
+            .map(|i| {
+                let ty = if i % 50 == 7 { "rare" } else { types[i % 3] };
+                event(ty, i as f64, ((i * 37) % 200) as i64)
+            })
+            .collect();
+        store.append(&events[..120]).unwrap();
+        store.append(&events[120..]).unwrap();
+        for ty in types {
+            for (since, until) in [(None, None), (Some(20), Some(150)), (Some(199), None)] {
+                let expected: Vec<u64> = events
+                    .iter()
+                    .zip(1u64..)
+                    .filter(|(e, _)| {
+                        e.object_type.as_str() == ty
+                            && since.is_none_or(|s| e.time.0 >= s)
+                            && until.is_none_or(|u| e.time.0 < u)
+                    })
+                    .map(|(_, id)| id)
+                    .collect();
+                for page_size in [1, 3, 7, 1000] {
+                    let (ids, pages) = ids_by_pages(&store, ty, page_size, since, until);
+                    assert_eq!(ids, expected, "{ty} {since:?}..{until:?} by {page_size}");
+                    assert_eq!(pages, expected.len().div_ceil(page_size).max(1));
+                }
+            }
+        }
+    }
+
+    /// A version-1 store, as the build before the index wrote it: events and
+    /// the schema version, no `events_by_type` tree.
+    #[test]
+    fn an_old_store_gets_its_index_on_open_and_lists_by_type() {
+        let dir = tempfile::tempdir().unwrap();
+        {
+            let db = SledStore::open_db(dir.path()).unwrap();
+            db.open_tree("meta")
+                .unwrap()
+                .insert(META_SCHEMA, &1u32.to_le_bytes())
+                .unwrap();
+            let events = db.open_tree("events").unwrap();
+            let mut buf = Vec::new();
+            for i in 1..=25u64 {
+                let ty = if i % 3 == 0 { "rare" } else { "common" };
+                encode_event(&event(ty, i as f64, i as i64), &mut buf);
+                events
+                    .insert(event_key(EventId(i)), buf.as_slice())
+                    .unwrap();
+            }
+            db.flush().unwrap();
+        }
+        let store = SledStore::open(dir.path()).unwrap();
+        let version = store
+            .db
+            .open_tree("meta")
+            .unwrap()
+            .get(META_SCHEMA)
+            .unwrap();
+        assert_eq!(version.as_deref(), Some(&SCHEMA_VERSION.to_le_bytes()[..]));
+        let rare: Vec<u64> = (1..=25).filter(|i| i % 3 == 0).collect();
+        assert_eq!(
+            ids_by_pages(&store, "rare", 3, None, None),
+            (rare.clone(), 3)
+        );
+        assert_eq!(ids_by_pages(&store, "common", 5, None, None).0.len(), 17);
+        // New events are indexed, and a second open neither loses nor
+        // duplicates anything.
+        assert_eq!(
+            store.append(&[event("rare", 0.0, 26)]).unwrap(),
+            vec![EventId(26)]
+        );
+        drop(store);
+        let store = SledStore::open(dir.path()).unwrap();
+        let mut expected = rare;
+        expected.push(26);
+        assert_eq!(ids_by_pages(&store, "rare", 3, None, None).0, expected);
+        assert_eq!(store.by_type.len(), 26);
+    }
+
+    #[test]
+    fn forgetting_a_type_keeps_the_index_right() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = SledStore::open(dir.path()).unwrap();
+        let events: Vec<PoseEvent> = (0..30)
+            .map(|i| event(["a", "ab", "b"][i % 3], 0.0, i as i64))
+            .collect();
+        store.append(&events).unwrap();
+        let a = ObjectType::try_new("a").unwrap();
+        assert_eq!(store.delete_object_type(&a).unwrap(), 10);
+        assert_eq!(ids_by_pages(&store, "a", 4, None, None), (vec![], 1));
+        assert_eq!(ids_by_pages(&store, "ab", 4, None, None).0.len(), 10);
+        assert_eq!(store.by_type.len(), 20);
+        // The type comes back with new events only, across a reopen.
+        store.append(&[event("a", 0.0, 99)]).unwrap();
+        drop(store);
+        let store = SledStore::open(dir.path()).unwrap();
+        assert_eq!(ids_by_pages(&store, "a", 4, None, None).0, vec![31]);
+        assert_eq!(store.delete_object_type(&a).unwrap(), 1);
+        assert_eq!(store.delete_object_type(&a).unwrap(), 0);
     }
 
     #[test]
@@ -529,6 +798,15 @@ mod wal_tests {
             .unwrap();
         assert_eq!(page.events.len(), 1);
         assert_eq!(page.events[0].event, event);
+        // The replay indexes it too.
+        let by_type = store
+            .list(&EventQuery {
+                object_type: Some(event.object_type.clone()),
+                limit: 10,
+                ..Default::default()
+            })
+            .unwrap();
+        assert_eq!(by_type.events.len(), 1);
         // The next append continues after it.
         assert_eq!(
             store.append(std::slice::from_ref(&event)).unwrap(),
