@@ -64,11 +64,39 @@ pub struct EventQuery {
     pub limit: usize,
 }
 
+/// Events that [`Store::log`] made durable, with their ids, which reads do
+/// not see until [`Store::apply`].
+#[derive(Debug)]
+pub struct Logged {
+    ids: Vec<EventId>,
+    /// The encoded events, as the log holds them.
+    records: Vec<Vec<u8>>,
+}
+
+impl Logged {
+    #[must_use]
+    pub fn ids(&self) -> &[EventId] {
+        &self.ids
+    }
+}
+
 /// The storage the domain needs. Implementations are internally synchronised.
 pub trait Store: Send + Sync + 'static {
     /// Appends events with consecutive ids, durably (fsynced) before it
-    /// returns. Only the [`writer`] calls it, so ids are monotonic.
-    fn append(&self, events: &[PoseEvent]) -> Result<Vec<EventId>, StoreError>;
+    /// returns: [`Store::log`], then [`Store::apply`].
+    fn append(&self, events: &[PoseEvent]) -> Result<Vec<EventId>, StoreError> {
+        let logged = self.log(events)?;
+        self.apply(&logged)?;
+        Ok(logged.ids)
+    }
+    /// The first half of an append: gives the events consecutive ids and
+    /// makes them durable (fsynced) before it returns; reads do not see them
+    /// yet. Only the [`writer`] calls it, so ids are monotonic.
+    fn log(&self, events: &[PoseEvent]) -> Result<Logged, StoreError>;
+    /// The second half: makes logged events visible to reads. Called once
+    /// per [`Logged`], in the order they were logged, possibly while the next
+    /// batch is being logged.
+    fn apply(&self, logged: &Logged) -> Result<(), StoreError>;
     /// Events matching `query`, in id order.
     fn list(&self, query: &EventQuery) -> Result<EventPage, StoreError>;
     /// Calls `f` on every event with id > `after`, in id order (for replay).

@@ -16,8 +16,8 @@
 
 use std::fs::File;
 use std::path::{Path, PathBuf};
-use std::sync::Mutex;
 use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Condvar, Mutex};
 
 use crate::events::{EventId, ObjectType, PoseEvent, StoredEvent};
 
@@ -26,7 +26,7 @@ use super::codec::{
     type_index_key, type_index_prefix,
 };
 use super::wal::Wal;
-use super::{EventPage, EventQuery, KeyValues, Store, StoreError};
+use super::{EventPage, EventQuery, KeyValues, Logged, Store, StoreError};
 
 /// The layout version this build reads and writes.
 pub const SCHEMA_VERSION: u32 = 2;
@@ -54,9 +54,17 @@ pub struct SledStore {
     data_file: File,
     next_id: AtomicU64,
     count: AtomicU64,
-    /// Serialises appends and fsyncs (there is one writer anyway) and owns
-    /// the write-ahead log that makes appends durable.
+    /// Owns the write-ahead log that makes appends durable: held to log a
+    /// batch, and to empty the log (checkpoint, forget, sync), which first
+    /// waits until every logged batch is applied.
     write_lock: Mutex<Wal>,
+    /// The highest event id applied to sled; everything logged at or below
+    /// it is in sled's trees. Signalled by `applied_cv`.
+    applied: Mutex<u64>,
+    applied_cv: Condvar,
+    /// Serialises sled flushes: there is exactly one flusher at a time
+    /// (sled #1308). Never held while waiting for `write_lock` or `applied`.
+    flush_lock: Mutex<()>,
 }
 
 fn io(e: impl std::fmt::Display) -> StoreError {
@@ -196,6 +204,9 @@ impl SledStore {
             data_file,
             count: AtomicU64::new(events.len() as u64),
             next_id: AtomicU64::new(last + 1),
+            applied: Mutex::new(last),
+            applied_cv: Condvar::new(),
+            flush_lock: Mutex::new(()),
             path,
             db,
             events,
@@ -225,14 +236,38 @@ impl SledStore {
     }
 
     /// Flush sled, then fsync its data file: `flush` alone only issues
-    /// `sync_file_range`. One fsync per group commit.
+    /// `sync_file_range`.
     fn flush_and_fsync(&self) -> Result<(), StoreError> {
+        let _flusher = self.flush_lock.lock().map_err(|_| StoreError::Closed)?;
         self.db.flush().map_err(io)?;
         self.data_file.sync_data().map_err(io)
     }
 
+    /// Waits until every logged batch is applied to sled. The caller holds
+    /// `write_lock`, so nothing new is logged meanwhile; the applier needs
+    /// neither lock, so it always gets there.
+    fn wait_applied(&self, _wal: &Wal) -> Result<(), StoreError> {
+        let logged = self.next_id.load(Ordering::Acquire) - 1;
+        let mut applied = self.applied.lock().map_err(|_| StoreError::Closed)?;
+        while *applied < logged {
+            applied = self
+                .applied_cv
+                .wait(applied)
+                .map_err(|_| StoreError::Closed)?;
+        }
+        Ok(())
+    }
+
+    /// Makes sled hold everything durably, then empties the log.
+    fn checkpoint(&self, wal: &mut Wal) -> Result<(), StoreError> {
+        self.wait_applied(wal)?;
+        self.flush_and_fsync()?;
+        wal.reset().map_err(io)
+    }
+
     /// fsync every file of the store and the directory itself.
     fn fsync_all(&self) -> Result<(), StoreError> {
+        let _flusher = self.flush_lock.lock().map_err(|_| StoreError::Closed)?;
         self.db.flush().map_err(io)?;
         for entry in std::fs::read_dir(&self.path).map_err(io)? {
             let entry = entry.map_err(io)?;
@@ -309,39 +344,56 @@ impl SledStore {
 }
 
 impl Store for SledStore {
-    fn append(&self, events: &[PoseEvent]) -> Result<Vec<EventId>, StoreError> {
+    fn log(&self, events: &[PoseEvent]) -> Result<Logged, StoreError> {
         let mut wal = self.write_lock.lock().map_err(|_| StoreError::Closed)?;
-        let first = self.next_id.load(Ordering::Acquire);
-        let mut encoded: Vec<(EventId, Vec<u8>)> = Vec::with_capacity(events.len());
-        for (i, event) in events.iter().enumerate() {
-            let mut buf = Vec::with_capacity(96);
-            encode_event(event, &mut buf);
-            encoded.push((EventId(first + i as u64), buf));
-        }
-        // Durable once the log is fsynced; sled is flushed at checkpoints.
-        wal.append(encoded.iter().map(|(id, b)| (*id, b.as_slice())))
-            .map_err(io)?;
-        let mut batch = sled::Batch::default();
-        let mut index = sled::Batch::default();
-        let mut ids = Vec::with_capacity(events.len());
-        for (id, bytes) in encoded {
-            let (key, time) = index_entry(id, &bytes)?;
-            index.insert(key, &time);
-            batch.insert(&event_key(id), bytes);
-            ids.push(id);
-        }
-        // Events first: a crash between the two leaves index entries missing
-        // (the log restores them), never an entry without its event.
-        self.events.apply_batch(batch).map_err(io)?;
-        self.by_type.apply_batch(index).map_err(io)?;
         if wal.needs_checkpoint() {
-            self.flush_and_fsync()?;
-            wal.reset().map_err(io)?;
+            self.checkpoint(&mut wal)?;
         }
+        let first = self.next_id.load(Ordering::Acquire);
+        let ids: Vec<EventId> = (0..events.len() as u64)
+            .map(|i| EventId(first + i))
+            .collect();
+        let records: Vec<Vec<u8>> = events
+            .iter()
+            .map(|event| {
+                let mut buf = Vec::with_capacity(96);
+                encode_event(event, &mut buf);
+                buf
+            })
+            .collect();
+        // Durable once the log is fsynced; sled is flushed at checkpoints.
+        wal.append(ids.iter().copied().zip(records.iter().map(Vec::as_slice)))
+            .map_err(io)?;
         self.next_id
             .store(first + events.len() as u64, Ordering::Release);
-        self.count.fetch_add(events.len() as u64, Ordering::AcqRel);
-        Ok(ids)
+        Ok(Logged { ids, records })
+    }
+
+    fn apply(&self, logged: &Logged) -> Result<(), StoreError> {
+        let result = (|| {
+            let mut batch = sled::Batch::default();
+            let mut index = sled::Batch::default();
+            for (&id, bytes) in logged.ids.iter().zip(&logged.records) {
+                let (key, time) = index_entry(id, bytes)?;
+                index.insert(key, &time);
+                batch.insert(&event_key(id), bytes.as_slice());
+            }
+            // Events first: a crash between the two leaves index entries
+            // missing (the log restores them), never an entry without its
+            // event.
+            self.events.apply_batch(batch).map_err(io)?;
+            self.by_type.apply_batch(index).map_err(io)?;
+            self.count
+                .fetch_add(logged.ids.len() as u64, Ordering::AcqRel);
+            Ok(())
+        })();
+        // Done with, even when it failed: nothing waits for it forever.
+        if let Some(last) = logged.ids.last() {
+            let mut applied = self.applied.lock().map_err(|_| StoreError::Closed)?;
+            *applied = (*applied).max(last.0);
+            self.applied_cv.notify_all();
+        }
+        result
     }
 
     fn list(&self, query: &EventQuery) -> Result<EventPage, StoreError> {
@@ -393,6 +445,8 @@ impl Store for SledStore {
 
     fn delete_object_type(&self, object_type: &ObjectType) -> Result<u64, StoreError> {
         let mut wal = self.write_lock.lock().map_err(|_| StoreError::Closed)?;
+        // Events logged before the call are deleted too.
+        self.wait_applied(&wal)?;
         let mut batch = sled::Batch::default();
         let mut index = sled::Batch::default();
         let mut n = 0u64;
@@ -431,7 +485,6 @@ impl Store for SledStore {
     }
 
     fn put_blob(&self, key: &str, value: Option<&[u8]>) -> Result<(), StoreError> {
-        let _guard = self.write_lock.lock().map_err(|_| StoreError::Closed)?;
         match value {
             Some(v) => self.blobs.insert(key.as_bytes(), v).map(drop).map_err(io)?,
             None => self.blobs.remove(key.as_bytes()).map(drop).map_err(io)?,
@@ -464,7 +517,6 @@ impl Store for SledStore {
         insert: &[(Vec<u8>, Vec<u8>)],
         remove: &[Vec<u8>],
     ) -> Result<(), StoreError> {
-        let _guard = self.write_lock.lock().map_err(|_| StoreError::Closed)?;
         let mut batch = sled::Batch::default();
         for k in remove {
             batch.remove(k.as_slice());
@@ -482,6 +534,7 @@ impl Store for SledStore {
 
     fn sync(&self) -> Result<(), StoreError> {
         let mut wal = self.write_lock.lock().map_err(|_| StoreError::Closed)?;
+        self.wait_applied(&wal)?;
         self.fsync_all()?;
         wal.reset().map_err(io)
     }
@@ -760,6 +813,93 @@ mod tests {
         assert_eq!(store.blobs_with_prefix("model/").unwrap().len(), 2);
         store.put_blob("model/a", None).unwrap();
         assert_eq!(store.get_blob("model/a").unwrap(), None);
+    }
+}
+
+#[cfg(test)]
+mod pipeline_tests {
+    use super::*;
+    use crate::events::{Action, Timestamp, try_pose};
+
+    fn events(ty: &str, n: usize) -> Vec<PoseEvent> {
+        (0..n)
+            .map(|i| PoseEvent {
+                object_type: ObjectType::try_new(ty).unwrap(),
+                world_from_object: try_pose([i as f64, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]).unwrap(),
+                action: Action::Pick,
+                time: Timestamp(i as i64),
+                source: "pipeline".into(),
+            })
+            .collect()
+    }
+
+    fn all_ids(store: &SledStore) -> Vec<u64> {
+        store
+            .list(&EventQuery {
+                limit: 1000,
+                ..Default::default()
+            })
+            .unwrap()
+            .events
+            .iter()
+            .map(|e| e.id.0)
+            .collect()
+    }
+
+    /// Logged events are durable before they are visible, and visible once
+    /// applied; a reopen without the apply still has them (from the log).
+    #[test]
+    fn logged_is_durable_and_applied_is_visible() {
+        let dir = tempfile::tempdir().unwrap();
+        {
+            let store = SledStore::open(dir.path()).unwrap();
+            let a = store.log(&events("a", 3)).unwrap();
+            assert_eq!(a.ids(), &[EventId(1), EventId(2), EventId(3)]);
+            assert!(all_ids(&store).is_empty(), "not visible before apply");
+            let b = store.log(&events("a", 2)).unwrap();
+            assert_eq!(b.ids(), &[EventId(4), EventId(5)]);
+            store.apply(&a).unwrap();
+            assert_eq!(all_ids(&store), vec![1, 2, 3]);
+            // `b` is never applied: as after a crash between the two steps.
+        }
+        let store = SledStore::open(dir.path()).unwrap();
+        assert_eq!(all_ids(&store), vec![1, 2, 3, 4, 5]);
+        assert_eq!(store.event_count(), 5);
+    }
+
+    /// Emptying the log (forget, sync, checkpoint) waits for the batches
+    /// logged before it to be applied, so none is dropped from the log while
+    /// sled does not hold it yet.
+    #[test]
+    fn emptying_the_log_waits_for_logged_batches() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = std::sync::Arc::new(SledStore::open(dir.path()).unwrap());
+        let logged = store.log(&events("gone", 4)).unwrap();
+        let forgetter = {
+            let store = store.clone();
+            std::thread::spawn(move || {
+                store
+                    .delete_object_type(&ObjectType::try_new("gone").unwrap())
+                    .unwrap()
+            })
+        };
+        store.apply(&logged).unwrap();
+        assert_eq!(
+            forgetter.join().unwrap(),
+            4,
+            "the forget saw every logged event"
+        );
+        assert!(all_ids(&store).is_empty());
+        let kept = store.log(&events("kept", 2)).unwrap();
+        let syncer = {
+            let store = store.clone();
+            std::thread::spawn(move || store.sync().unwrap())
+        };
+        store.apply(&kept).unwrap();
+        syncer.join().unwrap();
+        drop(store);
+        let store = SledStore::open(dir.path()).unwrap();
+        assert_eq!(all_ids(&store), vec![5, 6]);
     }
 }
 

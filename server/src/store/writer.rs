@@ -1,10 +1,13 @@
-//! The single writer: group commit of pose events.
+//! The single writer: group commit of pose events, in two pipelined stages.
 //!
 //! Every RPC that records events sends them here and waits. The writer thread
-//! takes every job waiting in the queue, appends them as one batch, flushes and
-//! fsyncs once, tells the [`CommitSink`] (the learner) in id order, and only
-//! then answers all of them. Durability costs one fsync per group, not per
-//! event, and there is exactly one flusher (sled #1308).
+//! takes every job waiting in the queue and logs them as one batch
+//! ([`Store::log`]: ids, the write-ahead log, one `fdatasync`). It hands the
+//! durable batch to the applier thread and goes on with the next group, whose
+//! `fdatasync` thus runs while the applier puts the previous group into sled
+//! ([`Store::apply`]), tells the [`CommitSink`] (the learner) in id order, and
+//! only then answers its jobs. An answer therefore still means "on disk and
+//! visible to reads"; durability costs one fsync per group, not per event.
 
 use std::sync::Arc;
 use std::thread::JoinHandle;
@@ -13,12 +16,15 @@ use tokio::sync::{mpsc, oneshot};
 
 use crate::events::{EventId, PoseEvent, StoredEvent};
 
-use super::{Store, StoreError};
+use super::{Logged, Store, StoreError};
 
 /// The most events one group commit takes.
 pub const MAX_GROUP_EVENTS: usize = 16_384;
 /// Jobs waiting before senders are made to wait (back-pressure).
 const QUEUE_DEPTH: usize = 65_536;
+/// Logged groups waiting for the applier while it works on one: the writer
+/// runs at most this many groups ahead.
+const PIPELINE_DEPTH: usize = 1;
 
 /// Receives events once they are durable, in id order, on the writer thread.
 pub trait CommitSink: Send + 'static {
@@ -32,6 +38,14 @@ impl<F: FnMut(&[StoredEvent]) + Send + 'static> CommitSink for F {
 }
 
 type Reply = oneshot::Sender<Result<Vec<EventId>, StoreError>>;
+
+/// A durable group on its way to the applier: the events, and each job's
+/// reply with how many of the events are its own.
+struct Group {
+    logged: Logged,
+    events: Vec<PoseEvent>,
+    replies: Vec<(Reply, usize)>,
+}
 
 struct Job {
     events: Vec<PoseEvent>,
@@ -70,10 +84,16 @@ impl EventWriter {
     }
 }
 
-fn run(store: Arc<dyn Store>, mut rx: mpsc::Receiver<Job>, mut sink: impl CommitSink) {
-    let mut replies: Vec<(Reply, usize)> = Vec::new();
-    let mut batch: Vec<PoseEvent> = Vec::new();
+fn run(store: Arc<dyn Store>, mut rx: mpsc::Receiver<Job>, sink: impl CommitSink) {
+    let (to_applier, groups) = std::sync::mpsc::sync_channel::<Group>(PIPELINE_DEPTH);
+    let applier_store = store.clone();
+    let applier = std::thread::Builder::new()
+        .name("locus-applier".into())
+        .spawn(move || apply_groups(applier_store.as_ref(), &groups, sink))
+        .unwrap_or_else(|e| panic!("cannot start the applier thread: {e}"));
     while let Some(first) = rx.blocking_recv() {
+        let mut replies: Vec<(Reply, usize)> = Vec::new();
+        let mut batch: Vec<PoseEvent> = Vec::new();
         let mut take = |mut job: Job, batch: &mut Vec<PoseEvent>| {
             replies.push((job.reply, job.events.len()));
             batch.append(&mut job.events);
@@ -85,29 +105,63 @@ fn run(store: Arc<dyn Store>, mut rx: mpsc::Receiver<Job>, mut sink: impl Commit
                 Err(_) => break,
             }
         }
-        match store.append(&batch) {
-            Ok(ids) => {
-                let stored: Vec<StoredEvent> = ids
-                    .iter()
-                    .zip(batch.drain(..))
-                    .map(|(&id, event)| StoredEvent { id, event })
-                    .collect();
-                sink.committed(&stored);
-                let mut offset = 0;
-                for (reply, len) in replies.drain(..) {
-                    let _ = reply.send(Ok(ids[offset..offset + len].to_vec()));
-                    offset += len;
+        match store.log(&batch) {
+            Ok(logged) => {
+                let group = Group {
+                    logged,
+                    events: batch,
+                    replies,
+                };
+                if let Err(std::sync::mpsc::SendError(group)) = to_applier.send(group) {
+                    // The applier is gone (it panicked): nothing answers
+                    // these jobs but us. Their events are in the log.
+                    fail(group.replies, &StoreError::Closed);
                 }
             }
             Err(e) => {
                 tracing::error!(error = %e, events = batch.len(), "group commit failed");
-                batch.clear();
-                let msg = e.to_string();
-                for (reply, _) in replies.drain(..) {
-                    let _ = reply.send(Err(StoreError::Io(msg.clone())));
-                }
+                fail(replies, &e);
             }
         }
+    }
+    drop(to_applier);
+    if applier.join().is_err() {
+        tracing::error!("the applier thread panicked");
+    }
+}
+
+/// The second stage: applies each durable group to the store, tells the
+/// sink, then answers the group's jobs.
+fn apply_groups(
+    store: &dyn Store,
+    groups: &std::sync::mpsc::Receiver<Group>,
+    mut sink: impl CommitSink,
+) {
+    for group in groups {
+        if let Err(e) = store.apply(&group.logged) {
+            tracing::error!(error = %e, events = group.events.len(), "applying a group failed");
+            fail(group.replies, &e);
+            continue;
+        }
+        let ids = group.logged.ids();
+        let stored: Vec<StoredEvent> = ids
+            .iter()
+            .zip(group.events)
+            .map(|(&id, event)| StoredEvent { id, event })
+            .collect();
+        sink.committed(&stored);
+        let mut offset = 0;
+        for (reply, len) in group.replies {
+            let _ = reply.send(Ok(ids[offset..offset + len].to_vec()));
+            offset += len;
+        }
+    }
+}
+
+fn fail(replies: Vec<(Reply, usize)>, e: &StoreError) {
+    let msg = e.to_string();
+    for (reply, _) in replies {
+        let _ = reply.send(Err(StoreError::Io(msg.clone())));
     }
 }
 
@@ -135,6 +189,7 @@ mod tests {
         let mut tasks = Vec::new();
         for task in 0..8 {
             let writer = writer.clone();
+            let store = store.clone();
             tasks.push(tokio::spawn(async move {
                 let mut ids = Vec::new();
                 for i in 0..50 {
@@ -145,7 +200,17 @@ mod tests {
                         time: Timestamp(i),
                         source: String::new(),
                     };
-                    ids.extend(writer.append(vec![event]).await.unwrap());
+                    let got = writer.append(vec![event]).await.unwrap();
+                    // An answer means visible to reads, not only durable.
+                    let page = store
+                        .list(&crate::store::EventQuery {
+                            after: Some(EventId(got[0].0 - 1)),
+                            limit: 1,
+                            ..Default::default()
+                        })
+                        .unwrap();
+                    assert_eq!(page.events[0].id, got[0]);
+                    ids.extend(got);
                 }
                 ids
             }));
