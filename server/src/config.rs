@@ -100,6 +100,11 @@ pub struct Config {
     #[arg(long, env = "LOCUS_SNAPSHOT_EVERY", default_value_t = 10_000)]
     pub snapshot_every: u64,
 
+    /// sled's page cache, in MiB: the largest part of the server's memory
+    /// as the store grows. Reads beyond it go to the page cache / disk.
+    #[arg(long, env = "LOCUS_SLED_CACHE_MB", default_value_t = crate::store::DEFAULT_CACHE_MB)]
+    pub sled_cache_mb: u64,
+
     /// Serve Prometheus metrics (`GET /metrics`, plain HTTP) on this address,
     /// e.g. 0.0.0.0:9090. Off when unset.
     #[arg(long, env = "LOCUS_METRICS_LISTEN")]
@@ -156,6 +161,7 @@ impl Config {
             max_mesh_triangles: crate::mesh::MAX_TRIANGLES,
             max_blacklist_entries: crate::blacklist::DEFAULT_MAX_PER_TYPE,
             snapshot_every: 10_000,
+            sled_cache_mb: crate::store::DEFAULT_CACHE_MB,
             metrics_listen: None,
             drain_timeout: DEFAULT_DRAIN_TIMEOUT,
             access: AccessConfig::default(),
@@ -175,6 +181,13 @@ impl Config {
         }
         if self.snapshot_every == 0 {
             return Err("--snapshot-every must be at least 1".into());
+        }
+        if !(1..=crate::store::MAX_CACHE_MB).contains(&self.sled_cache_mb) {
+            return Err(format!(
+                "--sled-cache-mb is {}, not in 1..={}",
+                self.sled_cache_mb,
+                crate::store::MAX_CACHE_MB
+            ));
         }
         if self.max_models == 0 || self.max_object_types == 0 || self.max_blacklist_entries == 0 {
             return Err(
@@ -292,5 +305,21 @@ mod tests {
         assert_eq!(config.drain_timeout, DEFAULT_DRAIN_TIMEOUT);
         let config = Config::try_parse_from(["locus-server", "--drain-timeout", "250ms"]).unwrap();
         assert_eq!(config.drain_timeout, Duration::from_millis(250));
+    }
+
+    #[test]
+    fn sled_cache_is_a_bounded_flag() {
+        let config = Config::try_parse_from(["locus-server"]).unwrap();
+        assert_eq!(config.sled_cache_mb, crate::store::DEFAULT_CACHE_MB);
+        assert_eq!(
+            Config::for_data_dir("d").sled_cache_mb,
+            crate::store::DEFAULT_CACHE_MB
+        );
+        let mut config = Config::try_parse_from(["locus-server", "--sled-cache-mb", "16"]).unwrap();
+        assert_eq!(config.sled_cache_mb, 16);
+        assert!(config.validate().is_ok());
+        config.sled_cache_mb = 0;
+        let err = config.validate().unwrap_err();
+        assert!(err.contains("--sled-cache-mb is 0"), "{err}");
     }
 }

@@ -93,6 +93,8 @@ pub struct EngineConfig {
     pub data_dir: std::path::PathBuf,
     /// Snapshot the learner every this many events.
     pub snapshot_every: u64,
+    /// sled's page cache, in MiB.
+    pub sled_cache_mb: u64,
     pub learner: LearnerConfig,
     pub limits: StoreLimits,
 }
@@ -183,7 +185,10 @@ impl Engine {
     /// Opens the store, restores the learner and starts the writer.
     pub fn open(config: &EngineConfig) -> Result<Self, EngineError> {
         let started = std::time::Instant::now();
-        let store: Arc<dyn Store> = Arc::new(SledStore::open(&config.data_dir)?);
+        let store: Arc<dyn Store> = Arc::new(SledStore::open_with_cache(
+            &config.data_dir,
+            config.sled_cache_mb,
+        )?);
         let (learner, replayed, snapshot_event_id) = load_learner(store.as_ref(), &config.learner)?;
         if replayed > 0 {
             write_snapshot(store.as_ref(), &learner)?;

@@ -106,6 +106,7 @@ pub async fn serve_with_listeners(
     let engine_config = EngineConfig {
         data_dir: config.data_dir.clone(),
         snapshot_every: config.snapshot_every,
+        sled_cache_mb: config.sled_cache_mb,
         learner: LearnerConfig::default(),
         limits: config.store_limits(),
     };

@@ -10,7 +10,7 @@ mod sled_store;
 mod wal;
 pub mod writer;
 
-pub use sled_store::{SCHEMA_VERSION, SledStore};
+pub use sled_store::{DEFAULT_CACHE_MB, MAX_CACHE_MB, SCHEMA_VERSION, SledStore};
 
 use crate::events::{EventId, ObjectType, PoseEvent, StoredEvent, Timestamp};
 

@@ -28,6 +28,11 @@ use super::codec::{
 use super::wal::Wal;
 use super::{EventPage, EventQuery, KeyValues, Logged, Store, StoreError};
 
+/// sled's page cache unless configured (`--sled-cache-mb`), in MiB.
+pub const DEFAULT_CACHE_MB: u64 = 64;
+/// The largest cache `--sled-cache-mb` accepts, in MiB.
+pub const MAX_CACHE_MB: u64 = 64 * 1024;
+
 /// The layout version this build reads and writes.
 pub const SCHEMA_VERSION: u32 = 2;
 /// The version before the per-type index; migrated on open.
@@ -103,15 +108,22 @@ fn build_type_index(events: &sled::Tree, by_type: &sled::Tree) -> Result<u64, St
 }
 
 impl SledStore {
-    /// Opens (or creates) the store in `path`.
+    /// Opens (or creates) the store in `path`, with the default cache.
     pub fn open(path: impl AsRef<Path>) -> Result<Self, StoreError> {
+        Self::open_with_cache(path, DEFAULT_CACHE_MB)
+    }
+
+    /// Opens (or creates) the store in `path`, with `cache_mb` MiB of sled
+    /// page cache.
+    pub fn open_with_cache(path: impl AsRef<Path>, cache_mb: u64) -> Result<Self, StoreError> {
+        let cache_bytes = cache_mb.saturating_mul(1024 * 1024);
         let path = path.as_ref().to_path_buf();
         let shown = path.display().to_string();
         std::fs::create_dir_all(&path).map_err(|e| StoreError::Open {
             path: shown.clone(),
             reason: format!("cannot create the directory: {e}"),
         })?;
-        let db = match Self::open_db(&path) {
+        let db = match Self::open_db(&path, cache_bytes) {
             Ok(db) => db,
             Err(first) => {
                 let moved = move_aside_unfinished_snapshots(&path);
@@ -123,7 +135,7 @@ impl SledStore {
                 }
                 tracing::warn!(path = %shown, moved, error = %first,
                     "sled refused to open; moved unfinished snapshot files aside and retried");
-                Self::open_db(&path).map_err(|e| StoreError::Open {
+                Self::open_db(&path, cache_bytes).map_err(|e| StoreError::Open {
                     path: shown.clone(),
                     reason: e.to_string(),
                 })?
@@ -220,13 +232,13 @@ impl SledStore {
         Ok(store)
     }
 
-    fn open_db(path: &Path) -> sled::Result<sled::Db> {
+    fn open_db(path: &Path, cache_bytes: u64) -> sled::Result<sled::Db> {
         sled::Config::new()
             .path(path)
             .mode(sled::Mode::HighThroughput)
             // We flush and fsync ourselves, once per group commit.
             .flush_every_ms(None)
-            .cache_capacity(256 * 1024 * 1024)
+            .cache_capacity(cache_bytes)
             .open()
     }
 
@@ -733,7 +745,7 @@ mod tests {
     fn an_old_store_gets_its_index_on_open_and_lists_by_type() {
         let dir = tempfile::tempdir().unwrap();
         {
-            let db = SledStore::open_db(dir.path()).unwrap();
+            let db = SledStore::open_db(dir.path(), 1024 * 1024).unwrap();
             db.open_tree("meta")
                 .unwrap()
                 .insert(META_SCHEMA, &1u32.to_le_bytes())
