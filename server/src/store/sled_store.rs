@@ -8,20 +8,37 @@
 //! - after an abrupt stop sled can refuse to open with `Corruption` and a
 //!   leftover `snap.*.generating` file (sled #1527, #1533): we move such files
 //!   aside and retry once, and otherwise fail with what to do.
+//!
+//! Layout (schema version 2): `events` maps the big-endian event id to the
+//! encoded event; `events_by_type` maps `type ‖ 0 ‖ id` to the event's time,
+//! so a list of one type walks only that type's keys. A version-1 store (no
+//! index) gets its index built on open, before it is marked version 2.
 
 use std::fs::File;
 use std::path::{Path, PathBuf};
-use std::sync::Mutex;
 use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Condvar, Mutex};
 
 use crate::events::{EventId, ObjectType, PoseEvent, StoredEvent};
 
-use super::codec::{decode_event, decode_key, encode_event, event_key, peek_type_and_time};
+use super::codec::{
+    decode_event, decode_key, decode_type_index_key, encode_event, event_key, peek_type_and_time,
+    type_index_key, type_index_prefix,
+};
 use super::wal::Wal;
-use super::{EventPage, EventQuery, KeyValues, Store, StoreError};
+use super::{EventPage, EventQuery, KeyValues, Logged, Store, StoreError};
+
+/// sled's page cache unless configured (`--sled-cache-mb`), in MiB.
+pub const DEFAULT_CACHE_MB: u64 = 64;
+/// The largest cache `--sled-cache-mb` accepts, in MiB.
+pub const MAX_CACHE_MB: u64 = 64 * 1024;
 
 /// The layout version this build reads and writes.
-pub const SCHEMA_VERSION: u32 = 1;
+pub const SCHEMA_VERSION: u32 = 2;
+/// The version before the per-type index; migrated on open.
+const SCHEMA_WITHOUT_TYPE_INDEX: u32 = 1;
+/// Index entries per batch while building the index of an old store.
+const INDEX_BUILD_BATCH: usize = 100_000;
 
 const META_SCHEMA: &[u8] = b"schema_version";
 /// The write-ahead log, beside sled's files.
@@ -31,6 +48,9 @@ pub struct SledStore {
     path: PathBuf,
     db: sled::Db,
     events: sled::Tree,
+    /// The per-type index: `type ‖ 0 ‖ id` → time (i64 LE). Written with
+    /// the events, from the same log record, so replay restores both.
+    by_type: sled::Tree,
     blobs: sled::Tree,
     /// One key per blacklist entry: a failure report writes one small value
     /// instead of rewriting the whole list.
@@ -39,25 +59,71 @@ pub struct SledStore {
     data_file: File,
     next_id: AtomicU64,
     count: AtomicU64,
-    /// Serialises appends and fsyncs (there is one writer anyway) and owns
-    /// the write-ahead log that makes appends durable.
+    /// Owns the write-ahead log that makes appends durable: held to log a
+    /// batch, and to empty the log (checkpoint, forget, sync), which first
+    /// waits until every logged batch is applied.
     write_lock: Mutex<Wal>,
+    /// The highest event id applied to sled; everything logged at or below
+    /// it is in sled's trees. Signalled by `applied_cv`.
+    applied: Mutex<u64>,
+    applied_cv: Condvar,
+    /// Serialises sled flushes: there is exactly one flusher at a time
+    /// (sled #1308). Never held while waiting for `write_lock` or `applied`.
+    flush_lock: Mutex<()>,
 }
 
 fn io(e: impl std::fmt::Display) -> StoreError {
     StoreError::Io(e.to_string())
 }
 
+/// The index entry of an encoded event.
+fn index_entry(id: EventId, bytes: &[u8]) -> Result<(Vec<u8>, [u8; 8]), StoreError> {
+    let (ty, time) = peek_type_and_time(bytes)
+        .ok_or_else(|| StoreError::Corrupt(format!("event {} is truncated", id.0)))?;
+    Ok((type_index_key(ty, id), time.0.to_le_bytes()))
+}
+
+/// Builds the per-type index from every stored event (a version-1 store).
+/// Inserting an entry twice is harmless, so an interrupted build simply runs
+/// again at the next open.
+fn build_type_index(events: &sled::Tree, by_type: &sled::Tree) -> Result<u64, StoreError> {
+    let mut batch = sled::Batch::default();
+    let mut in_batch = 0;
+    let mut n = 0u64;
+    for item in events.iter() {
+        let (k, v) = item.map_err(io)?;
+        let (key, time) = index_entry(decode_key(&k)?, &v)?;
+        batch.insert(key, &time);
+        in_batch += 1;
+        n += 1;
+        if in_batch == INDEX_BUILD_BATCH {
+            by_type
+                .apply_batch(std::mem::take(&mut batch))
+                .map_err(io)?;
+            in_batch = 0;
+        }
+    }
+    by_type.apply_batch(batch).map_err(io)?;
+    Ok(n)
+}
+
 impl SledStore {
-    /// Opens (or creates) the store in `path`.
+    /// Opens (or creates) the store in `path`, with the default cache.
     pub fn open(path: impl AsRef<Path>) -> Result<Self, StoreError> {
+        Self::open_with_cache(path, DEFAULT_CACHE_MB)
+    }
+
+    /// Opens (or creates) the store in `path`, with `cache_mb` MiB of sled
+    /// page cache.
+    pub fn open_with_cache(path: impl AsRef<Path>, cache_mb: u64) -> Result<Self, StoreError> {
+        let cache_bytes = cache_mb.saturating_mul(1024 * 1024);
         let path = path.as_ref().to_path_buf();
         let shown = path.display().to_string();
         std::fs::create_dir_all(&path).map_err(|e| StoreError::Open {
             path: shown.clone(),
             reason: format!("cannot create the directory: {e}"),
         })?;
-        let db = match Self::open_db(&path) {
+        let db = match Self::open_db(&path, cache_bytes) {
             Ok(db) => db,
             Err(first) => {
                 let moved = move_aside_unfinished_snapshots(&path);
@@ -69,32 +135,38 @@ impl SledStore {
                 }
                 tracing::warn!(path = %shown, moved, error = %first,
                     "sled refused to open; moved unfinished snapshot files aside and retried");
-                Self::open_db(&path).map_err(|e| StoreError::Open {
+                Self::open_db(&path, cache_bytes).map_err(|e| StoreError::Open {
                     path: shown.clone(),
                     reason: e.to_string(),
                 })?
             }
         };
         let meta = db.open_tree("meta").map_err(io)?;
-        match meta.get(META_SCHEMA).map_err(io)? {
+        let build_index = match meta.get(META_SCHEMA).map_err(io)? {
             Some(v) => {
                 let found = <[u8; 4]>::try_from(v.as_ref())
                     .map(u32::from_le_bytes)
                     .map_err(|_| StoreError::Corrupt("schema version is not 4 bytes".into()))?;
-                if found != SCHEMA_VERSION {
-                    return Err(StoreError::SchemaVersion {
-                        path: shown,
-                        found,
-                        expected: SCHEMA_VERSION,
-                    });
+                match found {
+                    SCHEMA_VERSION => false,
+                    SCHEMA_WITHOUT_TYPE_INDEX => true,
+                    _ => {
+                        return Err(StoreError::SchemaVersion {
+                            path: shown,
+                            found,
+                            expected: SCHEMA_VERSION,
+                        });
+                    }
                 }
             }
             None => {
                 meta.insert(META_SCHEMA, &SCHEMA_VERSION.to_le_bytes())
                     .map_err(io)?;
+                false
             }
-        }
+        };
         let events = db.open_tree("events").map_err(io)?;
+        let by_type = db.open_tree("events_by_type").map_err(io)?;
         let blobs = db.open_tree("blobs").map_err(io)?;
         let blacklist = db.open_tree("blacklist").map_err(io)?;
         // Re-apply what the log holds: events acknowledged after the last
@@ -105,13 +177,32 @@ impl SledStore {
         })?;
         if !records.is_empty() {
             let mut batch = sled::Batch::default();
+            let mut index = sled::Batch::default();
             for (id, payload) in &records {
                 decode_event(*id, payload)?;
                 batch.insert(&event_key(*id), payload.as_slice());
+                let (key, time) = index_entry(*id, payload)?;
+                index.insert(key, &time);
             }
             events.apply_batch(batch).map_err(io)?;
+            by_type.apply_batch(index).map_err(io)?;
             db.flush().map_err(io)?;
             tracing::info!(events = records.len(), "replayed the write-ahead log");
+        }
+        if build_index {
+            let started = std::time::Instant::now();
+            let n = build_type_index(&events, &by_type)?;
+            // The index is on disk before the version says it exists.
+            db.flush().map_err(io)?;
+            meta.insert(META_SCHEMA, &SCHEMA_VERSION.to_le_bytes())
+                .map_err(io)?;
+            tracing::info!(
+                events = n,
+                seconds = started.elapsed().as_secs_f64(),
+                from = SCHEMA_WITHOUT_TYPE_INDEX,
+                to = SCHEMA_VERSION,
+                "built the per-type event index"
+            );
         }
         let last = match events.last().map_err(io)? {
             Some((k, _)) => decode_key(&k)?.0,
@@ -125,9 +216,13 @@ impl SledStore {
             data_file,
             count: AtomicU64::new(events.len() as u64),
             next_id: AtomicU64::new(last + 1),
+            applied: Mutex::new(last),
+            applied_cv: Condvar::new(),
+            flush_lock: Mutex::new(()),
             path,
             db,
             events,
+            by_type,
             blobs,
             blacklist,
             write_lock: Mutex::new(wal),
@@ -137,13 +232,13 @@ impl SledStore {
         Ok(store)
     }
 
-    fn open_db(path: &Path) -> sled::Result<sled::Db> {
+    fn open_db(path: &Path, cache_bytes: u64) -> sled::Result<sled::Db> {
         sled::Config::new()
             .path(path)
             .mode(sled::Mode::HighThroughput)
             // We flush and fsync ourselves, once per group commit.
             .flush_every_ms(None)
-            .cache_capacity(256 * 1024 * 1024)
+            .cache_capacity(cache_bytes)
             .open()
     }
 
@@ -153,14 +248,38 @@ impl SledStore {
     }
 
     /// Flush sled, then fsync its data file: `flush` alone only issues
-    /// `sync_file_range`. One fsync per group commit.
+    /// `sync_file_range`.
     fn flush_and_fsync(&self) -> Result<(), StoreError> {
+        let _flusher = self.flush_lock.lock().map_err(|_| StoreError::Closed)?;
         self.db.flush().map_err(io)?;
         self.data_file.sync_data().map_err(io)
     }
 
+    /// Waits until every logged batch is applied to sled. The caller holds
+    /// `write_lock`, so nothing new is logged meanwhile; the applier needs
+    /// neither lock, so it always gets there.
+    fn wait_applied(&self, _wal: &Wal) -> Result<(), StoreError> {
+        let logged = self.next_id.load(Ordering::Acquire) - 1;
+        let mut applied = self.applied.lock().map_err(|_| StoreError::Closed)?;
+        while *applied < logged {
+            applied = self
+                .applied_cv
+                .wait(applied)
+                .map_err(|_| StoreError::Closed)?;
+        }
+        Ok(())
+    }
+
+    /// Makes sled hold everything durably, then empties the log.
+    fn checkpoint(&self, wal: &mut Wal) -> Result<(), StoreError> {
+        self.wait_applied(wal)?;
+        self.flush_and_fsync()?;
+        wal.reset().map_err(io)
+    }
+
     /// fsync every file of the store and the directory itself.
     fn fsync_all(&self) -> Result<(), StoreError> {
+        let _flusher = self.flush_lock.lock().map_err(|_| StoreError::Closed)?;
         self.db.flush().map_err(io)?;
         for entry in std::fs::read_dir(&self.path).map_err(io)? {
             let entry = entry.map_err(io)?;
@@ -195,49 +314,112 @@ fn move_aside_unfinished_snapshots(path: &Path) -> usize {
     moved
 }
 
+/// Whether an event's time is inside the query's `[since, until)`.
+fn in_window(query: &EventQuery, time: crate::events::Timestamp) -> bool {
+    !(query.since.is_some_and(|s| time < s) || query.until.is_some_and(|u| time >= u))
+}
+
+impl SledStore {
+    /// A page of one type's events, walking only its index entries.
+    fn list_by_type(
+        &self,
+        object_type: &ObjectType,
+        query: &EventQuery,
+    ) -> Result<EventPage, StoreError> {
+        let ty = object_type.as_str().as_bytes();
+        let start = query.after.map_or(0, |id| id.0.saturating_add(1));
+        let from = type_index_key(ty, EventId(start));
+        let to = type_index_key(ty, EventId(u64::MAX));
+        let mut page = EventPage::default();
+        for item in self.by_type.range(from..=to) {
+            let (k, v) = item.map_err(io)?;
+            let id = decode_type_index_key(&k)?;
+            let time = <[u8; 8]>::try_from(v.as_ref())
+                .map(|b| crate::events::Timestamp(i64::from_le_bytes(b)))
+                .map_err(|_| {
+                    StoreError::Corrupt(format!("index entry of event {} is not a time", id.0))
+                })?;
+            if !in_window(query, time) {
+                continue;
+            }
+            let Some(bytes) = self.events.get(event_key(id)).map_err(io)? else {
+                continue; // left by a crash mid-forget
+            };
+            if page.events.len() == query.limit {
+                page.next_after = page.events.last().map(|e| e.id);
+                break;
+            }
+            page.events.push(decode_event(id, &bytes)?);
+        }
+        Ok(page)
+    }
+}
+
 impl Store for SledStore {
-    fn append(&self, events: &[PoseEvent]) -> Result<Vec<EventId>, StoreError> {
+    fn log(&self, events: &[PoseEvent]) -> Result<Logged, StoreError> {
         let mut wal = self.write_lock.lock().map_err(|_| StoreError::Closed)?;
-        let first = self.next_id.load(Ordering::Acquire);
-        let mut encoded: Vec<(EventId, Vec<u8>)> = Vec::with_capacity(events.len());
-        for (i, event) in events.iter().enumerate() {
-            let mut buf = Vec::with_capacity(96);
-            encode_event(event, &mut buf);
-            encoded.push((EventId(first + i as u64), buf));
-        }
-        // Durable once the log is fsynced; sled is flushed at checkpoints.
-        wal.append(encoded.iter().map(|(id, b)| (*id, b.as_slice())))
-            .map_err(io)?;
-        let mut batch = sled::Batch::default();
-        let mut ids = Vec::with_capacity(events.len());
-        for (id, bytes) in encoded {
-            batch.insert(&event_key(id), bytes);
-            ids.push(id);
-        }
-        self.events.apply_batch(batch).map_err(io)?;
         if wal.needs_checkpoint() {
-            self.flush_and_fsync()?;
-            wal.reset().map_err(io)?;
+            self.checkpoint(&mut wal)?;
         }
+        let first = self.next_id.load(Ordering::Acquire);
+        let ids: Vec<EventId> = (0..events.len() as u64)
+            .map(|i| EventId(first + i))
+            .collect();
+        let records: Vec<Vec<u8>> = events
+            .iter()
+            .map(|event| {
+                let mut buf = Vec::with_capacity(96);
+                encode_event(event, &mut buf);
+                buf
+            })
+            .collect();
+        // Durable once the log is fsynced; sled is flushed at checkpoints.
+        wal.append(ids.iter().copied().zip(records.iter().map(Vec::as_slice)))
+            .map_err(io)?;
         self.next_id
             .store(first + events.len() as u64, Ordering::Release);
-        self.count.fetch_add(events.len() as u64, Ordering::AcqRel);
-        Ok(ids)
+        Ok(Logged { ids, records })
+    }
+
+    fn apply(&self, logged: &Logged) -> Result<(), StoreError> {
+        let result = (|| {
+            let mut batch = sled::Batch::default();
+            let mut index = sled::Batch::default();
+            for (&id, bytes) in logged.ids.iter().zip(&logged.records) {
+                let (key, time) = index_entry(id, bytes)?;
+                index.insert(key, &time);
+                batch.insert(&event_key(id), bytes.as_slice());
+            }
+            // Events first: a crash between the two leaves index entries
+            // missing (the log restores them), never an entry without its
+            // event.
+            self.events.apply_batch(batch).map_err(io)?;
+            self.by_type.apply_batch(index).map_err(io)?;
+            self.count
+                .fetch_add(logged.ids.len() as u64, Ordering::AcqRel);
+            Ok(())
+        })();
+        // Done with, even when it failed: nothing waits for it forever.
+        if let Some(last) = logged.ids.last() {
+            let mut applied = self.applied.lock().map_err(|_| StoreError::Closed)?;
+            *applied = (*applied).max(last.0);
+            self.applied_cv.notify_all();
+        }
+        result
     }
 
     fn list(&self, query: &EventQuery) -> Result<EventPage, StoreError> {
+        if let Some(object_type) = &query.object_type {
+            return self.list_by_type(object_type, query);
+        }
         let start = query.after.map_or(0, |id| id.0.saturating_add(1));
-        let wanted = query.object_type.as_ref().map(|t| t.as_str().as_bytes());
         let mut page = EventPage::default();
         for item in self.events.range(event_key(EventId(start))..) {
             let (k, v) = item.map_err(io)?;
             let id = decode_key(&k)?;
-            let (ty, time) = peek_type_and_time(&v)
+            let (_, time) = peek_type_and_time(&v)
                 .ok_or_else(|| StoreError::Corrupt(format!("event {} is truncated", id.0)))?;
-            if wanted.is_some_and(|w| w != ty)
-                || query.since.is_some_and(|s| time < s)
-                || query.until.is_some_and(|u| time >= u)
-            {
+            if !in_window(query, time) {
                 continue;
             }
             if page.events.len() == query.limit {
@@ -275,17 +457,29 @@ impl Store for SledStore {
 
     fn delete_object_type(&self, object_type: &ObjectType) -> Result<u64, StoreError> {
         let mut wal = self.write_lock.lock().map_err(|_| StoreError::Closed)?;
-        let wanted = object_type.as_str().as_bytes();
+        // Events logged before the call are deleted too.
+        self.wait_applied(&wal)?;
         let mut batch = sled::Batch::default();
+        let mut index = sled::Batch::default();
         let mut n = 0u64;
-        for item in self.events.iter() {
-            let (k, v) = item.map_err(io)?;
-            if peek_type_and_time(&v).is_some_and(|(ty, _)| ty == wanted) {
-                batch.remove(k);
+        for item in self
+            .by_type
+            .scan_prefix(type_index_prefix(object_type.as_str().as_bytes()))
+        {
+            let (k, _) = item.map_err(io)?;
+            let key = event_key(decode_type_index_key(&k)?);
+            // An entry whose event is gone (a crash mid-forget) is only
+            // cleaned up.
+            if self.events.contains_key(key).map_err(io)? {
+                batch.remove(&key);
                 n += 1;
             }
+            index.remove(k);
         }
+        // Events first, as in `append`: a crash between the two leaves index
+        // entries without events, which lists skip, never the reverse.
         self.events.apply_batch(batch).map_err(io)?;
+        self.by_type.apply_batch(index).map_err(io)?;
         self.flush_and_fsync()?;
         // The log may hold the deleted events: empty it now that sled has
         // everything, or a replay would bring them back.
@@ -303,7 +497,6 @@ impl Store for SledStore {
     }
 
     fn put_blob(&self, key: &str, value: Option<&[u8]>) -> Result<(), StoreError> {
-        let _guard = self.write_lock.lock().map_err(|_| StoreError::Closed)?;
         match value {
             Some(v) => self.blobs.insert(key.as_bytes(), v).map(drop).map_err(io)?,
             None => self.blobs.remove(key.as_bytes()).map(drop).map_err(io)?,
@@ -336,7 +529,6 @@ impl Store for SledStore {
         insert: &[(Vec<u8>, Vec<u8>)],
         remove: &[Vec<u8>],
     ) -> Result<(), StoreError> {
-        let _guard = self.write_lock.lock().map_err(|_| StoreError::Closed)?;
         let mut batch = sled::Batch::default();
         for k in remove {
             batch.remove(k.as_slice());
@@ -354,6 +546,7 @@ impl Store for SledStore {
 
     fn sync(&self) -> Result<(), StoreError> {
         let mut wal = self.write_lock.lock().map_err(|_| StoreError::Closed)?;
+        self.wait_applied(&wal)?;
         self.fsync_all()?;
         wal.reset().map_err(io)
     }
@@ -444,7 +637,7 @@ mod tests {
                 err,
                 StoreError::SchemaVersion {
                     found: 99,
-                    expected: 1,
+                    expected: SCHEMA_VERSION,
                     ..
                 }
             ),
@@ -477,6 +670,147 @@ mod tests {
         assert_eq!(store.event_count(), 1);
     }
 
+    /// Every id of `ty` in `[since, until)`, following pages of `page_size`;
+    /// also how many pages it took.
+    fn ids_by_pages(
+        store: &SledStore,
+        ty: &str,
+        page_size: usize,
+        since: Option<i64>,
+        until: Option<i64>,
+    ) -> (Vec<u64>, usize) {
+        let mut query = EventQuery {
+            object_type: Some(ObjectType::try_new(ty).unwrap()),
+            since: since.map(Timestamp),
+            until: until.map(Timestamp),
+            limit: page_size,
+            ..Default::default()
+        };
+        let (mut ids, mut pages) = (Vec::new(), 0);
+        loop {
+            let page = store.list(&query).unwrap();
+            pages += 1;
+            assert!(page.events.len() <= page_size);
+            assert!(
+                page.events
+                    .iter()
+                    .all(|e| e.event.object_type.as_str() == ty)
+            );
+            ids.extend(page.events.iter().map(|e| e.id.0));
+            match page.next_after {
+                Some(after) => query.after = Some(after),
+                None => return (ids, pages),
+            }
+        }
+    }
+
+    #[test]
+    fn lists_by_type_page_like_a_filtered_scan() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = SledStore::open(dir.path()).unwrap();
+        // Four types, one of them rare, with times out of id order.
+        let types = ["a", "ab", "b", "rare"];
+        let events: Vec<PoseEvent> = (0..200)
+            .map(|i| {
+                let ty = if i % 50 == 7 { "rare" } else { types[i % 3] };
+                event(ty, i as f64, ((i * 37) % 200) as i64)
+            })
+            .collect();
+        store.append(&events[..120]).unwrap();
+        store.append(&events[120..]).unwrap();
+        for ty in types {
+            for (since, until) in [(None, None), (Some(20), Some(150)), (Some(199), None)] {
+                let expected: Vec<u64> = events
+                    .iter()
+                    .zip(1u64..)
+                    .filter(|(e, _)| {
+                        e.object_type.as_str() == ty
+                            && since.is_none_or(|s| e.time.0 >= s)
+                            && until.is_none_or(|u| e.time.0 < u)
+                    })
+                    .map(|(_, id)| id)
+                    .collect();
+                for page_size in [1, 3, 7, 1000] {
+                    let (ids, pages) = ids_by_pages(&store, ty, page_size, since, until);
+                    assert_eq!(ids, expected, "{ty} {since:?}..{until:?} by {page_size}");
+                    assert_eq!(pages, expected.len().div_ceil(page_size).max(1));
+                }
+            }
+        }
+    }
+
+    /// A version-1 store, as the build before the index wrote it: events and
+    /// the schema version, no `events_by_type` tree.
+    #[test]
+    fn an_old_store_gets_its_index_on_open_and_lists_by_type() {
+        let dir = tempfile::tempdir().unwrap();
+        {
+            let db = SledStore::open_db(dir.path(), 1024 * 1024).unwrap();
+            db.open_tree("meta")
+                .unwrap()
+                .insert(META_SCHEMA, &1u32.to_le_bytes())
+                .unwrap();
+            let events = db.open_tree("events").unwrap();
+            let mut buf = Vec::new();
+            for i in 1..=25u64 {
+                let ty = if i % 3 == 0 { "rare" } else { "common" };
+                encode_event(&event(ty, i as f64, i as i64), &mut buf);
+                events
+                    .insert(event_key(EventId(i)), buf.as_slice())
+                    .unwrap();
+            }
+            db.flush().unwrap();
+        }
+        let store = SledStore::open(dir.path()).unwrap();
+        let version = store
+            .db
+            .open_tree("meta")
+            .unwrap()
+            .get(META_SCHEMA)
+            .unwrap();
+        assert_eq!(version.as_deref(), Some(&SCHEMA_VERSION.to_le_bytes()[..]));
+        let rare: Vec<u64> = (1..=25).filter(|i| i % 3 == 0).collect();
+        assert_eq!(
+            ids_by_pages(&store, "rare", 3, None, None),
+            (rare.clone(), 3)
+        );
+        assert_eq!(ids_by_pages(&store, "common", 5, None, None).0.len(), 17);
+        // New events are indexed, and a second open neither loses nor
+        // duplicates anything.
+        assert_eq!(
+            store.append(&[event("rare", 0.0, 26)]).unwrap(),
+            vec![EventId(26)]
+        );
+        drop(store);
+        let store = SledStore::open(dir.path()).unwrap();
+        let mut expected = rare;
+        expected.push(26);
+        assert_eq!(ids_by_pages(&store, "rare", 3, None, None).0, expected);
+        assert_eq!(store.by_type.len(), 26);
+    }
+
+    #[test]
+    fn forgetting_a_type_keeps_the_index_right() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = SledStore::open(dir.path()).unwrap();
+        let events: Vec<PoseEvent> = (0..30)
+            .map(|i| event(["a", "ab", "b"][i % 3], 0.0, i as i64))
+            .collect();
+        store.append(&events).unwrap();
+        let a = ObjectType::try_new("a").unwrap();
+        assert_eq!(store.delete_object_type(&a).unwrap(), 10);
+        assert_eq!(ids_by_pages(&store, "a", 4, None, None), (vec![], 1));
+        assert_eq!(ids_by_pages(&store, "ab", 4, None, None).0.len(), 10);
+        assert_eq!(store.by_type.len(), 20);
+        // The type comes back with new events only, across a reopen.
+        store.append(&[event("a", 0.0, 99)]).unwrap();
+        drop(store);
+        let store = SledStore::open(dir.path()).unwrap();
+        assert_eq!(ids_by_pages(&store, "a", 4, None, None).0, vec![31]);
+        assert_eq!(store.delete_object_type(&a).unwrap(), 1);
+        assert_eq!(store.delete_object_type(&a).unwrap(), 0);
+    }
+
     #[test]
     fn blobs_round_trip_and_delete() {
         let dir = tempfile::tempdir().unwrap();
@@ -491,6 +825,93 @@ mod tests {
         assert_eq!(store.blobs_with_prefix("model/").unwrap().len(), 2);
         store.put_blob("model/a", None).unwrap();
         assert_eq!(store.get_blob("model/a").unwrap(), None);
+    }
+}
+
+#[cfg(test)]
+mod pipeline_tests {
+    use super::*;
+    use crate::events::{Action, Timestamp, try_pose};
+
+    fn events(ty: &str, n: usize) -> Vec<PoseEvent> {
+        (0..n)
+            .map(|i| PoseEvent {
+                object_type: ObjectType::try_new(ty).unwrap(),
+                world_from_object: try_pose([i as f64, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]).unwrap(),
+                action: Action::Pick,
+                time: Timestamp(i as i64),
+                source: "pipeline".into(),
+            })
+            .collect()
+    }
+
+    fn all_ids(store: &SledStore) -> Vec<u64> {
+        store
+            .list(&EventQuery {
+                limit: 1000,
+                ..Default::default()
+            })
+            .unwrap()
+            .events
+            .iter()
+            .map(|e| e.id.0)
+            .collect()
+    }
+
+    /// Logged events are durable before they are visible, and visible once
+    /// applied; a reopen without the apply still has them (from the log).
+    #[test]
+    fn logged_is_durable_and_applied_is_visible() {
+        let dir = tempfile::tempdir().unwrap();
+        {
+            let store = SledStore::open(dir.path()).unwrap();
+            let a = store.log(&events("a", 3)).unwrap();
+            assert_eq!(a.ids(), &[EventId(1), EventId(2), EventId(3)]);
+            assert!(all_ids(&store).is_empty(), "not visible before apply");
+            let b = store.log(&events("a", 2)).unwrap();
+            assert_eq!(b.ids(), &[EventId(4), EventId(5)]);
+            store.apply(&a).unwrap();
+            assert_eq!(all_ids(&store), vec![1, 2, 3]);
+            // `b` is never applied: as after a crash between the two steps.
+        }
+        let store = SledStore::open(dir.path()).unwrap();
+        assert_eq!(all_ids(&store), vec![1, 2, 3, 4, 5]);
+        assert_eq!(store.event_count(), 5);
+    }
+
+    /// Emptying the log (forget, sync, checkpoint) waits for the batches
+    /// logged before it to be applied, so none is dropped from the log while
+    /// sled does not hold it yet.
+    #[test]
+    fn emptying_the_log_waits_for_logged_batches() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = std::sync::Arc::new(SledStore::open(dir.path()).unwrap());
+        let logged = store.log(&events("gone", 4)).unwrap();
+        let forgetter = {
+            let store = store.clone();
+            std::thread::spawn(move || {
+                store
+                    .delete_object_type(&ObjectType::try_new("gone").unwrap())
+                    .unwrap()
+            })
+        };
+        store.apply(&logged).unwrap();
+        assert_eq!(
+            forgetter.join().unwrap(),
+            4,
+            "the forget saw every logged event"
+        );
+        assert!(all_ids(&store).is_empty());
+        let kept = store.log(&events("kept", 2)).unwrap();
+        let syncer = {
+            let store = store.clone();
+            std::thread::spawn(move || store.sync().unwrap())
+        };
+        store.apply(&kept).unwrap();
+        syncer.join().unwrap();
+        drop(store);
+        let store = SledStore::open(dir.path()).unwrap();
+        assert_eq!(all_ids(&store), vec![5, 6]);
     }
 }
 
@@ -529,6 +950,15 @@ mod wal_tests {
             .unwrap();
         assert_eq!(page.events.len(), 1);
         assert_eq!(page.events[0].event, event);
+        // The replay indexes it too.
+        let by_type = store
+            .list(&EventQuery {
+                object_type: Some(event.object_type.clone()),
+                limit: 10,
+                ..Default::default()
+            })
+            .unwrap();
+        assert_eq!(by_type.events.len(), 1);
         // The next append continues after it.
         assert_eq!(
             store.append(std::slice::from_ref(&event)).unwrap(),
