@@ -182,6 +182,16 @@ fn load_learner(
 impl Engine {
     /// Opens the store, restores the learner and starts the writer.
     pub fn open(config: &EngineConfig) -> Result<Self, EngineError> {
+        Self::open_with_shutdown(config, tokio_util::sync::CancellationToken::new())
+    }
+
+    /// [`Engine::open`], with `shutdown` as the [`Engine::shutdown_token`]:
+    /// the server makes it before the store is open, so streams served
+    /// during the replay end on the same token.
+    pub fn open_with_shutdown(
+        config: &EngineConfig,
+        shutdown: tokio_util::sync::CancellationToken,
+    ) -> Result<Self, EngineError> {
         let started = std::time::Instant::now();
         let store: Arc<dyn Store> = Arc::new(SledStore::open(&config.data_dir)?);
         let (learner, replayed, snapshot_event_id) = load_learner(store.as_ref(), &config.learner)?;
@@ -242,7 +252,7 @@ impl Engine {
             startup,
             limits: config.limits,
             segmenters: SegmenterCache::default(),
-            shutdown: tokio_util::sync::CancellationToken::new(),
+            shutdown,
         })
     }
 

@@ -84,7 +84,8 @@ pub struct ServerProcess {
     pub metrics_addr: Option<SocketAddr>,
     /// The "serving" log line (JSON).
     pub serving_line: String,
-    /// Every stderr line after the "serving" one, as it comes.
+    /// Every stderr line after the "serving" one (or the "listening" one,
+    /// see [`ServerProcess::start_listening`]), as it comes.
     logs: Arc<(Mutex<Vec<String>>, Condvar)>,
 }
 
@@ -98,6 +99,19 @@ impl ServerProcess {
 
     /// [`ServerProcess::start`] with more flags.
     pub fn start_with_args(binary: &str, data_dir: &Path, extra: &[&str]) -> Self {
+        Self::start_until(binary, data_dir, extra, "locus-server serving")
+    }
+
+    /// [`ServerProcess::start_with_args`], returning as soon as the port is
+    /// bound, before the store is replayed (`serving_line` is then the
+    /// "listening" line).
+    pub fn start_listening(binary: &str, data_dir: &Path, extra: &[&str]) -> Self {
+        Self::start_until(binary, data_dir, extra, "locus-server listening")
+    }
+
+    /// Starts the server and waits for the first log line that contains
+    /// `needle` and names the bound address.
+    fn start_until(binary: &str, data_dir: &Path, extra: &[&str], needle: &str) -> Self {
         let mut child = Command::new(binary)
             .args([
                 "--listen",
@@ -120,7 +134,7 @@ impl ServerProcess {
                 .next()
                 .expect("server exited before serving")
                 .expect("stderr is UTF-8");
-            if !line.contains("locus-server serving") {
+            if !line.contains(needle) {
                 continue;
             }
             if let Some(addr) = json_addr(&line, "addr") {

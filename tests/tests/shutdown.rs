@@ -331,3 +331,84 @@ async fn an_in_process_stop_ends_a_health_watch_with_not_serving() {
         ServingStatus::NotServing
     );
 }
+
+/// Events in the store the start-up test replays: enough that the replay
+/// takes a visible while (0.6 s here, against 12 ms to the first answer).
+const REPLAYED_EVENTS: usize = 40_000;
+
+/// At start the port answers during the replay: health is NOT_SERVING for
+/// every name and a Context or Perception call gets UNAVAILABLE saying why;
+/// once the store is replayed health turns SERVING and the events are all
+/// there.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn health_is_not_serving_until_the_store_is_replayed_then_serving() {
+    let dir = tempfile::tempdir().unwrap();
+    // No snapshot until the end, and a SIGKILL: the restart replays every
+    // event.
+    let no_snapshot = ["--snapshot-every", "100000000"];
+    let server = ServerProcess::start_with_args(SERVER, dir.path(), &no_snapshot);
+    let mut client = connect(&server.url()).await;
+    let events: Vec<_> = (0..REPLAYED_EVENTS)
+        .map(|i| sample_event(i % 4, i))
+        .collect();
+    for chunk in events.chunks(20_000) {
+        client.record_events(chunk.to_vec()).await.unwrap();
+    }
+    drop(client);
+    server.kill9();
+
+    let started = std::time::Instant::now();
+    let server = ServerProcess::start_listening(SERVER, dir.path(), &no_snapshot);
+    let channel = channel(&server.url()).await;
+    let mut health = HealthClient::new(channel.clone());
+    let mut watches = Vec::new();
+    for name in SERVICES {
+        let mut stream = health
+            .watch(HealthCheckRequest {
+                service: name.to_owned(),
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        let first = next(&mut stream).await.unwrap().unwrap();
+        assert_eq!(status_of(&first), ServingStatus::NotServing, "{name:?}");
+        watches.push((name, stream));
+    }
+    let mut client = locus_client::LocusClient::from_channel(channel);
+    let ping = client.ping().await.unwrap_err();
+    let locus_client::ClientError::Status(ping) = ping else {
+        panic!("a status, got {ping:?}")
+    };
+    assert_eq!(ping.code(), tonic::Code::Unavailable, "{ping:?}");
+    assert!(ping.message().contains("replayed"), "{ping:?}");
+    let models = client.list_models().await.unwrap_err();
+    assert!(
+        matches!(&models, locus_client::ClientError::Status(s) if s.code() == tonic::Code::Unavailable),
+        "{models:?}"
+    );
+    let answered_during_replay = started.elapsed();
+
+    // The replay takes seconds at most; a bound well beyond that.
+    for (name, stream) in &mut watches {
+        let status = tokio::time::timeout(Duration::from_secs(60), stream.next())
+            .await
+            .expect("health turns SERVING within 60 s")
+            .unwrap()
+            .unwrap();
+        assert_eq!(status_of(&status), ServingStatus::Serving, "{name:?}");
+    }
+    let line = server.wait_for_log("locus-server serving", WAIT);
+    eprintln!(
+        "answered during the replay {answered_during_replay:?} after start; SERVING after {:?}; {line}",
+        started.elapsed()
+    );
+    assert_eq!(
+        json_u64(&line, "replayed"),
+        Some(REPLAYED_EVENTS as u64),
+        "{line}"
+    );
+    client.ping().await.unwrap();
+    let stored = client.list_events(None, 1, "").await.unwrap();
+    assert!(!stored.events.is_empty());
+    assert_eq!(server.terminate().code(), Some(0));
+}

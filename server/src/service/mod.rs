@@ -9,6 +9,7 @@ pub mod drain;
 mod error;
 pub mod health;
 pub mod perception;
+pub mod startup;
 
 use std::future::Future;
 use std::net::SocketAddr;
@@ -31,6 +32,7 @@ use crate::learner::LearnerConfig;
 use crate::metrics::{Metrics, RpcMetricsLayer};
 use drain::{EndStreamsOnShutdown, ForceClosable};
 use health::HealthState;
+use startup::UntilOpen;
 
 pub use context::ContextService;
 pub use perception::PerceptionService;
@@ -79,11 +81,28 @@ pub async fn serve(
 
 /// [`serve`] on listeners bound by the caller: `metrics_listener` serves
 /// `GET /metrics` (and `config.metrics_listen` is then ignored).
+///
+/// The gRPC port answers from the start: while the store is replayed,
+/// health says NOT_SERVING and every Context or Perception call gets
+/// UNAVAILABLE ([`startup::STARTING`]); then health says SERVING. A signal
+/// during the replay drains the port at once and exits once the replay has
+/// ended and the store is closed (the replay cannot be cut short).
 pub async fn serve_with_listeners(
     config: Config,
     listener: TcpListener,
     metrics_listener: Option<TcpListener>,
     shutdown: impl Stream<Item = ()> + Send,
+) -> Result<(), ServeError> {
+    serve_and_tell(config, listener, metrics_listener, shutdown, None).await
+}
+
+/// [`serve_with_listeners`], sending on `serving` once health is SERVING.
+async fn serve_and_tell(
+    config: Config,
+    listener: TcpListener,
+    metrics_listener: Option<TcpListener>,
+    shutdown: impl Stream<Item = ()> + Send,
+    serving_sent: Option<oneshot::Sender<()>>,
 ) -> Result<(), ServeError> {
     config.validate().map_err(ServeError::Config)?;
     // NOT_SERVING until the store is open and replayed.
@@ -103,18 +122,9 @@ pub async fn serve_with_listeners(
             ))
         })?;
     }
-    let engine_config = EngineConfig {
-        data_dir: config.data_dir.clone(),
-        snapshot_every: config.snapshot_every,
-        learner: LearnerConfig::default(),
-        limits: config.store_limits(),
-    };
-    let engine = tokio::task::spawn_blocking(move || Engine::open(&engine_config))
-        .await
-        .map_err(|e| ServeError::Config(format!("store open task failed: {e}")))??;
-    let engine = Arc::new(engine);
     // Cancelled when the drain begins: every long-lived stream ends on it.
-    let drain = engine.shutdown_token();
+    // The engine takes it as its own shutdown token once open.
+    let drain = tokio_util::sync::CancellationToken::new();
     let addr = listener.local_addr().map_err(|source| ServeError::Bind {
         addr: config.listen,
         source,
@@ -128,28 +138,6 @@ pub async fn serve_with_listeners(
             })
         })
         .transpose()?;
-    tracing::info!(
-        version = env!("CARGO_PKG_VERSION"),
-        %addr,
-        metrics_addr = metrics_addr.map(|a| a.to_string()),
-        data_dir = %config.data_dir.display(),
-        events = engine.event_count(),
-        snapshot_event = engine.startup().snapshot_event_id.map_or(0, |id| id.0),
-        replayed = engine.startup().replayed,
-        startup_s = engine.startup().seconds,
-        store_bytes = engine.store_size(),
-        max_message_bytes = config.max_message_bytes,
-        max_points = config.max_points,
-        tls = access.tls.is_some(),
-        mtls = access.client_ca,
-        auth_tokens = access.policy.as_ref().map_or(0, |p| p.tokens.len()),
-        auth_reads = access.policy.as_ref().is_some_and(|p| p.auth_reads),
-        reflection = !config.access.no_reflection,
-        "locus-server serving"
-    );
-    for warning in access.warnings(addr) {
-        tracing::warn!(%addr, "{warning}");
-    }
 
     let (reflection_v1, reflection_v1alpha) = if config.access.no_reflection {
         (None, None)
@@ -178,28 +166,11 @@ pub async fn serve_with_listeners(
             tonic_reflection::pb::v1alpha::FILE_DESCRIPTOR_SET,
         ]))
     });
-    let metrics_stop = tokio_util::sync::CancellationToken::new();
-    let metrics_task = match (metrics_listener, &metrics) {
-        (Some(l), Some(m)) => Some(tokio::spawn(crate::metrics::http::serve(
-            l,
-            m.clone(),
-            engine.clone(),
-            metrics_stop.clone(),
-        ))),
-        _ => None,
-    };
 
-    let limit = config.max_message_bytes;
-    let context = ContextServer::new(ContextService::new(engine.clone()))
-        .max_decoding_message_size(limit)
-        .max_encoding_message_size(limit);
-    let perception = PerceptionServer::new(
-        PerceptionService::new(engine.clone(), config.max_points)
-            .with_metrics(metrics.clone())
-            .with_admission(config.locate_slots(), config.locate_queue),
-    )
-    .max_decoding_message_size(limit)
-    .max_encoding_message_size(limit);
+    // Context and Perception need the engine: until it is open they answer
+    // UNAVAILABLE.
+    let context = UntilOpen::<ContextServer<ContextService>>::default();
+    let perception = UntilOpen::<PerceptionServer<PerceptionService>>::default();
 
     // Metrics outermost, so calls the auth layer refuses are counted (as
     // UNAUTHENTICATED) like any other.
@@ -213,13 +184,13 @@ pub async fn serve_with_listeners(
                 points_out = tracing::field::Empty,
             )
         })
-        .layer(RpcMetricsLayer::new(metrics))
+        .layer(RpcMetricsLayer::new(metrics.clone()))
         .layer(AuthLayer::new(access.policy.clone()))
         .add_service(health::health_service(&health, drain.clone()))
         .add_optional_service(reflection_v1)
         .add_optional_service(reflection_v1alpha)
-        .add_service(context)
-        .add_service(perception);
+        .add_service(context.clone())
+        .add_service(perception.clone());
     // TCP_NODELAY on every accepted connection (the builder's `tcp_nodelay`
     // is ignored for a listener we bound ourselves): without it a response's
     // last frames wait for the client's delayed ACK, ~40 ms on every call.
@@ -229,53 +200,172 @@ pub async fn serve_with_listeners(
         move |conn| conn.map(|c| ForceClosable::new(c, &force))
     });
     let serving = router.serve_with_incoming_shutdown(incoming, drain.clone().cancelled_owned());
+    let mut serving = std::pin::pin!(serving);
+    let mut signals = std::pin::pin!(shutdown);
+    tracing::info!(
+        %addr,
+        data_dir = %config.data_dir.display(),
+        metrics_addr = metrics_addr.map(|a| a.to_string()),
+        "locus-server listening; replaying the store (health NOT_SERVING until done)"
+    );
+
+    let engine_config = EngineConfig {
+        data_dir: config.data_dir.clone(),
+        snapshot_every: config.snapshot_every,
+        learner: LearnerConfig::default(),
+        limits: config.store_limits(),
+    };
+    let engine_drain = drain.clone();
+    let mut opening = tokio::task::spawn_blocking(move || {
+        Engine::open_with_shutdown(&engine_config, engine_drain)
+    });
+    let opened = tokio::select! {
+        opened = &mut opening => opened,
+        result = &mut serving => {
+            // The transport ended during the replay: nothing to drain.
+            result?;
+            let engine = opening
+                .await
+                .map_err(|e| ServeError::Config(format!("store open task failed: {e}")))??;
+            return close_engine(Arc::new(engine)).await;
+        }
+        _ = signals.next() => {
+            tracing::info!(
+                "signal during the replay: draining now, exiting once the replay has ended"
+            );
+            let drained = drain_then_stop(
+                serving.as_mut(),
+                signals.as_mut(),
+                &health,
+                &drain,
+                &force,
+                config.drain_timeout,
+            )
+            .await;
+            let engine = opening
+                .await
+                .map_err(|e| ServeError::Config(format!("store open task failed: {e}")))??;
+            close_engine(Arc::new(engine)).await?;
+            return drained.map_err(ServeError::from);
+        }
+    };
+    let engine =
+        Arc::new(opened.map_err(|e| ServeError::Config(format!("store open task failed: {e}")))??);
+    let metrics_stop = tokio_util::sync::CancellationToken::new();
+    let metrics_task = match (metrics_listener, &metrics) {
+        (Some(l), Some(m)) => Some(tokio::spawn(crate::metrics::http::serve(
+            l,
+            m.clone(),
+            engine.clone(),
+            metrics_stop.clone(),
+        ))),
+        _ => None,
+    };
+
+    let limit = config.max_message_bytes;
+    context.open(
+        ContextServer::new(ContextService::new(engine.clone()))
+            .max_decoding_message_size(limit)
+            .max_encoding_message_size(limit),
+    );
+    perception.open(
+        PerceptionServer::new(
+            PerceptionService::new(engine.clone(), config.max_points)
+                .with_metrics(metrics.clone())
+                .with_admission(config.locate_slots(), config.locate_queue),
+        )
+        .max_decoding_message_size(limit)
+        .max_encoding_message_size(limit),
+    );
     health.serving().await;
+    tracing::info!(
+        version = env!("CARGO_PKG_VERSION"),
+        %addr,
+        metrics_addr = metrics_addr.map(|a| a.to_string()),
+        data_dir = %config.data_dir.display(),
+        events = engine.event_count(),
+        snapshot_event = engine.startup().snapshot_event_id.map_or(0, |id| id.0),
+        replayed = engine.startup().replayed,
+        startup_s = engine.startup().seconds,
+        store_bytes = engine.store_size(),
+        max_message_bytes = config.max_message_bytes,
+        max_points = config.max_points,
+        tls = access.tls.is_some(),
+        mtls = access.client_ca,
+        auth_tokens = access.policy.as_ref().map_or(0, |p| p.tokens.len()),
+        auth_reads = access.policy.as_ref().is_some_and(|p| p.auth_reads),
+        reflection = !config.access.no_reflection,
+        "locus-server serving"
+    );
+    for warning in access.warnings(addr) {
+        tracing::warn!(%addr, "{warning}");
+    }
+
+    if let Some(tx) = serving_sent {
+        let _ = tx.send(());
+    }
     let result = drive(
         serving,
-        std::pin::pin!(shutdown),
+        signals,
         &health,
         &drain,
         &force,
         config.drain_timeout,
     )
     .await;
-    tracing::info!("stopped taking requests; flushing the store");
     metrics_stop.cancel();
     if let Some(task) = metrics_task {
         let _ = task.await;
     }
-    let closing = engine.clone();
-    tokio::task::spawn_blocking(move || closing.close())
+    close_engine(engine).await?;
+    result.map_err(ServeError::from)
+}
+
+/// Flushes and closes the store, off the runtime's threads.
+async fn close_engine(engine: Arc<Engine>) -> Result<(), ServeError> {
+    tracing::info!("stopped taking requests; flushing the store");
+    tokio::task::spawn_blocking(move || engine.close())
         .await
         .map_err(|e| ServeError::Config(format!("close task failed: {e}")))??;
     tracing::info!("store flushed; bye");
-    result.map_err(ServeError::from)
+    Ok(())
 }
 
 /// How long connections cut at the drain deadline get to go: they fail at
 /// their next poll, so this is only a bound.
 const FORCE_CLOSE_GRACE: Duration = Duration::from_secs(1);
 
-/// Serves until the first signal; then drains:
-/// 1. health goes NOT_SERVING (watchers are told);
-/// 2. the `drain` token is cancelled: the listener closes, every connection
-///    gets a GOAWAY, and the long-lived streams end (each Watch sends
-///    NOT_SERVING, then UNAVAILABLE);
-/// 3. calls in flight finish, for at most `timeout`, or until a second
-///    signal; then `force` closes every connection left.
+/// Serves until the first signal; then drains (see [`drain_then_stop`]).
 async fn drive(
-    serving: impl Future<Output = Result<(), tonic::transport::Error>>,
+    mut serving: Pin<&mut impl Future<Output = Result<(), tonic::transport::Error>>>,
     mut signals: Pin<&mut impl Stream<Item = ()>>,
     health: &HealthState,
     drain: &tokio_util::sync::CancellationToken,
     force: &tokio_util::sync::CancellationToken,
     timeout: Duration,
 ) -> Result<(), tonic::transport::Error> {
-    let mut serving = std::pin::pin!(serving);
     tokio::select! {
-        result = &mut serving => return result,
+        result = serving.as_mut() => return result,
         _ = signals.next() => {}
     }
+    drain_then_stop(serving, signals, health, drain, force, timeout).await
+}
+
+/// A signal has come; drains:
+/// 1. health goes NOT_SERVING (watchers are told);
+/// 2. the `drain` token is cancelled: the listener closes, every connection
+///    gets a GOAWAY, and the long-lived streams end (each Watch sends
+///    NOT_SERVING, then UNAVAILABLE);
+/// 3. calls in flight finish, for at most `timeout`, or until a second
+///    signal; then `force` closes every connection left.
+async fn drain_then_stop(
+    mut serving: Pin<&mut impl Future<Output = Result<(), tonic::transport::Error>>>,
+    mut signals: Pin<&mut impl Stream<Item = ()>>,
+    health: &HealthState,
+    drain: &tokio_util::sync::CancellationToken,
+    force: &tokio_util::sync::CancellationToken,
+    timeout: Duration,
+) -> Result<(), tonic::transport::Error> {
     tracing::info!(
         drain_timeout_s = timeout.as_secs_f64(),
         "shutting down: health NOT_SERVING, streams ended, draining calls in flight"
@@ -289,7 +379,7 @@ async fn drive(
         }
     };
     let cut = tokio::select! {
-        result = &mut serving => {
+        result = serving.as_mut() => {
             tracing::info!(drain_s = started.elapsed().as_secs_f64(), "drained");
             return result;
         }
@@ -321,7 +411,8 @@ pub struct RunningServer {
 }
 
 impl RunningServer {
-    /// Binds `config.listen` (use port 0) and serves in a task.
+    /// Binds `config.listen` (use port 0), serves in a task, and returns
+    /// once the store is open and health says SERVING.
     pub async fn start(config: Config) -> Result<Self, ServeError> {
         let listener =
             TcpListener::bind(config.listen)
@@ -337,14 +428,25 @@ impl RunningServer {
         let metrics_listener = bind_metrics(&config).await?;
         let metrics_addr = metrics_listener.as_ref().and_then(|l| l.local_addr().ok());
         let (stop, stopped) = oneshot::channel::<()>();
-        let task = tokio::spawn(serve_with_listeners(
+        let (serving_sent, serving) = oneshot::channel::<()>();
+        let mut task = tokio::spawn(serve_and_tell(
             config,
             listener,
             metrics_listener,
             futures::stream::once(async {
                 let _ = stopped.await;
             }),
+            Some(serving_sent),
         ));
+        // Calls made before the store is open would get UNAVAILABLE: wait
+        // until health says SERVING (or the server fails to start).
+        if serving.await.is_err() {
+            return Err(match (&mut task).await {
+                Ok(Err(e)) => e,
+                Ok(Ok(())) => ServeError::Config("the server stopped before serving".into()),
+                Err(e) => ServeError::Config(format!("server task failed: {e}")),
+            });
+        }
         Ok(Self {
             addr,
             metrics_addr,
