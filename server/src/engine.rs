@@ -520,8 +520,12 @@ impl Engine {
         max_instances: usize,
         stop: &(dyn Fn() -> bool + Sync),
     ) -> Result<LocateOutcome, EngineError> {
-        let model = self.models.get(object_type)?;
         let constraints = self.active_constraints(object_type)?;
+        if mode == LocateMode::ConstraintsOnly && constraints.is_empty() {
+            // Nothing to crop to: a search of 0 points would answer "none".
+            return Err(EngineError::NoConstraints(object_type.as_str().to_owned()));
+        }
+        let model = self.models.get(object_type)?;
         let now = Timestamp::now();
         let symmetry = PoseSymmetry::of(&model.prepared);
         // The stable-pose rule (paper IV: detections are filtered by the

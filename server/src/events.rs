@@ -153,9 +153,11 @@ pub enum EventError {
     ObjectTypeControlChar,
     #[error("is {0} bytes, longer than the limit of {MAX_SOURCE_BYTES}")]
     SourceTooLong(usize),
-    #[error("component {component} is {value}, not a finite number")]
+    #[error("must not contain control characters (CR, LF, NUL, …): found {0:?}")]
+    SourceControlChar(char),
+    #[error("component {component} is {}, not a finite number", Compact(*.value))]
     NotFinite { component: &'static str, value: f64 },
-    #[error("component {component} is {value}, beyond ±{MAX_ABS_COORDINATE} m")]
+    #[error("component {component} is {}, beyond ±{MAX_ABS_COORDINATE} m", Compact(*.value))]
     OutOfRange { component: &'static str, value: f64 },
     #[error("has norm {0}, not within {QUATERNION_NORM_TOLERANCE} of 1")]
     NotUnitQuaternion(f64),
@@ -209,17 +211,65 @@ pub fn try_pose(
     ))
 }
 
-/// Checks the free-text source.
+/// Checks the free-text source: bounded, and one line of printable text
+/// (it is shown in logs and tables, where a CR, LF or NUL would forge or
+/// cut a line).
 pub fn check_source(source: &str) -> Result<(), EventError> {
     if source.len() > MAX_SOURCE_BYTES {
         return Err(EventError::SourceTooLong(source.len()));
     }
+    if let Some(c) = source.chars().find(|c| c.is_control()) {
+        return Err(EventError::SourceControlChar(c));
+    }
     Ok(())
+}
+
+/// A number as error messages print it: plainly when it reads well
+/// (`0.05`, `-3`, `12000`), in exponent form when plain digits would run
+/// long (`1e300`, `2.5e-9`), so a message stays one short line.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Compact(pub f64);
+
+impl std::fmt::Display for Compact {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let v = self.0;
+        let a = v.abs();
+        if v.is_finite() && a != 0.0 && !(1e-4..1e7).contains(&a) {
+            write!(f, "{v:e}")
+        } else {
+            write!(f, "{v}")
+        }
+    }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn numbers_print_compactly() {
+        let shown = |v: f64| Compact(v).to_string();
+        assert_eq!(shown(1e300), "1e300");
+        assert_eq!(shown(-2.5e-9), "-2.5e-9");
+        assert_eq!(shown(0.05), "0.05");
+        assert_eq!(shown(12000.0), "12000");
+        assert_eq!(shown(0.0), "0");
+        assert_eq!(shown(f64::NAN), "NaN");
+        assert_eq!(shown(f64::NEG_INFINITY), "-inf");
+        let err = try_pose([1e300, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]).unwrap_err();
+        assert_eq!(
+            err.to_string(),
+            "component position.x is 1e300, beyond ±10000 m"
+        );
+    }
+
+    #[test]
+    fn a_source_with_a_cr_lf_or_nul_is_refused() {
+        assert!(check_source("cell-3/robot-1").is_ok());
+        for (s, c) in [("a\rb", '\r'), ("a\nb", '\n'), ("a\0b", '\0')] {
+            assert_eq!(check_source(s), Err(EventError::SourceControlChar(c)));
+        }
+    }
 
     #[test]
     fn near_unit_quaternion_is_normalised() {

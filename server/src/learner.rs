@@ -217,13 +217,13 @@ pub enum ConstraintChange {
 /// Why a learner call was refused; each names the offending value.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum LearnerError {
-    #[error("epsilon is {0}, not a finite number in (0, {MAX_EPSILON}] m")]
+    #[error("epsilon is {}, not a finite number in (0, {MAX_EPSILON}] m", crate::events::Compact(*.0))]
     InvalidEpsilon(f64),
     #[error("stable pose {0} is not known for object type {1}")]
     UnknownStablePose(u32, String),
     #[error("geometry: {0}")]
     Geometry(#[from] GeometryError),
-    #[error("config {field} is {value}, outside {rule}")]
+    #[error("config {field} is {}, outside {rule}", crate::events::Compact(*.value))]
     InvalidConfig {
         field: &'static str,
         value: f64,

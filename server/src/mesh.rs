@@ -99,6 +99,22 @@ pub enum MeshError {
     TooLarge { extent_m: f64, limit_m: f64 },
     #[error("the bounding box's largest side is {extent_m} m, less than {limit_m} m (check units)")]
     TooSmall { extent_m: f64, limit_m: f64 },
+    #[error(
+        "the mesh lies {distance_m:.0} m from its own origin, more than {limit_m} m: give the vertices in the part's frame (check units)"
+    )]
+    FarFromOrigin { distance_m: f64, limit_m: f64 },
+    #[error(
+        "binary STL declares {count} triangles ({expected} bytes after the header) but has {trailing} bytes more"
+    )]
+    TrailingBytes {
+        count: usize,
+        expected: usize,
+        trailing: usize,
+    },
+    #[error(
+        "the mesh gives no surface samples to search for (its {triangles} triangles are too small or too thin)"
+    )]
+    NoSurfaceSamples { triangles: usize },
     #[error("all {triangles} triangles are degenerate (repeated corners or zero area)")]
     AllDegenerate { triangles: usize },
     #[error("parry3d rejected the mesh: {message}")]
@@ -205,6 +221,18 @@ fn finish(raw: RawMesh, scale: f64) -> Result<Mesh, MeshError> {
         return Err(MeshError::TooSmall {
             extent_m: extent,
             limit_m: MIN_EXTENT_M,
+        });
+    }
+    // A part's vertices are in its own frame, near its origin: far away,
+    // f32 coordinates lose the part's detail and a pose means nothing.
+    let distance = (0..3)
+        .map(|k| (lo[k].max(0.0) + (-hi[k]).max(0.0)).powi(2))
+        .sum::<f64>()
+        .sqrt();
+    if distance > MAX_EXTENT_M {
+        return Err(MeshError::FarFromOrigin {
+            distance_m: distance,
+            limit_m: MAX_EXTENT_M,
         });
     }
     let n = vertices.len();
@@ -333,6 +361,13 @@ fn parse_stl_binary(bytes: &[u8]) -> Result<RawMesh, MeshError> {
                 count * STL_RECORD,
                 body.len()
             ),
+        });
+    }
+    if body.len() > count * STL_RECORD {
+        return Err(MeshError::TrailingBytes {
+            count,
+            expected: count * STL_RECORD,
+            trailing: body.len() - count * STL_RECORD,
         });
     }
     let mut welder = Welder::default();

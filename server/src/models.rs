@@ -232,6 +232,13 @@ impl ModelRegistry {
         }
         let prepared =
             PreparedModel::prepare(&mesh.vertices, &mesh.triangles, &ModelParams::default())?;
+        if prepared.surface_points() == 0 || prepared.voting_points() == 0 {
+            // It could never be found: refuse it rather than store it.
+            return Err(MeshError::NoSurfaceSamples {
+                triangles: mesh.triangles.len(),
+            }
+            .into());
+        }
         let preparation_ms = started.elapsed().as_secs_f64() * 1e3;
         let (predicted, prediction_ms) = predict(&mesh, &prepared);
         let info = ModelInfo {

@@ -267,17 +267,21 @@ async fn every_kind_of_bad_input_gets_its_status_and_changes_nothing() {
     let dc = "locus.v1.DeclareConstraintRequest.constraint";
     let lr = "locus.v1.LocateRequest";
     let rm = "locus.v1.RegisterModelRequest";
-    // (name, expected code, expected message prefix, the call)
-    let mut cases: Vec<(&str, Code, String, Call)> = Vec::new();
+    // (name, expected code, expected message prefix, text the message must
+    // also hold, the call)
+    let mut cases: Vec<(&str, Code, String, &str, Call)> = Vec::new();
     macro_rules! case {
-        ($name:expr, $code:expr, $prefix:expr, |$c:ident| $body:expr) => {{
+        ($name:expr, $code:expr, $prefix:expr, |$c:ident| $body:expr) => {
+            case!($name, $code, $prefix, holds "", |$c| $body)
+        };
+        ($name:expr, $code:expr, $prefix:expr, holds $holds:expr, |$c:ident| $body:expr) => {{
             let url = url.clone();
             let call: Call = Box::pin(async move {
                 #[allow(unused_mut)]
                 let mut $c = LocusClient::connect(url).await.unwrap();
                 $body.await.map(|_| ()).map_err(IntoStatus::into_status)
             });
-            cases.push(($name, $code, $prefix.to_string(), call));
+            cases.push(($name, $code, $prefix.to_string(), $holds, call));
         }};
     }
     let nan = f64::NAN;
@@ -603,6 +607,128 @@ async fn every_kind_of_bad_input_gets_its_status_and_changes_nothing() {
         })
     );
 
+    // Issue 13.4: inputs that used to be accepted, and wrong messages.
+    let far_cube = {
+        let mut mesh = sim_harness::mesh::box_mesh(Vector3::new(0.015, 0.015, 0.015));
+        for v in &mut mesh.vertices {
+            v.x += 5000.0;
+        }
+        mesh.to_stl_bytes()
+    };
+    case!(
+        "a 30 mm cube 5 km from its origin",
+        ia,
+        format!("{rm}.mesh"),
+        holds "from its own origin",
+        |c| c
+            .perception()
+            .register_model(register(far_cube, pb::MeshFormat::Stl, 1))
+    );
+    let trailing = {
+        let mut stl = cube_stl();
+        stl.extend(std::iter::repeat_n(0u8, 1 << 20));
+        stl
+    };
+    case!(
+        "binary STL with 1 MB of trailing bytes",
+        ia,
+        format!("{rm}.mesh"),
+        holds "1048576 bytes more",
+        |c| c
+            .perception()
+            .register_model(register(trailing, pb::MeshFormat::Stl, 1))
+    );
+    case!(
+        "constraint kind UNSPECIFIED",
+        ia,
+        format!("{dc}.kind"),
+        holds "UNSPECIFIED",
+        |c| c.context().declare_constraint(belt(|b| b.kind = 0))
+    );
+    for (name, source) in [
+        ("source with a CR", "cell\r1"),
+        ("source with a LF", "cell\n1"),
+        ("source with a NUL", "cell\u{0}1"),
+    ] {
+        case!(name, ia, format!("{ev}.source"), holds "control characters", |c| c
+            .context()
+            .record_event(record(|e| e.source = source.into())));
+    }
+    case!(
+        "CONSTRAINTS_ONLY for a type with no constraints",
+        Code::FailedPrecondition,
+        "object type \"gear\" has no constraints",
+        |c| c.locate({
+            let mut r = locate("gear", cloud(100, 100, 1));
+            r.mode = pb::LocateMode::ConstraintsOnly.into();
+            r
+        })
+    );
+    let v = |x, y, z| Some(pb::Vec3 { x, y, z });
+    case!(
+        "a left-handed table (normal = −(axis_u × axis_w))",
+        ia,
+        format!("{dc}.table: normal is not axis_u × axis_w"),
+        holds "left-handed",
+        |c| c.context().declare_constraint(belt(|b| {
+            b.kind = pb::ConstraintKind::Table.into();
+            b.geometry = Some(pb::constraint::Geometry::Table(pb::TableGeometry {
+                point: v(0.0, 0.0, 0.8),
+                normal: v(0.0, 0.0, -1.0),
+                axis_u: v(1.0, 0.0, 0.0),
+                axis_w: v(0.0, 1.0, 0.0),
+                u_min: -0.1,
+                u_max: 0.1,
+                w_min: -0.1,
+                w_max: 0.1,
+            }));
+        }))
+    );
+    case!(
+        "a fixture index range of i32::MIN..=i32::MAX",
+        ia,
+        format!("{dc}.fixture: the index range holds 4294967296 nodes"),
+        |c| c.context().declare_constraint(belt(|b| {
+            b.kind = pb::ConstraintKind::Fixture.into();
+            b.geometry = Some(pb::constraint::Geometry::Fixture(pb::FixtureGeometry {
+                origin: v(0.0, 0.0, 0.8),
+                span1: v(0.05, 0.0, 0.0),
+                span2: v(0.0, 0.05, 0.0),
+                n_min: i32::MIN,
+                n_max: i32::MAX,
+                m_min: 0,
+                m_max: 0,
+                slots: Vec::new(),
+            }));
+        }))
+    );
+    case!(
+        "stable_pose_id 999999",
+        ia,
+        format!("{dc}.stable_pose_id"),
+        holds "999999",
+        |c| c.context().declare_constraint(belt(|b| {
+            b.structured = true;
+            b.stable_pose_id = 999_999;
+        }))
+    );
+    case!(
+        "position.x 1e300, printed compactly",
+        ia,
+        format!("{ev}.pose.position.x"),
+        holds "is 1e300,",
+        |c| c.context().record_event(record(|e| {
+            e.pose.as_mut().unwrap().position.as_mut().unwrap().x = 1e300;
+        }))
+    );
+    case!(
+        "epsilon 1e300, printed compactly",
+        ia,
+        format!("{dc}.epsilon"),
+        holds "is 1e300,",
+        |c| c.context().declare_constraint(belt(|b| b.epsilon = 1e300))
+    );
+
     // A string field that is not UTF-8 cannot be decoded at all: gRPC's
     // status code rules make that INTERNAL, with tonic's message.
     case!(
@@ -622,12 +748,16 @@ async fn every_kind_of_bad_input_gets_its_status_and_changes_nothing() {
     let total = cases.len();
     eprintln!("{total} bad-input cases");
     let mut failures = Vec::new();
-    for (name, code, prefix, call) in cases {
+    for (name, code, prefix, holds, call) in cases {
         let result = call.await;
         match result {
-            Err(s) if s.code() == code && s.message().starts_with(&prefix) => {}
+            Err(s)
+                if s.code() == code
+                    && s.message().starts_with(&prefix)
+                    && s.message().contains(holds)
+                    && s.message().len() < 400 => {}
             Err(s) => failures.push(format!(
-                "{name}: expected {code:?} '{prefix}…', got {:?} '{}'",
+                "{name}: expected {code:?} '{prefix}…{holds}…' (under 400 bytes), got {:?} '{}'",
                 s.code(),
                 s.message()
             )),

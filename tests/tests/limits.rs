@@ -224,6 +224,7 @@ async fn settings_declarations_and_failure_reports_count_as_object_types() {
     ));
     let point = pb::Constraint {
         object_type: "flange".into(),
+        kind: pb::ConstraintKind::Point.into(),
         geometry: Some(pb::constraint::Geometry::Point(pb::PointGeometry {
             center: Some(pb::Vec3 {
                 x: 0.1,

@@ -8,7 +8,7 @@
 use nalgebra::{Point3, Unit, Vector3};
 use serde::{Deserialize, Serialize};
 
-use crate::events::{MAX_ABS_COORDINATE, ObjectType, Timestamp};
+use crate::events::{Compact, MAX_ABS_COORDINATE, ObjectType, Timestamp};
 use crate::stable_pose::StablePoseId;
 
 pub mod fit;
@@ -108,6 +108,15 @@ pub struct FixtureConstraint {
     pub slots: Vec<FixtureSlot>,
 }
 
+/// A fixture's index range: any i32 is a valid index; the range must not be
+/// empty (its size is bounded by [`MAX_FIXTURE_SLOTS`] after).
+fn check_index_range(field: &'static str, min: i32, max: i32) -> Result<(), GeometryError> {
+    if min > max {
+        return Err(GeometryError::EmptyIndexRange { field, min, max });
+    }
+    Ok(())
+}
+
 impl FixtureConstraint {
     /// The world position of node (n, m).
     #[must_use]
@@ -181,18 +190,29 @@ pub const MIN_SPAN: f64 = 1e-3;
 /// Why a geometry is invalid; each names the offending field and value.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum GeometryError {
-    #[error("{field} is {value}, not a finite number within ±{MAX_ABS_COORDINATE} m")]
+    #[error("{field} is {}, not a finite number within ±{MAX_ABS_COORDINATE} m", Compact(*.value))]
     BadNumber { field: &'static str, value: f64 },
-    #[error("{field} has norm {norm}, not a unit vector")]
+    #[error("{field} has norm {}, not a unit vector", Compact(*.norm))]
     NotUnit { field: &'static str, norm: f64 },
-    #[error("{field}: {min} > {max}, the range is empty")]
+    #[error("{field}: {} > {}, the range is empty", Compact(*.min), Compact(*.max))]
     EmptyRange {
         field: &'static str,
         min: f64,
         max: f64,
     },
-    #[error("axis_u, axis_w and normal are not orthonormal (|axis_u·axis_w| = {0})")]
-    NotOrthonormal(f64),
+    #[error("{field}: {min} > {max}, the index range is empty")]
+    EmptyIndexRange {
+        field: &'static str,
+        min: i32,
+        max: i32,
+    },
+    #[error("axis_u and axis_w are not orthogonal (|axis_u·axis_w| = {})", Compact(*.0))]
+    NotOrthogonal(f64),
+    #[error(
+        "normal is not axis_u × axis_w (|axis_u × axis_w − normal| = {}): the frame is left-handed or the normal is tilted",
+        Compact(*.0)
+    )]
+    NotRightHanded(f64),
     #[error("{field} is {length} m long, shorter than {MIN_SPAN} m")]
     ShortSpan { field: &'static str, length: f64 },
     #[error("span1 and span2 are parallel (|sin angle| = {0})")]
@@ -260,9 +280,10 @@ impl FixtureConstraint {
     /// The number of nodes in the index range.
     #[must_use]
     pub fn node_count(&self) -> u64 {
-        let rows = (i64::from(self.n_max) - i64::from(self.n_min) + 1).max(0);
-        let columns = (i64::from(self.m_max) - i64::from(self.m_min) + 1).max(0);
-        u64::try_from(rows * columns).unwrap_or(u64::MAX)
+        let count =
+            |min: i32, max: i32| u64::try_from(i64::from(max) - i64::from(min) + 1).unwrap_or(0);
+        // Each factor is at most 2³², so the product saturates, never wraps.
+        count(self.n_min, self.n_max).saturating_mul(count(self.m_min, self.m_max))
     }
 }
 
@@ -286,13 +307,13 @@ impl Geometry {
                 check_unit(["normal.x", "normal.y", "normal.z"], &t.normal)?;
                 check_unit(["axis_u.x", "axis_u.y", "axis_u.z"], &t.axis_u)?;
                 check_unit(["axis_w.x", "axis_w.y", "axis_w.z"], &t.axis_w)?;
-                let off = t
-                    .axis_u
-                    .dot(&t.axis_w)
-                    .abs()
-                    .max((t.axis_u.cross(&t.axis_w) - t.normal.into_inner()).norm());
-                if off > 1e-3 {
-                    return Err(GeometryError::NotOrthonormal(off));
+                let dot = t.axis_u.dot(&t.axis_w).abs();
+                if dot > 1e-3 {
+                    return Err(GeometryError::NotOrthogonal(dot));
+                }
+                let handed = (t.axis_u.cross(&t.axis_w) - t.normal.into_inner()).norm();
+                if handed > 1e-3 {
+                    return Err(GeometryError::NotRightHanded(handed));
                 }
                 check_range("u_min..u_max", t.u_min, t.u_max)?;
                 check_range("w_min..w_max", t.w_min, t.w_max)?;
@@ -311,8 +332,8 @@ impl Geometry {
                 if sin < 1e-2 {
                     return Err(GeometryError::ParallelSpans(sin));
                 }
-                check_range("n_min..n_max", f64::from(f.n_min), f64::from(f.n_max))?;
-                check_range("m_min..m_max", f64::from(f.m_min), f64::from(f.m_max))?;
+                check_index_range("n_min..n_max", f.n_min, f.n_max)?;
+                check_index_range("m_min..m_max", f.m_min, f.m_max)?;
                 let count = f.node_count();
                 if count > MAX_FIXTURE_SLOTS {
                     return Err(GeometryError::TooManySlots(count));
@@ -478,6 +499,37 @@ mod tests {
             parallel.validate(),
             Err(GeometryError::ParallelSpans(_))
         ));
+    }
+
+    #[test]
+    fn a_left_handed_table_and_a_full_i32_index_range_get_the_right_message() {
+        let left_handed = Geometry::Table(TableConstraint {
+            point: Point3::origin(),
+            normal: -Vector3::z_axis(),
+            axis_u: Vector3::x_axis(),
+            axis_w: Vector3::y_axis(),
+            u_min: -0.1,
+            u_max: 0.1,
+            w_min: -0.1,
+            w_max: 0.1,
+        });
+        let err = left_handed.validate().unwrap_err();
+        assert_eq!(err, GeometryError::NotRightHanded(2.0));
+        assert!(
+            err.to_string().starts_with("normal is not axis_u × axis_w"),
+            "{err}"
+        );
+        let huge = Geometry::Fixture(FixtureConstraint {
+            origin: Point3::origin(),
+            span1: Vector3::new(0.1, 0.0, 0.0),
+            span2: Vector3::new(0.0, 0.1, 0.0),
+            n_min: i32::MIN,
+            n_max: i32::MAX,
+            m_min: i32::MIN,
+            m_max: i32::MAX,
+            slots: Vec::new(),
+        });
+        assert_eq!(huge.validate(), Err(GeometryError::TooManySlots(u64::MAX)));
     }
 
     #[test]

@@ -8,7 +8,7 @@ use tokio_stream::StreamExt;
 use tonic::{Request, Response, Status, Streaming};
 
 use crate::engine::Engine;
-use crate::events::{EventId, Timestamp};
+use crate::events::{Compact, EventId, Timestamp};
 use crate::learner::ConstraintChange;
 use crate::store::EventQuery;
 
@@ -388,7 +388,7 @@ impl Context for ContextService {
         } else if !(epsilon.is_finite() && epsilon > 0.0 && epsilon <= 10.0) {
             return Err(FieldViolation::new(
                 "locus.v1.ConfigureObjectRequest.epsilon",
-                format!("{epsilon} is not in (0, 10] m"),
+                format!("{} is not in (0, 10] m", Compact(epsilon)),
             )
             .into());
         } else {

@@ -219,7 +219,7 @@ pub fn blacklist_spec(
         r => {
             return Err(FieldViolation::new(
                 format!("{parent}.blacklist_radius"),
-                format!("{r} is not in (0, 1] m"),
+                format!("{} is not in (0, 1] m", events::Compact(r)),
             ));
         }
     };
@@ -229,7 +229,10 @@ pub fn blacklist_spec(
         a => {
             return Err(FieldViolation::new(
                 format!("{parent}.blacklist_angle"),
-                format!("{a} is not in (0, π] rad (0 means {DEFAULT_ANGLE:.4})"),
+                format!(
+                    "{} is not in (0, π] rad (0 means {DEFAULT_ANGLE:.4})",
+                    events::Compact(a)
+                ),
             ));
         }
     };
@@ -473,7 +476,7 @@ fn unit(v: &Option<pb::Vec3>, field: &str) -> Checked<Unit<Vector3<f64>>> {
     if (norm - 1.0).abs() > 1e-3 {
         return Err(FieldViolation::new(
             field,
-            format!("has norm {norm}, not within 0.001 of 1"),
+            format!("has norm {}, not within 0.001 of 1", events::Compact(norm)),
         ));
     }
     Ok(Unit::new_normalize(v))
@@ -530,8 +533,16 @@ pub fn declaration(c: &pb::Constraint, parent: &str) -> Checked<Declaration> {
             slots: Vec::new(),
         }),
     };
-    let declared_kind = kind_filter(c.kind, &f("kind"))?;
-    if declared_kind.is_some_and(|k| k != geometry.kind()) {
+    let Some(declared_kind) = kind_filter(c.kind, &f("kind"))? else {
+        return Err(FieldViolation::new(
+            f("kind"),
+            format!(
+                "is CONSTRAINT_KIND_UNSPECIFIED; say which kind the geometry is ({})",
+                geometry.kind().as_str()
+            ),
+        ));
+    };
+    if declared_kind != geometry.kind() {
         return Err(FieldViolation::new(
             f("kind"),
             format!(
@@ -553,7 +564,8 @@ pub fn declaration(c: &pb::Constraint, parent: &str) -> Checked<Declaration> {
             return Err(FieldViolation::new(
                 f("epsilon"),
                 format!(
-                    "is {e}, not 0 (the type's ε) or a finite number in (0, {}] m",
+                    "is {}, not 0 (the type's ε) or a finite number in (0, {}] m",
+                    events::Compact(e),
                     crate::learner::MAX_EPSILON
                 ),
             ));

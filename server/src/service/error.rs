@@ -3,6 +3,7 @@
 use tonic::Status;
 
 use crate::engine::EngineError;
+use crate::learner::LearnerError;
 use crate::mesh::MeshError;
 use crate::models::ModelRegistryError;
 use crate::store::StoreError;
@@ -10,6 +11,11 @@ use crate::store::StoreError;
 impl From<EngineError> for Status {
     fn from(e: EngineError) -> Self {
         match e {
+            EngineError::Learner(l @ LearnerError::UnknownStablePose(..)) => {
+                Status::invalid_argument(format!(
+                    "locus.v1.DeclareConstraintRequest.constraint.stable_pose_id: {l}"
+                ))
+            }
             EngineError::Learner(l) => Status::invalid_argument(l.to_string()),
             EngineError::UnknownObjectType(_) => Status::not_found(e.to_string()),
             EngineError::Poisoned => Status::internal(e.to_string()),
