@@ -157,8 +157,67 @@ pub struct LocusClient {
     health: HealthClient<Transport>,
 }
 
-/// The channel under the generated stubs: adds the bearer token, if any.
-pub type Transport = InterceptedService<Channel, BearerToken>;
+/// The channel under the generated stubs: adds the bearer token, if any,
+/// and reports a passed deadline as `DEADLINE_EXCEEDED`.
+pub type Transport = InterceptedService<DeadlineExceeded<Channel>, BearerToken>;
+
+/// tonic's channel enforces a call's `grpc-timeout` itself, and when its
+/// timer fires first (it starts before the request is sent, so it usually
+/// does) the call fails with `CANCELLED` "Timeout expired". This turns that
+/// into `DEADLINE_EXCEEDED`, the code gRPC gives a passed deadline and the
+/// one the server answers.
+#[derive(Clone, Debug)]
+pub struct DeadlineExceeded<S>(pub S);
+
+impl<S, ReqBody, ResBody> tonic::codegen::Service<tonic::codegen::http::Request<ReqBody>>
+    for DeadlineExceeded<S>
+where
+    S: tonic::codegen::Service<
+            tonic::codegen::http::Request<ReqBody>,
+            Response = tonic::codegen::http::Response<ResBody>,
+        >,
+    S::Error: std::error::Error + 'static,
+    S::Future: Send + 'static,
+    ResBody: Default,
+{
+    type Response = tonic::codegen::http::Response<ResBody>;
+    type Error = S::Error;
+    type Future = std::pin::Pin<
+        Box<dyn std::future::Future<Output = Result<Self::Response, S::Error>> + Send>,
+    >;
+
+    fn poll_ready(
+        &mut self,
+        cx: &mut std::task::Context<'_>,
+    ) -> std::task::Poll<Result<(), Self::Error>> {
+        self.0.poll_ready(cx)
+    }
+
+    fn call(&mut self, request: tonic::codegen::http::Request<ReqBody>) -> Self::Future {
+        let future = self.0.call(request);
+        Box::pin(async move {
+            match future.await {
+                Err(e) if timed_out(&e) => Ok(tonic::Status::deadline_exceeded(
+                    "the call's deadline passed before the server answered (client side)",
+                )
+                .into_http()),
+                other => other,
+            }
+        })
+    }
+}
+
+/// Whether `e` is tonic's client-side timeout, anywhere in its chain.
+fn timed_out(e: &(dyn std::error::Error + 'static)) -> bool {
+    let mut source = Some(e);
+    while let Some(e) = source {
+        if e.is::<tonic::TimeoutExpired>() {
+            return true;
+        }
+        source = e.source();
+    }
+    false
+}
 
 /// Adds `authorization: Bearer <token>` to every call; does nothing without
 /// a token.
@@ -321,7 +380,7 @@ impl LocusClient {
     /// Uses an existing channel, sending `token` on every call.
     #[must_use]
     pub fn from_intercepted(channel: Channel, token: BearerToken) -> Self {
-        let transport = InterceptedService::new(channel, token);
+        let transport = InterceptedService::new(DeadlineExceeded(channel), token);
         Self {
             context: ContextClient::new(transport.clone())
                 .max_decoding_message_size(MAX_MESSAGE_BYTES)

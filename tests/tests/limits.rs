@@ -93,28 +93,62 @@ async fn locates_beyond_the_slots_and_queue_are_refused_at_once() {
     server.stop().await.unwrap();
 }
 
-/// A locate whose deadline passes is answered with DEADLINE_EXCEEDED (or
-/// CANCELLED) and its slot comes back, so the next call is served.
+/// The value of one sample line of `/metrics`, 0 when the series is absent.
+async fn metric(addr: std::net::SocketAddr, series: &str) -> f64 {
+    let (status, body) = locus_tests::http_get(addr, "/metrics")
+        .await
+        .expect("the metrics answer");
+    assert_eq!(status, 200, "{body}");
+    body.lines()
+        .find_map(|l| l.strip_prefix(series)?.strip_prefix(' ')?.parse().ok())
+        .unwrap_or(0.0)
+}
+
+/// A full-scene locate of a 720 × 540 cloud with a 1 ms deadline: the
+/// client gets DEADLINE_EXCEEDED, never CANCELLED "Timeout expired" (tonic's
+/// timeouts, in the channel and in the server, both said so), the metrics
+/// count it as DEADLINE_EXCEEDED, and the slot comes back, so the next call
+/// is served.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_locate_past_its_deadline_is_cut_short() {
+async fn a_locate_past_its_deadline_is_deadline_exceeded_for_the_client_and_the_metrics() {
     let dir = tempfile::tempdir().unwrap();
     let server = RunningServer::start(Config {
         max_concurrent_locates: 1,
         locate_queue: 4,
+        metrics_listen: Some(std::net::SocketAddr::from(([127, 0, 0, 1], 0))),
         ..Config::for_data_dir(dir.path())
     })
     .await
     .unwrap();
+    let metrics = server.metrics_addr.expect("metrics are served");
     let mut client = connect(&server.url()).await;
     register(&mut client, "rotorcap").await.unwrap();
     let frame = frame();
-    let mut request = tonic::Request::new(locate_request(&frame));
-    request.set_timeout(Duration::from_millis(5));
-    let e = client.perception().locate(request).await.unwrap_err();
-    assert!(
-        matches!(e.code(), Code::DeadlineExceeded | Code::Cancelled),
-        "{e:?}"
-    );
+    let series = |code: &str| {
+        format!(r#"locus_rpc_requests_total{{method="/locus.v1.Perception/Locate",code="{code}"}}"#)
+    };
+    for round in 1..=3 {
+        let mut request = tonic::Request::new(locate_request(&frame));
+        request.set_timeout(Duration::from_millis(1));
+        let e = client.perception().locate(request).await.unwrap_err();
+        assert_eq!(e.code(), Code::DeadlineExceeded, "{e:?}");
+        assert!(e.message().contains("deadline"), "{e:?}");
+        // The server counts the call when it lets go of it, which can be
+        // just after the client's own timer has answered.
+        let deadline = std::time::Instant::now() + Duration::from_secs(10);
+        while metric(metrics, &series("DEADLINE_EXCEEDED")).await < f64::from(round) {
+            assert!(
+                std::time::Instant::now() < deadline,
+                "round {round}: not counted within 10 s"
+            );
+            tokio::time::sleep(Duration::from_millis(5)).await;
+        }
+        assert_eq!(
+            metric(metrics, &series("DEADLINE_EXCEEDED")).await,
+            f64::from(round)
+        );
+        assert_eq!(metric(metrics, &series("CANCELLED")).await, 0.0);
+    }
     // Queued behind the stopped search, this one is served.
     let response = client.locate(locate_request(&frame)).await.unwrap();
     assert!(!response.detections.is_empty());

@@ -7,7 +7,11 @@
 //!   The layer reads the headers first; when they carry no status it wraps
 //!   the body and reads the trailers as they pass. A body that ends without
 //!   a status counts as `UNKNOWN`; one dropped before its trailers (the
-//!   client went away mid-stream) as `CANCELLED`.
+//!   client went away mid-stream) as `CANCELLED`, or as `DEADLINE_EXCEEDED`
+//!   when its `grpc-timeout` has passed or is within [`DEADLINE_SLACK`] of
+//!   passing: a client's deadline timer starts before the server sees the
+//!   call, so its cancel (tonic's client resets the stream) arrives up to a
+//!   network delay before the server's own timer would fire.
 //! - **Latency** is measured from the request to the response headers: the
 //!   server's work for a unary RPC, the time to open a stream for a
 //!   streaming one (a WatchConstraints stream lives as long as its client,
@@ -24,6 +28,11 @@ use http_body::Frame;
 use tower::{Layer, Service};
 
 use super::{Metrics, code_name};
+use crate::service::deadline::parse_grpc_timeout;
+
+/// How close to its deadline a dropped call counts as `DEADLINE_EXCEEDED`
+/// (at most this, and at most the timeout itself).
+pub const DEADLINE_SLACK: std::time::Duration = std::time::Duration::from_millis(10);
 
 /// Wraps the tonic router; pass-through when metrics are off.
 #[derive(Clone, Debug, Default)]
@@ -68,11 +77,20 @@ where
     }
 
     fn call(&mut self, request: http::Request<ReqBody>) -> Self::Future {
-        let pending = self.metrics.as_ref().map(|metrics| Pending {
-            method: metrics.method_label(request.uri().path()),
-            metrics: metrics.clone(),
-            started: Instant::now(),
-            counted: false,
+        let pending = self.metrics.as_ref().map(|metrics| {
+            let started = Instant::now();
+            Pending {
+                method: metrics.method_label(request.uri().path()),
+                metrics: metrics.clone(),
+                started,
+                deadline_counts_from: request
+                    .headers()
+                    .get("grpc-timeout")
+                    .and_then(|v| v.to_str().ok())
+                    .and_then(parse_grpc_timeout)
+                    .map(|t| started + t - t.min(DEADLINE_SLACK)),
+                counted: false,
+            }
         });
         MeteredFuture {
             inner: self.inner.call(request),
@@ -86,6 +104,9 @@ struct Pending {
     metrics: Arc<Metrics>,
     method: String,
     started: Instant,
+    /// From when a drop counts as `DEADLINE_EXCEEDED` (the call had a
+    /// `grpc-timeout`).
+    deadline_counts_from: Option<Instant>,
     counted: bool,
 }
 
@@ -99,7 +120,15 @@ impl Pending {
 impl Drop for Pending {
     fn drop(&mut self) {
         if !self.counted {
-            self.metrics.rpc_finished(&self.method, "CANCELLED");
+            let deadline = self
+                .deadline_counts_from
+                .is_some_and(|from| Instant::now() >= from);
+            let code = if deadline {
+                "DEADLINE_EXCEEDED"
+            } else {
+                "CANCELLED"
+            };
+            self.metrics.rpc_finished(&self.method, code);
         }
     }
 }

@@ -5,6 +5,7 @@
 pub mod admission;
 pub mod context;
 pub mod convert;
+pub mod deadline;
 pub mod drain;
 mod error;
 pub mod health;
@@ -173,7 +174,8 @@ async fn serve_and_tell(
     let perception = UntilOpen::<PerceptionServer<PerceptionService>>::default();
 
     // Metrics outermost, so calls the auth layer refuses are counted (as
-    // UNAUTHENTICATED) like any other.
+    // UNAUTHENTICATED) like any other, and calls past their deadline as
+    // DEADLINE_EXCEEDED (the deadline layer answers them inside metrics).
     let router = server
         .trace_fn(|request| {
             tracing::info_span!(
@@ -185,6 +187,7 @@ async fn serve_and_tell(
             )
         })
         .layer(RpcMetricsLayer::new(metrics.clone()))
+        .layer(deadline::DeadlineLayer)
         .layer(AuthLayer::new(access.policy.clone()))
         .add_service(health::health_service(&health, drain.clone()))
         .add_optional_service(reflection_v1)

@@ -331,7 +331,8 @@ impl Perception for PerceptionService {
         let metrics = self.metrics.clone();
         let permit = self.admission.enter("Locate").await?;
         // Dropped with this future when the client goes away or its deadline
-        // passes (tonic honours grpc-timeout): the search then stops.
+        // passes (`deadline::DeadlineLayer` answers DEADLINE_EXCEEDED): the
+        // search then stops.
         let (guard, cancel) = CancelOnDrop::new();
         let response =
             tokio::task::spawn_blocking(move || -> Result<pb::LocateResponse, Status> {
