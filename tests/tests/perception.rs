@@ -496,3 +496,153 @@ async fn bad_clouds_models_and_types_get_typed_errors() {
     assert!(client.locate(good()).await.unwrap().detections.is_empty());
     server.stop().await.unwrap();
 }
+
+/// The ideal-sensor frame of `scene` from the paper cell's camera.
+fn ideal_frame(scene: &sim_harness::scene::Scene) -> DepthFrame {
+    render(
+        scene,
+        &CellLayout::paper().camera(),
+        &RenderOptions {
+            seed: 3,
+            ..RenderOptions::ideal()
+        },
+    )
+}
+
+/// Issue 13.6, the fallback path: the type has a constraint, but its crop
+/// holds no part (a declared point on the empty fixture), so Auto searches
+/// the whole scene and finds the parts there: path FALLBACK. The same call
+/// constraints-only finds nothing.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_crop_that_holds_no_part_falls_back_to_the_full_scene() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = start_server(dir.path()).await;
+    let mut client = connect(&server.url()).await;
+    let model = register(&mut client).await;
+    let (scene, truth) = paper_cell_scene(3);
+    let frame = ideal_frame(&scene);
+    let empty_slot = CellLayout::paper().fixture.slot_centre(0, 0);
+    let declared = client
+        .declare_constraint(pb::Constraint {
+            object_type: "rotorcap".into(),
+            kind: pb::ConstraintKind::Point.into(),
+            epsilon: 0.05,
+            geometry: Some(pb::constraint::Geometry::Point(pb::PointGeometry {
+                center: Some(pb::Vec3 {
+                    x: empty_slot.x,
+                    y: empty_slot.y,
+                    z: empty_slot.z,
+                }),
+            })),
+            ..Default::default()
+        })
+        .await
+        .unwrap();
+
+    let only = client
+        .locate(locate_request(&frame, pb::LocateMode::ConstraintsOnly))
+        .await
+        .unwrap();
+    assert_eq!(only.path(), pb::LocatePath::Constraint);
+    assert!(only.detections.is_empty(), "{:?}", only.detections);
+
+    let auto = client
+        .locate(locate_request(&frame, pb::LocateMode::Auto))
+        .await
+        .unwrap();
+    assert_eq!(auto.path(), pb::LocatePath::Fallback);
+    assert!(!auto.detections.is_empty());
+    assert_matches_truth(&auto, &frame, &truth.parts, model.diameter);
+    // Found on the full scene, not in the declared point's crop.
+    assert!(
+        auto.detections
+            .iter()
+            .all(|d| d.constraint_id != declared.id),
+        "{:?}",
+        auto.detections
+    );
+    assert!(auto.points_searched >= auto.points_in - only.points_in + only.points_searched);
+    server.stop().await.unwrap();
+}
+
+/// Issue 13.6, the stable-pose filter (engine.rs, `Engine::locate`): in the
+/// crop of a structured constraint a detection must be in that constraint's
+/// stable pose, in an unstructured crop in one of the type's known stable
+/// poses. The belt is learned from upright picks (one stable pose); one part
+/// is then turned upside down in place, and an unstructured point is
+/// declared around it. The belt's crop searches only its stable pose, so it
+/// does not find the part; the point's crop searches every orientation,
+/// finds it upside down, and the filter drops it (`dropped_stable_pose`).
+/// The upright parts are still served; the full scene, where unknown
+/// orientations are kept, finds the upside-down one.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_part_outside_the_belts_stable_pose_is_dropped_in_its_crop() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = start_server(dir.path()).await;
+    let mut client = connect(&server.url()).await;
+    register(&mut client).await;
+    let (mut scene, truth) = paper_cell_scene(3);
+    for (_, pose) in &truth.parts {
+        client
+            .record_event(&Event::new("rotorcap", *pose, pb::Action::Pick))
+            .await
+            .unwrap();
+    }
+    let belts = client
+        .list_constraints(Some("rotorcap"), pb::ConstraintKind::Belt, false)
+        .await
+        .unwrap();
+    assert_eq!(belts.len(), 1);
+    assert!(belts[0].structured, "one stable pose: {:?}", belts[0]);
+
+    let (id, upright) = truth.parts[0];
+    let at = upright.translation.vector;
+    let flipped = sim_harness::cell::upside_down(Point3::from(at), 0.4);
+    assert!(scene.set_pose(id, flipped));
+    let frame = ideal_frame(&scene);
+    let centre = at + Vector3::new(0.0, 0.0, 0.5 * sim_harness::rotorcap::HEIGHT);
+    client
+        .declare_constraint(pb::Constraint {
+            object_type: "rotorcap".into(),
+            kind: pb::ConstraintKind::Point.into(),
+            epsilon: 0.07,
+            structured: false,
+            geometry: Some(pb::constraint::Geometry::Point(pb::PointGeometry {
+                center: Some(pb::Vec3 {
+                    x: centre.x,
+                    y: centre.y,
+                    z: centre.z,
+                }),
+            })),
+            ..Default::default()
+        })
+        .await
+        .unwrap();
+    let near_flipped = |response: &pb::LocateResponse| {
+        response.detections.iter().any(|d| {
+            let p = isometry_from_pose(d.pose.as_ref().unwrap()).unwrap();
+            (p.translation.vector.xy() - at.xy()).norm() < 0.02
+        })
+    };
+
+    let only = client
+        .locate(locate_request(&frame, pb::LocateMode::ConstraintsOnly))
+        .await
+        .unwrap();
+    assert!(
+        only.dropped_stable_pose >= 1,
+        "dropped by stable pose {}, detections {}",
+        only.dropped_stable_pose,
+        only.detections.len()
+    );
+    assert!(!near_flipped(&only), "the upside-down part is not served");
+    assert!(!only.detections.is_empty(), "the upright parts still are");
+    assert!(only.detections.iter().all(|d| d.has_stable_pose));
+
+    let full = client
+        .locate(locate_request(&frame, pb::LocateMode::FullScene))
+        .await
+        .unwrap();
+    assert!(near_flipped(&full), "the full scene keeps it");
+    server.stop().await.unwrap();
+}
