@@ -217,6 +217,13 @@ fn declaration_proto(
     stable_pose: Option<u8>,
 ) -> pb::Constraint {
     use pb::constraint::Geometry as G;
+    // The door refuses an UNSPECIFIED kind: say the geometry's.
+    let kind = match g {
+        Decl::Point(_) => pb::ConstraintKind::Point,
+        Decl::Belt { .. } => pb::ConstraintKind::Belt,
+        Decl::Table { .. } => pb::ConstraintKind::Table,
+        Decl::Fixture { .. } => pb::ConstraintKind::Fixture,
+    };
     let p = |v: [i16; 3]| vec3(v.map(|c| mm(c) * 10.0));
     let geometry = match g {
         Decl::Point(c) => G::Point(pb::PointGeometry {
@@ -277,6 +284,7 @@ fn declaration_proto(
     };
     pb::Constraint {
         object_type: TYPES[usize::from(object_type) % TYPES.len()].to_owned(),
+        kind: kind.into(),
         geometry: Some(geometry),
         epsilon,
         structured: stable_pose.is_some(),
