@@ -184,6 +184,16 @@ fn load_learner(
 impl Engine {
     /// Opens the store, restores the learner and starts the writer.
     pub fn open(config: &EngineConfig) -> Result<Self, EngineError> {
+        Self::open_with_shutdown(config, tokio_util::sync::CancellationToken::new())
+    }
+
+    /// [`Engine::open`], with `shutdown` as the [`Engine::shutdown_token`]:
+    /// the server makes it before the store is open, so streams served
+    /// during the replay end on the same token.
+    pub fn open_with_shutdown(
+        config: &EngineConfig,
+        shutdown: tokio_util::sync::CancellationToken,
+    ) -> Result<Self, EngineError> {
         let started = std::time::Instant::now();
         let store: Arc<dyn Store> = Arc::new(SledStore::open_with_cache(
             &config.data_dir,
@@ -247,7 +257,7 @@ impl Engine {
             startup,
             limits: config.limits,
             segmenters: SegmenterCache::default(),
-            shutdown: tokio_util::sync::CancellationToken::new(),
+            shutdown,
         })
     }
 
@@ -515,8 +525,12 @@ impl Engine {
         max_instances: usize,
         stop: &(dyn Fn() -> bool + Sync),
     ) -> Result<LocateOutcome, EngineError> {
-        let model = self.models.get(object_type)?;
         let constraints = self.active_constraints(object_type)?;
+        if mode == LocateMode::ConstraintsOnly && constraints.is_empty() {
+            // Nothing to crop to: a search of 0 points would answer "none".
+            return Err(EngineError::NoConstraints(object_type.as_str().to_owned()));
+        }
+        let model = self.models.get(object_type)?;
         let now = Timestamp::now();
         let symmetry = PoseSymmetry::of(&model.prepared);
         // The stable-pose rule (paper IV: detections are filtered by the
