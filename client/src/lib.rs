@@ -436,7 +436,16 @@ impl LocusClient {
             object_type: object_type.unwrap_or_default().to_owned(),
             kind: kind.into(),
             include_retired,
+            role: pb::ConstraintRole::Unspecified.into(),
         };
+        self.list_constraints_with(request).await
+    }
+
+    /// ListConstraints with every filter of the request (role among them).
+    pub async fn list_constraints_with(
+        &mut self,
+        request: pb::ListConstraintsRequest,
+    ) -> Result<Vec<pb::Constraint>> {
         Ok(self
             .context
             .list_constraints(request)
@@ -572,6 +581,14 @@ impl LocusClient {
 
     pub async fn segment(&mut self, request: pb::SegmentRequest) -> Result<pb::SegmentResponse> {
         Ok(self.perception.segment(request).await?.into_inner())
+    }
+
+    /// Where to place the next part of a type (SuggestPlace).
+    pub async fn suggest_place(
+        &mut self,
+        request: pb::SuggestPlaceRequest,
+    ) -> Result<pb::SuggestPlaceResponse> {
+        Ok(self.perception.suggest_place(request).await?.into_inner())
     }
 
     pub async fn locate(&mut self, request: pb::LocateRequest) -> Result<pb::LocateResponse> {

@@ -119,6 +119,10 @@ enum ConstraintsCommand {
         object_type: Option<String>,
         #[arg(long, value_enum)]
         kind: Option<KindArg>,
+        /// Only this role: source (learned from picks), target (from
+        /// places) or observed.
+        #[arg(long, value_enum)]
+        role: Option<RoleArg>,
         /// Also show retired constraints.
         #[arg(long)]
         retired: bool,
@@ -155,6 +159,22 @@ enum KindArg {
     Belt,
     Table,
     Fixture,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum RoleArg {
+    Source,
+    Target,
+    Observed,
+}
+
+fn role_name(role: i32) -> &'static str {
+    match pb::ConstraintRole::try_from(role) {
+        Ok(pb::ConstraintRole::Source) => "source",
+        Ok(pb::ConstraintRole::Target) => "target",
+        Ok(pb::ConstraintRole::Observed) => "observed",
+        _ => "-",
+    }
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -402,6 +422,7 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Constraints(ConstraintsCommand::List {
             object_type,
             kind,
+            role,
             retired,
         }) => {
             let kind = match kind {
@@ -411,15 +432,26 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 Some(KindArg::Table) => pb::ConstraintKind::Table,
                 Some(KindArg::Fixture) => pb::ConstraintKind::Fixture,
             };
+            let role = match role {
+                None => pb::ConstraintRole::Unspecified,
+                Some(RoleArg::Source) => pb::ConstraintRole::Source,
+                Some(RoleArg::Target) => pb::ConstraintRole::Target,
+                Some(RoleArg::Observed) => pb::ConstraintRole::Observed,
+            };
             let constraints = client
-                .list_constraints(object_type.as_deref(), kind, retired)
+                .list_constraints_with(pb::ListConstraintsRequest {
+                    object_type: object_type.unwrap_or_default(),
+                    kind: kind.into(),
+                    include_retired: retired,
+                    role: role.into(),
+                })
                 .await?;
             if cli.json {
                 let rows: Vec<_> = constraints
                     .iter()
                     .map(|c| {
                         serde_json::json!({
-                            "id": c.id, "object_type": c.object_type, "kind": kind_name(c.kind),
+                            "id": c.id, "object_type": c.object_type, "kind": kind_name(c.kind), "role": role_name(c.role),
                             "structured": c.structured, "stable_pose_id": c.structured.then_some(c.stable_pose_id),
                             "epsilon": c.epsilon, "support": c.support, "rms_residual": c.rms_residual,
                             "origin": if c.origin == pb::ConstraintOrigin::Declared as i32 { "declared" } else { "learned" },
@@ -435,6 +467,7 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                         vec![
                             c.id.clone(),
                             kind_name(c.kind).into(),
+                            role_name(c.role).into(),
                             if c.structured {
                                 format!("pose {}", c.stable_pose_id)
                             } else {
@@ -457,6 +490,7 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                     &[
                         "ID",
                         "KIND",
+                        "ROLE",
                         "STABLE POSE",
                         "EPS (m)",
                         "SUPPORT",

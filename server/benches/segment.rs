@@ -35,6 +35,7 @@ fn constraint(i: usize, geometry: Geometry) -> Constraint {
         origin: Origin::Learned,
         rms_residual: 0.002,
         retired: false,
+        role: locus_server::constraints::Role::Source,
     }
 }
 

@@ -15,13 +15,14 @@ use tokio::sync::broadcast;
 
 use crate::blacklist::{Blacklist, BlacklistEntry, PoseSymmetry};
 use crate::cloud::CloudView;
-use crate::constraints::{Constraint, Geometry};
+use crate::constraints::{Constraint, Geometry, Role};
 use crate::events::{EventId, ObjectType, PoseEvent, StoredEvent, Timestamp};
 use crate::learner::{ConstraintChange, Learner, LearnerConfig, LearnerError};
 use crate::locate::Prior;
 use crate::mesh::{MeshFormat, Units};
 use crate::models::{ModelInfo, ModelRegistry, ModelRegistryError, ModelSource};
-use crate::perception::{self, LocateMode, LocateOutcome, Verdict};
+use crate::perception::{self, LocateAsk, LocateOutcome, Verdict};
+use crate::place::{self, PartExtent, PlaceError, PlaceSuggestion};
 use crate::segment::{Segmentation, SegmenterCache};
 use crate::stable_pose::{StablePose, StablePoseId};
 use crate::store::writer::EventWriter;
@@ -51,6 +52,8 @@ pub enum EngineError {
     NoConstraints(String),
     #[error(transparent)]
     Cancelled(#[from] perception::Cancelled),
+    #[error(transparent)]
+    Place(#[from] PlaceError),
     /// A bound of [`StoreLimits`] would be crossed.
     #[error("{0}")]
     Limit(String),
@@ -156,7 +159,11 @@ fn load_learner(
                 if s.version == SNAPSHOT_VERSION
                     && s.learner.last_event_id() <= store.last_event_id() =>
             {
-                s.learner
+                // Version 1 gained constraint roles with a default; a
+                // snapshot written before them gets them back here.
+                let mut learner = s.learner;
+                learner.restore_roles();
+                learner
             }
             Ok(s) => {
                 tracing::warn!(
@@ -316,14 +323,16 @@ impl Engine {
         geometry: Geometry,
         epsilon: Option<f64>,
         stable_pose: Option<StablePoseId>,
+        role: Role,
     ) -> Result<Constraint, EngineError> {
         self.check_object_types([&object_type])?;
         self.mutate_learner(|l| {
-            let c = l.declare(
+            let c = l.declare_with_role(
                 object_type,
                 geometry,
                 epsilon,
                 stable_pose,
+                role,
                 Timestamp::now(),
             )?;
             Ok((c.clone(), vec![ConstraintChange::Created(c)]))
@@ -506,8 +515,7 @@ impl Engine {
         object_type: &ObjectType,
         cloud: &CloudView<'_>,
         world_from_sensor: &nalgebra::Isometry3<f64>,
-        mode: LocateMode,
-        max_instances: usize,
+        ask: LocateAsk,
         stop: &(dyn Fn() -> bool + Sync),
     ) -> Result<LocateOutcome, EngineError> {
         let model = self.models.get(object_type)?;
@@ -549,17 +557,81 @@ impl Engine {
                 })
         };
         let segmenter = self.segmenters.get(object_type, &constraints);
+        // Picking: the places no constraint explains yet are provisional
+        // targets, balls of half the part's diameter (never cropped: the
+        // segmenter does not know them).
+        let mut constraints = constraints;
+        if ask.purpose == perception::LocatePurpose::Pick {
+            let radius = 0.5 * f64::from(model.prepared.diameter());
+            let learner = self.learner()?;
+            constraints.extend(
+                learner
+                    .unmodelled_places(object_type)
+                    .map(|p| perception::provisional_target(object_type, p, radius, now)),
+            );
+        }
         Ok(perception::segment_and_locate(
             &model.prepared,
             &constraints,
             &segmenter,
             cloud,
             world_from_sensor,
-            mode,
-            max_instances,
+            ask,
             &prior,
             &filter,
             stop,
+        )?)
+    }
+
+    /// Where to place the next part of a type ([`place::suggest`]). With a
+    /// frame, vision decides the occupancy of the slots it shows; it needs
+    /// the type's model (the part's height band and radius).
+    pub fn suggest_place(
+        &self,
+        object_type: &ObjectType,
+        frame: Option<(&CloudView<'_>, &nalgebra::Isometry3<f64>)>,
+    ) -> Result<PlaceSuggestion, EngineError> {
+        let constraints = self.active_constraints(object_type)?;
+        let stable_poses: Vec<StablePose> = self.learner()?.stable_poses(object_type).to_vec();
+        let Some((target, _)) = place::target_fixture(&constraints) else {
+            return Err(PlaceError::NoTarget(object_type.as_str().to_owned()).into());
+        };
+        let Some((cloud, world_from_sensor)) = frame else {
+            return Ok(place::suggest(
+                object_type.as_str(),
+                &constraints,
+                &stable_poses,
+                None,
+            )?);
+        };
+        let model = self.models.get(object_type)?;
+        let stable = target
+            .stable_pose
+            .and_then(|id| stable_poses.iter().find(|s| s.id == id))
+            .or_else(|| stable_poses.iter().max_by_key(|s| s.count));
+        let (axis_in_object, support_normal) = stable.map_or(
+            (nalgebra::Vector3::z_axis(), nalgebra::Vector3::z_axis()),
+            |s| (s.axis_in_object, s.support_normal),
+        );
+        let half = f64::from(model.prepared.diameter()) / 2.0;
+        let part = PartExtent::of_points(model.prepared.surface(), &axis_in_object).unwrap_or(
+            PartExtent {
+                low: -half,
+                high: half,
+                radius: half,
+            },
+        );
+        let world = crate::cloud::to_world(cloud, world_from_sensor);
+        let vision = place::Vision {
+            points: &world.points,
+            part,
+            support_normal,
+        };
+        Ok(place::suggest(
+            object_type.as_str(),
+            &constraints,
+            &stable_poses,
+            Some(&vision),
         )?)
     }
 

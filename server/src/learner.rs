@@ -92,7 +92,7 @@ use crate::constraints::fit::{
 };
 use crate::constraints::{
     BeltConstraint, Constraint, ConstraintId, ConstraintKind, DEFAULT_EPSILON, FixtureConstraint,
-    FixtureSlot, Geometry, GeometryError, Origin, PointConstraint, TableConstraint,
+    FixtureSlot, Geometry, GeometryError, Origin, PointConstraint, Role, TableConstraint,
 };
 use crate::events::{Action, EventId, ObjectType, StoredEvent, Timestamp};
 use crate::stable_pose::{DEFAULT_STABLE_POSE_ANGLE, StablePose, StablePoseId, StablePoses};
@@ -531,6 +531,7 @@ impl Learned {
                 };
                 f.slots =
                     f.slots_in_range(|n, m| old.iter().any(|s| s.n == n && s.m == m && s.occupied));
+                f.keep_fill_times(old);
                 Geometry::Fixture(f)
             }
         };
@@ -618,6 +619,7 @@ fn learn(
         origin: Origin::Learned,
         rms_residual: 0.0,
         retired: false,
+        role: Role::of_action(action),
     };
     let mut learned = Learned {
         model: selection.model,
@@ -662,6 +664,9 @@ fn learn(
                 && let Some(slot) = f.slots.iter_mut().find(|s| s.n == n && s.m == mm)
             {
                 slot.occupied = action != Action::Pick;
+                if action == Action::Place {
+                    slot.filled_at = Some(m.time);
+                }
             }
         }
     }
@@ -719,6 +724,22 @@ impl Learner {
     #[must_use]
     pub fn config(&self) -> &LearnerConfig {
         &self.config
+    }
+
+    /// Gives the learned constraints of a snapshot written before roles
+    /// their role, from their group's action (the snapshot's version did not
+    /// change: a missing role reads as [`Role::Unspecified`]). Retired
+    /// constraints of such a snapshot keep no role; declared ones had none.
+    pub fn restore_roles(&mut self) {
+        for state in self.types.values_mut() {
+            for g in &mut state.groups {
+                if let Some(l) = &mut g.learned {
+                    let role = Role::of_action(g.action);
+                    l.constraint.role = role;
+                    l.reported.role = role;
+                }
+            }
+        }
     }
 
     /// The id of the last event applied: a snapshot holds every event up to
@@ -849,15 +870,19 @@ impl Learner {
         }
 
         // 2. Fixture slots: an event at a slot of any fixture of the type
-        // fills it (a pick frees it).
-        let occupied = action != Action::Pick;
+        // fills it (a pick frees it; a place into a full slot is a swapped
+        // fixture, see `set_slot`).
+        let slot_event = SlotEvent {
+            swap_rule: action == Action::Place,
+            ..SlotEvent::replayed(action, event.time)
+        };
         for g in &mut state.groups {
             if let Some(l) = &mut g.learned {
-                set_slot(&mut l.constraint, &position, occupied);
+                set_slot(&mut l.constraint, &position, slot_event);
             }
         }
         for d in &mut state.declared {
-            if set_slot(&mut d.constraint, &position, occupied) {
+            if set_slot(&mut d.constraint, &position, slot_event) {
                 changes.push(ConstraintChange::Updated(d.constraint.clone()));
             }
             let in_pose = d.constraint.stable_pose.is_none_or(|sp| sp == stable_pose);
@@ -931,7 +956,8 @@ impl Learner {
                             || mm < old_range.0.1
                             || mm > old_range.1.1;
                         if was_outside {
-                            set_slot(&mut l.constraint, &m.position, group.action != Action::Pick);
+                            let event = SlotEvent::replayed(group.action, m.time);
+                            set_slot(&mut l.constraint, &m.position, event);
                         }
                     }
                 }
@@ -1232,6 +1258,22 @@ impl Learner {
         })
     }
 
+    /// Where parts were placed that no constraint explains yet: the
+    /// members of the type's place groups that are not constraints (the
+    /// first places, before a fixture is learned). A part is likely still
+    /// there, so a locate for picking skips it.
+    pub fn unmodelled_places<'a>(
+        &'a self,
+        object_type: &ObjectType,
+    ) -> impl Iterator<Item = Point3<f64>> + 'a {
+        self.types.get(object_type).into_iter().flat_map(|s| {
+            s.groups
+                .iter()
+                .filter(|g| g.action == Action::Place && g.learned.is_none())
+                .flat_map(|g| g.members.iter().map(|m| m.position))
+        })
+    }
+
     /// The constraint with this id, active or retired.
     #[must_use]
     pub fn constraint(&self, id: &ConstraintId) -> Option<&Constraint> {
@@ -1329,6 +1371,26 @@ impl Learner {
         stable_pose: Option<StablePoseId>,
         now: Timestamp,
     ) -> Result<Constraint, LearnerError> {
+        self.declare_with_role(
+            object_type,
+            geometry,
+            epsilon,
+            stable_pose,
+            Role::Unspecified,
+            now,
+        )
+    }
+
+    /// [`Learner::declare`] with the role the constraint is declared for.
+    pub fn declare_with_role(
+        &mut self,
+        object_type: ObjectType,
+        geometry: Geometry,
+        epsilon: Option<f64>,
+        stable_pose: Option<StablePoseId>,
+        role: Role,
+        now: Timestamp,
+    ) -> Result<Constraint, LearnerError> {
         let geometry = geometry.validate()?;
         if let Some(e) = epsilon {
             check_epsilon(e)?;
@@ -1365,6 +1427,7 @@ impl Learner {
             origin: Origin::Declared,
             rms_residual: 0.0,
             retired: false,
+            role,
         };
         state.declared.push(Declared {
             constraint: constraint.clone(),
@@ -1400,9 +1463,37 @@ fn check_epsilon(epsilon: f64) -> Result<(), LearnerError> {
     }
 }
 
+/// What an event does to the fixture slot it is at.
+#[derive(Clone, Copy, Debug)]
+struct SlotEvent {
+    /// A place, an observation or a teleoperated pose fill it; a pick frees it.
+    occupied: bool,
+    /// A place: when it filled the slot.
+    filled_at: Option<Timestamp>,
+    /// Apply the swapped-fixture rule (a new place, not a replayed member).
+    swap_rule: bool,
+}
+
+impl SlotEvent {
+    fn replayed(action: Action, time: Timestamp) -> Self {
+        Self {
+            occupied: action != Action::Pick,
+            filled_at: (action == Action::Place).then_some(time),
+            swap_rule: false,
+        }
+    }
+}
+
 /// Marks the slot of a fixture nearest `p` occupied or free when `p` is at
 /// it (within ε and less than half the shorter span); true if it changed.
-fn set_slot(constraint: &mut Constraint, p: &Point3<f64>, occupied: bool) -> bool {
+///
+/// The swapped-fixture rule: a place into a slot the events call occupied
+/// means the fixture was emptied or swapped for an empty one while nobody
+/// reported picks from it (a part cannot be put where one already is). The
+/// fixture's other slots are then marked free, and this one filled. Their
+/// fill times are kept, so the learned fill order survives the swap.
+fn set_slot(constraint: &mut Constraint, p: &Point3<f64>, event: SlotEvent) -> bool {
+    let occupied = event.occupied;
     let epsilon = constraint.epsilon;
     let Geometry::Fixture(f) = &mut constraint.geometry else {
         return false;
@@ -1419,12 +1510,28 @@ fn set_slot(constraint: &mut Constraint, p: &Point3<f64>, occupied: bool) -> boo
     if r > reach {
         return false;
     }
-    match f.slots.iter_mut().find(|s| s.n == n && s.m == m) {
-        Some(slot) if slot.occupied != occupied => {
-            slot.occupied = occupied;
-            true
+    let Some(i) = f.slots.iter().position(|s| s.n == n && s.m == m) else {
+        return false;
+    };
+    // The event itself may have filled the slot already this call, when it
+    // made or extended the fixture (its time is then the slot's).
+    if event.swap_rule && occupied && f.slots[i].occupied && f.slots[i].filled_at != event.filled_at
+    {
+        for (j, s) in f.slots.iter_mut().enumerate() {
+            s.occupied = j == i;
         }
-        _ => false,
+        f.slots[i].filled_at = event.filled_at.or(f.slots[i].filled_at);
+        return true;
+    }
+    let slot = &mut f.slots[i];
+    if occupied && event.filled_at.is_some() {
+        slot.filled_at = event.filled_at;
+    }
+    if slot.occupied != occupied {
+        slot.occupied = occupied;
+        true
+    } else {
+        false
     }
 }
 
@@ -1558,6 +1665,11 @@ mod tests {
             // while its first row filled, so the picks' belt may be belt-1.
             assert!(active[0].id.0.starts_with("rotorcap/belt-"));
             assert!(active[1].id.0.starts_with("rotorcap/fixture-"));
+            // Picks make the source, places the target.
+            assert_eq!(
+                (active[0].role, active[1].role),
+                (Role::Source, Role::Target)
+            );
             assert_eq!(active[0].stable_pose, Some(StablePoseId(0)));
             assert_eq!(active[0].support, 12);
             let Geometry::Fixture(f) = &active[1].geometry else {
@@ -1756,6 +1868,55 @@ mod tests {
                 assert!(b.direction.x.abs() > 1.0f64.to_radians().cos());
             }
         }
+    }
+
+    #[test]
+    fn a_snapshot_from_before_roles_reads_and_gets_them_back() {
+        let mut learner = Learner::new(LearnerConfig::default());
+        rotorcap_cell(3, &mut learner);
+        let declared = learner
+            .declare_with_role(
+                rotorcap(),
+                Geometry::Point(PointConstraint {
+                    center: Point3::new(1.0, 1.0, 0.8),
+                }),
+                None,
+                None,
+                Role::Observed,
+                Timestamp(0),
+            )
+            .unwrap();
+        assert_eq!(declared.role, Role::Observed);
+        let mut json: serde_json::Value = serde_json::to_value(&learner).unwrap();
+        // The form written before roles: no `role` in any constraint.
+        fn strip(v: &mut serde_json::Value) -> usize {
+            match v {
+                serde_json::Value::Object(m) => {
+                    let here = usize::from(m.remove("role").is_some());
+                    here + m.values_mut().map(strip).sum::<usize>()
+                }
+                serde_json::Value::Array(a) => a.iter_mut().map(strip).sum(),
+                _ => 0,
+            }
+        }
+        assert!(strip(&mut json) >= 5, "constraint, reported and declared");
+        let mut old: Learner = serde_json::from_value(json).unwrap();
+        assert!(old.constraints().all(|c| c.role == Role::Unspecified));
+        old.restore_roles();
+        let roles: Vec<_> = old
+            .constraints()
+            .filter(|c| !c.retired)
+            .map(|c| (c.kind(), c.role))
+            .collect();
+        assert_eq!(
+            roles,
+            vec![
+                (ConstraintKind::Belt, Role::Source),
+                (ConstraintKind::Fixture, Role::Target),
+                // A declared one had no role before roles existed.
+                (ConstraintKind::Point, Role::Unspecified),
+            ]
+        );
     }
 
     #[test]
@@ -1994,6 +2155,70 @@ mod tests {
         let forgotten = learner.forget(&rotorcap());
         assert!(matches!(&forgotten[..], [ConstraintChange::Retired(c)] if c.retired));
         assert_eq!(learner.constraints().count(), 0);
+    }
+
+    #[test]
+    fn the_fill_order_is_learned_and_a_place_into_a_full_slot_empties_the_fixture() {
+        let mut learner = Learner::new(LearnerConfig::default());
+        let declared = learner
+            .declare_with_role(
+                rotorcap(),
+                Geometry::Fixture(FixtureConstraint {
+                    origin: slot_point(0, 0),
+                    span1: Vector3::new(0.1, 0.0, 0.0),
+                    span2: Vector3::new(0.0, 0.1, 0.0),
+                    n_min: 0,
+                    n_max: 1,
+                    m_min: 0,
+                    m_max: 1,
+                    slots: Vec::new(),
+                }),
+                Some(0.05),
+                None,
+                Role::Target,
+                Timestamp(0),
+            )
+            .unwrap();
+        let fixture = |learner: &Learner| -> FixtureConstraint {
+            match learner.constraint(&declared.id).map(|c| &c.geometry) {
+                Some(Geometry::Fixture(f)) => f.clone(),
+                _ => panic!("no declared fixture"),
+            }
+        };
+        let mut cell = Cell::new(8);
+        // Filled backwards: slot order is (0,0) (1,0) (0,1) (1,1).
+        for (n, m) in [(1, 1), (0, 1), (1, 0), (0, 0)] {
+            learner.observe(&cell.event(
+                "rotorcap",
+                Action::Place,
+                slot_point(n, m),
+                lying(),
+                false,
+            ));
+        }
+        let f = fixture(&learner);
+        assert!(f.slots.iter().all(|s| s.occupied));
+        assert_eq!(f.fill_order(), vec![3, 2, 1, 0]);
+        // An observation of a full slot is no swap.
+        learner.observe(&cell.event(
+            "rotorcap",
+            Action::Observe,
+            slot_point(0, 1),
+            lying(),
+            false,
+        ));
+        assert!(fixture(&learner).slots.iter().all(|s| s.occupied));
+        // A place into a full slot: the fixture was swapped for an empty one.
+        learner.observe(&cell.event("rotorcap", Action::Place, slot_point(1, 1), lying(), false));
+        let f = fixture(&learner);
+        let occupied: Vec<_> = f.slots.iter().map(|s| s.occupied).collect();
+        assert_eq!(occupied, vec![false, false, false, true]);
+        // The refilled slot goes last; the next free one is the next of the
+        // last fill.
+        let order = f.fill_order();
+        assert_eq!(order, vec![2, 1, 0, 3]);
+        let next = order.iter().find(|&&i| !f.slots[i].occupied);
+        assert_eq!(next, Some(&2));
     }
 
     #[test]

@@ -19,6 +19,7 @@ pub mod mesh;
 pub mod metrics;
 pub mod models;
 pub mod perception;
+pub mod place;
 pub mod segment;
 pub mod service;
 pub mod stable_pose;

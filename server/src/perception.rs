@@ -7,7 +7,7 @@ use std::time::Instant;
 use nalgebra::{Isometry3, Point3};
 
 use crate::cloud::{self, CloudView};
-use crate::constraints::{Constraint, ConstraintId, Geometry};
+use crate::constraints::{Constraint, ConstraintId, Geometry, Role};
 use crate::locate::{self, LocateParams, PreparedModel, Prior, StableUp, SupportPlane};
 use crate::segment::Segmenter;
 use crate::stable_pose::{StablePose, StablePoseId};
@@ -100,6 +100,60 @@ pub enum LocateMode {
     ConstraintsOnly,
 }
 
+/// What the caller will do with the detections.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum LocatePurpose {
+    /// Everything: every constraint is cropped, nothing dropped by role.
+    #[default]
+    Inspect,
+    /// Parts to pick: only [`Role::Source`] constraints are cropped, and a
+    /// detection inside a [`Role::Target`] region (a part already placed)
+    /// is dropped, on any path ([`in_target`]).
+    Pick,
+}
+
+/// Whether `p` lies in a target region: within ε of it, and for a fixture
+/// at one of its nodes (within ε and less than half the shorter span, the
+/// reach of a slot), so a part on a belt beside a fixture is not taken for
+/// a placed one.
+#[must_use]
+pub fn in_target(target: &Constraint, p: &Point3<f64>) -> bool {
+    match &target.geometry {
+        Geometry::Fixture(f) => {
+            let reach = target
+                .epsilon
+                .min(0.45 * f.span1.norm().min(f.span2.norm()));
+            target.geometry.distance(p) < reach
+        }
+        _ => target.contains(p),
+    }
+}
+
+/// A place no constraint explains yet, as a target region: the ball of
+/// `radius` about it (id `{type}/provisional-place`, never cropped).
+#[must_use]
+pub fn provisional_target(
+    object_type: &crate::events::ObjectType,
+    at: Point3<f64>,
+    radius: f64,
+    now: crate::events::Timestamp,
+) -> Constraint {
+    Constraint {
+        id: ConstraintId(format!("{object_type}/provisional-place")),
+        object_type: object_type.clone(),
+        geometry: Geometry::Point(crate::constraints::PointConstraint { center: at }),
+        stable_pose: None,
+        epsilon: radius,
+        support: 1,
+        first_seen: now,
+        last_seen: now,
+        origin: crate::constraints::Origin::Learned,
+        rms_residual: 0.0,
+        retired: false,
+        role: Role::Target,
+    }
+}
+
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum LocatePath {
     Constraint,
@@ -137,6 +191,11 @@ pub struct LocateOutcome {
     pub points_searched: usize,
     pub dropped_stable_pose: u32,
     pub dropped_blacklist: u32,
+    /// [`LocatePurpose::Pick`]: detections dropped for lying in a target
+    /// region.
+    pub dropped_target: u32,
+    /// Constraint regions the estimator searched.
+    pub regions_searched: u32,
 }
 
 /// The caller gave up (its client went away or its deadline passed) and the
@@ -151,6 +210,8 @@ struct Search<'a> {
     sensor: Point3<f32>,
     params: LocateParams,
     filter: &'a dyn Fn(&Isometry3<f64>, Option<&Constraint>) -> Verdict,
+    /// PICK: the target regions whose detections are dropped.
+    targets: Vec<&'a Constraint>,
     out: LocateOutcome,
 }
 
@@ -174,6 +235,11 @@ impl Search<'_> {
         self.out.refine_ms += estimate.refine_ms;
         self.out.points_searched += points.len();
         for d in estimate.detections {
+            let at = Point3::from(d.world_from_object.translation.vector);
+            if self.targets.iter().any(|t| in_target(t, &at)) {
+                self.out.dropped_target += 1;
+                continue;
+            }
             match (self.filter)(&d.world_from_object, constraint) {
                 Verdict::Keep(stable_pose) => self.out.detections.push(LocatedPart {
                     world_from_object: d.world_from_object,
@@ -205,6 +271,24 @@ fn suppress_duplicates(parts: &mut Vec<LocatedPart>, diameter: f64) {
     *parts = kept;
 }
 
+/// What a locate asks for: the mode, how many instances, and what for.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct LocateAsk {
+    pub mode: LocateMode,
+    /// At most this many detections (at least 1).
+    pub max_instances: usize,
+    pub purpose: LocatePurpose,
+}
+
+/// The order regions are searched in for the first part (max_instances 1):
+/// the most recently supported constraint first, then the best supported,
+/// then as listed.
+fn by_prior(a: &Constraint, b: &Constraint) -> std::cmp::Ordering {
+    b.last_seen
+        .cmp(&a.last_seen)
+        .then(b.support.cmp(&a.support))
+}
+
 /// Segment-and-locate on one cloud. `constraints` are the object type's
 /// active constraints and `segmenter` is prepared from them (the engine
 /// keeps it between calls); `prior` says what each one's crop is known to hold
@@ -212,6 +296,11 @@ fn suppress_duplicates(parts: &mut Vec<LocatedPart>, diameter: f64) {
 /// stable-pose and blacklist rules to each detection, given the constraint
 /// whose crop it came from (`None` on the full scene). `stop` is asked
 /// between the stages; once it says so the search ends with [`Cancelled`].
+///
+/// [`LocatePurpose::Pick`] searches only the crops of source constraints
+/// and drops detections in target regions. With `max_instances` 1 the crops
+/// are searched in order of prior ([`by_prior`]) and the search stops at the
+/// first region that gives a detection.
 #[allow(clippy::too_many_arguments)]
 pub fn segment_and_locate(
     model: &PreparedModel,
@@ -219,12 +308,18 @@ pub fn segment_and_locate(
     segmenter: &Segmenter,
     cloud: &CloudView<'_>,
     world_from_sensor: &Isometry3<f64>,
-    mode: LocateMode,
-    max_instances: usize,
+    ask: LocateAsk,
     prior: &dyn Fn(&Constraint) -> Prior,
     filter: &dyn Fn(&Isometry3<f64>, Option<&Constraint>) -> Verdict,
     stop: &(dyn Fn() -> bool + Sync),
 ) -> Result<LocateOutcome, Cancelled> {
+    let LocateAsk {
+        mode,
+        max_instances,
+        purpose,
+    } = ask;
+    let pick = purpose == LocatePurpose::Pick;
+    let searched = |c: &Constraint| !pick || c.role == Role::Source;
     let started = Instant::now();
     let t = world_from_sensor.translation.vector;
     let mut search = Search {
@@ -236,6 +331,14 @@ pub fn segment_and_locate(
             ..LocateParams::default()
         },
         filter,
+        targets: if pick {
+            constraints
+                .iter()
+                .filter(|c| c.role == Role::Target)
+                .collect()
+        } else {
+            Vec::new()
+        },
         out: LocateOutcome {
             detections: Vec::new(),
             path: LocatePath::FullScene,
@@ -247,18 +350,34 @@ pub fn segment_and_locate(
             points_searched: 0,
             dropped_stable_pose: 0,
             dropped_blacklist: 0,
+            dropped_target: 0,
+            regions_searched: 0,
         },
     };
-    let use_crops = mode != LocateMode::FullScene && !constraints.is_empty();
+    let use_crops = mode != LocateMode::FullScene && constraints.iter().any(searched);
     if use_crops {
         let t0 = Instant::now();
         let segmentation = segmenter.segment(cloud, world_from_sensor);
         search.out.segment_ms = t0.elapsed().as_secs_f64() * 1e3;
-        for region in &segmentation.regions {
-            let constraint = constraints.iter().find(|c| c.id == region.constraint_id);
-            if region.points.len() >= MIN_REGION_POINTS {
-                let known = constraint.map_or(Prior::NONE, prior);
-                search.run(&region.points, constraint, &known)?;
+        let mut regions: Vec<(&crate::segment::Region, &Constraint)> = segmentation
+            .regions
+            .iter()
+            .filter(|r| r.points.len() >= MIN_REGION_POINTS)
+            .filter_map(|r| {
+                let c = constraints.iter().find(|c| c.id == r.constraint_id)?;
+                searched(c).then_some((r, c))
+            })
+            .collect();
+        let first_only = max_instances <= 1;
+        if first_only {
+            // Stable: equal priors keep the segmenter's order.
+            regions.sort_by(|a, b| by_prior(a.1, b.1));
+        }
+        for (region, constraint) in regions {
+            search.out.regions_searched += 1;
+            search.run(&region.points, Some(constraint), &prior(constraint))?;
+            if first_only && !search.out.detections.is_empty() {
+                break;
             }
         }
         search.out.path = LocatePath::Constraint;
@@ -317,6 +436,7 @@ mod tests {
             origin: Origin::Learned,
             rms_residual: 0.001,
             retired: false,
+            role: crate::constraints::Role::Source,
         }
     }
 

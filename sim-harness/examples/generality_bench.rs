@@ -32,7 +32,9 @@ use anyhow::{Context, bail};
 use locus_server::cloud::CloudView;
 use locus_server::locate::{ModelParams, PreparedModel, Prior};
 use locus_server::mesh::{MeshFormat, Units, parse};
-use locus_server::perception::{LocateMode, LocateOutcome, Verdict, segment_and_locate};
+use locus_server::perception::{
+    LocateAsk, LocateMode, LocateOutcome, LocatePurpose, Verdict, segment_and_locate,
+};
 use locus_server::segment::Segmenter;
 use nalgebra::{Isometry3, Point3};
 use sim_harness::camera::{POINT_STEP, RenderOptions, Sensor};
@@ -242,8 +244,11 @@ fn run_case(
         &segmenter,
         &cloud,
         &case.frame.world_from_sensor,
-        LocateMode::FullScene,
-        MAX_INSTANCES,
+        LocateAsk {
+            mode: LocateMode::FullScene,
+            max_instances: MAX_INSTANCES,
+            purpose: LocatePurpose::Inspect,
+        },
         &|_| Prior::NONE,
         &|_, _| Verdict::Keep(None),
         &|| false,

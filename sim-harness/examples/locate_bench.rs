@@ -353,6 +353,7 @@ fn belt_prior(
         origin: Origin::Learned,
         rms_residual: 0.0,
         retired: false,
+        role: locus_server::constraints::Role::Source,
     };
     let up = Vector3::z_axis();
     let stable = StablePose {

@@ -8,7 +8,7 @@
 use nalgebra::{Point3, Unit, Vector3};
 use serde::{Deserialize, Serialize};
 
-use crate::events::{MAX_ABS_COORDINATE, ObjectType, Timestamp};
+use crate::events::{Action, MAX_ABS_COORDINATE, ObjectType, Timestamp};
 use crate::stable_pose::StablePoseId;
 
 pub mod fit;
@@ -89,6 +89,10 @@ pub struct FixtureSlot {
     pub m: i32,
     /// True when the last event at this slot was a place.
     pub occupied: bool,
+    /// The time of the place that last filled it; the slots' fill order is
+    /// learned from these. Absent in snapshots from before it was kept.
+    #[serde(default)]
+    pub filled_at: Option<Timestamp>,
 }
 
 /// Eq. (4), bounded to the observed index range: nodes `origin + n·span1 +
@@ -251,10 +255,36 @@ impl FixtureConstraint {
                     n,
                     m,
                     occupied: occupied(n, m),
+                    filled_at: None,
                 });
             }
         }
         slots
+    }
+
+    /// Gives the slots the fill times `old` has for the same nodes.
+    pub fn keep_fill_times(&mut self, old: &[FixtureSlot]) {
+        for s in &mut self.slots {
+            s.filled_at = old
+                .iter()
+                .find(|o| o.n == s.n && o.m == s.m)
+                .and_then(|o| o.filled_at);
+        }
+    }
+
+    /// Indices into `slots` in the learned fill order: the slots in the
+    /// order they were last filled in (by [`FixtureSlot::filled_at`]), then
+    /// the never-filled ones in slot order. While a fixture fills again,
+    /// its free slots keep the times of the previous fill, so the next free
+    /// one in this order is the next the cell filled last time.
+    #[must_use]
+    pub fn fill_order(&self) -> Vec<usize> {
+        let mut order: Vec<usize> = (0..self.slots.len()).collect();
+        order.sort_by_key(|&i| match self.slots[i].filled_at {
+            Some(t) => (0, t, i),
+            None => (1, Timestamp(0), i),
+        });
+        order
     }
 
     /// The number of nodes in the index range.
@@ -328,6 +358,7 @@ impl Geometry {
                 f.slots = f.slots_in_range(|n, m| {
                     given.iter().any(|s| s.n == n && s.m == m && s.occupied)
                 });
+                f.keep_fill_times(&given);
             }
         }
         Ok(self)
@@ -381,6 +412,50 @@ pub enum Origin {
     Declared,
 }
 
+/// What a constraint's parts are there for.
+///
+/// A learned constraint takes the role of its events' action: the learner
+/// never puts two actions in one group, so a group is never mixed. Picks make
+/// a [`Role::Source`], places a [`Role::Target`], observations and
+/// teleoperated poses (an operator showing where a part is, neither taking
+/// from nor putting into the region) a [`Role::Observed`]. A declared
+/// constraint has the role it was declared with.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub enum Role {
+    /// No role (a declared constraint that did not state one; a snapshot
+    /// from before roles, until [`crate::learner::Learner`] restores them).
+    #[default]
+    Unspecified,
+    /// Parts are taken from here (learned from picks).
+    Source,
+    /// Parts are put here (learned from places).
+    Target,
+    /// Parts are seen here (learned from observations).
+    Observed,
+}
+
+impl Role {
+    /// The role a learned constraint of events of `action` has.
+    #[must_use]
+    pub fn of_action(action: Action) -> Self {
+        match action {
+            Action::Pick => Role::Source,
+            Action::Place => Role::Target,
+            Action::Observe | Action::Teleop => Role::Observed,
+        }
+    }
+
+    #[must_use]
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Role::Unspecified => "unspecified",
+            Role::Source => "source",
+            Role::Target => "target",
+            Role::Observed => "observed",
+        }
+    }
+}
+
 /// A region where parts of one type occur.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Constraint {
@@ -400,6 +475,10 @@ pub struct Constraint {
     pub rms_residual: f64,
     /// Aged out: kept for history, no longer crops.
     pub retired: bool,
+    /// What its parts are there for. Absent in snapshots from before roles
+    /// (read as [`Role::Unspecified`]).
+    #[serde(default)]
+    pub role: Role,
 }
 
 impl Constraint {
@@ -494,6 +573,7 @@ mod tests {
                 n: 1,
                 m: 1,
                 occupied: true,
+                filled_at: None,
             }],
         })
         .validate()

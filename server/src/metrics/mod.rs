@@ -19,7 +19,7 @@ use prometheus_client::metrics::gauge::Gauge;
 use prometheus_client::metrics::histogram::{Histogram, exponential_buckets};
 use prometheus_client::registry::Registry;
 
-use crate::constraints::{ConstraintKind, Origin};
+use crate::constraints::{ConstraintKind, Origin, Role};
 use crate::engine::Engine;
 use crate::perception::LocatePath;
 
@@ -62,6 +62,7 @@ pub struct Metrics {
     events_stored: Gauge,
     store_bytes: Gauge,
     constraints: Family<Labels, Gauge>,
+    constraints_by_role: Family<Labels, Gauge>,
 }
 
 impl std::fmt::Debug for Metrics {
@@ -167,6 +168,12 @@ impl Metrics {
             "Active (not retired) constraints, by kind and origin",
             constraints.clone(),
         );
+        let constraints_by_role = Family::<Labels, Gauge>::default();
+        registry.register(
+            "locus_constraints_by_role",
+            "Active (not retired) constraints, by role (source, target, observed, unspecified)",
+            constraints_by_role.clone(),
+        );
         Self {
             registry,
             methods: methods_of(descriptor_sets),
@@ -180,6 +187,7 @@ impl Metrics {
             events_stored,
             store_bytes,
             constraints,
+            constraints_by_role,
         }
     }
 
@@ -252,13 +260,26 @@ impl Metrics {
             ConstraintKind::Table,
             ConstraintKind::Fixture,
         ];
+        const ROLES: [Role; 4] = [
+            Role::Source,
+            Role::Target,
+            Role::Observed,
+            Role::Unspecified,
+        ];
         let mut counts = [[0i64; 2]; 4];
+        let mut by_role = [0i64; 4];
         if let Ok(learner) = engine.learner() {
             for c in learner.constraints().filter(|c| !c.retired) {
                 let k = KINDS.iter().position(|k| *k == c.kind()).unwrap_or(0);
                 let o = usize::from(c.origin == Origin::Declared);
                 counts[k][o] += 1;
+                by_role[ROLES.iter().position(|r| *r == c.role).unwrap_or(3)] += 1;
             }
+        }
+        for (role, n) in ROLES.iter().zip(by_role) {
+            self.constraints_by_role
+                .get_or_create(&vec![("role", role.as_str().to_owned())])
+                .set(n);
         }
         for (kind, row) in KINDS.iter().zip(counts) {
             for (origin, n) in ["learned", "declared"].into_iter().zip(row) {

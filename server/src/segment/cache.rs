@@ -92,6 +92,7 @@ mod tests {
             origin: Origin::Learned,
             rms_residual: 0.0,
             retired: false,
+            role: crate::constraints::Role::Source,
         }
     }
 

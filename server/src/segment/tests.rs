@@ -21,6 +21,7 @@ fn constraint(id: &str, geometry: Geometry, epsilon: f64) -> Constraint {
         origin: Origin::Declared,
         rms_residual: 0.0,
         retired: false,
+        role: crate::constraints::Role::Source,
     }
 }
 

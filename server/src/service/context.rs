@@ -178,17 +178,20 @@ impl Context for ContextService {
             object_type,
             kind,
             include_retired,
+            role,
         } = request.into_inner();
         let object_type = convert::optional_object_type(
             &object_type,
             "locus.v1.ListConstraintsRequest.object_type",
         )?;
         let kind = convert::kind_filter(kind, "locus.v1.ListConstraintsRequest.kind")?;
+        let role = convert::role_filter(role, "locus.v1.ListConstraintsRequest.role")?;
         let learner = self.engine.learner()?;
         let constraints = learner
             .constraints()
             .filter(|c| object_type.as_ref().is_none_or(|t| &c.object_type == t))
             .filter(|c| kind.is_none_or(|k| c.kind() == k))
+            .filter(|c| role.is_none_or(|r| c.role == r))
             .filter(|c| include_retired || !c.retired)
             .map(convert::constraint_to_proto)
             .collect();
@@ -340,7 +343,7 @@ impl Context for ContextService {
         record_span_object_type(d.object_type.as_str());
         let engine = self.engine.clone();
         let c = tokio::task::spawn_blocking(move || {
-            engine.declare(d.object_type, d.geometry, d.epsilon, d.stable_pose)
+            engine.declare(d.object_type, d.geometry, d.epsilon, d.stable_pose, d.role)
         })
         .await
         .map_err(|e| Status::internal(format!("declare task failed: {e}")))??;

@@ -257,9 +257,10 @@ pub fn blacklist_spec(
 
 use crate::constraints::{
     BeltConstraint, Constraint, ConstraintKind, FixtureConstraint, Geometry, Origin,
-    PointConstraint, TableConstraint,
+    PointConstraint, Role, TableConstraint,
 };
 use crate::mesh::symmetry::PartSymmetry;
+use crate::place::{Evidence, PlaceSuggestion, SlotState};
 use crate::stable_pose::predicted::{PredictedStablePose, PredictedStablePoses};
 use crate::stable_pose::{StablePose, StablePoseId};
 use nalgebra::{Point3, Unit, Vector3};
@@ -314,6 +315,7 @@ pub fn constraint_to_proto(c: &Constraint) -> pb::Constraint {
         origin,
         rms_residual,
         retired: _,
+        role,
     } = c;
     let geometry = match geometry {
         Geometry::Point(p) => G::Point(pb::PointGeometry {
@@ -374,6 +376,77 @@ pub fn constraint_to_proto(c: &Constraint) -> pb::Constraint {
         .into(),
         rms_residual: *rms_residual,
         geometry: Some(geometry),
+        role: role_to_proto(*role).into(),
+    }
+}
+
+pub fn role_to_proto(role: Role) -> pb::ConstraintRole {
+    match role {
+        Role::Unspecified => pb::ConstraintRole::Unspecified,
+        Role::Source => pb::ConstraintRole::Source,
+        Role::Target => pb::ConstraintRole::Target,
+        Role::Observed => pb::ConstraintRole::Observed,
+    }
+}
+
+/// A role as given (UNSPECIFIED is [`Role::Unspecified`]).
+pub fn role(code: i32, field: &str) -> Checked<Role> {
+    match pb::ConstraintRole::try_from(code) {
+        Ok(pb::ConstraintRole::Unspecified) => Ok(Role::Unspecified),
+        Ok(pb::ConstraintRole::Source) => Ok(Role::Source),
+        Ok(pb::ConstraintRole::Target) => Ok(Role::Target),
+        Ok(pb::ConstraintRole::Observed) => Ok(Role::Observed),
+        Err(_) => Err(FieldViolation::new(
+            field,
+            format!("{code} is not a known ConstraintRole"),
+        )),
+    }
+}
+
+/// `None` for UNSPECIFIED (all roles).
+pub fn role_filter(code: i32, field: &str) -> Checked<Option<Role>> {
+    role(code, field).map(|r| (r != Role::Unspecified).then_some(r))
+}
+
+pub fn place_suggestion_to_proto(s: &PlaceSuggestion) -> pb::SuggestPlaceResponse {
+    let PlaceSuggestion {
+        world_from_object,
+        constraint_id,
+        slot_index,
+        slots,
+    } = s;
+    let index = |i: usize| u32::try_from(i).unwrap_or(u32::MAX);
+    pb::SuggestPlaceResponse {
+        pose: Some(pose_to_proto(world_from_object)),
+        constraint_id: constraint_id.0.clone(),
+        slot_index: index(*slot_index),
+        slots: slots
+            .iter()
+            .map(|s| {
+                let SlotState {
+                    index: i,
+                    n,
+                    m,
+                    position,
+                    occupied,
+                    evidence,
+                    points,
+                } = s;
+                pb::SlotState {
+                    index: index(*i),
+                    n: *n,
+                    m: *m,
+                    position: Some(point3(position)),
+                    occupied: *occupied,
+                    evidence: match evidence {
+                        Evidence::Events => pb::SlotEvidence::Events,
+                        Evidence::Vision => pb::SlotEvidence::Vision,
+                    }
+                    .into(),
+                    points: *points,
+                }
+            })
+            .collect(),
     }
 }
 
@@ -485,6 +558,7 @@ pub struct Declaration {
     pub geometry: Geometry,
     pub epsilon: Option<f64>,
     pub stable_pose: Option<StablePoseId>,
+    pub role: Role,
 }
 
 /// Validates a declared constraint. The server sets id, support, times,
@@ -560,11 +634,22 @@ pub fn declaration(c: &pb::Constraint, parent: &str) -> Checked<Declaration> {
         }
     };
     let stable_pose = c.structured.then_some(StablePoseId(c.stable_pose_id));
+    let role = role(c.role, &f("role"))?;
+    if role == Role::Target && !matches!(geometry, Geometry::Fixture(_)) {
+        return Err(FieldViolation::new(
+            f("role"),
+            format!(
+                "is CONSTRAINT_ROLE_TARGET but the geometry is a {}: a place target is a fixture (its slots say where to place)",
+                geometry.kind().as_str()
+            ),
+        ));
+    }
     Ok(Declaration {
         object_type,
         geometry,
         epsilon,
         stable_pose,
+        role,
     })
 }
 

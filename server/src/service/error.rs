@@ -5,6 +5,7 @@ use tonic::Status;
 use crate::engine::EngineError;
 use crate::mesh::MeshError;
 use crate::models::ModelRegistryError;
+use crate::place::PlaceError;
 use crate::store::StoreError;
 
 impl From<EngineError> for Status {
@@ -16,6 +17,10 @@ impl From<EngineError> for Status {
             EngineError::NoConstraints(_) => Status::failed_precondition(e.to_string()),
             EngineError::Cancelled(_) => Status::cancelled(e.to_string()),
             EngineError::Limit(_) => Status::resource_exhausted(e.to_string()),
+            EngineError::Place(p) => match p {
+                PlaceError::NoTarget(_) => Status::not_found(p.to_string()),
+                PlaceError::NoFreeSlot { .. } => Status::failed_precondition(p.to_string()),
+            },
             EngineError::Model(m) => match m {
                 ModelRegistryError::Unknown(_) => Status::not_found(m.to_string()),
                 ModelRegistryError::Mesh(MeshError::TooManyTriangles { .. }) => {

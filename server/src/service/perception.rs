@@ -13,7 +13,7 @@ use crate::events::{Action, PoseEvent, Timestamp};
 use crate::mesh::{MeshFormat, Units};
 use crate::metrics::{LocateTimings, Metrics};
 use crate::models::{ModelInfo, ModelSource};
-use crate::perception::{LocateMode, LocatePath};
+use crate::perception::{LocateAsk, LocateMode, LocatePath, LocatePurpose};
 
 use super::admission::{Admission, CancelOnDrop};
 use super::convert::{self, FieldViolation};
@@ -326,6 +326,24 @@ impl Perception for PerceptionService {
                 .into());
             }
         };
+        let purpose = match pb::LocatePurpose::try_from(request.purpose) {
+            Ok(pb::LocatePurpose::Unspecified | pb::LocatePurpose::Inspect) => {
+                LocatePurpose::Inspect
+            }
+            Ok(pb::LocatePurpose::Pick) => LocatePurpose::Pick,
+            Err(_) => {
+                return Err(FieldViolation::new(
+                    format!("{parent}.purpose"),
+                    format!("{} is not a known LocatePurpose", request.purpose),
+                )
+                .into());
+            }
+        };
+        let ask = LocateAsk {
+            mode,
+            max_instances: max_instances as usize,
+            purpose,
+        };
         let engine = self.engine.clone();
         let max_points = self.max_points;
         let metrics = self.metrics.clone();
@@ -337,14 +355,9 @@ impl Perception for PerceptionService {
             tokio::task::spawn_blocking(move || -> Result<pb::LocateResponse, Status> {
                 let _slot = permit;
                 let cloud = cloud_view(&request.cloud, parent, max_points)?;
-                let o = engine.locate(
-                    &object_type,
-                    &cloud,
-                    &world_from_sensor,
-                    mode,
-                    max_instances as usize,
-                    &|| cancel.is_raised(),
-                )?;
+                let o = engine.locate(&object_type, &cloud, &world_from_sensor, ask, &|| {
+                    cancel.is_raised()
+                })?;
                 record_span(object_type.as_str(), o.points_in, o.points_searched);
                 if let Some(metrics) = &metrics {
                     metrics.locate(
@@ -362,7 +375,9 @@ impl Perception for PerceptionService {
                 tracing::info!(
                     object_type = %object_type,
                     path = ?o.path,
+                    purpose = ?purpose,
                     detections = o.detections.len(),
+                    dropped_target = o.dropped_target,
                     points_in = o.points_in,
                     points_searched = o.points_searched,
                     total_ms = o.total_ms,
@@ -401,12 +416,53 @@ impl Perception for PerceptionService {
                     points_searched: o.points_searched as u64,
                     dropped_stable_pose: o.dropped_stable_pose,
                     dropped_blacklist: o.dropped_blacklist,
+                    dropped_target: o.dropped_target,
+                    regions_searched: o.regions_searched,
                 })
             })
             .await
             .map_err(join_error)??;
         guard.finish();
         Ok(Response::new(response))
+    }
+
+    async fn suggest_place(
+        &self,
+        request: Request<pb::SuggestPlaceRequest>,
+    ) -> Result<Response<pb::SuggestPlaceResponse>, Status> {
+        let request = request.into_inner();
+        let parent = "locus.v1.SuggestPlaceRequest";
+        let object_type =
+            convert::object_type(&request.object_type, &format!("{parent}.object_type"))?;
+        tracing::Span::current().record("object_type", object_type.as_str());
+        let world_from_sensor = match &request.cloud {
+            None => None,
+            Some(_) => {
+                cloud_view(&request.cloud, parent, self.max_points)?;
+                Some(convert::pose(
+                    &request.sensor_pose,
+                    &format!("{parent}.sensor_pose"),
+                )?)
+            }
+        };
+        let engine = self.engine.clone();
+        let max_points = self.max_points;
+        // Vision reads a whole cloud: admitted like a Segment.
+        let permit = match world_from_sensor {
+            Some(_) => Some(self.admission.enter("SuggestPlace").await?),
+            None => None,
+        };
+        let s = tokio::task::spawn_blocking(move || -> Result<_, Status> {
+            let _slot = permit;
+            let frame = match &world_from_sensor {
+                Some(pose) => Some((cloud_view(&request.cloud, parent, max_points)?, pose)),
+                None => None,
+            };
+            Ok(engine.suggest_place(&object_type, frame.as_ref().map(|(c, p)| (c, *p)))?)
+        })
+        .await
+        .map_err(join_error)??;
+        Ok(Response::new(convert::place_suggestion_to_proto(&s)))
     }
 
     async fn report_outcome(
