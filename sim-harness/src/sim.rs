@@ -197,7 +197,7 @@ pub struct LocateRecord {
 pub enum PlaceMethod {
     /// Free slots found in the camera frame.
     Vision,
-    /// The learned fixture's next free slot (ListConstraints).
+    /// The service's suggestion (SuggestPlace: the learned target fixture).
     Learned,
 }
 
@@ -396,9 +396,8 @@ pub struct CellSim {
     max_iterations: usize,
 }
 
-/// A locate's response with the frame it was made on.
+/// A locate's record with the frame it was made on.
 struct Located {
-    response: pb::LocateResponse,
     frame: DepthFrame,
     record: LocateRecord,
     /// Detections outside the destination fixture, best first.
@@ -535,17 +534,18 @@ impl CellSim {
             sensor_pose: Some(pose_from_isometry(&frame.world_from_sensor)),
             mode: mode.into(),
             max_instances: 0,
+            // The service drops parts already placed (target regions): the
+            // cell picks what it is given.
+            purpose: pb::LocatePurpose::Pick.into(),
         };
         let start = Instant::now();
         let response = self.client.locate(request).await.map_err(rpc("Locate"))?;
         let rtt_ms = start.elapsed().as_secs_f64() * 1e3;
         let timings = response.timings.unwrap_or_default();
-        let fixture = self.cell.layout.fixture;
         let pickable: Vec<Isometry3<f64>> = response
             .detections
             .iter()
             .filter_map(|d| d.pose.as_ref().and_then(isometry_from_pose))
-            .filter(|p| !fixture.covers(&Point3::from(p.translation.vector)))
             .collect();
         let path = response.path();
         let record = LocateRecord {
@@ -571,7 +571,6 @@ impl CellSim {
             category: Category::of_path(path, false),
         };
         Ok(Located {
-            response,
             frame,
             record,
             pickable,
@@ -618,17 +617,7 @@ impl CellSim {
             if !located.pickable.is_empty() {
                 break Some(located);
             }
-            // The crops held only parts already placed: the controller
-            // searches the whole scene before it calls for a refill.
-            let crop_only = located.response.path() == pb::LocatePath::Constraint;
             locates.push(located.record);
-            if crop_only {
-                let located = self.locate(pb::LocateMode::FullScene, index).await?;
-                if !located.pickable.is_empty() {
-                    break Some(located);
-                }
-                locates.push(located.record);
-            }
             if refills >= MAX_REFILLS_PER_ITERATION {
                 break None;
             }
@@ -751,10 +740,14 @@ impl CellSim {
         Ok(())
     }
 
-    /// The slot to place into: the learned fixture's next free slot when the
-    /// mode uses constraints and one is learned over the destination, else
-    /// the first free slot (row-major) found by vision in `frame`. Returns
-    /// the slot index and how it was found, plus the time spent finding it.
+    /// The slot to place into. With constraints: where `SuggestPlace`
+    /// says, given the frame (the next free slot of the learned target
+    /// fixture); before the service knows a target fixture (NOT_FOUND), and
+    /// without constraints, the first free slot (row-major) found by the
+    /// cell's own vision in `frame`. Returns the slot index and how it was
+    /// found, plus the time spent finding it. Ground truth only scores: a
+    /// suggestion of a slot that holds a part is a wrong call, and the cell
+    /// falls back to its own vision.
     async fn choose_slot(
         &mut self,
         frame: &DepthFrame,
@@ -763,35 +756,41 @@ impl CellSim {
         let centres = fixture.slot_centres();
         if self.mode == Mode::WithConstraints {
             let start = Instant::now();
-            let learned = self
-                .client
-                .list_constraints(Some(&self.object_type), pb::ConstraintKind::Fixture, false)
-                .await
-                .map_err(rpc("ListConstraints"))?;
+            let request = pb::SuggestPlaceRequest {
+                object_type: self.object_type.clone(),
+                cloud: Some(pb::PointCloud {
+                    data: frame.to_pointcloud2_bytes(),
+                    point_step: POINT_STEP as u32,
+                    width: frame.width,
+                    height: frame.height,
+                    frame_id: "camera".into(),
+                }),
+                sensor_pose: Some(pose_from_isometry(&frame.world_from_sensor)),
+            };
+            let suggested = match self.client.suggest_place(request).await {
+                Ok(s) => s.pose.as_ref().and_then(isometry_from_pose),
+                // No target fixture learned yet, or none free by what the
+                // service knows: the cell looks itself.
+                Err(locus_client::ClientError::Status(s))
+                    if matches!(
+                        locus_client::code_name(s.code()),
+                        "NOT_FOUND" | "FAILED_PRECONDITION"
+                    ) =>
+                {
+                    None
+                }
+                Err(e) => {
+                    return Err(SimError::Rpc {
+                        rpc: "SuggestPlace",
+                        source: e,
+                    });
+                }
+            };
             let elapsed = start.elapsed().as_secs_f64();
-            let mut slots: Vec<pb::FixtureSlot> = learned
-                .into_iter()
-                .filter_map(|c| match c.geometry {
-                    Some(pb::constraint::Geometry::Fixture(g)) => Some(g.slots),
-                    _ => None,
-                })
-                .filter(|slots| {
-                    slots.iter().any(|s| {
-                        s.position
-                            .as_ref()
-                            .is_some_and(|p| fixture.covers(&Point3::new(p.x, p.y, p.z)))
-                    })
-                })
-                .max_by_key(Vec::len)
-                .unwrap_or_default();
-            slots.sort_by_key(|s| s.order);
-            let next = slots.iter().filter(|s| !s.occupied).find_map(|s| {
-                let p = s.position.as_ref()?;
-                let p = Point3::new(p.x, p.y, p.z);
+            let next = suggested.and_then(|p| {
+                let p = Point3::from(p.translation.vector);
                 centres.iter().position(|c| (c - p).norm() < 0.02)
             });
-            // The learned grid's next free node is a real, empty slot: use
-            // it. Otherwise (not learned, full, or wrong) look.
             if let Some(i) = next.filter(|&i| self.slots[i].is_none()) {
                 return Ok(Some((i, PlaceMethod::Learned, elapsed)));
             }

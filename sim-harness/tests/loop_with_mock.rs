@@ -262,12 +262,24 @@ impl Perception for Mock {
             .get(&r.object_type)
             .cloned()
             .unwrap_or_default();
+        // PICK: parts where places were reported are not pick candidates.
+        let placed = if r.purpose == pb::LocatePurpose::Pick as i32 {
+            self.places
+                .lock()
+                .unwrap()
+                .get(&r.object_type)
+                .cloned()
+                .unwrap_or_default()
+        } else {
+            Vec::new()
+        };
         let detections: Vec<pb::Detection> = detect(&cloud, r.sensor_pose.as_ref().unwrap())
             .into_iter()
             .filter(|d| {
                 let p = isometry_from_pose(d.pose.as_ref().unwrap()).unwrap();
                 let p = Point3::from(p.translation.vector);
                 blacklist.iter().all(|(b, r)| (b - p).norm() > *r)
+                    && placed.iter().all(|q| (q - p).norm() > 0.03)
             })
             .collect();
         let ms = start.elapsed().as_secs_f64() * 1e3;
@@ -281,6 +293,39 @@ impl Perception for Mock {
             }),
             points_in: n,
             points_searched: n,
+            ..Default::default()
+        }))
+    }
+    async fn suggest_place(
+        &self,
+        request: Request<pb::SuggestPlaceRequest>,
+    ) -> Result<Response<pb::SuggestPlaceResponse>, Status> {
+        // After three places the fixture is "learned": its true grid, the
+        // first slot (row-major) where no place was reported.
+        let object_type = request.into_inner().object_type;
+        let places = self
+            .places
+            .lock()
+            .unwrap()
+            .get(&object_type)
+            .cloned()
+            .unwrap_or_default();
+        if places.len() < 3 {
+            return Err(Status::not_found("no target fixture yet"));
+        }
+        let f = CellLayout::paper().fixture;
+        let centres = f.slot_centres();
+        let Some((i, c)) = centres
+            .iter()
+            .enumerate()
+            .find(|(_, c)| places.iter().all(|p| (p - *c).norm() >= 0.01))
+        else {
+            return Err(Status::failed_precondition("the fixture is full"));
+        };
+        Ok(Response::new(pb::SuggestPlaceResponse {
+            pose: Some(pose_from_isometry(&upright(*c, 0.0))),
+            constraint_id: "rotorcap/fixture-0".into(),
+            slot_index: i as u32,
             ..Default::default()
         }))
     }
