@@ -490,6 +490,32 @@ impl Engine {
             .collect())
     }
 
+    /// The active constraints with the ε they crop with: a learned one's
+    /// is learned from its members and the part ([`perception::learned_epsilon`])
+    /// unless `ConfigureObject` set the type's ε, which then holds. Without
+    /// a model (no part radius) every ε is as stored.
+    fn crop_constraints(&self, object_type: &ObjectType) -> Result<Vec<Constraint>, EngineError> {
+        let learner = self.learner()?;
+        let configured = learner.configured_epsilons().any(|(t, _)| t == object_type);
+        let mut constraints: Vec<Constraint> =
+            learner.constraints_of(object_type).cloned().collect();
+        drop(learner);
+        if configured {
+            return Ok(constraints);
+        }
+        let Ok(model) = self.models.get(object_type) else {
+            return Ok(constraints);
+        };
+        let radius = perception::part_radius(&model.prepared);
+        for c in constraints
+            .iter_mut()
+            .filter(|c| c.origin == crate::constraints::Origin::Learned)
+        {
+            c.epsilon = perception::learned_epsilon(c, radius);
+        }
+        Ok(constraints)
+    }
+
     /// Crops a cloud to the object type's constraints.
     pub fn segment(
         &self,
@@ -497,7 +523,7 @@ impl Engine {
         cloud: &CloudView<'_>,
         world_from_sensor: &nalgebra::Isometry3<f64>,
     ) -> Result<Segmentation, EngineError> {
-        let constraints = self.active_constraints(object_type)?;
+        let constraints = self.crop_constraints(object_type)?;
         if constraints.is_empty() {
             return Err(EngineError::NoConstraints(object_type.as_str().to_owned()));
         }
@@ -519,7 +545,7 @@ impl Engine {
         stop: &(dyn Fn() -> bool + Sync),
     ) -> Result<LocateOutcome, EngineError> {
         let model = self.models.get(object_type)?;
-        let constraints = self.active_constraints(object_type)?;
+        let constraints = self.crop_constraints(object_type)?;
         let now = Timestamp::now();
         let symmetry = PoseSymmetry::of(&model.prepared);
         // The stable-pose rule (paper IV: detections are filtered by the

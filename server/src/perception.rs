@@ -271,6 +271,46 @@ fn suppress_duplicates(parts: &mut Vec<LocatedPart>, diameter: f64) {
     *parts = kept;
 }
 
+/// The margin of a learned ε beyond the members' spread and the part's
+/// radius, metres.
+pub const EPSILON_MARGIN: f64 = 0.01;
+/// Bounds of a learned ε, metres.
+pub const MIN_LEARNED_EPSILON: f64 = 0.02;
+pub const MAX_LEARNED_EPSILON: f64 = crate::constraints::DEFAULT_EPSILON;
+
+/// The part's radius about its origin: the farthest model surface point,
+/// metres.
+#[must_use]
+pub fn part_radius(model: &PreparedModel) -> f64 {
+    model
+        .surface()
+        .iter()
+        .map(|p| {
+            f64::from(p[0])
+                .hypot(f64::from(p[1]))
+                .hypot(f64::from(p[2]))
+        })
+        .fold(0.0, f64::max)
+}
+
+/// ε learned for a constraint's crop (issue 14.5): the members' spread
+/// across it (2σ, σ its RMS residual), plus the part's radius r about its
+/// origin, plus [`EPSILON_MARGIN`], rounded up to the millimetre (so a
+/// residual moving by less does not rebuild the segmenter) and bounded to
+/// [[`MIN_LEARNED_EPSILON`], max(r + margin, the constraint's own ε)]:
+///
+/// ε = clamp(⌈2σ + r + 0.01 m⌉₁ₘₘ, 0.02 m, max(r + 0.01 m, ε₀)).
+///
+/// Every kind is bounded by its extent grown by ε, so a part whose origin
+/// lies at an end of the extent (the last pick on a belt) is inside the
+/// crop out to r + margin: it is not cut.
+#[must_use]
+pub fn learned_epsilon(constraint: &Constraint, part_radius: f64) -> f64 {
+    let raw = 2.0 * constraint.rms_residual + part_radius + EPSILON_MARGIN;
+    let hi = (part_radius + EPSILON_MARGIN).max(constraint.epsilon.min(MAX_LEARNED_EPSILON));
+    ((raw * 1e3).ceil() / 1e3).clamp(MIN_LEARNED_EPSILON, hi.max(MIN_LEARNED_EPSILON))
+}
+
 /// What a locate asks for: the mode, how many instances, and what for.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct LocateAsk {
@@ -470,6 +510,40 @@ mod tests {
             assert!((up.axis_in_object.into_inner() - u.cast::<f32>()).norm() < 1e-6);
             assert_eq!(prior.support_band, SUPPORT_BAND);
         }
+    }
+
+    #[test]
+    fn a_learned_epsilon_keeps_a_part_at_the_belts_end_whole_and_is_bounded() {
+        let model = box_model();
+        let r = part_radius(&model);
+        // The box's corner: √(0.03² + 0.03² + 0.02²).
+        assert!((r - 0.0469).abs() < 0.002, "{r}");
+        let mut c = belt(Vector3::x());
+        c.epsilon = 0.12;
+        c.rms_residual = 0.003;
+        let e = learned_epsilon(&c, r);
+        assert!(e > r + 0.006 + 0.009 && e < 0.07, "{e}");
+        // A part whose origin is at the belt's end (t = t_max), any yaw:
+        // every model point is in the crop.
+        let Geometry::Belt(b) = &c.geometry else {
+            panic!("a belt")
+        };
+        let end = b.point + b.direction.into_inner() * b.t_max;
+        for yaw in [0.0, 0.7, 1.9] {
+            let pose = Isometry3::from_parts(
+                nalgebra::Translation3::from(end.coords),
+                UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw),
+            );
+            for p in model.surface() {
+                let p = pose * Point3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2]));
+                assert!(c.geometry.distance(&p) < e, "yaw {yaw}: cut at {p:?}");
+            }
+        }
+        // Bounded: a scattered constraint does not crop more than its ε.
+        c.rms_residual = 0.2;
+        assert_eq!(learned_epsilon(&c, r), 0.12);
+        c.rms_residual = 0.0;
+        assert!(learned_epsilon(&c, 0.001) >= MIN_LEARNED_EPSILON);
     }
 
     #[test]
