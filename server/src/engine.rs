@@ -583,16 +583,15 @@ impl Engine {
                 })
         };
         let segmenter = self.segmenters.get(object_type, &constraints);
-        // Picking: the places no constraint explains yet are provisional
-        // targets, balls of half the part's diameter (never cropped: the
-        // segmenter does not know them).
+        // Picking: recent places are provisional targets, balls of half the
+        // part's diameter (never cropped: the segmenter does not know them).
         let mut constraints = constraints;
         if ask.purpose == perception::LocatePurpose::Pick {
             let radius = 0.5 * f64::from(model.prepared.diameter());
             let learner = self.learner()?;
             constraints.extend(
                 learner
-                    .unmodelled_places(object_type)
+                    .recent_places(object_type)
                     .map(|p| perception::provisional_target(object_type, p, radius, now)),
             );
         }

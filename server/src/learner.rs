@@ -1258,18 +1258,20 @@ impl Learner {
         })
     }
 
-    /// Where parts were placed that no constraint explains yet: the
-    /// members of the type's place groups that are not constraints (the
-    /// first places, before a fixture is learned). A part is likely still
-    /// there, so a locate for picking skips it.
-    pub fn unmodelled_places<'a>(
+    /// Where parts were placed recently: the last [`MAX_MEMBERS`] members
+    /// of each of the type's place groups, whether or not a constraint
+    /// explains them (the first places, before a fixture is learned, and a
+    /// place the group's young constraint, say a belt along the first row,
+    /// does not hold). A part is likely still there, so a locate for picking
+    /// skips it.
+    pub fn recent_places<'a>(
         &'a self,
         object_type: &ObjectType,
     ) -> impl Iterator<Item = Point3<f64>> + 'a {
         self.types.get(object_type).into_iter().flat_map(|s| {
             s.groups
                 .iter()
-                .filter(|g| g.action == Action::Place && g.learned.is_none())
+                .filter(|g| g.action == Action::Place)
                 .flat_map(|g| g.members.iter().map(|m| m.position))
         })
     }

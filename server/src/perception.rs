@@ -129,8 +129,8 @@ pub fn in_target(target: &Constraint, p: &Point3<f64>) -> bool {
     }
 }
 
-/// A place no constraint explains yet, as a target region: the ball of
-/// `radius` about it (id `{type}/provisional-place`, never cropped).
+/// A recent place, as a target region: the ball of `radius` about it (id
+/// `{type}/provisional-place`, never cropped).
 #[must_use]
 pub fn provisional_target(
     object_type: &crate::events::ObjectType,
