@@ -59,6 +59,12 @@ enum Command {
         #[arg(long = "type")]
         object_type: String,
     },
+    /// Where to place the next part of a type: the next free slot of its
+    /// target fixture, from the events (SuggestPlace without a cloud).
+    SuggestPlace {
+        #[arg(long = "type")]
+        object_type: String,
+    },
     /// CAD models.
     #[command(subcommand)]
     Models(ModelsCommand),
@@ -75,6 +81,8 @@ enum Command {
         /// At most this many detections, best first; 0 means the server's 16.
         #[arg(long, default_value_t = 0)]
         max_instances: u32,
+        #[arg(long, value_enum, default_value = "inspect")]
+        purpose: PurposeArg,
     },
     /// Crop a recorded point cloud (PCD or PLY) to the object type's
     /// constraints and count the points of each region.
@@ -141,6 +149,10 @@ enum ConstraintsCommand {
         object_type: Option<String>,
         #[arg(long, value_enum)]
         kind: Option<KindArg>,
+        /// Only this role: source (learned from picks), target (from
+        /// places) or observed.
+        #[arg(long, value_enum)]
+        role: Option<RoleArg>,
         /// Also show retired constraints.
         #[arg(long)]
         retired: bool,
@@ -217,6 +229,14 @@ enum ModeArg {
     ConstraintsOnly,
 }
 
+/// What the parts are looked for: `pick` searches the source regions only
+/// and drops parts already placed in a target region.
+#[derive(Clone, Copy, ValueEnum)]
+enum PurposeArg {
+    Inspect,
+    Pick,
+}
+
 #[derive(Clone, Copy, ValueEnum)]
 enum ActionArg {
     Pick,
@@ -231,6 +251,22 @@ enum KindArg {
     Belt,
     Table,
     Fixture,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum RoleArg {
+    Source,
+    Target,
+    Observed,
+}
+
+fn role_name(role: i32) -> &'static str {
+    match pb::ConstraintRole::try_from(role) {
+        Ok(pb::ConstraintRole::Source) => "source",
+        Ok(pb::ConstraintRole::Target) => "target",
+        Ok(pb::ConstraintRole::Observed) => "observed",
+        _ => "-",
+    }
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -487,6 +523,7 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Constraints(ConstraintsCommand::List {
             object_type,
             kind,
+            role,
             retired,
         }) => {
             let kind = match kind {
@@ -496,15 +533,26 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 Some(KindArg::Table) => pb::ConstraintKind::Table,
                 Some(KindArg::Fixture) => pb::ConstraintKind::Fixture,
             };
+            let role = match role {
+                None => pb::ConstraintRole::Unspecified,
+                Some(RoleArg::Source) => pb::ConstraintRole::Source,
+                Some(RoleArg::Target) => pb::ConstraintRole::Target,
+                Some(RoleArg::Observed) => pb::ConstraintRole::Observed,
+            };
             let constraints = client
-                .list_constraints(object_type.as_deref(), kind, retired)
+                .list_constraints_with(pb::ListConstraintsRequest {
+                    object_type: object_type.unwrap_or_default(),
+                    kind: kind.into(),
+                    include_retired: retired,
+                    role: role.into(),
+                })
                 .await?;
             if cli.json {
                 let rows: Vec<_> = constraints
                     .iter()
                     .map(|c| {
                         serde_json::json!({
-                            "id": c.id, "object_type": c.object_type, "kind": kind_name(c.kind),
+                            "id": c.id, "object_type": c.object_type, "kind": kind_name(c.kind), "role": role_name(c.role),
                             "structured": c.structured, "stable_pose_id": c.structured.then_some(c.stable_pose_id),
                             "epsilon": c.epsilon, "support": c.support, "rms_residual": c.rms_residual,
                             "origin": if c.origin == pb::ConstraintOrigin::Declared as i32 { "declared" } else { "learned" },
@@ -520,6 +568,7 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                         vec![
                             c.id.clone(),
                             kind_name(c.kind).into(),
+                            role_name(c.role).into(),
                             if c.structured {
                                 format!("pose {}", c.stable_pose_id)
                             } else {
@@ -542,6 +591,7 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                     &[
                         "ID",
                         "KIND",
+                        "ROLE",
                         "STABLE POSE",
                         "EPS (m)",
                         "SUPPORT",
@@ -551,6 +601,46 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                     ],
                     &rows,
                 );
+            }
+        }
+        Command::SuggestPlace { object_type } => {
+            let s = client
+                .suggest_place(pb::SuggestPlaceRequest {
+                    object_type,
+                    ..Default::default()
+                })
+                .await?;
+            let p = s.pose.and_then(|p| p.position).unwrap_or_default();
+            if cli.json {
+                let slots: Vec<_> = s
+                    .slots
+                    .iter()
+                    .map(|x| serde_json::json!({"index": x.index, "n": x.n, "m": x.m, "occupied": x.occupied}))
+                    .collect();
+                println!(
+                    "{}",
+                    serde_json::to_string_pretty(&serde_json::json!({
+                        "constraint_id": s.constraint_id, "slot_index": s.slot_index,
+                        "position": [p.x, p.y, p.z], "slots_in_fill_order": slots,
+                    }))?
+                );
+            } else {
+                println!(
+                    "place into {} slot {} at {:.3},{:.3},{:.3}",
+                    s.constraint_id, s.slot_index, p.x, p.y, p.z
+                );
+                let rows: Vec<Vec<String>> = s
+                    .slots
+                    .iter()
+                    .map(|x| {
+                        vec![
+                            x.index.to_string(),
+                            format!("({}, {})", x.n, x.m),
+                            if x.occupied { "occupied" } else { "free" }.into(),
+                        ]
+                    })
+                    .collect();
+                table(&["SLOT", "(N, M)", "STATE"], &rows);
             }
         }
         Command::StablePoses { object_type } => {
@@ -622,8 +712,13 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             cloud,
             mode,
             max_instances,
+            purpose,
         } => {
             let (cloud, sensor_pose) = cloud.load()?;
+            let purpose = match purpose {
+                PurposeArg::Inspect => pb::LocatePurpose::Inspect,
+                PurposeArg::Pick => pb::LocatePurpose::Pick,
+            };
             let mode = match mode {
                 ModeArg::Auto => pb::LocateMode::Auto,
                 ModeArg::FullScene => pb::LocateMode::FullScene,
@@ -637,6 +732,7 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                     sensor_pose: Some(sensor_pose),
                     mode: mode.into(),
                     max_instances,
+                    purpose: purpose.into(),
                 })
                 .await?;
             print_locate(&r, start.elapsed().as_secs_f64() * 1e3, cli.json)?;

@@ -23,6 +23,7 @@ from locus.types import (
     LocateResult,
     ModelInfo,
     OutcomeResult,
+    PlaceSuggestion,
     RecordEventsResult,
     Region,
     SegmentResult,
@@ -41,6 +42,7 @@ T = TypeVar("T")
 # The number of the `cloud` field of LocateRequest and SegmentRequest.
 LOCATE_CLOUD_FIELD = perception_pb2.LocateRequest.DESCRIPTOR.fields_by_name["cloud"].number
 SEGMENT_CLOUD_FIELD = perception_pb2.SegmentRequest.DESCRIPTOR.fields_by_name["cloud"].number
+SUGGEST_CLOUD_FIELD = perception_pb2.SuggestPlaceRequest.DESCRIPTOR.fields_by_name["cloud"].number
 PathOrBytes = Union[str, Path, bytes]
 EventLike = Union[Event, tuple[Any, ...]]
 
@@ -130,6 +132,11 @@ class Locus:
         # Locate and Segment take requests serialized by cloud.encode_request.
         self._locate_bytes = self._channel.unary_unary(
             "/locus.v1.Perception/Locate", request_serializer=None, response_deserializer=perception_pb2.LocateResponse.FromString
+        )
+        self._suggest_bytes = self._channel.unary_unary(
+            "/locus.v1.Perception/SuggestPlace",
+            request_serializer=None,
+            response_deserializer=perception_pb2.SuggestPlaceResponse.FromString,
         )
         self._segment_bytes = self._channel.unary_unary(
             "/locus.v1.Perception/Segment",
@@ -375,9 +382,26 @@ class Locus:
             blacklisted_until=from_timestamp(r.blacklisted_until) if r.HasField("blacklisted_until") else None,
         )
 
-    # suggest_place (issue 14) goes here once its RPC is in proto/: build the
-    # request, `self._call(self._context.SuggestPlace, request)`, and wrap the
-    # response in a dataclass in locus/types.py with `raw` kept.
+    def suggest_place(
+        self,
+        object_type: str,
+        points: Optional[cloud.PointsLike] = None,
+        sensor_pose: Optional[poses.PoseLike] = None,
+    ) -> PlaceSuggestion:
+        """Where to place the next part: the next free slot of the type's
+        target fixture, in the learned fill order. With a cloud (and its
+        `sensor_pose`), occupancy is checked by vision. Raises `NotFound`
+        when the type has no target fixture, `FailedPrecondition` when no
+        slot is free."""
+        if points is None:
+            request = perception_pb2.SuggestPlaceRequest(object_type=object_type)
+            r: perception_pb2.SuggestPlaceResponse = self._call(self._perception.SuggestPlace, request)
+            return PlaceSuggestion.from_proto(r)
+        if sensor_pose is None:
+            raise ValueError("suggest_place: a cloud needs its sensor_pose")
+        head = perception_pb2.SuggestPlaceRequest(object_type=object_type, sensor_pose=poses.to_proto(sensor_pose, "sensor_pose"))
+        body = cloud.encode_request(head.SerializeToString(), SUGGEST_CLOUD_FIELD, points)
+        return PlaceSuggestion.from_proto(self._call(self._suggest_bytes, body))
 
 
 def _is_matrix(value: Any) -> bool:

@@ -429,3 +429,47 @@ class OutcomeResult:
     event_id: Optional[int]
     #: Failure: when the blacklist entry ends, else None.
     blacklisted_until: Optional[dt.datetime]
+
+
+@dataclass(frozen=True)
+class SlotState:
+    """One slot of a target fixture, as SuggestPlace sees it."""
+
+    index: int
+    n: int
+    m: int
+    #: Where a part placed in it is (the learned place height), world frame.
+    position: npt.NDArray[np.float64]
+    occupied: bool
+    #: "events" or "vision".
+    evidence: str
+    #: Vision: points seen above the slot in the part's height band.
+    points: int
+
+    @classmethod
+    def from_proto(cls, s: perception_pb2.SlotState) -> SlotState:
+        evidence = perception_pb2.SlotEvidence.Name(s.evidence).removeprefix("SLOT_EVIDENCE_").lower()
+        return cls(s.index, s.n, s.m, poses.vec3(s.position), s.occupied, evidence, s.points)
+
+
+@dataclass(frozen=True)
+class PlaceSuggestion:
+    """Where to place the next part: a slot of the type's target fixture."""
+
+    #: world_from_object, 4×4.
+    pose: Matrix
+    constraint_id: str
+    slot_index: int
+    #: Every slot, in the learned fill order.
+    slots: list[SlotState]
+    raw: perception_pb2.SuggestPlaceResponse = field(repr=False)
+
+    @classmethod
+    def from_proto(cls, r: perception_pb2.SuggestPlaceResponse) -> PlaceSuggestion:
+        return cls(
+            pose=poses.from_proto(r.pose),
+            constraint_id=r.constraint_id,
+            slot_index=r.slot_index,
+            slots=[SlotState.from_proto(s) for s in r.slots],
+            raw=r,
+        )

@@ -54,6 +54,13 @@ def test_a_cell_is_learned_as_a_belt_and_a_fixture_and_watched(client: locus.Loc
     # Every slot was placed into last: all occupied.
     assert all(s.occupied for s in fixture.geometry.slots)
 
+    # The fixture is full by the events: no slot to suggest.
+    with pytest.raises(locus.FailedPrecondition, match="free"):
+        client.suggest_place("rotorcap")
+    # A type with events but no target fixture.
+    with pytest.raises(locus.NotFound):
+        client.suggest_place("ev-part")
+
     poses = client.stable_poses("rotorcap")
     assert len(poses.learned) == 1 and poses.learned[0].count == 24 and poses.learned[0].source == "learned"
     np.testing.assert_allclose(poses.learned[0].axis_in_object, [0, 0, 1], atol=0.01)

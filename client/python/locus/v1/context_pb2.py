@@ -26,15 +26,15 @@ from google.protobuf import timestamp_pb2 as google_dot_protobuf_dot_timestamp__
 from locus.v1 import types_pb2 as locus_dot_v1_dot_types__pb2
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x16locus/v1/context.proto\x12\x08locus.v1\x1a\x1fgoogle/protobuf/timestamp.proto\x1a\x14locus/v1/types.proto\"8\n\x12RecordEventRequest\x12\"\n\x05\x65vent\x18\x01 \x01(\x0b\x32\x13.locus.v1.PoseEvent\"\'\n\x13RecordEventResponse\x12\x10\n\x08\x65vent_id\x18\x01 \x01(\x04\"W\n\x14RecordEventsResponse\x12\x10\n\x08recorded\x18\x01 \x01(\x04\x12\x16\n\x0e\x66irst_event_id\x18\x02 \x01(\x04\x12\x15\n\rlast_event_id\x18\x03 \x01(\x04\"\xa5\x01\n\x11ListEventsRequest\x12\x13\n\x0bobject_type\x18\x01 \x01(\t\x12\x11\n\tpage_size\x18\x02 \x01(\r\x12\x12\n\npage_token\x18\x03 \x01(\t\x12)\n\x05since\x18\x04 \x01(\x0b\x32\x1a.google.protobuf.Timestamp\x12)\n\x05until\x18\x05 \x01(\x0b\x32\x1a.google.protobuf.Timestamp\"T\n\x12ListEventsResponse\x12%\n\x06\x65vents\x18\x01 \x03(\x0b\x32\x15.locus.v1.StoredEvent\x12\x17\n\x0fnext_page_token\x18\x02 \x01(\t\"n\n\x16ListConstraintsRequest\x12\x13\n\x0bobject_type\x18\x01 \x01(\t\x12&\n\x04kind\x18\x02 \x01(\x0e\x32\x18.locus.v1.ConstraintKind\x12\x17\n\x0finclude_retired\x18\x03 \x01(\x08\"D\n\x17ListConstraintsResponse\x12)\n\x0b\x63onstraints\x18\x01 \x03(\x0b\x32\x14.locus.v1.Constraint\",\n\x15GetStablePosesRequest\x12\x13\n\x0bobject_type\x18\x01 \x01(\t\"\xb9\x01\n\x16GetStablePosesResponse\x12*\n\x0cstable_poses\x18\x01 \x03(\x0b\x32\x14.locus.v1.StablePose\x12\x34\n\x16predicted_stable_poses\x18\x02 \x03(\x0b\x32\x14.locus.v1.StablePose\x12$\n\x08symmetry\x18\x03 \x01(\x0b\x32\x12.locus.v1.Symmetry\x12\x17\n\x0fprediction_note\x18\x04 \x01(\t\"D\n\x17WatchConstraintsRequest\x12\x13\n\x0bobject_type\x18\x01 \x01(\t\x12\x14\n\x0csend_initial\x18\x02 \x01(\x08\"`\n\x10\x43onstraintChange\x12\"\n\x04type\x18\x01 \x01(\x0e\x32\x14.locus.v1.ChangeType\x12(\n\nconstraint\x18\x02 \x01(\x0b\x32\x14.locus.v1.Constraint\"D\n\x18\x44\x65\x63lareConstraintRequest\x12(\n\nconstraint\x18\x01 \x01(\x0b\x32\x14.locus.v1.Constraint\"E\n\x19\x44\x65\x63lareConstraintResponse\x12(\n\nconstraint\x18\x01 \x01(\x0b\x32\x14.locus.v1.Constraint\"*\n\x13\x46orgetObjectRequest\x12\x13\n\x0bobject_type\x18\x01 \x01(\t\"n\n\x14\x46orgetObjectResponse\x12\x16\n\x0e\x65vents_removed\x18\x01 \x01(\x04\x12\x1b\n\x13\x63onstraints_removed\x18\x02 \x01(\r\x12!\n\x19\x62lacklist_entries_removed\x18\x03 \x01(\r\">\n\x16\x43onfigureObjectRequest\x12\x13\n\x0bobject_type\x18\x01 \x01(\t\x12\x0f\n\x07\x65psilon\x18\x02 \x01(\x01\"*\n\x17\x43onfigureObjectResponse\x12\x0f\n\x07\x65psilon\x18\x01 \x01(\x01\"\x1a\n\x18ListObjectConfigsRequest\"4\n\x0cObjectConfig\x12\x13\n\x0bobject_type\x18\x01 \x01(\t\x12\x0f\n\x07\x65psilon\x18\x02 \x01(\x01\"D\n\x19ListObjectConfigsResponse\x12\'\n\x07\x63onfigs\x18\x01 \x03(\x0b\x32\x16.locus.v1.ObjectConfig\"\r\n\x0bPingRequest\"\x1f\n\x0cPingResponse\x12\x0f\n\x07version\x18\x01 \x01(\t*t\n\nChangeType\x12\x1b\n\x17\x43HANGE_TYPE_UNSPECIFIED\x10\x00\x12\x17\n\x13\x43HANGE_TYPE_CREATED\x10\x01\x12\x17\n\x13\x43HANGE_TYPE_UPDATED\x10\x02\x12\x17\n\x13\x43HANGE_TYPE_RETIRED\x10\x03\x32\x8a\x07\n\x07\x43ontext\x12J\n\x0bRecordEvent\x12\x1c.locus.v1.RecordEventRequest\x1a\x1d.locus.v1.RecordEventResponse\x12N\n\x0cRecordEvents\x12\x1c.locus.v1.RecordEventRequest\x1a\x1e.locus.v1.RecordEventsResponse(\x01\x12G\n\nListEvents\x12\x1b.locus.v1.ListEventsRequest\x1a\x1c.locus.v1.ListEventsResponse\x12V\n\x0fListConstraints\x12 .locus.v1.ListConstraintsRequest\x1a!.locus.v1.ListConstraintsResponse\x12S\n\x0eGetStablePoses\x12\x1f.locus.v1.GetStablePosesRequest\x1a .locus.v1.GetStablePosesResponse\x12S\n\x10WatchConstraints\x12!.locus.v1.WatchConstraintsRequest\x1a\x1a.locus.v1.ConstraintChange0\x01\x12\\\n\x11\x44\x65\x63lareConstraint\x12\".locus.v1.DeclareConstraintRequest\x1a#.locus.v1.DeclareConstraintResponse\x12M\n\x0c\x46orgetObject\x12\x1d.locus.v1.ForgetObjectRequest\x1a\x1e.locus.v1.ForgetObjectResponse\x12V\n\x0f\x43onfigureObject\x12 .locus.v1.ConfigureObjectRequest\x1a!.locus.v1.ConfigureObjectResponse\x12\\\n\x11ListObjectConfigs\x12\".locus.v1.ListObjectConfigsRequest\x1a#.locus.v1.ListObjectConfigsResponse\x12\x35\n\x04Ping\x12\x15.locus.v1.PingRequest\x1a\x16.locus.v1.PingResponseb\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x16locus/v1/context.proto\x12\x08locus.v1\x1a\x1fgoogle/protobuf/timestamp.proto\x1a\x14locus/v1/types.proto\"8\n\x12RecordEventRequest\x12\"\n\x05\x65vent\x18\x01 \x01(\x0b\x32\x13.locus.v1.PoseEvent\"\'\n\x13RecordEventResponse\x12\x10\n\x08\x65vent_id\x18\x01 \x01(\x04\"W\n\x14RecordEventsResponse\x12\x10\n\x08recorded\x18\x01 \x01(\x04\x12\x16\n\x0e\x66irst_event_id\x18\x02 \x01(\x04\x12\x15\n\rlast_event_id\x18\x03 \x01(\x04\"\xa5\x01\n\x11ListEventsRequest\x12\x13\n\x0bobject_type\x18\x01 \x01(\t\x12\x11\n\tpage_size\x18\x02 \x01(\r\x12\x12\n\npage_token\x18\x03 \x01(\t\x12)\n\x05since\x18\x04 \x01(\x0b\x32\x1a.google.protobuf.Timestamp\x12)\n\x05until\x18\x05 \x01(\x0b\x32\x1a.google.protobuf.Timestamp\"T\n\x12ListEventsResponse\x12%\n\x06\x65vents\x18\x01 \x03(\x0b\x32\x15.locus.v1.StoredEvent\x12\x17\n\x0fnext_page_token\x18\x02 \x01(\t\"\x96\x01\n\x16ListConstraintsRequest\x12\x13\n\x0bobject_type\x18\x01 \x01(\t\x12&\n\x04kind\x18\x02 \x01(\x0e\x32\x18.locus.v1.ConstraintKind\x12\x17\n\x0finclude_retired\x18\x03 \x01(\x08\x12&\n\x04role\x18\x04 \x01(\x0e\x32\x18.locus.v1.ConstraintRole\"D\n\x17ListConstraintsResponse\x12)\n\x0b\x63onstraints\x18\x01 \x03(\x0b\x32\x14.locus.v1.Constraint\",\n\x15GetStablePosesRequest\x12\x13\n\x0bobject_type\x18\x01 \x01(\t\"\xb9\x01\n\x16GetStablePosesResponse\x12*\n\x0cstable_poses\x18\x01 \x03(\x0b\x32\x14.locus.v1.StablePose\x12\x34\n\x16predicted_stable_poses\x18\x02 \x03(\x0b\x32\x14.locus.v1.StablePose\x12$\n\x08symmetry\x18\x03 \x01(\x0b\x32\x12.locus.v1.Symmetry\x12\x17\n\x0fprediction_note\x18\x04 \x01(\t\"D\n\x17WatchConstraintsRequest\x12\x13\n\x0bobject_type\x18\x01 \x01(\t\x12\x14\n\x0csend_initial\x18\x02 \x01(\x08\"`\n\x10\x43onstraintChange\x12\"\n\x04type\x18\x01 \x01(\x0e\x32\x14.locus.v1.ChangeType\x12(\n\nconstraint\x18\x02 \x01(\x0b\x32\x14.locus.v1.Constraint\"D\n\x18\x44\x65\x63lareConstraintRequest\x12(\n\nconstraint\x18\x01 \x01(\x0b\x32\x14.locus.v1.Constraint\"E\n\x19\x44\x65\x63lareConstraintResponse\x12(\n\nconstraint\x18\x01 \x01(\x0b\x32\x14.locus.v1.Constraint\"*\n\x13\x46orgetObjectRequest\x12\x13\n\x0bobject_type\x18\x01 \x01(\t\"n\n\x14\x46orgetObjectResponse\x12\x16\n\x0e\x65vents_removed\x18\x01 \x01(\x04\x12\x1b\n\x13\x63onstraints_removed\x18\x02 \x01(\r\x12!\n\x19\x62lacklist_entries_removed\x18\x03 \x01(\r\">\n\x16\x43onfigureObjectRequest\x12\x13\n\x0bobject_type\x18\x01 \x01(\t\x12\x0f\n\x07\x65psilon\x18\x02 \x01(\x01\"*\n\x17\x43onfigureObjectResponse\x12\x0f\n\x07\x65psilon\x18\x01 \x01(\x01\"\x1a\n\x18ListObjectConfigsRequest\"4\n\x0cObjectConfig\x12\x13\n\x0bobject_type\x18\x01 \x01(\t\x12\x0f\n\x07\x65psilon\x18\x02 \x01(\x01\"D\n\x19ListObjectConfigsResponse\x12\'\n\x07\x63onfigs\x18\x01 \x03(\x0b\x32\x16.locus.v1.ObjectConfig\"\r\n\x0bPingRequest\"\x1f\n\x0cPingResponse\x12\x0f\n\x07version\x18\x01 \x01(\t*t\n\nChangeType\x12\x1b\n\x17\x43HANGE_TYPE_UNSPECIFIED\x10\x00\x12\x17\n\x13\x43HANGE_TYPE_CREATED\x10\x01\x12\x17\n\x13\x43HANGE_TYPE_UPDATED\x10\x02\x12\x17\n\x13\x43HANGE_TYPE_RETIRED\x10\x03\x32\x8a\x07\n\x07\x43ontext\x12J\n\x0bRecordEvent\x12\x1c.locus.v1.RecordEventRequest\x1a\x1d.locus.v1.RecordEventResponse\x12N\n\x0cRecordEvents\x12\x1c.locus.v1.RecordEventRequest\x1a\x1e.locus.v1.RecordEventsResponse(\x01\x12G\n\nListEvents\x12\x1b.locus.v1.ListEventsRequest\x1a\x1c.locus.v1.ListEventsResponse\x12V\n\x0fListConstraints\x12 .locus.v1.ListConstraintsRequest\x1a!.locus.v1.ListConstraintsResponse\x12S\n\x0eGetStablePoses\x12\x1f.locus.v1.GetStablePosesRequest\x1a .locus.v1.GetStablePosesResponse\x12S\n\x10WatchConstraints\x12!.locus.v1.WatchConstraintsRequest\x1a\x1a.locus.v1.ConstraintChange0\x01\x12\\\n\x11\x44\x65\x63lareConstraint\x12\".locus.v1.DeclareConstraintRequest\x1a#.locus.v1.DeclareConstraintResponse\x12M\n\x0c\x46orgetObject\x12\x1d.locus.v1.ForgetObjectRequest\x1a\x1e.locus.v1.ForgetObjectResponse\x12V\n\x0f\x43onfigureObject\x12 .locus.v1.ConfigureObjectRequest\x1a!.locus.v1.ConfigureObjectResponse\x12\\\n\x11ListObjectConfigs\x12\".locus.v1.ListObjectConfigsRequest\x1a#.locus.v1.ListObjectConfigsResponse\x12\x35\n\x04Ping\x12\x15.locus.v1.PingRequest\x1a\x16.locus.v1.PingResponseb\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
 _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'locus.v1.context_pb2', _globals)
 if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
-  _globals['_CHANGETYPE']._serialized_start=1722
-  _globals['_CHANGETYPE']._serialized_end=1838
+  _globals['_CHANGETYPE']._serialized_start=1763
+  _globals['_CHANGETYPE']._serialized_end=1879
   _globals['_RECORDEVENTREQUEST']._serialized_start=91
   _globals['_RECORDEVENTREQUEST']._serialized_end=147
   _globals['_RECORDEVENTRESPONSE']._serialized_start=149
@@ -45,40 +45,40 @@ if not _descriptor._USE_C_DESCRIPTORS:
   _globals['_LISTEVENTSREQUEST']._serialized_end=445
   _globals['_LISTEVENTSRESPONSE']._serialized_start=447
   _globals['_LISTEVENTSRESPONSE']._serialized_end=531
-  _globals['_LISTCONSTRAINTSREQUEST']._serialized_start=533
-  _globals['_LISTCONSTRAINTSREQUEST']._serialized_end=643
-  _globals['_LISTCONSTRAINTSRESPONSE']._serialized_start=645
-  _globals['_LISTCONSTRAINTSRESPONSE']._serialized_end=713
-  _globals['_GETSTABLEPOSESREQUEST']._serialized_start=715
-  _globals['_GETSTABLEPOSESREQUEST']._serialized_end=759
-  _globals['_GETSTABLEPOSESRESPONSE']._serialized_start=762
-  _globals['_GETSTABLEPOSESRESPONSE']._serialized_end=947
-  _globals['_WATCHCONSTRAINTSREQUEST']._serialized_start=949
-  _globals['_WATCHCONSTRAINTSREQUEST']._serialized_end=1017
-  _globals['_CONSTRAINTCHANGE']._serialized_start=1019
-  _globals['_CONSTRAINTCHANGE']._serialized_end=1115
-  _globals['_DECLARECONSTRAINTREQUEST']._serialized_start=1117
-  _globals['_DECLARECONSTRAINTREQUEST']._serialized_end=1185
-  _globals['_DECLARECONSTRAINTRESPONSE']._serialized_start=1187
-  _globals['_DECLARECONSTRAINTRESPONSE']._serialized_end=1256
-  _globals['_FORGETOBJECTREQUEST']._serialized_start=1258
-  _globals['_FORGETOBJECTREQUEST']._serialized_end=1300
-  _globals['_FORGETOBJECTRESPONSE']._serialized_start=1302
-  _globals['_FORGETOBJECTRESPONSE']._serialized_end=1412
-  _globals['_CONFIGUREOBJECTREQUEST']._serialized_start=1414
-  _globals['_CONFIGUREOBJECTREQUEST']._serialized_end=1476
-  _globals['_CONFIGUREOBJECTRESPONSE']._serialized_start=1478
-  _globals['_CONFIGUREOBJECTRESPONSE']._serialized_end=1520
-  _globals['_LISTOBJECTCONFIGSREQUEST']._serialized_start=1522
-  _globals['_LISTOBJECTCONFIGSREQUEST']._serialized_end=1548
-  _globals['_OBJECTCONFIG']._serialized_start=1550
-  _globals['_OBJECTCONFIG']._serialized_end=1602
-  _globals['_LISTOBJECTCONFIGSRESPONSE']._serialized_start=1604
-  _globals['_LISTOBJECTCONFIGSRESPONSE']._serialized_end=1672
-  _globals['_PINGREQUEST']._serialized_start=1674
-  _globals['_PINGREQUEST']._serialized_end=1687
-  _globals['_PINGRESPONSE']._serialized_start=1689
-  _globals['_PINGRESPONSE']._serialized_end=1720
-  _globals['_CONTEXT']._serialized_start=1841
-  _globals['_CONTEXT']._serialized_end=2747
+  _globals['_LISTCONSTRAINTSREQUEST']._serialized_start=534
+  _globals['_LISTCONSTRAINTSREQUEST']._serialized_end=684
+  _globals['_LISTCONSTRAINTSRESPONSE']._serialized_start=686
+  _globals['_LISTCONSTRAINTSRESPONSE']._serialized_end=754
+  _globals['_GETSTABLEPOSESREQUEST']._serialized_start=756
+  _globals['_GETSTABLEPOSESREQUEST']._serialized_end=800
+  _globals['_GETSTABLEPOSESRESPONSE']._serialized_start=803
+  _globals['_GETSTABLEPOSESRESPONSE']._serialized_end=988
+  _globals['_WATCHCONSTRAINTSREQUEST']._serialized_start=990
+  _globals['_WATCHCONSTRAINTSREQUEST']._serialized_end=1058
+  _globals['_CONSTRAINTCHANGE']._serialized_start=1060
+  _globals['_CONSTRAINTCHANGE']._serialized_end=1156
+  _globals['_DECLARECONSTRAINTREQUEST']._serialized_start=1158
+  _globals['_DECLARECONSTRAINTREQUEST']._serialized_end=1226
+  _globals['_DECLARECONSTRAINTRESPONSE']._serialized_start=1228
+  _globals['_DECLARECONSTRAINTRESPONSE']._serialized_end=1297
+  _globals['_FORGETOBJECTREQUEST']._serialized_start=1299
+  _globals['_FORGETOBJECTREQUEST']._serialized_end=1341
+  _globals['_FORGETOBJECTRESPONSE']._serialized_start=1343
+  _globals['_FORGETOBJECTRESPONSE']._serialized_end=1453
+  _globals['_CONFIGUREOBJECTREQUEST']._serialized_start=1455
+  _globals['_CONFIGUREOBJECTREQUEST']._serialized_end=1517
+  _globals['_CONFIGUREOBJECTRESPONSE']._serialized_start=1519
+  _globals['_CONFIGUREOBJECTRESPONSE']._serialized_end=1561
+  _globals['_LISTOBJECTCONFIGSREQUEST']._serialized_start=1563
+  _globals['_LISTOBJECTCONFIGSREQUEST']._serialized_end=1589
+  _globals['_OBJECTCONFIG']._serialized_start=1591
+  _globals['_OBJECTCONFIG']._serialized_end=1643
+  _globals['_LISTOBJECTCONFIGSRESPONSE']._serialized_start=1645
+  _globals['_LISTOBJECTCONFIGSRESPONSE']._serialized_end=1713
+  _globals['_PINGREQUEST']._serialized_start=1715
+  _globals['_PINGREQUEST']._serialized_end=1728
+  _globals['_PINGRESPONSE']._serialized_start=1730
+  _globals['_PINGRESPONSE']._serialized_end=1761
+  _globals['_CONTEXT']._serialized_start=1882
+  _globals['_CONTEXT']._serialized_end=2788
 # @@protoc_insertion_point(module_scope)

@@ -183,22 +183,26 @@ class ListConstraintsRequest(_message.Message):
     OBJECT_TYPE_FIELD_NUMBER: _builtins.int
     KIND_FIELD_NUMBER: _builtins.int
     INCLUDE_RETIRED_FIELD_NUMBER: _builtins.int
+    ROLE_FIELD_NUMBER: _builtins.int
     object_type: _builtins.str
     """Only this object type; empty for all."""
     kind: _types_pb2.ConstraintKind.ValueType
     """Only this kind; UNSPECIFIED for all."""
     include_retired: _builtins.bool
     """Also list retired (aged-out) constraints."""
+    role: _types_pb2.ConstraintRole.ValueType
+    """Only this role; UNSPECIFIED for all."""
     def __init__(
         self,
         *,
         object_type: _builtins.str = ...,
         kind: _types_pb2.ConstraintKind.ValueType = ...,
         include_retired: _builtins.bool = ...,
+        role: _types_pb2.ConstraintRole.ValueType = ...,
     ) -> None: ...
     _HasFieldArgType: _TypeAlias = _Never  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["include_retired", b"include_retired", "kind", b"kind", "object_type", b"object_type"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["include_retired", b"include_retired", "kind", b"kind", "object_type", b"object_type", "role", b"role"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
     def WhichOneof(self, oneof_group: _Never) -> None: ...
 
@@ -341,8 +345,11 @@ class DeclareConstraintRequest(_message.Message):
     @_builtins.property
     def constraint(self) -> _types_pb2.Constraint:
         """Required: object_type, kind and the geometry matching it. epsilon 0 means
-        the object type's ε. structured + stable_pose_id are optional. id, support,
-        times and origin are set by the server.
+        the object type's ε. structured + stable_pose_id are optional. role says
+        what the region is for: SOURCE (Locate with LOCATE_PURPOSE_PICK crops to
+        it), TARGET (SuggestPlace places into it; a fixture), OBSERVED, or
+        UNSPECIFIED (no role). id, support, times and origin are set by the
+        server.
         """
 
     def __init__(

@@ -122,6 +122,38 @@ LOCATE_PATH_FULL_SCENE: LocatePath.ValueType  # 3
 """The full scene was searched: mode FULL_SCENE, or no constraints yet."""
 Global___LocatePath: _TypeAlias = LocatePath  # noqa: Y015
 
+class _LocatePurpose:
+    ValueType = _typing.NewType("ValueType", _builtins.int)
+    V: _TypeAlias = ValueType  # noqa: Y015
+
+class _LocatePurposeEnumTypeWrapper(_enum_type_wrapper._EnumTypeWrapper[_LocatePurpose.ValueType], _builtins.type):
+    DESCRIPTOR: _descriptor.EnumDescriptor
+    LOCATE_PURPOSE_UNSPECIFIED: _LocatePurpose.ValueType  # 0
+    """Every constraint of the type, as INSPECT."""
+    LOCATE_PURPOSE_PICK: _LocatePurpose.ValueType  # 1
+    """Parts to pick: crop to the SOURCE constraints only (a part already
+    placed in a fixture is no pick candidate). On the full scene (the
+    fallback, or mode FULL_SCENE) detections inside a TARGET region are
+    dropped and counted in dropped_target.
+    """
+    LOCATE_PURPOSE_INSPECT: _LocatePurpose.ValueType  # 2
+    """Everything: every constraint, nothing dropped by role."""
+
+class LocatePurpose(_LocatePurpose, metaclass=_LocatePurposeEnumTypeWrapper):
+    """What the caller will do with the detections."""
+
+LOCATE_PURPOSE_UNSPECIFIED: LocatePurpose.ValueType  # 0
+"""Every constraint of the type, as INSPECT."""
+LOCATE_PURPOSE_PICK: LocatePurpose.ValueType  # 1
+"""Parts to pick: crop to the SOURCE constraints only (a part already
+placed in a fixture is no pick candidate). On the full scene (the
+fallback, or mode FULL_SCENE) detections inside a TARGET region are
+dropped and counted in dropped_target.
+"""
+LOCATE_PURPOSE_INSPECT: LocatePurpose.ValueType  # 2
+"""Everything: every constraint, nothing dropped by role."""
+Global___LocatePurpose: _TypeAlias = LocatePurpose  # noqa: Y015
+
 class _Outcome:
     ValueType = _typing.NewType("ValueType", _builtins.int)
     V: _TypeAlias = ValueType  # noqa: Y015
@@ -142,6 +174,31 @@ OUTCOME_SUCCESS: Outcome.ValueType  # 1
 OUTCOME_FAILURE: Outcome.ValueType  # 2
 """It failed (a false detection): the pose is blacklisted."""
 Global___Outcome: _TypeAlias = Outcome  # noqa: Y015
+
+class _SlotEvidence:
+    ValueType = _typing.NewType("ValueType", _builtins.int)
+    V: _TypeAlias = ValueType  # noqa: Y015
+
+class _SlotEvidenceEnumTypeWrapper(_enum_type_wrapper._EnumTypeWrapper[_SlotEvidence.ValueType], _builtins.type):
+    DESCRIPTOR: _descriptor.EnumDescriptor
+    SLOT_EVIDENCE_UNSPECIFIED: _SlotEvidence.ValueType  # 0
+    SLOT_EVIDENCE_EVENTS: _SlotEvidence.ValueType  # 1
+    """From the pose events: the last event at the slot was a place (occupied)
+    or a pick, or none (free).
+    """
+    SLOT_EVIDENCE_VISION: _SlotEvidence.ValueType  # 2
+    """From the request's cloud."""
+
+class SlotEvidence(_SlotEvidence, metaclass=_SlotEvidenceEnumTypeWrapper): ...
+
+SLOT_EVIDENCE_UNSPECIFIED: SlotEvidence.ValueType  # 0
+SLOT_EVIDENCE_EVENTS: SlotEvidence.ValueType  # 1
+"""From the pose events: the last event at the slot was a place (occupied)
+or a pick, or none (free).
+"""
+SLOT_EVIDENCE_VISION: SlotEvidence.ValueType  # 2
+"""From the request's cloud."""
+Global___SlotEvidence: _TypeAlias = SlotEvidence  # noqa: Y015
 
 @_typing.final
 class RegisterModelRequest(_message.Message):
@@ -464,11 +521,13 @@ class LocateRequest(_message.Message):
     SENSOR_POSE_FIELD_NUMBER: _builtins.int
     MODE_FIELD_NUMBER: _builtins.int
     MAX_INSTANCES_FIELD_NUMBER: _builtins.int
+    PURPOSE_FIELD_NUMBER: _builtins.int
     object_type: _builtins.str
     """Required; a model must be registered for it."""
     mode: Global___LocateMode.ValueType
     max_instances: _builtins.int
     """At most this many detections, best first; 0 means 16."""
+    purpose: Global___LocatePurpose.ValueType
     @_builtins.property
     def cloud(self) -> _types_pb2.PointCloud:
         """Required. Sensor-frame points."""
@@ -487,10 +546,11 @@ class LocateRequest(_message.Message):
         sensor_pose: _types_pb2.Pose | None = ...,
         mode: Global___LocateMode.ValueType = ...,
         max_instances: _builtins.int = ...,
+        purpose: Global___LocatePurpose.ValueType = ...,
     ) -> None: ...
     _HasFieldArgType: _TypeAlias = _typing.Literal["cloud", b"cloud", "sensor_pose", b"sensor_pose"]  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["cloud", b"cloud", "max_instances", b"max_instances", "mode", b"mode", "object_type", b"object_type", "sensor_pose", b"sensor_pose"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["cloud", b"cloud", "max_instances", b"max_instances", "mode", b"mode", "object_type", b"object_type", "purpose", b"purpose", "sensor_pose", b"sensor_pose"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
     def WhichOneof(self, oneof_group: _Never) -> None: ...
 
@@ -582,6 +642,8 @@ class LocateResponse(_message.Message):
     POINTS_SEARCHED_FIELD_NUMBER: _builtins.int
     DROPPED_STABLE_POSE_FIELD_NUMBER: _builtins.int
     DROPPED_BLACKLIST_FIELD_NUMBER: _builtins.int
+    DROPPED_TARGET_FIELD_NUMBER: _builtins.int
+    REGIONS_SEARCHED_FIELD_NUMBER: _builtins.int
     path: Global___LocatePath.ValueType
     points_in: _builtins.int
     """Points in the cloud."""
@@ -590,6 +652,12 @@ class LocateResponse(_message.Message):
     dropped_stable_pose: _builtins.int
     """Detections dropped by the stable-pose filter and the blacklist."""
     dropped_blacklist: _builtins.int
+    dropped_target: _builtins.int
+    """PICK: detections dropped because they lie in a TARGET region (a part
+    already placed), on the full scene.
+    """
+    regions_searched: _builtins.int
+    """Constraint regions the estimator searched (0 on the full scene alone)."""
     @_builtins.property
     def detections(self) -> _containers.RepeatedCompositeFieldContainer[Global___Detection]: ...
     @_builtins.property
@@ -604,10 +672,12 @@ class LocateResponse(_message.Message):
         points_searched: _builtins.int = ...,
         dropped_stable_pose: _builtins.int = ...,
         dropped_blacklist: _builtins.int = ...,
+        dropped_target: _builtins.int = ...,
+        regions_searched: _builtins.int = ...,
     ) -> None: ...
     _HasFieldArgType: _TypeAlias = _typing.Literal["timings", b"timings"]  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["detections", b"detections", "dropped_blacklist", b"dropped_blacklist", "dropped_stable_pose", b"dropped_stable_pose", "path", b"path", "points_in", b"points_in", "points_searched", b"points_searched", "timings", b"timings"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["detections", b"detections", "dropped_blacklist", b"dropped_blacklist", "dropped_stable_pose", b"dropped_stable_pose", "dropped_target", b"dropped_target", "path", b"path", "points_in", b"points_in", "points_searched", b"points_searched", "regions_searched", b"regions_searched", "timings", b"timings"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
     def WhichOneof(self, oneof_group: _Never) -> None: ...
 
@@ -706,3 +776,121 @@ class ReportOutcomeResponse(_message.Message):
     def WhichOneof(self, oneof_group: _Never) -> None: ...
 
 Global___ReportOutcomeResponse: _TypeAlias = ReportOutcomeResponse  # noqa: Y015
+
+@_typing.final
+class SuggestPlaceRequest(_message.Message):
+    DESCRIPTOR: _descriptor.Descriptor
+
+    OBJECT_TYPE_FIELD_NUMBER: _builtins.int
+    CLOUD_FIELD_NUMBER: _builtins.int
+    SENSOR_POSE_FIELD_NUMBER: _builtins.int
+    object_type: _builtins.str
+    """Required."""
+    @_builtins.property
+    def cloud(self) -> _types_pb2.PointCloud:
+        """Optional: a frame of the cell. With it, each slot's occupancy is
+        checked by vision (points above the slot in the part's height band) and
+        overrides what the events say.
+        """
+
+    @_builtins.property
+    def sensor_pose(self) -> _types_pb2.Pose:
+        """Required with a cloud: world_from_sensor."""
+
+    def __init__(
+        self,
+        *,
+        object_type: _builtins.str = ...,
+        cloud: _types_pb2.PointCloud | None = ...,
+        sensor_pose: _types_pb2.Pose | None = ...,
+    ) -> None: ...
+    _HasFieldArgType: _TypeAlias = _typing.Literal["cloud", b"cloud", "sensor_pose", b"sensor_pose"]  # noqa: Y015
+    def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["cloud", b"cloud", "object_type", b"object_type", "sensor_pose", b"sensor_pose"]  # noqa: Y015
+    def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
+    def WhichOneof(self, oneof_group: _Never) -> None: ...
+
+Global___SuggestPlaceRequest: _TypeAlias = SuggestPlaceRequest  # noqa: Y015
+
+@_typing.final
+class SlotState(_message.Message):
+    DESCRIPTOR: _descriptor.Descriptor
+
+    INDEX_FIELD_NUMBER: _builtins.int
+    N_FIELD_NUMBER: _builtins.int
+    M_FIELD_NUMBER: _builtins.int
+    POSITION_FIELD_NUMBER: _builtins.int
+    OCCUPIED_FIELD_NUMBER: _builtins.int
+    EVIDENCE_FIELD_NUMBER: _builtins.int
+    POINTS_FIELD_NUMBER: _builtins.int
+    index: _builtins.int
+    """The slot's index in the fixture's slots (FixtureSlot.order)."""
+    n: _builtins.int
+    m: _builtins.int
+    occupied: _builtins.bool
+    evidence: Global___SlotEvidence.ValueType
+    points: _builtins.int
+    """Vision: points seen above the slot in the part's height band."""
+    @_builtins.property
+    def position(self) -> _types_pb2.Vec3:
+        """Where a part placed in it is (the learned place height), world frame."""
+
+    def __init__(
+        self,
+        *,
+        index: _builtins.int = ...,
+        n: _builtins.int = ...,
+        m: _builtins.int = ...,
+        position: _types_pb2.Vec3 | None = ...,
+        occupied: _builtins.bool = ...,
+        evidence: Global___SlotEvidence.ValueType = ...,
+        points: _builtins.int = ...,
+    ) -> None: ...
+    _HasFieldArgType: _TypeAlias = _typing.Literal["position", b"position"]  # noqa: Y015
+    def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["evidence", b"evidence", "index", b"index", "m", b"m", "n", b"n", "occupied", b"occupied", "points", b"points", "position", b"position"]  # noqa: Y015
+    def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
+    def WhichOneof(self, oneof_group: _Never) -> None: ...
+
+Global___SlotState: _TypeAlias = SlotState  # noqa: Y015
+
+@_typing.final
+class SuggestPlaceResponse(_message.Message):
+    DESCRIPTOR: _descriptor.Descriptor
+
+    POSE_FIELD_NUMBER: _builtins.int
+    CONSTRAINT_ID_FIELD_NUMBER: _builtins.int
+    SLOT_INDEX_FIELD_NUMBER: _builtins.int
+    SLOTS_FIELD_NUMBER: _builtins.int
+    constraint_id: _builtins.str
+    """The target fixture."""
+    slot_index: _builtins.int
+    """The chosen slot, an index into `FixtureGeometry.slots`."""
+    @_builtins.property
+    def pose(self) -> _types_pb2.Pose:
+        """world_from_object: where to put the part, the slot's centre at the
+        learned place height, in the learned place orientation (the example pose
+        of the fixture's stable pose; identity when the type has none).
+        """
+
+    @_builtins.property
+    def slots(self) -> _containers.RepeatedCompositeFieldContainer[Global___SlotState]:
+        """Every slot of the fixture, in the learned fill order (the order the
+        slots were last filled in, then never-filled ones in slot order).
+        """
+
+    def __init__(
+        self,
+        *,
+        pose: _types_pb2.Pose | None = ...,
+        constraint_id: _builtins.str = ...,
+        slot_index: _builtins.int = ...,
+        slots: _abc.Iterable[Global___SlotState] | None = ...,
+    ) -> None: ...
+    _HasFieldArgType: _TypeAlias = _typing.Literal["pose", b"pose"]  # noqa: Y015
+    def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["constraint_id", b"constraint_id", "pose", b"pose", "slot_index", b"slot_index", "slots", b"slots"]  # noqa: Y015
+    def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
+    def WhichOneof(self, oneof_group: _Never) -> None: ...
+
+Global___SuggestPlaceResponse: _TypeAlias = SuggestPlaceResponse  # noqa: Y015

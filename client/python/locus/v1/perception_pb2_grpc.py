@@ -64,6 +64,11 @@ class PerceptionStub:
                 request_serializer=locus_dot_v1_dot_perception__pb2.ReportOutcomeRequest.SerializeToString,
                 response_deserializer=locus_dot_v1_dot_perception__pb2.ReportOutcomeResponse.FromString,
                 _registered_method=True)
+        self.SuggestPlace = channel.unary_unary(
+                '/locus.v1.Perception/SuggestPlace',
+                request_serializer=locus_dot_v1_dot_perception__pb2.SuggestPlaceRequest.SerializeToString,
+                response_deserializer=locus_dot_v1_dot_perception__pb2.SuggestPlaceResponse.FromString,
+                _registered_method=True)
 
 
 class PerceptionServicer:
@@ -114,6 +119,15 @@ class PerceptionServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def SuggestPlace(self, request, context):
+        """Where to place the next part of a type: the next free slot of its
+        TARGET fixture, in the learned fill order. NOT_FOUND when the type has no
+        target fixture; FAILED_PRECONDITION when it has no free slot.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
 
 def add_PerceptionServicer_to_server(servicer, server):
     rpc_method_handlers = {
@@ -146,6 +160,11 @@ def add_PerceptionServicer_to_server(servicer, server):
                     servicer.ReportOutcome,
                     request_deserializer=locus_dot_v1_dot_perception__pb2.ReportOutcomeRequest.FromString,
                     response_serializer=locus_dot_v1_dot_perception__pb2.ReportOutcomeResponse.SerializeToString,
+            ),
+            'SuggestPlace': grpc.unary_unary_rpc_method_handler(
+                    servicer.SuggestPlace,
+                    request_deserializer=locus_dot_v1_dot_perception__pb2.SuggestPlaceRequest.FromString,
+                    response_serializer=locus_dot_v1_dot_perception__pb2.SuggestPlaceResponse.SerializeToString,
             ),
     }
     generic_handler = grpc.method_handlers_generic_handler(
@@ -310,6 +329,33 @@ class Perception:
             '/locus.v1.Perception/ReportOutcome',
             locus_dot_v1_dot_perception__pb2.ReportOutcomeRequest.SerializeToString,
             locus_dot_v1_dot_perception__pb2.ReportOutcomeResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def SuggestPlace(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/locus.v1.Perception/SuggestPlace',
+            locus_dot_v1_dot_perception__pb2.SuggestPlaceRequest.SerializeToString,
+            locus_dot_v1_dot_perception__pb2.SuggestPlaceResponse.FromString,
             options,
             channel_credentials,
             insecure,

@@ -50,6 +50,11 @@ class PerceptionStub:
     """Segment-and-locate: every instance of the object type in the cloud."""
     ReportOutcome: _grpc.UnaryUnaryMultiCallable[_perception_pb2.ReportOutcomeRequest, _perception_pb2.ReportOutcomeResponse]
     """Closes the loop: success records a pose event, failure blacklists the pose."""
+    SuggestPlace: _grpc.UnaryUnaryMultiCallable[_perception_pb2.SuggestPlaceRequest, _perception_pb2.SuggestPlaceResponse]
+    """Where to place the next part of a type: the next free slot of its
+    TARGET fixture, in the learned fill order. NOT_FOUND when the type has no
+    target fixture; FAILED_PRECONDITION when it has no free slot.
+    """
 
 @_typing.type_check_only
 class PerceptionAsyncStub(PerceptionStub):
@@ -71,6 +76,11 @@ class PerceptionAsyncStub(PerceptionStub):
     """Segment-and-locate: every instance of the object type in the cloud."""
     ReportOutcome: _aio.UnaryUnaryMultiCallable[_perception_pb2.ReportOutcomeRequest, _perception_pb2.ReportOutcomeResponse]  # type: ignore[assignment]
     """Closes the loop: success records a pose event, failure blacklists the pose."""
+    SuggestPlace: _aio.UnaryUnaryMultiCallable[_perception_pb2.SuggestPlaceRequest, _perception_pb2.SuggestPlaceResponse]  # type: ignore[assignment]
+    """Where to place the next part of a type: the next free slot of its
+    TARGET fixture, in the learned fill order. NOT_FOUND when the type has no
+    target fixture; FAILED_PRECONDITION when it has no free slot.
+    """
 
 class PerceptionServicer(metaclass=_abc_1.ABCMeta):
     @_abc_1.abstractmethod
@@ -125,5 +135,16 @@ class PerceptionServicer(metaclass=_abc_1.ABCMeta):
         context: _ServicerContext,
     ) -> _typing.Union[_perception_pb2.ReportOutcomeResponse, _abc.Awaitable[_perception_pb2.ReportOutcomeResponse]]:
         """Closes the loop: success records a pose event, failure blacklists the pose."""
+
+    @_abc_1.abstractmethod
+    def SuggestPlace(
+        self,
+        request: _perception_pb2.SuggestPlaceRequest,
+        context: _ServicerContext,
+    ) -> _typing.Union[_perception_pb2.SuggestPlaceResponse, _abc.Awaitable[_perception_pb2.SuggestPlaceResponse]]:
+        """Where to place the next part of a type: the next free slot of its
+        TARGET fixture, in the learned fill order. NOT_FOUND when the type has no
+        target fixture; FAILED_PRECONDITION when it has no free slot.
+        """
 
 def add_PerceptionServicer_to_server(servicer: PerceptionServicer, server: _typing.Union[_grpc.Server, _aio.Server]) -> None: ...

@@ -160,6 +160,44 @@ CONSTRAINT_ORIGIN_DECLARED: ConstraintOrigin.ValueType  # 2
 """Given by hand with DeclareConstraint; never aged out."""
 Global___ConstraintOrigin: _TypeAlias = ConstraintOrigin  # noqa: Y015
 
+class _ConstraintRole:
+    ValueType = _typing.NewType("ValueType", _builtins.int)
+    V: _TypeAlias = ValueType  # noqa: Y015
+
+class _ConstraintRoleEnumTypeWrapper(_enum_type_wrapper._EnumTypeWrapper[_ConstraintRole.ValueType], _builtins.type):
+    DESCRIPTOR: _descriptor.EnumDescriptor
+    CONSTRAINT_ROLE_UNSPECIFIED: _ConstraintRole.ValueType  # 0
+    """No role: a declared constraint that did not state one. Searched by
+    LOCATE_PURPOSE_UNSPECIFIED and INSPECT only; never a place target.
+    """
+    CONSTRAINT_ROLE_SOURCE: _ConstraintRole.ValueType  # 1
+    """Learned from picks: where parts are taken from (a belt, a feeder)."""
+    CONSTRAINT_ROLE_TARGET: _ConstraintRole.ValueType  # 2
+    """Learned from places: where parts are put (a fixture)."""
+    CONSTRAINT_ROLE_OBSERVED: _ConstraintRole.ValueType  # 3
+    """Learned from observations (and teleoperated poses): where parts are
+    seen, neither taken from nor put into.
+    """
+
+class ConstraintRole(_ConstraintRole, metaclass=_ConstraintRoleEnumTypeWrapper):
+    """What a constraint's parts are there for, from the action of the events
+    that made it (learned) or as declared.
+    """
+
+CONSTRAINT_ROLE_UNSPECIFIED: ConstraintRole.ValueType  # 0
+"""No role: a declared constraint that did not state one. Searched by
+LOCATE_PURPOSE_UNSPECIFIED and INSPECT only; never a place target.
+"""
+CONSTRAINT_ROLE_SOURCE: ConstraintRole.ValueType  # 1
+"""Learned from picks: where parts are taken from (a belt, a feeder)."""
+CONSTRAINT_ROLE_TARGET: ConstraintRole.ValueType  # 2
+"""Learned from places: where parts are put (a fixture)."""
+CONSTRAINT_ROLE_OBSERVED: ConstraintRole.ValueType  # 3
+"""Learned from observations (and teleoperated poses): where parts are
+seen, neither taken from nor put into.
+"""
+Global___ConstraintRole: _TypeAlias = ConstraintRole  # noqa: Y015
+
 @_typing.final
 class Vec3(_message.Message):
     """A 3-vector. For positions: metres, in the frame named by the enclosing
@@ -743,6 +781,7 @@ class Constraint(_message.Message):
     BELT_FIELD_NUMBER: _builtins.int
     TABLE_FIELD_NUMBER: _builtins.int
     FIXTURE_FIELD_NUMBER: _builtins.int
+    ROLE_FIELD_NUMBER: _builtins.int
     id: _builtins.str
     """Stable for the constraint's lifetime, e.g. "rotorcap/belt-3"."""
     object_type: _builtins.str
@@ -759,6 +798,11 @@ class Constraint(_message.Message):
     origin: Global___ConstraintOrigin.ValueType
     rms_residual: _builtins.float
     """RMS distance of the members to the fitted geometry, metres."""
+    role: Global___ConstraintRole.ValueType
+    """Learned: from the action of its events (the learner never groups two
+    actions together: picks make SOURCE, places TARGET, observations and
+    teleoperated poses OBSERVED). Declared: as stated (UNSPECIFIED when not).
+    """
     @_builtins.property
     def first_seen(self) -> _timestamp_pb2.Timestamp: ...
     @_builtins.property
@@ -789,10 +833,11 @@ class Constraint(_message.Message):
         belt: Global___BeltGeometry | None = ...,
         table: Global___TableGeometry | None = ...,
         fixture: Global___FixtureGeometry | None = ...,
+        role: Global___ConstraintRole.ValueType = ...,
     ) -> None: ...
     _HasFieldArgType: _TypeAlias = _typing.Literal["belt", b"belt", "first_seen", b"first_seen", "fixture", b"fixture", "geometry", b"geometry", "last_seen", b"last_seen", "point", b"point", "table", b"table"]  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["belt", b"belt", "epsilon", b"epsilon", "first_seen", b"first_seen", "fixture", b"fixture", "geometry", b"geometry", "id", b"id", "kind", b"kind", "last_seen", b"last_seen", "object_type", b"object_type", "origin", b"origin", "point", b"point", "rms_residual", b"rms_residual", "stable_pose_id", b"stable_pose_id", "structured", b"structured", "support", b"support", "table", b"table"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["belt", b"belt", "epsilon", b"epsilon", "first_seen", b"first_seen", "fixture", b"fixture", "geometry", b"geometry", "id", b"id", "kind", b"kind", "last_seen", b"last_seen", "object_type", b"object_type", "origin", b"origin", "point", b"point", "rms_residual", b"rms_residual", "role", b"role", "stable_pose_id", b"stable_pose_id", "structured", b"structured", "support", b"support", "table", b"table"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
     _WhichOneofReturnType_geometry: _TypeAlias = _typing.Literal["point", "belt", "table", "fixture"]  # noqa: Y015
     _WhichOneofArgType_geometry: _TypeAlias = _typing.Literal["geometry", b"geometry"]  # noqa: Y015
