@@ -112,19 +112,11 @@ async fn the_cell_is_located_on_the_full_scene_and_on_learned_crops() {
     );
     assert_eq!(client.list_models().await.unwrap().len(), 1);
 
-    let layout = CellLayout::paper();
     let (scene, truth) = paper_cell_scene(3);
     // The ideal sensor: this test is about the service's paths (full scene,
     // learned crops); what the estimator finds through the realistic sensor
     // is measured per part and category by `generality_bench`.
-    let frame = render(
-        &scene,
-        &layout.camera(),
-        &RenderOptions {
-            seed: 3,
-            ..RenderOptions::ideal()
-        },
-    );
+    let frame = ideal_frame(&scene);
 
     let full = client
         .locate(locate_request(&frame, pb::LocateMode::Auto))
