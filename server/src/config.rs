@@ -110,6 +110,13 @@ pub struct Config {
     #[arg(long, env = "LOCUS_METRICS_LISTEN")]
     pub metrics_listen: Option<SocketAddr>,
 
+    /// Serve the live web view (`GET /`, with its JSON at `/api/state` and
+    /// `/api/picture`; plain HTTP) on this address, e.g. 127.0.0.1:8080.
+    /// Its own port, not the metrics one: the page shows the store, so with
+    /// --auth-reads it needs a token, while metrics stay open. Off when unset.
+    #[arg(long, env = "LOCUS_HTTP_LISTEN")]
+    pub http_listen: Option<SocketAddr>,
+
     /// After SIGTERM/SIGINT, how long in-flight calls may take to finish
     /// before the server closes every connection left and exits: seconds
     /// (`10`, `2.5`, `10s`) or milliseconds (`500ms`). Long-lived streams
@@ -163,6 +170,7 @@ impl Config {
             snapshot_every: 10_000,
             sled_cache_mb: crate::store::DEFAULT_CACHE_MB,
             metrics_listen: None,
+            http_listen: None,
             drain_timeout: DEFAULT_DRAIN_TIMEOUT,
             access: AccessConfig::default(),
         }

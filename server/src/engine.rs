@@ -138,6 +138,8 @@ pub struct Engine {
     /// Cancelled when the server starts shutting down, so long-lived streams
     /// (WatchConstraints) end and the graceful drain can finish.
     shutdown: tokio_util::sync::CancellationToken,
+    /// The last Locate calls, for the web view.
+    recent_locates: crate::web::recent::RecentLocates,
 }
 
 /// Serialises the learner into the store.
@@ -265,7 +267,15 @@ impl Engine {
             limits: config.limits,
             segmenters: SegmenterCache::default(),
             shutdown,
+            recent_locates: crate::web::recent::RecentLocates::default(),
         })
+    }
+
+    /// The last Locate calls ([`crate::web::recent`]); the Locate handler
+    /// records each one.
+    #[must_use]
+    pub fn recent_locates(&self) -> &crate::web::recent::RecentLocates {
+        &self.recent_locates
     }
 
     /// Cancelled once shutdown begins.
@@ -509,7 +519,10 @@ impl Engine {
     /// is learned from its members and the part ([`perception::learned_epsilon`])
     /// unless `ConfigureObject` set the type's ε, which then holds. Without
     /// a model (no part radius) every ε is as stored.
-    fn crop_constraints(&self, object_type: &ObjectType) -> Result<Vec<Constraint>, EngineError> {
+    pub fn crop_constraints(
+        &self,
+        object_type: &ObjectType,
+    ) -> Result<Vec<Constraint>, EngineError> {
         let learner = self.learner()?;
         let configured = learner.configured_epsilons().any(|(t, _)| t == object_type);
         let mut constraints: Vec<Constraint> =

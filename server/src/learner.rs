@@ -1324,6 +1324,11 @@ impl Learner {
         self.types.len()
     }
 
+    /// Object types with events, constraints or settings, in label order.
+    pub fn object_types(&self) -> impl Iterator<Item = &ObjectType> {
+        self.types.keys()
+    }
+
     pub fn configured_epsilons(&self) -> impl Iterator<Item = (&ObjectType, f64)> {
         self.types
             .iter()

@@ -24,3 +24,4 @@ pub mod segment;
 pub mod service;
 pub mod stable_pose;
 pub mod store;
+pub mod web;

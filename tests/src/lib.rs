@@ -2,6 +2,8 @@
 //! process or as a child process) on a loopback port with a temporary sled
 //! directory, and a real client.
 
+pub mod browser;
+
 use std::io::{BufRead, BufReader};
 use std::net::SocketAddr;
 use std::path::Path;

@@ -67,10 +67,22 @@ async fn bind_metrics(config: &Config) -> Result<Option<TcpListener>, ServeError
         .map_err(|source| ServeError::Bind { addr, source })
 }
 
+/// Binds `--http-listen` (the web view), when set.
+async fn bind_web(config: &Config) -> Result<Option<TcpListener>, ServeError> {
+    let Some(addr) = config.http_listen else {
+        return Ok(None);
+    };
+    TcpListener::bind(addr)
+        .await
+        .map(Some)
+        .map_err(|source| ServeError::Bind { addr, source })
+}
+
 /// Opens the store and serves until the first item of `shutdown` (or its
 /// end); then drains (see [`drive`]), flushes the store and returns. A second
 /// item of `shutdown` during the drain cuts it short. Serves metrics too when
-/// `config.metrics_listen` is set.
+/// `config.metrics_listen` is set, and the web view when `config.http_listen`
+/// is.
 pub async fn serve(
     config: Config,
     listener: TcpListener,
@@ -94,7 +106,16 @@ pub async fn serve_with_listeners(
     metrics_listener: Option<TcpListener>,
     shutdown: impl Stream<Item = ()> + Send,
 ) -> Result<(), ServeError> {
-    serve_and_tell(config, listener, metrics_listener, shutdown, None).await
+    let web_listener = bind_web(&config).await?;
+    serve_and_tell(
+        config,
+        listener,
+        metrics_listener,
+        web_listener,
+        shutdown,
+        None,
+    )
+    .await
 }
 
 /// [`serve_with_listeners`], sending on `serving` once health is SERVING.
@@ -102,6 +123,7 @@ async fn serve_and_tell(
     config: Config,
     listener: TcpListener,
     metrics_listener: Option<TcpListener>,
+    web_listener: Option<TcpListener>,
     shutdown: impl Stream<Item = ()> + Send,
     serving_sent: Option<oneshot::Sender<()>>,
 ) -> Result<(), ServeError> {
@@ -139,6 +161,7 @@ async fn serve_and_tell(
             })
         })
         .transpose()?;
+    let web_addr = web_listener.as_ref().and_then(|l| l.local_addr().ok());
 
     let (reflection_v1, reflection_v1alpha) = if config.access.no_reflection {
         (None, None)
@@ -209,6 +232,7 @@ async fn serve_and_tell(
         %addr,
         data_dir = %config.data_dir.display(),
         metrics_addr = metrics_addr.map(|a| a.to_string()),
+        web_addr = web_addr.map(|a| a.to_string()),
         "locus-server listening; replaying the store (health NOT_SERVING until done)"
     );
 
@@ -265,6 +289,14 @@ async fn serve_and_tell(
         ))),
         _ => None,
     };
+    let web_task = web_listener.map(|l| {
+        tokio::spawn(crate::web::http::serve(
+            l,
+            engine.clone(),
+            access.policy.clone(),
+            metrics_stop.clone(),
+        ))
+    });
 
     let limit = config.max_message_bytes;
     context.open(
@@ -286,6 +318,7 @@ async fn serve_and_tell(
         version = env!("CARGO_PKG_VERSION"),
         %addr,
         metrics_addr = metrics_addr.map(|a| a.to_string()),
+        web_addr = web_addr.map(|a| a.to_string()),
         data_dir = %config.data_dir.display(),
         events = engine.event_count(),
         snapshot_event = engine.startup().snapshot_event_id.map_or(0, |id| id.0),
@@ -318,7 +351,7 @@ async fn serve_and_tell(
     )
     .await;
     metrics_stop.cancel();
-    if let Some(task) = metrics_task {
+    for task in [metrics_task, web_task].into_iter().flatten() {
         let _ = task.await;
     }
     close_engine(engine).await?;
@@ -410,6 +443,8 @@ pub struct RunningServer {
     pub addr: SocketAddr,
     /// Where `/metrics` is served, when `config.metrics_listen` was set.
     pub metrics_addr: Option<SocketAddr>,
+    /// Where the web view is served, when `config.http_listen` was set.
+    pub web_addr: Option<SocketAddr>,
     stop: Option<oneshot::Sender<()>>,
     task: tokio::task::JoinHandle<Result<(), ServeError>>,
 }
@@ -431,12 +466,15 @@ impl RunningServer {
         })?;
         let metrics_listener = bind_metrics(&config).await?;
         let metrics_addr = metrics_listener.as_ref().and_then(|l| l.local_addr().ok());
+        let web_listener = bind_web(&config).await?;
+        let web_addr = web_listener.as_ref().and_then(|l| l.local_addr().ok());
         let (stop, stopped) = oneshot::channel::<()>();
         let (serving_sent, serving) = oneshot::channel::<()>();
         let mut task = tokio::spawn(serve_and_tell(
             config,
             listener,
             metrics_listener,
+            web_listener,
             futures::stream::once(async {
                 let _ = stopped.await;
             }),
@@ -454,6 +492,7 @@ impl RunningServer {
         Ok(Self {
             addr,
             metrics_addr,
+            web_addr,
             stop: Some(stop),
             task,
         })

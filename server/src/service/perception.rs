@@ -360,6 +360,9 @@ impl Perception for PerceptionService {
                     cancel.is_raised()
                 })?;
                 record_span(object_type.as_str(), o.points_in, o.points_searched);
+                engine
+                    .recent_locates()
+                    .record(&object_type, &cloud, &world_from_sensor, ask, &o);
                 if let Some(metrics) = &metrics {
                     metrics.locate(
                         o.path,
