@@ -175,12 +175,21 @@ enum ModelsCommand {
     List,
 }
 
-/// A recorded cloud and where the sensor was.
+/// A recorded cloud (or depth image) and where the sensor was.
 #[derive(clap::Args)]
 struct CloudArgs {
     /// The cloud file, sensor frame: .pcd or .ply (told apart by content).
-    #[arg(long)]
-    cloud: std::path::PathBuf,
+    #[arg(long, required_unless_present = "depth", conflicts_with = "depth")]
+    cloud: Option<std::path::PathBuf>,
+    /// Instead of --cloud: a depth image, a 16-bit greyscale PNG in
+    /// millimetres (0 = no return), sent as is (2 bytes a pixel) for the
+    /// server to unproject. Needs --intrinsics.
+    #[arg(long, requires = "intrinsics")]
+    depth: Option<std::path::PathBuf>,
+    /// The depth image's pinhole intrinsics: fx,fy,cx,cy in pixels
+    /// (CameraInfo.k[0], k[4], k[2], k[5]; rectified, no distortion).
+    #[arg(long, value_parser = parse_floats::<4>, requires = "depth")]
+    intrinsics: Option<[f64; 4]>,
     /// world_from_sensor: x,y,z (metres) and quaternion qx,qy,qz,qw.
     #[arg(long, value_parser = parse_floats::<7>, allow_hyphen_values = true)]
     sensor_pose: [f64; 7],
@@ -189,24 +198,56 @@ struct CloudArgs {
     cloud_units: UnitsArg,
 }
 
-impl CloudArgs {
-    /// The file's points as a wire cloud (organisation kept), and the pose.
-    fn load(&self) -> anyhow::Result<(pb::PointCloud, pb::Pose)> {
-        let mut file = locus_client::cloud_file::read_cloud_file(&self.cloud)
-            .with_context(|| format!("reading {}", self.cloud.display()))?;
-        if matches!(self.cloud_units, UnitsArg::Mm) {
-            for p in &mut file.points {
-                for c in p.iter_mut() {
-                    *c *= 1e-3;
-                }
-            }
-        }
-        let frame = self
-            .cloud
+/// A 16-bit greyscale PNG as a `16UC1` depth image (millimetres).
+fn read_depth_png(
+    path: &std::path::Path,
+    [fx, fy, cx, cy]: [f64; 4],
+) -> anyhow::Result<pb::DepthImage> {
+    let file = std::fs::File::open(path)?;
+    let mut decoder = png::Decoder::new(std::io::BufReader::new(file));
+    // Keep 16-bit samples as they are (no stripping to 8 bits).
+    decoder.set_transformations(png::Transformations::IDENTITY);
+    let mut reader = decoder.read_info()?;
+    let info = reader.info();
+    let (width, height) = (info.width, info.height);
+    if info.color_type != png::ColorType::Grayscale || info.bit_depth != png::BitDepth::Sixteen {
+        anyhow::bail!(
+            "{}: a depth image must be 16-bit greyscale (millimetres); this one is {:?} at {:?}",
+            path.display(),
+            info.color_type,
+            info.bit_depth
+        );
+    }
+    let mut data = vec![0; reader.output_buffer_size()];
+    let frame = reader.next_frame(&mut data)?;
+    data.truncate(frame.buffer_size());
+    Ok(pb::DepthImage {
+        height,
+        width,
+        encoding: "16UC1".into(),
+        // PNG stores 16-bit samples big-endian.
+        is_bigendian: true,
+        step: u32::try_from(frame.line_size)?,
+        data,
+        intrinsics: Some(pb::CameraIntrinsics {
+            fx,
+            fy,
+            cx,
+            cy,
+            distortion_model: String::new(),
+            d: Vec::new(),
+        }),
+        frame_id: path
             .file_name()
             .map(|n| n.to_string_lossy().into_owned())
-            .unwrap_or_default();
-        let cloud = locus_client::point_cloud(&file.points, file.width, file.height, &frame);
+            .unwrap_or_default(),
+    })
+}
+
+impl CloudArgs {
+    /// The file's points as a wire cloud (organisation kept), or its depth
+    /// image, and the pose.
+    fn load(&self) -> anyhow::Result<(Option<pb::PointCloud>, Option<pb::DepthImage>, pb::Pose)> {
         let [x, y, z, qx, qy, qz, qw] = self.sensor_pose;
         // Sent as given: the server checks |q| ≈ 1 and names the field.
         let pose = pb::Pose {
@@ -218,7 +259,30 @@ impl CloudArgs {
                 w: qw,
             }),
         };
-        Ok((cloud, pose))
+        if let (Some(depth), Some(k)) = (&self.depth, self.intrinsics) {
+            let image =
+                read_depth_png(depth, k).with_context(|| format!("reading {}", depth.display()))?;
+            return Ok((None, Some(image), pose));
+        }
+        let path = self
+            .cloud
+            .as_ref()
+            .context("--cloud or --depth is required")?;
+        let mut file = locus_client::cloud_file::read_cloud_file(path)
+            .with_context(|| format!("reading {}", path.display()))?;
+        if matches!(self.cloud_units, UnitsArg::Mm) {
+            for p in &mut file.points {
+                for c in p.iter_mut() {
+                    *c *= 1e-3;
+                }
+            }
+        }
+        let frame = path
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        let cloud = locus_client::point_cloud(&file.points, file.width, file.height, &frame);
+        Ok((Some(cloud), None, pose))
     }
 }
 
@@ -714,7 +778,7 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             max_instances,
             purpose,
         } => {
-            let (cloud, sensor_pose) = cloud.load()?;
+            let (cloud, depth, sensor_pose) = cloud.load()?;
             let purpose = match purpose {
                 PurposeArg::Inspect => pb::LocatePurpose::Inspect,
                 PurposeArg::Pick => pb::LocatePurpose::Pick,
@@ -728,23 +792,25 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             let r = client
                 .locate(pb::LocateRequest {
                     object_type,
-                    cloud: Some(cloud),
+                    cloud,
                     sensor_pose: Some(sensor_pose),
                     mode: mode.into(),
                     max_instances,
                     purpose: purpose.into(),
+                    depth,
                 })
                 .await?;
             print_locate(&r, start.elapsed().as_secs_f64() * 1e3, cli.json)?;
         }
         Command::Segment { object_type, cloud } => {
-            let (cloud, sensor_pose) = cloud.load()?;
+            let (cloud, depth, sensor_pose) = cloud.load()?;
             let r = client
                 .segment(pb::SegmentRequest {
                     object_type,
-                    cloud: Some(cloud),
+                    cloud,
                     sensor_pose: Some(sensor_pose),
                     return_points: false,
+                    depth,
                 })
                 .await?;
             print_segment(&r, cli.json)?;

@@ -11,6 +11,7 @@ pub mod blacklist;
 pub mod cloud;
 pub mod config;
 pub mod constraints;
+pub mod depth;
 pub mod engine;
 pub mod events;
 pub mod learner;

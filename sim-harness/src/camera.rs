@@ -389,6 +389,25 @@ impl DepthFrame {
     }
 }
 
+impl DepthFrame {
+    /// The frame as a `16UC1` depth image: z in millimetres, rounded, row
+    /// by row; 0 where there is no return (or z is beyond 65.535 m).
+    #[must_use]
+    pub fn to_depth_mm(&self) -> Vec<u16> {
+        self.points
+            .iter()
+            .map(|p| {
+                let mm = (p[2] * 1000.0).round();
+                if mm.is_finite() && mm > 0.0 && mm <= f32::from(u16::MAX) {
+                    mm as u16
+                } else {
+                    0
+                }
+            })
+            .collect()
+    }
+}
+
 /// Renders `scene` from `camera`: one ray per pixel, the first hit wins,
 /// then the sensor model of `options` ([`Sensor`]) turns the ideal depth
 /// into what the sensor reports. Rows run in parallel (rayon); the noise of

@@ -31,6 +31,8 @@ pub struct ExperimentConfig {
     pub max_iterations: usize,
     /// The depth-sensor model (the structured-light one by default).
     pub sensor: crate::camera::Sensor,
+    /// How frames go to the server: clouds or depth images.
+    pub wire: crate::sim::Wire,
 }
 
 impl ExperimentConfig {
@@ -85,6 +87,7 @@ pub async fn run_experiment(
                 seed: config.seed + repetition as u64,
                 max_iterations: config.max_iterations,
                 sensor: config.sensor,
+                wire: config.wire,
             };
             let sim = CellSim::new(client, &cell, mode, repetition, object_type, model);
             runs.push(sim.run(&mut on_iteration).await?);

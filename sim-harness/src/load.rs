@@ -266,6 +266,7 @@ pub async fn run_load(url: &str, config: &LoadConfig) -> Result<LoadReport, Load
                     mode: pb::LocateMode::Auto.into(),
                     max_instances: 0,
                     purpose: pb::LocatePurpose::Unspecified.into(),
+                    depth: None,
                 }
             })
             .collect(),

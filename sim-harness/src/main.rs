@@ -75,6 +75,10 @@ struct SensorArgs {
     /// Gaussian noise only).
     #[arg(long, env = "LOCUS_SENSOR", default_value = "realistic", value_parser = parse_sensor)]
     sensor: Sensor,
+    /// How frames go to the server: `cloud` (16-byte points) or `depth`
+    /// (a 16UC1 depth image in mm with the camera's intrinsics).
+    #[arg(long, env = "LOCUS_WIRE", value_enum, default_value = "cloud")]
+    wire: sim_harness::sim::Wire,
 }
 
 fn parse_sensor(s: &str) -> Result<Sensor, String> {
@@ -237,6 +241,7 @@ async fn main() -> anyhow::Result<()> {
                 seed: a.seed,
                 max_iterations: a.max_iterations,
                 sensor: a.sensor.sensor,
+                wire: a.sensor.wire,
             };
             experiment(&a.server, config, a.out).await
         }
@@ -249,6 +254,7 @@ async fn main() -> anyhow::Result<()> {
                 seed: 1,
                 max_iterations: 40,
                 sensor: a.sensor.sensor,
+                wire: a.sensor.wire,
             };
             experiment(&a.server, config, a.out).await
         }

@@ -360,6 +360,44 @@ pub fn free_slots_by_vision(frame: &DepthFrame, fixture: &Fixture) -> Vec<bool> 
     counts.into_iter().map(|n| n < 10).collect()
 }
 
+/// How a frame goes to the server.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, clap::ValueEnum)]
+pub enum Wire {
+    /// A PointCloud of 16-byte points (x, y, z, rgb).
+    #[default]
+    Cloud,
+    /// A 16UC1 depth image in millimetres with the camera's intrinsics, 2
+    /// bytes a pixel, which the server unprojects.
+    Depth,
+}
+
+/// A frame as a `locus.v1.DepthImage` (16UC1, millimetres) with the
+/// camera's pinhole intrinsics.
+#[must_use]
+pub fn depth_image(frame: &DepthFrame, k: &crate::camera::Intrinsics) -> pb::DepthImage {
+    pb::DepthImage {
+        height: frame.height,
+        width: frame.width,
+        encoding: "16UC1".into(),
+        is_bigendian: false,
+        step: frame.width * 2,
+        data: frame
+            .to_depth_mm()
+            .iter()
+            .flat_map(|d| d.to_le_bytes())
+            .collect(),
+        intrinsics: Some(pb::CameraIntrinsics {
+            fx: k.fx,
+            fy: k.fy,
+            cx: k.cx,
+            cy: k.cy,
+            distortion_model: "plumb_bob".into(),
+            d: vec![0.0; 5],
+        }),
+        frame_id: "camera".into(),
+    }
+}
+
 /// Settings of one simulated cell.
 #[derive(Clone, Debug)]
 pub struct CellConfig {
@@ -375,6 +413,8 @@ pub struct CellConfig {
     pub max_iterations: usize,
     /// The depth-sensor model of the cell's camera.
     pub sensor: crate::camera::Sensor,
+    /// How frames go to the server.
+    pub wire: Wire,
 }
 
 /// A simulated cell: the scene, its ground truth, and the client.
@@ -386,6 +426,7 @@ pub struct CellSim {
     rng: Pcg64,
     noise_seed: u64,
     sensor: crate::camera::Sensor,
+    wire: Wire,
     frames: u64,
     /// Ground truth of the destination fixture, row-major.
     slots: Vec<Option<ObjectId>>,
@@ -431,6 +472,7 @@ impl CellSim {
             rng,
             noise_seed: config.seed,
             sensor: config.sensor,
+            wire: config.wire,
             frames: 0,
             slots: vec![None; f.rows * f.cols],
             cell,
@@ -522,21 +564,29 @@ impl CellSim {
         iteration: usize,
     ) -> Result<Located, SimError> {
         let frame = self.grab().await?;
+        let (cloud, depth) = match self.wire {
+            Wire::Cloud => (
+                Some(pb::PointCloud {
+                    data: frame.to_pointcloud2_bytes(),
+                    point_step: POINT_STEP as u32,
+                    width: frame.width,
+                    height: frame.height,
+                    frame_id: "camera".into(),
+                }),
+                None,
+            ),
+            Wire::Depth => (None, Some(depth_image(&frame, &self.camera.intrinsics))),
+        };
         let request = pb::LocateRequest {
             object_type: self.object_type.clone(),
-            cloud: Some(pb::PointCloud {
-                data: frame.to_pointcloud2_bytes(),
-                point_step: POINT_STEP as u32,
-                width: frame.width,
-                height: frame.height,
-                frame_id: "camera".into(),
-            }),
+            cloud,
             sensor_pose: Some(pose_from_isometry(&frame.world_from_sensor)),
             mode: mode.into(),
             max_instances: 0,
             // The service drops parts already placed (target regions): the
             // cell picks what it is given.
             purpose: pb::LocatePurpose::Pick.into(),
+            depth,
         };
         let start = Instant::now();
         let response = self.client.locate(request).await.map_err(rpc("Locate"))?;

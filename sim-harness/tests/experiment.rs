@@ -23,6 +23,7 @@ async fn a_short_experiment_learns_belt_and_fixture_crops_the_cloud_and_fills_th
         seed: 1,
         max_iterations: 40,
         sensor: Sensor::default(),
+        wire: sim_harness::sim::Wire::Cloud,
     };
     let experiment = run_experiment(&server.url(), &config, |_| {})
         .await

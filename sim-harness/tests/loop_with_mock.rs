@@ -389,6 +389,7 @@ async fn the_loop_fills_the_fixture_refilling_the_belt_and_placing_by_vision_the
         // The stand-in detector is a crude height filter, not the
         // estimator: the loop is under test, not the sensor.
         sensor: Sensor::Ideal,
+        wire: sim_harness::sim::Wire::Cloud,
     };
     let experiment = run_experiment(&url, &config, |_| {}).await.unwrap();
     for run in &experiment.runs {
@@ -447,6 +448,7 @@ async fn the_feeder_wide_belt_and_fixture_to_fixture_cells_run_and_place_parts()
             // The stand-in detector is a crude height filter, not the
             // estimator: the loop is under test, not the sensor.
             sensor: Sensor::Ideal,
+            wire: sim_harness::sim::Wire::Cloud,
         };
         let experiment = run_experiment(&url, &config, |_| {}).await.unwrap();
         for run in &experiment.runs {

@@ -32,6 +32,7 @@ fn request(data: &[u8]) -> pb::LocateRequest {
         mode: pb::LocateMode::Auto.into(),
         max_instances: 0,
         purpose: pb::LocatePurpose::Unspecified.into(),
+        depth: None,
     }
 }
 

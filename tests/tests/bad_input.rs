@@ -55,6 +55,7 @@ fn locate(object_type: &str, cloud: pb::PointCloud) -> pb::LocateRequest {
         mode: pb::LocateMode::FullScene.into(),
         max_instances: 0,
         purpose: pb::LocatePurpose::Unspecified.into(),
+        depth: None,
     }
 }
 
@@ -605,6 +606,137 @@ async fn every_kind_of_bad_input_gets_its_status_and_changes_nothing() {
             cloud: Some(cloud(100, 100, 1)),
             sensor_pose: Some(pose_from_isometry(&Isometry3::identity())),
             return_points: false,
+            depth: None,
+        })
+    );
+
+    // Issue 15.6: depth images with intrinsics instead of clouds.
+    let depth = |mutate: &dyn Fn(&mut pb::DepthImage)| {
+        let mut d = pb::DepthImage {
+            height: 4,
+            width: 8,
+            encoding: "16UC1".into(),
+            is_bigendian: false,
+            step: 16,
+            data: [1000u16; 32].iter().flat_map(|d| d.to_le_bytes()).collect(),
+            intrinsics: Some(pb::CameraIntrinsics {
+                fx: 500.0,
+                fy: 500.0,
+                cx: 3.5,
+                cy: 1.5,
+                distortion_model: "plumb_bob".into(),
+                d: vec![0.0; 5],
+            }),
+            frame_id: "camera".into(),
+        };
+        mutate(&mut d);
+        let mut r = locate("gear", cloud(1, 1, 1));
+        r.cloud = None;
+        r.depth = Some(d);
+        r
+    };
+    let ld = format!("{lr}.depth");
+    for (name, field, holds, request) in [
+        (
+            "depth: data shorter than height × step",
+            "data",
+            "needs 64",
+            depth(&|d| d.data.truncate(40)),
+        ),
+        (
+            "depth: step less than a row",
+            "step",
+            "less than width 8",
+            depth(&|d| d.step = 15),
+        ),
+        (
+            "depth: unknown encoding",
+            "encoding",
+            "rgb8",
+            depth(&|d| d.encoding = "rgb8".into()),
+        ),
+        (
+            "depth: no pixels",
+            "width",
+            "0 × 4",
+            depth(&|d| d.width = 0),
+        ),
+        (
+            "depth: NaN fx",
+            "intrinsics.fx",
+            "NaN",
+            depth(&|d| d.intrinsics.as_mut().unwrap().fx = f64::NAN),
+        ),
+        (
+            "depth: fy 0",
+            "intrinsics.fy",
+            "positive",
+            depth(&|d| d.intrinsics.as_mut().unwrap().fy = 0.0),
+        ),
+        (
+            "depth: infinite cx",
+            "intrinsics.cx",
+            "finite",
+            depth(&|d| d.intrinsics.as_mut().unwrap().cx = f64::INFINITY),
+        ),
+        (
+            "depth: plumb_bob distortion, not applied",
+            "intrinsics.d",
+            "rectify",
+            depth(&|d| d.intrinsics.as_mut().unwrap().d = vec![0.1, -0.05, 0.0, 0.0, 0.0]),
+        ),
+        (
+            "depth: no intrinsics",
+            "intrinsics",
+            "required",
+            depth(&|d| d.intrinsics = None),
+        ),
+        ("depth and cloud both", "", "one of cloud and depth", {
+            let mut r = depth(&|_| {});
+            r.cloud = Some(cloud(10, 10, 1));
+            r
+        }),
+    ] {
+        let prefix = if field.is_empty() {
+            ld.clone()
+        } else {
+            format!("{ld}.{field}")
+        };
+        case!(name, ia, prefix, holds holds, |c| c.locate(request));
+    }
+    case!(
+        "depth: more pixels than --max-points",
+        Code::ResourceExhausted,
+        format!("{ld}.data"),
+        holds "62500 pixels",
+        |c| c.locate(depth(&|d| {
+            d.width = 250;
+            d.height = 250;
+            d.step = 500;
+            d.data = vec![0; 250 * 500];
+        }))
+    );
+    case!(
+        "neither cloud nor depth",
+        ia,
+        format!("{lr}.cloud"),
+        holds "or depth",
+        |c| c.locate({
+            let mut r = locate("gear", cloud(1, 1, 1));
+            r.cloud = None;
+            r
+        })
+    );
+    case!(
+        "segment: depth with a bad encoding",
+        ia,
+        "locus.v1.SegmentRequest.depth.encoding",
+        |c| c.segment(pb::SegmentRequest {
+            object_type: "gear".into(),
+            cloud: None,
+            sensor_pose: Some(pose_from_isometry(&Isometry3::identity())),
+            return_points: false,
+            depth: depth(&|d| d.encoding = "32FC3".into()).depth,
         })
     );
 

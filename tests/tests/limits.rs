@@ -32,6 +32,7 @@ fn locate_request(frame: &DepthFrame) -> pb::LocateRequest {
         mode: pb::LocateMode::FullScene.into(),
         max_instances: 16,
         purpose: pb::LocatePurpose::Unspecified.into(),
+        depth: None,
     }
 }
 

@@ -127,6 +127,7 @@ async fn rpcs_codes_locates_and_the_store_are_counted() {
             mode: pb::LocateMode::FullScene.into(),
             max_instances: 1,
             purpose: pb::LocatePurpose::Unspecified.into(),
+            depth: None,
         })
         .await
         .unwrap();

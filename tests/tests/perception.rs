@@ -33,6 +33,7 @@ fn locate_request(frame: &DepthFrame, mode: pb::LocateMode) -> pb::LocateRequest
         mode: mode.into(),
         max_instances: 16,
         purpose: pb::LocatePurpose::Unspecified.into(),
+        depth: None,
     }
 }
 
@@ -174,6 +175,7 @@ async fn the_cell_is_located_on_the_full_scene_and_on_learned_crops() {
             cloud: Some(cloud(&frame)),
             sensor_pose: Some(pose_from_isometry(&frame.world_from_sensor)),
             return_points: true,
+            depth: None,
         })
         .await
         .unwrap();
@@ -392,6 +394,7 @@ async fn bad_clouds_models_and_types_get_typed_errors() {
         mode: pb::LocateMode::FullScene.into(),
         max_instances: 0,
         purpose: pb::LocatePurpose::Unspecified.into(),
+        depth: None,
     };
     // No model yet.
     let e = status(client.locate(good()).await.unwrap_err());
@@ -461,6 +464,7 @@ async fn bad_clouds_models_and_types_get_typed_errors() {
                 cloud: good().cloud,
                 sensor_pose: good().sensor_pose,
                 return_points: false,
+                depth: None,
             })
             .await
             .unwrap_err(),

@@ -28,6 +28,7 @@ fn locate(frame: &DepthFrame, purpose: pb::LocatePurpose, max_instances: u32) ->
         mode: pb::LocateMode::Auto.into(),
         max_instances,
         purpose: purpose.into(),
+        depth: None,
     }
 }
 

@@ -137,6 +137,7 @@ async fn the_page_shows_the_belt_the_fixture_and_the_last_locate_in_a_browser() 
             mode: pb::LocateMode::Auto.into(),
             max_instances: 0,
             purpose: pb::LocatePurpose::Inspect.into(),
+            depth: None,
         })
         .await
         .expect("located");

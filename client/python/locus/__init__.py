@@ -10,7 +10,7 @@ cover.
 """
 
 from locus.client import ConstraintWatch, Locus
-from locus.cloud import CloudLayoutError, cloud_from_depth, cloud_from_pointcloud2
+from locus.cloud import CloudLayoutError, cloud_from_depth, cloud_from_pointcloud2, depth_to_proto
 from locus.errors import (
     Cancelled,
     DeadlineExceeded,
@@ -100,6 +100,7 @@ __all__ = [
     "Unavailable",
     "Units",
     "cloud_from_depth",
+    "depth_to_proto",
     "cloud_from_pointcloud2",
     "matrix_from_quaternion",
     "quaternion_from_matrix",

@@ -295,17 +295,23 @@ class Locus:
     def segment(
         self,
         object_type: str,
-        points: cloud.PointsLike,
-        sensor_pose: poses.PoseLike,
+        points: Optional[cloud.PointsLike] = None,
+        sensor_pose: Optional[poses.PoseLike] = None,
         return_points: bool = False,
+        *,
+        depth: Any = None,
+        intrinsics: Optional[cloud.IntrinsicsLike] = None,
     ) -> SegmentResult:
-        """Crops a sensor-frame cloud to the type's constraints, per region."""
+        """Crops a sensor-frame cloud (or a depth image, see `locate`) to the
+        type's constraints, per region."""
+        if sensor_pose is None:
+            raise ValueError("segment: sensor_pose is required")
         head = perception_pb2.SegmentRequest(
             object_type=object_type,
             sensor_pose=poses.to_proto(sensor_pose, "sensor_pose"),
             return_points=return_points,
         )
-        request = cloud.encode_request(head.SerializeToString(), SEGMENT_CLOUD_FIELD, points)
+        request = _with_points(head, SEGMENT_CLOUD_FIELD, points, depth, intrinsics)
         r: perception_pb2.SegmentResponse = self._call(self._segment_bytes, request)
         regions = [
             Region(
@@ -321,26 +327,35 @@ class Locus:
     def locate(
         self,
         object_type: str,
-        points: cloud.PointsLike,
-        sensor_pose: poses.PoseLike,
+        points: Optional[cloud.PointsLike] = None,
+        sensor_pose: Optional[poses.PoseLike] = None,
         mode: Union[LocateMode, str] = LocateMode.AUTO,
         max_instances: int = 0,
+        *,
+        depth: Any = None,
+        intrinsics: Optional[cloud.IntrinsicsLike] = None,
     ) -> LocateResult:
         """Every instance of `object_type` in the cloud, best first.
 
         `points`: numpy (N, 3) or (H, W, 3) in the sensor frame, metres, NaN
-        for no return (or a `locus.v1.PointCloud`). `sensor_pose`:
+        for no return (or a `locus.v1.PointCloud`). Or, instead, `depth`: a
+        numpy (H, W) depth image, uint16 millimetres or float32 metres (or a
+        ``sensor_msgs/Image``-like object), with `intrinsics` (fx, fy, cx,
+        cy) or a ``CameraInfo``-like object: 2–4 bytes a pixel on the wire
+        instead of 12, unprojected by the server. `sensor_pose`:
         world_from_sensor, a 4×4 or a (position, quaternion_xyzw) pair.
         `mode`: "auto", "full_scene" or "constraints_only". `max_instances`
         0 means 16.
         """
+        if sensor_pose is None:
+            raise ValueError("locate: sensor_pose is required")
         head = perception_pb2.LocateRequest(
             object_type=object_type,
             sensor_pose=poses.to_proto(sensor_pose, "sensor_pose"),
             mode=wire_enum(LocateMode, mode, "LOCATE_MODE", perception_pb2.LocateMode, "mode"),
             max_instances=max_instances,
         )
-        request = cloud.encode_request(head.SerializeToString(), LOCATE_CLOUD_FIELD, points)
+        request = _with_points(head, LOCATE_CLOUD_FIELD, points, depth, intrinsics)
         r: perception_pb2.LocateResponse = self._call(self._locate_bytes, request)
         return LocateResult.from_proto(r)
 
@@ -402,6 +417,22 @@ class Locus:
         head = perception_pb2.SuggestPlaceRequest(object_type=object_type, sensor_pose=poses.to_proto(sensor_pose, "sensor_pose"))
         body = cloud.encode_request(head.SerializeToString(), SUGGEST_CLOUD_FIELD, points)
         return PlaceSuggestion.from_proto(self._call(self._suggest_bytes, body))
+
+
+def _with_points(
+    head: Any, cloud_field: int, points: Optional[cloud.PointsLike], depth: Any, intrinsics: Optional[cloud.IntrinsicsLike]
+) -> bytes:
+    """The serialized request: `head` with either the cloud or the depth image."""
+    if depth is not None:
+        if points is not None:
+            raise ValueError("give points or depth, not both")
+        if intrinsics is None:
+            raise ValueError("depth needs its intrinsics: (fx, fy, cx, cy) or a CameraInfo")
+        head.depth.CopyFrom(cloud.depth_to_proto(depth, intrinsics))
+        return bytes(head.SerializeToString())
+    if points is None:
+        raise ValueError("give points (a cloud) or depth (with intrinsics)")
+    return cloud.encode_request(head.SerializeToString(), cloud_field, points)
 
 
 def _is_matrix(value: Any) -> bool:

@@ -239,3 +239,85 @@ def cloud_from_depth(image: Any, camera_info: Any) -> npt.NDArray[np.float32]:
     out[..., 1] = (v - np.float32(cy)) * depth / np.float32(fy)
     out[..., 2] = depth
     return out
+
+
+#: Pinhole intrinsics: (fx, fy, cx, cy) in pixels, or an object shaped like
+#: ROS ``sensor_msgs/CameraInfo`` (`k`, and `d` with `distortion_model`).
+IntrinsicsLike = Any
+
+
+def depth_to_proto(depth: Any, intrinsics: IntrinsicsLike, frame_id: str = "") -> types_pb2.DepthImage:
+    """The wire depth image of a numpy (H, W) array — uint16 millimetres
+    (``16UC1``) or float32 metres (``32FC1``) — or of an object shaped like
+    ``sensor_msgs/Image`` (`height`, `width`, `encoding`, `is_bigendian`,
+    `step`, `data`), sent as it is. The server unprojects it; 0 (or NaN) is
+    no return. Distortion is not applied: a `CameraInfo` with non-zero `d`
+    is refused by the server, naming the field."""
+    if isinstance(depth, Mapping) or (hasattr(depth, "encoding") and not isinstance(depth, np.ndarray)):
+        msg = types_pb2.DepthImage(
+            height=int(_get(depth, "height")),
+            width=int(_get(depth, "width")),
+            encoding=str(_get(depth, "encoding")),
+            is_bigendian=bool(_get(depth, "is_bigendian")),
+            step=int(_get(depth, "step")),
+            data=bytes(_get(depth, "data")),
+            frame_id=frame_id or str(getattr(getattr(depth, "header", None), "frame_id", "")),
+        )
+    else:
+        a = np.asarray(depth)
+        if a.ndim != 2:
+            raise ValueError(f"depth: expected an (H, W) array, got shape {a.shape}")
+        if a.dtype == np.uint16:
+            encoding, wire = "16UC1", np.ascontiguousarray(a, dtype="<u2")
+        elif a.dtype.kind == "f":
+            encoding, wire = "32FC1", np.ascontiguousarray(a, dtype="<f4")
+        else:
+            raise ValueError(f"depth: expected uint16 millimetres or float32 metres, got dtype {a.dtype}")
+        msg = types_pb2.DepthImage(
+            height=a.shape[0],
+            width=a.shape[1],
+            encoding=encoding,
+            is_bigendian=False,
+            step=a.shape[1] * wire.itemsize,
+            data=wire.tobytes(),
+            frame_id=frame_id,
+        )
+    msg.intrinsics.CopyFrom(intrinsics_to_proto(intrinsics))
+    return msg
+
+
+def intrinsics_to_proto(intrinsics: IntrinsicsLike) -> types_pb2.CameraIntrinsics:
+    """(fx, fy, cx, cy), or a ``CameraInfo``-like object's `k`, `d` and
+    `distortion_model`."""
+    if isinstance(intrinsics, types_pb2.CameraIntrinsics):
+        return intrinsics
+    k = None
+    if isinstance(intrinsics, Mapping):
+        k = intrinsics.get("k", intrinsics.get("K"))
+    elif hasattr(intrinsics, "k") or hasattr(intrinsics, "K"):
+        k = getattr(intrinsics, "k", None)
+        if k is None:
+            k = intrinsics.K
+    if k is None:
+        values = [float(v) for v in intrinsics]
+        if len(values) != 4:
+            raise ValueError(f"intrinsics: expected (fx, fy, cx, cy), got {len(values)} values")
+        fx, fy, cx, cy = values
+        return types_pb2.CameraIntrinsics(fx=fx, fy=fy, cx=cx, cy=cy)
+    kk = np.asarray(k, dtype=np.float64).reshape(-1)
+    if kk.size != 9:
+        raise ValueError(f"intrinsics.k has {kk.size} values; expected the 9 of a 3x3")
+    if isinstance(intrinsics, Mapping):
+        d = intrinsics.get("d", intrinsics.get("D", ()))
+        model = intrinsics.get("distortion_model", "")
+    else:
+        d = getattr(intrinsics, "d", getattr(intrinsics, "D", ()))
+        model = getattr(intrinsics, "distortion_model", "")
+    return types_pb2.CameraIntrinsics(
+        fx=float(kk[0]),
+        fy=float(kk[4]),
+        cx=float(kk[2]),
+        cy=float(kk[5]),
+        distortion_model=str(model),
+        d=[float(x) for x in np.asarray(d, dtype=np.float64).reshape(-1)],
+    )

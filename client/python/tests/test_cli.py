@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
+import png  # type: ignore[import-untyped]
 import pytest
 from conftest import CLI_BIN, Server
 from plyfile import PlyData, PlyElement
@@ -155,3 +156,39 @@ def test_files_it_cannot_read_fail_with_the_reason(server: Server, tmp_path: Pat
         server, "segment", "--type", "cli", "--cloud", str(tmp_path / "missing.ply"), "--sensor-pose", IDENTITY, check=False
     )
     assert bad_q.returncode == 1 and "missing.ply" in bad_q.stderr
+
+
+def test_locate_and_segment_send_a_16_bit_depth_png_as_pypng_writes_it(
+    server: Server, client: locus.Locus, tmp_path: Path
+) -> None:
+    h, w = 48, 64
+    mm = np.full((h, w), 1000, np.uint16)
+    mm[:5] = 0
+    mm[20:30, 20:40] = 950
+    k = (50.0, 50.0, 31.5, 23.5)
+    client.declare_constraint(
+        types_pb2.Constraint(
+            object_type="cli-depth",
+            kind=types_pb2.CONSTRAINT_KIND_POINT,
+            epsilon=0.2,
+            point=types_pb2.PointGeometry(center=types_pb2.Vec3(x=0, y=0, z=1)),
+        )
+    )
+    path = tmp_path / "depth.png"
+    with path.open("wb") as f:
+        png.Writer(width=w, height=h, greyscale=True, bitdepth=16).write(f, mm.tolist())
+    expected = client.segment("cli-depth", sensor_pose=np.eye(4), depth=mm, intrinsics=k)
+    args = ["--type", "cli-depth", "--depth", str(path), "--intrinsics", ",".join(map(str, k)), "--sensor-pose", IDENTITY]
+    r = cli_json(server, "segment", *args)
+    assert (r["points_in"], r["points_nonfinite"], r["points_kept"]) == (h * w, 5 * w, expected.points_kept)
+    # Locate reads it too; without a model for the type the server says so.
+    located = cli(server, "locate", *args, check=False)
+    assert located.returncode != 0 and "NOT_FOUND" in located.stderr.upper().replace(" ", "_"), located.stderr
+    # An 8-bit PNG is not a depth image.
+    eight = tmp_path / "grey8.png"
+    with eight.open("wb") as f:
+        png.Writer(width=w, height=h, greyscale=True, bitdepth=8).write(f, (mm // 10).astype(np.uint8).tolist())
+    bad = cli(server, "segment", *[a if a != str(path) else str(eight) for a in args], check=False)
+    assert bad.returncode != 0 and "16-bit greyscale" in bad.stderr, bad.stderr
+    both = cli(server, "segment", *args, "--cloud", str(path), check=False)
+    assert both.returncode != 0 and "cannot be used with" in both.stderr, both.stderr

@@ -303,3 +303,47 @@ def test_a_depth_image_with_intrinsics_is_unprojected(encoding: str, big_endian:
         locus.cloud_from_depth(Image(depth, encoding), {**info, "d": [0.1, 0, 0, 0, 0]})
     with pytest.raises(locus.CloudLayoutError, match="expected 16UC1"):
         locus.cloud_from_depth({**vars(Image(depth, encoding)), "encoding": "rgb8"}, info)
+
+
+def test_locate_and_segment_take_a_depth_image_on_the_wire(client: locus.Locus) -> None:
+    h, w = 48, 64
+    mm = np.full((h, w), 1000, np.uint16)
+    mm[:5] = 0  # no return
+    k = (50.0, 50.0, 31.5, 23.5)
+    info = {"k": [50.0, 0, 31.5, 0, 50.0, 23.5, 0, 0, 1], "d": [0.0] * 5, "distortion_model": "plumb_bob"}
+    client.declare_constraint(
+        types_pb2.Constraint(
+            object_type="depth-plane",
+            kind=types_pb2.CONSTRAINT_KIND_POINT,
+            epsilon=0.2,
+            point=types_pb2.PointGeometry(center=types_pb2.Vec3(x=0, y=0, z=1)),
+        )
+    )
+    from_array = client.segment("depth-plane", sensor_pose=np.eye(4), depth=mm, intrinsics=k)
+    from_image = client.segment("depth-plane", sensor_pose=np.eye(4), depth=Image(mm, "16UC1", big_endian=True), intrinsics=info)
+    from_metres = client.segment("depth-plane", sensor_pose=np.eye(4), depth=mm.astype(np.float32) / 1000, intrinsics=info)
+    from_cloud = client.segment("depth-plane", locus.cloud_from_depth(Image(mm, "16UC1"), info), np.eye(4))
+    counts = {(r.points_in, r.points_kept, r.points_nonfinite) for r in (from_array, from_image, from_metres, from_cloud)}
+    assert len(counts) == 1, counts
+    points_in, kept, nonfinite = counts.pop()
+    assert points_in == h * w and nonfinite == 5 * w and 0 < kept < points_in - nonfinite
+
+    # Locate takes it too: no model for the type, so NOT_FOUND once it is read.
+    with pytest.raises(locus.NotFound):
+        client.locate("depth-plane", sensor_pose=np.eye(4), depth=mm, intrinsics=k)
+    field = "locus.v1.LocateRequest.depth"
+    with pytest.raises(locus.InvalidArgument, match=rf"{field}\.intrinsics\.fx") as bad:
+        client.locate("depth-plane", sensor_pose=np.eye(4), depth=mm, intrinsics=(math.nan, 50.0, 31.5, 23.5))
+    assert bad.value.code.name == "INVALID_ARGUMENT"
+    with pytest.raises(locus.InvalidArgument, match=rf"{field}\.intrinsics\.d: .*rectify"):
+        client.locate("depth-plane", sensor_pose=np.eye(4), depth=mm, intrinsics={**info, "d": [0.1, 0, 0, 0, 0]})
+    short = Image(mm, "16UC1")
+    short.data = short.data[:-200]
+    with pytest.raises(locus.InvalidArgument, match=rf"{field}\.data"):
+        client.locate("depth-plane", sensor_pose=np.eye(4), depth=short, intrinsics=k)
+    with pytest.raises(ValueError, match="not both"):
+        client.locate("depth-plane", np.zeros((1, 3)), np.eye(4), depth=mm, intrinsics=k)
+    with pytest.raises(ValueError, match="intrinsics"):
+        client.locate("depth-plane", sensor_pose=np.eye(4), depth=mm)
+    with pytest.raises(ValueError, match="uint16 millimetres or float32"):
+        client.locate("depth-plane", sensor_pose=np.eye(4), depth=mm.astype(np.int32), intrinsics=k)

@@ -2,6 +2,7 @@
 
 use tonic::Status;
 
+use crate::depth::DepthError;
 use crate::engine::EngineError;
 use crate::learner::LearnerError;
 use crate::mesh::MeshError;
@@ -46,6 +47,25 @@ impl From<EngineError> for Status {
                     Status::failed_precondition(s.to_string())
                 }
             },
+        }
+    }
+}
+
+/// A depth image that cannot be read: INVALID_ARGUMENT naming the field
+/// under `field` (`locus.v1.LocateRequest.depth`), or RESOURCE_EXHAUSTED
+/// past `--max-points`.
+pub(super) fn depth_status(e: &DepthError, field: &str) -> Status {
+    match e {
+        DepthError::TooManyPixels { .. } => {
+            Status::resource_exhausted(format!("{field}.{}: {e}", e.field()))
+        }
+        DepthError::UnknownEncoding(_)
+        | DepthError::Empty { .. }
+        | DepthError::StepTooSmall { .. }
+        | DepthError::DataSize { .. }
+        | DepthError::BadIntrinsic { .. }
+        | DepthError::Distorted { .. } => {
+            Status::invalid_argument(format!("{field}.{}: {e}", e.field()))
         }
     }
 }

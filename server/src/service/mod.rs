@@ -10,6 +10,7 @@ pub mod drain;
 mod error;
 pub mod health;
 pub mod perception;
+pub mod sensor;
 pub mod startup;
 
 use std::future::Future;

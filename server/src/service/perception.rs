@@ -7,7 +7,6 @@ use locus_proto::v1::perception_server::Perception;
 use tonic::{Request, Response, Status};
 
 use crate::blacklist::BlacklistEntry;
-use crate::cloud::{CloudError, CloudView};
 use crate::engine::Engine;
 use crate::events::{Action, PoseEvent, Timestamp};
 use crate::mesh::{MeshFormat, Units};
@@ -17,6 +16,7 @@ use crate::perception::{LocateAsk, LocateMode, LocatePath, LocatePurpose};
 
 use super::admission::{Admission, CancelOnDrop};
 use super::convert::{self, FieldViolation};
+use super::sensor::{self, cloud_view};
 
 const DEFAULT_MAX_INSTANCES: u32 = 16;
 const MAX_INSTANCES: u32 = 256;
@@ -56,42 +56,6 @@ impl PerceptionService {
         self.metrics = metrics;
         self
     }
-}
-
-/// Validates the cloud's layout; the view borrows the request's bytes.
-fn cloud_view<'a>(
-    cloud: &'a Option<pb::PointCloud>,
-    parent: &str,
-    max_points: usize,
-) -> Result<CloudView<'a>, Status> {
-    let field = format!("{parent}.cloud");
-    let c = convert::required(cloud, &field)?;
-    let pb::PointCloud {
-        data,
-        point_step,
-        width,
-        height,
-        frame_id: _,
-    } = c;
-    if data.is_empty() {
-        return Err(FieldViolation::new(
-            format!("{field}.data"),
-            "is empty: a cloud needs at least one point",
-        )
-        .into());
-    }
-    CloudView::try_new(data, *point_step, *width, *height, max_points).map_err(|e| match e {
-        CloudError::TooManyPoints { .. } => {
-            Status::resource_exhausted(format!("{field}.data: {e}"))
-        }
-        CloudError::PointStepTooSmall { .. } => {
-            FieldViolation::new(format!("{field}.point_step"), e).into()
-        }
-        CloudError::LengthNotMultiple { .. } => {
-            FieldViolation::new(format!("{field}.data"), e).into()
-        }
-        CloudError::ShapeMismatch { .. } => FieldViolation::new(format!("{field}.width"), e).into(),
-    })
 }
 
 fn model_to_proto(m: &ModelInfo) -> pb::ModelInfo {
@@ -245,7 +209,7 @@ impl Perception for PerceptionService {
         let object_type =
             convert::object_type(&request.object_type, &format!("{parent}.object_type"))?;
         // Validate everything before the blocking work.
-        cloud_view(&request.cloud, parent, self.max_points)?;
+        sensor::check(&request.cloud, &request.depth, parent, self.max_points)?;
         let world_from_sensor =
             convert::pose(&request.sensor_pose, &format!("{parent}.sensor_pose"))?;
         let engine = self.engine.clone();
@@ -254,7 +218,8 @@ impl Perception for PerceptionService {
         let response =
             tokio::task::spawn_blocking(move || -> Result<pb::SegmentResponse, Status> {
                 let _slot = permit;
-                let cloud = cloud_view(&request.cloud, parent, max_points)?;
+                let points = sensor::points(&request.cloud, &request.depth, parent, max_points)?;
+                let cloud = points.view(max_points)?;
                 let started = std::time::Instant::now();
                 let s = engine.segment(&object_type, &cloud, &world_from_sensor)?;
                 let segment_ms = started.elapsed().as_secs_f64() * 1e3;
@@ -300,7 +265,7 @@ impl Perception for PerceptionService {
         let parent = "locus.v1.LocateRequest";
         let object_type =
             convert::object_type(&request.object_type, &format!("{parent}.object_type"))?;
-        cloud_view(&request.cloud, parent, self.max_points)?;
+        sensor::check(&request.cloud, &request.depth, parent, self.max_points)?;
         let world_from_sensor =
             convert::pose(&request.sensor_pose, &format!("{parent}.sensor_pose"))?;
         let mode = match pb::LocateMode::try_from(request.mode) {
@@ -355,7 +320,8 @@ impl Perception for PerceptionService {
         let response =
             tokio::task::spawn_blocking(move || -> Result<pb::LocateResponse, Status> {
                 let _slot = permit;
-                let cloud = cloud_view(&request.cloud, parent, max_points)?;
+                let points = sensor::points(&request.cloud, &request.depth, parent, max_points)?;
+                let cloud = points.view(max_points)?;
                 let o = engine.locate(&object_type, &cloud, &world_from_sensor, ask, &|| {
                     cancel.is_raised()
                 })?;

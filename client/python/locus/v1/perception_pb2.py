@@ -27,27 +27,27 @@ from google.protobuf import timestamp_pb2 as google_dot_protobuf_dot_timestamp__
 from locus.v1 import types_pb2 as locus_dot_v1_dot_types__pb2
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x19locus/v1/perception.proto\x12\x08locus.v1\x1a\x1egoogle/protobuf/duration.proto\x1a\x1fgoogle/protobuf/timestamp.proto\x1a\x14locus/v1/types.proto\"\x84\x01\n\x14RegisterModelRequest\x12\x13\n\x0bobject_type\x18\x01 \x01(\t\x12\x0c\n\x04mesh\x18\x02 \x01(\x0c\x12$\n\x06\x66ormat\x18\x03 \x01(\x0e\x32\x14.locus.v1.MeshFormat\x12#\n\x05units\x18\x04 \x01(\x0e\x32\x14.locus.v1.LengthUnit\"\xde\x02\n\tModelInfo\x12\x13\n\x0bobject_type\x18\x01 \x01(\t\x12\x10\n\x08\x64iameter\x18\x02 \x01(\x01\x12\x11\n\ttriangles\x18\x03 \x01(\r\x12\x16\n\x0esurface_points\x18\x04 \x01(\r\x12\x15\n\rvoting_points\x18\x05 \x01(\r\x12\x16\n\x0epreparation_ms\x18\x06 \x01(\x01\x12\x31\n\rregistered_at\x18\x07 \x01(\x0b\x32\x1a.google.protobuf.Timestamp\x12%\n\rsymmetry_axis\x18\x08 \x01(\x0b\x32\x0e.locus.v1.Vec3\x12\x1e\n\x16predicted_stable_poses\x18\t \x01(\r\x12$\n\x08symmetry\x18\n \x01(\x0b\x32\x12.locus.v1.Symmetry\x12\x16\n\x0estable_pose_ms\x18\x0b \x01(\x01\x12\x18\n\x10stable_pose_note\x18\x0c \x01(\t\";\n\x15RegisterModelResponse\x12\"\n\x05model\x18\x01 \x01(\x0b\x32\x13.locus.v1.ModelInfo\"\x13\n\x11ListModelsRequest\"9\n\x12ListModelsResponse\x12#\n\x06models\x18\x01 \x03(\x0b\x32\x13.locus.v1.ModelInfo\")\n\x12\x45xportModelRequest\x12\x13\n\x0bobject_type\x18\x01 \x01(\t\"\x83\x01\n\x13\x45xportModelResponse\x12\x13\n\x0bobject_type\x18\x01 \x01(\t\x12\x0c\n\x04mesh\x18\x02 \x01(\x0c\x12$\n\x06\x66ormat\x18\x03 \x01(\x0e\x32\x14.locus.v1.MeshFormat\x12#\n\x05units\x18\x04 \x01(\x0e\x32\x14.locus.v1.LengthUnit\"\x86\x01\n\x0eSegmentRequest\x12\x13\n\x0bobject_type\x18\x01 \x01(\t\x12#\n\x05\x63loud\x18\x02 \x01(\x0b\x32\x14.locus.v1.PointCloud\x12#\n\x0bsensor_pose\x18\x03 \x01(\x0b\x32\x0e.locus.v1.Pose\x12\x15\n\rreturn_points\x18\x04 \x01(\x08\"\x82\x01\n\x06Region\x12\x15\n\rconstraint_id\x18\x01 \x01(\t\x12&\n\x04kind\x18\x02 \x01(\x0e\x32\x18.locus.v1.ConstraintKind\x12\x13\n\x0bpoint_count\x18\x03 \x01(\x04\x12$\n\x06points\x18\x04 \x01(\x0b\x32\x14.locus.v1.PointCloud\"\x8a\x01\n\x0fSegmentResponse\x12!\n\x07regions\x18\x01 \x03(\x0b\x32\x10.locus.v1.Region\x12\x11\n\tpoints_in\x18\x02 \x01(\x04\x12\x13\n\x0bpoints_kept\x18\x03 \x01(\x04\x12\x18\n\x10points_nonfinite\x18\x04 \x01(\x04\x12\x12\n\nsegment_ms\x18\x05 \x01(\x01\"\xd3\x01\n\rLocateRequest\x12\x13\n\x0bobject_type\x18\x01 \x01(\t\x12#\n\x05\x63loud\x18\x02 \x01(\x0b\x32\x14.locus.v1.PointCloud\x12#\n\x0bsensor_pose\x18\x03 \x01(\x0b\x32\x0e.locus.v1.Pose\x12\"\n\x04mode\x18\x04 \x01(\x0e\x32\x14.locus.v1.LocateMode\x12\x15\n\rmax_instances\x18\x05 \x01(\r\x12(\n\x07purpose\x18\x06 \x01(\x0e\x32\x17.locus.v1.LocatePurpose\"\x98\x01\n\tDetection\x12\x1c\n\x04pose\x18\x01 \x01(\x0b\x32\x0e.locus.v1.Pose\x12\r\n\x05score\x18\x02 \x01(\x01\x12\x17\n\x0fhas_stable_pose\x18\x03 \x01(\x08\x12\x16\n\x0estable_pose_id\x18\x04 \x01(\r\x12\x15\n\rconstraint_id\x18\x05 \x01(\t\x12\x16\n\x0eyaw_observable\x18\x06 \x01(\x08\"W\n\x07Timings\x12\x12\n\nsegment_ms\x18\x01 \x01(\x01\x12\x13\n\x0b\x65stimate_ms\x18\x02 \x01(\x01\x12\x11\n\trefine_ms\x18\x03 \x01(\x01\x12\x10\n\x08total_ms\x18\x04 \x01(\x01\"\x97\x02\n\x0eLocateResponse\x12\'\n\ndetections\x18\x01 \x03(\x0b\x32\x13.locus.v1.Detection\x12\"\n\x04path\x18\x02 \x01(\x0e\x32\x14.locus.v1.LocatePath\x12\"\n\x07timings\x18\x03 \x01(\x0b\x32\x11.locus.v1.Timings\x12\x11\n\tpoints_in\x18\x04 \x01(\x04\x12\x17\n\x0fpoints_searched\x18\x05 \x01(\x04\x12\x1b\n\x13\x64ropped_stable_pose\x18\x06 \x01(\r\x12\x19\n\x11\x64ropped_blacklist\x18\x07 \x01(\r\x12\x16\n\x0e\x64ropped_target\x18\x08 \x01(\r\x12\x18\n\x10regions_searched\x18\t \x01(\r\"\xae\x02\n\x14ReportOutcomeRequest\x12\x13\n\x0bobject_type\x18\x01 \x01(\t\x12\x1c\n\x04pose\x18\x02 \x01(\x0b\x32\x0e.locus.v1.Pose\x12\"\n\x07outcome\x18\x03 \x01(\x0e\x32\x11.locus.v1.Outcome\x12 \n\x06\x61\x63tion\x18\x04 \x01(\x0e\x32\x10.locus.v1.Action\x12(\n\x04time\x18\x05 \x01(\x0b\x32\x1a.google.protobuf.Timestamp\x12\x0e\n\x06source\x18\x06 \x01(\t\x12\x18\n\x10\x62lacklist_radius\x18\x07 \x01(\x01\x12\x30\n\rblacklist_ttl\x18\x08 \x01(\x0b\x32\x19.google.protobuf.Duration\x12\x17\n\x0f\x62lacklist_angle\x18\t \x01(\x01\"`\n\x15ReportOutcomeResponse\x12\x10\n\x08\x65vent_id\x18\x01 \x01(\x04\x12\x35\n\x11\x62lacklisted_until\x18\x02 \x01(\x0b\x32\x1a.google.protobuf.Timestamp\"t\n\x13SuggestPlaceRequest\x12\x13\n\x0bobject_type\x18\x01 \x01(\t\x12#\n\x05\x63loud\x18\x02 \x01(\x0b\x32\x14.locus.v1.PointCloud\x12#\n\x0bsensor_pose\x18\x03 \x01(\x0b\x32\x0e.locus.v1.Pose\"\x9e\x01\n\tSlotState\x12\r\n\x05index\x18\x01 \x01(\r\x12\t\n\x01n\x18\x02 \x01(\x05\x12\t\n\x01m\x18\x03 \x01(\x05\x12 \n\x08position\x18\x04 \x01(\x0b\x32\x0e.locus.v1.Vec3\x12\x10\n\x08occupied\x18\x05 \x01(\x08\x12(\n\x08\x65vidence\x18\x06 \x01(\x0e\x32\x16.locus.v1.SlotEvidence\x12\x0e\n\x06points\x18\x07 \x01(\r\"\x83\x01\n\x14SuggestPlaceResponse\x12\x1c\n\x04pose\x18\x01 \x01(\x0b\x32\x0e.locus.v1.Pose\x12\x15\n\rconstraint_id\x18\x02 \x01(\t\x12\x12\n\nslot_index\x18\x03 \x01(\r\x12\"\n\x05slots\x18\x04 \x03(\x0b\x32\x13.locus.v1.SlotState*S\n\nMeshFormat\x12\x1b\n\x17MESH_FORMAT_UNSPECIFIED\x10\x00\x12\x13\n\x0fMESH_FORMAT_STL\x10\x01\x12\x13\n\x0fMESH_FORMAT_PLY\x10\x02*^\n\nLengthUnit\x12\x1b\n\x17LENGTH_UNIT_UNSPECIFIED\x10\x00\x12\x16\n\x12LENGTH_UNIT_METRES\x10\x01\x12\x1b\n\x17LENGTH_UNIT_MILLIMETRES\x10\x02*}\n\nLocateMode\x12\x1b\n\x17LOCATE_MODE_UNSPECIFIED\x10\x00\x12\x14\n\x10LOCATE_MODE_AUTO\x10\x01\x12\x1a\n\x16LOCATE_MODE_FULL_SCENE\x10\x02\x12 \n\x1cLOCATE_MODE_CONSTRAINTS_ONLY\x10\x03*{\n\nLocatePath\x12\x1b\n\x17LOCATE_PATH_UNSPECIFIED\x10\x00\x12\x1a\n\x16LOCATE_PATH_CONSTRAINT\x10\x01\x12\x18\n\x14LOCATE_PATH_FALLBACK\x10\x02\x12\x1a\n\x16LOCATE_PATH_FULL_SCENE\x10\x03*d\n\rLocatePurpose\x12\x1e\n\x1aLOCATE_PURPOSE_UNSPECIFIED\x10\x00\x12\x17\n\x13LOCATE_PURPOSE_PICK\x10\x01\x12\x1a\n\x16LOCATE_PURPOSE_INSPECT\x10\x02*L\n\x07Outcome\x12\x17\n\x13OUTCOME_UNSPECIFIED\x10\x00\x12\x13\n\x0fOUTCOME_SUCCESS\x10\x01\x12\x13\n\x0fOUTCOME_FAILURE\x10\x02*a\n\x0cSlotEvidence\x12\x1d\n\x19SLOT_EVIDENCE_UNSPECIFIED\x10\x00\x12\x18\n\x14SLOT_EVIDENCE_EVENTS\x10\x01\x12\x18\n\x14SLOT_EVIDENCE_VISION\x10\x02\x32\x91\x04\n\nPerception\x12P\n\rRegisterModel\x12\x1e.locus.v1.RegisterModelRequest\x1a\x1f.locus.v1.RegisterModelResponse\x12G\n\nListModels\x12\x1b.locus.v1.ListModelsRequest\x1a\x1c.locus.v1.ListModelsResponse\x12J\n\x0b\x45xportModel\x12\x1c.locus.v1.ExportModelRequest\x1a\x1d.locus.v1.ExportModelResponse\x12>\n\x07Segment\x12\x18.locus.v1.SegmentRequest\x1a\x19.locus.v1.SegmentResponse\x12;\n\x06Locate\x12\x17.locus.v1.LocateRequest\x1a\x18.locus.v1.LocateResponse\x12P\n\rReportOutcome\x12\x1e.locus.v1.ReportOutcomeRequest\x1a\x1f.locus.v1.ReportOutcomeResponse\x12M\n\x0cSuggestPlace\x12\x1d.locus.v1.SuggestPlaceRequest\x1a\x1e.locus.v1.SuggestPlaceResponseb\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x19locus/v1/perception.proto\x12\x08locus.v1\x1a\x1egoogle/protobuf/duration.proto\x1a\x1fgoogle/protobuf/timestamp.proto\x1a\x14locus/v1/types.proto\"\x84\x01\n\x14RegisterModelRequest\x12\x13\n\x0bobject_type\x18\x01 \x01(\t\x12\x0c\n\x04mesh\x18\x02 \x01(\x0c\x12$\n\x06\x66ormat\x18\x03 \x01(\x0e\x32\x14.locus.v1.MeshFormat\x12#\n\x05units\x18\x04 \x01(\x0e\x32\x14.locus.v1.LengthUnit\"\xde\x02\n\tModelInfo\x12\x13\n\x0bobject_type\x18\x01 \x01(\t\x12\x10\n\x08\x64iameter\x18\x02 \x01(\x01\x12\x11\n\ttriangles\x18\x03 \x01(\r\x12\x16\n\x0esurface_points\x18\x04 \x01(\r\x12\x15\n\rvoting_points\x18\x05 \x01(\r\x12\x16\n\x0epreparation_ms\x18\x06 \x01(\x01\x12\x31\n\rregistered_at\x18\x07 \x01(\x0b\x32\x1a.google.protobuf.Timestamp\x12%\n\rsymmetry_axis\x18\x08 \x01(\x0b\x32\x0e.locus.v1.Vec3\x12\x1e\n\x16predicted_stable_poses\x18\t \x01(\r\x12$\n\x08symmetry\x18\n \x01(\x0b\x32\x12.locus.v1.Symmetry\x12\x16\n\x0estable_pose_ms\x18\x0b \x01(\x01\x12\x18\n\x10stable_pose_note\x18\x0c \x01(\t\";\n\x15RegisterModelResponse\x12\"\n\x05model\x18\x01 \x01(\x0b\x32\x13.locus.v1.ModelInfo\"\x13\n\x11ListModelsRequest\"9\n\x12ListModelsResponse\x12#\n\x06models\x18\x01 \x03(\x0b\x32\x13.locus.v1.ModelInfo\")\n\x12\x45xportModelRequest\x12\x13\n\x0bobject_type\x18\x01 \x01(\t\"\x83\x01\n\x13\x45xportModelResponse\x12\x13\n\x0bobject_type\x18\x01 \x01(\t\x12\x0c\n\x04mesh\x18\x02 \x01(\x0c\x12$\n\x06\x66ormat\x18\x03 \x01(\x0e\x32\x14.locus.v1.MeshFormat\x12#\n\x05units\x18\x04 \x01(\x0e\x32\x14.locus.v1.LengthUnit\"\xab\x01\n\x0eSegmentRequest\x12\x13\n\x0bobject_type\x18\x01 \x01(\t\x12#\n\x05\x63loud\x18\x02 \x01(\x0b\x32\x14.locus.v1.PointCloud\x12#\n\x0bsensor_pose\x18\x03 \x01(\x0b\x32\x0e.locus.v1.Pose\x12\x15\n\rreturn_points\x18\x04 \x01(\x08\x12#\n\x05\x64\x65pth\x18\x05 \x01(\x0b\x32\x14.locus.v1.DepthImage\"\x82\x01\n\x06Region\x12\x15\n\rconstraint_id\x18\x01 \x01(\t\x12&\n\x04kind\x18\x02 \x01(\x0e\x32\x18.locus.v1.ConstraintKind\x12\x13\n\x0bpoint_count\x18\x03 \x01(\x04\x12$\n\x06points\x18\x04 \x01(\x0b\x32\x14.locus.v1.PointCloud\"\x8a\x01\n\x0fSegmentResponse\x12!\n\x07regions\x18\x01 \x03(\x0b\x32\x10.locus.v1.Region\x12\x11\n\tpoints_in\x18\x02 \x01(\x04\x12\x13\n\x0bpoints_kept\x18\x03 \x01(\x04\x12\x18\n\x10points_nonfinite\x18\x04 \x01(\x04\x12\x12\n\nsegment_ms\x18\x05 \x01(\x01\"\xf8\x01\n\rLocateRequest\x12\x13\n\x0bobject_type\x18\x01 \x01(\t\x12#\n\x05\x63loud\x18\x02 \x01(\x0b\x32\x14.locus.v1.PointCloud\x12#\n\x0bsensor_pose\x18\x03 \x01(\x0b\x32\x0e.locus.v1.Pose\x12\"\n\x04mode\x18\x04 \x01(\x0e\x32\x14.locus.v1.LocateMode\x12\x15\n\rmax_instances\x18\x05 \x01(\r\x12(\n\x07purpose\x18\x06 \x01(\x0e\x32\x17.locus.v1.LocatePurpose\x12#\n\x05\x64\x65pth\x18\x08 \x01(\x0b\x32\x14.locus.v1.DepthImage\"\x98\x01\n\tDetection\x12\x1c\n\x04pose\x18\x01 \x01(\x0b\x32\x0e.locus.v1.Pose\x12\r\n\x05score\x18\x02 \x01(\x01\x12\x17\n\x0fhas_stable_pose\x18\x03 \x01(\x08\x12\x16\n\x0estable_pose_id\x18\x04 \x01(\r\x12\x15\n\rconstraint_id\x18\x05 \x01(\t\x12\x16\n\x0eyaw_observable\x18\x06 \x01(\x08\"W\n\x07Timings\x12\x12\n\nsegment_ms\x18\x01 \x01(\x01\x12\x13\n\x0b\x65stimate_ms\x18\x02 \x01(\x01\x12\x11\n\trefine_ms\x18\x03 \x01(\x01\x12\x10\n\x08total_ms\x18\x04 \x01(\x01\"\x97\x02\n\x0eLocateResponse\x12\'\n\ndetections\x18\x01 \x03(\x0b\x32\x13.locus.v1.Detection\x12\"\n\x04path\x18\x02 \x01(\x0e\x32\x14.locus.v1.LocatePath\x12\"\n\x07timings\x18\x03 \x01(\x0b\x32\x11.locus.v1.Timings\x12\x11\n\tpoints_in\x18\x04 \x01(\x04\x12\x17\n\x0fpoints_searched\x18\x05 \x01(\x04\x12\x1b\n\x13\x64ropped_stable_pose\x18\x06 \x01(\r\x12\x19\n\x11\x64ropped_blacklist\x18\x07 \x01(\r\x12\x16\n\x0e\x64ropped_target\x18\x08 \x01(\r\x12\x18\n\x10regions_searched\x18\t \x01(\r\"\xae\x02\n\x14ReportOutcomeRequest\x12\x13\n\x0bobject_type\x18\x01 \x01(\t\x12\x1c\n\x04pose\x18\x02 \x01(\x0b\x32\x0e.locus.v1.Pose\x12\"\n\x07outcome\x18\x03 \x01(\x0e\x32\x11.locus.v1.Outcome\x12 \n\x06\x61\x63tion\x18\x04 \x01(\x0e\x32\x10.locus.v1.Action\x12(\n\x04time\x18\x05 \x01(\x0b\x32\x1a.google.protobuf.Timestamp\x12\x0e\n\x06source\x18\x06 \x01(\t\x12\x18\n\x10\x62lacklist_radius\x18\x07 \x01(\x01\x12\x30\n\rblacklist_ttl\x18\x08 \x01(\x0b\x32\x19.google.protobuf.Duration\x12\x17\n\x0f\x62lacklist_angle\x18\t \x01(\x01\"`\n\x15ReportOutcomeResponse\x12\x10\n\x08\x65vent_id\x18\x01 \x01(\x04\x12\x35\n\x11\x62lacklisted_until\x18\x02 \x01(\x0b\x32\x1a.google.protobuf.Timestamp\"t\n\x13SuggestPlaceRequest\x12\x13\n\x0bobject_type\x18\x01 \x01(\t\x12#\n\x05\x63loud\x18\x02 \x01(\x0b\x32\x14.locus.v1.PointCloud\x12#\n\x0bsensor_pose\x18\x03 \x01(\x0b\x32\x0e.locus.v1.Pose\"\x9e\x01\n\tSlotState\x12\r\n\x05index\x18\x01 \x01(\r\x12\t\n\x01n\x18\x02 \x01(\x05\x12\t\n\x01m\x18\x03 \x01(\x05\x12 \n\x08position\x18\x04 \x01(\x0b\x32\x0e.locus.v1.Vec3\x12\x10\n\x08occupied\x18\x05 \x01(\x08\x12(\n\x08\x65vidence\x18\x06 \x01(\x0e\x32\x16.locus.v1.SlotEvidence\x12\x0e\n\x06points\x18\x07 \x01(\r\"\x83\x01\n\x14SuggestPlaceResponse\x12\x1c\n\x04pose\x18\x01 \x01(\x0b\x32\x0e.locus.v1.Pose\x12\x15\n\rconstraint_id\x18\x02 \x01(\t\x12\x12\n\nslot_index\x18\x03 \x01(\r\x12\"\n\x05slots\x18\x04 \x03(\x0b\x32\x13.locus.v1.SlotState*S\n\nMeshFormat\x12\x1b\n\x17MESH_FORMAT_UNSPECIFIED\x10\x00\x12\x13\n\x0fMESH_FORMAT_STL\x10\x01\x12\x13\n\x0fMESH_FORMAT_PLY\x10\x02*^\n\nLengthUnit\x12\x1b\n\x17LENGTH_UNIT_UNSPECIFIED\x10\x00\x12\x16\n\x12LENGTH_UNIT_METRES\x10\x01\x12\x1b\n\x17LENGTH_UNIT_MILLIMETRES\x10\x02*}\n\nLocateMode\x12\x1b\n\x17LOCATE_MODE_UNSPECIFIED\x10\x00\x12\x14\n\x10LOCATE_MODE_AUTO\x10\x01\x12\x1a\n\x16LOCATE_MODE_FULL_SCENE\x10\x02\x12 \n\x1cLOCATE_MODE_CONSTRAINTS_ONLY\x10\x03*{\n\nLocatePath\x12\x1b\n\x17LOCATE_PATH_UNSPECIFIED\x10\x00\x12\x1a\n\x16LOCATE_PATH_CONSTRAINT\x10\x01\x12\x18\n\x14LOCATE_PATH_FALLBACK\x10\x02\x12\x1a\n\x16LOCATE_PATH_FULL_SCENE\x10\x03*d\n\rLocatePurpose\x12\x1e\n\x1aLOCATE_PURPOSE_UNSPECIFIED\x10\x00\x12\x17\n\x13LOCATE_PURPOSE_PICK\x10\x01\x12\x1a\n\x16LOCATE_PURPOSE_INSPECT\x10\x02*L\n\x07Outcome\x12\x17\n\x13OUTCOME_UNSPECIFIED\x10\x00\x12\x13\n\x0fOUTCOME_SUCCESS\x10\x01\x12\x13\n\x0fOUTCOME_FAILURE\x10\x02*a\n\x0cSlotEvidence\x12\x1d\n\x19SLOT_EVIDENCE_UNSPECIFIED\x10\x00\x12\x18\n\x14SLOT_EVIDENCE_EVENTS\x10\x01\x12\x18\n\x14SLOT_EVIDENCE_VISION\x10\x02\x32\x91\x04\n\nPerception\x12P\n\rRegisterModel\x12\x1e.locus.v1.RegisterModelRequest\x1a\x1f.locus.v1.RegisterModelResponse\x12G\n\nListModels\x12\x1b.locus.v1.ListModelsRequest\x1a\x1c.locus.v1.ListModelsResponse\x12J\n\x0b\x45xportModel\x12\x1c.locus.v1.ExportModelRequest\x1a\x1d.locus.v1.ExportModelResponse\x12>\n\x07Segment\x12\x18.locus.v1.SegmentRequest\x1a\x19.locus.v1.SegmentResponse\x12;\n\x06Locate\x12\x17.locus.v1.LocateRequest\x1a\x18.locus.v1.LocateResponse\x12P\n\rReportOutcome\x12\x1e.locus.v1.ReportOutcomeRequest\x1a\x1f.locus.v1.ReportOutcomeResponse\x12M\n\x0cSuggestPlace\x12\x1d.locus.v1.SuggestPlaceRequest\x1a\x1e.locus.v1.SuggestPlaceResponseb\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
 _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'locus.v1.perception_pb2', _globals)
 if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
-  _globals['_MESHFORMAT']._serialized_start=2899
-  _globals['_MESHFORMAT']._serialized_end=2982
-  _globals['_LENGTHUNIT']._serialized_start=2984
-  _globals['_LENGTHUNIT']._serialized_end=3078
-  _globals['_LOCATEMODE']._serialized_start=3080
-  _globals['_LOCATEMODE']._serialized_end=3205
-  _globals['_LOCATEPATH']._serialized_start=3207
-  _globals['_LOCATEPATH']._serialized_end=3330
-  _globals['_LOCATEPURPOSE']._serialized_start=3332
-  _globals['_LOCATEPURPOSE']._serialized_end=3432
-  _globals['_OUTCOME']._serialized_start=3434
-  _globals['_OUTCOME']._serialized_end=3510
-  _globals['_SLOTEVIDENCE']._serialized_start=3512
-  _globals['_SLOTEVIDENCE']._serialized_end=3609
+  _globals['_MESHFORMAT']._serialized_start=2973
+  _globals['_MESHFORMAT']._serialized_end=3056
+  _globals['_LENGTHUNIT']._serialized_start=3058
+  _globals['_LENGTHUNIT']._serialized_end=3152
+  _globals['_LOCATEMODE']._serialized_start=3154
+  _globals['_LOCATEMODE']._serialized_end=3279
+  _globals['_LOCATEPATH']._serialized_start=3281
+  _globals['_LOCATEPATH']._serialized_end=3404
+  _globals['_LOCATEPURPOSE']._serialized_start=3406
+  _globals['_LOCATEPURPOSE']._serialized_end=3506
+  _globals['_OUTCOME']._serialized_start=3508
+  _globals['_OUTCOME']._serialized_end=3584
+  _globals['_SLOTEVIDENCE']._serialized_start=3586
+  _globals['_SLOTEVIDENCE']._serialized_end=3683
   _globals['_REGISTERMODELREQUEST']._serialized_start=127
   _globals['_REGISTERMODELREQUEST']._serialized_end=259
   _globals['_MODELINFO']._serialized_start=262
@@ -63,29 +63,29 @@ if not _descriptor._USE_C_DESCRIPTORS:
   _globals['_EXPORTMODELRESPONSE']._serialized_start=799
   _globals['_EXPORTMODELRESPONSE']._serialized_end=930
   _globals['_SEGMENTREQUEST']._serialized_start=933
-  _globals['_SEGMENTREQUEST']._serialized_end=1067
-  _globals['_REGION']._serialized_start=1070
-  _globals['_REGION']._serialized_end=1200
-  _globals['_SEGMENTRESPONSE']._serialized_start=1203
-  _globals['_SEGMENTRESPONSE']._serialized_end=1341
-  _globals['_LOCATEREQUEST']._serialized_start=1344
-  _globals['_LOCATEREQUEST']._serialized_end=1555
-  _globals['_DETECTION']._serialized_start=1558
-  _globals['_DETECTION']._serialized_end=1710
-  _globals['_TIMINGS']._serialized_start=1712
-  _globals['_TIMINGS']._serialized_end=1799
-  _globals['_LOCATERESPONSE']._serialized_start=1802
-  _globals['_LOCATERESPONSE']._serialized_end=2081
-  _globals['_REPORTOUTCOMEREQUEST']._serialized_start=2084
-  _globals['_REPORTOUTCOMEREQUEST']._serialized_end=2386
-  _globals['_REPORTOUTCOMERESPONSE']._serialized_start=2388
-  _globals['_REPORTOUTCOMERESPONSE']._serialized_end=2484
-  _globals['_SUGGESTPLACEREQUEST']._serialized_start=2486
-  _globals['_SUGGESTPLACEREQUEST']._serialized_end=2602
-  _globals['_SLOTSTATE']._serialized_start=2605
-  _globals['_SLOTSTATE']._serialized_end=2763
-  _globals['_SUGGESTPLACERESPONSE']._serialized_start=2766
-  _globals['_SUGGESTPLACERESPONSE']._serialized_end=2897
-  _globals['_PERCEPTION']._serialized_start=3612
-  _globals['_PERCEPTION']._serialized_end=4141
+  _globals['_SEGMENTREQUEST']._serialized_end=1104
+  _globals['_REGION']._serialized_start=1107
+  _globals['_REGION']._serialized_end=1237
+  _globals['_SEGMENTRESPONSE']._serialized_start=1240
+  _globals['_SEGMENTRESPONSE']._serialized_end=1378
+  _globals['_LOCATEREQUEST']._serialized_start=1381
+  _globals['_LOCATEREQUEST']._serialized_end=1629
+  _globals['_DETECTION']._serialized_start=1632
+  _globals['_DETECTION']._serialized_end=1784
+  _globals['_TIMINGS']._serialized_start=1786
+  _globals['_TIMINGS']._serialized_end=1873
+  _globals['_LOCATERESPONSE']._serialized_start=1876
+  _globals['_LOCATERESPONSE']._serialized_end=2155
+  _globals['_REPORTOUTCOMEREQUEST']._serialized_start=2158
+  _globals['_REPORTOUTCOMEREQUEST']._serialized_end=2460
+  _globals['_REPORTOUTCOMERESPONSE']._serialized_start=2462
+  _globals['_REPORTOUTCOMERESPONSE']._serialized_end=2558
+  _globals['_SUGGESTPLACEREQUEST']._serialized_start=2560
+  _globals['_SUGGESTPLACEREQUEST']._serialized_end=2676
+  _globals['_SLOTSTATE']._serialized_start=2679
+  _globals['_SLOTSTATE']._serialized_end=2837
+  _globals['_SUGGESTPLACERESPONSE']._serialized_start=2840
+  _globals['_SUGGESTPLACERESPONSE']._serialized_end=2971
+  _globals['_PERCEPTION']._serialized_start=3686
+  _globals['_PERCEPTION']._serialized_end=4215
 # @@protoc_insertion_point(module_scope)

@@ -416,6 +416,7 @@ class SegmentRequest(_message.Message):
     CLOUD_FIELD_NUMBER: _builtins.int
     SENSOR_POSE_FIELD_NUMBER: _builtins.int
     RETURN_POINTS_FIELD_NUMBER: _builtins.int
+    DEPTH_FIELD_NUMBER: _builtins.int
     object_type: _builtins.str
     """Required, with at least one constraint."""
     return_points: _builtins.bool
@@ -424,11 +425,17 @@ class SegmentRequest(_message.Message):
     """
     @_builtins.property
     def cloud(self) -> _types_pb2.PointCloud:
-        """Required. Sensor-frame points."""
+        """Sensor-frame points. Required unless depth is set."""
 
     @_builtins.property
     def sensor_pose(self) -> _types_pb2.Pose:
         """Required. world_from_sensor."""
+
+    @_builtins.property
+    def depth(self) -> _types_pb2.DepthImage:
+        """Instead of cloud: a depth image with its intrinsics, which the server
+        unprojects into the organised cloud. Exactly one of cloud and depth.
+        """
 
     def __init__(
         self,
@@ -437,10 +444,11 @@ class SegmentRequest(_message.Message):
         cloud: _types_pb2.PointCloud | None = ...,
         sensor_pose: _types_pb2.Pose | None = ...,
         return_points: _builtins.bool = ...,
+        depth: _types_pb2.DepthImage | None = ...,
     ) -> None: ...
-    _HasFieldArgType: _TypeAlias = _typing.Literal["cloud", b"cloud", "sensor_pose", b"sensor_pose"]  # noqa: Y015
+    _HasFieldArgType: _TypeAlias = _typing.Literal["cloud", b"cloud", "depth", b"depth", "sensor_pose", b"sensor_pose"]  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["cloud", b"cloud", "object_type", b"object_type", "return_points", b"return_points", "sensor_pose", b"sensor_pose"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["cloud", b"cloud", "depth", b"depth", "object_type", b"object_type", "return_points", b"return_points", "sensor_pose", b"sensor_pose"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
     def WhichOneof(self, oneof_group: _Never) -> None: ...
 
@@ -522,6 +530,7 @@ class LocateRequest(_message.Message):
     MODE_FIELD_NUMBER: _builtins.int
     MAX_INSTANCES_FIELD_NUMBER: _builtins.int
     PURPOSE_FIELD_NUMBER: _builtins.int
+    DEPTH_FIELD_NUMBER: _builtins.int
     object_type: _builtins.str
     """Required; a model must be registered for it."""
     mode: Global___LocateMode.ValueType
@@ -530,12 +539,19 @@ class LocateRequest(_message.Message):
     purpose: Global___LocatePurpose.ValueType
     @_builtins.property
     def cloud(self) -> _types_pb2.PointCloud:
-        """Required. Sensor-frame points."""
+        """Sensor-frame points. Required unless depth is set."""
 
     @_builtins.property
     def sensor_pose(self) -> _types_pb2.Pose:
         """Required. world_from_sensor; also where the camera is, for normals and
         visibility.
+        """
+
+    @_builtins.property
+    def depth(self) -> _types_pb2.DepthImage:
+        """(7 is taken.) Instead of cloud: a depth image with its intrinsics,
+        which the server unprojects into the organised cloud. Exactly one of
+        cloud and depth.
         """
 
     def __init__(
@@ -547,10 +563,11 @@ class LocateRequest(_message.Message):
         mode: Global___LocateMode.ValueType = ...,
         max_instances: _builtins.int = ...,
         purpose: Global___LocatePurpose.ValueType = ...,
+        depth: _types_pb2.DepthImage | None = ...,
     ) -> None: ...
-    _HasFieldArgType: _TypeAlias = _typing.Literal["cloud", b"cloud", "sensor_pose", b"sensor_pose"]  # noqa: Y015
+    _HasFieldArgType: _TypeAlias = _typing.Literal["cloud", b"cloud", "depth", b"depth", "sensor_pose", b"sensor_pose"]  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["cloud", b"cloud", "max_instances", b"max_instances", "mode", b"mode", "object_type", b"object_type", "purpose", b"purpose", "sensor_pose", b"sensor_pose"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["cloud", b"cloud", "depth", b"depth", "max_instances", b"max_instances", "mode", b"mode", "object_type", b"object_type", "purpose", b"purpose", "sensor_pose", b"sensor_pose"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
     def WhichOneof(self, oneof_group: _Never) -> None: ...
 

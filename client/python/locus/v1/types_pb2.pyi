@@ -417,6 +417,108 @@ class PointCloud(_message.Message):
 Global___PointCloud: _TypeAlias = PointCloud  # noqa: Y015
 
 @_typing.final
+class DepthImage(_message.Message):
+    """A depth image, as ROS sensor_msgs/Image carries it, with the pinhole
+    intrinsics of its sensor_msgs/CameraInfo: 2 or 4 bytes a pixel instead of
+    a cloud's 12 to 16, and organised by construction. The server unprojects
+    pixel (u, v) at depth z to x = (u - cx) z / fx, y = (v - cy) z / fy, z in
+    the optical frame (x right, y down, z forward); a depth of 0 or NaN is no
+    return.
+    """
+
+    DESCRIPTOR: _descriptor.Descriptor
+
+    HEIGHT_FIELD_NUMBER: _builtins.int
+    WIDTH_FIELD_NUMBER: _builtins.int
+    ENCODING_FIELD_NUMBER: _builtins.int
+    IS_BIGENDIAN_FIELD_NUMBER: _builtins.int
+    STEP_FIELD_NUMBER: _builtins.int
+    DATA_FIELD_NUMBER: _builtins.int
+    INTRINSICS_FIELD_NUMBER: _builtins.int
+    FRAME_ID_FIELD_NUMBER: _builtins.int
+    height: _builtins.int
+    """Rows."""
+    width: _builtins.int
+    """Pixels a row."""
+    encoding: _builtins.str
+    """"16UC1" (or "mono16"): unsigned millimetres. "32FC1": float metres."""
+    is_bigendian: _builtins.bool
+    step: _builtins.int
+    """Bytes a row, at least width x bytes a pixel (rows may be padded)."""
+    data: _builtins.bytes
+    """height x step bytes (the last row's padding may be left off)."""
+    frame_id: _builtins.str
+    """The sensor frame's name, for logs only."""
+    @_builtins.property
+    def intrinsics(self) -> Global___CameraIntrinsics:
+        """Required."""
+
+    def __init__(
+        self,
+        *,
+        height: _builtins.int = ...,
+        width: _builtins.int = ...,
+        encoding: _builtins.str = ...,
+        is_bigendian: _builtins.bool = ...,
+        step: _builtins.int = ...,
+        data: _builtins.bytes = ...,
+        intrinsics: Global___CameraIntrinsics | None = ...,
+        frame_id: _builtins.str = ...,
+    ) -> None: ...
+    _HasFieldArgType: _TypeAlias = _typing.Literal["intrinsics", b"intrinsics"]  # noqa: Y015
+    def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["data", b"data", "encoding", b"encoding", "frame_id", b"frame_id", "height", b"height", "intrinsics", b"intrinsics", "is_bigendian", b"is_bigendian", "step", b"step", "width", b"width"]  # noqa: Y015
+    def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
+    def WhichOneof(self, oneof_group: _Never) -> None: ...
+
+Global___DepthImage: _TypeAlias = DepthImage  # noqa: Y015
+
+@_typing.final
+class CameraIntrinsics(_message.Message):
+    """sensor_msgs/CameraInfo's pinhole model: fx = k[0], cx = k[2], fy = k[4],
+    cy = k[5], in pixels.
+    """
+
+    DESCRIPTOR: _descriptor.Descriptor
+
+    FX_FIELD_NUMBER: _builtins.int
+    FY_FIELD_NUMBER: _builtins.int
+    CX_FIELD_NUMBER: _builtins.int
+    CY_FIELD_NUMBER: _builtins.int
+    DISTORTION_MODEL_FIELD_NUMBER: _builtins.int
+    D_FIELD_NUMBER: _builtins.int
+    fx: _builtins.float
+    """Positive and finite."""
+    fy: _builtins.float
+    cx: _builtins.float
+    """Finite."""
+    cy: _builtins.float
+    distortion_model: _builtins.str
+    """CameraInfo.distortion_model and d. Distortion is not applied: non-zero
+    coefficients are refused (INVALID_ARGUMENT naming intrinsics.d), so
+    send a rectified image (image_proc's image_rect).
+    """
+    @_builtins.property
+    def d(self) -> _containers.RepeatedScalarFieldContainer[_builtins.float]: ...
+    def __init__(
+        self,
+        *,
+        fx: _builtins.float = ...,
+        fy: _builtins.float = ...,
+        cx: _builtins.float = ...,
+        cy: _builtins.float = ...,
+        distortion_model: _builtins.str = ...,
+        d: _abc.Iterable[_builtins.float] | None = ...,
+    ) -> None: ...
+    _HasFieldArgType: _TypeAlias = _Never  # noqa: Y015
+    def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["cx", b"cx", "cy", b"cy", "d", b"d", "distortion_model", b"distortion_model", "fx", b"fx", "fy", b"fy"]  # noqa: Y015
+    def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
+    def WhichOneof(self, oneof_group: _Never) -> None: ...
+
+Global___CameraIntrinsics: _TypeAlias = CameraIntrinsics  # noqa: Y015
+
+@_typing.final
 class StablePose(_message.Message):
     """A resting orientation of a part type on a planar support (paper III-A)."""
 
