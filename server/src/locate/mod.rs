@@ -36,15 +36,18 @@
 //! seen (`min_seen_fraction`), seldom where the cloud has no data (a part cut
 //! by a crop's boundary: `max_unknown_fraction`), mostly supported (`min_coverage`), seldom in
 //! free space (`min_inlier_ratio`, `max_violation_ratio`), supported off a
-//! single plane (`min_support_thickness`: a flat face lying on a table is not
-//! a part), and, when the symmetry-breaking points are in view, supported
+//! single plane unless its outline shows a depth step (`outline`: a plate
+//! on a table has one, a flange's face matched onto a box top has none), and, when the symmetry-breaking points are in view, supported
 //! there too (`min_distinctive_support`).
 
 mod cluster;
 mod icp;
 mod model;
+mod outline;
 mod ppf;
+mod scale;
 mod scene;
+mod sensor;
 mod util;
 mod verify;
 mod yaw;
@@ -62,7 +65,9 @@ pub use model::{ModelError, ModelParams, PreparedModel};
 
 use cluster::{Cluster, Hypothesis};
 use ppf::{Peak, SceneRef, StableRows, VoteScratch};
+use scale::Scales;
 use scene::{CoarseGrid, Scene, SceneParams};
+use sensor::SensorScale;
 use verify::{DepthMap, PoseView, Tolerances, tally};
 
 /// A known support plane (a table constraint): a point on it and its normal,
@@ -152,16 +157,13 @@ pub struct LocateParams {
     /// Accept: when enough distinctive points are seen, this fraction of
     /// them must be supported.
     pub min_distinctive_support: f64,
-    /// Accept: the inliers' smallest principal spread ÷ D (rejects a flat
-    /// face matched to a plane).
+    /// The inliers' smallest principal spread ÷ D below which the support
+    /// counts as one plane, and the pose must show a depth step along its
+    /// outline (`outline`).
     pub min_support_thickness: f32,
-    /// |observed − model range| below this is an inlier.
-    pub inlier_tolerance: f32,
-    /// The model standing this far in front of the observed surface is a
-    /// free-space violation.
-    pub free_space_tolerance: f32,
-    /// Support-plane inlier distance and normal angle (radians).
-    pub plane_distance: f32,
+    /// Support-plane normal angle (radians). Every length (inlier and
+    /// free-space tolerances, the plane distance, ICP's stages) comes from
+    /// the part and the measured sensor: `scale`.
     pub plane_angle: f32,
     /// Large planes removed by RANSAC when the prior names no support.
     pub max_planes: usize,
@@ -184,9 +186,6 @@ impl Default for LocateParams {
             max_violation_ratio: 0.08,
             min_distinctive_support: 0.5,
             min_support_thickness: 0.07,
-            inlier_tolerance: 0.003,
-            free_space_tolerance: 0.005,
-            plane_distance: 0.003,
             plane_angle: 15f32.to_radians(),
             max_planes: 10,
         }
@@ -271,11 +270,16 @@ pub fn locate_until(
 ) -> Option<Estimate> {
     let t0 = Instant::now();
     let d = model.diameter;
+    let sensor = SensorScale::estimate(scene_points_world, &sensor_origin_world)
+        .unwrap_or_else(|| SensorScale::assumed(model, scene_points_world, &sensor_origin_world));
+    let scales = Scales::new(model, &sensor);
+    // Counts of scene voxels scale with the part's area in voxels.
+    let area_voxels = (model.step / scales.voxel).powi(2);
     let sp = SceneParams {
-        step: model.step,
-        plane_dist: params.plane_distance,
+        step: scales.voxel,
+        plane_dist: scales.plane_distance,
         plane_cos: params.plane_angle.cos(),
-        plane_min_patch: (std::f32::consts::FRAC_PI_2 * (d / model.step).powi(2)) as usize,
+        plane_min_patch: (std::f32::consts::FRAC_PI_2 * (d / scales.voxel).powi(2)) as usize,
         // A prior that names the support leaves no plane to search for: the
         // largest planes left in such a crop are the parts' own coplanar
         // tops, which must stay.
@@ -284,15 +288,17 @@ pub fn locate_until(
         } else {
             params.max_planes
         },
-        min_blob: (model.vote_pts.len() / 20).max(8),
-        min_blob_spread: 0.1 * d,
+        min_blob: ((model.vote_pts.len() as f32 * area_voxels / 20.0) as usize).max(8),
+        // A blob narrower than a third of the part's own second spread is
+        // a rail, an edge or a wire; a pin's strip is as narrow as the pin.
+        min_blob_spread: BLOB_SPREAD_RATIO * model.principal_spreads()[1],
     };
     let support = prior.support.map(|plane| {
         scene::settle_support(
             scene_points_world,
             &plane,
             prior.support_band,
-            params.plane_distance,
+            scales.plane_distance,
         )
     });
     let scene = Scene::build(
@@ -320,7 +326,7 @@ pub fn locate_until(
         });
     }
 
-    let (clusters, voted) = vote_and_cluster(model, &scene, prior, params, stop)?;
+    let (clusters, voted) = vote_and_cluster(model, &scene, &scales, prior, params, stop)?;
     stats.reference_points = voted.reference_points;
     stats.hypotheses = voted.hypotheses;
     stats.clusters = voted.clusters;
@@ -330,9 +336,7 @@ pub fn locate_until(
 
     // Refinement and verification.
     let t1 = Instant::now();
-    let pixel_angle =
-        model.fine_step / median_range(scene_points_world, &sensor_origin_world).max(1e-3);
-    let depth = DepthMap::build(scene_points_world, sensor_origin_world, pixel_angle);
+    let depth = DepthMap::build(scene_points_world, sensor_origin_world, scales.depth_pixel);
     let c_obj = Point3::from(model.centroid);
     let radius = model
         .fine_pts
@@ -346,9 +350,10 @@ pub fn locate_until(
         depth: &depth,
         sensor: sensor_origin_world,
         params,
+        scales,
         tol: Tolerances {
-            inlier: params.inlier_tolerance,
-            free_space: params.free_space_tolerance,
+            inlier: scales.inlier,
+            free_space: scales.free_space,
         },
     };
     let refined: Vec<(Vec<Detection>, [usize; 6])> = clusters
@@ -428,13 +433,15 @@ struct Voted {
 fn vote_and_cluster(
     model: &PreparedModel,
     scene: &Scene,
+    scales: &Scales,
     prior: &Prior,
     params: &LocateParams,
     stop: &(dyn Fn() -> bool + Sync),
 ) -> Option<(Vec<Vec<Cluster>>, Voted)> {
     let t_vote = Instant::now();
     let d = model.diameter;
-    let expected_visible = (model.vote_pts.len() as f32 * 0.3).max(10.0);
+    // A part shows about 30 % of its surface; in scene voxels.
+    let expected_visible = (model.vote_pts.len() as f32 * 0.3 * (model.step / scales.voxel).powi(2)).max(10.0);
     let mut voted = Voted::default();
     let grid = CoarseGrid::new(scene, d);
     let blob_voxels: usize = scene.blobs.iter().map(Vec::len).sum();
@@ -553,22 +560,6 @@ fn near(pose: &Isometry3<f64>, centre: &Point3<f32>, model: &PreparedModel, dist
     (c - centre).norm_squared() < dist * dist
 }
 
-fn median_range(points: &[[f32; 3]], sensor: &Point3<f32>) -> f32 {
-    let stride = (points.len() / 2048).max(1);
-    let mut r: Vec<f32> = points
-        .iter()
-        .step_by(stride)
-        .map(|p| (Point3::from(*p) - sensor).norm())
-        .filter(|r| r.is_finite())
-        .collect();
-    if r.is_empty() {
-        return 1.0;
-    }
-    let mid = r.len() / 2;
-    r.select_nth_unstable_by(mid, f32::total_cmp);
-    r[mid]
-}
-
 struct Refiner<'a> {
     model: &'a PreparedModel,
     /// The farthest fine point from the centroid.
@@ -577,6 +568,7 @@ struct Refiner<'a> {
     depth: &'a DepthMap,
     sensor: Point3<f32>,
     params: &'a LocateParams,
+    scales: Scales,
     tol: Tolerances,
 }
 
@@ -591,13 +583,21 @@ enum Reject {
     Flat,
 }
 
-/// How far beyond the model's sphere ICP may look (metres): the coarse
-/// rejection distance plus the pose's own drift.
-const ICP_MARGIN: f32 = 0.02;
-
 /// Clusters of a blob with fewer votes than this fraction of its best are
 /// not refined.
 const MIN_RELATIVE_VOTES: f32 = 0.25;
+
+/// A blob's second principal spread ÷ the model's, below which it cannot
+/// hold the part.
+const BLOB_SPREAD_RATIO: f32 = 0.3;
+
+/// A pose supported by one plane needs its outline judged in this many
+/// sectors, at most this share of them flush (a depth step below the noise
+/// and this fraction of D): parts touching others or a wall leave a sector
+/// or two flush; a face matched onto a larger surface leaves all of them.
+const MIN_OUTLINE_SECTORS: usize = outline::SECTORS / 2;
+const MAX_FLUSH_SHARE: f32 = 0.25;
+const OUTLINE_MIN_STEP_RATIO: f32 = 0.01;
 
 /// Distinctive points that must be seen for the yaw to count as observed.
 const MIN_DISTINCTIVE_SEEN: u32 = 8;
@@ -609,7 +609,7 @@ impl Refiner<'_> {
         let mut pose = c.pose;
         // ICP's correspondences lie within the model's sphere grown by the
         // coarse rejection distance and what the pose may still move.
-        let reach = self.radius + ICP_MARGIN;
+        let reach = self.radius + self.scales.icp_margin;
         let centre = c.centre;
         let grid = self.scene.local_grid(
             &[centre.x - reach, centre.y - reach, centre.z - reach],
@@ -621,7 +621,7 @@ impl Refiner<'_> {
             &grid,
             &self.sensor,
             &mut pose,
-            &[0.01, 0.005],
+            &self.scales.icp_coarse,
             2,
             coarse_stride,
             cos45,
@@ -643,7 +643,6 @@ impl Refiner<'_> {
         if quick.seen() < 10
             || (quick.inliers as f64) < 0.6 * self.params.min_coverage * seen
             || (quick.violations as f64) > 3.0 * self.params.max_violation_ratio * seen
-            || quick.thickness() < 0.6 * (self.params.min_support_thickness * m.diameter) as f64
         {
             return Err(Reject::Quick);
         }
@@ -659,7 +658,7 @@ impl Refiner<'_> {
             &grid,
             &self.sensor,
             &mut pose,
-            &[0.005, 0.0025],
+            &self.scales.icp_fine,
             3,
             fine_stride,
             cos45,
@@ -688,10 +687,24 @@ impl Refiner<'_> {
         {
             return Err(Reject::Verify);
         }
-        // Support confined to one plane (a flat face lying on a table) does
-        // not fix a pose.
+        // Support confined to one plane fixes a pose only with a depth step
+        // along its outline: a plate on a table has one, a flange's face
+        // matched onto a box top has none.
         if t.thickness() < self.params.min_support_thickness as f64 * m.diameter as f64 {
-            return Err(Reject::Flat);
+            let step_needed = self.scales.noise.max(OUTLINE_MIN_STEP_RATIO * m.diameter);
+            let (c, n) = t.plane();
+            let to_f32 = |v: [f64; 3]| Vector3::new(v[0] as f32, v[1] as f32, v[2] as f32);
+            let point: [f32; 3] = pv.world(&to_f32(c).into());
+            let normal: [f32; 3] = (pv.rot * to_f32(n)).into();
+            let evidence =
+                outline::outline(m, &pv, self.depth, &point, &normal, self.scales.inlier);
+            let pinned = evidence.is_some_and(|o| {
+                let (judged, flush) = o.flush_sectors(step_needed);
+                judged >= MIN_OUTLINE_SECTORS && flush as f32 <= MAX_FLUSH_SHARE * judged as f32
+            });
+            if !pinned {
+                return Err(Reject::Flat);
+            }
         }
         if !m.distinctive.is_empty() {
             let b = tally(m, &pv, self.depth, &self.tol, Some(&m.distinctive), 1);

@@ -205,6 +205,40 @@ impl PreparedModel {
         self.diameter
     }
 
+    /// The part's extent along its thinnest principal axis (metres): the
+    /// thickness of a plate or a washer, the width of a pin.
+    #[must_use]
+    pub fn thinnest_extent(&self) -> f32 {
+        let (_, axes) = self.principal_axes();
+        let axis = axes.column(0).into_owned().cast::<f32>();
+        let (lo, hi) = self
+            .fine_pts
+            .iter()
+            .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), p| {
+                let t = Vector3::from(*p).dot(&axis);
+                (lo.min(t), hi.max(t))
+            });
+        if hi >= lo { hi - lo } else { 0.0 }
+    }
+
+    /// Standard deviations of the surface along its principal axes,
+    /// ascending (metres).
+    #[must_use]
+    pub fn principal_spreads(&self) -> [f32; 3] {
+        self.principal_axes().0.map(|v| v.max(0.0).sqrt() as f32)
+    }
+
+    /// Eigen-decomposition of the surface samples' covariance.
+    fn principal_axes(&self) -> ([f64; 3], Matrix3<f64>) {
+        let c = Vector3::from(self.centroid).cast::<f64>();
+        let mut cov = Matrix3::<f64>::zeros();
+        for p in &self.fine_pts {
+            let d = Vector3::from(*p).cast::<f64>() - c;
+            cov += d * d.transpose();
+        }
+        sorted_eigen(&(cov / self.fine_pts.len().max(1) as f64))
+    }
+
     /// Fine surface samples (ICP and verification).
     #[must_use]
     pub fn surface_points(&self) -> usize {

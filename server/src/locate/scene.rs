@@ -13,6 +13,9 @@ use super::util::{
 
 /// Voxel of a block with fewer points than this gets no normal.
 const MIN_BLOCK_POINTS: u32 = 5;
+/// A normal within acos(this) of perpendicular to its view ray (80°) is
+/// not trusted.
+const GRAZING_COS: f64 = 0.17;
 /// Plane hypotheses per RANSAC round, each scored on a probe of voxels.
 const RANSAC_HYPOTHESES: usize = 64;
 const RANSAC_PROBE: usize = 1500;
@@ -238,6 +241,13 @@ impl Scene {
             );
             if nv.dot(&to_sensor) < 0.0 {
                 nv = -nv;
+            }
+            // A patch seen edge-on is the veil of flying pixels a depth edge
+            // leaves between foreground and background (its points run
+            // along the rays), or a surface too grazing to measure: neither
+            // is the part's.
+            if nv.dot(&to_sensor) < GRAZING_COS * to_sensor.norm() {
+                return (p, [0.0; 3]);
             }
             (p, [nv.x as f32, nv.y as f32, nv.z as f32])
         };

@@ -759,3 +759,76 @@ fn a_part_cut_by_the_crop_is_not_given_a_wrong_pose() {
     );
     eprintln!("{found} of 48 cut parts found with their pose");
 }
+
+/// A 70 × 45 × 4 mm plate: one large face, seen from above a single plane.
+fn plate_model() -> &'static PreparedModel {
+    static MODEL: OnceLock<PreparedModel> = OnceLock::new();
+    MODEL.get_or_init(|| {
+        let (v, t) = box_mesh([-0.035, -0.0225, 0.0], [0.035, 0.0225, 0.004]);
+        PreparedModel::prepare(&v, &t, &ModelParams::default()).expect("plate prepares")
+    })
+}
+
+/// The plate's centre error and the angle between its face normals.
+fn plate_errors(det: &Detection, truth: &Isometry3<f32>) -> (f32, f32) {
+    let c = Point3::new(0.0, 0.0, 0.002);
+    let pose = det.world_from_object.cast::<f32>();
+    let offset = (pose * c - truth * c).norm();
+    let angle = (pose.rotation * Vector3::z())
+        .dot(&(truth.rotation * Vector3::z()))
+        .abs()
+        .clamp(0.0, 1.0)
+        .acos();
+    (offset, angle.to_degrees())
+}
+
+/// A plate lying flat is one plane to the camera, yet its outline stands
+/// 4 mm above the table all round: it is found, on the table and on a box.
+#[test]
+fn a_flat_plate_is_found_by_its_outline() {
+    let m = plate_model();
+    let on_table = pose(0.03, -0.02, 25.0);
+    let box_top = box_mesh([-0.25, 0.05, 0.0], [-0.05, 0.25, 0.06]);
+    let on_box = Translation3::new(0.0, 0.0, 0.06) * pose(-0.15, 0.15, -40.0);
+    let pts = scene_with(&[
+        (box_mesh([-0.035, -0.0225, 0.0], [0.035, 0.0225, 0.004]), on_table),
+        (box_top, Isometry3::identity()),
+        (box_mesh([-0.035, -0.0225, 0.0], [0.035, 0.0225, 0.004]), on_box),
+    ]);
+    let est = locate(m, &pts, Point3::from(EYE), &Prior::NONE, &LocateParams::default());
+    for truth in [on_table, on_box] {
+        let best = est
+            .detections
+            .iter()
+            .map(|d| plate_errors(d, &truth))
+            .min_by(|a, b| a.0.total_cmp(&b.0))
+            .unwrap_or((f32::INFINITY, 0.0));
+        assert!(
+            best.0 < 0.1 * m.diameter() && best.1 < 10.0,
+            "plate at {:?}: best {best:?}; {:?} stats {:?}",
+            truth.translation,
+            est.detections,
+            est.stats
+        );
+    }
+    assert_eq!(est.detections.len(), 2, "{:?}", est.detections);
+}
+
+/// Box tops and sides larger than the plate, with no plate on them: every
+/// pose of the plate's face flush on one has no depth step along most of
+/// its outline.
+#[test]
+fn a_box_top_is_not_a_plate() {
+    let m = plate_model();
+    let pts = scene_with(&[
+        (box_mesh([-0.2, -0.1, 0.0], [0.0, 0.1, 0.09]), Isometry3::identity()),
+        (box_mesh([0.05, -0.05, 0.0], [0.15, 0.05, 0.03]), Isometry3::identity()),
+    ]);
+    let est = locate(m, &pts, Point3::from(EYE), &Prior::NONE, &LocateParams::default());
+    assert!(
+        est.detections.is_empty(),
+        "{:?} stats {:?}",
+        est.detections,
+        est.stats
+    );
+}

@@ -130,6 +130,67 @@ impl DepthMap {
         }
     }
 
+    /// The map pixel (column, row; fractional) that sees `q`, and the range
+    /// of `q`. `None` behind the sensor or outside the map.
+    #[inline]
+    pub(crate) fn project(&self, q: &[f32; 3]) -> Option<(f32, f32, f32)> {
+        let o = self.origin;
+        let d = [q[0] - o[0], q[1] - o[1], q[2] - o[2]];
+        let r = &self.rot;
+        let cz = r[2][0] * d[0] + r[2][1] * d[1] + r[2][2] * d[2];
+        if cz <= 1e-3 {
+            return None;
+        }
+        let cx = r[0][0] * d[0] + r[0][1] * d[1] + r[0][2] * d[2];
+        let cy = r[1][0] * d[0] + r[1][1] * d[1] + r[1][2] * d[2];
+        let x = (cx / cz - self.u0) * self.f;
+        let y = (cy / cz - self.v0) * self.f;
+        if !(x >= 0.0 && y >= 0.0) || x as usize >= self.w || y as usize >= self.h {
+            return None;
+        }
+        let range = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+        Some((x, y, range))
+    }
+
+    /// The unit world direction of the ray through the centre of pixel
+    /// (x, y).
+    #[inline]
+    pub(crate) fn ray(&self, x: usize, y: usize) -> [f32; 3] {
+        let u = (x as f32 + 0.5) / self.f + self.u0;
+        let v = (y as f32 + 0.5) / self.f + self.v0;
+        let r = &self.rot;
+        let d = [
+            r[0][0] * u + r[1][0] * v + r[2][0],
+            r[0][1] * u + r[1][1] * v + r[2][1],
+            r[0][2] * u + r[1][2] * v + r[2][2],
+        ];
+        let n = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+        [d[0] / n, d[1] / n, d[2] / n]
+    }
+
+    /// The sensor origin, world frame.
+    pub(crate) fn origin(&self) -> [f32; 3] {
+        self.origin
+    }
+
+    /// The observed range of pixel (x, y), if the cloud has one there.
+    #[inline]
+    pub(crate) fn observed(&self, x: usize, y: usize) -> Option<f32> {
+        (x < self.w && y < self.h)
+            .then(|| self.range[y * self.w + x])
+            .filter(|r| r.is_finite())
+    }
+
+    /// The angle one map pixel spans, radians.
+    pub(crate) fn pixel_angle(&self) -> f32 {
+        1.0 / self.f
+    }
+
+    /// The map's size in pixels (columns, rows).
+    pub(crate) fn size(&self) -> (usize, usize) {
+        (self.w, self.h)
+    }
+
     /// (observed range along the ray through q, range of q). The pixel's own
     /// value, or the nearest of the 3×3 around it when it is empty.
     #[inline]
@@ -195,13 +256,21 @@ impl Tally {
         self.visible - self.occluded - self.unknown
     }
 
-    /// The smallest principal standard deviation of the inliers (metres):
-    /// near zero when all the support lies in one plane.
-    pub(crate) fn thickness(&self) -> f64 {
+    /// The plane the inliers lie closest to, object frame: their centroid
+    /// and the axis of their smallest spread.
+    pub(crate) fn plane(&self) -> ([f64; 3], [f64; 3]) {
+        let n = self.inliers.max(1) as f64;
+        let m = [self.sum[0] / n, self.sum[1] / n, self.sum[2] / n];
+        let (_, vecs) = super::util::sorted_eigen(&self.covariance());
+        (m, [vecs[(0, 0)], vecs[(1, 0)], vecs[(2, 0)]])
+    }
+
+    /// The inliers' covariance, object frame.
+    fn covariance(&self) -> nalgebra::Matrix3<f64> {
         let n = self.inliers.max(1) as f64;
         let m = [self.sum[0] / n, self.sum[1] / n, self.sum[2] / n];
         let s = &self.sum2;
-        let c = nalgebra::Matrix3::new(
+        nalgebra::Matrix3::new(
             s[0] / n - m[0] * m[0],
             s[1] / n - m[0] * m[1],
             s[2] / n - m[0] * m[2],
@@ -211,8 +280,13 @@ impl Tally {
             s[2] / n - m[0] * m[2],
             s[4] / n - m[1] * m[2],
             s[5] / n - m[2] * m[2],
-        );
-        super::util::sorted_eigen(&c).0[0].max(0.0).sqrt()
+        )
+    }
+
+    /// The smallest principal standard deviation of the inliers (metres):
+    /// near zero when all the support lies in one plane.
+    pub(crate) fn thickness(&self) -> f64 {
+        super::util::sorted_eigen(&self.covariance()).0[0].max(0.0).sqrt()
     }
 }
 

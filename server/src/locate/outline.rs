@@ -1,0 +1,189 @@
+//! Depth evidence along a pose's outline: a flat face is not a part.
+//!
+//! A part seen against what surrounds it shows a depth step all round its
+//! silhouette: the table, or whatever lies behind, is farther than the
+//! part's rim. A flat face matched onto a larger flat surface (a flange
+//! upside down on a box top, a plate on a table) has none: just outside its
+//! silhouette the surface goes on flush. When the support of a pose is one
+//! plane, this is what tells the two apart; the plane itself cannot
+//! (Gelfand et al. 2003: a plane leaves its two in-plane translations and the
+//! rotation about its normal free).
+
+use super::PreparedModel;
+use super::verify::{DepthMap, PoseView};
+
+/// Pixels beyond the silhouette that are looked at: the first ring is
+/// skipped (mixed and flying pixels sit there), the next two are read.
+const SKIP_RINGS: u8 = 1;
+const READ_RINGS: u8 = 2;
+/// Splat radius limit, pixels (a model point covers the pixels up to half
+/// its sampling step away).
+const MAX_SPLAT: i32 = 6;
+
+/// The outline is judged in this many sectors around the silhouette's
+/// centre, so that one long flush edge (a plate standing against a wall)
+/// is not outvoted by the rest.
+pub(crate) const SECTORS: usize = 12;
+/// A sector is judged on at least this many pixels.
+const MIN_SECTOR_SAMPLES: usize = 3;
+
+/// What lies just outside a pose's silhouette, by sector.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub(crate) struct Outline {
+    /// Per sector, the median of (observed range − the part's range at the
+    /// nearest silhouette pixel) over the pixels that are not in front of
+    /// the part (occluders say nothing about its outline), metres: about
+    /// the part's height above its surroundings there, about zero where the
+    /// surface goes on flush. `None`: too few pixels to judge.
+    pub(crate) steps: [Option<f32>; SECTORS],
+}
+
+impl Outline {
+    /// Sectors judged, and those among them whose step is below `step`.
+    pub(crate) fn flush_sectors(&self, step: f32) -> (usize, usize) {
+        let judged = self.steps.iter().flatten().count();
+        let flush = self.steps.iter().flatten().filter(|s| s.abs() < step).count();
+        (judged, flush)
+    }
+}
+
+/// The outline evidence of the model at `pv`, whose support in the cloud is
+/// the plane through `plane_point` with normal `plane_normal` (world): its
+/// visible fine points are splatted into `depth`'s pixels, and each pixel
+/// just outside is compared with that plane continued along its ray, so
+/// that an oblique surface going on flush reads as flush. `occluder` is how
+/// far in front of the plane an observed range must be to count as
+/// something in front of the part.
+pub(crate) fn outline(
+    model: &PreparedModel,
+    pv: &PoseView,
+    depth: &DepthMap,
+    plane_point: &[f32; 3],
+    plane_normal: &[f32; 3],
+    occluder: f32,
+) -> Option<Outline> {
+    let o = depth.origin();
+    let pn = *plane_normal;
+    // Range along a unit ray from the sensor to the support plane.
+    let plane_range = |ray: &[f32; 3]| -> Option<f32> {
+        let denom = ray[0] * pn[0] + ray[1] * pn[1] + ray[2] * pn[2];
+        let num = (plane_point[0] - o[0]) * pn[0]
+            + (plane_point[1] - o[1]) * pn[1]
+            + (plane_point[2] - o[2]) * pn[2];
+        // A ray nearly in the plane says nothing.
+        (denom.abs() > 0.05).then(|| num / denom).filter(|r| *r > 0.0)
+    };
+    let mut proj: Vec<(f32, f32, f32)> = Vec::with_capacity(model.fine_pts.len() / 2);
+    for i in 0..model.fine_pts.len() {
+        if pv.sees(model, i, 0.1)
+            && let Some(p) = depth.project(&pv.world(&model.fine_pts[i]))
+        {
+            proj.push(p);
+        }
+    }
+    if proj.is_empty() {
+        return None;
+    }
+    let (mut x0, mut y0, mut x1, mut y1) = (f32::MAX, f32::MAX, f32::MIN, f32::MIN);
+    let mut mean_range = 0.0f64;
+    for &(x, y, r) in &proj {
+        x0 = x0.min(x);
+        y0 = y0.min(y);
+        x1 = x1.max(x);
+        y1 = y1.max(y);
+        mean_range += f64::from(r);
+    }
+    let mean_range = (mean_range / proj.len() as f64) as f32;
+    // Neighbouring fine points are fine_step apart: in pixels, at the
+    // part's range, fine_step / (range · pixel angle).
+    let (map_w, map_h) = depth.size();
+    let spacing_px = model.fine_step / (mean_range * depth.pixel_angle()).max(1e-9);
+    let splat = ((0.75 * spacing_px).ceil() as i32).clamp(0, MAX_SPLAT);
+    let margin = splat + i32::from(SKIP_RINGS + READ_RINGS) + 1;
+    let ox = x0 as i32 - margin;
+    let oy = y0 as i32 - margin;
+    let w = (x1 as i32 + margin - ox + 1).max(1) as usize;
+    let h = (y1 as i32 + margin - oy + 1).max(1) as usize;
+    if w * h > 1 << 22 {
+        return None;
+    }
+    // The part's nearest range per pixel (INFINITY: not the part).
+    let mut part = vec![f32::INFINITY; w * h];
+    for &(x, y, r) in &proj {
+        let (cx, cy) = (x as i32 - ox, y as i32 - oy);
+        for dy in -splat..=splat {
+            for dx in -splat..=splat {
+                if dx * dx + dy * dy > splat * splat {
+                    continue;
+                }
+                let (px, py) = ((cx + dx) as usize, (cy + dy) as usize);
+                let cell = &mut part[py * w + px];
+                if r < *cell {
+                    *cell = r;
+                }
+            }
+        }
+    }
+    // Rings outside the silhouette by 8-neighbour dilation.
+    let mut ring = vec![0u8; w * h];
+    let mut reach = part;
+    for level in 1..=(SKIP_RINGS + READ_RINGS) {
+        let before = reach.clone();
+        for y in 1..h - 1 {
+            for x in 1..w - 1 {
+                let c = y * w + x;
+                if before[c].is_finite() {
+                    continue;
+                }
+                let mut nearest = f32::INFINITY;
+                for (dx, dy) in [(-1i32, -1i32), (0, -1), (1, -1), (-1, 0), (1, 0), (-1, 1), (0, 1), (1, 1)] {
+                    let n = (y as i32 + dy) as usize * w + (x as i32 + dx) as usize;
+                    nearest = nearest.min(before[n]);
+                }
+                if nearest.is_finite() {
+                    reach[c] = nearest;
+                    ring[c] = level;
+                }
+            }
+        }
+    }
+    // The silhouette's centre, window pixels.
+    let (cx, cy) = (
+        0.5 * (x0 + x1) - ox as f32,
+        0.5 * (y0 + y1) - oy as f32,
+    );
+    let mut by_sector: [Vec<f32>; SECTORS] = std::array::from_fn(|_| Vec::new());
+    for y in 0..h {
+        for x in 0..w {
+            let c = y * w + x;
+            if ring[c] <= SKIP_RINGS {
+                continue;
+            }
+            let (mx, my) = (ox + x as i32, oy + y as i32);
+            if mx < 0 || my < 0 || mx as usize >= map_w || my as usize >= map_h {
+                continue;
+            }
+            if let (Some(obs), Some(flush)) = (
+                depth.observed(mx as usize, my as usize),
+                plane_range(&depth.ray(mx as usize, my as usize)),
+            ) {
+                let step = obs - flush;
+                if step > -occluder {
+                    let angle = (y as f32 - cy).atan2(x as f32 - cx);
+                    let k = (((angle + std::f32::consts::PI) / std::f32::consts::TAU
+                        * SECTORS as f32) as usize)
+                        .min(SECTORS - 1);
+                    by_sector[k].push(step);
+                }
+            }
+        }
+    }
+    let steps = by_sector.map(|mut v| {
+        (v.len() >= MIN_SECTOR_SAMPLES).then(|| {
+            let mid = v.len() / 2;
+            v.select_nth_unstable_by(mid, f32::total_cmp);
+            v[mid]
+        })
+    });
+    Some(Outline { steps })
+}

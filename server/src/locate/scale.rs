@@ -1,0 +1,72 @@
+//! Every length of one search, from the part and the sensor, never from one
+//! camera or one part: the part's diameter D and thinnest extent, the
+//! point spacing r·θ at the cloud's range and the range noise σ, both
+//! measured on the cloud itself (`sensor`).
+//!
+//! | length | rule | why |
+//! |---|---|---|
+//! | voxel h | max(0.05 D, spacing) | finer than the pixels holds no more data, only empty cells |
+//! | inlier | max(3σ, 0.02 D) | a point within 3σ of the model is consistent with it; a pose is never asked to be better than 2 % of D |
+//! | free space | max(5σ, 0.035 D) | the camera seeing this far behind the model's surface contradicts it |
+//! | support plane | min(inlier, 0.4 × thinnest extent) | a plane fit may not eat a flat part lying on it |
+//! | ICP stages | max(k D, m σ) | coarse to fine, never below the noise |
+//! | depth map pixel | θ | one map pixel per sensor pixel |
+
+use super::PreparedModel;
+use super::sensor::SensorScale;
+
+/// Ratios and multiples of [`Scales`], documented in the module table.
+const VOXEL_PER_SPACING: f32 = 1.0;
+const INLIER_SIGMAS: f32 = 3.0;
+const INLIER_MIN_RATIO: f32 = 0.02;
+const FREE_SPACE_SIGMAS: f32 = 5.0;
+const FREE_SPACE_MIN_RATIO: f32 = 0.035;
+const PLANE_MAX_THICKNESS_RATIO: f32 = 0.4;
+/// ICP rejection distances: (ratio of D, multiple of σ) per stage, coarse
+/// then fine.
+const ICP_COARSE: [(f32, f32); 2] = [(0.15, 8.0), (0.075, 4.0)];
+const ICP_FINE: [(f32, f32); 2] = [(0.075, 4.0), (0.0375, 2.5)];
+/// How far beyond the model's sphere ICP may look: the coarse rejection
+/// distance and what the pose may still move.
+const ICP_MARGIN_RATIO: f32 = 0.3;
+
+/// The lengths of one search (metres).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub(crate) struct Scales {
+    pub(crate) voxel: f32,
+    /// Range noise σ of the cloud's surfaces.
+    pub(crate) noise: f32,
+    pub(crate) inlier: f32,
+    pub(crate) free_space: f32,
+    pub(crate) plane_distance: f32,
+    pub(crate) icp_coarse: [f32; 2],
+    pub(crate) icp_fine: [f32; 2],
+    pub(crate) icp_margin: f32,
+    /// Angular pixel of the verification depth map, radians.
+    pub(crate) depth_pixel: f32,
+}
+
+impl Scales {
+    /// Every length of a search for `model` in a cloud from `sensor`.
+    pub(crate) fn new(model: &PreparedModel, sensor: &SensorScale) -> Self {
+        let d = model.diameter;
+        let noise = sensor.noise;
+        let voxel = model
+            .step
+            .max(VOXEL_PER_SPACING * sensor.spacing_at(sensor.median_range));
+        let inlier = (INLIER_SIGMAS * noise).max(INLIER_MIN_RATIO * d);
+        let stage = |(ratio, sigmas): (f32, f32)| (ratio * d).max(sigmas * noise);
+        Self {
+            voxel,
+            noise,
+            inlier,
+            free_space: (FREE_SPACE_SIGMAS * noise).max(FREE_SPACE_MIN_RATIO * d),
+            plane_distance: inlier.min(PLANE_MAX_THICKNESS_RATIO * model.thinnest_extent())
+                .max(1e-5),
+            icp_coarse: ICP_COARSE.map(stage),
+            icp_fine: ICP_FINE.map(stage),
+            icp_margin: ICP_MARGIN_RATIO * d,
+            depth_pixel: sensor.pixel_angle,
+        }
+    }
+}
