@@ -35,10 +35,12 @@
 //! Verification rejects a pose unless the visible model surface is mostly
 //! seen (`min_seen_fraction`), seldom where the cloud has no data (a part cut
 //! by a crop's boundary: `max_unknown_fraction`), mostly supported (`min_coverage`), seldom in
-//! free space (`min_inlier_ratio`, `max_violation_ratio`), supported off a
-//! single plane unless its outline shows a depth step (`outline`: a plate
-//! on a table has one, a flange's face matched onto a box top has none), and, when the symmetry-breaking points are in view, supported
-//! there too (`min_distinctive_support`).
+//! free space (`min_inlier_ratio`, `max_violation_ratio`), unless it
+//! stands out: a depth step along most of its outline (`outline`: a plate
+//! on a table has one, a flange's face matched onto a box top has none),
+//! and, when the symmetry-breaking points are in view, supported there too
+//! (`min_distinctive_support`). Every length comes from the part's
+//! diameter and the sensor's measured pitch and noise (`scale`, `sensor`).
 
 mod cluster;
 mod icp;
@@ -64,6 +66,7 @@ use serde::{Deserialize, Serialize};
 pub use model::{ModelError, ModelParams, PreparedModel};
 
 use cluster::{Cluster, Hypothesis};
+use outline::Continuation;
 use ppf::{Peak, SceneRef, StableRows, VoteScratch};
 use scale::Scales;
 use scene::{CoarseGrid, Scene, SceneParams};
@@ -157,10 +160,6 @@ pub struct LocateParams {
     /// Accept: when enough distinctive points are seen, this fraction of
     /// them must be supported.
     pub min_distinctive_support: f64,
-    /// The inliers' smallest principal spread ÷ D below which the support
-    /// counts as one plane, and the pose must show a depth step along its
-    /// outline (`outline`).
-    pub min_support_thickness: f32,
     /// Support-plane normal angle (radians). Every length (inlier and
     /// free-space tolerances, the plane distance, ICP's stages) comes from
     /// the part and the measured sensor: `scale`.
@@ -185,7 +184,6 @@ impl Default for LocateParams {
             min_inlier_ratio: 0.85,
             max_violation_ratio: 0.08,
             min_distinctive_support: 0.5,
-            min_support_thickness: 0.07,
             plane_angle: 15f32.to_radians(),
             max_planes: 10,
         }
@@ -441,7 +439,8 @@ fn vote_and_cluster(
     let t_vote = Instant::now();
     let d = model.diameter;
     // A part shows about 30 % of its surface; in scene voxels.
-    let expected_visible = (model.vote_pts.len() as f32 * 0.3 * (model.step / scales.voxel).powi(2)).max(10.0);
+    let expected_visible =
+        (model.vote_pts.len() as f32 * 0.3 * (model.step / scales.voxel).powi(2)).max(10.0);
     let mut voted = Voted::default();
     let grid = CoarseGrid::new(scene, d);
     let blob_voxels: usize = scene.blobs.iter().map(Vec::len).sum();
@@ -587,16 +586,25 @@ enum Reject {
 /// not refined.
 const MIN_RELATIVE_VOTES: f32 = 0.25;
 
+/// Inliers whose smallest principal spread is below this fraction of D lie
+/// in one plane.
+const FLAT_SUPPORT_RATIO: f64 = 0.07;
+
 /// A blob's second principal spread ÷ the model's, below which it cannot
 /// hold the part.
 const BLOB_SPREAD_RATIO: f32 = 0.3;
 
-/// A pose supported by one plane needs its outline judged in this many
+/// A pose's outline must be judged (seen, not occluded) in this many
 /// sectors, at most this share of them flush (a depth step below the noise
-/// and this fraction of D): parts touching others or a wall leave a sector
-/// or two flush; a face matched onto a larger surface leaves all of them.
-const MIN_OUTLINE_SECTORS: usize = outline::SECTORS / 2;
+/// and `OUTLINE_MIN_STEP_RATIO` of D): parts touching others or a wall
+/// leave a sector or two flush; a face matched onto a larger surface leaves
+/// all of them. Parts half hidden in a bin are judged on what is seen.
+const MIN_OUTLINE_SECTORS: usize = 3;
 const MAX_FLUSH_SHARE: f32 = 0.25;
+/// …and a pose supported by one plane in more sectors, with at most one in
+/// eight flush.
+const FLAT_MIN_SECTORS: usize = 4;
+const FLAT_MAX_FLUSH: f32 = 1.0 / 8.0;
 const OUTLINE_MIN_STEP_RATIO: f32 = 0.01;
 
 /// Distinctive points that must be seen for the yaw to count as observed.
@@ -687,24 +695,37 @@ impl Refiner<'_> {
         {
             return Err(Reject::Verify);
         }
-        // Support confined to one plane fixes a pose only with a depth step
-        // along its outline: a plate on a table has one, a flange's face
-        // matched onto a box top has none.
-        if t.thickness() < self.params.min_support_thickness as f64 * m.diameter as f64 {
-            let step_needed = self.scales.noise.max(OUTLINE_MIN_STEP_RATIO * m.diameter);
+        // A pose must stand out from its surroundings: a depth step along
+        // most of its outline. A flange's face matched onto a box top, or a
+        // small part sunk flush into a table within a noisy sensor's
+        // tolerance, has none.
+        // Support in one plane is judged against that plane continued;
+        // any other against each silhouette point's tangent plane.
+        let flush = if t.thickness() < FLAT_SUPPORT_RATIO * f64::from(m.diameter) {
             let (c, n) = t.plane();
             let to_f32 = |v: [f64; 3]| Vector3::new(v[0] as f32, v[1] as f32, v[2] as f32);
-            let point: [f32; 3] = pv.world(&to_f32(c).into());
-            let normal: [f32; 3] = (pv.rot * to_f32(n)).into();
-            let evidence =
-                outline::outline(m, &pv, self.depth, &point, &normal, self.scales.inlier);
-            let pinned = evidence.is_some_and(|o| {
-                let (judged, flush) = o.flush_sectors(step_needed);
-                judged >= MIN_OUTLINE_SECTORS && flush as f32 <= MAX_FLUSH_SHARE * judged as f32
-            });
-            if !pinned {
-                return Err(Reject::Flat);
+            Continuation::Plane {
+                point: pv.world(&to_f32(c).into()),
+                normal: (pv.rot * to_f32(n)).into(),
             }
+        } else {
+            Continuation::Tangent
+        };
+        let step_needed = self.scales.noise.max(OUTLINE_MIN_STEP_RATIO * m.diameter);
+        let evidence = outline::outline(m, &pv, self.depth, flush, self.scales.inlier);
+        // One plane fixes a pose only by its outline: it must step down
+        // nearly all round. A part with depth of its own may touch others
+        // or a wall along part of it.
+        let (min_judged, max_flush) = match flush {
+            Continuation::Plane { .. } => (FLAT_MIN_SECTORS, FLAT_MAX_FLUSH),
+            Continuation::Tangent => (MIN_OUTLINE_SECTORS, MAX_FLUSH_SHARE),
+        };
+        let pinned = evidence.is_some_and(|o| {
+            let (judged, flush) = o.flush_sectors(step_needed);
+            judged >= min_judged && flush as f32 <= max_flush * judged as f32
+        });
+        if !pinned {
+            return Err(Reject::Flat);
         }
         if !m.distinctive.is_empty() {
             let b = tally(m, &pv, self.depth, &self.tol, Some(&m.distinctive), 1);

@@ -211,13 +211,13 @@ impl PreparedModel {
     pub fn thinnest_extent(&self) -> f32 {
         let (_, axes) = self.principal_axes();
         let axis = axes.column(0).into_owned().cast::<f32>();
-        let (lo, hi) = self
-            .fine_pts
-            .iter()
-            .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), p| {
-                let t = Vector3::from(*p).dot(&axis);
-                (lo.min(t), hi.max(t))
-            });
+        let (lo, hi) =
+            self.fine_pts
+                .iter()
+                .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), p| {
+                    let t = Vector3::from(*p).dot(&axis);
+                    (lo.min(t), hi.max(t))
+                });
         if hi >= lo { hi - lo } else { 0.0 }
     }
 

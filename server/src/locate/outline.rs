@@ -7,7 +7,9 @@
 //! silhouette the surface goes on flush. When the support of a pose is one
 //! plane, this is what tells the two apart; the plane itself cannot
 //! (Gelfand et al. 2003: a plane leaves its two in-plane translations and the
-//! rotation about its normal free).
+//! rotation about its normal free). A part sunk into a larger surface (a
+//! nut's top flush with a table, matched within a noisy sensor's
+//! tolerance) shows the same: no step round it.
 
 use super::PreparedModel;
 use super::verify::{DepthMap, PoseView};
@@ -39,46 +41,47 @@ pub(crate) struct Outline {
 }
 
 impl Outline {
-    /// Sectors judged, and those among them whose step is below `step`.
+    /// Sectors judged, and those among them with no step of at least
+    /// `step` down to the surroundings (flush, or the surroundings a little
+    /// nearer: neither shows the part standing out).
     pub(crate) fn flush_sectors(&self, step: f32) -> (usize, usize) {
         let judged = self.steps.iter().flatten().count();
-        let flush = self.steps.iter().flatten().filter(|s| s.abs() < step).count();
+        let flush = self.steps.iter().flatten().filter(|&&s| s < step).count();
         (judged, flush)
     }
 }
 
-/// The outline evidence of the model at `pv`, whose support in the cloud is
-/// the plane through `plane_point` with normal `plane_normal` (world): its
-/// visible fine points are splatted into `depth`'s pixels, and each pixel
-/// just outside is compared with that plane continued along its ray, so
-/// that an oblique surface going on flush reads as flush. `occluder` is how
-/// far in front of the plane an observed range must be to count as
-/// something in front of the part.
+/// What the surface would be just outside the silhouette if it went on
+/// flush (world frame).
+#[derive(Clone, Copy, Debug)]
+pub(crate) enum Continuation {
+    /// The plane the pose's support lies in (a flat face): the surface it
+    /// was matched to, continued.
+    Plane { point: [f32; 3], normal: [f32; 3] },
+    /// Each silhouette point's own tangent plane.
+    Tangent,
+}
+
+/// The outline evidence of the model at `pv`: its visible fine points are
+/// splatted into `depth`'s pixels, and each pixel just outside is compared
+/// with `flush` continued along the pixel's ray, so that an oblique surface
+/// going on flush reads as flush. `occluder` is how far in front of that
+/// an observed range must be to count as something in front of the part.
 pub(crate) fn outline(
     model: &PreparedModel,
     pv: &PoseView,
     depth: &DepthMap,
-    plane_point: &[f32; 3],
-    plane_normal: &[f32; 3],
+    flush: Continuation,
     occluder: f32,
 ) -> Option<Outline> {
     let o = depth.origin();
-    let pn = *plane_normal;
-    // Range along a unit ray from the sensor to the support plane.
-    let plane_range = |ray: &[f32; 3]| -> Option<f32> {
-        let denom = ray[0] * pn[0] + ray[1] * pn[1] + ray[2] * pn[2];
-        let num = (plane_point[0] - o[0]) * pn[0]
-            + (plane_point[1] - o[1]) * pn[1]
-            + (plane_point[2] - o[2]) * pn[2];
-        // A ray nearly in the plane says nothing.
-        (denom.abs() > 0.05).then(|| num / denom).filter(|r| *r > 0.0)
-    };
-    let mut proj: Vec<(f32, f32, f32)> = Vec::with_capacity(model.fine_pts.len() / 2);
+    // (pixel x, y, range, fine point index) of each visible fine point.
+    let mut proj: Vec<(f32, f32, f32, u32)> = Vec::with_capacity(model.fine_pts.len() / 2);
     for i in 0..model.fine_pts.len() {
         if pv.sees(model, i, 0.1)
-            && let Some(p) = depth.project(&pv.world(&model.fine_pts[i]))
+            && let Some((x, y, r)) = depth.project(&pv.world(&model.fine_pts[i]))
         {
-            proj.push(p);
+            proj.push((x, y, r, i as u32));
         }
     }
     if proj.is_empty() {
@@ -86,7 +89,7 @@ pub(crate) fn outline(
     }
     let (mut x0, mut y0, mut x1, mut y1) = (f32::MAX, f32::MAX, f32::MIN, f32::MIN);
     let mut mean_range = 0.0f64;
-    for &(x, y, r) in &proj {
+    for &(x, y, r, _) in &proj {
         x0 = x0.min(x);
         y0 = y0.min(y);
         x1 = x1.max(x);
@@ -107,51 +110,51 @@ pub(crate) fn outline(
     if w * h > 1 << 22 {
         return None;
     }
-    // The part's nearest range per pixel (INFINITY: not the part).
-    let mut part = vec![f32::INFINITY; w * h];
-    for &(x, y, r) in &proj {
+    // Per pixel: the part's nearest range there and the fine point that
+    // gives it (NONE: not the part).
+    const NONE: u32 = u32::MAX;
+    let mut range = vec![f32::INFINITY; w * h];
+    let mut source = vec![NONE; w * h];
+    for &(x, y, r, i) in &proj {
         let (cx, cy) = (x as i32 - ox, y as i32 - oy);
         for dy in -splat..=splat {
             for dx in -splat..=splat {
                 if dx * dx + dy * dy > splat * splat {
                     continue;
                 }
-                let (px, py) = ((cx + dx) as usize, (cy + dy) as usize);
-                let cell = &mut part[py * w + px];
-                if r < *cell {
-                    *cell = r;
+                let c = (cy + dy) as usize * w + (cx + dx) as usize;
+                if r < range[c] {
+                    range[c] = r;
+                    source[c] = i;
                 }
             }
         }
     }
-    // Rings outside the silhouette by 8-neighbour dilation.
+    // Rings outside the silhouette by 8-neighbour dilation; a ring pixel
+    // takes the source point of its nearest-range neighbour.
     let mut ring = vec![0u8; w * h];
-    let mut reach = part;
     for level in 1..=(SKIP_RINGS + READ_RINGS) {
-        let before = reach.clone();
+        let before = range.clone();
+        let before_src = source.clone();
         for y in 1..h - 1 {
             for x in 1..w - 1 {
                 let c = y * w + x;
-                if before[c].is_finite() {
+                if before_src[c] != NONE {
                     continue;
                 }
-                let mut nearest = f32::INFINITY;
-                for (dx, dy) in [(-1i32, -1i32), (0, -1), (1, -1), (-1, 0), (1, 0), (-1, 1), (0, 1), (1, 1)] {
+                for (dx, dy) in NEIGHBOURS {
                     let n = (y as i32 + dy) as usize * w + (x as i32 + dx) as usize;
-                    nearest = nearest.min(before[n]);
-                }
-                if nearest.is_finite() {
-                    reach[c] = nearest;
-                    ring[c] = level;
+                    if before_src[n] != NONE && before[n] < range[c] {
+                        range[c] = before[n];
+                        source[c] = before_src[n];
+                        ring[c] = level;
+                    }
                 }
             }
         }
     }
     // The silhouette's centre, window pixels.
-    let (cx, cy) = (
-        0.5 * (x0 + x1) - ox as f32,
-        0.5 * (y0 + y1) - oy as f32,
-    );
+    let (cx, cy) = (0.5 * (x0 + x1) - ox as f32, 0.5 * (y0 + y1) - oy as f32);
     let mut by_sector: [Vec<f32>; SECTORS] = std::array::from_fn(|_| Vec::new());
     for y in 0..h {
         for x in 0..w {
@@ -163,18 +166,32 @@ pub(crate) fn outline(
             if mx < 0 || my < 0 || mx as usize >= map_w || my as usize >= map_h {
                 continue;
             }
-            if let (Some(obs), Some(flush)) = (
-                depth.observed(mx as usize, my as usize),
-                plane_range(&depth.ray(mx as usize, my as usize)),
-            ) {
-                let step = obs - flush;
-                if step > -occluder {
-                    let angle = (y as f32 - cy).atan2(x as f32 - cx);
-                    let k = (((angle + std::f32::consts::PI) / std::f32::consts::TAU
-                        * SECTORS as f32) as usize)
-                        .min(SECTORS - 1);
-                    by_sector[k].push(step);
+            let Some(obs) = depth.observed(mx as usize, my as usize) else {
+                continue;
+            };
+            let (q, n) = match flush {
+                Continuation::Plane { point, normal } => (point, nalgebra::Vector3::from(normal)),
+                Continuation::Tangent => {
+                    let i = source[c] as usize;
+                    (
+                        pv.world(&model.fine_pts[i]),
+                        pv.rot * nalgebra::Vector3::from(model.fine_nrm[i]),
+                    )
                 }
+            };
+            let ray = depth.ray(mx as usize, my as usize);
+            let denom = ray[0] * n.x + ray[1] * n.y + ray[2] * n.z;
+            if denom.abs() < MIN_RAY_COS {
+                continue;
+            }
+            let level = ((q[0] - o[0]) * n.x + (q[1] - o[1]) * n.y + (q[2] - o[2]) * n.z) / denom;
+            let step = obs - level;
+            if level > 0.0 && step > -occluder {
+                let angle = (y as f32 - cy).atan2(x as f32 - cx);
+                let k = (((angle + std::f32::consts::PI) / std::f32::consts::TAU * SECTORS as f32)
+                    as usize)
+                    .min(SECTORS - 1);
+                by_sector[k].push(step);
             }
         }
     }
@@ -187,3 +204,18 @@ pub(crate) fn outline(
     });
     Some(Outline { steps })
 }
+
+const NEIGHBOURS: [(i32, i32); 8] = [
+    (-1, -1),
+    (0, -1),
+    (1, -1),
+    (-1, 0),
+    (1, 0),
+    (-1, 1),
+    (0, 1),
+    (1, 1),
+];
+
+/// A tangent plane within acos(this) of parallel to a ray cannot be
+/// continued along it.
+const MIN_RAY_COS: f32 = 0.2;

@@ -10,7 +10,7 @@
 //! | free space | max(5σ, 0.035 D) | the camera seeing this far behind the model's surface contradicts it |
 //! | support plane | min(inlier, 0.4 × thinnest extent) | a plane fit may not eat a flat part lying on it |
 //! | ICP stages | max(k D, m σ) | coarse to fine, never below the noise |
-//! | depth map pixel | θ | one map pixel per sensor pixel |
+//! | depth map pixel | 0.7 θ | a little finer than the sensor: a map pixel seldom mixes two points |
 
 use super::PreparedModel;
 use super::sensor::SensorScale;
@@ -24,8 +24,13 @@ const FREE_SPACE_MIN_RATIO: f32 = 0.035;
 const PLANE_MAX_THICKNESS_RATIO: f32 = 0.4;
 /// ICP rejection distances: (ratio of D, multiple of σ) per stage, coarse
 /// then fine.
-const ICP_COARSE: [(f32, f32); 2] = [(0.15, 8.0), (0.075, 4.0)];
-const ICP_FINE: [(f32, f32); 2] = [(0.075, 4.0), (0.0375, 2.5)];
+const ICP_COARSE: [(f32, f32); 2] = [(0.25, 8.0), (0.12, 4.0)];
+const ICP_FINE: [(f32, f32); 2] = [(0.1, 4.0), (0.05, 2.5)];
+/// The verification depth map is a little finer than the sensor, so that
+/// a map pixel seldom holds two points (its minimum range would mix a
+/// foreground edge into the background); its lookup fills empty pixels from
+/// their 3 × 3 neighbours.
+const DEPTH_PIXEL_PER_PITCH: f32 = 0.7;
 /// How far beyond the model's sphere ICP may look: the coarse rejection
 /// distance and what the pose may still move.
 const ICP_MARGIN_RATIO: f32 = 0.3;
@@ -61,12 +66,13 @@ impl Scales {
             noise,
             inlier,
             free_space: (FREE_SPACE_SIGMAS * noise).max(FREE_SPACE_MIN_RATIO * d),
-            plane_distance: inlier.min(PLANE_MAX_THICKNESS_RATIO * model.thinnest_extent())
+            plane_distance: inlier
+                .min(PLANE_MAX_THICKNESS_RATIO * model.thinnest_extent())
                 .max(1e-5),
             icp_coarse: ICP_COARSE.map(stage),
             icp_fine: ICP_FINE.map(stage),
             icp_margin: ICP_MARGIN_RATIO * d,
-            depth_pixel: sensor.pixel_angle,
+            depth_pixel: DEPTH_PIXEL_PER_PITCH * sensor.pixel_angle,
         }
     }
 }

@@ -60,8 +60,8 @@ impl SensorScale {
             if let (Some((a, ra)), Some((b, _))) = (dir(&points[i]), dir(&points[i + 1])) {
                 let cos = (a[0] * b[0] + a[1] * b[1] + a[2] * b[2]).clamp(-1.0, 1.0);
                 // acos loses precision near 1: the chord is the angle here.
-                let chord = ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2))
-                    .sqrt();
+                let chord =
+                    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt();
                 let angle = if cos > 0.99 { chord } else { cos.acos() };
                 if angle > 1e-7 {
                     angles.push(angle);
@@ -110,13 +110,21 @@ impl SensorScale {
 impl SensorScale {
     /// What to assume of a cloud too small to measure: pixels as fine as
     /// the model's fine samples, noise at a tenth of them.
-    pub(crate) fn assumed(model: &PreparedModel, points: &[[f32; 3]], sensor: &Point3<f32>) -> Self {
+    pub(crate) fn assumed(
+        model: &PreparedModel,
+        points: &[[f32; 3]],
+        sensor: &Point3<f32>,
+    ) -> Self {
         let mut ranges: Vec<f32> = points
             .iter()
             .map(|p| (Point3::from(*p) - sensor).norm())
             .filter(|r| r.is_finite())
             .collect();
-        let median_range = if ranges.is_empty() { 1.0 } else { median(&mut ranges).max(1e-3) };
+        let median_range = if ranges.is_empty() {
+            1.0
+        } else {
+            median(&mut ranges).max(1e-3)
+        };
         Self {
             pixel_angle: model.fine_step / median_range,
             median_range,
@@ -204,7 +212,10 @@ fn density_pitch(points: &[[f32; 3]], o: &[f32; 3]) -> Option<f32> {
             hi[a] = hi[a].max(d[a]);
         }
     }
-    let span = (0..3).map(|a| hi[a] - lo[a]).fold(0.0f32, f32::max).max(1e-4);
+    let span = (0..3)
+        .map(|a| hi[a] - lo[a])
+        .fold(0.0f32, f32::max)
+        .max(1e-4);
     let mut w = span / (dirs.len() as f32 / 20.0).sqrt().max(1.0);
     for _ in 0..4 {
         let mut keys: Vec<u64> = dirs
@@ -289,7 +300,9 @@ mod tests {
         let n = pts.len();
         let mut state = 0x1234_5678_u64;
         for i in (1..n).rev() {
-            state = state.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1);
+            state = state
+                .wrapping_mul(6_364_136_223_846_793_005)
+                .wrapping_add(1);
             let j = (state >> 33) as usize % (i + 1);
             pts.swap(i, j);
         }
@@ -306,7 +319,9 @@ mod tests {
         // sample by Box–Muller).
         let mut state = 0x9e37_79b9_u64;
         let mut uniform = || {
-            state = state.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1);
+            state = state
+                .wrapping_mul(6_364_136_223_846_793_005)
+                .wrapping_add(1);
             ((state >> 40) as f32 + 0.5) / (1u64 << 24) as f32
         };
         let pts: Vec<[f32; 3]> = plane_grid(200, 0.0015, 1.0)

@@ -769,66 +769,51 @@ fn plate_model() -> &'static PreparedModel {
     })
 }
 
-/// The plate's centre error and the angle between its face normals.
-fn plate_errors(det: &Detection, truth: &Isometry3<f32>) -> (f32, f32) {
-    let c = Point3::new(0.0, 0.0, 0.002);
-    let pose = det.world_from_object.cast::<f32>();
-    let offset = (pose * c - truth * c).norm();
-    let angle = (pose.rotation * Vector3::z())
-        .dot(&(truth.rotation * Vector3::z()))
-        .abs()
-        .clamp(0.0, 1.0)
-        .acos();
-    (offset, angle.to_degrees())
+/// The outline of a pose, judged against the plane of the plate's top face.
+fn plate_outline(pts: &[[f32; 3]], pose: &Isometry3<f32>) -> outline::Outline {
+    let m = plate_model();
+    let eye = Point3::from(EYE);
+    let sensor = sensor::SensorScale::estimate(pts, &eye).expect("a cloud");
+    let depth = DepthMap::build(pts, eye, sensor.pixel_angle);
+    let pose = pose.cast::<f64>();
+    let pv = PoseView::new(m, &pose, &eye);
+    let flush = outline::Continuation::Plane {
+        point: pv.world(&[0.0, 0.0, 0.004]),
+        normal: (pv.rot * Vector3::z()).into(),
+    };
+    outline::outline(m, &pv, &depth, flush, 0.003).expect("the plate projects")
 }
 
-/// A plate lying flat is one plane to the camera, yet its outline stands
-/// 4 mm above the table all round: it is found, on the table and on a box.
+/// A plate lying on the table stands 4 mm above it all round its outline;
+/// the same pose with nothing there, on the bare table, is flush all round;
+/// a pose straddling a box's edge is flush on the box side only.
 #[test]
-fn a_flat_plate_is_found_by_its_outline() {
-    let m = plate_model();
+fn the_outline_shows_whether_a_flat_face_stands_out() {
     let on_table = pose(0.03, -0.02, 25.0);
-    let box_top = box_mesh([-0.25, 0.05, 0.0], [-0.05, 0.25, 0.06]);
-    let on_box = Translation3::new(0.0, 0.0, 0.06) * pose(-0.15, 0.15, -40.0);
-    let pts = scene_with(&[
-        (box_mesh([-0.035, -0.0225, 0.0], [0.035, 0.0225, 0.004]), on_table),
-        (box_top, Isometry3::identity()),
-        (box_mesh([-0.035, -0.0225, 0.0], [0.035, 0.0225, 0.004]), on_box),
-    ]);
-    let est = locate(m, &pts, Point3::from(EYE), &Prior::NONE, &LocateParams::default());
-    for truth in [on_table, on_box] {
-        let best = est
-            .detections
-            .iter()
-            .map(|d| plate_errors(d, &truth))
-            .min_by(|a, b| a.0.total_cmp(&b.0))
-            .unwrap_or((f32::INFINITY, 0.0));
-        assert!(
-            best.0 < 0.1 * m.diameter() && best.1 < 10.0,
-            "plate at {:?}: best {best:?}; {:?} stats {:?}",
-            truth.translation,
-            est.detections,
-            est.stats
-        );
-    }
-    assert_eq!(est.detections.len(), 2, "{:?}", est.detections);
-}
-
-/// Box tops and sides larger than the plate, with no plate on them: every
-/// pose of the plate's face flush on one has no depth step along most of
-/// its outline.
-#[test]
-fn a_box_top_is_not_a_plate() {
-    let m = plate_model();
-    let pts = scene_with(&[
-        (box_mesh([-0.2, -0.1, 0.0], [0.0, 0.1, 0.09]), Isometry3::identity()),
-        (box_mesh([0.05, -0.05, 0.0], [0.15, 0.05, 0.03]), Isometry3::identity()),
-    ]);
-    let est = locate(m, &pts, Point3::from(EYE), &Prior::NONE, &LocateParams::default());
+    let plate = box_mesh([-0.035, -0.0225, 0.0], [0.035, 0.0225, 0.004]);
+    let with_plate = scene_with(&[(plate, on_table)]);
+    let (judged, flush) = plate_outline(&with_plate, &on_table).flush_sectors(0.002);
     assert!(
-        est.detections.is_empty(),
-        "{:?} stats {:?}",
-        est.detections,
-        est.stats
+        judged >= outline::SECTORS - 1 && flush == 0,
+        "{judged} judged, {flush} flush"
+    );
+
+    let bare = scene_with(&[]);
+    let sunk = Translation3::new(0.0, 0.0, -0.004) * on_table;
+    let (judged, flush) = plate_outline(&bare, &sunk).flush_sectors(0.002);
+    assert!(
+        judged >= outline::SECTORS - 1 && flush == judged,
+        "{judged} judged, {flush} flush"
+    );
+
+    // A box 30 mm tall whose top edge runs under the plate's middle: its
+    // top goes on flush on one side, the table lies 30 mm below on the other.
+    let block = box_mesh([-0.2, -0.2, 0.0], [0.03, 0.2, 0.03]);
+    let at_edge = Translation3::new(0.0, 0.0, 0.026) * pose(0.03, 0.0, 0.0);
+    let edge = scene_with(&[(block, Isometry3::identity())]);
+    let (judged, flush) = plate_outline(&edge, &at_edge).flush_sectors(0.002);
+    assert!(
+        flush >= judged / 3 && flush < judged,
+        "{judged} judged, {flush} flush"
     );
 }

@@ -286,7 +286,9 @@ impl Tally {
     /// The smallest principal standard deviation of the inliers (metres):
     /// near zero when all the support lies in one plane.
     pub(crate) fn thickness(&self) -> f64 {
-        super::util::sorted_eigen(&self.covariance()).0[0].max(0.0).sqrt()
+        super::util::sorted_eigen(&self.covariance()).0[0]
+            .max(0.0)
+            .sqrt()
     }
 }
 
