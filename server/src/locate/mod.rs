@@ -615,9 +615,16 @@ impl Refiner<'_> {
         let m = self.model;
         let cos45 = std::f32::consts::FRAC_1_SQRT_2;
         let mut pose = c.pose;
+        // The noise was measured at the cloud's median range and grows with
+        // the square of the range: judge this hypothesis at its own.
+        let scales = self.scales.at_range(m, (c.centre - self.sensor).norm());
+        let tol = Tolerances {
+            inlier: scales.inlier,
+            free_space: scales.free_space,
+        };
         // ICP's correspondences lie within the model's sphere grown by the
         // coarse rejection distance and what the pose may still move.
-        let reach = self.radius + self.scales.icp_margin;
+        let reach = self.radius + scales.icp_margin;
         let centre = c.centre;
         let grid = self.scene.local_grid(
             &[centre.x - reach, centre.y - reach, centre.z - reach],
@@ -629,7 +636,7 @@ impl Refiner<'_> {
             &grid,
             &self.sensor,
             &mut pose,
-            &self.scales.icp_coarse,
+            &scales.icp_coarse,
             2,
             coarse_stride,
             cos45,
@@ -642,7 +649,7 @@ impl Refiner<'_> {
             m,
             &PoseView::new(m, &pose, &self.sensor),
             self.depth,
-            &self.tol,
+            &tol,
             None,
             4,
         );
@@ -656,7 +663,7 @@ impl Refiner<'_> {
         }
         let mut yaw_observable = m.symmetry.is_none();
         if m.symmetry.is_some() && !m.distinctive.is_empty() {
-            let y = yaw::sweep(m, &pose, &self.sensor, self.depth, &self.tol, 10.0, 2.0);
+            let y = yaw::sweep(m, &pose, &self.sensor, self.depth, &tol, 10.0, 2.0);
             pose = y.pose;
             yaw_observable = y.seen >= MIN_DISTINCTIVE_SEEN;
         }
@@ -666,16 +673,16 @@ impl Refiner<'_> {
             &grid,
             &self.sensor,
             &mut pose,
-            &self.scales.icp_fine,
+            &scales.icp_fine,
             3,
             fine_stride,
             cos45,
         );
         if m.symmetry.is_some() && !m.distinctive.is_empty() {
-            pose = yaw::refine_local(m, &pose, &self.sensor, self.depth, &self.tol, 2.0, 0.5);
+            pose = yaw::refine_local(m, &pose, &self.sensor, self.depth, &tol, 2.0, 0.5);
         }
         let pv = PoseView::new(m, &pose, &self.sensor);
-        let t = tally(m, &pv, self.depth, &self.tol, None, 1);
+        let t = tally(m, &pv, self.depth, &tol, None, 1);
         let seen = t.seen() as f64;
         if seen < 20.0
             || seen < self.params.min_seen_fraction * t.visible as f64
@@ -711,8 +718,8 @@ impl Refiner<'_> {
         } else {
             Continuation::Tangent
         };
-        let step_needed = self.scales.noise.max(OUTLINE_MIN_STEP_RATIO * m.diameter);
-        let evidence = outline::outline(m, &pv, self.depth, flush, self.scales.inlier);
+        let step_needed = scales.noise.max(OUTLINE_MIN_STEP_RATIO * m.diameter);
+        let evidence = outline::outline(m, &pv, self.depth, flush, scales.inlier);
         // One plane fixes a pose only by its outline: it must step down
         // nearly all round. A part with depth of its own may touch others
         // or a wall along part of it.
@@ -728,7 +735,7 @@ impl Refiner<'_> {
             return Err(Reject::Flat);
         }
         if !m.distinctive.is_empty() {
-            let b = tally(m, &pv, self.depth, &self.tol, Some(&m.distinctive), 1);
+            let b = tally(m, &pv, self.depth, &tol, Some(&m.distinctive), 1);
             if b.seen() >= MIN_DISTINCTIVE_SEEN
                 && (b.inliers as f64) < self.params.min_distinctive_support * b.seen() as f64
             {

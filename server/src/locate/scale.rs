@@ -49,16 +49,53 @@ pub(crate) struct Scales {
     pub(crate) icp_margin: f32,
     /// Angular pixel of the verification depth map, radians.
     pub(crate) depth_pixel: f32,
+    /// The sensor's pitch (radians) and the range the noise was measured
+    /// at (metres).
+    pub(crate) pixel_angle: f32,
+    pub(crate) median_range: f32,
 }
 
 impl Scales {
     /// Every length of a search for `model` in a cloud from `sensor`.
     pub(crate) fn new(model: &PreparedModel, sensor: &SensorScale) -> Self {
-        let d = model.diameter;
-        let noise = sensor.noise;
+        Self::with_noise(model, sensor, sensor.noise)
+    }
+
+    /// The lengths for a hypothesis at range `r`: structured-light and
+    /// stereo noise grows with the square of the range, and the noise was
+    /// measured about the cloud's median range, which a far background
+    /// (a floor) pulls beyond the parts.
+    pub(crate) fn at_range(&self, model: &PreparedModel, r: f32) -> Self {
+        let k = (r / self.median_range.max(1e-3)).powi(2).clamp(0.25, 1.5);
+        if !k.is_finite() {
+            return *self;
+        }
+        let mut s = Self::with_noise_parts(
+            model,
+            self.pixel_angle,
+            self.median_range,
+            self.voxel,
+            self.noise * k,
+        );
+        s.voxel = self.voxel;
+        s
+    }
+
+    fn with_noise(model: &PreparedModel, sensor: &SensorScale, noise: f32) -> Self {
         let voxel = model
             .step
             .max(VOXEL_PER_SPACING * sensor.spacing_at(sensor.median_range));
+        Self::with_noise_parts(model, sensor.pixel_angle, sensor.median_range, voxel, noise)
+    }
+
+    fn with_noise_parts(
+        model: &PreparedModel,
+        pixel_angle: f32,
+        median_range: f32,
+        voxel: f32,
+        noise: f32,
+    ) -> Self {
+        let d = model.diameter;
         let inlier = (INLIER_SIGMAS * noise).max(INLIER_MIN_RATIO * d);
         let stage = |(ratio, sigmas): (f32, f32)| (ratio * d).max(sigmas * noise);
         Self {
@@ -72,7 +109,9 @@ impl Scales {
             icp_coarse: ICP_COARSE.map(stage),
             icp_fine: ICP_FINE.map(stage),
             icp_margin: ICP_MARGIN_RATIO * d,
-            depth_pixel: DEPTH_PIXEL_PER_PITCH * sensor.pixel_angle,
+            depth_pixel: DEPTH_PIXEL_PER_PITCH * pixel_angle,
+            pixel_angle,
+            median_range,
         }
     }
 }
