@@ -20,9 +20,6 @@ use super::convert::{self, FieldViolation};
 
 const DEFAULT_MAX_INSTANCES: u32 = 16;
 const MAX_INSTANCES: u32 = 256;
-const DEFAULT_BLACKLIST_RADIUS: f64 = 0.02;
-const DEFAULT_BLACKLIST_TTL_S: f64 = 600.0;
-const MAX_BLACKLIST_TTL_S: f64 = 7.0 * 24.0 * 3600.0;
 
 pub struct PerceptionService {
     engine: Arc<Engine>,
@@ -107,6 +104,7 @@ fn model_to_proto(m: &ModelInfo) -> pb::ModelInfo {
         preparation_ms,
         registered_at,
         symmetry_axis,
+        stable_poses,
     } = m;
     pb::ModelInfo {
         object_type: object_type.as_str().to_owned(),
@@ -117,6 +115,10 @@ fn model_to_proto(m: &ModelInfo) -> pb::ModelInfo {
         preparation_ms: *preparation_ms,
         registered_at: Some(convert::timestamp_to_proto(*registered_at)),
         symmetry_axis: symmetry_axis.map(|[x, y, z]| pb::Vec3 { x, y, z }),
+        predicted_stable_poses: u32::try_from(stable_poses.predicted).unwrap_or(u32::MAX),
+        symmetry: Some(convert::symmetry_to_proto(&stable_poses.symmetry)),
+        stable_pose_ms: stable_poses.prediction_ms,
+        stable_pose_note: stable_poses.note.clone().unwrap_or_default(),
     }
 }
 
@@ -180,7 +182,7 @@ impl Perception for PerceptionService {
         })
         .await
         .map_err(join_error)??;
-        tracing::info!(object_type = %info.object_type, diameter = info.diameter, preparation_ms = info.preparation_ms, "model registered");
+        tracing::info!(object_type = %info.object_type, diameter = info.diameter, preparation_ms = info.preparation_ms, predicted_stable_poses = info.stable_poses.predicted, stable_pose_ms = info.stable_poses.prediction_ms, "model registered");
         Ok(Response::new(pb::RegisterModelResponse {
             model: Some(model_to_proto(&info)),
         }))
@@ -420,6 +422,7 @@ impl Perception for PerceptionService {
             source,
             blacklist_radius,
             blacklist_ttl,
+            blacklist_angle,
         } = request.into_inner();
         let parent = "locus.v1.ReportOutcomeRequest";
         let object_type = convert::object_type(&object_type, &format!("{parent}.object_type"))?;
@@ -453,36 +456,18 @@ impl Perception for PerceptionService {
                 }))
             }
             Ok(pb::Outcome::Failure) => {
-                let radius = match blacklist_radius {
-                    0.0 => DEFAULT_BLACKLIST_RADIUS,
-                    r if r.is_finite() && r > 0.0 && r <= 1.0 => r,
-                    r => {
-                        return Err(FieldViolation::new(
-                            format!("{parent}.blacklist_radius"),
-                            format!("{r} is not in (0, 1] m"),
-                        )
-                        .into());
-                    }
-                };
-                let ttl = match blacklist_ttl {
-                    None => DEFAULT_BLACKLIST_TTL_S,
-                    Some(d) => {
-                        let s = d.seconds as f64 + f64::from(d.nanos) * 1e-9;
-                        if !(s > 0.0 && s <= MAX_BLACKLIST_TTL_S) {
-                            return Err(FieldViolation::new(
-                                format!("{parent}.blacklist_ttl"),
-                                format!("{s} s is not in (0, {MAX_BLACKLIST_TTL_S}] s"),
-                            )
-                            .into());
-                        }
-                        s
-                    }
-                };
-                let expires = now.plus_seconds(ttl);
+                let spec = convert::blacklist_spec(
+                    blacklist_radius,
+                    blacklist_angle,
+                    blacklist_ttl.as_ref(),
+                    parent,
+                )?;
+                let expires = now.plus_seconds(spec.ttl_s);
                 let entry = BlacklistEntry {
                     object_type,
-                    position: nalgebra::Point3::from(world_from_object.translation.vector),
-                    radius,
+                    world_from_object,
+                    radius: spec.radius,
+                    angle: spec.angle,
                     expires,
                 };
                 let engine = self.engine.clone();
