@@ -21,7 +21,7 @@ use crate::learner::{ConstraintChange, Learner, LearnerConfig, LearnerError};
 use crate::locate::Prior;
 use crate::mesh::{MeshFormat, Units};
 use crate::models::{ModelInfo, ModelRegistry, ModelRegistryError, ModelSource};
-use crate::perception::{self, LocateMode, LocateOutcome, Verdict};
+use crate::perception::{self, LocateOptions, LocateOutcome, Verdict};
 use crate::segment::{Segmentation, SegmenterCache};
 use crate::stable_pose::{StablePose, StablePoseId};
 use crate::store::writer::EventWriter;
@@ -500,14 +500,15 @@ impl Engine {
 
     /// Segment-and-locate: every instance of the object type in the cloud,
     /// outside the blacklist and in a known stable pose (when the type has
-    /// any).
+    /// any). When the parts are `resting` on supports (not in a bin), a
+    /// full-scene detection resting on a support must be in a stable pose
+    /// predicted from the CAD: [`perception::RestingRule`].
     pub fn locate(
         &self,
         object_type: &ObjectType,
         cloud: &CloudView<'_>,
         world_from_sensor: &nalgebra::Isometry3<f64>,
-        mode: LocateMode,
-        max_instances: usize,
+        options: &LocateOptions,
         stop: &(dyn Fn() -> bool + Sync),
     ) -> Result<LocateOutcome, EngineError> {
         let model = self.models.get(object_type)?;
@@ -555,10 +556,15 @@ impl Engine {
             &segmenter,
             cloud,
             world_from_sensor,
-            mode,
-            max_instances,
+            options.mode,
+            options.max_instances,
             &prior,
             &filter,
+            options.resting.then_some(perception::RestingRule {
+                poses: &model.predicted,
+                up: nalgebra::Vector3::z_axis(),
+                tolerance: perception::RESTING_TOLERANCE_DEG.to_radians(),
+            }),
             stop,
         )?)
     }

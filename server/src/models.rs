@@ -165,8 +165,9 @@ struct StoredStablePoses {
 }
 
 /// Predicts a model's stable poses from its mesh, with the symmetry tried
-/// first about the estimator's axis; returns them and the time taken, ms.
-fn predict(mesh: &Mesh, prepared: &PreparedModel) -> (PredictedStablePoses, f64) {
+/// first about the estimator's axis (as RegisterModel does); returns them
+/// and the time taken, ms.
+pub fn predict(mesh: &Mesh, prepared: &PreparedModel) -> (PredictedStablePoses, f64) {
     let started = Instant::now();
     let diameter = f64::from(prepared.diameter());
     let hint = prepared

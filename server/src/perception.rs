@@ -10,6 +10,7 @@ use crate::cloud::{self, CloudView};
 use crate::constraints::{Constraint, ConstraintId, Geometry};
 use crate::locate::{self, LocateParams, PreparedModel, Prior, StableUp, SupportPlane};
 use crate::segment::Segmenter;
+use crate::stable_pose::predicted::PredictedStablePoses;
 use crate::stable_pose::{StablePose, StablePoseId};
 
 /// Regions with fewer points than this are not searched: no part fits.
@@ -92,6 +93,124 @@ pub fn structured_prior(
     }
 }
 
+/// The full-scene rule of resting parts (paper III-A, with the stable poses
+/// predicted from the CAD): a part that rests on a support under gravity
+/// alone lies in one of its stable poses. A detection resting on a support
+/// in none of them — a flange matched upside down on a box top, a part
+/// on its side at a belt's rail — is dropped. The request turns it on
+/// (`resting`): a part in a bin leans on others in any orientation, and on
+/// the generality bench's bins the rule halved recall.
+#[derive(Clone, Copy, Debug)]
+pub struct RestingRule<'a> {
+    pub poses: &'a PredictedStablePoses,
+    /// World up: the support normal of a level support.
+    pub up: nalgebra::Unit<nalgebra::Vector3<f64>>,
+    /// How far a resting part's u may be from a predicted one, radians.
+    pub tolerance: f64,
+}
+
+/// Angle within which a detection counts as in a predicted stable pose: the
+/// estimator's rotation error, and a part resting a little tilted on a
+/// neighbour's edge.
+pub const RESTING_TOLERANCE_DEG: f64 = 20.0;
+
+impl RestingRule<'_> {
+    /// Whether a detection breaks the rule: it rests on a support (a surface
+    /// at its lowest point's height continues outside its footprint on
+    /// several sides) and is in no predicted stable pose.
+    fn breaks(&self, model: &PreparedModel, pose: &Isometry3<f64>, points: &[[f32; 3]]) -> bool {
+        if self.poses.poses().is_empty()
+            || self.poses.matches(pose, &self.up, self.tolerance).is_some()
+        {
+            return false;
+        }
+        rests_on_support(model, pose, points, &self.up)
+    }
+}
+
+/// Sectors around a part's footprint judged for a support, and how many
+/// must show one.
+const SUPPORT_SECTORS: usize = 8;
+const SUPPORT_MIN_SECTORS: usize = 3;
+
+/// Whether a surface at the height of the part's lowest point (along `up`)
+/// is seen just outside its footprint in at least `SUPPORT_MIN_SECTORS` of
+/// `SUPPORT_SECTORS` directions: the part stands on something wider than
+/// itself (a table, a box top, a belt), not on a pile of others.
+fn rests_on_support(
+    model: &PreparedModel,
+    pose: &Isometry3<f64>,
+    points: &[[f32; 3]],
+    up: &nalgebra::Unit<nalgebra::Vector3<f64>>,
+) -> bool {
+    let d = f64::from(model.diameter());
+    let up = up.into_inner();
+    // Footprint: the model's surface under the pose, projected on the plane
+    // normal to up (a frame e1, e2 on it).
+    let e1 = up.cross(&if up.x.abs() < 0.9 {
+        nalgebra::Vector3::x()
+    } else {
+        nalgebra::Vector3::y()
+    });
+    let e1 = e1.normalize();
+    let e2 = up.cross(&e1);
+    let surface: Vec<nalgebra::Vector3<f64>> = model
+        .surface()
+        .iter()
+        .map(|p| (pose * Point3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2]))).coords)
+        .collect();
+    let Some(base) = surface.iter().map(|q| q.dot(&up)).min_by(f64::total_cmp) else {
+        return false;
+    };
+    let centre = surface.iter().sum::<nalgebra::Vector3<f64>>() / surface.len() as f64;
+    let (c1, c2) = (centre.dot(&e1), centre.dot(&e2));
+    // The footprint's reach in each sector, from the centre.
+    let sector = |a: f64, b: f64| -> usize {
+        let t = b.atan2(a).rem_euclid(std::f64::consts::TAU);
+        ((t / std::f64::consts::TAU * SUPPORT_SECTORS as f64) as usize).min(SUPPORT_SECTORS - 1)
+    };
+    let mut reach = [0.0f64; SUPPORT_SECTORS];
+    for q in &surface {
+        let (a, b) = (q.dot(&e1) - c1, q.dot(&e2) - c2);
+        let k = sector(a, b);
+        reach[k] = reach[k].max(a.hypot(b));
+    }
+    let max_reach = reach.iter().copied().fold(0.0, f64::max);
+    // A support is seen 2–20 % of D beyond the footprint, within 3 % of D
+    // of the base height (the sensor's noise at working range is below it).
+    let band = 0.03 * d;
+    let (near, far) = (0.02 * d, 0.2 * d);
+    let mut seen = [false; SUPPORT_SECTORS];
+    for p in points {
+        let q = nalgebra::Vector3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2]));
+        let h = q.dot(&up) - base;
+        if h.is_nan() || h.abs() >= band {
+            continue;
+        }
+        let (a, b) = (q.dot(&e1) - c1, q.dot(&e2) - c2);
+        let r = a.hypot(b);
+        if r > max_reach + far {
+            continue;
+        }
+        let k = sector(a, b);
+        if r > reach[k] + near && r < reach[k] + far {
+            seen[k] = true;
+        }
+    }
+    seen.iter().filter(|&&s| s).count() >= SUPPORT_MIN_SECTORS
+}
+
+/// What a Locate call asks for, beside the cloud.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct LocateOptions {
+    pub mode: LocateMode,
+    /// At most this many detections, best first.
+    pub max_instances: usize,
+    /// The parts rest on supports: the [`RestingRule`] applies on the full
+    /// scene.
+    pub resting: bool,
+}
+
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum LocateMode {
     /// Crops first, the full scene when they give nothing.
@@ -151,6 +270,7 @@ struct Search<'a> {
     sensor: Point3<f32>,
     params: LocateParams,
     filter: &'a dyn Fn(&Isometry3<f64>, Option<&Constraint>) -> Verdict,
+    resting: Option<RestingRule<'a>>,
     out: LocateOutcome,
 }
 
@@ -174,6 +294,16 @@ impl Search<'_> {
         self.out.refine_ms += estimate.refine_ms;
         self.out.points_searched += points.len();
         for d in estimate.detections {
+            // A constraint's crop has its own stable-pose rule (the filter);
+            // the full scene has the resting rule.
+            if constraint.is_none()
+                && self
+                    .resting
+                    .is_some_and(|r| r.breaks(self.model, &d.world_from_object, points))
+            {
+                self.out.dropped_stable_pose += 1;
+                continue;
+            }
             match (self.filter)(&d.world_from_object, constraint) {
                 Verdict::Keep(stable_pose) => self.out.detections.push(LocatedPart {
                     world_from_object: d.world_from_object,
@@ -191,14 +321,22 @@ impl Search<'_> {
 }
 
 /// Keeps the best-scoring detection of each instance, best first.
-fn suppress_duplicates(parts: &mut Vec<LocatedPart>, diameter: f64) {
+fn suppress_duplicates(
+    parts: &mut Vec<LocatedPart>,
+    diameter: f64,
+    centroid: nalgebra::Vector3<f32>,
+) {
     parts.sort_by(|a, b| b.score.total_cmp(&a.score));
     let mut kept: Vec<LocatedPart> = Vec::with_capacity(parts.len());
+    // Centres, not mesh origins: a mesh whose origin is at one end (a pin)
+    // has its flipped twin a diameter away from it.
+    let centre = |p: &LocatedPart| p.world_from_object * Point3::from(centroid.cast::<f64>());
     for p in parts.drain(..) {
-        let c = p.world_from_object.translation.vector;
-        if kept.iter().all(|k| {
-            (k.world_from_object.translation.vector - c).norm() >= SAME_INSTANCE * diameter
-        }) {
+        let c = centre(&p);
+        if kept
+            .iter()
+            .all(|k| (centre(k) - c).norm() >= SAME_INSTANCE * diameter)
+        {
             kept.push(p);
         }
     }
@@ -210,7 +348,8 @@ fn suppress_duplicates(parts: &mut Vec<LocatedPart>, diameter: f64) {
 /// keeps it between calls); `prior` says what each one's crop is known to hold
 /// ([`structured_prior`], or [`Prior::NONE`]); `filter` applies the
 /// stable-pose and blacklist rules to each detection, given the constraint
-/// whose crop it came from (`None` on the full scene). `stop` is asked
+/// whose crop it came from (`None` on the full scene), and `resting`, when
+/// given, the [`RestingRule`] to full-scene detections. `stop` is asked
 /// between the stages; once it says so the search ends with [`Cancelled`].
 #[allow(clippy::too_many_arguments)]
 pub fn segment_and_locate(
@@ -223,6 +362,7 @@ pub fn segment_and_locate(
     max_instances: usize,
     prior: &dyn Fn(&Constraint) -> Prior,
     filter: &dyn Fn(&Isometry3<f64>, Option<&Constraint>) -> Verdict,
+    resting: Option<RestingRule<'_>>,
     stop: &(dyn Fn() -> bool + Sync),
 ) -> Result<LocateOutcome, Cancelled> {
     let started = Instant::now();
@@ -236,6 +376,7 @@ pub fn segment_and_locate(
             ..LocateParams::default()
         },
         filter,
+        resting,
         out: LocateOutcome {
             detections: Vec::new(),
             path: LocatePath::FullScene,
@@ -278,7 +419,11 @@ pub fn segment_and_locate(
         };
     }
     let mut out = search.out;
-    suppress_duplicates(&mut out.detections, f64::from(model.diameter()));
+    suppress_duplicates(
+        &mut out.detections,
+        f64::from(model.diameter()),
+        nalgebra::Vector3::from(model.centroid),
+    );
     out.detections.truncate(max_instances.max(1));
     out.total_ms = started.elapsed().as_secs_f64() * 1e3;
     Ok(out)
@@ -292,6 +437,48 @@ mod tests {
     use crate::constraints::{BeltConstraint, Origin};
     use crate::events::{ObjectType, Timestamp};
     use crate::locate::ModelParams;
+
+    /// A cone 60 mm across and 60 mm high (base at z = 0 in its frame), and
+    /// its predicted stable poses: on its base, or on its side.
+    fn cone() -> (PreparedModel, PredictedStablePoses) {
+        let mesh = crate::mesh::shapes::cone(0.03, 0.06, 48);
+        let model =
+            PreparedModel::prepare(&mesh.vertices, &mesh.triangles, &ModelParams::default())
+                .expect("a cone prepares");
+        let (predicted, _) = crate::models::predict(&mesh, &model);
+        (model, predicted)
+    }
+
+    /// A level table top at z = 0, 0.4 m square, points every 4 mm.
+    fn table() -> Vec<[f32; 3]> {
+        (-50..=50)
+            .flat_map(|i| (-50..=50).map(move |j| [i as f32 * 0.004, j as f32 * 0.004, 0.0]))
+            .collect()
+    }
+
+    #[test]
+    fn the_resting_rule_drops_a_part_on_its_tip_on_a_table_and_nothing_else() {
+        let (model, predicted) = cone();
+        let rule = RestingRule {
+            poses: &predicted,
+            up: Vector3::z_axis(),
+            tolerance: RESTING_TOLERANCE_DEG.to_radians(),
+        };
+        let table = table();
+        // Upright on its base, turned: a stable pose.
+        let upright = Isometry3::new(Vector3::new(0.05, 0.0, 0.0), Vector3::new(0.0, 0.0, 0.7));
+        assert!(!rule.breaks(&model, &upright, &table));
+        // Balanced on its tip, the apex on the table: resting, in no stable pose.
+        let on_tip = Isometry3::new(
+            Vector3::new(0.05, 0.0, 0.06),
+            Vector3::new(std::f64::consts::PI, 0.0, 0.0),
+        );
+        assert!(rule.breaks(&model, &on_tip, &table));
+        // The same pose with nothing at its tip's height around it (held
+        // up by other parts in a pile): it does not rest on a support.
+        let lifted = Isometry3::translation(0.0, 0.0, 0.05) * on_tip;
+        assert!(!rule.breaks(&model, &lifted, &table));
+    }
 
     /// A 60 × 60 × 40 mm box whose origin is at its centre.
     fn box_model() -> PreparedModel {

@@ -16,12 +16,13 @@
 //! ```text
 //! cargo run --release -p sim-harness --example generality_bench -- \
 //!     [--seeds N] [--category NAME] [--part NAME] [--sensor ideal|realistic] \
-//!     [--held-out-seeds M] [--csv PATH]
+//!     [--held-out-seeds M] [--csv PATH] [--resting]
 //! ```
 //!
 //! Tuning seeds are 1..=N (N = 10 by default), held-out seeds
 //! 1001..=1000+M (M = 5 by default, 0 for none); the held-out part is
-//! reported in its own tables. The CSV has one row per instance and one
+//! reported in its own tables. `--resting` applies the resting rule (the
+//! request field `resting`) outside the bin. The CSV has one row per instance and one
 //! per unmatched detection.
 
 use std::collections::BTreeMap;
@@ -32,8 +33,11 @@ use anyhow::{Context, bail};
 use locus_server::cloud::CloudView;
 use locus_server::locate::{ModelParams, PreparedModel, Prior};
 use locus_server::mesh::{MeshFormat, Units, parse};
+use locus_server::models::predict;
 use locus_server::perception::{LocateMode, LocateOutcome, Verdict, segment_and_locate};
+use locus_server::perception::{RESTING_TOLERANCE_DEG, RestingRule};
 use locus_server::segment::Segmenter;
+use locus_server::stable_pose::predicted::PredictedStablePoses;
 use nalgebra::{Isometry3, Point3};
 use sim_harness::camera::{POINT_STEP, RenderOptions, Sensor};
 use sim_harness::output::process_cpu_ms;
@@ -52,6 +56,7 @@ struct Args {
     sensor: Sensor,
     csv: String,
     held_out_seeds: u64,
+    resting: bool,
 }
 
 fn args() -> anyhow::Result<Args> {
@@ -62,6 +67,7 @@ fn args() -> anyhow::Result<Args> {
         sensor: Sensor::from_env(),
         csv: "generality_bench.csv".into(),
         held_out_seeds: 5,
+        resting: false,
     };
     let mut it = std::env::args().skip(1);
     while let Some(flag) = it.next() {
@@ -84,14 +90,16 @@ fn args() -> anyhow::Result<Args> {
             }
             "--csv" => a.csv = value()?,
             "--held-out-seeds" => a.held_out_seeds = value()?.parse()?,
+            "--resting" => a.resting = true,
             other => bail!("unknown argument {other}"),
         }
     }
     Ok(a)
 }
 
-/// The part registered as RegisterModel registers it.
-fn register(part: &Part) -> anyhow::Result<PreparedModel> {
+/// The part registered as RegisterModel registers it, with the stable poses
+/// it predicts from the mesh.
+fn register(part: &Part) -> anyhow::Result<(PreparedModel, PredictedStablePoses)> {
     let format = match part.format {
         FileFormat::BinaryStl | FileFormat::AsciiStl => MeshFormat::Stl,
         FileFormat::AsciiPly => MeshFormat::Ply,
@@ -101,11 +109,9 @@ fn register(part: &Part) -> anyhow::Result<PreparedModel> {
         FileUnits::Millimetres => Units::Millimetres,
     };
     let mesh = parse(&part.file_bytes(), format, units)?;
-    Ok(PreparedModel::prepare(
-        &mesh.vertices,
-        &mesh.triangles,
-        &ModelParams::default(),
-    )?)
+    let model = PreparedModel::prepare(&mesh.vertices, &mesh.triangles, &ModelParams::default())?;
+    let (predicted, _) = predict(&mesh, &model);
+    Ok((model, predicted))
 }
 
 /// About 600 area-uniform surface samples of the part (object frame, m),
@@ -220,11 +226,16 @@ const HEADER: &str = "| | scenes | found / counted | recall | false pos. | wall 
 fn run_case(
     part: &Part,
     model: &PreparedModel,
+    predicted: &PredictedStablePoses,
+    resting: bool,
     pts: &[Point3<f64>],
     case: &SceneCase,
     csv: &mut String,
 ) -> anyhow::Result<Tally> {
     let d = part.diameter();
+    let centre = Point3::from(
+        pts.iter().map(|p| p.coords).sum::<nalgebra::Vector3<f64>>() / pts.len().max(1) as f64,
+    );
     let bytes = case.frame.to_pointcloud2_bytes();
     let cloud = CloudView::try_new(
         &bytes,
@@ -246,6 +257,12 @@ fn run_case(
         MAX_INSTANCES,
         &|_| Prior::NONE,
         &|_, _| Verdict::Keep(None),
+        // `--resting`: as a Locate with `resting` set, except in the bin.
+        (resting && case.category != Category::Bin).then_some(RestingRule {
+            poses: predicted,
+            up: nalgebra::Vector3::z_axis(),
+            tolerance: RESTING_TOLERANCE_DEG.to_radians(),
+        }),
         &|| false,
     )
     .map_err(|e| anyhow::anyhow!("{e}"))?;
@@ -263,9 +280,9 @@ fn run_case(
             if taken[i] {
                 continue;
             }
-            let apart = (det.world_from_object.translation.vector
-                - inst.world_from_object.translation.vector)
-                .norm();
+            // Centres, not mesh origins: a pin's origin at one end is a
+            // diameter away from its flipped twin, which ADD-S counts right.
+            let apart = (det.world_from_object * centre - inst.world_from_object * centre).norm();
             if apart > 0.6 * d {
                 continue;
             }
@@ -405,14 +422,16 @@ fn main() -> anyhow::Result<()> {
     let started = Instant::now();
     for part in &chosen {
         let t = Instant::now();
-        let model = register(part).with_context(|| format!("registering {}", part.name))?;
+        let (model, predicted) =
+            register(part).with_context(|| format!("registering {}", part.name))?;
         println!(
-            "{}: D {:.1} mm (server {:.1} mm), {:?}, {} stable poses, prepared in {:.0} ms, server symmetry axis {:?}",
+            "{}: D {:.1} mm (server {:.1} mm), {:?}, {} stable poses ({} predicted), prepared in {:.0} ms, server symmetry axis {:?}",
             part.name,
             part.diameter() * 1e3,
             model.diameter() * 1e3,
             part.symmetry,
             part.stable_poses.len(),
+            predicted.poses().len(),
             t.elapsed().as_secs_f64() * 1e3,
             model.symmetry_axis().map(|v| [v.x, v.y, v.z])
         );
@@ -425,7 +444,8 @@ fn main() -> anyhow::Result<()> {
             for (ci, category) in categories.iter().enumerate() {
                 for &seed in seeds {
                     let case = generate(*category, part, &parts, seed, &options);
-                    let tally = run_case(part, &model, &pts, &case, &mut csv)?;
+                    let tally =
+                        run_case(part, &model, &predicted, a.resting, &pts, &case, &mut csv)?;
                     let key = (part.held_out, *held_seeds);
                     by_category
                         .entry(key)

@@ -265,6 +265,7 @@ pub async fn run_load(url: &str, config: &LoadConfig) -> Result<LoadReport, Load
                     sensor_pose: Some(pose_from_isometry(&frame.world_from_sensor)),
                     mode: pb::LocateMode::Auto.into(),
                     max_instances: 0,
+                    resting: false,
                 }
             })
             .collect(),

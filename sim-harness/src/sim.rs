@@ -535,6 +535,7 @@ impl CellSim {
             sensor_pose: Some(pose_from_isometry(&frame.world_from_sensor)),
             mode: mode.into(),
             max_instances: 0,
+            resting: false,
         };
         let start = Instant::now();
         let response = self.client.locate(request).await.map_err(rpc("Locate"))?;

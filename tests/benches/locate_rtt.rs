@@ -31,6 +31,7 @@ fn request(data: &[u8]) -> pb::LocateRequest {
         sensor_pose: Some(pose_from_isometry(&Isometry3::translation(0.0, 0.0, 1.0))),
         mode: pb::LocateMode::Auto.into(),
         max_instances: 0,
+        resting: false,
     }
 }
 

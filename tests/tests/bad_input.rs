@@ -54,6 +54,7 @@ fn locate(object_type: &str, cloud: pb::PointCloud) -> pb::LocateRequest {
         sensor_pose: Some(pose_from_isometry(&Isometry3::identity())),
         mode: pb::LocateMode::FullScene.into(),
         max_instances: 0,
+        resting: false,
     }
 }
 

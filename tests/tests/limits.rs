@@ -31,6 +31,7 @@ fn locate_request(frame: &DepthFrame) -> pb::LocateRequest {
         sensor_pose: Some(pose_from_isometry(&frame.world_from_sensor)),
         mode: pb::LocateMode::FullScene.into(),
         max_instances: 16,
+        resting: false,
     }
 }
 

@@ -126,6 +126,7 @@ async fn rpcs_codes_locates_and_the_store_are_counted() {
             sensor_pose: Some(locus_client::pose_from_isometry(&Isometry3::identity())),
             mode: pb::LocateMode::FullScene.into(),
             max_instances: 1,
+            resting: false,
         })
         .await
         .unwrap();

@@ -32,6 +32,7 @@ fn locate_request(frame: &DepthFrame, mode: pb::LocateMode) -> pb::LocateRequest
         sensor_pose: Some(pose_from_isometry(&frame.world_from_sensor)),
         mode: mode.into(),
         max_instances: 16,
+        resting: false,
     }
 }
 
@@ -398,6 +399,7 @@ async fn bad_clouds_models_and_types_get_typed_errors() {
         sensor_pose: Some(pose_from_isometry(&Isometry3::identity())),
         mode: pb::LocateMode::FullScene.into(),
         max_instances: 0,
+        resting: false,
     };
     // No model yet.
     let e = status(client.locate(good()).await.unwrap_err());

@@ -349,10 +349,6 @@ pub fn locate_until(
         sensor: sensor_origin_world,
         params,
         scales,
-        tol: Tolerances {
-            inlier: scales.inlier,
-            free_space: scales.free_space,
-        },
     };
     let refined: Vec<(Vec<Detection>, [usize; 6])> = clusters
         .par_iter()
@@ -568,7 +564,6 @@ struct Refiner<'a> {
     sensor: Point3<f32>,
     params: &'a LocateParams,
     scales: Scales,
-    tol: Tolerances,
 }
 
 /// Why a hypothesis was rejected (indexes `LocateStats::rejected`).
@@ -594,18 +589,27 @@ const FLAT_SUPPORT_RATIO: f64 = 0.07;
 /// hold the part.
 const BLOB_SPREAD_RATIO: f32 = 0.3;
 
-/// A pose's outline must be judged (seen, not occluded) in this many
-/// sectors, at most this share of them flush (a depth step below the noise
-/// and `OUTLINE_MIN_STEP_RATIO` of D): parts touching others or a wall
-/// leave a sector or two flush; a face matched onto a larger surface leaves
-/// all of them. Parts half hidden in a bin are judged on what is seen.
-const MIN_OUTLINE_SECTORS: usize = 3;
+/// A pose's outline must be judged (seen, not occluded) in at least half
+/// of its sectors, at most this share of them flush (a depth step below the
+/// noise and `OUTLINE_MIN_STEP_RATIO` of D): parts touching others or a
+/// wall leave a sector or two flush; a face matched onto a larger surface
+/// leaves all of them. A real part stands out on at least half its outline,
+/// also in a bin or a row (on the generality bench every true detection was
+/// judged in 6 or more of 12); a pose fitted into a corner of clutter, a
+/// sunk part or a sliver of a surface is judged on a few sectors only.
+const MIN_OUTLINE_SECTORS: usize = outline::SECTORS / 2;
 const MAX_FLUSH_SHARE: f32 = 0.25;
-/// …and a pose supported by one plane in more sectors, with at most one in
-/// eight flush.
-const FLAT_MIN_SECTORS: usize = 4;
+/// …and a pose supported by one plane, with at most one in eight flush.
+const FLAT_MIN_SECTORS: usize = outline::SECTORS / 2;
 const FLAT_MAX_FLUSH: f32 = 1.0 / 8.0;
 const OUTLINE_MIN_STEP_RATIO: f32 = 0.01;
+
+/// Accept: at most this share of the visible model surface hidden behind
+/// observed surfaces. A part sunk into a table or a box, or straddling a
+/// box's edge, has its sides inside them; a true part is seldom hidden that
+/// much where it counts (the bin counts parts at least half visible, and
+/// `min_seen_fraction` bounds hidden and unknown together).
+const MAX_OCCLUDED_SHARE: f64 = 0.3;
 
 /// Distinctive points that must be seen for the yaw to count as observed.
 const MIN_DISTINCTIVE_SEEN: u32 = 8;
@@ -686,6 +690,7 @@ impl Refiner<'_> {
         let seen = t.seen() as f64;
         if seen < 20.0
             || seen < self.params.min_seen_fraction * t.visible as f64
+            || f64::from(t.occluded) > MAX_OCCLUDED_SHARE * f64::from(t.visible)
             || t.unknown as f64 > self.params.max_unknown_fraction * t.visible as f64
         {
             return Err(Reject::Seen);

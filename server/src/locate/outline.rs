@@ -77,9 +77,18 @@ pub(crate) fn outline(
     let o = depth.origin();
     // (pixel x, y, range, fine point index) of each visible fine point.
     let mut proj: Vec<(f32, f32, f32, u32)> = Vec::with_capacity(model.fine_pts.len() / 2);
+    // The silhouette of what is seen of the part: its points the cloud
+    // confirms. A part sunk into a surface shows only its top there, and
+    // its hidden sides must not widen the outline past the flush surface.
     for i in 0..model.fine_pts.len() {
-        if pv.sees(model, i, 0.1)
-            && let Some((x, y, r)) = depth.project(&pv.world(&model.fine_pts[i]))
+        if !pv.sees(model, i, 0.1) {
+            continue;
+        }
+        let q = pv.world(&model.fine_pts[i]);
+        if let Some((x, y, r)) = depth.project(&q)
+            && depth
+                .lookup(&q)
+                .is_some_and(|(obs, at)| (obs - at).abs() < occluder)
         {
             proj.push((x, y, r, i as u32));
         }

@@ -13,7 +13,7 @@ use crate::events::{Action, PoseEvent, Timestamp};
 use crate::mesh::{MeshFormat, Units};
 use crate::metrics::{LocateTimings, Metrics};
 use crate::models::{ModelInfo, ModelSource};
-use crate::perception::{LocateMode, LocatePath};
+use crate::perception::{LocateMode, LocateOptions, LocatePath};
 
 use super::admission::{Admission, CancelOnDrop};
 use super::convert::{self, FieldViolation};
@@ -326,6 +326,7 @@ impl Perception for PerceptionService {
                 .into());
             }
         };
+        let resting = request.resting;
         let engine = self.engine.clone();
         let max_points = self.max_points;
         let metrics = self.metrics.clone();
@@ -341,8 +342,11 @@ impl Perception for PerceptionService {
                     &object_type,
                     &cloud,
                     &world_from_sensor,
-                    mode,
-                    max_instances as usize,
+                    &LocateOptions {
+                        mode,
+                        max_instances: max_instances as usize,
+                        resting,
+                    },
                     &|| cancel.is_raised(),
                 )?;
                 record_span(object_type.as_str(), o.points_in, o.points_searched);
