@@ -665,9 +665,16 @@ impl Refiner<'_> {
         {
             return Err(Reject::Quick);
         }
+        // The yaw is scored on how many distinctive points land within 1.5 σ
+        // (half the inlier band): at 3 σ a yaw a few degrees off still
+        // counts its points in, and the optimum spreads.
+        let yaw_tol = Tolerances {
+            inlier: (0.5 * tol.inlier).max(0.01 * m.diameter),
+            free_space: tol.free_space,
+        };
         let mut yaw_observable = m.symmetry.is_none();
         if m.symmetry.is_some() && !m.distinctive.is_empty() {
-            let y = yaw::sweep(m, &pose, &self.sensor, self.depth, &tol, 10.0, 2.0);
+            let y = yaw::sweep(m, &pose, &self.sensor, self.depth, &yaw_tol, 10.0, 2.0);
             pose = y.pose;
             yaw_observable = y.seen >= MIN_DISTINCTIVE_SEEN;
         }
@@ -683,7 +690,7 @@ impl Refiner<'_> {
             cos45,
         );
         if m.symmetry.is_some() && !m.distinctive.is_empty() {
-            pose = yaw::refine_local(m, &pose, &self.sensor, self.depth, &tol, 2.0, 0.5);
+            pose = yaw::refine_local(m, &pose, &self.sensor, self.depth, &yaw_tol, 2.0, 0.5);
         }
         let pv = PoseView::new(m, &pose, &self.sensor);
         let t = tally(m, &pv, self.depth, &tol, None, 1);
