@@ -61,12 +61,12 @@ pub struct Config {
     pub log_format: LogFormat,
 
     /// Largest gRPC message accepted, bytes (a 640x480 cloud at 16 bytes a
-    /// point is 4.9 MB).
-    #[arg(long, env = "LOCUS_MAX_MESSAGE_BYTES", default_value_t = 64 * 1024 * 1024)]
+    /// point is 4.9 MB; a 5 MP one, 2448x2048 with colour, is 80 MB).
+    #[arg(long, env = "LOCUS_MAX_MESSAGE_BYTES", default_value_t = DEFAULT_MAX_MESSAGE_BYTES)]
     pub max_message_bytes: usize,
 
-    /// Most points accepted in one cloud.
-    #[arg(long, env = "LOCUS_MAX_POINTS", default_value_t = 2_000_000)]
+    /// Most points accepted in one cloud (a 5 MP camera gives 5.0 M).
+    #[arg(long, env = "LOCUS_MAX_POINTS", default_value_t = DEFAULT_MAX_POINTS)]
     pub max_points: usize,
 
     /// Locate and Segment calls run at once (CPU-heavy); 0 means one per core.
@@ -99,6 +99,11 @@ pub struct Config {
     /// restart replays only the tail.
     #[arg(long, env = "LOCUS_SNAPSHOT_EVERY", default_value_t = 10_000)]
     pub snapshot_every: u64,
+
+    /// sled's page cache, in MiB: the largest part of the server's memory
+    /// as the store grows. Reads beyond it go to the page cache / disk.
+    #[arg(long, env = "LOCUS_SLED_CACHE_MB", default_value_t = crate::store::DEFAULT_CACHE_MB)]
+    pub sled_cache_mb: u64,
 
     /// Serve Prometheus metrics (`GET /metrics`, plain HTTP) on this address,
     /// e.g. 0.0.0.0:9090. Off when unset.
@@ -147,8 +152,8 @@ impl Config {
             listen: SocketAddr::from(([127, 0, 0, 1], 0)),
             data_dir: data_dir.into(),
             log_format: LogFormat::Text,
-            max_message_bytes: 64 * 1024 * 1024,
-            max_points: 2_000_000,
+            max_message_bytes: DEFAULT_MAX_MESSAGE_BYTES,
+            max_points: DEFAULT_MAX_POINTS,
             max_concurrent_locates: 0,
             locate_queue: 16,
             max_models: 64,
@@ -156,6 +161,7 @@ impl Config {
             max_mesh_triangles: crate::mesh::MAX_TRIANGLES,
             max_blacklist_entries: crate::blacklist::DEFAULT_MAX_PER_TYPE,
             snapshot_every: 10_000,
+            sled_cache_mb: crate::store::DEFAULT_CACHE_MB,
             metrics_listen: None,
             drain_timeout: DEFAULT_DRAIN_TIMEOUT,
             access: AccessConfig::default(),
@@ -175,6 +181,13 @@ impl Config {
         }
         if self.snapshot_every == 0 {
             return Err("--snapshot-every must be at least 1".into());
+        }
+        if !(1..=crate::store::MAX_CACHE_MB).contains(&self.sled_cache_mb) {
+            return Err(format!(
+                "--sled-cache-mb is {}, not in 1..={}",
+                self.sled_cache_mb,
+                crate::store::MAX_CACHE_MB
+            ));
         }
         if self.max_models == 0 || self.max_object_types == 0 || self.max_blacklist_entries == 0 {
             return Err(
@@ -271,9 +284,30 @@ impl AccessConfig {
     }
 }
 
+/// The default `--max-message-bytes`: 128 MiB, a 5 MP cloud of 16-byte
+/// points (x y z + rgb, 80 MB) with room to spare.
+pub const DEFAULT_MAX_MESSAGE_BYTES: usize = 128 * 1024 * 1024;
+
+/// The default `--max-points`: 6 M, above a 5 MP camera's 2448 x 2048.
+pub const DEFAULT_MAX_POINTS: usize = 6_000_000;
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_defaults_accept_a_5_mp_camera_with_colour() {
+        let config = Config::try_parse_from(["locus-server"]).unwrap();
+        let (width, height, point_step) = (2448, 2048, 16);
+        assert!(config.max_points >= width * height);
+        // The cloud's bytes plus the request's other fields.
+        assert!(config.max_message_bytes >= width * height * point_step + 4096);
+        assert_eq!(Config::for_data_dir("x").max_points, config.max_points);
+        assert_eq!(
+            Config::for_data_dir("x").max_message_bytes,
+            config.max_message_bytes
+        );
+    }
 
     #[test]
     fn drain_timeout_reads_seconds_and_milliseconds() {
@@ -292,5 +326,21 @@ mod tests {
         assert_eq!(config.drain_timeout, DEFAULT_DRAIN_TIMEOUT);
         let config = Config::try_parse_from(["locus-server", "--drain-timeout", "250ms"]).unwrap();
         assert_eq!(config.drain_timeout, Duration::from_millis(250));
+    }
+
+    #[test]
+    fn sled_cache_is_a_bounded_flag() {
+        let config = Config::try_parse_from(["locus-server"]).unwrap();
+        assert_eq!(config.sled_cache_mb, crate::store::DEFAULT_CACHE_MB);
+        assert_eq!(
+            Config::for_data_dir("d").sled_cache_mb,
+            crate::store::DEFAULT_CACHE_MB
+        );
+        let mut config = Config::try_parse_from(["locus-server", "--sled-cache-mb", "16"]).unwrap();
+        assert_eq!(config.sled_cache_mb, 16);
+        assert!(config.validate().is_ok());
+        config.sled_cache_mb = 0;
+        let err = config.validate().unwrap_err();
+        assert!(err.contains("--sled-cache-mb is 0"), "{err}");
     }
 }

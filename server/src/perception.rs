@@ -7,7 +7,7 @@ use std::time::Instant;
 use nalgebra::{Isometry3, Point3};
 
 use crate::cloud::{self, CloudView};
-use crate::constraints::{Constraint, ConstraintId, Geometry};
+use crate::constraints::{Constraint, ConstraintId, Geometry, Role};
 use crate::locate::{self, LocateParams, PreparedModel, Prior, StableUp, SupportPlane};
 use crate::segment::Segmenter;
 use crate::stable_pose::predicted::PredictedStablePoses;
@@ -200,23 +200,66 @@ fn rests_on_support(
     seen.iter().filter(|&&s| s).count() >= SUPPORT_MIN_SECTORS
 }
 
-/// What a Locate call asks for, beside the cloud.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub struct LocateOptions {
-    pub mode: LocateMode,
-    /// At most this many detections, best first.
-    pub max_instances: usize,
-    /// The parts rest on supports: the [`RestingRule`] applies on the full
-    /// scene.
-    pub resting: bool,
-}
-
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum LocateMode {
     /// Crops first, the full scene when they give nothing.
     Auto,
     FullScene,
     ConstraintsOnly,
+}
+
+/// What the caller will do with the detections.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum LocatePurpose {
+    /// Everything: every constraint is cropped, nothing dropped by role.
+    #[default]
+    Inspect,
+    /// Parts to pick: only [`Role::Source`] constraints are cropped, and a
+    /// detection inside a [`Role::Target`] region (a part already placed)
+    /// is dropped, on any path ([`in_target`]).
+    Pick,
+}
+
+/// Whether `p` lies in a target region: within ε of it, and for a fixture
+/// at one of its nodes (within ε and less than half the shorter span, the
+/// reach of a slot), so a part on a belt beside a fixture is not taken for
+/// a placed one.
+#[must_use]
+pub fn in_target(target: &Constraint, p: &Point3<f64>) -> bool {
+    match &target.geometry {
+        Geometry::Fixture(f) => {
+            let reach = target
+                .epsilon
+                .min(0.45 * f.span1.norm().min(f.span2.norm()));
+            target.geometry.distance(p) < reach
+        }
+        _ => target.contains(p),
+    }
+}
+
+/// A recent place, as a target region: the ball of `radius` about it (id
+/// `{type}/provisional-place`, never cropped).
+#[must_use]
+pub fn provisional_target(
+    object_type: &crate::events::ObjectType,
+    at: Point3<f64>,
+    radius: f64,
+    now: crate::events::Timestamp,
+) -> Constraint {
+    Constraint {
+        id: ConstraintId(format!("{object_type}/provisional-place")),
+        object_type: object_type.clone(),
+        geometry: Geometry::Point(crate::constraints::PointConstraint { center: at }),
+        stable_pose: None,
+        epsilon: radius,
+        support: 1,
+        first_seen: now,
+        last_seen: now,
+        origin: crate::constraints::Origin::Learned,
+        rms_residual: 0.0,
+        retired: false,
+        role: Role::Target,
+    }
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -256,6 +299,11 @@ pub struct LocateOutcome {
     pub points_searched: usize,
     pub dropped_stable_pose: u32,
     pub dropped_blacklist: u32,
+    /// [`LocatePurpose::Pick`]: detections dropped for lying in a target
+    /// region.
+    pub dropped_target: u32,
+    /// Constraint regions the estimator searched.
+    pub regions_searched: u32,
 }
 
 /// The caller gave up (its client went away or its deadline passed) and the
@@ -271,6 +319,8 @@ struct Search<'a> {
     params: LocateParams,
     filter: &'a dyn Fn(&Isometry3<f64>, Option<&Constraint>) -> Verdict,
     resting: Option<RestingRule<'a>>,
+    /// PICK: the target regions whose detections are dropped.
+    targets: Vec<&'a Constraint>,
     out: LocateOutcome,
 }
 
@@ -294,6 +344,11 @@ impl Search<'_> {
         self.out.refine_ms += estimate.refine_ms;
         self.out.points_searched += points.len();
         for d in estimate.detections {
+            let at = Point3::from(d.world_from_object.translation.vector);
+            if self.targets.iter().any(|t| in_target(t, &at)) {
+                self.out.dropped_target += 1;
+                continue;
+            }
             // A constraint's crop has its own stable-pose rule (the filter);
             // the full scene has the resting rule.
             if constraint.is_none()
@@ -343,6 +398,67 @@ fn suppress_duplicates(
     *parts = kept;
 }
 
+/// The margin of a learned ε beyond the members' spread and the part's
+/// radius, metres.
+pub const EPSILON_MARGIN: f64 = 0.01;
+/// Bounds of a learned ε, metres.
+pub const MIN_LEARNED_EPSILON: f64 = 0.02;
+pub const MAX_LEARNED_EPSILON: f64 = crate::constraints::DEFAULT_EPSILON;
+
+/// The part's radius about its origin: the farthest model surface point,
+/// metres.
+#[must_use]
+pub fn part_radius(model: &PreparedModel) -> f64 {
+    model
+        .surface()
+        .iter()
+        .map(|p| {
+            f64::from(p[0])
+                .hypot(f64::from(p[1]))
+                .hypot(f64::from(p[2]))
+        })
+        .fold(0.0, f64::max)
+}
+
+/// ε learned for a constraint's crop (issue 14.5): the members' spread
+/// across it (2σ, σ its RMS residual), plus the part's radius r about its
+/// origin, plus [`EPSILON_MARGIN`], rounded up to the millimetre (so a
+/// residual moving by less does not rebuild the segmenter) and bounded to
+/// [[`MIN_LEARNED_EPSILON`], max(r + margin, the constraint's own ε)]:
+///
+/// ε = clamp(⌈2σ + r + 0.01 m⌉₁ₘₘ, 0.02 m, max(r + 0.01 m, ε₀)).
+///
+/// Every kind is bounded by its extent grown by ε, so a part whose origin
+/// lies at an end of the extent (the last pick on a belt) is inside the
+/// crop out to r + margin: it is not cut.
+#[must_use]
+pub fn learned_epsilon(constraint: &Constraint, part_radius: f64) -> f64 {
+    let raw = 2.0 * constraint.rms_residual + part_radius + EPSILON_MARGIN;
+    let hi = (part_radius + EPSILON_MARGIN).max(constraint.epsilon.min(MAX_LEARNED_EPSILON));
+    ((raw * 1e3).ceil() / 1e3).clamp(MIN_LEARNED_EPSILON, hi.max(MIN_LEARNED_EPSILON))
+}
+
+/// What a locate asks for: the mode, how many instances, and what for.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct LocateAsk {
+    pub mode: LocateMode,
+    /// At most this many detections (at least 1).
+    pub max_instances: usize,
+    pub purpose: LocatePurpose,
+    /// The parts rest on supports: the [`RestingRule`] applies on the full
+    /// scene.
+    pub resting: bool,
+}
+
+/// The order regions are searched in for the first part (max_instances 1):
+/// the most recently supported constraint first, then the best supported,
+/// then as listed.
+fn by_prior(a: &Constraint, b: &Constraint) -> std::cmp::Ordering {
+    b.last_seen
+        .cmp(&a.last_seen)
+        .then(b.support.cmp(&a.support))
+}
+
 /// Segment-and-locate on one cloud. `constraints` are the object type's
 /// active constraints and `segmenter` is prepared from them (the engine
 /// keeps it between calls); `prior` says what each one's crop is known to hold
@@ -351,6 +467,11 @@ fn suppress_duplicates(
 /// whose crop it came from (`None` on the full scene), and `resting`, when
 /// given, the [`RestingRule`] to full-scene detections. `stop` is asked
 /// between the stages; once it says so the search ends with [`Cancelled`].
+///
+/// [`LocatePurpose::Pick`] searches only the crops of source constraints
+/// and drops detections in target regions. With `max_instances` 1 the crops
+/// are searched in order of prior ([`by_prior`]) and the search stops at the
+/// first region that gives a detection.
 #[allow(clippy::too_many_arguments)]
 pub fn segment_and_locate(
     model: &PreparedModel,
@@ -358,13 +479,20 @@ pub fn segment_and_locate(
     segmenter: &Segmenter,
     cloud: &CloudView<'_>,
     world_from_sensor: &Isometry3<f64>,
-    mode: LocateMode,
-    max_instances: usize,
+    ask: LocateAsk,
     prior: &dyn Fn(&Constraint) -> Prior,
     filter: &dyn Fn(&Isometry3<f64>, Option<&Constraint>) -> Verdict,
     resting: Option<RestingRule<'_>>,
     stop: &(dyn Fn() -> bool + Sync),
 ) -> Result<LocateOutcome, Cancelled> {
+    let LocateAsk {
+        mode,
+        max_instances,
+        purpose,
+        resting: _,
+    } = ask;
+    let pick = purpose == LocatePurpose::Pick;
+    let searched = |c: &Constraint| !pick || c.role == Role::Source;
     let started = Instant::now();
     let t = world_from_sensor.translation.vector;
     let mut search = Search {
@@ -377,6 +505,14 @@ pub fn segment_and_locate(
         },
         filter,
         resting,
+        targets: if pick {
+            constraints
+                .iter()
+                .filter(|c| c.role == Role::Target)
+                .collect()
+        } else {
+            Vec::new()
+        },
         out: LocateOutcome {
             detections: Vec::new(),
             path: LocatePath::FullScene,
@@ -388,18 +524,34 @@ pub fn segment_and_locate(
             points_searched: 0,
             dropped_stable_pose: 0,
             dropped_blacklist: 0,
+            dropped_target: 0,
+            regions_searched: 0,
         },
     };
-    let use_crops = mode != LocateMode::FullScene && !constraints.is_empty();
+    let use_crops = mode != LocateMode::FullScene && constraints.iter().any(searched);
     if use_crops {
         let t0 = Instant::now();
         let segmentation = segmenter.segment(cloud, world_from_sensor);
         search.out.segment_ms = t0.elapsed().as_secs_f64() * 1e3;
-        for region in &segmentation.regions {
-            let constraint = constraints.iter().find(|c| c.id == region.constraint_id);
-            if region.points.len() >= MIN_REGION_POINTS {
-                let known = constraint.map_or(Prior::NONE, prior);
-                search.run(&region.points, constraint, &known)?;
+        let mut regions: Vec<(&crate::segment::Region, &Constraint)> = segmentation
+            .regions
+            .iter()
+            .filter(|r| r.points.len() >= MIN_REGION_POINTS)
+            .filter_map(|r| {
+                let c = constraints.iter().find(|c| c.id == r.constraint_id)?;
+                searched(c).then_some((r, c))
+            })
+            .collect();
+        let first_only = max_instances <= 1;
+        if first_only {
+            // Stable: equal priors keep the segmenter's order.
+            regions.sort_by(|a, b| by_prior(a.1, b.1));
+        }
+        for (region, constraint) in regions {
+            search.out.regions_searched += 1;
+            search.run(&region.points, Some(constraint), &prior(constraint))?;
+            if first_only && !search.out.detections.is_empty() {
+                break;
             }
         }
         search.out.path = LocatePath::Constraint;
@@ -504,6 +656,7 @@ mod tests {
             origin: Origin::Learned,
             rms_residual: 0.001,
             retired: false,
+            role: crate::constraints::Role::Source,
         }
     }
 
@@ -537,6 +690,40 @@ mod tests {
             assert!((up.axis_in_object.into_inner() - u.cast::<f32>()).norm() < 1e-6);
             assert_eq!(prior.support_band, SUPPORT_BAND);
         }
+    }
+
+    #[test]
+    fn a_learned_epsilon_keeps_a_part_at_the_belts_end_whole_and_is_bounded() {
+        let model = box_model();
+        let r = part_radius(&model);
+        // The box's corner: √(0.03² + 0.03² + 0.02²).
+        assert!((r - 0.0469).abs() < 0.002, "{r}");
+        let mut c = belt(Vector3::x());
+        c.epsilon = 0.12;
+        c.rms_residual = 0.003;
+        let e = learned_epsilon(&c, r);
+        assert!(e > r + 0.006 + 0.009 && e < 0.07, "{e}");
+        // A part whose origin is at the belt's end (t = t_max), any yaw:
+        // every model point is in the crop.
+        let Geometry::Belt(b) = &c.geometry else {
+            panic!("a belt")
+        };
+        let end = b.point + b.direction.into_inner() * b.t_max;
+        for yaw in [0.0, 0.7, 1.9] {
+            let pose = Isometry3::from_parts(
+                nalgebra::Translation3::from(end.coords),
+                UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw),
+            );
+            for p in model.surface() {
+                let p = pose * Point3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2]));
+                assert!(c.geometry.distance(&p) < e, "yaw {yaw}: cut at {p:?}");
+            }
+        }
+        // Bounded: a scattered constraint does not crop more than its ε.
+        c.rms_residual = 0.2;
+        assert_eq!(learned_epsilon(&c, r), 0.12);
+        c.rms_residual = 0.0;
+        assert!(learned_epsilon(&c, 0.001) >= MIN_LEARNED_EPSILON);
     }
 
     #[test]

@@ -34,7 +34,9 @@ use locus_server::cloud::CloudView;
 use locus_server::locate::{ModelParams, PreparedModel, Prior};
 use locus_server::mesh::{MeshFormat, Units, parse};
 use locus_server::models::predict;
-use locus_server::perception::{LocateMode, LocateOutcome, Verdict, segment_and_locate};
+use locus_server::perception::{
+    LocateAsk, LocateMode, LocateOutcome, LocatePurpose, Verdict, segment_and_locate,
+};
 use locus_server::perception::{RESTING_TOLERANCE_DEG, RestingRule};
 use locus_server::segment::Segmenter;
 use locus_server::stable_pose::predicted::PredictedStablePoses;
@@ -253,8 +255,12 @@ fn run_case(
         &segmenter,
         &cloud,
         &case.frame.world_from_sensor,
-        LocateMode::FullScene,
-        MAX_INSTANCES,
+        LocateAsk {
+            mode: LocateMode::FullScene,
+            max_instances: MAX_INSTANCES,
+            purpose: LocatePurpose::Inspect,
+            resting,
+        },
         &|_| Prior::NONE,
         &|_, _| Verdict::Keep(None),
         // `--resting`: as a Locate with `resting` set, except in the bin.

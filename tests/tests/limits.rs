@@ -31,6 +31,7 @@ fn locate_request(frame: &DepthFrame) -> pb::LocateRequest {
         sensor_pose: Some(pose_from_isometry(&frame.world_from_sensor)),
         mode: pb::LocateMode::FullScene.into(),
         max_instances: 16,
+        purpose: pb::LocatePurpose::Unspecified.into(),
         resting: false,
     }
 }
@@ -94,28 +95,67 @@ async fn locates_beyond_the_slots_and_queue_are_refused_at_once() {
     server.stop().await.unwrap();
 }
 
-/// A locate whose deadline passes is answered with DEADLINE_EXCEEDED (or
-/// CANCELLED) and its slot comes back, so the next call is served.
+/// The value of one sample line of `/metrics`, 0 when the series is absent.
+async fn metric(addr: std::net::SocketAddr, series: &str) -> f64 {
+    let (status, body) = locus_tests::http_get(addr, "/metrics")
+        .await
+        .expect("the metrics answer");
+    assert_eq!(status, 200, "{body}");
+    body.lines()
+        .find_map(|l| l.strip_prefix(series)?.strip_prefix(' ')?.parse().ok())
+        .unwrap_or(0.0)
+}
+
+/// A full-scene locate of a 720 × 540 cloud with a 50 ms deadline (it takes
+/// hundreds; with 1 ms, on a loaded machine, the client's timer can fire
+/// before the call reaches the server, which then has nothing to count): the
+/// client gets DEADLINE_EXCEEDED, never CANCELLED "Timeout expired" (tonic's
+/// timeouts, in the channel and in the server, both said so), the metrics
+/// count it as DEADLINE_EXCEEDED, and the slot comes back, so the next call
+/// is served.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_locate_past_its_deadline_is_cut_short() {
+async fn a_locate_past_its_deadline_is_deadline_exceeded_for_the_client_and_the_metrics() {
     let dir = tempfile::tempdir().unwrap();
     let server = RunningServer::start(Config {
         max_concurrent_locates: 1,
         locate_queue: 4,
+        metrics_listen: Some(std::net::SocketAddr::from(([127, 0, 0, 1], 0))),
         ..Config::for_data_dir(dir.path())
     })
     .await
     .unwrap();
+    let metrics = server.metrics_addr.expect("metrics are served");
     let mut client = connect(&server.url()).await;
     register(&mut client, "rotorcap").await.unwrap();
     let frame = frame();
-    let mut request = tonic::Request::new(locate_request(&frame));
-    request.set_timeout(Duration::from_millis(5));
-    let e = client.perception().locate(request).await.unwrap_err();
-    assert!(
-        matches!(e.code(), Code::DeadlineExceeded | Code::Cancelled),
-        "{e:?}"
-    );
+    let series = |code: &str| {
+        format!(r#"locus_rpc_requests_total{{method="/locus.v1.Perception/Locate",code="{code}"}}"#)
+    };
+    for _ in 0..3 {
+        let mut request = tonic::Request::new(locate_request(&frame));
+        request.set_timeout(Duration::from_millis(50));
+        let e = client.perception().locate(request).await.unwrap_err();
+        assert_eq!(e.code(), Code::DeadlineExceeded, "{e:?}");
+        assert!(e.message().contains("deadline"), "{e:?}");
+    }
+    // The server counts a call when it lets go of it, which can be just
+    // after the client's own timer has answered; a call the client reset
+    // before the server dispatched it (a loaded machine) is never seen, so
+    // at least one of the three, not all, must be counted, and none as
+    // CANCELLED.
+    let deadline = std::time::Instant::now() + Duration::from_secs(10);
+    while metric(metrics, &series("DEADLINE_EXCEEDED")).await < 1.0 {
+        if std::time::Instant::now() >= deadline {
+            let (_, body) = locus_tests::http_get(metrics, "/metrics")
+                .await
+                .expect("the metrics answer");
+            let locate: Vec<&str> = body.lines().filter(|l| l.contains("Locate")).collect();
+            panic!("no DEADLINE_EXCEEDED counted within 10 s: {locate:#?}");
+        }
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
+    assert!(metric(metrics, &series("DEADLINE_EXCEEDED")).await <= 3.0);
+    assert_eq!(metric(metrics, &series("CANCELLED")).await, 0.0);
     // Queued behind the stopped search, this one is served.
     let response = client.locate(locate_request(&frame)).await.unwrap();
     assert!(!response.detections.is_empty());
@@ -225,6 +265,7 @@ async fn settings_declarations_and_failure_reports_count_as_object_types() {
     ));
     let point = pb::Constraint {
         object_type: "flange".into(),
+        kind: pb::ConstraintKind::Point.into(),
         geometry: Some(pb::constraint::Geometry::Point(pb::PointGeometry {
             center: Some(pb::Vec3 {
                 x: 0.1,

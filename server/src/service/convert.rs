@@ -219,7 +219,7 @@ pub fn blacklist_spec(
         r => {
             return Err(FieldViolation::new(
                 format!("{parent}.blacklist_radius"),
-                format!("{r} is not in (0, 1] m"),
+                format!("{} is not in (0, 1] m", events::Compact(r)),
             ));
         }
     };
@@ -229,7 +229,10 @@ pub fn blacklist_spec(
         a => {
             return Err(FieldViolation::new(
                 format!("{parent}.blacklist_angle"),
-                format!("{a} is not in (0, π] rad (0 means {DEFAULT_ANGLE:.4})"),
+                format!(
+                    "{} is not in (0, π] rad (0 means {DEFAULT_ANGLE:.4})",
+                    events::Compact(a)
+                ),
             ));
         }
     };
@@ -257,9 +260,10 @@ pub fn blacklist_spec(
 
 use crate::constraints::{
     BeltConstraint, Constraint, ConstraintKind, FixtureConstraint, Geometry, Origin,
-    PointConstraint, TableConstraint,
+    PointConstraint, Role, TableConstraint,
 };
 use crate::mesh::symmetry::PartSymmetry;
+use crate::place::{Evidence, PlaceSuggestion, SlotState};
 use crate::stable_pose::predicted::{PredictedStablePose, PredictedStablePoses};
 use crate::stable_pose::{StablePose, StablePoseId};
 use nalgebra::{Point3, Unit, Vector3};
@@ -314,6 +318,7 @@ pub fn constraint_to_proto(c: &Constraint) -> pb::Constraint {
         origin,
         rms_residual,
         retired: _,
+        role,
     } = c;
     let geometry = match geometry {
         Geometry::Point(p) => G::Point(pb::PointGeometry {
@@ -374,6 +379,77 @@ pub fn constraint_to_proto(c: &Constraint) -> pb::Constraint {
         .into(),
         rms_residual: *rms_residual,
         geometry: Some(geometry),
+        role: role_to_proto(*role).into(),
+    }
+}
+
+pub fn role_to_proto(role: Role) -> pb::ConstraintRole {
+    match role {
+        Role::Unspecified => pb::ConstraintRole::Unspecified,
+        Role::Source => pb::ConstraintRole::Source,
+        Role::Target => pb::ConstraintRole::Target,
+        Role::Observed => pb::ConstraintRole::Observed,
+    }
+}
+
+/// A role as given (UNSPECIFIED is [`Role::Unspecified`]).
+pub fn role(code: i32, field: &str) -> Checked<Role> {
+    match pb::ConstraintRole::try_from(code) {
+        Ok(pb::ConstraintRole::Unspecified) => Ok(Role::Unspecified),
+        Ok(pb::ConstraintRole::Source) => Ok(Role::Source),
+        Ok(pb::ConstraintRole::Target) => Ok(Role::Target),
+        Ok(pb::ConstraintRole::Observed) => Ok(Role::Observed),
+        Err(_) => Err(FieldViolation::new(
+            field,
+            format!("{code} is not a known ConstraintRole"),
+        )),
+    }
+}
+
+/// `None` for UNSPECIFIED (all roles).
+pub fn role_filter(code: i32, field: &str) -> Checked<Option<Role>> {
+    role(code, field).map(|r| (r != Role::Unspecified).then_some(r))
+}
+
+pub fn place_suggestion_to_proto(s: &PlaceSuggestion) -> pb::SuggestPlaceResponse {
+    let PlaceSuggestion {
+        world_from_object,
+        constraint_id,
+        slot_index,
+        slots,
+    } = s;
+    let index = |i: usize| u32::try_from(i).unwrap_or(u32::MAX);
+    pb::SuggestPlaceResponse {
+        pose: Some(pose_to_proto(world_from_object)),
+        constraint_id: constraint_id.0.clone(),
+        slot_index: index(*slot_index),
+        slots: slots
+            .iter()
+            .map(|s| {
+                let SlotState {
+                    index: i,
+                    n,
+                    m,
+                    position,
+                    occupied,
+                    evidence,
+                    points,
+                } = s;
+                pb::SlotState {
+                    index: index(*i),
+                    n: *n,
+                    m: *m,
+                    position: Some(point3(position)),
+                    occupied: *occupied,
+                    evidence: match evidence {
+                        Evidence::Events => pb::SlotEvidence::Events,
+                        Evidence::Vision => pb::SlotEvidence::Vision,
+                    }
+                    .into(),
+                    points: *points,
+                }
+            })
+            .collect(),
     }
 }
 
@@ -473,7 +549,7 @@ fn unit(v: &Option<pb::Vec3>, field: &str) -> Checked<Unit<Vector3<f64>>> {
     if (norm - 1.0).abs() > 1e-3 {
         return Err(FieldViolation::new(
             field,
-            format!("has norm {norm}, not within 0.001 of 1"),
+            format!("has norm {}, not within 0.001 of 1", events::Compact(norm)),
         ));
     }
     Ok(Unit::new_normalize(v))
@@ -485,6 +561,7 @@ pub struct Declaration {
     pub geometry: Geometry,
     pub epsilon: Option<f64>,
     pub stable_pose: Option<StablePoseId>,
+    pub role: Role,
 }
 
 /// Validates a declared constraint. The server sets id, support, times,
@@ -530,8 +607,16 @@ pub fn declaration(c: &pb::Constraint, parent: &str) -> Checked<Declaration> {
             slots: Vec::new(),
         }),
     };
-    let declared_kind = kind_filter(c.kind, &f("kind"))?;
-    if declared_kind.is_some_and(|k| k != geometry.kind()) {
+    let Some(declared_kind) = kind_filter(c.kind, &f("kind"))? else {
+        return Err(FieldViolation::new(
+            f("kind"),
+            format!(
+                "is CONSTRAINT_KIND_UNSPECIFIED; say which kind the geometry is ({})",
+                geometry.kind().as_str()
+            ),
+        ));
+    };
+    if declared_kind != geometry.kind() {
         return Err(FieldViolation::new(
             f("kind"),
             format!(
@@ -553,18 +638,30 @@ pub fn declaration(c: &pb::Constraint, parent: &str) -> Checked<Declaration> {
             return Err(FieldViolation::new(
                 f("epsilon"),
                 format!(
-                    "is {e}, not 0 (the type's ε) or a finite number in (0, {}] m",
+                    "is {}, not 0 (the type's ε) or a finite number in (0, {}] m",
+                    events::Compact(e),
                     crate::learner::MAX_EPSILON
                 ),
             ));
         }
     };
     let stable_pose = c.structured.then_some(StablePoseId(c.stable_pose_id));
+    let role = role(c.role, &f("role"))?;
+    if role == Role::Target && !matches!(geometry, Geometry::Fixture(_)) {
+        return Err(FieldViolation::new(
+            f("role"),
+            format!(
+                "is CONSTRAINT_ROLE_TARGET but the geometry is a {}: a place target is a fixture (its slots say where to place)",
+                geometry.kind().as_str()
+            ),
+        ));
+    }
     Ok(Declaration {
         object_type,
         geometry,
         epsilon,
         stable_pose,
+        role,
     })
 }
 

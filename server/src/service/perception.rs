@@ -13,7 +13,7 @@ use crate::events::{Action, PoseEvent, Timestamp};
 use crate::mesh::{MeshFormat, Units};
 use crate::metrics::{LocateTimings, Metrics};
 use crate::models::{ModelInfo, ModelSource};
-use crate::perception::{LocateMode, LocateOptions, LocatePath};
+use crate::perception::{LocateAsk, LocateMode, LocatePath, LocatePurpose};
 
 use super::admission::{Admission, CancelOnDrop};
 use super::convert::{self, FieldViolation};
@@ -327,28 +327,40 @@ impl Perception for PerceptionService {
             }
         };
         let resting = request.resting;
+        let purpose = match pb::LocatePurpose::try_from(request.purpose) {
+            Ok(pb::LocatePurpose::Unspecified | pb::LocatePurpose::Inspect) => {
+                LocatePurpose::Inspect
+            }
+            Ok(pb::LocatePurpose::Pick) => LocatePurpose::Pick,
+            Err(_) => {
+                return Err(FieldViolation::new(
+                    format!("{parent}.purpose"),
+                    format!("{} is not a known LocatePurpose", request.purpose),
+                )
+                .into());
+            }
+        };
+        let ask = LocateAsk {
+            mode,
+            max_instances: max_instances as usize,
+            purpose,
+            resting,
+        };
         let engine = self.engine.clone();
         let max_points = self.max_points;
         let metrics = self.metrics.clone();
         let permit = self.admission.enter("Locate").await?;
         // Dropped with this future when the client goes away or its deadline
-        // passes (tonic honours grpc-timeout): the search then stops.
+        // passes (`deadline::DeadlineLayer` answers DEADLINE_EXCEEDED): the
+        // search then stops.
         let (guard, cancel) = CancelOnDrop::new();
         let response =
             tokio::task::spawn_blocking(move || -> Result<pb::LocateResponse, Status> {
                 let _slot = permit;
                 let cloud = cloud_view(&request.cloud, parent, max_points)?;
-                let o = engine.locate(
-                    &object_type,
-                    &cloud,
-                    &world_from_sensor,
-                    &LocateOptions {
-                        mode,
-                        max_instances: max_instances as usize,
-                        resting,
-                    },
-                    &|| cancel.is_raised(),
-                )?;
+                let o = engine.locate(&object_type, &cloud, &world_from_sensor, ask, &|| {
+                    cancel.is_raised()
+                })?;
                 record_span(object_type.as_str(), o.points_in, o.points_searched);
                 if let Some(metrics) = &metrics {
                     metrics.locate(
@@ -366,7 +378,9 @@ impl Perception for PerceptionService {
                 tracing::info!(
                     object_type = %object_type,
                     path = ?o.path,
+                    purpose = ?purpose,
                     detections = o.detections.len(),
+                    dropped_target = o.dropped_target,
                     points_in = o.points_in,
                     points_searched = o.points_searched,
                     total_ms = o.total_ms,
@@ -405,12 +419,53 @@ impl Perception for PerceptionService {
                     points_searched: o.points_searched as u64,
                     dropped_stable_pose: o.dropped_stable_pose,
                     dropped_blacklist: o.dropped_blacklist,
+                    dropped_target: o.dropped_target,
+                    regions_searched: o.regions_searched,
                 })
             })
             .await
             .map_err(join_error)??;
         guard.finish();
         Ok(Response::new(response))
+    }
+
+    async fn suggest_place(
+        &self,
+        request: Request<pb::SuggestPlaceRequest>,
+    ) -> Result<Response<pb::SuggestPlaceResponse>, Status> {
+        let request = request.into_inner();
+        let parent = "locus.v1.SuggestPlaceRequest";
+        let object_type =
+            convert::object_type(&request.object_type, &format!("{parent}.object_type"))?;
+        tracing::Span::current().record("object_type", object_type.as_str());
+        let world_from_sensor = match &request.cloud {
+            None => None,
+            Some(_) => {
+                cloud_view(&request.cloud, parent, self.max_points)?;
+                Some(convert::pose(
+                    &request.sensor_pose,
+                    &format!("{parent}.sensor_pose"),
+                )?)
+            }
+        };
+        let engine = self.engine.clone();
+        let max_points = self.max_points;
+        // Vision reads a whole cloud: admitted like a Segment.
+        let permit = match world_from_sensor {
+            Some(_) => Some(self.admission.enter("SuggestPlace").await?),
+            None => None,
+        };
+        let s = tokio::task::spawn_blocking(move || -> Result<_, Status> {
+            let _slot = permit;
+            let frame = match &world_from_sensor {
+                Some(pose) => Some((cloud_view(&request.cloud, parent, max_points)?, pose)),
+                None => None,
+            };
+            Ok(engine.suggest_place(&object_type, frame.as_ref().map(|(c, p)| (c, *p)))?)
+        })
+        .await
+        .map_err(join_error)??;
+        Ok(Response::new(convert::place_suggestion_to_proto(&s)))
     }
 
     async fn report_outcome(
