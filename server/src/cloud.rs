@@ -231,6 +231,31 @@ impl WorldCloud {
 /// Parallel over chunks for large clouds; the output keeps cloud order.
 #[must_use]
 pub fn to_world(cloud: &CloudView<'_>, world_from_sensor: &Isometry3<f64>) -> WorldCloud {
+    to_world_where(cloud, world_from_sensor, cloud.len(), |_| true)
+}
+
+/// The finite world-frame points of `cloud` inside the box `[lo, hi]`, in
+/// cloud order: the surroundings of a crop, which verification reads.
+#[must_use]
+pub fn to_world_within(
+    cloud: &CloudView<'_>,
+    world_from_sensor: &Isometry3<f64>,
+    lo: [f32; 3],
+    hi: [f32; 3],
+) -> Vec<[f32; 3]> {
+    let inside = |q: &[f32; 3]| (0..3).all(|k| q[k] >= lo[k] && q[k] <= hi[k]);
+    // A box holds a small share of a cloud: grow as needed.
+    to_world_where(cloud, world_from_sensor, 0, inside).points
+}
+
+/// [`to_world`] keeping only the points `keep` accepts (`non_finite` counts
+/// only the records that are not finite); `capacity` is the expected count.
+fn to_world_where(
+    cloud: &CloudView<'_>,
+    world_from_sensor: &Isometry3<f64>,
+    capacity: usize,
+    keep: impl Fn(&[f32; 3]) -> bool + Sync,
+) -> WorldCloud {
     let rigid = RigidF32::new(world_from_sensor);
     let step = cloud.point_step;
     let run = |bytes: &[u8], out: &mut Vec<[f32; 3]>| -> usize {
@@ -239,7 +264,9 @@ pub fn to_world(cloud: &CloudView<'_>, world_from_sensor: &Isometry3<f64>) -> Wo
             let p = read_xyz(record);
             let q = rigid.apply(p);
             if is_finite3(p) && is_finite3(q) {
-                out.push(q);
+                if keep(&q) {
+                    out.push(q);
+                }
             } else {
                 skipped += 1;
             }
@@ -247,14 +274,15 @@ pub fn to_world(cloud: &CloudView<'_>, world_from_sensor: &Isometry3<f64>) -> Wo
         skipped
     };
     if cloud.len() <= POINTS_PER_CHUNK {
-        let mut points = Vec::with_capacity(cloud.len());
+        let mut points = Vec::with_capacity(capacity);
         let non_finite = run(cloud.data, &mut points);
         return WorldCloud { points, non_finite };
     }
+    let chunk_capacity = capacity.min(POINTS_PER_CHUNK);
     let parts: Vec<(Vec<[f32; 3]>, usize)> = cloud
         .par_record_chunks(POINTS_PER_CHUNK)
         .map(|bytes| {
-            let mut out = Vec::with_capacity(bytes.len() / step);
+            let mut out = Vec::with_capacity(chunk_capacity.min(bytes.len() / step));
             let skipped = run(bytes, &mut out);
             (out, skipped)
         })

@@ -314,6 +314,9 @@ pub struct Cancelled;
 
 struct Search<'a> {
     model: &'a PreparedModel,
+    /// The whole cloud, for the surroundings of each crop.
+    cloud: &'a CloudView<'a>,
+    world_from_sensor: &'a Isometry3<f64>,
     stop: &'a (dyn Fn() -> bool + Sync),
     sensor: Point3<f32>,
     params: LocateParams,
@@ -325,15 +328,46 @@ struct Search<'a> {
 }
 
 impl Search<'_> {
+    /// The cloud's points within a diameter of the box round `points`.
+    fn surroundings(&self, points: &[[f32; 3]]) -> Vec<[f32; 3]> {
+        let grow = self.model.diameter();
+        let (mut lo, mut hi) = ([f32::INFINITY; 3], [f32::NEG_INFINITY; 3]);
+        for p in points {
+            for k in 0..3 {
+                lo[k] = lo[k].min(p[k]);
+                hi[k] = hi[k].max(p[k]);
+            }
+        }
+        if lo[0] > hi[0] {
+            return Vec::new();
+        }
+        cloud::to_world_within(
+            self.cloud,
+            self.world_from_sensor,
+            lo.map(|v| v - grow),
+            hi.map(|v| v + grow),
+        )
+    }
+
     fn run(
         &mut self,
         points: &[[f32; 3]],
         constraint: Option<&Constraint>,
         prior: &Prior,
     ) -> Result<(), Cancelled> {
+        // A crop's poses are verified against its surroundings too: ε may
+        // cut close round a part, and its outline is judged just beyond.
+        let surroundings;
+        let evidence = if constraint.is_some() {
+            surroundings = self.surroundings(points);
+            &surroundings[..]
+        } else {
+            points
+        };
         let estimate = locate::locate_until(
             self.model,
             points,
+            evidence,
             self.sensor,
             prior,
             &self.params,
@@ -497,6 +531,8 @@ pub fn segment_and_locate(
     let t = world_from_sensor.translation.vector;
     let mut search = Search {
         model,
+        cloud,
+        world_from_sensor,
         stop,
         sensor: Point3::new(t.x as f32, t.y as f32, t.z as f32),
         params: LocateParams {

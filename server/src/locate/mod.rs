@@ -247,6 +247,7 @@ pub fn locate(
     locate_until(
         model,
         scene_points_world,
+        scene_points_world,
         sensor_origin_world,
         prior,
         params,
@@ -258,9 +259,17 @@ pub fn locate(
 /// [`locate`] that gives up, with `None`, once `stop()` says so: it is asked
 /// between the stages and before each blob's refinement, so a call whose
 /// client went away frees its core within a few milliseconds.
+///
+/// Hypotheses come from `scene_points_world` (a crop, or the whole scene);
+/// they are verified against `evidence`, the points around them, which must
+/// hold the search points: a crop cut close round a part still has the
+/// surface beyond its outline to show the part standing out (`outline`),
+/// and the free space in front of it.
+#[allow(clippy::too_many_arguments)]
 pub fn locate_until(
     model: &PreparedModel,
     scene_points_world: &[[f32; 3]],
+    evidence: &[[f32; 3]],
     sensor_origin_world: Point3<f32>,
     prior: &Prior,
     params: &LocateParams,
@@ -334,7 +343,7 @@ pub fn locate_until(
 
     // Refinement and verification.
     let t1 = Instant::now();
-    let depth = DepthMap::build(scene_points_world, sensor_origin_world, scales.depth_pixel);
+    let depth = DepthMap::build(evidence, sensor_origin_world, scales.depth_pixel);
     let c_obj = Point3::from(model.centroid);
     let radius = model
         .fine_pts
@@ -603,6 +612,13 @@ const MAX_FLUSH_SHARE: f32 = 0.25;
 const FLAT_MIN_SECTORS: usize = outline::SECTORS / 2;
 const FLAT_MAX_FLUSH: f32 = 1.0 / 8.0;
 const OUTLINE_MIN_STEP_RATIO: f32 = 0.01;
+/// A part whose nearest point stands this share of D in front of its
+/// surroundings is not sunk into them: a step up at its outline is the rim
+/// of a pocket it sits in (a fixture's collar), not a surface it is sunk
+/// into. At least five noise σ: a pose sunk into a noisy surface has
+/// confirmed points a few σ in front of it.
+const POCKET_MIN_RISE_RATIO: f32 = 0.2;
+const POCKET_MIN_RISE_SIGMAS: f32 = 5.0;
 
 /// Accept: at most this share of the visible model surface hidden behind
 /// observed surfaces. A part sunk into a table or a box, or straddling a
@@ -740,7 +756,13 @@ impl Refiner<'_> {
             Continuation::Tangent => (MIN_OUTLINE_SECTORS, MAX_FLUSH_SHARE),
         };
         let pinned = evidence.is_some_and(|o| {
-            let (judged, flush) = o.flush_sectors(step_needed);
+            // A part with depth of its own that rises well above its
+            // surroundings may sit in a pocket: its rim is an edge too.
+            let rims = matches!(flush, Continuation::Tangent)
+                && o.rise
+                    >= (POCKET_MIN_RISE_RATIO * m.diameter)
+                        .max(POCKET_MIN_RISE_SIGMAS * scales.noise);
+            let (judged, flush) = o.flush_sectors(step_needed, rims);
             judged >= min_judged && flush as f32 <= max_flush * judged as f32
         });
         if !pinned {

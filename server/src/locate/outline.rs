@@ -38,15 +38,28 @@ pub(crate) struct Outline {
     /// the part's height above its surroundings there, about zero where the
     /// surface goes on flush. `None`: too few pixels to judge.
     pub(crate) steps: [Option<f32>; SECTORS],
+    /// How far the part's near side (its confirmed points' 10th percentile
+    /// range) stands in front of its surroundings (the median range just outside the silhouette), metres:
+    /// a part in a pocket rises above the pocket's rim, a pose sunk into a
+    /// surface does not.
+    pub(crate) rise: f32,
 }
 
 impl Outline {
-    /// Sectors judged, and those among them with no step of at least
-    /// `step` down to the surroundings (flush, or the surroundings a little
-    /// nearer: neither shows the part standing out).
-    pub(crate) fn flush_sectors(&self, step: f32) -> (usize, usize) {
+    /// Sectors judged, and those among them flush: no step of at least
+    /// `step` down to the surroundings. With `rims`, a step up counts as an
+    /// edge too (short of an occluder): the rim of a pocket the part sits
+    /// in, a fixture's collar or a tray's wall, ends the scene's surface
+    /// where the part's silhouette ends. Only a surface going on flush says
+    /// the silhouette is not an edge of anything.
+    pub(crate) fn flush_sectors(&self, step: f32, rims: bool) -> (usize, usize) {
         let judged = self.steps.iter().flatten().count();
-        let flush = self.steps.iter().flatten().filter(|&&s| s < step).count();
+        let flush = self
+            .steps
+            .iter()
+            .flatten()
+            .filter(|&&s| if rims { s.abs() < step } else { s < step })
+            .count();
         (judged, flush)
     }
 }
@@ -165,6 +178,7 @@ pub(crate) fn outline(
     // The silhouette's centre, window pixels.
     let (cx, cy) = (0.5 * (x0 + x1) - ox as f32, 0.5 * (y0 + y1) - oy as f32);
     let mut by_sector: [Vec<f32>; SECTORS] = std::array::from_fn(|_| Vec::new());
+    let mut around: Vec<f32> = Vec::new();
     for y in 0..h {
         for x in 0..w {
             let c = y * w + x;
@@ -201,6 +215,7 @@ pub(crate) fn outline(
                     as usize)
                     .min(SECTORS - 1);
                 by_sector[k].push(step);
+                around.push(obs);
             }
         }
     }
@@ -211,7 +226,20 @@ pub(crate) fn outline(
             v[mid]
         })
     });
-    Some(Outline { steps })
+    // The part's near side, robust to the noise: the 10th percentile of
+    // its confirmed ranges (their minimum is the noise's extreme).
+    let mut ranges: Vec<f32> = proj.iter().map(|p| p.2).collect();
+    let k = ranges.len() / 10;
+    ranges.select_nth_unstable_by(k, f32::total_cmp);
+    let nearest = ranges[k];
+    let rise = if around.is_empty() {
+        0.0
+    } else {
+        let mid = around.len() / 2;
+        around.select_nth_unstable_by(mid, f32::total_cmp);
+        around[mid] - nearest
+    };
+    Some(Outline { steps, rise })
 }
 
 const NEIGHBOURS: [(i32, i32); 8] = [

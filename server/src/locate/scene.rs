@@ -13,9 +13,11 @@ use super::util::{
 
 /// Voxel of a block with fewer points than this gets no normal.
 const MIN_BLOCK_POINTS: u32 = 5;
-/// A normal within acos(this) of perpendicular to its view ray (80°) is
-/// not trusted.
-const GRAZING_COS: f64 = 0.17;
+/// A normal within acos(this) of perpendicular to its view ray (85°) is
+/// not trusted: a veil of flying pixels runs along the rays, so its normal
+/// is within a few degrees of perpendicular. At 80° the walls of a part
+/// seen from above (an upside-down cap's inside) were lost too.
+const GRAZING_COS: f64 = 0.087;
 /// Plane hypotheses per RANSAC round, each scored on a probe of voxels.
 const RANSAC_HYPOTHESES: usize = 64;
 const RANSAC_PROBE: usize = 1500;

@@ -643,14 +643,14 @@ fn a_stopped_search_gives_up() {
     let pts = scene_with(&[(cap_mesh(), truth)]);
     let params = LocateParams::default();
     let eye = Point3::from(EYE);
-    assert!(locate_until(model(), &pts, eye, &Prior::NONE, &params, &|| true).is_none());
+    assert!(locate_until(model(), &pts, &pts, eye, &Prior::NONE, &params, &|| true).is_none());
     // Stopped after the scene is built: the voting never runs.
     let asked = std::sync::atomic::AtomicUsize::new(0);
     let stop = || asked.fetch_add(1, std::sync::atomic::Ordering::Relaxed) >= 1;
-    assert!(locate_until(model(), &pts, eye, &Prior::NONE, &params, &stop).is_none());
+    assert!(locate_until(model(), &pts, &pts, eye, &Prior::NONE, &params, &stop).is_none());
     assert_eq!(asked.load(std::sync::atomic::Ordering::Relaxed), 2);
-    let full =
-        locate_until(model(), &pts, eye, &Prior::NONE, &params, &|| false).expect("not stopped");
+    let full = locate_until(model(), &pts, &pts, eye, &Prior::NONE, &params, &|| false)
+        .expect("not stopped");
     let (errs, _) = score(&full, &[truth]);
     assert!(errs[0] < 0.1, "{errs:?}");
 }
@@ -792,7 +792,7 @@ fn the_outline_shows_whether_a_flat_face_stands_out() {
     let on_table = pose(0.03, -0.02, 25.0);
     let plate = box_mesh([-0.035, -0.0225, 0.0], [0.035, 0.0225, 0.004]);
     let with_plate = scene_with(&[(plate, on_table)]);
-    let (judged, flush) = plate_outline(&with_plate, &on_table).flush_sectors(0.002);
+    let (judged, flush) = plate_outline(&with_plate, &on_table).flush_sectors(0.002, false);
     assert!(
         judged >= outline::SECTORS - 1 && flush == 0,
         "{judged} judged, {flush} flush"
@@ -800,7 +800,7 @@ fn the_outline_shows_whether_a_flat_face_stands_out() {
 
     let bare = scene_with(&[]);
     let sunk = Translation3::new(0.0, 0.0, -0.004) * on_table;
-    let (judged, flush) = plate_outline(&bare, &sunk).flush_sectors(0.002);
+    let (judged, flush) = plate_outline(&bare, &sunk).flush_sectors(0.002, false);
     assert!(
         judged >= outline::SECTORS - 1 && flush == judged,
         "{judged} judged, {flush} flush"
@@ -811,7 +811,7 @@ fn the_outline_shows_whether_a_flat_face_stands_out() {
     let block = box_mesh([-0.2, -0.2, 0.0], [0.03, 0.2, 0.03]);
     let at_edge = Translation3::new(0.0, 0.0, 0.026) * pose(0.03, 0.0, 0.0);
     let edge = scene_with(&[(block, Isometry3::identity())]);
-    let (judged, flush) = plate_outline(&edge, &at_edge).flush_sectors(0.002);
+    let (judged, flush) = plate_outline(&edge, &at_edge).flush_sectors(0.002, false);
     assert!(
         flush >= judged / 3 && flush < judged,
         "{judged} judged, {flush} flush"
