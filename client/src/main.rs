@@ -733,6 +733,7 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                     mode: mode.into(),
                     max_instances,
                     purpose: purpose.into(),
+                    resting: false,
                 })
                 .await?;
             print_locate(&r, start.elapsed().as_secs_f64() * 1e3, cli.json)?;

@@ -550,7 +550,9 @@ impl Engine {
 
     /// Segment-and-locate: every instance of the object type in the cloud,
     /// outside the blacklist and in a known stable pose (when the type has
-    /// any).
+    /// any). When the parts are `resting` on supports (not in a bin), a
+    /// full-scene detection resting on a support must be in a stable pose
+    /// predicted from the CAD: [`perception::RestingRule`].
     pub fn locate(
         &self,
         object_type: &ObjectType,
@@ -623,6 +625,11 @@ impl Engine {
             ask,
             &prior,
             &filter,
+            ask.resting.then_some(perception::RestingRule {
+                poses: &model.predicted,
+                up: nalgebra::Vector3::z_axis(),
+                tolerance: perception::RESTING_TOLERANCE_DEG.to_radians(),
+            }),
             stop,
         )?)
     }

@@ -537,6 +537,7 @@ impl CellSim {
             // The service drops parts already placed (target regions): the
             // cell picks what it is given.
             purpose: pb::LocatePurpose::Pick.into(),
+            resting: false,
         };
         let start = Instant::now();
         let response = self.client.locate(request).await.map_err(rpc("Locate"))?;

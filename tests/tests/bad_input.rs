@@ -55,6 +55,7 @@ fn locate(object_type: &str, cloud: pb::PointCloud) -> pb::LocateRequest {
         mode: pb::LocateMode::FullScene.into(),
         max_instances: 0,
         purpose: pb::LocatePurpose::Unspecified.into(),
+        resting: false,
     }
 }
 

@@ -33,6 +33,7 @@ fn locate_request(frame: &DepthFrame, mode: pb::LocateMode) -> pb::LocateRequest
         mode: mode.into(),
         max_instances: 16,
         purpose: pb::LocatePurpose::Unspecified.into(),
+        resting: false,
     }
 }
 
@@ -392,6 +393,7 @@ async fn bad_clouds_models_and_types_get_typed_errors() {
         mode: pb::LocateMode::FullScene.into(),
         max_instances: 0,
         purpose: pb::LocatePurpose::Unspecified.into(),
+        resting: false,
     };
     // No model yet.
     let e = status(client.locate(good()).await.unwrap_err());

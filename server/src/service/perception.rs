@@ -326,6 +326,7 @@ impl Perception for PerceptionService {
                 .into());
             }
         };
+        let resting = request.resting;
         let purpose = match pb::LocatePurpose::try_from(request.purpose) {
             Ok(pb::LocatePurpose::Unspecified | pb::LocatePurpose::Inspect) => {
                 LocatePurpose::Inspect
@@ -343,6 +344,7 @@ impl Perception for PerceptionService {
             mode,
             max_instances: max_instances as usize,
             purpose,
+            resting,
         };
         let engine = self.engine.clone();
         let max_points = self.max_points;

@@ -522,12 +522,20 @@ class LocateRequest(_message.Message):
     MODE_FIELD_NUMBER: _builtins.int
     MAX_INSTANCES_FIELD_NUMBER: _builtins.int
     PURPOSE_FIELD_NUMBER: _builtins.int
+    RESTING_FIELD_NUMBER: _builtins.int
     object_type: _builtins.str
     """Required; a model must be registered for it."""
     mode: Global___LocateMode.ValueType
     max_instances: _builtins.int
     """At most this many detections, best first; 0 means 16."""
     purpose: Global___LocatePurpose.ValueType
+    resting: _builtins.bool
+    """The parts rest on supports under gravity (a table, a belt, a fixture;
+    not a bin): a full-scene detection that rests on a support in none of the
+    stable poses predicted from the part's CAD (GetStablePoses) is dropped and
+    counted in dropped_stable_pose. Off by default: parts in a bin lean on
+    each other in any orientation.
+    """
     @_builtins.property
     def cloud(self) -> _types_pb2.PointCloud:
         """Required. Sensor-frame points."""
@@ -547,10 +555,11 @@ class LocateRequest(_message.Message):
         mode: Global___LocateMode.ValueType = ...,
         max_instances: _builtins.int = ...,
         purpose: Global___LocatePurpose.ValueType = ...,
+        resting: _builtins.bool = ...,
     ) -> None: ...
     _HasFieldArgType: _TypeAlias = _typing.Literal["cloud", b"cloud", "sensor_pose", b"sensor_pose"]  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["cloud", b"cloud", "max_instances", b"max_instances", "mode", b"mode", "object_type", b"object_type", "purpose", b"purpose", "sensor_pose", b"sensor_pose"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["cloud", b"cloud", "max_instances", b"max_instances", "mode", b"mode", "object_type", b"object_type", "purpose", b"purpose", "resting", b"resting", "sensor_pose", b"sensor_pose"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
     def WhichOneof(self, oneof_group: _Never) -> None: ...
 
