@@ -10,13 +10,13 @@
 use std::sync::{Arc, Mutex, RwLock, RwLockReadGuard};
 use std::thread::JoinHandle;
 
-use serde::{Deserialize, Serialize};
 use tokio::sync::broadcast;
 
 use crate::blacklist::{Blacklist, BlacklistEntry, PoseSymmetry};
 use crate::cloud::CloudView;
 use crate::constraints::{Constraint, Geometry, Role};
 use crate::events::{EventId, ObjectType, PoseEvent, StoredEvent, Timestamp};
+use crate::learner::snapshot::{load_learner, write_snapshot};
 use crate::learner::{ConstraintChange, Learner, LearnerConfig, LearnerError};
 use crate::locate::Prior;
 use crate::mesh::{MeshFormat, Units};
@@ -28,10 +28,6 @@ use crate::stable_pose::{StablePose, StablePoseId};
 use crate::store::writer::EventWriter;
 use crate::store::{EventPage, EventQuery, SledStore, Store, StoreError};
 
-const SNAPSHOT_KEY: &str = "learner/snapshot";
-/// Bumped when the learner's serialised form changes; an older snapshot is
-/// then ignored and the learner rebuilt from the events.
-const SNAPSHOT_VERSION: u32 = 1;
 /// Changes buffered per watcher before it is told it fell behind.
 const WATCH_BUFFER: usize = 4096;
 
@@ -102,18 +98,6 @@ pub struct EngineConfig {
     pub limits: StoreLimits,
 }
 
-#[derive(Serialize)]
-struct SnapshotRef<'a> {
-    version: u32,
-    learner: &'a Learner,
-}
-
-#[derive(Deserialize)]
-struct SnapshotOwned {
-    version: u32,
-    learner: Learner,
-}
-
 /// How the engine came up, for the start-up log line.
 #[derive(Clone, Copy, Debug, Default)]
 pub struct StartupReport {
@@ -138,54 +122,6 @@ pub struct Engine {
     /// Cancelled when the server starts shutting down, so long-lived streams
     /// (WatchConstraints) end and the graceful drain can finish.
     shutdown: tokio_util::sync::CancellationToken,
-}
-
-/// Serialises the learner into the store.
-fn write_snapshot(store: &dyn Store, learner: &Learner) -> Result<(), EngineError> {
-    let bytes = serde_json::to_vec(&SnapshotRef {
-        version: SNAPSHOT_VERSION,
-        learner,
-    })
-    .map_err(|e| StoreError::Io(format!("cannot serialise the learner: {e}")))?;
-    store.put_blob(SNAPSHOT_KEY, Some(&bytes))?;
-    Ok(())
-}
-
-fn load_learner(
-    store: &dyn Store,
-    config: &LearnerConfig,
-) -> Result<(Learner, u64, Option<EventId>), EngineError> {
-    let mut learner = match store.get_blob(SNAPSHOT_KEY)? {
-        Some(bytes) => match serde_json::from_slice::<SnapshotOwned>(&bytes) {
-            Ok(s)
-                if s.version == SNAPSHOT_VERSION
-                    && s.learner.last_event_id() <= store.last_event_id() =>
-            {
-                // Version 1 gained constraint roles with a default; a
-                // snapshot written before them gets them back here.
-                let mut learner = s.learner;
-                learner.restore_roles();
-                learner
-            }
-            Ok(s) => {
-                tracing::warn!(
-                    version = s.version,
-                    "learner snapshot does not match; rebuilding from events"
-                );
-                Learner::new(config.clone())
-            }
-            Err(e) => {
-                tracing::warn!(error = %e, "learner snapshot unreadable; rebuilding from events");
-                Learner::new(config.clone())
-            }
-        },
-        None => Learner::new(config.clone()),
-    };
-    let from = learner.last_event_id();
-    let replayed = store.for_each_after(from, &mut |e| {
-        learner.observe(&e);
-    })?;
-    Ok((learner, replayed, from))
 }
 
 impl Engine {
@@ -305,7 +241,7 @@ impl Engine {
         if let Err(e) = write_snapshot(self.store.as_ref(), &learner) {
             // Not durable: undo, so memory never runs ahead of the store.
             *learner = before;
-            return Err(e);
+            return Err(e.into());
         }
         drop(learner);
         for c in changes {

@@ -87,6 +87,8 @@ use std::collections::{BTreeMap, VecDeque};
 use nalgebra::{Point3, Unit, UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
 
+pub mod snapshot;
+
 use crate::constraints::fit::{
     self, LatticeMoments, MAX_MEMBERS, Model, Moments, Selection, Tolerances,
 };
@@ -724,22 +726,6 @@ impl Learner {
     #[must_use]
     pub fn config(&self) -> &LearnerConfig {
         &self.config
-    }
-
-    /// Gives the learned constraints of a snapshot written before roles
-    /// their role, from their group's action (the snapshot's version did not
-    /// change: a missing role reads as [`Role::Unspecified`]). Retired
-    /// constraints of such a snapshot keep no role; declared ones had none.
-    pub fn restore_roles(&mut self) {
-        for state in self.types.values_mut() {
-            for g in &mut state.groups {
-                if let Some(l) = &mut g.learned {
-                    let role = Role::of_action(g.action);
-                    l.constraint.role = role;
-                    l.reported.role = role;
-                }
-            }
-        }
     }
 
     /// The id of the last event applied: a snapshot holds every event up to
