@@ -7,13 +7,56 @@
 # machine with Docker Hub, skip this script.
 #
 # Skips an image that exists already; FORCE=1 rebuilds both. Needs root,
-# debootstrap and podman, and reaches only Debian's package mirror.
+# debootstrap and podman, and reaches only Debian's package mirror: the one
+# this host's apt sources name for the suite (/etc/apt/sources.list and the
+# enabled .list and .sources files of /etc/apt/sources.list.d), and likewise
+# the mirror of its -security suite, written into the images' apt sources.
+# DEBIAN_MIRROR and DEBIAN_SECURITY_MIRROR override them; APT_SOURCES lists
+# the files read.
 set -euo pipefail
 
 SLIM=${SLIM_IMAGE:-docker.io/library/debian:bookworm-slim}
 RUST=${RUST_IMAGE:-docker.io/library/rust:1.95-slim-bookworm}
-MIRROR=${DEBIAN_MIRROR:-http://deb.debian.org/debian}
 SUITE=bookworm
+APT_SOURCES=${APT_SOURCES:-$(ls /etc/apt/sources.list /etc/apt/sources.list.d/*.list /etc/apt/sources.list.d/*.sources 2>/dev/null || true)}
+
+# apt_mirror SUITE: the first URI the apt sources give for `deb` lines of
+# exactly that suite, in one-line (.list) or deb822 (.sources) form.
+apt_mirror() {
+  local want=$1 f
+  for f in $APT_SOURCES; do
+    [[ -f $f ]] || continue
+    if [[ $f == *.sources ]]; then
+      # deb822: stanzas of Types/URIs/Suites (and Enabled) fields.
+      awk -v want="$want" '
+        function flush() {
+          if (types ~ /(^| )deb( |$)/ && enabled != "no")
+            for (i = 1; i <= ns; i++) if (suites[i] == want) { print uris; found = 1; exit }
+          types = ""; uris = ""; ns = 0; enabled = ""
+        }
+        /^[ \t]*$/ { flush(); next }
+        /^Types:/ { sub(/^Types:[ \t]*/, ""); types = $0 }
+        /^URIs:/ { uris = $2 }
+        /^Suites:/ { ns = split(substr($0, index($0, ":") + 1), suites, " ") }
+        /^Enabled:/ { enabled = tolower($2) }
+        END { if (!found) flush() }
+      ' "$f"
+    else
+      # One-line: deb [options] URI SUITE COMPONENTS...
+      sed -e 's/#.*//' -e 's/\[[^]]*\]//' "$f" | awk -v want="$want" '$1 == "deb" && $3 == want { print $2 }'
+    fi
+  done | awk 'NR == 1'
+}
+
+MIRROR=${DEBIAN_MIRROR:-$(apt_mirror "$SUITE")}
+SECURITY_MIRROR=${DEBIAN_SECURITY_MIRROR:-$(apt_mirror "$SUITE-security")}
+[[ -n $MIRROR ]] || { echo "no apt source for $SUITE on this host (read: ${APT_SOURCES:-none}); set DEBIAN_MIRROR" >&2; exit 1; }
+[[ -n $SECURITY_MIRROR ]] || { echo "no apt source for $SUITE-security on this host (read: ${APT_SOURCES:-none}); set DEBIAN_SECURITY_MIRROR" >&2; exit 1; }
+if [[ ${1:-} == --print-mirrors ]]; then
+  echo "mirror $MIRROR"
+  echo "security $SECURITY_MIRROR"
+  exit 0
+fi
 TOOLCHAIN=${TOOLCHAIN:-$(rustup toolchain list 2>/dev/null | awk '/default\)/ {print $1; exit}')}
 TOOLCHAIN=${TOOLCHAIN:-stable-x86_64-unknown-linux-gnu}
 RUSTUP_HOME=${RUSTUP_HOME:-$HOME/.rustup}
@@ -41,9 +84,9 @@ path-exclude /usr/share/info/*
 path-exclude /usr/share/locale/*
 CFG
   printf 'APT::Install-Recommends "false";\n' >"$root/etc/apt/apt.conf.d/docker-no-recommends"
-  # apt sources as in the official image.
-  printf 'deb %s %s main\ndeb %s %s-updates main\ndeb http://deb.debian.org/debian-security %s-security main\n' \
-    "$MIRROR" "$SUITE" "$MIRROR" "$SUITE" "$SUITE" >"$root/etc/apt/sources.list"
+  # apt sources as in the official image, from this host's mirrors.
+  printf 'deb %s %s main\ndeb %s %s-updates main\ndeb %s %s-security main\n' \
+    "$MIRROR" "$SUITE" "$MIRROR" "$SUITE" "$SECURITY_MIRROR" "$SUITE" >"$root/etc/apt/sources.list"
 }
 
 strap() { # strap DIR [packages,...]
