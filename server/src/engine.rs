@@ -50,9 +50,33 @@ pub enum EngineError {
     Cancelled(#[from] perception::Cancelled),
     #[error(transparent)]
     Place(#[from] PlaceError),
-    /// A bound of [`StoreLimits`] would be crossed.
-    #[error("{0}")]
-    Limit(String),
+    /// A bound of [`StoreLimits`] would be crossed: the store holds
+    /// `current` of `what`, and `max` is the most it may.
+    #[error("the store holds {current} {what}, at most {max}")]
+    Limit {
+        what: Limited,
+        current: usize,
+        max: usize,
+    },
+}
+
+/// Which bound of [`StoreLimits`] an [`EngineError::Limit`] is about.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum Limited {
+    /// [`StoreLimits::max_models`].
+    Models,
+    /// [`StoreLimits::max_object_types`]; `new` is the first object type
+    /// that would cross it.
+    ObjectTypes { new: String },
+}
+
+impl std::fmt::Display for Limited {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Limited::Models => f.write_str("models"),
+            Limited::ObjectTypes { new } => write!(f, "object types (adding {new:?})"),
+        }
+    }
 }
 
 /// Bounds on what one store holds (flags `--max-models`,
@@ -352,10 +376,11 @@ impl Engine {
         if !self.models.contains(&object_type) {
             let count = self.models.object_types().len();
             if count >= max {
-                return Err(EngineError::Limit(format!(
-                    "the store holds {count} models, the most --max-models allows ({max}); \
-                     ForgetObject one first"
-                )));
+                return Err(EngineError::Limit {
+                    what: Limited::Models,
+                    current: count,
+                    max,
+                });
             }
         }
         self.check_object_types([&object_type])?;
@@ -403,12 +428,13 @@ impl Engine {
                 .count();
         let max = self.limits.max_object_types;
         if count + new.len() > max {
-            return Err(EngineError::Limit(format!(
-                "object type {:?} would be type {} of a store limited to {max} \
-                 (--max-object-types); ForgetObject unused types first",
-                first.as_str(),
-                count + 1
-            )));
+            return Err(EngineError::Limit {
+                what: Limited::ObjectTypes {
+                    new: first.as_str().to_owned(),
+                },
+                current: count,
+                max,
+            });
         }
         Ok(())
     }

@@ -2,7 +2,7 @@
 
 use tonic::Status;
 
-use crate::engine::EngineError;
+use crate::engine::{EngineError, Limited};
 use crate::learner::LearnerError;
 use crate::mesh::MeshError;
 use crate::models::ModelRegistryError;
@@ -22,7 +22,9 @@ impl From<EngineError> for Status {
             EngineError::Poisoned => Status::internal(e.to_string()),
             EngineError::NoConstraints(_) => Status::failed_precondition(e.to_string()),
             EngineError::Cancelled(_) => Status::cancelled(e.to_string()),
-            EngineError::Limit(_) => Status::resource_exhausted(e.to_string()),
+            EngineError::Limit { what, current, max } => {
+                Status::resource_exhausted(limit_message(&what, current, max))
+            }
             EngineError::Place(p) => match p {
                 PlaceError::NoTarget(_) => Status::not_found(p.to_string()),
                 PlaceError::NoFreeSlot { .. } => Status::failed_precondition(p.to_string()),
@@ -47,5 +49,58 @@ impl From<EngineError> for Status {
                 }
             },
         }
+    }
+}
+
+/// A store limit in the words of the server's flags and RPCs.
+fn limit_message(what: &Limited, current: usize, max: usize) -> String {
+    match what {
+        Limited::Models => format!(
+            "the store holds {current} models, the most --max-models allows ({max}); \
+             ForgetObject one first"
+        ),
+        Limited::ObjectTypes { new } => format!(
+            "object type {new:?} would be type {} of a store limited to {max} \
+             (--max-object-types); ForgetObject unused types first",
+            current + 1
+        ),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_store_limit_is_resource_exhausted_in_the_words_of_the_flags() {
+        let s = Status::from(EngineError::Limit {
+            what: Limited::Models,
+            current: 64,
+            max: 64,
+        });
+        assert_eq!(s.code(), tonic::Code::ResourceExhausted);
+        assert!(s.message().contains("holds 64 models"), "{}", s.message());
+        assert!(
+            s.message().contains("--max-models allows (64)"),
+            "{}",
+            s.message()
+        );
+        let s = Status::from(EngineError::Limit {
+            what: Limited::ObjectTypes { new: "gear".into() },
+            current: 3,
+            max: 3,
+        });
+        assert_eq!(s.code(), tonic::Code::ResourceExhausted);
+        assert!(
+            s.message()
+                .starts_with("object type \"gear\" would be type 4 of a store limited to 3"),
+            "{}",
+            s.message()
+        );
+        assert!(
+            s.message().contains("--max-object-types"),
+            "{}",
+            s.message()
+        );
     }
 }
