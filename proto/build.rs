@@ -19,10 +19,14 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let fds = protox::compile(PROTOS, ["proto"])?;
     let out = PathBuf::from(std::env::var("OUT_DIR")?);
     std::fs::write(out.join("locus_descriptor.bin"), fds.encode_to_vec())?;
+    // Type names (`prost::Name`), so the server builds the field paths of its
+    // errors (`locus.v1.Type.field`) from the types, not from literals.
+    let mut config = tonic_prost_build::Config::new();
+    config.enable_type_names();
     tonic_prost_build::configure()
         .build_server(true)
         .build_client(true)
-        .compile_fds(fds)?;
+        .compile_fds_with_config(fds, config)?;
     // The service is named `Context` (part of the public API), which the
     // generated server's `use tonic::codegen::*` makes ambiguous with
     // `std::task::Context`. Spell the task context out in full.

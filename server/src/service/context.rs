@@ -12,7 +12,7 @@ use crate::events::{Compact, EventId, Timestamp};
 use crate::learner::ConstraintChange;
 use crate::store::EventQuery;
 
-use super::convert::{self, FieldViolation};
+use super::convert::{self, FieldViolation, field};
 
 /// Events per append while importing a stream: large enough to amortise the
 /// fsync, small enough to bound memory.
@@ -50,7 +50,7 @@ fn decode_page_token(token: &str) -> Result<Option<EventId>, FieldViolation> {
         .map(|n| Some(EventId(n)))
         .ok_or_else(|| {
             FieldViolation::new(
-                "locus.v1.ListEventsRequest.page_token",
+                field::<pb::ListEventsRequest>("page_token"),
                 "is not a token from a previous ListEventsResponse",
             )
         })
@@ -63,9 +63,12 @@ impl Context for ContextService {
         request: Request<pb::RecordEventRequest>,
     ) -> Result<Response<pb::RecordEventResponse>, Status> {
         let pb::RecordEventRequest { event } = request.into_inner();
-        let event = convert::required(&event, "locus.v1.RecordEventRequest.event")?;
-        let event =
-            convert::pose_event(event, "locus.v1.RecordEventRequest.event", Timestamp::now())?;
+        let event = convert::required(&event, &field::<pb::RecordEventRequest>("event"))?;
+        let event = convert::pose_event(
+            event,
+            &field::<pb::RecordEventRequest>("event"),
+            Timestamp::now(),
+        )?;
         record_span_object_type(event.object_type.as_str());
         let ids = self.engine.record(vec![event]).await?;
         let event_id = ids.first().map_or(0, |id| id.0);
@@ -93,9 +96,13 @@ impl Context for ContextService {
         };
         while let Some(message) = stream.next().await {
             let pb::RecordEventRequest { event } = message?;
-            let checked =
-                convert::required(&event, "locus.v1.RecordEventRequest.event").and_then(|e| {
-                    convert::pose_event(e, "locus.v1.RecordEventRequest.event", Timestamp::now())
+            let checked = convert::required(&event, &field::<pb::RecordEventRequest>("event"))
+                .and_then(|e| {
+                    convert::pose_event(
+                        e,
+                        &field::<pb::RecordEventRequest>("event"),
+                        Timestamp::now(),
+                    )
                 });
             match checked {
                 Ok(event) => chunk.push(event),
@@ -127,24 +134,26 @@ impl Context for ContextService {
             since,
             until,
         } = request.into_inner();
-        let object_type =
-            convert::optional_object_type(&object_type, "locus.v1.ListEventsRequest.object_type")?;
+        let object_type = convert::optional_object_type(
+            &object_type,
+            &field::<pb::ListEventsRequest>("object_type"),
+        )?;
         let limit = match page_size {
             0 => DEFAULT_PAGE_SIZE,
             n if n <= MAX_PAGE_SIZE => n,
             n => {
                 return Err(FieldViolation::new(
-                    "locus.v1.ListEventsRequest.page_size",
+                    field::<pb::ListEventsRequest>("page_size"),
                     format!("{n} is above the limit of {MAX_PAGE_SIZE}"),
                 )
                 .into());
             }
         };
         let since = since
-            .map(|t| convert::timestamp(&t, "locus.v1.ListEventsRequest.since"))
+            .map(|t| convert::timestamp(&t, &field::<pb::ListEventsRequest>("since")))
             .transpose()?;
         let until = until
-            .map(|t| convert::timestamp(&t, "locus.v1.ListEventsRequest.until"))
+            .map(|t| convert::timestamp(&t, &field::<pb::ListEventsRequest>("until")))
             .transpose()?;
         let query = EventQuery {
             object_type,
@@ -182,10 +191,10 @@ impl Context for ContextService {
         } = request.into_inner();
         let object_type = convert::optional_object_type(
             &object_type,
-            "locus.v1.ListConstraintsRequest.object_type",
+            &field::<pb::ListConstraintsRequest>("object_type"),
         )?;
-        let kind = convert::kind_filter(kind, "locus.v1.ListConstraintsRequest.kind")?;
-        let role = convert::role_filter(role, "locus.v1.ListConstraintsRequest.role")?;
+        let kind = convert::kind_filter(kind, &field::<pb::ListConstraintsRequest>("kind"))?;
+        let role = convert::role_filter(role, &field::<pb::ListConstraintsRequest>("role"))?;
         let learner = self.engine.learner()?;
         let constraints = learner
             .constraints()
@@ -203,8 +212,10 @@ impl Context for ContextService {
         request: Request<pb::GetStablePosesRequest>,
     ) -> Result<Response<pb::GetStablePosesResponse>, Status> {
         let pb::GetStablePosesRequest { object_type } = request.into_inner();
-        let object_type =
-            convert::object_type(&object_type, "locus.v1.GetStablePosesRequest.object_type")?;
+        let object_type = convert::object_type(
+            &object_type,
+            &field::<pb::GetStablePosesRequest>("object_type"),
+        )?;
         record_span_object_type(object_type.as_str());
         let predicted = self.engine.predicted_stable_poses(&object_type);
         let learner = self.engine.learner()?;
@@ -262,7 +273,7 @@ impl Context for ContextService {
         } = request.into_inner();
         let object_type = convert::optional_object_type(
             &object_type,
-            "locus.v1.WatchConstraintsRequest.object_type",
+            &field::<pb::WatchConstraintsRequest>("object_type"),
         )?;
         // Subscribe before reading the initial state, so no change falls in
         // between (a change may then arrive twice, never not at all).
@@ -338,8 +349,8 @@ impl Context for ContextService {
         request: Request<pb::DeclareConstraintRequest>,
     ) -> Result<Response<pb::DeclareConstraintResponse>, Status> {
         let pb::DeclareConstraintRequest { constraint } = request.into_inner();
-        let parent = "locus.v1.DeclareConstraintRequest.constraint";
-        let d = convert::declaration(convert::required(&constraint, parent)?, parent)?;
+        let parent = field::<pb::DeclareConstraintRequest>("constraint");
+        let d = convert::declaration(convert::required(&constraint, &parent)?, &parent)?;
         record_span_object_type(d.object_type.as_str());
         let engine = self.engine.clone();
         let c = tokio::task::spawn_blocking(move || {
@@ -357,8 +368,10 @@ impl Context for ContextService {
         request: Request<pb::ForgetObjectRequest>,
     ) -> Result<Response<pb::ForgetObjectResponse>, Status> {
         let pb::ForgetObjectRequest { object_type } = request.into_inner();
-        let object_type =
-            convert::object_type(&object_type, "locus.v1.ForgetObjectRequest.object_type")?;
+        let object_type = convert::object_type(
+            &object_type,
+            &field::<pb::ForgetObjectRequest>("object_type"),
+        )?;
         record_span_object_type(object_type.as_str());
         let engine = self.engine.clone();
         let forgotten = tokio::task::spawn_blocking(move || engine.forget(&object_type))
@@ -384,13 +397,15 @@ impl Context for ContextService {
             object_type,
             epsilon,
         } = request.into_inner();
-        let object_type =
-            convert::object_type(&object_type, "locus.v1.ConfigureObjectRequest.object_type")?;
+        let object_type = convert::object_type(
+            &object_type,
+            &field::<pb::ConfigureObjectRequest>("object_type"),
+        )?;
         let epsilon = if epsilon == 0.0 {
             None
         } else if !(epsilon.is_finite() && epsilon > 0.0 && epsilon <= 10.0) {
             return Err(FieldViolation::new(
-                "locus.v1.ConfigureObjectRequest.epsilon",
+                field::<pb::ConfigureObjectRequest>("epsilon"),
                 format!("{} is not in (0, 10] m", Compact(epsilon)),
             )
             .into());

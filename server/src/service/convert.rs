@@ -41,6 +41,14 @@ impl From<FieldViolation> for tonic::Status {
 
 pub type Checked<T> = Result<T, FieldViolation>;
 
+/// The path of a field of message `M`, `locus.v1.M.field`, with the
+/// message's name from prost ([`prost::Name`]), so a renamed message cannot
+/// leave a stale path behind.
+#[must_use]
+pub fn field<M: prost::Name>(field: &str) -> String {
+    format!("{}.{field}", M::full_name())
+}
+
 /// A required sub-message.
 pub fn required<'a, T>(value: &'a Option<T>, field: &str) -> Checked<&'a T> {
     value
@@ -750,6 +758,14 @@ mod tests {
         };
         let e = blacklist_spec(0.0, 0.0, Some(&week_and_a_bit), R).unwrap_err();
         assert_eq!(e.field, format!("{R}.blacklist_ttl"));
+    }
+
+    #[test]
+    fn a_field_path_is_the_prost_type_name_and_the_field() {
+        assert_eq!(
+            field::<pb::LocateRequest>("sensor_pose"),
+            "locus.v1.LocateRequest.sensor_pose"
+        );
     }
 
     #[test]

@@ -1,5 +1,6 @@
 //! The one mapping from domain errors to gRPC status codes.
 
+use locus_proto::v1 as pb;
 use tonic::Status;
 
 use crate::engine::{EngineError, Limited};
@@ -9,12 +10,15 @@ use crate::models::ModelRegistryError;
 use crate::place::PlaceError;
 use crate::store::StoreError;
 
+use super::convert::field;
+
 impl From<EngineError> for Status {
     fn from(e: EngineError) -> Self {
         match e {
             EngineError::Learner(l @ LearnerError::UnknownStablePose(..)) => {
                 Status::invalid_argument(format!(
-                    "locus.v1.DeclareConstraintRequest.constraint.stable_pose_id: {l}"
+                    "{}: {l}",
+                    field::<pb::DeclareConstraintRequest>("constraint.stable_pose_id")
                 ))
             }
             EngineError::Learner(l) => Status::invalid_argument(l.to_string()),
@@ -32,11 +36,17 @@ impl From<EngineError> for Status {
             EngineError::Model(m) => match m {
                 ModelRegistryError::Unknown(_) => Status::not_found(m.to_string()),
                 ModelRegistryError::Mesh(MeshError::TooManyTriangles { .. }) => {
-                    Status::resource_exhausted(format!("locus.v1.RegisterModelRequest.mesh: {m}"))
+                    Status::resource_exhausted(format!(
+                        "{}: {m}",
+                        field::<pb::RegisterModelRequest>("mesh")
+                    ))
                 }
                 ModelRegistryError::NoSource(_) => Status::failed_precondition(m.to_string()),
                 ModelRegistryError::Mesh(_) | ModelRegistryError::Model(_) => {
-                    Status::invalid_argument(format!("locus.v1.RegisterModelRequest.mesh: {m}"))
+                    Status::invalid_argument(format!(
+                        "{}: {m}",
+                        field::<pb::RegisterModelRequest>("mesh")
+                    ))
                 }
                 ModelRegistryError::Store(s) => Status::from(EngineError::Store(s)),
             },

@@ -4,6 +4,7 @@ use std::sync::Arc;
 
 use locus_proto::v1 as pb;
 use locus_proto::v1::perception_server::Perception;
+use prost::Name;
 use tonic::{Request, Response, Status};
 
 use crate::blacklist::BlacklistEntry;
@@ -16,7 +17,7 @@ use crate::models::{ModelInfo, ModelSource};
 use crate::perception::{LocateAsk, LocateMode, LocatePath, LocatePurpose};
 
 use super::admission::{Admission, CancelOnDrop};
-use super::convert::{self, FieldViolation};
+use super::convert::{self, FieldViolation, field};
 
 const DEFAULT_MAX_INSTANCES: u32 = 16;
 const MAX_INSTANCES: u32 = 256;
@@ -145,11 +146,13 @@ impl Perception for PerceptionService {
             format,
             units,
         } = request.into_inner();
-        let object_type =
-            convert::object_type(&object_type, "locus.v1.RegisterModelRequest.object_type")?;
+        let object_type = convert::object_type(
+            &object_type,
+            &field::<pb::RegisterModelRequest>("object_type"),
+        )?;
         if mesh.is_empty() {
             return Err(
-                FieldViolation::new("locus.v1.RegisterModelRequest.mesh", "is empty").into(),
+                FieldViolation::new(field::<pb::RegisterModelRequest>("mesh"), "is empty").into(),
             );
         }
         let format = match pb::MeshFormat::try_from(format) {
@@ -158,7 +161,7 @@ impl Perception for PerceptionService {
             Ok(pb::MeshFormat::Ply) => MeshFormat::Ply,
             Err(_) => {
                 return Err(FieldViolation::new(
-                    "locus.v1.RegisterModelRequest.format",
+                    field::<pb::RegisterModelRequest>("format"),
                     format!("{format} is not a known MeshFormat"),
                 )
                 .into());
@@ -169,7 +172,7 @@ impl Perception for PerceptionService {
             Ok(pb::LengthUnit::Millimetres) => Units::Millimetres,
             Err(_) => {
                 return Err(FieldViolation::new(
-                    "locus.v1.RegisterModelRequest.units",
+                    field::<pb::RegisterModelRequest>("units"),
                     format!("{units} is not a known LengthUnit"),
                 )
                 .into());
@@ -206,8 +209,10 @@ impl Perception for PerceptionService {
         request: Request<pb::ExportModelRequest>,
     ) -> Result<Response<pb::ExportModelResponse>, Status> {
         let pb::ExportModelRequest { object_type } = request.into_inner();
-        let object_type =
-            convert::object_type(&object_type, "locus.v1.ExportModelRequest.object_type")?;
+        let object_type = convert::object_type(
+            &object_type,
+            &field::<pb::ExportModelRequest>("object_type"),
+        )?;
         tracing::Span::current().record("object_type", object_type.as_str());
         let engine = self.engine.clone();
         let label = object_type.as_str().to_owned();
@@ -241,11 +246,11 @@ impl Perception for PerceptionService {
         request: Request<pb::SegmentRequest>,
     ) -> Result<Response<pb::SegmentResponse>, Status> {
         let request = request.into_inner();
-        let parent = "locus.v1.SegmentRequest";
+        let parent = pb::SegmentRequest::full_name();
         let object_type =
             convert::object_type(&request.object_type, &format!("{parent}.object_type"))?;
         // Validate everything before the blocking work.
-        cloud_view(&request.cloud, parent, self.max_points)?;
+        cloud_view(&request.cloud, &parent, self.max_points)?;
         let world_from_sensor =
             convert::pose(&request.sensor_pose, &format!("{parent}.sensor_pose"))?;
         let engine = self.engine.clone();
@@ -254,7 +259,7 @@ impl Perception for PerceptionService {
         let response =
             tokio::task::spawn_blocking(move || -> Result<pb::SegmentResponse, Status> {
                 let _slot = permit;
-                let cloud = cloud_view(&request.cloud, parent, max_points)?;
+                let cloud = cloud_view(&request.cloud, &parent, max_points)?;
                 let started = std::time::Instant::now();
                 let s = engine.segment(&object_type, &cloud, &world_from_sensor)?;
                 let segment_ms = started.elapsed().as_secs_f64() * 1e3;
@@ -297,10 +302,10 @@ impl Perception for PerceptionService {
         request: Request<pb::LocateRequest>,
     ) -> Result<Response<pb::LocateResponse>, Status> {
         let request = request.into_inner();
-        let parent = "locus.v1.LocateRequest";
+        let parent = pb::LocateRequest::full_name();
         let object_type =
             convert::object_type(&request.object_type, &format!("{parent}.object_type"))?;
-        cloud_view(&request.cloud, parent, self.max_points)?;
+        cloud_view(&request.cloud, &parent, self.max_points)?;
         let world_from_sensor =
             convert::pose(&request.sensor_pose, &format!("{parent}.sensor_pose"))?;
         let mode = match pb::LocateMode::try_from(request.mode) {
@@ -355,7 +360,7 @@ impl Perception for PerceptionService {
         let response =
             tokio::task::spawn_blocking(move || -> Result<pb::LocateResponse, Status> {
                 let _slot = permit;
-                let cloud = cloud_view(&request.cloud, parent, max_points)?;
+                let cloud = cloud_view(&request.cloud, &parent, max_points)?;
                 let o = engine.locate(&object_type, &cloud, &world_from_sensor, ask, &|| {
                     cancel.is_raised()
                 })?;
@@ -432,14 +437,14 @@ impl Perception for PerceptionService {
         request: Request<pb::SuggestPlaceRequest>,
     ) -> Result<Response<pb::SuggestPlaceResponse>, Status> {
         let request = request.into_inner();
-        let parent = "locus.v1.SuggestPlaceRequest";
+        let parent = pb::SuggestPlaceRequest::full_name();
         let object_type =
             convert::object_type(&request.object_type, &format!("{parent}.object_type"))?;
         tracing::Span::current().record("object_type", object_type.as_str());
         let world_from_sensor = match &request.cloud {
             None => None,
             Some(_) => {
-                cloud_view(&request.cloud, parent, self.max_points)?;
+                cloud_view(&request.cloud, &parent, self.max_points)?;
                 Some(convert::pose(
                     &request.sensor_pose,
                     &format!("{parent}.sensor_pose"),
@@ -456,7 +461,7 @@ impl Perception for PerceptionService {
         let s = tokio::task::spawn_blocking(move || -> Result<_, Status> {
             let _slot = permit;
             let frame = match &world_from_sensor {
-                Some(pose) => Some((cloud_view(&request.cloud, parent, max_points)?, pose)),
+                Some(pose) => Some((cloud_view(&request.cloud, &parent, max_points)?, pose)),
                 None => None,
             };
             Ok(engine.suggest_place(&object_type, frame.as_ref().map(|(c, p)| (c, *p)))?)
@@ -481,7 +486,7 @@ impl Perception for PerceptionService {
             blacklist_ttl,
             blacklist_angle,
         } = request.into_inner();
-        let parent = "locus.v1.ReportOutcomeRequest";
+        let parent = pb::ReportOutcomeRequest::full_name();
         let object_type = convert::object_type(&object_type, &format!("{parent}.object_type"))?;
         let world_from_object = convert::pose(&pose, &format!("{parent}.pose"))?;
         tracing::Span::current().record("object_type", object_type.as_str());
@@ -517,7 +522,7 @@ impl Perception for PerceptionService {
                     blacklist_radius,
                     blacklist_angle,
                     blacklist_ttl.as_ref(),
-                    parent,
+                    &parent,
                 )?;
                 let expires = now.plus_seconds(spec.ttl_s);
                 let entry = BlacklistEntry {
