@@ -210,7 +210,7 @@ impl Config {
 // --- access: TLS, bearer tokens, reflection (issue 7) ---------------------
 
 /// Who may talk to the server, and over what. Files are read at start by
-/// [`crate::access`]; this only holds and cross-checks the flags.
+/// [`crate::service::access`]; this only holds and cross-checks the flags.
 #[derive(Clone, Default, clap::Args)]
 pub struct AccessConfig {
     /// Serve gRPC over TLS with this certificate chain (PEM). Needs

@@ -5,7 +5,6 @@
 //! Data flows one way: event → store → learner → constraints; cloud → segment
 //! → locate → detections → outcome → event. Only [`service`] knows gRPC.
 
-pub mod access;
 pub mod app;
 pub mod blacklist;
 pub mod cloud;
@@ -16,7 +15,6 @@ pub mod events;
 pub mod learner;
 pub mod locate;
 pub mod mesh;
-pub mod metrics;
 pub mod models;
 pub mod perception;
 pub mod place;

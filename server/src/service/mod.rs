@@ -2,6 +2,7 @@
 //! reflection on one tonic server. Only this module knows tonic and the proto
 //! types; it validates, converts and calls the [`Engine`].
 
+pub mod access;
 pub mod admission;
 pub mod context;
 pub mod convert;
@@ -9,6 +10,7 @@ pub mod deadline;
 pub mod drain;
 mod error;
 pub mod health;
+pub mod metrics;
 pub mod perception;
 pub mod startup;
 
@@ -26,13 +28,13 @@ use tokio::net::TcpListener;
 use tokio::sync::oneshot;
 use tonic::transport::server::TcpIncoming;
 
-use crate::access::{Access, AuthLayer, error_chain};
 use crate::config::Config;
 use crate::engine::{Engine, EngineConfig, EngineError};
 use crate::learner::LearnerConfig;
-use crate::metrics::{Metrics, RpcMetricsLayer};
+use access::{Access, AuthLayer, error_chain};
 use drain::{EndStreamsOnShutdown, ForceClosable};
 use health::HealthState;
+use metrics::{Metrics, RpcMetricsLayer};
 use startup::UntilOpen;
 
 pub use context::ContextService;
@@ -257,7 +259,7 @@ async fn serve_and_tell(
         Arc::new(opened.map_err(|e| ServeError::Config(format!("store open task failed: {e}")))??);
     let metrics_stop = tokio_util::sync::CancellationToken::new();
     let metrics_task = match (metrics_listener, &metrics) {
-        (Some(l), Some(m)) => Some(tokio::spawn(crate::metrics::http::serve(
+        (Some(l), Some(m)) => Some(tokio::spawn(metrics::http::serve(
             l,
             m.clone(),
             engine.clone(),

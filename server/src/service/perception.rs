@@ -7,12 +7,12 @@ use locus_proto::v1::perception_server::Perception;
 use prost::Name;
 use tonic::{Request, Response, Status};
 
+use super::metrics::{LocateTimings, Metrics};
 use crate::blacklist::BlacklistEntry;
 use crate::cloud::{CloudError, CloudView};
 use crate::engine::Engine;
 use crate::events::{Action, PoseEvent, Timestamp};
 use crate::mesh::{MeshFormat, Units};
-use crate::metrics::{LocateTimings, Metrics};
 use crate::models::{ModelInfo, ModelSource};
 use crate::perception::{LocateAsk, LocateMode, LocatePath, LocatePurpose};
 
