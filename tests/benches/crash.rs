@@ -4,6 +4,9 @@
 //! `cargo bench -p locus-tests --bench crash [-- CYCLES WRITERS SEED]`
 //! (default 100 cycles, 64 writers, seed 1)
 //!
+//! CI (`.ci/run`) runs 10 cycles in the test profile:
+//! `cargo test -p locus-tests --bench crash --locked -- 10` (about 6 s).
+//!
 //! Each cycle starts `locus-server` on the same data directory, times it until
 //! it serves, lets every writer (one connection each, one request in flight)
 //! record events until a random moment 50–600 ms later, and kills the process
