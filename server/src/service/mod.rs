@@ -100,6 +100,12 @@ pub async fn serve_with_listeners(
 }
 
 /// [`serve_with_listeners`], sending on `serving` once health is SERVING.
+///
+/// Longer than 80 lines on purpose: the steps (transport, reflection,
+/// [`open_engine`], [`open_services`], [`log_serving`], [`drive`]) are
+/// named functions; what stays is the layered router, whose tonic type
+/// (`Router<Stack<…>>`) cannot be named to return it, and the pinned serving
+/// future and signal stream the steps share.
 async fn serve_and_tell(
     config: Config,
     listener: TcpListener,
@@ -111,20 +117,7 @@ async fn serve_and_tell(
     // NOT_SERVING until the store is open and replayed.
     let health = HealthState::new().await;
     let access = Access::load(&config.access).map_err(ServeError::Config)?;
-    let mut server = tonic::transport::Server::builder();
-    if let Some(tls) = access.tls.clone() {
-        server = server.tls_config(tls).map_err(|e| {
-            ServeError::Config(format!(
-                "TLS setup from --tls-cert/--tls-key{} failed: {}",
-                if access.client_ca {
-                    "/--tls-client-ca"
-                } else {
-                    ""
-                },
-                error_chain(&e)
-            ))
-        })?;
-    }
+    let server = transport(&access)?;
     // Cancelled when the drain begins: every long-lived stream ends on it.
     // The engine takes it as its own shutdown token once open.
     let drain = tokio_util::sync::CancellationToken::new();
@@ -145,14 +138,10 @@ async fn serve_and_tell(
     let (reflection_v1, reflection_v1alpha) = if config.access.no_reflection {
         (None, None)
     } else {
-        let v1 = tonic_reflection::server::Builder::configure()
-            .register_encoded_file_descriptor_set(locus_proto::FILE_DESCRIPTOR_SET)
-            .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        let v1 = reflection()
             .build_v1()
             .map_err(|e| ServeError::Reflection(e.to_string()))?;
-        let v1alpha = tonic_reflection::server::Builder::configure()
-            .register_encoded_file_descriptor_set(locus_proto::FILE_DESCRIPTOR_SET)
-            .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        let v1alpha = reflection()
             .build_v1alpha()
             .map_err(|e| ServeError::Reflection(e.to_string()))?;
         (
@@ -214,49 +203,19 @@ async fn serve_and_tell(
         "locus-server listening; replaying the store (health NOT_SERVING until done)"
     );
 
-    let engine_config = EngineConfig {
-        data_dir: config.data_dir.clone(),
-        snapshot_every: config.snapshot_every,
-        sled_cache_mb: config.sled_cache_mb,
-        learner: LearnerConfig::default(),
-        limits: config.store_limits(),
+    let engine = match open_engine(
+        &config,
+        serving.as_mut(),
+        signals.as_mut(),
+        &health,
+        &drain,
+        &force,
+    )
+    .await?
+    {
+        Opening::Open(engine) => engine,
+        Opening::Ended(result) => return result,
     };
-    let engine_drain = drain.clone();
-    let mut opening = tokio::task::spawn_blocking(move || {
-        Engine::open_with_shutdown(&engine_config, engine_drain)
-    });
-    let opened = tokio::select! {
-        opened = &mut opening => opened,
-        result = &mut serving => {
-            // The transport ended during the replay: nothing to drain.
-            result?;
-            let engine = opening
-                .await
-                .map_err(|e| ServeError::Config(format!("store open task failed: {e}")))??;
-            return close_engine(Arc::new(engine)).await;
-        }
-        _ = signals.next() => {
-            tracing::info!(
-                "signal during the replay: draining now, exiting once the replay has ended"
-            );
-            let drained = drain_then_stop(
-                serving.as_mut(),
-                signals.as_mut(),
-                &health,
-                &drain,
-                &force,
-                config.drain_timeout,
-            )
-            .await;
-            let engine = opening
-                .await
-                .map_err(|e| ServeError::Config(format!("store open task failed: {e}")))??;
-            close_engine(Arc::new(engine)).await?;
-            return drained.map_err(ServeError::from);
-        }
-    };
-    let engine =
-        Arc::new(opened.map_err(|e| ServeError::Config(format!("store open task failed: {e}")))??);
     let metrics_stop = tokio_util::sync::CancellationToken::new();
     let metrics_task = match (metrics_listener, &metrics) {
         (Some(l), Some(m)) => Some(tokio::spawn(metrics::http::serve(
@@ -268,6 +227,133 @@ async fn serve_and_tell(
         _ => None,
     };
 
+    open_services(&config, &engine, metrics.as_ref(), &context, &perception);
+    health.serving().await;
+    log_serving(&config, &access, &engine, addr, metrics_addr);
+
+    if let Some(tx) = serving_sent {
+        let _ = tx.send(());
+    }
+    let result = drive(
+        serving,
+        signals,
+        &health,
+        &drain,
+        &force,
+        config.drain_timeout,
+    )
+    .await;
+    metrics_stop.cancel();
+    if let Some(task) = metrics_task {
+        let _ = task.await;
+    }
+    close_engine(engine).await?;
+    result.map_err(ServeError::from)
+}
+
+/// How the replay ended: the engine open, or the server already stopped
+/// (a signal, or the transport's end, came during the replay).
+enum Opening {
+    Open(Arc<Engine>),
+    Ended(Result<(), ServeError>),
+}
+
+/// Opens the engine off the runtime's threads while the port answers
+/// UNAVAILABLE. A signal meanwhile drains the port at once and stops once
+/// the replay has ended and the store is closed.
+async fn open_engine(
+    config: &Config,
+    mut serving: Pin<&mut impl Future<Output = Result<(), tonic::transport::Error>>>,
+    mut signals: Pin<&mut impl Stream<Item = ()>>,
+    health: &HealthState,
+    drain: &tokio_util::sync::CancellationToken,
+    force: &tokio_util::sync::CancellationToken,
+) -> Result<Opening, ServeError> {
+    let engine_config = engine_config(config);
+    let engine_drain = drain.clone();
+    let mut opening = tokio::task::spawn_blocking(move || {
+        Engine::open_with_shutdown(&engine_config, engine_drain)
+    });
+    let opened = tokio::select! {
+        opened = &mut opening => opened,
+        result = serving.as_mut() => {
+            // The transport ended during the replay: nothing to drain.
+            result?;
+            let engine = opening
+                .await
+                .map_err(|e| ServeError::Config(format!("store open task failed: {e}")))??;
+            return Ok(Opening::Ended(close_engine(Arc::new(engine)).await));
+        }
+        _ = signals.next() => {
+            tracing::info!(
+                "signal during the replay: draining now, exiting once the replay has ended"
+            );
+            let drained = drain_then_stop(
+                serving.as_mut(),
+                signals.as_mut(),
+                health,
+                drain,
+                force,
+                config.drain_timeout,
+            )
+            .await;
+            let engine = opening
+                .await
+                .map_err(|e| ServeError::Config(format!("store open task failed: {e}")))??;
+            close_engine(Arc::new(engine)).await?;
+            return Ok(Opening::Ended(drained.map_err(ServeError::from)));
+        }
+    };
+    let engine =
+        Arc::new(opened.map_err(|e| ServeError::Config(format!("store open task failed: {e}")))??);
+    Ok(Opening::Open(engine))
+}
+
+/// The transport, with TLS when `--tls-cert`/`--tls-key` are given.
+fn transport(access: &Access) -> Result<tonic::transport::Server, ServeError> {
+    let server = tonic::transport::Server::builder();
+    let Some(tls) = access.tls.clone() else {
+        return Ok(server);
+    };
+    server.tls_config(tls).map_err(|e| {
+        ServeError::Config(format!(
+            "TLS setup from --tls-cert/--tls-key{} failed: {}",
+            if access.client_ca {
+                "/--tls-client-ca"
+            } else {
+                ""
+            },
+            error_chain(&e)
+        ))
+    })
+}
+
+/// The reflection builder over our descriptors and health's; the v1 and
+/// v1alpha services are each built from one.
+fn reflection() -> tonic_reflection::server::Builder<'static> {
+    tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(locus_proto::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+}
+
+fn engine_config(config: &Config) -> EngineConfig {
+    EngineConfig {
+        data_dir: config.data_dir.clone(),
+        snapshot_every: config.snapshot_every,
+        sled_cache_mb: config.sled_cache_mb,
+        learner: LearnerConfig::default(),
+        limits: config.store_limits(),
+    }
+}
+
+/// Context and Perception stop answering UNAVAILABLE: the engine is open.
+fn open_services(
+    config: &Config,
+    engine: &Arc<Engine>,
+    metrics: Option<&Arc<Metrics>>,
+    context: &UntilOpen<ContextServer<ContextService>>,
+    perception: &UntilOpen<PerceptionServer<PerceptionService>>,
+) {
     let limit = config.max_message_bytes;
     context.open(
         ContextServer::new(ContextService::new(engine.clone()))
@@ -277,13 +363,22 @@ async fn serve_and_tell(
     perception.open(
         PerceptionServer::new(
             PerceptionService::new(engine.clone(), config.max_points)
-                .with_metrics(metrics.clone())
+                .with_metrics(metrics.cloned())
                 .with_admission(config.locate_slots(), config.locate_queue),
         )
         .max_decoding_message_size(limit)
         .max_encoding_message_size(limit),
     );
-    health.serving().await;
+}
+
+/// The start-up line once serving, and the access warnings.
+fn log_serving(
+    config: &Config,
+    access: &Access,
+    engine: &Engine,
+    addr: SocketAddr,
+    metrics_addr: Option<SocketAddr>,
+) {
     tracing::info!(
         version = env!("CARGO_PKG_VERSION"),
         %addr,
@@ -306,25 +401,6 @@ async fn serve_and_tell(
     for warning in access.warnings(addr) {
         tracing::warn!(%addr, "{warning}");
     }
-
-    if let Some(tx) = serving_sent {
-        let _ = tx.send(());
-    }
-    let result = drive(
-        serving,
-        signals,
-        &health,
-        &drain,
-        &force,
-        config.drain_timeout,
-    )
-    .await;
-    metrics_stop.cancel();
-    if let Some(task) = metrics_task {
-        let _ = task.await;
-    }
-    close_engine(engine).await?;
-    result.map_err(ServeError::from)
 }
 
 /// Flushes and closes the store, off the runtime's threads.
