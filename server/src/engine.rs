@@ -10,13 +10,13 @@
 use std::sync::{Arc, Mutex, RwLock, RwLockReadGuard};
 use std::thread::JoinHandle;
 
-use serde::{Deserialize, Serialize};
 use tokio::sync::broadcast;
 
 use crate::blacklist::{Blacklist, BlacklistEntry, PoseSymmetry};
 use crate::cloud::CloudView;
 use crate::constraints::{Constraint, Geometry, Role};
 use crate::events::{EventId, ObjectType, PoseEvent, StoredEvent, Timestamp};
+use crate::learner::snapshot::{load_learner, write_snapshot};
 use crate::learner::{ConstraintChange, Learner, LearnerConfig, LearnerError};
 use crate::locate::Prior;
 use crate::mesh::{MeshFormat, Units};
@@ -28,10 +28,6 @@ use crate::stable_pose::{StablePose, StablePoseId};
 use crate::store::writer::EventWriter;
 use crate::store::{EventPage, EventQuery, SledStore, Store, StoreError};
 
-const SNAPSHOT_KEY: &str = "learner/snapshot";
-/// Bumped when the learner's serialised form changes; an older snapshot is
-/// then ignored and the learner rebuilt from the events.
-const SNAPSHOT_VERSION: u32 = 1;
 /// Changes buffered per watcher before it is told it fell behind.
 const WATCH_BUFFER: usize = 4096;
 
@@ -54,9 +50,33 @@ pub enum EngineError {
     Cancelled(#[from] perception::Cancelled),
     #[error(transparent)]
     Place(#[from] PlaceError),
-    /// A bound of [`StoreLimits`] would be crossed.
-    #[error("{0}")]
-    Limit(String),
+    /// A bound of [`StoreLimits`] would be crossed: the store holds
+    /// `current` of `what`, and `max` is the most it may.
+    #[error("the store holds {current} {what}, at most {max}")]
+    Limit {
+        what: Limited,
+        current: usize,
+        max: usize,
+    },
+}
+
+/// Which bound of [`StoreLimits`] an [`EngineError::Limit`] is about.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum Limited {
+    /// [`StoreLimits::max_models`].
+    Models,
+    /// [`StoreLimits::max_object_types`]; `new` is the first object type
+    /// that would cross it.
+    ObjectTypes { new: String },
+}
+
+impl std::fmt::Display for Limited {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Limited::Models => f.write_str("models"),
+            Limited::ObjectTypes { new } => write!(f, "object types (adding {new:?})"),
+        }
+    }
 }
 
 /// Bounds on what one store holds (flags `--max-models`,
@@ -102,18 +122,6 @@ pub struct EngineConfig {
     pub limits: StoreLimits,
 }
 
-#[derive(Serialize)]
-struct SnapshotRef<'a> {
-    version: u32,
-    learner: &'a Learner,
-}
-
-#[derive(Deserialize)]
-struct SnapshotOwned {
-    version: u32,
-    learner: Learner,
-}
-
 /// How the engine came up, for the start-up log line.
 #[derive(Clone, Copy, Debug, Default)]
 pub struct StartupReport {
@@ -138,54 +146,6 @@ pub struct Engine {
     /// Cancelled when the server starts shutting down, so long-lived streams
     /// (WatchConstraints) end and the graceful drain can finish.
     shutdown: tokio_util::sync::CancellationToken,
-}
-
-/// Serialises the learner into the store.
-fn write_snapshot(store: &dyn Store, learner: &Learner) -> Result<(), EngineError> {
-    let bytes = serde_json::to_vec(&SnapshotRef {
-        version: SNAPSHOT_VERSION,
-        learner,
-    })
-    .map_err(|e| StoreError::Io(format!("cannot serialise the learner: {e}")))?;
-    store.put_blob(SNAPSHOT_KEY, Some(&bytes))?;
-    Ok(())
-}
-
-fn load_learner(
-    store: &dyn Store,
-    config: &LearnerConfig,
-) -> Result<(Learner, u64, Option<EventId>), EngineError> {
-    let mut learner = match store.get_blob(SNAPSHOT_KEY)? {
-        Some(bytes) => match serde_json::from_slice::<SnapshotOwned>(&bytes) {
-            Ok(s)
-                if s.version == SNAPSHOT_VERSION
-                    && s.learner.last_event_id() <= store.last_event_id() =>
-            {
-                // Version 1 gained constraint roles with a default; a
-                // snapshot written before them gets them back here.
-                let mut learner = s.learner;
-                learner.restore_roles();
-                learner
-            }
-            Ok(s) => {
-                tracing::warn!(
-                    version = s.version,
-                    "learner snapshot does not match; rebuilding from events"
-                );
-                Learner::new(config.clone())
-            }
-            Err(e) => {
-                tracing::warn!(error = %e, "learner snapshot unreadable; rebuilding from events");
-                Learner::new(config.clone())
-            }
-        },
-        None => Learner::new(config.clone()),
-    };
-    let from = learner.last_event_id();
-    let replayed = store.for_each_after(from, &mut |e| {
-        learner.observe(&e);
-    })?;
-    Ok((learner, replayed, from))
 }
 
 impl Engine {
@@ -305,7 +265,7 @@ impl Engine {
         if let Err(e) = write_snapshot(self.store.as_ref(), &learner) {
             // Not durable: undo, so memory never runs ahead of the store.
             *learner = before;
-            return Err(e);
+            return Err(e.into());
         }
         drop(learner);
         for c in changes {
@@ -416,10 +376,11 @@ impl Engine {
         if !self.models.contains(&object_type) {
             let count = self.models.object_types().len();
             if count >= max {
-                return Err(EngineError::Limit(format!(
-                    "the store holds {count} models, the most --max-models allows ({max}); \
-                     ForgetObject one first"
-                )));
+                return Err(EngineError::Limit {
+                    what: Limited::Models,
+                    current: count,
+                    max,
+                });
             }
         }
         self.check_object_types([&object_type])?;
@@ -467,12 +428,13 @@ impl Engine {
                 .count();
         let max = self.limits.max_object_types;
         if count + new.len() > max {
-            return Err(EngineError::Limit(format!(
-                "object type {:?} would be type {} of a store limited to {max} \
-                 (--max-object-types); ForgetObject unused types first",
-                first.as_str(),
-                count + 1
-            )));
+            return Err(EngineError::Limit {
+                what: Limited::ObjectTypes {
+                    new: first.as_str().to_owned(),
+                },
+                current: count,
+                max,
+            });
         }
         Ok(())
     }
