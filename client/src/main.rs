@@ -798,6 +798,7 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                     max_instances,
                     purpose: purpose.into(),
                     depth,
+                    resting: false,
                 })
                 .await?;
             print_locate(&r, start.elapsed().as_secs_f64() * 1e3, cli.json)?;

@@ -267,6 +267,7 @@ pub async fn run_load(url: &str, config: &LoadConfig) -> Result<LoadReport, Load
                     max_instances: 0,
                     purpose: pb::LocatePurpose::Unspecified.into(),
                     depth: None,
+                    resting: false,
                 }
             })
             .collect(),

@@ -587,6 +587,7 @@ impl CellSim {
             // cell picks what it is given.
             purpose: pb::LocatePurpose::Pick.into(),
             depth,
+            resting: false,
         };
         let start = Instant::now();
         let response = self.client.locate(request).await.map_err(rpc("Locate"))?;

@@ -60,6 +60,7 @@ fn main() {
                     mode: pb::LocateMode::FullScene.into(),
                     max_instances: 0,
                     purpose: pb::LocatePurpose::Inspect.into(),
+                    resting: false,
                     depth,
                 }
             };

@@ -33,6 +33,7 @@ fn request(data: &[u8]) -> pb::LocateRequest {
         max_instances: 0,
         purpose: pb::LocatePurpose::Unspecified.into(),
         depth: None,
+        resting: false,
     }
 }
 

@@ -132,6 +132,7 @@ fn main() {
                 mode: pb::LocateMode::FullScene.into(),
                 max_instances: 0,
                 purpose: pb::LocatePurpose::Inspect.into(),
+                resting: false,
                 depth: None,
             })
             .await

@@ -56,6 +56,7 @@ fn locate(object_type: &str, cloud: pb::PointCloud) -> pb::LocateRequest {
         max_instances: 0,
         purpose: pb::LocatePurpose::Unspecified.into(),
         depth: None,
+        resting: false,
     }
 }
 

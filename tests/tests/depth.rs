@@ -23,6 +23,7 @@ fn request(
         mode: pb::LocateMode::FullScene.into(),
         max_instances: 0,
         purpose: pb::LocatePurpose::Inspect.into(),
+        resting: false,
         depth,
     }
 }

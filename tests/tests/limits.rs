@@ -33,6 +33,7 @@ fn locate_request(frame: &DepthFrame) -> pb::LocateRequest {
         max_instances: 16,
         purpose: pb::LocatePurpose::Unspecified.into(),
         depth: None,
+        resting: false,
     }
 }
 

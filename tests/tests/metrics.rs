@@ -128,6 +128,7 @@ async fn rpcs_codes_locates_and_the_store_are_counted() {
             max_instances: 1,
             purpose: pb::LocatePurpose::Unspecified.into(),
             depth: None,
+            resting: false,
         })
         .await
         .unwrap();

@@ -34,6 +34,7 @@ fn locate_request(frame: &DepthFrame, mode: pb::LocateMode) -> pb::LocateRequest
         max_instances: 16,
         purpose: pb::LocatePurpose::Unspecified.into(),
         depth: None,
+        resting: false,
     }
 }
 
@@ -395,6 +396,7 @@ async fn bad_clouds_models_and_types_get_typed_errors() {
         max_instances: 0,
         purpose: pb::LocatePurpose::Unspecified.into(),
         depth: None,
+        resting: false,
     };
     // No model yet.
     let e = status(client.locate(good()).await.unwrap_err());

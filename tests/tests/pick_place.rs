@@ -29,6 +29,7 @@ fn locate(frame: &DepthFrame, purpose: pb::LocatePurpose, max_instances: u32) ->
         max_instances,
         purpose: purpose.into(),
         depth: None,
+        resting: false,
     }
 }
 

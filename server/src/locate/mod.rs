@@ -35,16 +35,21 @@
 //! Verification rejects a pose unless the visible model surface is mostly
 //! seen (`min_seen_fraction`), seldom where the cloud has no data (a part cut
 //! by a crop's boundary: `max_unknown_fraction`), mostly supported (`min_coverage`), seldom in
-//! free space (`min_inlier_ratio`, `max_violation_ratio`), supported off a
-//! single plane (`min_support_thickness`: a flat face lying on a table is not
-//! a part), and, when the symmetry-breaking points are in view, supported
-//! there too (`min_distinctive_support`).
+//! free space (`min_inlier_ratio`, `max_violation_ratio`), unless it
+//! stands out: a depth step along most of its outline (`outline`: a plate
+//! on a table has one, a flange's face matched onto a box top has none),
+//! and, when the symmetry-breaking points are in view, supported there too
+//! (`min_distinctive_support`). Every length comes from the part's
+//! diameter and the sensor's measured pitch and noise (`scale`, `sensor`).
 
 mod cluster;
 mod icp;
 mod model;
+mod outline;
 mod ppf;
+mod scale;
 mod scene;
+mod sensor;
 mod util;
 mod verify;
 mod yaw;
@@ -61,8 +66,11 @@ use serde::{Deserialize, Serialize};
 pub use model::{ModelError, ModelParams, PreparedModel};
 
 use cluster::{Cluster, Hypothesis};
+use outline::Continuation;
 use ppf::{Peak, SceneRef, StableRows, VoteScratch};
+use scale::Scales;
 use scene::{CoarseGrid, Scene, SceneParams};
+use sensor::SensorScale;
 use verify::{DepthMap, PoseView, Tolerances, tally};
 
 /// A known support plane (a table constraint): a point on it and its normal,
@@ -152,16 +160,9 @@ pub struct LocateParams {
     /// Accept: when enough distinctive points are seen, this fraction of
     /// them must be supported.
     pub min_distinctive_support: f64,
-    /// Accept: the inliers' smallest principal spread ÷ D (rejects a flat
-    /// face matched to a plane).
-    pub min_support_thickness: f32,
-    /// |observed − model range| below this is an inlier.
-    pub inlier_tolerance: f32,
-    /// The model standing this far in front of the observed surface is a
-    /// free-space violation.
-    pub free_space_tolerance: f32,
-    /// Support-plane inlier distance and normal angle (radians).
-    pub plane_distance: f32,
+    /// Support-plane normal angle (radians). Every length (inlier and
+    /// free-space tolerances, the plane distance, ICP's stages) comes from
+    /// the part and the measured sensor: `scale`.
     pub plane_angle: f32,
     /// Large planes removed by RANSAC when the prior names no support.
     pub max_planes: usize,
@@ -183,10 +184,6 @@ impl Default for LocateParams {
             min_inlier_ratio: 0.85,
             max_violation_ratio: 0.08,
             min_distinctive_support: 0.5,
-            min_support_thickness: 0.07,
-            inlier_tolerance: 0.003,
-            free_space_tolerance: 0.005,
-            plane_distance: 0.003,
             plane_angle: 15f32.to_radians(),
             max_planes: 10,
         }
@@ -250,6 +247,7 @@ pub fn locate(
     locate_until(
         model,
         scene_points_world,
+        scene_points_world,
         sensor_origin_world,
         prior,
         params,
@@ -261,9 +259,17 @@ pub fn locate(
 /// [`locate`] that gives up, with `None`, once `stop()` says so: it is asked
 /// between the stages and before each blob's refinement, so a call whose
 /// client went away frees its core within a few milliseconds.
+///
+/// Hypotheses come from `scene_points_world` (a crop, or the whole scene);
+/// they are verified against `evidence`, the points around them, which must
+/// hold the search points: a crop cut close round a part still has the
+/// surface beyond its outline to show the part standing out (`outline`),
+/// and the free space in front of it.
+#[allow(clippy::too_many_arguments)]
 pub fn locate_until(
     model: &PreparedModel,
     scene_points_world: &[[f32; 3]],
+    evidence: &[[f32; 3]],
     sensor_origin_world: Point3<f32>,
     prior: &Prior,
     params: &LocateParams,
@@ -271,11 +277,16 @@ pub fn locate_until(
 ) -> Option<Estimate> {
     let t0 = Instant::now();
     let d = model.diameter;
+    let sensor = SensorScale::estimate(scene_points_world, &sensor_origin_world)
+        .unwrap_or_else(|| SensorScale::assumed(model, scene_points_world, &sensor_origin_world));
+    let scales = Scales::new(model, &sensor);
+    // Counts of scene voxels scale with the part's area in voxels.
+    let area_voxels = (model.step / scales.voxel).powi(2);
     let sp = SceneParams {
-        step: model.step,
-        plane_dist: params.plane_distance,
+        step: scales.voxel,
+        plane_dist: scales.plane_distance,
         plane_cos: params.plane_angle.cos(),
-        plane_min_patch: (std::f32::consts::FRAC_PI_2 * (d / model.step).powi(2)) as usize,
+        plane_min_patch: (std::f32::consts::FRAC_PI_2 * (d / scales.voxel).powi(2)) as usize,
         // A prior that names the support leaves no plane to search for: the
         // largest planes left in such a crop are the parts' own coplanar
         // tops, which must stay.
@@ -284,15 +295,17 @@ pub fn locate_until(
         } else {
             params.max_planes
         },
-        min_blob: (model.vote_pts.len() / 20).max(8),
-        min_blob_spread: 0.1 * d,
+        min_blob: ((model.vote_pts.len() as f32 * area_voxels / 20.0) as usize).max(8),
+        // A blob narrower than a third of the part's own second spread is
+        // a rail, an edge or a wire; a pin's strip is as narrow as the pin.
+        min_blob_spread: BLOB_SPREAD_RATIO * model.principal_spreads()[1],
     };
     let support = prior.support.map(|plane| {
         scene::settle_support(
             scene_points_world,
             &plane,
             prior.support_band,
-            params.plane_distance,
+            scales.plane_distance,
         )
     });
     let scene = Scene::build(
@@ -320,7 +333,7 @@ pub fn locate_until(
         });
     }
 
-    let (clusters, voted) = vote_and_cluster(model, &scene, prior, params, stop)?;
+    let (clusters, voted) = vote_and_cluster(model, &scene, &scales, prior, params, stop)?;
     stats.reference_points = voted.reference_points;
     stats.hypotheses = voted.hypotheses;
     stats.clusters = voted.clusters;
@@ -330,9 +343,7 @@ pub fn locate_until(
 
     // Refinement and verification.
     let t1 = Instant::now();
-    let pixel_angle =
-        model.fine_step / median_range(scene_points_world, &sensor_origin_world).max(1e-3);
-    let depth = DepthMap::build(scene_points_world, sensor_origin_world, pixel_angle);
+    let depth = DepthMap::build(evidence, sensor_origin_world, scales.depth_pixel);
     let c_obj = Point3::from(model.centroid);
     let radius = model
         .fine_pts
@@ -346,10 +357,7 @@ pub fn locate_until(
         depth: &depth,
         sensor: sensor_origin_world,
         params,
-        tol: Tolerances {
-            inlier: params.inlier_tolerance,
-            free_space: params.free_space_tolerance,
-        },
+        scales,
     };
     let refined: Vec<(Vec<Detection>, [usize; 6])> = clusters
         .par_iter()
@@ -428,13 +436,16 @@ struct Voted {
 fn vote_and_cluster(
     model: &PreparedModel,
     scene: &Scene,
+    scales: &Scales,
     prior: &Prior,
     params: &LocateParams,
     stop: &(dyn Fn() -> bool + Sync),
 ) -> Option<(Vec<Vec<Cluster>>, Voted)> {
     let t_vote = Instant::now();
     let d = model.diameter;
-    let expected_visible = (model.vote_pts.len() as f32 * 0.3).max(10.0);
+    // A part shows about 30 % of its surface; in scene voxels.
+    let expected_visible =
+        (model.vote_pts.len() as f32 * 0.3 * (model.step / scales.voxel).powi(2)).max(10.0);
     let mut voted = Voted::default();
     let grid = CoarseGrid::new(scene, d);
     let blob_voxels: usize = scene.blobs.iter().map(Vec::len).sum();
@@ -553,22 +564,6 @@ fn near(pose: &Isometry3<f64>, centre: &Point3<f32>, model: &PreparedModel, dist
     (c - centre).norm_squared() < dist * dist
 }
 
-fn median_range(points: &[[f32; 3]], sensor: &Point3<f32>) -> f32 {
-    let stride = (points.len() / 2048).max(1);
-    let mut r: Vec<f32> = points
-        .iter()
-        .step_by(stride)
-        .map(|p| (Point3::from(*p) - sensor).norm())
-        .filter(|r| r.is_finite())
-        .collect();
-    if r.is_empty() {
-        return 1.0;
-    }
-    let mid = r.len() / 2;
-    r.select_nth_unstable_by(mid, f32::total_cmp);
-    r[mid]
-}
-
 struct Refiner<'a> {
     model: &'a PreparedModel,
     /// The farthest fine point from the centroid.
@@ -577,7 +572,7 @@ struct Refiner<'a> {
     depth: &'a DepthMap,
     sensor: Point3<f32>,
     params: &'a LocateParams,
-    tol: Tolerances,
+    scales: Scales,
 }
 
 /// Why a hypothesis was rejected (indexes `LocateStats::rejected`).
@@ -591,13 +586,46 @@ enum Reject {
     Flat,
 }
 
-/// How far beyond the model's sphere ICP may look (metres): the coarse
-/// rejection distance plus the pose's own drift.
-const ICP_MARGIN: f32 = 0.02;
-
 /// Clusters of a blob with fewer votes than this fraction of its best are
 /// not refined.
 const MIN_RELATIVE_VOTES: f32 = 0.25;
+
+/// Inliers whose smallest principal spread is below this fraction of D lie
+/// in one plane.
+const FLAT_SUPPORT_RATIO: f64 = 0.07;
+
+/// A blob's second principal spread ÷ the model's, below which it cannot
+/// hold the part.
+const BLOB_SPREAD_RATIO: f32 = 0.3;
+
+/// A pose's outline must be judged (seen, not occluded) in at least half
+/// of its sectors, at most this share of them flush (a depth step below the
+/// noise and `OUTLINE_MIN_STEP_RATIO` of D): parts touching others or a
+/// wall leave a sector or two flush; a face matched onto a larger surface
+/// leaves all of them. A real part stands out on at least half its outline,
+/// also in a bin or a row (on the generality bench every true detection was
+/// judged in 6 or more of 12); a pose fitted into a corner of clutter, a
+/// sunk part or a sliver of a surface is judged on a few sectors only.
+const MIN_OUTLINE_SECTORS: usize = outline::SECTORS / 2;
+const MAX_FLUSH_SHARE: f32 = 0.25;
+/// …and a pose supported by one plane, with at most one in eight flush.
+const FLAT_MIN_SECTORS: usize = outline::SECTORS / 2;
+const FLAT_MAX_FLUSH: f32 = 1.0 / 8.0;
+const OUTLINE_MIN_STEP_RATIO: f32 = 0.01;
+/// A part whose nearest point stands this share of D in front of its
+/// surroundings is not sunk into them: a step up at its outline is the rim
+/// of a pocket it sits in (a fixture's collar), not a surface it is sunk
+/// into. At least five noise σ: a pose sunk into a noisy surface has
+/// confirmed points a few σ in front of it.
+const POCKET_MIN_RISE_RATIO: f32 = 0.2;
+const POCKET_MIN_RISE_SIGMAS: f32 = 5.0;
+
+/// Accept: at most this share of the visible model surface hidden behind
+/// observed surfaces. A part sunk into a table or a box, or straddling a
+/// box's edge, has its sides inside them; a true part is seldom hidden that
+/// much where it counts (the bin counts parts at least half visible, and
+/// `min_seen_fraction` bounds hidden and unknown together).
+const MAX_OCCLUDED_SHARE: f64 = 0.3;
 
 /// Distinctive points that must be seen for the yaw to count as observed.
 const MIN_DISTINCTIVE_SEEN: u32 = 8;
@@ -607,9 +635,16 @@ impl Refiner<'_> {
         let m = self.model;
         let cos45 = std::f32::consts::FRAC_1_SQRT_2;
         let mut pose = c.pose;
+        // The noise was measured at the cloud's median range and grows with
+        // the square of the range: judge this hypothesis at its own.
+        let scales = self.scales.at_range(m, (c.centre - self.sensor).norm());
+        let tol = Tolerances {
+            inlier: scales.inlier,
+            free_space: scales.free_space,
+        };
         // ICP's correspondences lie within the model's sphere grown by the
         // coarse rejection distance and what the pose may still move.
-        let reach = self.radius + ICP_MARGIN;
+        let reach = self.radius + scales.icp_margin;
         let centre = c.centre;
         let grid = self.scene.local_grid(
             &[centre.x - reach, centre.y - reach, centre.z - reach],
@@ -621,7 +656,7 @@ impl Refiner<'_> {
             &grid,
             &self.sensor,
             &mut pose,
-            &[0.01, 0.005],
+            &scales.icp_coarse,
             2,
             coarse_stride,
             cos45,
@@ -634,7 +669,7 @@ impl Refiner<'_> {
             m,
             &PoseView::new(m, &pose, &self.sensor),
             self.depth,
-            &self.tol,
+            &tol,
             None,
             4,
         );
@@ -643,13 +678,19 @@ impl Refiner<'_> {
         if quick.seen() < 10
             || (quick.inliers as f64) < 0.6 * self.params.min_coverage * seen
             || (quick.violations as f64) > 3.0 * self.params.max_violation_ratio * seen
-            || quick.thickness() < 0.6 * (self.params.min_support_thickness * m.diameter) as f64
         {
             return Err(Reject::Quick);
         }
+        // The yaw is scored on how many distinctive points land within 1.5 σ
+        // (half the inlier band): at 3 σ a yaw a few degrees off still
+        // counts its points in, and the optimum spreads.
+        let yaw_tol = Tolerances {
+            inlier: (0.5 * tol.inlier).max(0.01 * m.diameter),
+            free_space: tol.free_space,
+        };
         let mut yaw_observable = m.symmetry.is_none();
         if m.symmetry.is_some() && !m.distinctive.is_empty() {
-            let y = yaw::sweep(m, &pose, &self.sensor, self.depth, &self.tol, 10.0, 2.0);
+            let y = yaw::sweep(m, &pose, &self.sensor, self.depth, &yaw_tol, 10.0, 2.0);
             pose = y.pose;
             yaw_observable = y.seen >= MIN_DISTINCTIVE_SEEN;
         }
@@ -659,19 +700,20 @@ impl Refiner<'_> {
             &grid,
             &self.sensor,
             &mut pose,
-            &[0.005, 0.0025],
+            &scales.icp_fine,
             3,
             fine_stride,
             cos45,
         );
         if m.symmetry.is_some() && !m.distinctive.is_empty() {
-            pose = yaw::refine_local(m, &pose, &self.sensor, self.depth, &self.tol, 2.0, 0.5);
+            pose = yaw::refine_local(m, &pose, &self.sensor, self.depth, &yaw_tol, 2.0, 0.5);
         }
         let pv = PoseView::new(m, &pose, &self.sensor);
-        let t = tally(m, &pv, self.depth, &self.tol, None, 1);
+        let t = tally(m, &pv, self.depth, &tol, None, 1);
         let seen = t.seen() as f64;
         if seen < 20.0
             || seen < self.params.min_seen_fraction * t.visible as f64
+            || f64::from(t.occluded) > MAX_OCCLUDED_SHARE * f64::from(t.visible)
             || t.unknown as f64 > self.params.max_unknown_fraction * t.visible as f64
         {
             return Err(Reject::Seen);
@@ -688,13 +730,46 @@ impl Refiner<'_> {
         {
             return Err(Reject::Verify);
         }
-        // Support confined to one plane (a flat face lying on a table) does
-        // not fix a pose.
-        if t.thickness() < self.params.min_support_thickness as f64 * m.diameter as f64 {
+        // A pose must stand out from its surroundings: a depth step along
+        // most of its outline. A flange's face matched onto a box top, or a
+        // small part sunk flush into a table within a noisy sensor's
+        // tolerance, has none.
+        // Support in one plane is judged against that plane continued;
+        // any other against each silhouette point's tangent plane.
+        let flush = if t.thickness() < FLAT_SUPPORT_RATIO * f64::from(m.diameter) {
+            let (c, n) = t.plane();
+            let to_f32 = |v: [f64; 3]| Vector3::new(v[0] as f32, v[1] as f32, v[2] as f32);
+            Continuation::Plane {
+                point: pv.world(&to_f32(c).into()),
+                normal: (pv.rot * to_f32(n)).into(),
+            }
+        } else {
+            Continuation::Tangent
+        };
+        let step_needed = scales.noise.max(OUTLINE_MIN_STEP_RATIO * m.diameter);
+        let evidence = outline::outline(m, &pv, self.depth, flush, scales.inlier);
+        // One plane fixes a pose only by its outline: it must step down
+        // nearly all round. A part with depth of its own may touch others
+        // or a wall along part of it.
+        let (min_judged, max_flush) = match flush {
+            Continuation::Plane { .. } => (FLAT_MIN_SECTORS, FLAT_MAX_FLUSH),
+            Continuation::Tangent => (MIN_OUTLINE_SECTORS, MAX_FLUSH_SHARE),
+        };
+        let pinned = evidence.is_some_and(|o| {
+            // A part with depth of its own that rises well above its
+            // surroundings may sit in a pocket: its rim is an edge too.
+            let rims = matches!(flush, Continuation::Tangent)
+                && o.rise
+                    >= (POCKET_MIN_RISE_RATIO * m.diameter)
+                        .max(POCKET_MIN_RISE_SIGMAS * scales.noise);
+            let (judged, flush) = o.flush_sectors(step_needed, rims);
+            judged >= min_judged && flush as f32 <= max_flush * judged as f32
+        });
+        if !pinned {
             return Err(Reject::Flat);
         }
         if !m.distinctive.is_empty() {
-            let b = tally(m, &pv, self.depth, &self.tol, Some(&m.distinctive), 1);
+            let b = tally(m, &pv, self.depth, &tol, Some(&m.distinctive), 1);
             if b.seen() >= MIN_DISTINCTIVE_SEEN
                 && (b.inliers as f64) < self.params.min_distinctive_support * b.seen() as f64
             {

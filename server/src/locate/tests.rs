@@ -643,14 +643,14 @@ fn a_stopped_search_gives_up() {
     let pts = scene_with(&[(cap_mesh(), truth)]);
     let params = LocateParams::default();
     let eye = Point3::from(EYE);
-    assert!(locate_until(model(), &pts, eye, &Prior::NONE, &params, &|| true).is_none());
+    assert!(locate_until(model(), &pts, &pts, eye, &Prior::NONE, &params, &|| true).is_none());
     // Stopped after the scene is built: the voting never runs.
     let asked = std::sync::atomic::AtomicUsize::new(0);
     let stop = || asked.fetch_add(1, std::sync::atomic::Ordering::Relaxed) >= 1;
-    assert!(locate_until(model(), &pts, eye, &Prior::NONE, &params, &stop).is_none());
+    assert!(locate_until(model(), &pts, &pts, eye, &Prior::NONE, &params, &stop).is_none());
     assert_eq!(asked.load(std::sync::atomic::Ordering::Relaxed), 2);
-    let full =
-        locate_until(model(), &pts, eye, &Prior::NONE, &params, &|| false).expect("not stopped");
+    let full = locate_until(model(), &pts, &pts, eye, &Prior::NONE, &params, &|| false)
+        .expect("not stopped");
     let (errs, _) = score(&full, &[truth]);
     assert!(errs[0] < 0.1, "{errs:?}");
 }
@@ -758,4 +758,62 @@ fn a_part_cut_by_the_crop_is_not_given_a_wrong_pose() {
         "wrong poses (yaw, cut, axis, ADD/D): {wrong:?}"
     );
     eprintln!("{found} of 48 cut parts found with their pose");
+}
+
+/// A 70 × 45 × 4 mm plate: one large face, seen from above a single plane.
+fn plate_model() -> &'static PreparedModel {
+    static MODEL: OnceLock<PreparedModel> = OnceLock::new();
+    MODEL.get_or_init(|| {
+        let (v, t) = box_mesh([-0.035, -0.0225, 0.0], [0.035, 0.0225, 0.004]);
+        PreparedModel::prepare(&v, &t, &ModelParams::default()).expect("plate prepares")
+    })
+}
+
+/// The outline of a pose, judged against the plane of the plate's top face.
+fn plate_outline(pts: &[[f32; 3]], pose: &Isometry3<f32>) -> outline::Outline {
+    let m = plate_model();
+    let eye = Point3::from(EYE);
+    let sensor = sensor::SensorScale::estimate(pts, &eye).expect("a cloud");
+    let depth = DepthMap::build(pts, eye, sensor.pixel_angle);
+    let pose = pose.cast::<f64>();
+    let pv = PoseView::new(m, &pose, &eye);
+    let flush = outline::Continuation::Plane {
+        point: pv.world(&[0.0, 0.0, 0.004]),
+        normal: (pv.rot * Vector3::z()).into(),
+    };
+    outline::outline(m, &pv, &depth, flush, 0.003).expect("the plate projects")
+}
+
+/// A plate lying on the table stands 4 mm above it all round its outline;
+/// the same pose with nothing there, on the bare table, is flush all round;
+/// a pose straddling a box's edge is flush on the box side only.
+#[test]
+fn the_outline_shows_whether_a_flat_face_stands_out() {
+    let on_table = pose(0.03, -0.02, 25.0);
+    let plate = box_mesh([-0.035, -0.0225, 0.0], [0.035, 0.0225, 0.004]);
+    let with_plate = scene_with(&[(plate, on_table)]);
+    let (judged, flush) = plate_outline(&with_plate, &on_table).flush_sectors(0.002, false);
+    assert!(
+        judged >= outline::SECTORS - 1 && flush == 0,
+        "{judged} judged, {flush} flush"
+    );
+
+    let bare = scene_with(&[]);
+    let sunk = Translation3::new(0.0, 0.0, -0.004) * on_table;
+    let (judged, flush) = plate_outline(&bare, &sunk).flush_sectors(0.002, false);
+    assert!(
+        judged >= outline::SECTORS - 1 && flush == judged,
+        "{judged} judged, {flush} flush"
+    );
+
+    // A box 30 mm tall whose top edge runs under the plate's middle: its
+    // top goes on flush on one side, the table lies 30 mm below on the other.
+    let block = box_mesh([-0.2, -0.2, 0.0], [0.03, 0.2, 0.03]);
+    let at_edge = Translation3::new(0.0, 0.0, 0.026) * pose(0.03, 0.0, 0.0);
+    let edge = scene_with(&[(block, Isometry3::identity())]);
+    let (judged, flush) = plate_outline(&edge, &at_edge).flush_sectors(0.002, false);
+    assert!(
+        flush >= judged / 3 && flush < judged,
+        "{judged} judged, {flush} flush"
+    );
 }

@@ -4,18 +4,19 @@ use std::sync::Arc;
 
 use locus_proto::v1 as pb;
 use locus_proto::v1::perception_server::Perception;
+use prost::Name;
 use tonic::{Request, Response, Status};
 
+use super::metrics::{LocateTimings, Metrics};
 use crate::blacklist::BlacklistEntry;
 use crate::engine::Engine;
 use crate::events::{Action, PoseEvent, Timestamp};
 use crate::mesh::{MeshFormat, Units};
-use crate::metrics::{LocateTimings, Metrics};
 use crate::models::{ModelInfo, ModelSource};
 use crate::perception::{LocateAsk, LocateMode, LocatePath, LocatePurpose};
 
 use super::admission::{Admission, CancelOnDrop};
-use super::convert::{self, FieldViolation};
+use super::convert::{self, FieldViolation, field};
 use super::sensor::{self, cloud_view};
 
 const DEFAULT_MAX_INSTANCES: u32 = 16;
@@ -109,11 +110,13 @@ impl Perception for PerceptionService {
             format,
             units,
         } = request.into_inner();
-        let object_type =
-            convert::object_type(&object_type, "locus.v1.RegisterModelRequest.object_type")?;
+        let object_type = convert::object_type(
+            &object_type,
+            &field::<pb::RegisterModelRequest>("object_type"),
+        )?;
         if mesh.is_empty() {
             return Err(
-                FieldViolation::new("locus.v1.RegisterModelRequest.mesh", "is empty").into(),
+                FieldViolation::new(field::<pb::RegisterModelRequest>("mesh"), "is empty").into(),
             );
         }
         let format = match pb::MeshFormat::try_from(format) {
@@ -122,7 +125,7 @@ impl Perception for PerceptionService {
             Ok(pb::MeshFormat::Ply) => MeshFormat::Ply,
             Err(_) => {
                 return Err(FieldViolation::new(
-                    "locus.v1.RegisterModelRequest.format",
+                    field::<pb::RegisterModelRequest>("format"),
                     format!("{format} is not a known MeshFormat"),
                 )
                 .into());
@@ -133,7 +136,7 @@ impl Perception for PerceptionService {
             Ok(pb::LengthUnit::Millimetres) => Units::Millimetres,
             Err(_) => {
                 return Err(FieldViolation::new(
-                    "locus.v1.RegisterModelRequest.units",
+                    field::<pb::RegisterModelRequest>("units"),
                     format!("{units} is not a known LengthUnit"),
                 )
                 .into());
@@ -170,8 +173,10 @@ impl Perception for PerceptionService {
         request: Request<pb::ExportModelRequest>,
     ) -> Result<Response<pb::ExportModelResponse>, Status> {
         let pb::ExportModelRequest { object_type } = request.into_inner();
-        let object_type =
-            convert::object_type(&object_type, "locus.v1.ExportModelRequest.object_type")?;
+        let object_type = convert::object_type(
+            &object_type,
+            &field::<pb::ExportModelRequest>("object_type"),
+        )?;
         tracing::Span::current().record("object_type", object_type.as_str());
         let engine = self.engine.clone();
         let label = object_type.as_str().to_owned();
@@ -205,11 +210,11 @@ impl Perception for PerceptionService {
         request: Request<pb::SegmentRequest>,
     ) -> Result<Response<pb::SegmentResponse>, Status> {
         let request = request.into_inner();
-        let parent = "locus.v1.SegmentRequest";
+        let parent = pb::SegmentRequest::full_name();
         let object_type =
             convert::object_type(&request.object_type, &format!("{parent}.object_type"))?;
         // Validate everything before the blocking work.
-        sensor::check(&request.cloud, &request.depth, parent, self.max_points)?;
+        sensor::check(&request.cloud, &request.depth, &parent, self.max_points)?;
         let world_from_sensor =
             convert::pose(&request.sensor_pose, &format!("{parent}.sensor_pose"))?;
         let engine = self.engine.clone();
@@ -218,7 +223,7 @@ impl Perception for PerceptionService {
         let response =
             tokio::task::spawn_blocking(move || -> Result<pb::SegmentResponse, Status> {
                 let _slot = permit;
-                let points = sensor::points(&request.cloud, &request.depth, parent, max_points)?;
+                let points = sensor::points(&request.cloud, &request.depth, &parent, max_points)?;
                 let cloud = points.view(max_points)?;
                 let started = std::time::Instant::now();
                 let s = engine.segment(&object_type, &cloud, &world_from_sensor)?;
@@ -262,10 +267,10 @@ impl Perception for PerceptionService {
         request: Request<pb::LocateRequest>,
     ) -> Result<Response<pb::LocateResponse>, Status> {
         let request = request.into_inner();
-        let parent = "locus.v1.LocateRequest";
+        let parent = pb::LocateRequest::full_name();
         let object_type =
             convert::object_type(&request.object_type, &format!("{parent}.object_type"))?;
-        sensor::check(&request.cloud, &request.depth, parent, self.max_points)?;
+        sensor::check(&request.cloud, &request.depth, &parent, self.max_points)?;
         let world_from_sensor =
             convert::pose(&request.sensor_pose, &format!("{parent}.sensor_pose"))?;
         let mode = match pb::LocateMode::try_from(request.mode) {
@@ -291,6 +296,7 @@ impl Perception for PerceptionService {
                 .into());
             }
         };
+        let resting = request.resting;
         let purpose = match pb::LocatePurpose::try_from(request.purpose) {
             Ok(pb::LocatePurpose::Unspecified | pb::LocatePurpose::Inspect) => {
                 LocatePurpose::Inspect
@@ -308,6 +314,7 @@ impl Perception for PerceptionService {
             mode,
             max_instances: max_instances as usize,
             purpose,
+            resting,
         };
         let engine = self.engine.clone();
         let max_points = self.max_points;
@@ -320,7 +327,7 @@ impl Perception for PerceptionService {
         let response =
             tokio::task::spawn_blocking(move || -> Result<pb::LocateResponse, Status> {
                 let _slot = permit;
-                let points = sensor::points(&request.cloud, &request.depth, parent, max_points)?;
+                let points = sensor::points(&request.cloud, &request.depth, &parent, max_points)?;
                 let cloud = points.view(max_points)?;
                 let o = engine.locate(&object_type, &cloud, &world_from_sensor, ask, &|| {
                     cancel.is_raised()
@@ -401,14 +408,14 @@ impl Perception for PerceptionService {
         request: Request<pb::SuggestPlaceRequest>,
     ) -> Result<Response<pb::SuggestPlaceResponse>, Status> {
         let request = request.into_inner();
-        let parent = "locus.v1.SuggestPlaceRequest";
+        let parent = pb::SuggestPlaceRequest::full_name();
         let object_type =
             convert::object_type(&request.object_type, &format!("{parent}.object_type"))?;
         tracing::Span::current().record("object_type", object_type.as_str());
         let world_from_sensor = match &request.cloud {
             None => None,
             Some(_) => {
-                cloud_view(&request.cloud, parent, self.max_points)?;
+                cloud_view(&request.cloud, &parent, self.max_points)?;
                 Some(convert::pose(
                     &request.sensor_pose,
                     &format!("{parent}.sensor_pose"),
@@ -425,7 +432,7 @@ impl Perception for PerceptionService {
         let s = tokio::task::spawn_blocking(move || -> Result<_, Status> {
             let _slot = permit;
             let frame = match &world_from_sensor {
-                Some(pose) => Some((cloud_view(&request.cloud, parent, max_points)?, pose)),
+                Some(pose) => Some((cloud_view(&request.cloud, &parent, max_points)?, pose)),
                 None => None,
             };
             Ok(engine.suggest_place(&object_type, frame.as_ref().map(|(c, p)| (c, *p)))?)
@@ -450,7 +457,7 @@ impl Perception for PerceptionService {
             blacklist_ttl,
             blacklist_angle,
         } = request.into_inner();
-        let parent = "locus.v1.ReportOutcomeRequest";
+        let parent = pb::ReportOutcomeRequest::full_name();
         let object_type = convert::object_type(&object_type, &format!("{parent}.object_type"))?;
         let world_from_object = convert::pose(&pose, &format!("{parent}.pose"))?;
         tracing::Span::current().record("object_type", object_type.as_str());
@@ -486,7 +493,7 @@ impl Perception for PerceptionService {
                     blacklist_radius,
                     blacklist_angle,
                     blacklist_ttl.as_ref(),
-                    parent,
+                    &parent,
                 )?;
                 let expires = now.plus_seconds(spec.ttl_s);
                 let entry = BlacklistEntry {

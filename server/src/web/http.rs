@@ -21,8 +21,8 @@ use tokio::net::TcpListener;
 use tokio::task::JoinSet;
 use tokio_util::sync::CancellationToken;
 
-use crate::access::AuthPolicy;
 use crate::engine::Engine;
+use crate::service::access::AuthPolicy;
 
 type Response = hyper::Response<Full<Bytes>>;
 
@@ -199,7 +199,7 @@ async fn respond(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::access::Tokens;
+    use crate::service::access::Tokens;
 
     fn get(uri: &str, auth: Option<&str>) -> hyper::Request<()> {
         let mut b = hyper::Request::get(uri);

@@ -256,6 +256,7 @@ mod tests {
         mode: LocateMode::Auto,
         max_instances: 16,
         purpose: LocatePurpose::Inspect,
+        resting: false,
     };
 
     #[test]

@@ -530,6 +530,7 @@ class LocateRequest(_message.Message):
     MODE_FIELD_NUMBER: _builtins.int
     MAX_INSTANCES_FIELD_NUMBER: _builtins.int
     PURPOSE_FIELD_NUMBER: _builtins.int
+    RESTING_FIELD_NUMBER: _builtins.int
     DEPTH_FIELD_NUMBER: _builtins.int
     object_type: _builtins.str
     """Required; a model must be registered for it."""
@@ -537,6 +538,13 @@ class LocateRequest(_message.Message):
     max_instances: _builtins.int
     """At most this many detections, best first; 0 means 16."""
     purpose: Global___LocatePurpose.ValueType
+    resting: _builtins.bool
+    """The parts rest on supports under gravity (a table, a belt, a fixture;
+    not a bin): a full-scene detection that rests on a support in none of the
+    stable poses predicted from the part's CAD (GetStablePoses) is dropped and
+    counted in dropped_stable_pose. Off by default: parts in a bin lean on
+    each other in any orientation.
+    """
     @_builtins.property
     def cloud(self) -> _types_pb2.PointCloud:
         """Sensor-frame points. Required unless depth is set."""
@@ -549,7 +557,7 @@ class LocateRequest(_message.Message):
 
     @_builtins.property
     def depth(self) -> _types_pb2.DepthImage:
-        """(7 is taken.) Instead of cloud: a depth image with its intrinsics,
+        """Instead of cloud: a depth image with its intrinsics,
         which the server unprojects into the organised cloud. Exactly one of
         cloud and depth.
         """
@@ -563,11 +571,12 @@ class LocateRequest(_message.Message):
         mode: Global___LocateMode.ValueType = ...,
         max_instances: _builtins.int = ...,
         purpose: Global___LocatePurpose.ValueType = ...,
+        resting: _builtins.bool = ...,
         depth: _types_pb2.DepthImage | None = ...,
     ) -> None: ...
     _HasFieldArgType: _TypeAlias = _typing.Literal["cloud", b"cloud", "depth", b"depth", "sensor_pose", b"sensor_pose"]  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["cloud", b"cloud", "depth", b"depth", "max_instances", b"max_instances", "mode", b"mode", "object_type", b"object_type", "purpose", b"purpose", "sensor_pose", b"sensor_pose"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["cloud", b"cloud", "depth", b"depth", "max_instances", b"max_instances", "mode", b"mode", "object_type", b"object_type", "purpose", b"purpose", "resting", b"resting", "sensor_pose", b"sensor_pose"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
     def WhichOneof(self, oneof_group: _Never) -> None: ...
 

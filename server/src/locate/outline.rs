@@ -1,0 +1,258 @@
+//! Depth evidence along a pose's outline: a flat face is not a part.
+//!
+//! A part seen against what surrounds it shows a depth step all round its
+//! silhouette: the table, or whatever lies behind, is farther than the
+//! part's rim. A flat face matched onto a larger flat surface (a flange
+//! upside down on a box top, a plate on a table) has none: just outside its
+//! silhouette the surface goes on flush. When the support of a pose is one
+//! plane, this is what tells the two apart; the plane itself cannot
+//! (Gelfand et al. 2003: a plane leaves its two in-plane translations and the
+//! rotation about its normal free). A part sunk into a larger surface (a
+//! nut's top flush with a table, matched within a noisy sensor's
+//! tolerance) shows the same: no step round it.
+
+use super::PreparedModel;
+use super::verify::{DepthMap, PoseView};
+
+/// Pixels beyond the silhouette that are looked at: the first ring is
+/// skipped (mixed and flying pixels sit there), the next two are read.
+const SKIP_RINGS: u8 = 1;
+const READ_RINGS: u8 = 2;
+/// Splat radius limit, pixels (a model point covers the pixels up to half
+/// its sampling step away).
+const MAX_SPLAT: i32 = 6;
+
+/// The outline is judged in this many sectors around the silhouette's
+/// centre, so that one long flush edge (a plate standing against a wall)
+/// is not outvoted by the rest.
+pub(crate) const SECTORS: usize = 12;
+/// A sector is judged on at least this many pixels.
+const MIN_SECTOR_SAMPLES: usize = 3;
+
+/// What lies just outside a pose's silhouette, by sector.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub(crate) struct Outline {
+    /// Per sector, the median of (observed range − the part's range at the
+    /// nearest silhouette pixel) over the pixels that are not in front of
+    /// the part (occluders say nothing about its outline), metres: about
+    /// the part's height above its surroundings there, about zero where the
+    /// surface goes on flush. `None`: too few pixels to judge.
+    pub(crate) steps: [Option<f32>; SECTORS],
+    /// How far the part's near side (its confirmed points' 10th percentile
+    /// range) stands in front of its surroundings (the median range just outside the silhouette), metres:
+    /// a part in a pocket rises above the pocket's rim, a pose sunk into a
+    /// surface does not.
+    pub(crate) rise: f32,
+}
+
+impl Outline {
+    /// Sectors judged, and those among them flush: no step of at least
+    /// `step` down to the surroundings. With `rims`, a step up counts as an
+    /// edge too (short of an occluder): the rim of a pocket the part sits
+    /// in, a fixture's collar or a tray's wall, ends the scene's surface
+    /// where the part's silhouette ends. Only a surface going on flush says
+    /// the silhouette is not an edge of anything.
+    pub(crate) fn flush_sectors(&self, step: f32, rims: bool) -> (usize, usize) {
+        let judged = self.steps.iter().flatten().count();
+        let flush = self
+            .steps
+            .iter()
+            .flatten()
+            .filter(|&&s| if rims { s.abs() < step } else { s < step })
+            .count();
+        (judged, flush)
+    }
+}
+
+/// What the surface would be just outside the silhouette if it went on
+/// flush (world frame).
+#[derive(Clone, Copy, Debug)]
+pub(crate) enum Continuation {
+    /// The plane the pose's support lies in (a flat face): the surface it
+    /// was matched to, continued.
+    Plane { point: [f32; 3], normal: [f32; 3] },
+    /// Each silhouette point's own tangent plane.
+    Tangent,
+}
+
+/// The outline evidence of the model at `pv`: its visible fine points are
+/// splatted into `depth`'s pixels, and each pixel just outside is compared
+/// with `flush` continued along the pixel's ray, so that an oblique surface
+/// going on flush reads as flush. `occluder` is how far in front of that
+/// an observed range must be to count as something in front of the part.
+pub(crate) fn outline(
+    model: &PreparedModel,
+    pv: &PoseView,
+    depth: &DepthMap,
+    flush: Continuation,
+    occluder: f32,
+) -> Option<Outline> {
+    let o = depth.origin();
+    // (pixel x, y, range, fine point index) of each visible fine point.
+    let mut proj: Vec<(f32, f32, f32, u32)> = Vec::with_capacity(model.fine_pts.len() / 2);
+    // The silhouette of what is seen of the part: its points the cloud
+    // confirms. A part sunk into a surface shows only its top there, and
+    // its hidden sides must not widen the outline past the flush surface.
+    for i in 0..model.fine_pts.len() {
+        if !pv.sees(model, i, 0.1) {
+            continue;
+        }
+        let q = pv.world(&model.fine_pts[i]);
+        if let Some((x, y, r)) = depth.project(&q)
+            && depth
+                .lookup(&q)
+                .is_some_and(|(obs, at)| (obs - at).abs() < occluder)
+        {
+            proj.push((x, y, r, i as u32));
+        }
+    }
+    if proj.is_empty() {
+        return None;
+    }
+    let (mut x0, mut y0, mut x1, mut y1) = (f32::MAX, f32::MAX, f32::MIN, f32::MIN);
+    let mut mean_range = 0.0f64;
+    for &(x, y, r, _) in &proj {
+        x0 = x0.min(x);
+        y0 = y0.min(y);
+        x1 = x1.max(x);
+        y1 = y1.max(y);
+        mean_range += f64::from(r);
+    }
+    let mean_range = (mean_range / proj.len() as f64) as f32;
+    // Neighbouring fine points are fine_step apart: in pixels, at the
+    // part's range, fine_step / (range · pixel angle).
+    let (map_w, map_h) = depth.size();
+    let spacing_px = model.fine_step / (mean_range * depth.pixel_angle()).max(1e-9);
+    let splat = ((0.75 * spacing_px).ceil() as i32).clamp(0, MAX_SPLAT);
+    let margin = splat + i32::from(SKIP_RINGS + READ_RINGS) + 1;
+    let ox = x0 as i32 - margin;
+    let oy = y0 as i32 - margin;
+    let w = (x1 as i32 + margin - ox + 1).max(1) as usize;
+    let h = (y1 as i32 + margin - oy + 1).max(1) as usize;
+    if w * h > 1 << 22 {
+        return None;
+    }
+    // Per pixel: the part's nearest range there and the fine point that
+    // gives it (NONE: not the part).
+    const NONE: u32 = u32::MAX;
+    let mut range = vec![f32::INFINITY; w * h];
+    let mut source = vec![NONE; w * h];
+    for &(x, y, r, i) in &proj {
+        let (cx, cy) = (x as i32 - ox, y as i32 - oy);
+        for dy in -splat..=splat {
+            for dx in -splat..=splat {
+                if dx * dx + dy * dy > splat * splat {
+                    continue;
+                }
+                let c = (cy + dy) as usize * w + (cx + dx) as usize;
+                if r < range[c] {
+                    range[c] = r;
+                    source[c] = i;
+                }
+            }
+        }
+    }
+    // Rings outside the silhouette by 8-neighbour dilation; a ring pixel
+    // takes the source point of its nearest-range neighbour.
+    let mut ring = vec![0u8; w * h];
+    for level in 1..=(SKIP_RINGS + READ_RINGS) {
+        let before = range.clone();
+        let before_src = source.clone();
+        for y in 1..h - 1 {
+            for x in 1..w - 1 {
+                let c = y * w + x;
+                if before_src[c] != NONE {
+                    continue;
+                }
+                for (dx, dy) in NEIGHBOURS {
+                    let n = (y as i32 + dy) as usize * w + (x as i32 + dx) as usize;
+                    if before_src[n] != NONE && before[n] < range[c] {
+                        range[c] = before[n];
+                        source[c] = before_src[n];
+                        ring[c] = level;
+                    }
+                }
+            }
+        }
+    }
+    // The silhouette's centre, window pixels.
+    let (cx, cy) = (0.5 * (x0 + x1) - ox as f32, 0.5 * (y0 + y1) - oy as f32);
+    let mut by_sector: [Vec<f32>; SECTORS] = std::array::from_fn(|_| Vec::new());
+    let mut around: Vec<f32> = Vec::new();
+    for y in 0..h {
+        for x in 0..w {
+            let c = y * w + x;
+            if ring[c] <= SKIP_RINGS {
+                continue;
+            }
+            let (mx, my) = (ox + x as i32, oy + y as i32);
+            if mx < 0 || my < 0 || mx as usize >= map_w || my as usize >= map_h {
+                continue;
+            }
+            let Some(obs) = depth.observed(mx as usize, my as usize) else {
+                continue;
+            };
+            let (q, n) = match flush {
+                Continuation::Plane { point, normal } => (point, nalgebra::Vector3::from(normal)),
+                Continuation::Tangent => {
+                    let i = source[c] as usize;
+                    (
+                        pv.world(&model.fine_pts[i]),
+                        pv.rot * nalgebra::Vector3::from(model.fine_nrm[i]),
+                    )
+                }
+            };
+            let ray = depth.ray(mx as usize, my as usize);
+            let denom = ray[0] * n.x + ray[1] * n.y + ray[2] * n.z;
+            if denom.abs() < MIN_RAY_COS {
+                continue;
+            }
+            let level = ((q[0] - o[0]) * n.x + (q[1] - o[1]) * n.y + (q[2] - o[2]) * n.z) / denom;
+            let step = obs - level;
+            if level > 0.0 && step > -occluder {
+                let angle = (y as f32 - cy).atan2(x as f32 - cx);
+                let k = (((angle + std::f32::consts::PI) / std::f32::consts::TAU * SECTORS as f32)
+                    as usize)
+                    .min(SECTORS - 1);
+                by_sector[k].push(step);
+                around.push(obs);
+            }
+        }
+    }
+    let steps = by_sector.map(|mut v| {
+        (v.len() >= MIN_SECTOR_SAMPLES).then(|| {
+            let mid = v.len() / 2;
+            v.select_nth_unstable_by(mid, f32::total_cmp);
+            v[mid]
+        })
+    });
+    // The part's near side, robust to the noise: the 10th percentile of
+    // its confirmed ranges (their minimum is the noise's extreme).
+    let mut ranges: Vec<f32> = proj.iter().map(|p| p.2).collect();
+    let k = ranges.len() / 10;
+    ranges.select_nth_unstable_by(k, f32::total_cmp);
+    let nearest = ranges[k];
+    let rise = if around.is_empty() {
+        0.0
+    } else {
+        let mid = around.len() / 2;
+        around.select_nth_unstable_by(mid, f32::total_cmp);
+        around[mid] - nearest
+    };
+    Some(Outline { steps, rise })
+}
+
+const NEIGHBOURS: [(i32, i32); 8] = [
+    (-1, -1),
+    (0, -1),
+    (1, -1),
+    (-1, 0),
+    (1, 0),
+    (-1, 1),
+    (0, 1),
+    (1, 1),
+];
+
+/// A tangent plane within acos(this) of parallel to a ray cannot be
+/// continued along it.
+const MIN_RAY_COS: f32 = 0.2;
