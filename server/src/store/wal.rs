@@ -23,34 +23,14 @@ pub const CHECKPOINT_COMMITS: u32 = 256;
 pub const CHECKPOINT_BYTES: u64 = 32 * 1024 * 1024;
 const HEADER: usize = 16;
 
-/// CRC-32 (IEEE 802.3, reflected), table-driven.
+/// CRC-32 (IEEE 802.3, reflected: polynomial 0xEDB88320), the checksum the
+/// log has always used; `crc32fast` computes that same CRC.
 fn crc32(parts: &[&[u8]]) -> u32 {
-    const TABLE: [u32; 256] = {
-        let mut table = [0u32; 256];
-        let mut i = 0;
-        while i < 256 {
-            let mut c = i as u32;
-            let mut k = 0;
-            while k < 8 {
-                c = if c & 1 != 0 {
-                    0xEDB8_8320 ^ (c >> 1)
-                } else {
-                    c >> 1
-                };
-                k += 1;
-            }
-            table[i] = c;
-            i += 1;
-        }
-        table
-    };
-    let mut crc = !0u32;
+    let mut hasher = crc32fast::Hasher::new();
     for part in parts {
-        for &b in *part {
-            crc = TABLE[((crc ^ u32::from(b)) & 0xFF) as usize] ^ (crc >> 8);
-        }
+        hasher.update(part);
     }
-    !crc
+    hasher.finalize()
 }
 
 /// The intact records of a log: (id, encoded event).
@@ -154,6 +134,41 @@ mod tests {
     fn crc_matches_the_standard_check_value() {
         assert_eq!(crc32(&[b"123456789"]), 0xCBF4_3926);
         assert_eq!(crc32(&[b"1234", b"56789"]), 0xCBF4_3926);
+    }
+
+    /// Two records (ids 1 and 2, payloads "first" and "second") as the
+    /// log's earlier, table-driven CRC wrote them.
+    const OLD_LOG: &str = "050000004d86b1860100000000000000666972737406000000a00d0837\
+                           02000000000000007365636f6e64";
+
+    fn hex(s: &str) -> Vec<u8> {
+        (0..s.len())
+            .step_by(2)
+            .map(|i| u8::from_str_radix(&s[i..i + 2], 16).unwrap())
+            .collect()
+    }
+
+    #[test]
+    fn a_log_written_before_reads_the_same_and_is_written_the_same() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("wal");
+        std::fs::write(&path, hex(OLD_LOG)).unwrap();
+        let (mut wal, records) = Wal::open(&path).unwrap();
+        assert_eq!(
+            records,
+            vec![
+                (EventId(1), b"first".to_vec()),
+                (EventId(2), b"second".to_vec())
+            ]
+        );
+        // Writing the same records gives the same bytes.
+        wal.reset().unwrap();
+        let a: &[u8] = b"first";
+        let b: &[u8] = b"second";
+        wal.append([(EventId(1), a), (EventId(2), b)].into_iter())
+            .unwrap();
+        drop(wal);
+        assert_eq!(std::fs::read(&path).unwrap(), hex(OLD_LOG));
     }
 
     #[test]
