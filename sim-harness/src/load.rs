@@ -2,6 +2,10 @@
 //! against one loopback server, recording pose events and locating on
 //! frames rendered once beforehand — so it measures the server, not the
 //! renderer. Bounded by a request count and a duration.
+//!
+//! Each cell mixes RecordEvent with Locate, reports an outcome for what a
+//! Locate found (ReportOutcome, success and failure in turn) and holds a
+//! WatchConstraints stream open for the whole run.
 
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
@@ -57,6 +61,11 @@ pub struct LoadConfig {
     pub width: u32,
     /// Pre-rendered frame height (pixels).
     pub height: u32,
+    /// The object type to load; `None`: a fresh `rotorcap-load-<ms>`.
+    pub object_type: Option<String>,
+    /// Keep the type's events at the end (no ForgetObject), e.g. to check
+    /// them after a restart.
+    pub keep: bool,
 }
 
 /// Checks that `url` (`http://host:port`) names only loopback addresses,
@@ -161,6 +170,13 @@ pub struct LoadReport {
     /// The constraints the server learned from the cells' events (or why
     /// they could not be listed).
     pub learned: Result<Vec<String>, String>,
+    /// The object type loaded.
+    pub object_type: String,
+    /// Ids of the events the server acknowledged (RecordEvent, and
+    /// ReportOutcome successes), unordered.
+    pub acknowledged: Vec<u64>,
+    /// Constraint changes the cells' WatchConstraints streams received.
+    pub watch_updates: u64,
 }
 
 impl LoadReport {
@@ -203,6 +219,12 @@ impl LoadReport {
                 let _ = writeln!(out, "  {code}: {n}");
             }
         }
+        let _ = writeln!(
+            out,
+            "acknowledged events: {}; WatchConstraints updates received: {}",
+            self.acknowledged.len(),
+            self.watch_updates
+        );
         match &self.learned {
             Ok(list) => {
                 let _ = writeln!(out, "learned from the events: {}", list.join(", "));
@@ -224,7 +246,10 @@ pub async fn run_load(url: &str, config: &LoadConfig) -> Result<LoadReport, Load
     let stamp = SystemTime::now()
         .duration_since(UNIX_EPOCH)
         .map_or(0, |d| d.as_millis());
-    let object_type = format!("rotorcap-load-{stamp}");
+    let object_type = config
+        .object_type
+        .clone()
+        .unwrap_or_else(|| format!("rotorcap-load-{stamp}"));
     let mut setup = LocusClient::connect(url)
         .await
         .map_err(LoadError::Connect)?;
@@ -284,9 +309,11 @@ pub async fn run_load(url: &str, config: &LoadConfig) -> Result<LoadReport, Load
         let limit = config.requests;
         let every = config.events_per_locate;
         let locate = locate_skipped.is_none();
+        let watch = tokio::spawn(watch_until(url.to_owned(), object_type.clone(), deadline));
         tasks.push(tokio::spawn(async move {
             simulated_cell(
                 client,
+                watch,
                 cell,
                 object_type,
                 frames,
@@ -302,9 +329,13 @@ pub async fn run_load(url: &str, config: &LoadConfig) -> Result<LoadReport, Load
         }));
     }
     let mut rpcs: BTreeMap<&'static str, RpcStats> = BTreeMap::new();
+    let mut acknowledged = Vec::new();
+    let mut watch_updates = 0;
     for task in tasks {
-        let stats = task.await.map_err(|e| LoadError::Task(e.to_string()))??;
-        for (name, s) in stats {
+        let cell = task.await.map_err(|e| LoadError::Task(e.to_string()))??;
+        acknowledged.extend(cell.acknowledged);
+        watch_updates += cell.watch_updates;
+        for (name, s) in cell.stats {
             match rpcs.get_mut(name) {
                 Some(total) => total.merge(&s),
                 None => {
@@ -330,14 +361,72 @@ pub async fn run_load(url: &str, config: &LoadConfig) -> Result<LoadReport, Load
                 .collect()
         })
         .map_err(|e| e.to_string());
-    let _ = setup.forget_object(&object_type).await;
+    if !config.keep {
+        let _ = setup.forget_object(&object_type).await;
+    }
     Ok(LoadReport {
         config: config.clone(),
         elapsed,
         rpcs,
         locate_skipped,
         learned,
+        object_type,
+        acknowledged,
+        watch_updates,
     })
+}
+
+/// What one cell did.
+struct CellResult {
+    stats: Vec<(&'static str, RpcStats)>,
+    acknowledged: Vec<u64>,
+    watch_updates: u64,
+}
+
+/// Holds a WatchConstraints stream on `object_type` open until `deadline`;
+/// returns the stream's stats (the open call's latency, and any error
+/// before the deadline) and how many changes it received.
+async fn watch_until(
+    url: String,
+    object_type: String,
+    deadline: Instant,
+) -> Result<(RpcStats, u64), LoadError> {
+    let mut stats = RpcStats::new()?;
+    let mut updates = 0;
+    let mut client = match LocusClient::connect(url).await {
+        Ok(c) => c,
+        Err(e) => {
+            stats.record(Duration::ZERO, Err(&e));
+            return Ok((stats, updates));
+        }
+    };
+    let t = Instant::now();
+    let mut stream = match client.watch_constraints(Some(&object_type), true).await {
+        Ok(s) => {
+            stats.record(t.elapsed(), Ok(()));
+            s
+        }
+        Err(e) => {
+            stats.record(t.elapsed(), Err(&e));
+            return Ok((stats, updates));
+        }
+    };
+    let end = tokio::time::Instant::from_std(deadline);
+    loop {
+        tokio::select! {
+            () = tokio::time::sleep_until(end) => break,
+            message = stream.message() => match message {
+                Ok(Some(_)) => updates += 1,
+                Ok(None) => break,
+                Err(status) => {
+                    let e = locus_client::ClientError::Status(status);
+                    stats.record(Duration::ZERO, Err(&e));
+                    break;
+                }
+            },
+        }
+    }
+    Ok((stats, updates))
 }
 
 struct CellBounds {
@@ -352,15 +441,18 @@ struct CellBounds {
 /// fixture's slots (2 mm noise), with a locate every `every` events.
 async fn simulated_cell(
     mut client: LocusClient,
+    watch: tokio::task::JoinHandle<Result<(RpcStats, u64), LoadError>>,
     cell: usize,
     object_type: String,
     frames: Arc<Vec<pb::LocateRequest>>,
     bounds: CellBounds,
-) -> Result<Vec<(&'static str, RpcStats)>, LoadError> {
+) -> Result<CellResult, LoadError> {
     let layout = CellLayout::paper();
     let mut rng = Pcg64::seed_from_u64(cell as u64);
     let mut events = RpcStats::new()?;
     let mut locates = RpcStats::new()?;
+    let mut outcomes = RpcStats::new()?;
+    let mut acknowledged = Vec::new();
     let mut n: u64 = 0;
     while Instant::now() < bounds.deadline
         && bounds.budget.fetch_add(1, Ordering::Relaxed) < bounds.limit
@@ -373,6 +465,35 @@ async fn simulated_cell(
             let t = Instant::now();
             let r = client.locate(request).await;
             locates.record(t.elapsed(), r.as_ref().map(|_| ()));
+            // What the cell tried at the first detection: success and
+            // failure in turn (a failure blacklists the pose for 5 s).
+            if let Some(pose) = r.ok().and_then(|d| d.detections.into_iter().next()?.pose) {
+                let success = n.is_multiple_of(2 * (u64::from(bounds.every) + 1));
+                let request = pb::ReportOutcomeRequest {
+                    object_type: object_type.clone(),
+                    pose: Some(pose),
+                    outcome: if success {
+                        pb::Outcome::Success
+                    } else {
+                        pb::Outcome::Failure
+                    }
+                    .into(),
+                    source: format!("load-cell-{cell}"),
+                    blacklist_ttl: Some(prost_types::Duration {
+                        seconds: 5,
+                        nanos: 0,
+                    }),
+                    ..Default::default()
+                };
+                let t = Instant::now();
+                let r = client.report_outcome(request).await;
+                outcomes.record(t.elapsed(), r.as_ref().map(|_| ()));
+                if let Ok(response) = r
+                    && success
+                {
+                    acknowledged.push(response.event_id);
+                }
+            }
             continue;
         }
         let noise = |rng: &mut Pcg64| {
@@ -401,12 +522,21 @@ async fn simulated_cell(
         let t = Instant::now();
         let r = client.record_event(&event).await;
         events.record(t.elapsed(), r.as_ref().map(|_| ()));
+        if let Ok(id) = r {
+            acknowledged.push(id);
+        }
     }
-    let mut out = vec![("RecordEvent", events)];
+    let (watched, watch_updates) = watch.await.map_err(|e| LoadError::Task(e.to_string()))??;
+    let mut stats = vec![("RecordEvent", events), ("WatchConstraints", watched)];
     if bounds.locate {
-        out.push(("Locate", locates));
+        stats.push(("Locate", locates));
+        stats.push(("ReportOutcome", outcomes));
     }
-    Ok(out)
+    Ok(CellResult {
+        stats,
+        acknowledged,
+        watch_updates,
+    })
 }
 
 #[cfg(test)]

@@ -261,6 +261,8 @@ async fn main() -> anyhow::Result<()> {
                 events_per_locate: a.events_per_locate,
                 width: a.camera.0,
                 height: a.camera.1,
+                object_type: None,
+                keep: false,
             };
             let result = run_load(&target.url, &config).await;
             let stopped = target.stop().await;
