@@ -74,10 +74,12 @@ def box_view(
                 p[ia] += a
                 p[ib] += b
                 pts.append(r @ p + t)
-    footprint = max(BOX) * 0.75
+    # The table right up to the box (a camera sees it there, bar a shadow),
+    # not under it.
     for x in np.arange(-0.2, 0.2, spacing * 2):
         for y in np.arange(-0.2, 0.2, spacing * 2):
-            if math.hypot(x, y) > footprint:
+            q = r.T @ (np.array([t[0] + x, t[1] + y, 0.0]) - t)
+            if abs(q[0]) > hx or abs(q[1]) > hy:
                 pts.append(np.array([t[0] + x, t[1] + y, 0.0]))
     world = np.asarray(pts)
     sensor_from_world = np.linalg.inv(world_from_sensor)
