@@ -13,6 +13,7 @@ pub mod constraints;
 pub mod depth;
 pub mod engine;
 pub mod events;
+pub mod http1;
 pub mod learner;
 pub mod locate;
 pub mod mesh;

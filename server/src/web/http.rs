@@ -16,9 +16,7 @@ use http_body_util::Full;
 use hyper::body::{Bytes, Incoming};
 use hyper::header::{CACHE_CONTROL, CONTENT_TYPE, HeaderValue};
 use hyper::{Method, StatusCode};
-use hyper_util::rt::TokioIo;
 use tokio::net::TcpListener;
-use tokio::task::JoinSet;
 use tokio_util::sync::CancellationToken;
 
 use crate::engine::Engine;
@@ -34,35 +32,10 @@ pub async fn serve(
     policy: Option<Arc<AuthPolicy>>,
     shutdown: CancellationToken,
 ) {
-    let mut connections = JoinSet::new();
-    loop {
-        let accepted = tokio::select! {
-            () = shutdown.cancelled() => break,
-            accepted = listener.accept() => accepted,
-            Some(_) = connections.join_next(), if !connections.is_empty() => continue,
-        };
-        let stream = match accepted {
-            Ok((stream, _)) => stream,
-            Err(e) => {
-                tracing::warn!(error = %e, "web view: accept failed");
-                continue;
-            }
-        };
-        let engine = engine.clone();
-        let policy = policy.clone();
-        connections.spawn(async move {
-            let service = hyper::service::service_fn(move |request| {
-                respond(request, engine.clone(), policy.clone())
-            });
-            if let Err(e) = hyper::server::conn::http1::Builder::new()
-                .serve_connection(TokioIo::new(stream), service)
-                .await
-            {
-                tracing::debug!(error = %e, "web view: connection ended with an error");
-            }
-        });
-    }
-    connections.shutdown().await;
+    crate::http1::serve(listener, shutdown, "web view", move |request| {
+        respond(request, engine.clone(), policy.clone())
+    })
+    .await;
 }
 
 fn reply(status: StatusCode, content_type: &'static str, body: impl Into<Bytes>) -> Response {

@@ -6,9 +6,7 @@ use std::sync::Arc;
 
 use http_body_util::Full;
 use hyper::body::{Bytes, Incoming};
-use hyper_util::rt::TokioIo;
 use tokio::net::TcpListener;
-use tokio::task::JoinSet;
 use tokio_util::sync::CancellationToken;
 
 use super::Metrics;
@@ -25,36 +23,10 @@ pub async fn serve(
     engine: Arc<Engine>,
     shutdown: CancellationToken,
 ) {
-    let mut connections = JoinSet::new();
-    loop {
-        let accepted = tokio::select! {
-            () = shutdown.cancelled() => break,
-            accepted = listener.accept() => accepted,
-            // Reap finished connections so the set stays small.
-            Some(_) = connections.join_next(), if !connections.is_empty() => continue,
-        };
-        let stream = match accepted {
-            Ok((stream, _)) => stream,
-            Err(e) => {
-                tracing::warn!(error = %e, "metrics: accept failed");
-                continue;
-            }
-        };
-        let metrics = metrics.clone();
-        let engine = engine.clone();
-        connections.spawn(async move {
-            let service = hyper::service::service_fn(move |request| {
-                respond(request, metrics.clone(), engine.clone())
-            });
-            if let Err(e) = hyper::server::conn::http1::Builder::new()
-                .serve_connection(TokioIo::new(stream), service)
-                .await
-            {
-                tracing::debug!(error = %e, "metrics: connection ended with an error");
-            }
-        });
-    }
-    connections.shutdown().await;
+    crate::http1::serve(listener, shutdown, "metrics", move |request| {
+        respond(request, metrics.clone(), engine.clone())
+    })
+    .await;
 }
 
 async fn respond(
