@@ -9,18 +9,18 @@ use tonic::{Request, Response, Status};
 
 use super::metrics::{LocateTimings, Metrics};
 use crate::blacklist::BlacklistEntry;
+use crate::cloud::CloudView;
 use crate::engine::Engine;
-use crate::events::{Action, PoseEvent, Timestamp};
-use crate::mesh::{MeshFormat, Units};
-use crate::models::{ModelInfo, ModelSource};
-use crate::perception::{LocateAsk, LocateMode, LocatePath, LocatePurpose};
+use crate::events::{PoseEvent, Timestamp};
+use crate::perception::LocateOutcome;
 
 use super::admission::{Admission, CancelOnDrop};
-use super::convert::{self, FieldViolation, field};
+use super::convert;
+use super::convert::perception::{
+    LocateQuery, ModelExport, ModelRegistration, OutcomeReport, Reported, SegmentQuery,
+    locate_response, model_source_to_proto, model_to_proto, segment_response,
+};
 use super::sensor::{self, cloud_view};
-
-const DEFAULT_MAX_INSTANCES: u32 = 16;
-const MAX_INSTANCES: u32 = 256;
 
 pub struct PerceptionService {
     engine: Arc<Engine>,
@@ -59,34 +59,6 @@ impl PerceptionService {
     }
 }
 
-fn model_to_proto(m: &ModelInfo) -> pb::ModelInfo {
-    let ModelInfo {
-        object_type,
-        diameter,
-        triangles,
-        surface_points,
-        voting_points,
-        preparation_ms,
-        registered_at,
-        symmetry_axis,
-        stable_poses,
-    } = m;
-    pb::ModelInfo {
-        object_type: object_type.as_str().to_owned(),
-        diameter: *diameter,
-        triangles: u32::try_from(*triangles).unwrap_or(u32::MAX),
-        surface_points: u32::try_from(*surface_points).unwrap_or(u32::MAX),
-        voting_points: u32::try_from(*voting_points).unwrap_or(u32::MAX),
-        preparation_ms: *preparation_ms,
-        registered_at: Some(convert::timestamp_to_proto(*registered_at)),
-        symmetry_axis: symmetry_axis.map(|[x, y, z]| pb::Vec3 { x, y, z }),
-        predicted_stable_poses: u32::try_from(stable_poses.predicted).unwrap_or(u32::MAX),
-        symmetry: Some(convert::symmetry_to_proto(&stable_poses.symmetry)),
-        stable_pose_ms: stable_poses.prediction_ms,
-        stable_pose_note: stable_poses.note.clone().unwrap_or_default(),
-    }
-}
-
 fn join_error(e: tokio::task::JoinError) -> Status {
     Status::internal(format!("worker task failed: {e}"))
 }
@@ -98,50 +70,124 @@ fn record_span(object_type: &str, points_in: usize, points_out: usize) {
     span.record("points_out", points_out);
 }
 
+impl PerceptionService {
+    /// A successful outcome: its pose event, stored.
+    async fn record_success(&self, event: PoseEvent) -> Result<pb::ReportOutcomeResponse, Status> {
+        let ids = self.engine.record(vec![event]).await?;
+        Ok(pb::ReportOutcomeResponse {
+            event_id: ids.first().map_or(0, |id| id.0),
+            blacklisted_until: None,
+        })
+    }
+
+    /// A failed outcome: the pose blacklisted until `entry.expires`.
+    async fn blacklist_failure(
+        &self,
+        entry: BlacklistEntry,
+    ) -> Result<pb::ReportOutcomeResponse, Status> {
+        let expires = entry.expires;
+        let engine = self.engine.clone();
+        tokio::task::spawn_blocking(move || engine.blacklist(entry))
+            .await
+            .map_err(join_error)??;
+        Ok(pb::ReportOutcomeResponse {
+            event_id: 0,
+            blacklisted_until: Some(convert::timestamp_to_proto(expires)),
+        })
+    }
+}
+
+/// A Segment, in the blocking pool: read the points, crop them, answer.
+fn segment_blocking(
+    engine: &Engine,
+    query: &SegmentQuery,
+    max_points: usize,
+) -> Result<pb::SegmentResponse, Status> {
+    let parent = pb::SegmentRequest::full_name();
+    let points = sensor::points(&query.cloud, &query.depth, &parent, max_points)?;
+    let cloud = points.view(max_points)?;
+    let started = std::time::Instant::now();
+    let s = engine.segment(&query.object_type, &cloud, &query.world_from_sensor)?;
+    let segment_ms = started.elapsed().as_secs_f64() * 1e3;
+    record_span(query.object_type.as_str(), s.points_in, s.points_kept);
+    Ok(segment_response(&s, query.return_points, segment_ms))
+}
+
+/// A Locate, in the blocking pool: read the points, search until `stop`
+/// says so, record what was found, answer.
+fn locate_blocking(
+    engine: &Engine,
+    metrics: Option<&Metrics>,
+    query: &LocateQuery,
+    max_points: usize,
+    stop: &(dyn Fn() -> bool + Sync),
+) -> Result<pb::LocateResponse, Status> {
+    let parent = pb::LocateRequest::full_name();
+    let points = sensor::points(&query.cloud, &query.depth, &parent, max_points)?;
+    let cloud = points.view(max_points)?;
+    let o = engine.locate(
+        &query.object_type,
+        &cloud,
+        &query.world_from_sensor,
+        query.ask,
+        stop,
+    )?;
+    record_locate(engine, metrics, query, &cloud, &o);
+    Ok(locate_response(&o))
+}
+
+/// What a Locate leaves behind: its span fields, the web view's recent
+/// locates, the metrics, and a log line.
+fn record_locate(
+    engine: &Engine,
+    metrics: Option<&Metrics>,
+    query: &LocateQuery,
+    cloud: &CloudView<'_>,
+    o: &LocateOutcome,
+) {
+    let object_type = &query.object_type;
+    record_span(object_type.as_str(), o.points_in, o.points_searched);
+    engine
+        .recent_locates()
+        .record(object_type, cloud, &query.world_from_sensor, query.ask, o);
+    if let Some(metrics) = metrics {
+        metrics.locate(
+            o.path,
+            LocateTimings {
+                segment_ms: o.segment_ms,
+                estimate_ms: o.estimate_ms,
+                refine_ms: o.refine_ms,
+                total_ms: o.total_ms,
+                points_in: o.points_in,
+                points_searched: o.points_searched,
+            },
+        );
+    }
+    tracing::info!(
+        object_type = %object_type,
+        path = ?o.path,
+        purpose = ?query.ask.purpose,
+        detections = o.detections.len(),
+        dropped_target = o.dropped_target,
+        points_in = o.points_in,
+        points_searched = o.points_searched,
+        total_ms = o.total_ms,
+        "located"
+    );
+}
+
 #[tonic::async_trait]
 impl Perception for PerceptionService {
     async fn register_model(
         &self,
         request: Request<pb::RegisterModelRequest>,
     ) -> Result<Response<pb::RegisterModelResponse>, Status> {
-        let pb::RegisterModelRequest {
+        let ModelRegistration {
             object_type,
             mesh,
             format,
             units,
-        } = request.into_inner();
-        let object_type = convert::object_type(
-            &object_type,
-            &field::<pb::RegisterModelRequest>("object_type"),
-        )?;
-        if mesh.is_empty() {
-            return Err(
-                FieldViolation::new(field::<pb::RegisterModelRequest>("mesh"), "is empty").into(),
-            );
-        }
-        let format = match pb::MeshFormat::try_from(format) {
-            Ok(pb::MeshFormat::Unspecified) => MeshFormat::Detect,
-            Ok(pb::MeshFormat::Stl) => MeshFormat::Stl,
-            Ok(pb::MeshFormat::Ply) => MeshFormat::Ply,
-            Err(_) => {
-                return Err(FieldViolation::new(
-                    field::<pb::RegisterModelRequest>("format"),
-                    format!("{format} is not a known MeshFormat"),
-                )
-                .into());
-            }
-        };
-        let units = match pb::LengthUnit::try_from(units) {
-            Ok(pb::LengthUnit::Unspecified | pb::LengthUnit::Metres) => Units::Metres,
-            Ok(pb::LengthUnit::Millimetres) => Units::Millimetres,
-            Err(_) => {
-                return Err(FieldViolation::new(
-                    field::<pb::RegisterModelRequest>("units"),
-                    format!("{units} is not a known LengthUnit"),
-                )
-                .into());
-            }
-        };
+        } = request.into_inner().try_into()?;
         tracing::Span::current().record("object_type", object_type.as_str());
         let engine = self.engine.clone();
         let info = tokio::task::spawn_blocking(move || {
@@ -172,93 +218,33 @@ impl Perception for PerceptionService {
         &self,
         request: Request<pb::ExportModelRequest>,
     ) -> Result<Response<pb::ExportModelResponse>, Status> {
-        let pb::ExportModelRequest { object_type } = request.into_inner();
-        let object_type = convert::object_type(
-            &object_type,
-            &field::<pb::ExportModelRequest>("object_type"),
-        )?;
+        let ModelExport { object_type } = request.into_inner().try_into()?;
         tracing::Span::current().record("object_type", object_type.as_str());
         let engine = self.engine.clone();
-        let label = object_type.as_str().to_owned();
+        let label = object_type.clone();
         let source = tokio::task::spawn_blocking(move || engine.model_source(&object_type))
             .await
             .map_err(join_error)??;
-        let ModelSource {
-            mesh,
-            format,
-            units,
-        } = source;
-        Ok(Response::new(pb::ExportModelResponse {
-            object_type: label,
-            mesh,
-            format: match format {
-                MeshFormat::Detect => pb::MeshFormat::Unspecified,
-                MeshFormat::Stl => pb::MeshFormat::Stl,
-                MeshFormat::Ply => pb::MeshFormat::Ply,
-            }
-            .into(),
-            units: match units {
-                Units::Metres => pb::LengthUnit::Metres,
-                Units::Millimetres => pb::LengthUnit::Millimetres,
-            }
-            .into(),
-        }))
+        Ok(Response::new(model_source_to_proto(&label, source)))
     }
 
     async fn segment(
         &self,
         request: Request<pb::SegmentRequest>,
     ) -> Result<Response<pb::SegmentResponse>, Status> {
-        let request = request.into_inner();
-        let parent = pb::SegmentRequest::full_name();
-        let object_type =
-            convert::object_type(&request.object_type, &format!("{parent}.object_type"))?;
+        let query = SegmentQuery::try_from(request.into_inner())?;
         // Validate everything before the blocking work.
-        sensor::check(&request.cloud, &request.depth, &parent, self.max_points)?;
-        let world_from_sensor =
-            convert::pose(&request.sensor_pose, &format!("{parent}.sensor_pose"))?;
+        let parent = pb::SegmentRequest::full_name();
+        sensor::check(&query.cloud, &query.depth, &parent, self.max_points)?;
         let engine = self.engine.clone();
         let max_points = self.max_points;
         let permit = self.admission.enter("Segment").await?;
-        let response =
-            tokio::task::spawn_blocking(move || -> Result<pb::SegmentResponse, Status> {
-                let _slot = permit;
-                let points = sensor::points(&request.cloud, &request.depth, &parent, max_points)?;
-                let cloud = points.view(max_points)?;
-                let started = std::time::Instant::now();
-                let s = engine.segment(&object_type, &cloud, &world_from_sensor)?;
-                let segment_ms = started.elapsed().as_secs_f64() * 1e3;
-                record_span(object_type.as_str(), s.points_in, s.points_kept);
-                Ok(pb::SegmentResponse {
-                    regions: s
-                        .regions
-                        .iter()
-                        .map(|r| pb::Region {
-                            constraint_id: r.constraint_id.0.clone(),
-                            kind: convert::kind_to_proto(r.kind).into(),
-                            point_count: r.points.len() as u64,
-                            points: request.return_points.then(|| pb::PointCloud {
-                                data: r
-                                    .points
-                                    .iter()
-                                    .flatten()
-                                    .flat_map(|c| c.to_le_bytes())
-                                    .collect(),
-                                point_step: 12,
-                                width: u32::try_from(r.points.len()).unwrap_or(u32::MAX),
-                                height: 1,
-                                frame_id: "world".into(),
-                            }),
-                        })
-                        .collect(),
-                    points_in: s.points_in as u64,
-                    points_kept: s.points_kept as u64,
-                    points_nonfinite: s.non_finite as u64,
-                    segment_ms,
-                })
-            })
-            .await
-            .map_err(join_error)??;
+        let response = tokio::task::spawn_blocking(move || {
+            let _slot = permit;
+            segment_blocking(&engine, &query, max_points)
+        })
+        .await
+        .map_err(join_error)??;
         Ok(Response::new(response))
     }
 
@@ -266,56 +252,9 @@ impl Perception for PerceptionService {
         &self,
         request: Request<pb::LocateRequest>,
     ) -> Result<Response<pb::LocateResponse>, Status> {
-        let request = request.into_inner();
+        let query = LocateQuery::try_from(request.into_inner())?;
         let parent = pb::LocateRequest::full_name();
-        let object_type =
-            convert::object_type(&request.object_type, &format!("{parent}.object_type"))?;
-        sensor::check(&request.cloud, &request.depth, &parent, self.max_points)?;
-        let world_from_sensor =
-            convert::pose(&request.sensor_pose, &format!("{parent}.sensor_pose"))?;
-        let mode = match pb::LocateMode::try_from(request.mode) {
-            Ok(pb::LocateMode::Unspecified | pb::LocateMode::Auto) => LocateMode::Auto,
-            Ok(pb::LocateMode::FullScene) => LocateMode::FullScene,
-            Ok(pb::LocateMode::ConstraintsOnly) => LocateMode::ConstraintsOnly,
-            Err(_) => {
-                return Err(FieldViolation::new(
-                    format!("{parent}.mode"),
-                    format!("{} is not a known LocateMode", request.mode),
-                )
-                .into());
-            }
-        };
-        let max_instances = match request.max_instances {
-            0 => DEFAULT_MAX_INSTANCES,
-            n if n <= MAX_INSTANCES => n,
-            n => {
-                return Err(FieldViolation::new(
-                    format!("{parent}.max_instances"),
-                    format!("{n} is above the limit of {MAX_INSTANCES}"),
-                )
-                .into());
-            }
-        };
-        let resting = request.resting;
-        let purpose = match pb::LocatePurpose::try_from(request.purpose) {
-            Ok(pb::LocatePurpose::Unspecified | pb::LocatePurpose::Inspect) => {
-                LocatePurpose::Inspect
-            }
-            Ok(pb::LocatePurpose::Pick) => LocatePurpose::Pick,
-            Err(_) => {
-                return Err(FieldViolation::new(
-                    format!("{parent}.purpose"),
-                    format!("{} is not a known LocatePurpose", request.purpose),
-                )
-                .into());
-            }
-        };
-        let ask = LocateAsk {
-            mode,
-            max_instances: max_instances as usize,
-            purpose,
-            resting,
-        };
+        sensor::check(&query.cloud, &query.depth, &parent, self.max_points)?;
         let engine = self.engine.clone();
         let max_points = self.max_points;
         let metrics = self.metrics.clone();
@@ -324,81 +263,14 @@ impl Perception for PerceptionService {
         // passes (`deadline::DeadlineLayer` answers DEADLINE_EXCEEDED): the
         // search then stops.
         let (guard, cancel) = CancelOnDrop::new();
-        let response =
-            tokio::task::spawn_blocking(move || -> Result<pb::LocateResponse, Status> {
-                let _slot = permit;
-                let points = sensor::points(&request.cloud, &request.depth, &parent, max_points)?;
-                let cloud = points.view(max_points)?;
-                let o = engine.locate(&object_type, &cloud, &world_from_sensor, ask, &|| {
-                    cancel.is_raised()
-                })?;
-                record_span(object_type.as_str(), o.points_in, o.points_searched);
-                engine
-                    .recent_locates()
-                    .record(&object_type, &cloud, &world_from_sensor, ask, &o);
-                if let Some(metrics) = &metrics {
-                    metrics.locate(
-                        o.path,
-                        LocateTimings {
-                            segment_ms: o.segment_ms,
-                            estimate_ms: o.estimate_ms,
-                            refine_ms: o.refine_ms,
-                            total_ms: o.total_ms,
-                            points_in: o.points_in,
-                            points_searched: o.points_searched,
-                        },
-                    );
-                }
-                tracing::info!(
-                    object_type = %object_type,
-                    path = ?o.path,
-                    purpose = ?purpose,
-                    detections = o.detections.len(),
-                    dropped_target = o.dropped_target,
-                    points_in = o.points_in,
-                    points_searched = o.points_searched,
-                    total_ms = o.total_ms,
-                    "located"
-                );
-                Ok(pb::LocateResponse {
-                    detections: o
-                        .detections
-                        .iter()
-                        .map(|d| pb::Detection {
-                            pose: Some(convert::pose_to_proto(&d.world_from_object)),
-                            score: d.score,
-                            has_stable_pose: d.stable_pose.is_some(),
-                            stable_pose_id: d.stable_pose.map_or(0, |s| s.0),
-                            constraint_id: d
-                                .constraint_id
-                                .as_ref()
-                                .map(|c| c.0.clone())
-                                .unwrap_or_default(),
-                            yaw_observable: d.yaw_observable,
-                        })
-                        .collect(),
-                    path: match o.path {
-                        LocatePath::Constraint => pb::LocatePath::Constraint,
-                        LocatePath::Fallback => pb::LocatePath::Fallback,
-                        LocatePath::FullScene => pb::LocatePath::FullScene,
-                    }
-                    .into(),
-                    timings: Some(pb::Timings {
-                        segment_ms: o.segment_ms,
-                        estimate_ms: o.estimate_ms,
-                        refine_ms: o.refine_ms,
-                        total_ms: o.total_ms,
-                    }),
-                    points_in: o.points_in as u64,
-                    points_searched: o.points_searched as u64,
-                    dropped_stable_pose: o.dropped_stable_pose,
-                    dropped_blacklist: o.dropped_blacklist,
-                    dropped_target: o.dropped_target,
-                    regions_searched: o.regions_searched,
-                })
+        let response = tokio::task::spawn_blocking(move || {
+            let _slot = permit;
+            locate_blocking(&engine, metrics.as_deref(), &query, max_points, &|| {
+                cancel.is_raised()
             })
-            .await
-            .map_err(join_error)??;
+        })
+        .await
+        .map_err(join_error)??;
         guard.finish();
         Ok(Response::new(response))
     }
@@ -446,77 +318,39 @@ impl Perception for PerceptionService {
         &self,
         request: Request<pb::ReportOutcomeRequest>,
     ) -> Result<Response<pb::ReportOutcomeResponse>, Status> {
-        let pb::ReportOutcomeRequest {
+        let OutcomeReport {
             object_type,
-            pose,
+            world_from_object,
             outcome,
-            action,
-            time,
-            source,
-            blacklist_radius,
-            blacklist_ttl,
-            blacklist_angle,
-        } = request.into_inner();
-        let parent = pb::ReportOutcomeRequest::full_name();
-        let object_type = convert::object_type(&object_type, &format!("{parent}.object_type"))?;
-        let world_from_object = convert::pose(&pose, &format!("{parent}.pose"))?;
+        } = request.into_inner().try_into()?;
         tracing::Span::current().record("object_type", object_type.as_str());
         let now = Timestamp::now();
-        match pb::Outcome::try_from(outcome) {
-            Ok(pb::Outcome::Success) => {
-                let action = if action == pb::Action::Unspecified as i32 {
-                    Action::Pick
-                } else {
-                    convert::action(action, &format!("{parent}.action"))?
-                };
-                let time = time
-                    .map(|t| convert::timestamp(&t, &format!("{parent}.time")))
-                    .transpose()?
-                    .unwrap_or(now);
-                crate::events::check_source(&source)
-                    .map_err(|e| FieldViolation::new(format!("{parent}.source"), e))?;
-                let event = PoseEvent {
+        let response = match outcome {
+            Reported::Success {
+                action,
+                time,
+                source,
+            } => {
+                self.record_success(PoseEvent {
                     object_type,
                     world_from_object,
                     action,
-                    time,
+                    time: time.unwrap_or(now),
                     source,
-                };
-                let ids = self.engine.record(vec![event]).await?;
-                Ok(Response::new(pb::ReportOutcomeResponse {
-                    event_id: ids.first().map_or(0, |id| id.0),
-                    blacklisted_until: None,
-                }))
+                })
+                .await?
             }
-            Ok(pb::Outcome::Failure) => {
-                let spec = convert::blacklist_spec(
-                    blacklist_radius,
-                    blacklist_angle,
-                    blacklist_ttl.as_ref(),
-                    &parent,
-                )?;
-                let expires = now.plus_seconds(spec.ttl_s);
-                let entry = BlacklistEntry {
+            Reported::Failure(spec) => {
+                self.blacklist_failure(BlacklistEntry {
                     object_type,
                     world_from_object,
                     radius: spec.radius,
                     angle: spec.angle,
-                    expires,
-                };
-                let engine = self.engine.clone();
-                tokio::task::spawn_blocking(move || engine.blacklist(entry))
-                    .await
-                    .map_err(join_error)??;
-                Ok(Response::new(pb::ReportOutcomeResponse {
-                    event_id: 0,
-                    blacklisted_until: Some(convert::timestamp_to_proto(expires)),
-                }))
+                    expires: now.plus_seconds(spec.ttl_s),
+                })
+                .await?
             }
-            Ok(pb::Outcome::Unspecified) | Err(_) => Err(FieldViolation::new(
-                format!("{parent}.outcome"),
-                "must be OUTCOME_SUCCESS or OUTCOME_FAILURE",
-            )
-            .into()),
-        }
+        };
+        Ok(Response::new(response))
     }
 }
