@@ -577,10 +577,78 @@ pub struct Declaration {
 /// Validates a declared constraint. The server sets id, support, times,
 /// origin and slot occupancy; those fields are ignored.
 pub fn declaration(c: &pb::Constraint, parent: &str) -> Checked<Declaration> {
-    use pb::constraint::Geometry as G;
-    let object_type = object_type(&c.object_type, &format!("{parent}.object_type"))?;
+    let pb::Constraint {
+        id: _,
+        object_type: label,
+        kind,
+        structured,
+        stable_pose_id,
+        epsilon,
+        support: _,
+        first_seen: _,
+        last_seen: _,
+        origin: _,
+        rms_residual: _,
+        geometry,
+        role: role_code,
+    } = c;
+    let object_type = object_type(label, &format!("{parent}.object_type"))?;
     let f = |name: &str| format!("{parent}.{name}");
-    let geometry = match &c.geometry {
+    let geometry = declared_geometry(geometry.as_ref(), parent)?;
+    let Some(declared_kind) = kind_filter(*kind, &f("kind"))? else {
+        return Err(FieldViolation::new(
+            f("kind"),
+            format!(
+                "is CONSTRAINT_KIND_UNSPECIFIED; say which kind the geometry is ({})",
+                geometry.kind().as_str()
+            ),
+        ));
+    };
+    if declared_kind != geometry.kind() {
+        return Err(FieldViolation::new(
+            f("kind"),
+            format!(
+                "says {:?} but the geometry is a {}",
+                c.kind(),
+                geometry.kind().as_str()
+            ),
+        ));
+    }
+    // The learner checks these again; here the caller learns which field.
+    let kind = geometry.kind();
+    let geometry = geometry
+        .validate()
+        .map_err(|e| FieldViolation::new(f(kind.as_str()), e))?;
+    let epsilon = declared_epsilon(*epsilon, &f("epsilon"))?;
+    let stable_pose = structured.then_some(StablePoseId(*stable_pose_id));
+    let role = role(*role_code, &f("role"))?;
+    if role == Role::Target && !matches!(geometry, Geometry::Fixture(_)) {
+        return Err(FieldViolation::new(
+            f("role"),
+            format!(
+                "is CONSTRAINT_ROLE_TARGET but the geometry is a {}: a place target is a fixture (its slots say where to place)",
+                geometry.kind().as_str()
+            ),
+        ));
+    }
+    Ok(Declaration {
+        object_type,
+        geometry,
+        epsilon,
+        stable_pose,
+        role,
+    })
+}
+
+/// A declared constraint's geometry, its vectors finite and its directions
+/// unit (its extent is checked by [`Geometry::validate`]).
+fn declared_geometry(
+    geometry: Option<&pb::constraint::Geometry>,
+    parent: &str,
+) -> Checked<Geometry> {
+    use pb::constraint::Geometry as G;
+    let f = |name: &str| format!("{parent}.{name}");
+    Ok(match geometry {
         None => {
             return Err(FieldViolation::new(
                 f("geometry"),
@@ -616,63 +684,23 @@ pub fn declaration(c: &pb::Constraint, parent: &str) -> Checked<Declaration> {
             m_max: x.m_max,
             slots: Vec::new(),
         }),
-    };
-    let Some(declared_kind) = kind_filter(c.kind, &f("kind"))? else {
-        return Err(FieldViolation::new(
-            f("kind"),
-            format!(
-                "is CONSTRAINT_KIND_UNSPECIFIED; say which kind the geometry is ({})",
-                geometry.kind().as_str()
-            ),
-        ));
-    };
-    if declared_kind != geometry.kind() {
-        return Err(FieldViolation::new(
-            f("kind"),
-            format!(
-                "says {:?} but the geometry is a {}",
-                c.kind(),
-                geometry.kind().as_str()
-            ),
-        ));
-    }
-    // The learner checks these again; here the caller learns which field.
-    let kind = geometry.kind();
-    let geometry = geometry
-        .validate()
-        .map_err(|e| FieldViolation::new(f(kind.as_str()), e))?;
-    let epsilon = match c.epsilon {
-        0.0 => None,
-        e if e.is_finite() && e > 0.0 && e <= crate::learner::MAX_EPSILON => Some(e),
-        e => {
-            return Err(FieldViolation::new(
-                f("epsilon"),
-                format!(
-                    "is {}, not 0 (the type's ε) or a finite number in (0, {}] m",
-                    events::Compact(e),
-                    crate::learner::MAX_EPSILON
-                ),
-            ));
-        }
-    };
-    let stable_pose = c.structured.then_some(StablePoseId(c.stable_pose_id));
-    let role = role(c.role, &f("role"))?;
-    if role == Role::Target && !matches!(geometry, Geometry::Fixture(_)) {
-        return Err(FieldViolation::new(
-            f("role"),
-            format!(
-                "is CONSTRAINT_ROLE_TARGET but the geometry is a {}: a place target is a fixture (its slots say where to place)",
-                geometry.kind().as_str()
-            ),
-        ));
-    }
-    Ok(Declaration {
-        object_type,
-        geometry,
-        epsilon,
-        stable_pose,
-        role,
     })
+}
+
+/// 0 is the type's ε (`None`).
+fn declared_epsilon(epsilon: f64, field: &str) -> Checked<Option<f64>> {
+    match epsilon {
+        0.0 => Ok(None),
+        e if e.is_finite() && e > 0.0 && e <= crate::learner::MAX_EPSILON => Ok(Some(e)),
+        e => Err(FieldViolation::new(
+            field,
+            format!(
+                "is {}, not 0 (the type's ε) or a finite number in (0, {}] m",
+                events::Compact(e),
+                crate::learner::MAX_EPSILON
+            ),
+        )),
+    }
 }
 
 #[cfg(test)]
