@@ -10,8 +10,8 @@ use arbitrary::Arbitrary;
 use libfuzzer_sys::fuzz_target;
 use locus_server::cloud::{self, CloudView};
 use locus_server::constraints::{
-    BeltConstraint, Constraint, ConstraintId, FixtureConstraint, Geometry, Origin, PointConstraint,
-    TableConstraint,
+    BeltConstraint, Constraint, ConstraintId, FixtureConstraint, Geometry, PointConstraint,
+    Provenance, TableConstraint,
 };
 use locus_server::events::{self, ObjectType, Timestamp};
 use locus_server::segment::Segmenter;
@@ -66,7 +66,7 @@ fn constraint(id: &str, geometry: Geometry, epsilon: f64, retired: bool) -> Cons
         support: 10,
         first_seen: Timestamp(0),
         last_seen: Timestamp(0),
-        origin: Origin::Learned,
+        origin: Provenance::Learned,
         rms_residual: 0.0,
         retired,
     }

@@ -8,8 +8,8 @@ use std::hint::black_box;
 use criterion::{Criterion, criterion_group, criterion_main};
 use locus_server::cloud::{CloudView, encode, to_world};
 use locus_server::constraints::{
-    BeltConstraint, Constraint, ConstraintId, FixtureConstraint, Geometry, Origin, PointConstraint,
-    TableConstraint,
+    BeltConstraint, Constraint, ConstraintId, FixtureConstraint, Geometry, PointConstraint,
+    Provenance, TableConstraint,
 };
 use locus_server::events::{ObjectType, Timestamp};
 use locus_server::segment::{Segmenter, segment};
@@ -32,7 +32,7 @@ fn constraint(i: usize, geometry: Geometry) -> Constraint {
         support: 10,
         first_seen: Timestamp(0),
         last_seen: Timestamp(0),
-        origin: Origin::Learned,
+        origin: Provenance::Learned,
         rms_residual: 0.002,
         retired: false,
         role: locus_server::constraints::Role::Source,

@@ -20,7 +20,7 @@ use crate::learner::snapshot::{load_learner, write_snapshot};
 use crate::learner::{ConstraintChange, Learner, LearnerConfig, LearnerError};
 use crate::locate::Prior;
 use crate::mesh::{MeshFormat, Units};
-use crate::models::{ModelInfo, ModelRegistry, ModelRegistryError, ModelSource};
+use crate::model_registry::{ModelInfo, ModelRegistry, ModelRegistryError, ModelSource};
 use crate::perception::{self, LocateAsk, LocateOutcome, Verdict};
 use crate::place::{self, PartExtent, PlaceError, PlaceSuggestion};
 use crate::segment::{Segmentation, SegmenterCache};
@@ -460,7 +460,7 @@ impl Engine {
     pub fn predicted_stable_poses(
         &self,
         object_type: &ObjectType,
-    ) -> Option<Arc<crate::models::StoredModel>> {
+    ) -> Option<Arc<crate::model_registry::StoredModel>> {
         self.models.get(object_type).ok()
     }
 
@@ -499,7 +499,7 @@ impl Engine {
         let radius = perception::part_radius(&model.prepared);
         for c in constraints
             .iter_mut()
-            .filter(|c| c.origin == crate::constraints::Origin::Learned)
+            .filter(|c| c.origin == crate::constraints::Provenance::Learned)
         {
             c.epsilon = perception::learned_epsilon(c, radius);
         }

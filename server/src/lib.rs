@@ -17,7 +17,7 @@ pub mod http1;
 pub mod learner;
 pub mod locate;
 pub mod mesh;
-pub mod models;
+pub mod model_registry;
 pub mod perception;
 pub mod place;
 pub mod segment;

@@ -255,7 +255,7 @@ pub fn provisional_target(
         support: 1,
         first_seen: now,
         last_seen: now,
-        origin: crate::constraints::Origin::Learned,
+        origin: crate::constraints::Provenance::Learned,
         rms_residual: 0.0,
         retired: false,
         role: Role::Target,
@@ -622,7 +622,7 @@ mod tests {
     use nalgebra::{Isometry3, Point3, UnitQuaternion, Vector3};
 
     use super::*;
-    use crate::constraints::{BeltConstraint, Origin};
+    use crate::constraints::{BeltConstraint, Provenance};
     use crate::events::{ObjectType, Timestamp};
     use crate::locate::ModelParams;
 
@@ -633,7 +633,7 @@ mod tests {
         let model =
             PreparedModel::prepare(&mesh.vertices, &mesh.triangles, &ModelParams::default())
                 .expect("a cone prepares");
-        let (predicted, _) = crate::models::predict(&mesh, &model);
+        let (predicted, _) = crate::model_registry::predict(&mesh, &model);
         (model, predicted)
     }
 
@@ -689,7 +689,7 @@ mod tests {
             support: 5,
             first_seen: Timestamp::now(),
             last_seen: Timestamp::now(),
-            origin: Origin::Learned,
+            origin: Provenance::Learned,
             rms_residual: 0.001,
             retired: false,
             role: crate::constraints::Role::Source,

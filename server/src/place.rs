@@ -231,7 +231,7 @@ pub fn suggest(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::constraints::Origin;
+    use crate::constraints::Provenance;
     use crate::events::{ObjectType, Timestamp};
 
     fn fixture(role: Role, occupied: &[bool]) -> Constraint {
@@ -258,7 +258,7 @@ mod tests {
             support: 4,
             first_seen: Timestamp(0),
             last_seen: Timestamp(0),
-            origin: Origin::Learned,
+            origin: Provenance::Learned,
             rms_residual: 0.0,
             retired: false,
             role,

@@ -47,7 +47,7 @@ pub fn world_up() -> Unit<Vector3<f64>> {
 
 /// Sufficient statistics of one stable pose (all O(1) to update).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-struct Cluster {
+struct StablePoseStats {
     /// S = Σ Rᵢᵀ. With the support normal n, Σ uᵢ = S n, so the mean u and
     /// the spread follow for any n without revisiting the members.
     sum_rotation_t: Matrix3<f64>,
@@ -75,7 +75,7 @@ struct Cluster {
 pub struct StablePoses {
     angle: f64,
     poses: Vec<StablePose>,
-    clusters: Vec<Cluster>,
+    clusters: Vec<StablePoseStats>,
 }
 
 impl StablePoses {
@@ -139,7 +139,7 @@ impl StablePoses {
             None => {
                 let id = StablePoseId(u32::try_from(self.poses.len()).unwrap_or(u32::MAX));
                 let n = world_up();
-                self.clusters.push(Cluster {
+                self.clusters.push(StablePoseStats {
                     sum_rotation_t: r_t,
                     reference: *rotation,
                     axis_scatter: Matrix3::zeros(),
@@ -162,7 +162,7 @@ impl StablePoses {
 
 /// Recomputes n, the mean u and the spread of a stable pose from its
 /// statistics.
-fn refresh(cluster: &Cluster, pose: &mut StablePose) {
+fn refresh(cluster: &StablePoseStats, pose: &mut StablePose) {
     if cluster.axis_weight >= NORMAL_MIN_WEIGHT {
         let eigen = SymmetricEigen::new(cluster.axis_scatter);
         let i = eigen.eigenvalues.imax();

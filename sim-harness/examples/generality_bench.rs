@@ -33,7 +33,7 @@ use anyhow::{Context, bail};
 use locus_server::cloud::CloudView;
 use locus_server::locate::{ModelParams, PreparedModel, Prior};
 use locus_server::mesh::{MeshFormat, Units, parse};
-use locus_server::models::predict;
+use locus_server::model_registry::predict;
 use locus_server::perception::{
     LocateAsk, LocateMode, LocateOutcome, LocatePurpose, Verdict, segment_and_locate,
 };

@@ -18,7 +18,7 @@
 use std::time::Instant;
 
 use anyhow::Context;
-use locus_server::constraints::{BeltConstraint, Constraint, ConstraintId, Geometry, Origin};
+use locus_server::constraints::{BeltConstraint, Constraint, ConstraintId, Geometry, Provenance};
 use locus_server::events::{ObjectType, Timestamp};
 use locus_server::locate::{
     Estimate, LocateParams, ModelParams, PreparedModel, Prior, add_error, locate,
@@ -350,7 +350,7 @@ fn belt_prior(
         support: parts.len() as u64,
         first_seen: now,
         last_seen: now,
-        origin: Origin::Learned,
+        origin: Provenance::Learned,
         rms_residual: 0.0,
         retired: false,
         role: locus_server::constraints::Role::Source,

@@ -10,7 +10,7 @@
 //! *admissible* when
 //!
 //! - its inliers number at least `min_support(k)` (point 2, belt 3, table 4,
-//!   fixture 5) and at least ⌈f·|M|⌉ (f = [`Tolerances::min_fraction`], 0.75:
+//!   fixture 5) and at least ⌈f·|M|⌉ (f = [`SelectionTolerances::min_fraction`], 0.75:
 //!   a quarter of the recent members may be outliers), and
 //! - the inliers really have the kind's shape:
 //!   - point — all within τ of the centre;
@@ -23,7 +23,7 @@
 //!   - table — within τ of the plane, with at least two distinct inliers
 //!     (more than τ apart; one among at most four members) off the best
 //!     line through the inliers;
-//!   - and, given the support normal n ([`Tolerances::support`]): a table's
+//!   - and, given the support normal n ([`SelectionTolerances::support`]): a table's
 //!     normal within the tilt of ±n, a belt's direction and a fixture's
 //!     spans within the tilt of the plane ⟂ n (parts rest on what they lie
 //!     on; a chance plane or line of scattered outliers rarely is).
@@ -44,7 +44,7 @@
 //!
 //! τ (the shape tolerance) is ε/3 — parts spread across a belt
 //! (±27 mm on the simulated 0.18 m belt) must still make a line — and τ_g (the lattice tolerance) is
-//! max(5 mm, 4σ) for position noise σ; see [`Tolerances`].
+//! max(5 mm, 4σ) for position noise σ; see [`SelectionTolerances`].
 
 use nalgebra::{Matrix2, Matrix3, Point3, SymmetricEigen, Unit, Vector2, Vector3};
 use serde::{Deserialize, Serialize};
@@ -80,7 +80,7 @@ pub fn min_support(kind: ConstraintKind) -> usize {
 
 /// The thresholds of the selection rule, metres.
 #[derive(Clone, Copy, Debug, PartialEq)]
-pub struct Tolerances {
+pub struct SelectionTolerances {
     /// τ: the largest distance of a point, belt or table member from the
     /// fitted centre, line or plane.
     pub shape: f64,
@@ -98,7 +98,7 @@ pub struct Tolerances {
     pub support: Option<(Unit<Vector3<f64>>, f64)>,
 }
 
-impl Tolerances {
+impl SelectionTolerances {
     /// τ = ε/3, τ_g = max(5 mm, 4σ), spans ≥ 4τ_g, f = 0.75.
     #[must_use]
     pub fn new(epsilon: f64, position_noise: f64) -> Self {
@@ -112,7 +112,7 @@ impl Tolerances {
         }
     }
 
-    /// With the support check of [`Tolerances::support`].
+    /// With the support check of [`SelectionTolerances::support`].
     #[must_use]
     pub fn with_support(mut self, normal: Unit<Vector3<f64>>, max_tilt: f64) -> Self {
         self.support = Some((normal, max_tilt));
@@ -144,14 +144,14 @@ impl Tolerances {
 /// Count, Σd and Σddᵀ of positions d = p − reference, in f64: the sufficient
 /// statistics of the point, line and plane fits.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct Moments {
+pub struct PositionMoments {
     reference: Point3<f64>,
     count: u64,
     sum: Vector3<f64>,
     scatter: Matrix3<f64>,
 }
 
-impl Moments {
+impl PositionMoments {
     /// Empty moments about `reference` (a nearby point, for precision).
     #[must_use]
     pub fn new(reference: Point3<f64>) -> Self {
@@ -385,7 +385,7 @@ impl Model {
 
     /// The tolerance of this kind's residual.
     #[must_use]
-    pub fn tolerance(&self, tol: &Tolerances) -> f64 {
+    pub fn tolerance(&self, tol: &SelectionTolerances) -> f64 {
         match self {
             Model::Lattice(_) => tol.lattice,
             _ => tol.shape,
@@ -404,8 +404,8 @@ fn inliers(model: &Model, points: &[Point3<f64>], tolerance: f64) -> u32 {
     mask
 }
 
-fn moments_of(points: &[Point3<f64>], mask: u32) -> Moments {
-    let mut moments = Moments::new(points[mask.trailing_zeros() as usize]);
+fn moments_of(points: &[Point3<f64>], mask: u32) -> PositionMoments {
+    let mut moments = PositionMoments::new(points[mask.trailing_zeros() as usize]);
     for (i, p) in points.iter().enumerate() {
         if mask & (1 << i) != 0 {
             moments.add(p);
@@ -469,7 +469,7 @@ fn refine(
 /// Eq. (1), robustly: the centre candidate (each member) with the most
 /// members within τ, refined to their centroid.
 #[must_use]
-pub fn best_point(points: &[Point3<f64>], tol: &Tolerances) -> Option<Fit> {
+pub fn best_point(points: &[Point3<f64>], tol: &SelectionTolerances) -> Option<Fit> {
     let mut best = 0u32;
     for c in points {
         let mask = inliers(&Model::Point { center: *c }, points, tol.shape);
@@ -486,7 +486,7 @@ pub fn best_point(points: &[Point3<f64>], tol: &Tolerances) -> Option<Fit> {
 /// Eq. (2), robustly: the line through the pair of members with the most
 /// members within τ, refined by least squares.
 #[must_use]
-pub fn best_line(points: &[Point3<f64>], tol: &Tolerances) -> Option<Fit> {
+pub fn best_line(points: &[Point3<f64>], tol: &SelectionTolerances) -> Option<Fit> {
     let mut best = 0u32;
     let all = points.len() as u32;
     'search: for (i, a) in points.iter().enumerate() {
@@ -516,7 +516,7 @@ pub fn best_line(points: &[Point3<f64>], tol: &Tolerances) -> Option<Fit> {
 /// Eq. (3), robustly: the plane through the triple of members with the most
 /// members within τ, refined by least squares.
 #[must_use]
-pub fn best_plane(points: &[Point3<f64>], tol: &Tolerances) -> Option<Fit> {
+pub fn best_plane(points: &[Point3<f64>], tol: &SelectionTolerances) -> Option<Fit> {
     let mut best = 0u32;
     let all = points.len() as u32;
     'search: for (i, a) in points.iter().enumerate() {
@@ -610,7 +610,7 @@ fn assign(
 /// pointing along +x, s₁ × s₂ along +z) and its origin moved to the lowest
 /// indices of the inliers.
 #[must_use]
-pub fn best_lattice(points: &[Point3<f64>], tol: &Tolerances) -> Option<LatticeFit> {
+pub fn best_lattice(points: &[Point3<f64>], tol: &SelectionTolerances) -> Option<LatticeFit> {
     let points = &points[..points.len().min(MAX_MEMBERS)];
     if points.len() < min_support(ConstraintKind::Fixture) {
         return None;
@@ -792,7 +792,7 @@ impl Selection {
 /// The fixture candidate on its own, with its admissibility (used to upgrade
 /// a belt or table to a fixture without a full selection).
 #[must_use]
-pub fn admissible_fixture(points: &[Point3<f64>], tol: &Tolerances) -> Option<Selection> {
+pub fn admissible_fixture(points: &[Point3<f64>], tol: &SelectionTolerances) -> Option<Selection> {
     let fit = best_lattice(points, tol)?;
     let count = fit.inliers.count_ones() as usize;
     if count < tol.need(ConstraintKind::Fixture, points.len()) {
@@ -862,7 +862,7 @@ pub fn admissible_fixture(points: &[Point3<f64>], tol: &Tolerances) -> Option<Se
 
 /// Selects the kind that explains `points` by the rule in the module doc.
 #[must_use]
-pub fn select(points: &[Point3<f64>], tol: &Tolerances) -> Option<Selection> {
+pub fn select(points: &[Point3<f64>], tol: &SelectionTolerances) -> Option<Selection> {
     let points = &points[..points.len().min(MAX_MEMBERS)];
     let len = points.len();
     let plain = |fit: Fit| Selection {
@@ -946,8 +946,8 @@ pub fn select(points: &[Point3<f64>], tol: &Tolerances) -> Option<Selection> {
 mod tests {
     use super::*;
 
-    fn tol() -> Tolerances {
-        Tolerances::new(0.12, 0.002)
+    fn tol() -> SelectionTolerances {
+        SelectionTolerances::new(0.12, 0.002)
     }
 
     /// A deterministic ±1 mm jitter.
@@ -1005,7 +1005,7 @@ mod tests {
 
     #[test]
     fn a_wall_is_no_table_and_a_vertical_line_no_belt_given_the_support() {
-        let up = Tolerances::new(0.12, 0.002).with_support(Vector3::z_axis(), 0.35);
+        let up = SelectionTolerances::new(0.12, 0.002).with_support(Vector3::z_axis(), 0.35);
         let wall: Vec<_> = [(0.0, 0.0), (0.3, 0.05), (0.1, 0.4), (0.45, 0.35)]
             .iter()
             .enumerate()
@@ -1063,7 +1063,7 @@ mod tests {
 
     #[test]
     fn moments_fit_a_line_and_a_plane() {
-        let mut m = Moments::new(Point3::new(1.0, 1.0, 1.0));
+        let mut m = PositionMoments::new(Point3::new(1.0, 1.0, 1.0));
         for k in 0..10 {
             let t = f64::from(k) * 0.1;
             m.add(&Point3::new(1.0 + t, 2.0 + 2.0 * t, 0.5));
@@ -1072,7 +1072,7 @@ mod tests {
         let expected = Vector3::new(1.0, 2.0, 0.0).normalize();
         assert!((direction.into_inner() - expected).norm() < 1e-9);
         assert!(rms < 1e-6);
-        let mut m = Moments::new(Point3::origin());
+        let mut m = PositionMoments::new(Point3::origin());
         for (x, y) in [(0.0, 0.0), (0.3, 0.1), (-0.2, 0.4), (0.5, -0.3)] {
             m.add(&Point3::new(x, y, 0.5 + 0.1 * x));
         }

@@ -424,9 +424,10 @@ impl Geometry {
     }
 }
 
-/// Where a constraint came from.
+/// Where a constraint came from (on the wire `ConstraintOrigin`, in
+/// [`Constraint::origin`]); not a point, unlike a fixture's `origin`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-pub enum Origin {
+pub enum Provenance {
     /// Fitted from events; ages out when not confirmed.
     Learned,
     /// Given by hand; never aged out.
@@ -491,7 +492,7 @@ pub struct Constraint {
     pub support: u64,
     pub first_seen: Timestamp,
     pub last_seen: Timestamp,
-    pub origin: Origin,
+    pub origin: Provenance,
     /// RMS distance of the members to the geometry, metres.
     pub rms_residual: f64,
     /// Aged out: kept for history, no longer crops.

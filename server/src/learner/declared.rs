@@ -6,7 +6,7 @@ use nalgebra::Point3;
 use serde::{Deserialize, Serialize};
 
 use super::{ConstraintChange, Learner, LearnerError, MAX_EPSILON, TypeState};
-use crate::constraints::{Constraint, ConstraintId, Geometry, Origin, Role};
+use crate::constraints::{Constraint, ConstraintId, Geometry, Provenance, Role};
 use crate::events::{ObjectType, Timestamp};
 use crate::stable_pose::StablePoseId;
 
@@ -156,7 +156,7 @@ impl Learner {
             support: 0,
             first_seen: now,
             last_seen: now,
-            origin: Origin::Declared,
+            origin: Provenance::Declared,
             rms_residual: 0.0,
             retired: false,
             role,

@@ -8,7 +8,7 @@ use serde::{Deserialize, Serialize};
 
 use super::learned::Learned;
 use super::{ConstraintChange, EventContext, TypeState};
-use crate::constraints::fit::{MAX_MEMBERS, Tolerances};
+use crate::constraints::fit::{MAX_MEMBERS, SelectionTolerances};
 use crate::events::{Action, Timestamp};
 use crate::stable_pose::StablePoseId;
 
@@ -176,7 +176,7 @@ impl TypeState {
     /// Merges into group `i` the groups of its action that are not
     /// constraints and whose members all support its constraint (the first
     /// picks of a long belt may have started apart).
-    fn absorb(&mut self, i: usize, tol: &Tolerances, join: f64, seq: u64) {
+    fn absorb(&mut self, i: usize, tol: &SelectionTolerances, join: f64, seq: u64) {
         let action = self.groups[i].action;
         let mut i = i;
         let mut j = self.groups.len();

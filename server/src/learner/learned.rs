@@ -10,10 +10,12 @@ use serde::{Deserialize, Serialize};
 use super::extent::{Extent, NodeRange};
 use super::groups::Member;
 use super::{EventContext, STRUCTURED_FRACTION};
-use crate::constraints::fit::{LatticeMoments, Model, Moments, Selection, Tolerances};
+use crate::constraints::fit::{
+    LatticeMoments, Model, PositionMoments, Selection, SelectionTolerances,
+};
 use crate::constraints::{
-    BeltConstraint, Constraint, ConstraintId, FixtureConstraint, FixtureSlot, Geometry, Origin,
-    PointConstraint, Role, TableConstraint,
+    BeltConstraint, Constraint, ConstraintId, FixtureConstraint, FixtureSlot, Geometry,
+    PointConstraint, Provenance, Role, TableConstraint,
 };
 use crate::events::Action;
 use crate::stable_pose::StablePoseId;
@@ -25,7 +27,7 @@ pub(super) struct Learned {
     /// The fixed point whose projection onto the line or plane is the
     /// geometry's `point`, so extents stay put as the fit refines.
     pub(super) anchor: Point3<f64>,
-    pub(super) moments: Moments,
+    pub(super) moments: PositionMoments,
     pub(super) lattice_moments: Option<LatticeMoments>,
     pub(super) lattice_residual_sq: f64,
     /// Extent of a belt or table.
@@ -117,7 +119,7 @@ impl Learned {
     /// Supports the constraint: within its kind's tolerance of the model and
     /// within the join radius of its bounded extent; a fixture grows by at
     /// most one row or column at a time, within 2τ_g of the new node.
-    pub(super) fn is_inlier(&self, p: &Point3<f64>, tol: &Tolerances, join: f64) -> bool {
+    pub(super) fn is_inlier(&self, p: &Point3<f64>, tol: &SelectionTolerances, join: f64) -> bool {
         if let Model::Lattice(l) = &self.model {
             let Some(((n, m), r)) = l.nearest(p) else {
                 return false;
@@ -316,7 +318,7 @@ pub(super) fn learn(
         support: selection.count() as u64,
         first_seen,
         last_seen,
-        origin: Origin::Learned,
+        origin: Provenance::Learned,
         rms_residual: 0.0,
         retired: false,
         role: Role::of_action(action),
@@ -324,7 +326,7 @@ pub(super) fn learn(
     let mut learned = Learned {
         model: selection.model,
         anchor,
-        moments: Moments::new(anchor),
+        moments: PositionMoments::new(anchor),
         lattice_moments,
         lattice_residual_sq,
         extent: Extent {

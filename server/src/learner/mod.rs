@@ -26,7 +26,7 @@
 //! constraint, sufficient statistics: the moments (count, Σp, scatter matrix
 //! in f64) of its supporting events, and for a fixture the lattice moments
 //! Σaaᵀ, Σapᵀ with a = (1, n, m). An event that supports the current
-//! constraint (within τ of it, see [`fit::Tolerances`], and within the join
+//! constraint (within τ of it, see [`fit::SelectionTolerances`], and within the join
 //! radius of its bounded extent; for a fixture within τ_g of a node of its
 //! index range, or 2τ_g of a node one row or column beyond) updates them in O(1) and the
 //! constraint is refitted from them (eqs. 1–4 by least squares). A young
@@ -106,7 +106,7 @@ use declared::Declared;
 use groups::{Group, Member};
 use per_kind::PerKind;
 
-use crate::constraints::fit::Tolerances;
+use crate::constraints::fit::SelectionTolerances;
 use crate::constraints::{Constraint, ConstraintId, ConstraintKind, GeometryError};
 use crate::events::{Action, EventId, ObjectType, StoredEvent};
 use crate::stable_pose::{StablePose, StablePoseId, StablePoses};
@@ -168,7 +168,7 @@ struct EventContext<'a> {
     action: Action,
     seq: u64,
     epsilon: f64,
-    tol: Tolerances,
+    tol: SelectionTolerances,
     join: f64,
 }
 
@@ -226,7 +226,7 @@ impl TypeState {
         // The support normal of the event's stable pose; the tilt allowed
         // is doubled while n is still the assumed world up.
         let tol = {
-            let tol = Tolerances::new(epsilon, config.position_noise);
+            let tol = SelectionTolerances::new(epsilon, config.position_noise);
             match self.stable_poses.poses().get(stable_pose.0 as usize) {
                 Some(sp) if config.max_support_tilt > 0.0 => {
                     let tilt = if sp.normal_estimated {

@@ -9,7 +9,7 @@ use super::groups::{Group, Member, positions};
 use super::learned::learn;
 use super::slots::{SlotEvent, set_slot};
 use super::{ConstraintChange, EventContext, TypeState};
-use crate::constraints::fit::{self, MAX_MEMBERS, Model, Selection, Tolerances};
+use crate::constraints::fit::{self, MAX_MEMBERS, Model, Selection, SelectionTolerances};
 
 impl TypeState {
     /// Adds `member` to group `i`: supports its constraint, or re-runs the
@@ -80,7 +80,11 @@ impl Group {
     /// every event, it is cheap), or to have become more specific (a moved
     /// belt first makes a table across old and new place): a full selection
     /// every [`MAX_MEMBERS`]-th supporting event.
-    fn more_specific(&self, points: &[Point3<f64>], tol: &Tolerances) -> Option<Selection> {
+    fn more_specific(
+        &self,
+        points: &[Point3<f64>],
+        tol: &SelectionTolerances,
+    ) -> Option<Selection> {
         let l = self.learned.as_ref()?;
         let len = points.len();
         let periodic = l.constraint.support.is_multiple_of(MAX_MEMBERS as u64);
@@ -109,7 +113,7 @@ impl Group {
 
     /// After an event that does not support the constraint (or joins a
     /// group that has none): the selection over the members.
-    fn reselect(&self, points: &[Point3<f64>], tol: &Tolerances) -> Option<Selection> {
+    fn reselect(&self, points: &[Point3<f64>], tol: &SelectionTolerances) -> Option<Selection> {
         if self.learned.is_none()
             && self.members.len() == MAX_MEMBERS
             && !self.joins.is_multiple_of(4)
@@ -129,7 +133,7 @@ impl Group {
         &self,
         selection: &Selection,
         points: &[Point3<f64>],
-        tol: &Tolerances,
+        tol: &SelectionTolerances,
     ) -> bool {
         let Some(l) = &self.learned else {
             return false;

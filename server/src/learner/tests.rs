@@ -3,7 +3,7 @@
 
 use super::learned::plane_axes;
 use super::*;
-use crate::constraints::{FixtureConstraint, Geometry, Origin, PointConstraint, Role};
+use crate::constraints::{FixtureConstraint, Geometry, PointConstraint, Provenance, Role};
 use crate::events::{PoseEvent, Timestamp};
 use nalgebra::{Isometry3, Translation3, Unit, Vector3};
 use proptest::prelude::*;
@@ -606,7 +606,7 @@ fn declare_and_epsilon_are_validated() {
         )
         .unwrap();
     assert_eq!(c.id.0, "rotorcap/declared-point-0");
-    assert_eq!(c.origin, Origin::Declared);
+    assert_eq!(c.origin, Provenance::Declared);
     let changes = learner.set_epsilon(&rotorcap(), 0.05).unwrap();
     assert_eq!(changes.len(), 1);
     assert_eq!(learner.epsilon(&rotorcap()), 0.05);

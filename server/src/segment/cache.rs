@@ -74,7 +74,7 @@ mod tests {
     use nalgebra::Point3;
 
     use super::*;
-    use crate::constraints::{Origin, PointConstraint};
+    use crate::constraints::{PointConstraint, Provenance};
     use crate::events::Timestamp;
 
     fn feeder(id: &str, x: f64) -> Constraint {
@@ -89,7 +89,7 @@ mod tests {
             support: 3,
             first_seen: Timestamp(0),
             last_seen: Timestamp(0),
-            origin: Origin::Learned,
+            origin: Provenance::Learned,
             rms_residual: 0.0,
             retired: false,
             role: crate::constraints::Role::Source,

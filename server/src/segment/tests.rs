@@ -4,7 +4,7 @@ use proptest::prelude::*;
 use super::*;
 use crate::cloud::{CloudView, encode, is_finite3};
 use crate::constraints::{
-    BeltConstraint, FixtureConstraint, Geometry, Origin, PointConstraint, TableConstraint,
+    BeltConstraint, FixtureConstraint, Geometry, PointConstraint, Provenance, TableConstraint,
 };
 use crate::events::{ObjectType, Timestamp};
 
@@ -18,7 +18,7 @@ fn constraint(id: &str, geometry: Geometry, epsilon: f64) -> Constraint {
         support: 3,
         first_seen: Timestamp(0),
         last_seen: Timestamp(0),
-        origin: Origin::Declared,
+        origin: Provenance::Declared,
         rms_residual: 0.0,
         retired: false,
         role: crate::constraints::Role::Source,

@@ -7,7 +7,7 @@ use crate::depth::DepthError;
 use crate::engine::{EngineError, Limited};
 use crate::learner::LearnerError;
 use crate::mesh::MeshError;
-use crate::models::ModelRegistryError;
+use crate::model_registry::ModelRegistryError;
 use crate::place::PlaceError;
 use crate::store::StoreError;
 

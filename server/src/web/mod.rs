@@ -15,7 +15,7 @@ use std::collections::BTreeMap;
 
 use serde::Serialize;
 
-use crate::constraints::{Constraint, Geometry, Origin};
+use crate::constraints::{Constraint, Geometry, Provenance};
 use crate::engine::Engine;
 use crate::events::{EventId, ObjectType};
 use crate::store::EventQuery;
@@ -174,8 +174,8 @@ fn constraint_view(c: &Constraint, crop_epsilon: f64) -> ConstraintView {
         id: c.id.0.clone(),
         kind: c.kind().as_str(),
         origin: match c.origin {
-            Origin::Learned => "learned",
-            Origin::Declared => "declared",
+            Provenance::Learned => "learned",
+            Provenance::Declared => "declared",
         },
         role: c.role.as_str(),
         epsilon: c.epsilon,

@@ -269,8 +269,8 @@ pub fn blacklist_spec(
 // ---- constraints and stable poses -------------------------------------------
 
 use crate::constraints::{
-    BeltConstraint, Constraint, ConstraintKind, FixtureConstraint, Geometry, Origin,
-    PointConstraint, Role, TableConstraint,
+    BeltConstraint, Constraint, ConstraintKind, FixtureConstraint, Geometry, PointConstraint,
+    Provenance, Role, TableConstraint,
 };
 use crate::mesh::symmetry::PartSymmetry;
 use crate::place::{Evidence, PlaceSuggestion, SlotState};
@@ -383,8 +383,8 @@ pub fn constraint_to_proto(c: &Constraint) -> pb::Constraint {
         first_seen: Some(timestamp_to_proto(*first_seen)),
         last_seen: Some(timestamp_to_proto(*last_seen)),
         origin: match origin {
-            Origin::Learned => pb::ConstraintOrigin::Learned,
-            Origin::Declared => pb::ConstraintOrigin::Declared,
+            Provenance::Learned => pb::ConstraintOrigin::Learned,
+            Provenance::Declared => pb::ConstraintOrigin::Declared,
         }
         .into(),
         rms_residual: *rms_residual,

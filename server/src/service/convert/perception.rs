@@ -14,7 +14,7 @@ use prost::Name;
 
 use crate::events::{self, Action, ObjectType, Timestamp};
 use crate::mesh::{MeshFormat, Units};
-use crate::models::{ModelInfo, ModelSource};
+use crate::model_registry::{ModelInfo, ModelSource};
 use crate::perception::{
     LocateAsk, LocateMode, LocateOutcome, LocatePath, LocatePurpose, LocatedPart,
 };

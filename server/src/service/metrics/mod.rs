@@ -19,7 +19,7 @@ use prometheus_client::metrics::gauge::Gauge;
 use prometheus_client::metrics::histogram::{Histogram, exponential_buckets};
 use prometheus_client::registry::Registry;
 
-use crate::constraints::{ConstraintKind, Origin, Role};
+use crate::constraints::{ConstraintKind, Provenance, Role};
 use crate::engine::Engine;
 use crate::perception::LocatePath;
 
@@ -271,7 +271,7 @@ impl Metrics {
         if let Ok(learner) = engine.learner() {
             for c in learner.constraints().filter(|c| !c.retired) {
                 let k = KINDS.iter().position(|k| *k == c.kind()).unwrap_or(0);
-                let o = usize::from(c.origin == Origin::Declared);
+                let o = usize::from(c.origin == Provenance::Declared);
                 counts[k][o] += 1;
                 by_role[ROLES.iter().position(|r| *r == c.role).unwrap_or(3)] += 1;
             }
