@@ -21,9 +21,9 @@ use crate::learner::{ConstraintChange, Learner, LearnerConfig, LearnerError};
 use crate::locate::Prior;
 use crate::mesh::{MeshFormat, Units};
 use crate::model_registry::{ModelInfo, ModelRegistry, ModelRegistryError, ModelSource};
-use crate::perception::{self, LocateAsk, LocateOutcome, Verdict};
 use crate::place::{self, PartExtent, PlaceError, PlaceSuggestion};
 use crate::segment::{Segmentation, SegmenterCache};
+use crate::segment_and_locate::{self, LocateAsk, LocateOutcome, Verdict};
 use crate::stable_pose::{StablePose, StablePoseId};
 use crate::store::writer::EventWriter;
 use crate::store::{EventPage, EventQuery, SledStore, Store, StoreError};
@@ -47,7 +47,7 @@ pub enum EngineError {
     #[error("object type {0:?} has no constraints yet: record pose events or declare one")]
     NoConstraints(String),
     #[error(transparent)]
-    Cancelled(#[from] perception::Cancelled),
+    Cancelled(#[from] segment_and_locate::Cancelled),
     #[error(transparent)]
     Place(#[from] PlaceError),
     /// A bound of [`StoreLimits`] would be crossed: the store holds
@@ -478,7 +478,7 @@ impl Engine {
     }
 
     /// The active constraints with the ε they crop with: a learned one's
-    /// is learned from its members and the part ([`perception::learned_epsilon`])
+    /// is learned from its members and the part ([`segment_and_locate::learned_epsilon`])
     /// unless `ConfigureObject` set the type's ε, which then holds. Without
     /// a model (no part radius) every ε is as stored.
     pub fn crop_constraints(
@@ -496,12 +496,12 @@ impl Engine {
         let Ok(model) = self.models.get(object_type) else {
             return Ok(constraints);
         };
-        let radius = perception::part_radius(&model.prepared);
+        let radius = segment_and_locate::part_radius(&model.prepared);
         for c in constraints
             .iter_mut()
             .filter(|c| c.origin == crate::constraints::Provenance::Learned)
         {
-            c.epsilon = perception::learned_epsilon(c, radius);
+            c.epsilon = segment_and_locate::learned_epsilon(c, radius);
         }
         Ok(constraints)
     }
@@ -527,7 +527,7 @@ impl Engine {
     /// outside the blacklist and in a known stable pose (when the type has
     /// any). When the parts are `resting` on supports (not in a bin), a
     /// full-scene detection resting on a support must be in a stable pose
-    /// predicted from the CAD: [`perception::RestingRule`].
+    /// predicted from the CAD: [`segment_and_locate::RestingRule`].
     pub fn locate(
         &self,
         object_type: &ObjectType,
@@ -537,7 +537,7 @@ impl Engine {
         stop: &(dyn Fn() -> bool + Sync),
     ) -> Result<LocateOutcome, EngineError> {
         let constraints = self.crop_constraints(object_type)?;
-        if ask.mode == perception::LocateMode::ConstraintsOnly && constraints.is_empty() {
+        if ask.mode == segment_and_locate::LocateMode::ConstraintsOnly && constraints.is_empty() {
             // Nothing to crop to: a search of 0 points would answer "none".
             return Err(EngineError::NoConstraints(object_type.as_str().to_owned()));
         }
@@ -575,23 +575,23 @@ impl Engine {
                 .stable_pose
                 .and_then(|id| stable_poses.iter().find(|s| s.id == id))
                 .map_or(Prior::NONE, |s| {
-                    perception::structured_prior(&model.prepared, constraint, s)
+                    segment_and_locate::structured_prior(&model.prepared, constraint, s)
                 })
         };
         let segmenter = self.segmenters.get(object_type, &constraints);
         // Picking: recent places are provisional targets, balls of half the
         // part's diameter (never cropped: the segmenter does not know them).
         let mut constraints = constraints;
-        if ask.purpose == perception::LocatePurpose::Pick {
+        if ask.purpose == segment_and_locate::LocatePurpose::Pick {
             let radius = 0.5 * f64::from(model.prepared.diameter());
             let learner = self.learner()?;
             constraints.extend(
                 learner
                     .recent_places(object_type)
-                    .map(|p| perception::provisional_target(object_type, p, radius, now)),
+                    .map(|p| segment_and_locate::provisional_target(object_type, p, radius, now)),
             );
         }
-        Ok(perception::segment_and_locate(
+        Ok(segment_and_locate::segment_and_locate(
             &model.prepared,
             &constraints,
             &segmenter,
@@ -600,10 +600,10 @@ impl Engine {
             ask,
             &prior,
             &filter,
-            ask.resting.then_some(perception::RestingRule {
+            ask.resting.then_some(segment_and_locate::RestingRule {
                 poses: &model.predicted,
                 up: nalgebra::Vector3::z_axis(),
-                tolerance: perception::RESTING_TOLERANCE_DEG.to_radians(),
+                tolerance: segment_and_locate::RESTING_TOLERANCE_DEG.to_radians(),
             }),
             stop,
         )?)

@@ -4,7 +4,7 @@
 //! `PreparedModel::prepare` with `ModelParams::default()`, as RegisterModel
 //! does), render the scene through the sensor model (structured light
 //! unless `--sensor ideal`), and run the service's `LOCATE_MODE_FULL_SCENE`
-//! path (`perception::segment_and_locate`, no constraints, the default 16
+//! path (`segment_and_locate::segment_and_locate`, no constraints, the default 16
 //! instances) on the organised `point_step` 16 cloud, in process.
 //!
 //! Detections are matched to the truth greedily, best score first, by ADD
@@ -34,11 +34,11 @@ use locus_server::cloud::CloudView;
 use locus_server::locate::{ModelParams, PreparedModel, Prior};
 use locus_server::mesh::{MeshFormat, Units, parse};
 use locus_server::model_registry::predict;
-use locus_server::perception::{
+use locus_server::segment::Segmenter;
+use locus_server::segment_and_locate::{
     LocateAsk, LocateMode, LocateOutcome, LocatePurpose, Verdict, segment_and_locate,
 };
-use locus_server::perception::{RESTING_TOLERANCE_DEG, RestingRule};
-use locus_server::segment::Segmenter;
+use locus_server::segment_and_locate::{RESTING_TOLERANCE_DEG, RestingRule};
 use locus_server::stable_pose::predicted::PredictedStablePoses;
 use nalgebra::{Isometry3, Point3};
 use sim_harness::camera::{POINT_STEP, RenderOptions, Sensor};

@@ -23,7 +23,7 @@ use locus_server::events::{ObjectType, Timestamp};
 use locus_server::locate::{
     Estimate, LocateParams, ModelParams, PreparedModel, Prior, add_error, locate,
 };
-use locus_server::perception::structured_prior;
+use locus_server::segment_and_locate::structured_prior;
 use locus_server::stable_pose::{StablePose, StablePoseId};
 use nalgebra::{Isometry3, Point3, Vector3};
 use sim_harness::camera::{RenderOptions, Sensor, render};

@@ -12,7 +12,7 @@ use crate::blacklist::BlacklistEntry;
 use crate::cloud::CloudView;
 use crate::engine::Engine;
 use crate::events::{PoseEvent, Timestamp};
-use crate::perception::LocateOutcome;
+use crate::segment_and_locate::LocateOutcome;
 
 use super::admission::{Admission, CancelOnDrop};
 use super::convert;

@@ -14,7 +14,7 @@ use serde::Serialize;
 
 use crate::cloud::CloudView;
 use crate::events::{ObjectType, Timestamp};
-use crate::perception::{LocateAsk, LocateMode, LocateOutcome, LocatePath, LocatePurpose};
+use crate::segment_and_locate::{LocateAsk, LocateMode, LocateOutcome, LocatePath, LocatePurpose};
 
 /// Locate summaries kept.
 pub const KEPT: usize = 20;

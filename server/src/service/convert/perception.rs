@@ -15,10 +15,10 @@ use prost::Name;
 use crate::events::{self, Action, ObjectType, Timestamp};
 use crate::mesh::{MeshFormat, Units};
 use crate::model_registry::{ModelInfo, ModelSource};
-use crate::perception::{
+use crate::segment::{Region, Segmentation};
+use crate::segment_and_locate::{
     LocateAsk, LocateMode, LocateOutcome, LocatePath, LocatePurpose, LocatedPart,
 };
-use crate::segment::{Region, Segmentation};
 
 use super::{BlacklistSpec, Checked, FieldViolation, field};
 

@@ -21,7 +21,7 @@ use prometheus_client::registry::Registry;
 
 use crate::constraints::{ConstraintKind, Provenance, Role};
 use crate::engine::Engine;
-use crate::perception::LocatePath;
+use crate::segment_and_locate::LocatePath;
 
 pub use layer::RpcMetricsLayer;
 
