@@ -618,7 +618,8 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                         serde_json::json!({
                             "id": c.id, "object_type": c.object_type, "kind": kind_name(c.kind), "role": role_name(c.role),
                             "structured": c.structured, "stable_pose_id": c.structured.then_some(c.stable_pose_id),
-                            "epsilon": c.epsilon, "support": c.support, "rms_residual": c.rms_residual,
+                            "epsilon": c.epsilon, "crop_epsilon": c.crop_epsilon, "provisional": c.provisional,
+                            "support": c.support, "rms_residual": c.rms_residual,
                             "origin": if c.origin == pb::ConstraintOrigin::Declared as i32 { "declared" } else { "learned" },
                             "geometry": geometry(c),
                         })
@@ -639,10 +640,13 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                                 "any".into()
                             },
                             format!("{:.3}", c.epsilon),
+                            format!("{:.3}", c.crop_epsilon),
                             c.support.to_string(),
                             format!("{:.1}", c.rms_residual * 1e3),
                             if c.origin == pb::ConstraintOrigin::Declared as i32 {
                                 "declared"
+                            } else if c.provisional {
+                                "provisional"
                             } else {
                                 "learned"
                             }
@@ -658,6 +662,7 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                         "ROLE",
                         "STABLE POSE",
                         "EPS (m)",
+                        "CROP EPS (m)",
                         "SUPPORT",
                         "RMS (mm)",
                         "ORIGIN",

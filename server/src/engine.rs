@@ -28,6 +28,16 @@ use crate::stable_pose::{StablePose, StablePoseId};
 use crate::store::writer::EventWriter;
 use crate::store::{EventPage, EventQuery, SledStore, Store, StoreError};
 
+/// A constraint as ListConstraints shows it ([`Engine::listed_constraints`]).
+#[derive(Clone, Debug, PartialEq)]
+pub struct ListedConstraint {
+    pub constraint: Constraint,
+    /// The ε its crop uses; `None` when it does not crop (retired).
+    pub crop_epsilon: Option<f64>,
+    /// A provisional region, not a stored constraint.
+    pub provisional: bool,
+}
+
 /// Changes buffered per watcher before it is told it fell behind.
 const WATCH_BUFFER: usize = 4096;
 
@@ -480,30 +490,110 @@ impl Engine {
     /// The active constraints with the ε they crop with: a learned one's
     /// is learned from its members and the part ([`perception::learned_epsilon`])
     /// unless `ConfigureObject` set the type's ε, which then holds. Without
-    /// a model (no part radius) every ε is as stored.
+    /// a model (no part radius) every ε is as stored. Then the type's
+    /// provisional regions ([`Engine::crop_regions`]).
     pub fn crop_constraints(
         &self,
         object_type: &ObjectType,
     ) -> Result<Vec<Constraint>, EngineError> {
+        Ok(self.crop_regions(object_type)?.0)
+    }
+
+    /// [`Engine::crop_constraints`], and where its provisional regions
+    /// start: the active constraints come first, then a provisional region
+    /// ([`perception::provisional_region`]) per member of a group that is no
+    /// constraint yet, for the roles (source, observed) the type has no
+    /// active constraint of. A single pick thus crops the next locate to
+    /// the ball of the type's ε about it (paper IV: a point constraint from
+    /// one execution); once a kind is fitted for the role, the regions are
+    /// gone. Places serve none: a pick skips recent places already
+    /// ([`perception::provisional_target`]), and a ball of ε about a slot
+    /// would also drop parts on a belt beside the fixture.
+    pub fn crop_regions(
+        &self,
+        object_type: &ObjectType,
+    ) -> Result<(Vec<Constraint>, usize), EngineError> {
         let learner = self.learner()?;
         let configured = learner.configured_epsilons().any(|(t, _)| t == object_type);
         let mut constraints: Vec<Constraint> =
             learner.constraints_of(object_type).cloned().collect();
+        let epsilon = learner.epsilon(object_type);
+        let roles: Vec<Role> = constraints.iter().map(|c| c.role).collect();
+        let mut counts = [0usize; 4];
+        let provisional: Vec<Constraint> = learner
+            .unfitted_members(object_type)
+            .filter(|(action, ..)| *action != crate::events::Action::Place)
+            .filter(|(action, ..)| !roles.contains(&Role::of_action(*action)))
+            .map(|(action, at, stable_pose, time)| {
+                let role = Role::of_action(action);
+                let k = &mut counts[role as usize];
+                *k += 1;
+                perception::provisional_region(
+                    object_type,
+                    role,
+                    *k - 1,
+                    at,
+                    stable_pose,
+                    epsilon,
+                    time,
+                )
+            })
+            .collect();
         drop(learner);
-        if configured {
-            return Ok(constraints);
+        let stored = constraints.len();
+        if !configured && let Ok(model) = self.models.get(object_type) {
+            let radius = perception::part_radius(&model.prepared);
+            for c in constraints
+                .iter_mut()
+                .filter(|c| c.origin == crate::constraints::Origin::Learned)
+            {
+                c.epsilon = perception::learned_epsilon(c, radius);
+            }
         }
-        let Ok(model) = self.models.get(object_type) else {
-            return Ok(constraints);
+        constraints.extend(provisional);
+        Ok((constraints, stored))
+    }
+
+    /// What ListConstraints shows: the constraints (of one type, or of
+    /// every type; retired ones too with `include_retired`) as stored, each
+    /// with the ε its crop uses (`None` for a retired one), then each type's
+    /// provisional regions.
+    pub fn listed_constraints(
+        &self,
+        object_type: Option<&ObjectType>,
+        include_retired: bool,
+    ) -> Result<Vec<ListedConstraint>, EngineError> {
+        let types: Vec<ObjectType> = match object_type {
+            Some(t) => vec![t.clone()],
+            None => self.learner()?.object_types().cloned().collect(),
         };
-        let radius = perception::part_radius(&model.prepared);
-        for c in constraints
-            .iter_mut()
-            .filter(|c| c.origin == crate::constraints::Origin::Learned)
-        {
-            c.epsilon = perception::learned_epsilon(c, radius);
+        let mut out = Vec::new();
+        for t in &types {
+            let (crop, stored) = self.crop_regions(t)?;
+            let learner = self.learner()?;
+            for c in learner
+                .constraints()
+                .filter(|c| &c.object_type == t)
+                .filter(|c| include_retired || !c.retired)
+            {
+                let crop_epsilon = crop[..stored]
+                    .iter()
+                    .find(|a| a.id == c.id)
+                    .map(|a| a.epsilon);
+                out.push(ListedConstraint {
+                    constraint: c.clone(),
+                    crop_epsilon,
+                    provisional: false,
+                });
+            }
+            drop(learner);
+            out.extend(crop[stored..].iter().map(|c| ListedConstraint {
+                constraint: c.clone(),
+                crop_epsilon: Some(c.epsilon),
+                provisional: true,
+            }));
         }
-        Ok(constraints)
+        Ok(out)
     }
 
     /// Crops a cloud to the object type's constraints.

@@ -262,6 +262,37 @@ pub fn provisional_target(
     }
 }
 
+/// A provisional region (issue 14.7; paper IV crops around a part's first
+/// pick already): the ball of `epsilon` (the type's ε: one event says
+/// nothing of the spread a learned ε needs) about a part acted on once, in
+/// that event's stable pose, with the role of its action. Id
+/// `{type}/provisional-{role}-{k}`.
+#[must_use]
+pub fn provisional_region(
+    object_type: &crate::events::ObjectType,
+    role: Role,
+    k: usize,
+    at: Point3<f64>,
+    stable_pose: StablePoseId,
+    epsilon: f64,
+    time: crate::events::Timestamp,
+) -> Constraint {
+    Constraint {
+        id: ConstraintId(format!("{object_type}/provisional-{}-{k}", role.as_str())),
+        object_type: object_type.clone(),
+        geometry: Geometry::Point(crate::constraints::PointConstraint { center: at }),
+        stable_pose: Some(stable_pose),
+        epsilon,
+        support: 1,
+        first_seen: time,
+        last_seen: time,
+        origin: crate::constraints::Origin::Learned,
+        rms_residual: 0.0,
+        retired: false,
+        role,
+    }
+}
+
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum LocatePath {
     Constraint,

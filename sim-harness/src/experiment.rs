@@ -33,6 +33,8 @@ pub struct ExperimentConfig {
     pub sensor: crate::camera::Sensor,
     /// How frames go to the server: clouds or depth images.
     pub wire: crate::sim::Wire,
+    /// `LocateRequest.max_instances` of every locate (0: the server's 16).
+    pub max_instances: u32,
 }
 
 impl ExperimentConfig {
@@ -88,6 +90,7 @@ pub async fn run_experiment(
                 max_iterations: config.max_iterations,
                 sensor: config.sensor,
                 wire: config.wire,
+                max_instances: config.max_instances,
             };
             let sim = CellSim::new(client, &cell, mode, repetition, object_type, model);
             runs.push(sim.run(&mut on_iteration).await?);

@@ -64,6 +64,10 @@ struct ExperimentArgs {
     /// Attempts before a fill gives up.
     #[arg(long, default_value_t = 40)]
     max_iterations: usize,
+    /// `max_instances` of every Locate: 1 asks for the first part only
+    /// (issue 14.3); 0 is the server's 16.
+    #[arg(long, default_value_t = 0)]
+    max_instances: u32,
     #[command(flatten)]
     sensor: SensorArgs,
 }
@@ -242,6 +246,7 @@ async fn main() -> anyhow::Result<()> {
                 max_iterations: a.max_iterations,
                 sensor: a.sensor.sensor,
                 wire: a.sensor.wire,
+                max_instances: a.max_instances,
             };
             experiment(&a.server, config, a.out).await
         }
@@ -255,6 +260,7 @@ async fn main() -> anyhow::Result<()> {
                 max_iterations: 40,
                 sensor: a.sensor.sensor,
                 wire: a.sensor.wire,
+                max_instances: 0,
             };
             experiment(&a.server, config, a.out).await
         }

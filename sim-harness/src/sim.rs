@@ -415,6 +415,8 @@ pub struct CellConfig {
     pub sensor: crate::camera::Sensor,
     /// How frames go to the server.
     pub wire: Wire,
+    /// `LocateRequest.max_instances` of every locate (0: the server's 16).
+    pub max_instances: u32,
 }
 
 /// A simulated cell: the scene, its ground truth, and the client.
@@ -427,6 +429,7 @@ pub struct CellSim {
     noise_seed: u64,
     sensor: crate::camera::Sensor,
     wire: Wire,
+    max_instances: u32,
     frames: u64,
     /// Ground truth of the destination fixture, row-major.
     slots: Vec<Option<ObjectId>>,
@@ -473,6 +476,7 @@ impl CellSim {
             noise_seed: config.seed,
             sensor: config.sensor,
             wire: config.wire,
+            max_instances: config.max_instances,
             frames: 0,
             slots: vec![None; f.rows * f.cols],
             cell,
@@ -558,13 +562,9 @@ impl CellSim {
             .map_err(|e| SimError::Render(e.to_string()))
     }
 
-    async fn locate(
-        &mut self,
-        mode: pb::LocateMode,
-        iteration: usize,
-    ) -> Result<Located, SimError> {
-        let frame = self.grab().await?;
-        let (cloud, depth) = match self.wire {
+    /// A frame as the request's `cloud` or `depth`, by [`Wire`].
+    fn wire_frame(&self, frame: &DepthFrame) -> (Option<pb::PointCloud>, Option<pb::DepthImage>) {
+        match self.wire {
             Wire::Cloud => (
                 Some(pb::PointCloud {
                     data: frame.to_pointcloud2_bytes(),
@@ -575,14 +575,23 @@ impl CellSim {
                 }),
                 None,
             ),
-            Wire::Depth => (None, Some(depth_image(&frame, &self.camera.intrinsics))),
-        };
+            Wire::Depth => (None, Some(depth_image(frame, &self.camera.intrinsics))),
+        }
+    }
+
+    async fn locate(
+        &mut self,
+        mode: pb::LocateMode,
+        iteration: usize,
+    ) -> Result<Located, SimError> {
+        let frame = self.grab().await?;
+        let (cloud, depth) = self.wire_frame(&frame);
         let request = pb::LocateRequest {
             object_type: self.object_type.clone(),
             cloud,
             sensor_pose: Some(pose_from_isometry(&frame.world_from_sensor)),
             mode: mode.into(),
-            max_instances: 0,
+            max_instances: self.max_instances,
             // The service drops parts already placed (target regions): the
             // cell picks what it is given.
             purpose: pb::LocatePurpose::Pick.into(),
@@ -807,16 +816,12 @@ impl CellSim {
         let centres = fixture.slot_centres();
         if self.mode == Mode::WithConstraints {
             let start = Instant::now();
+            let (cloud, depth) = self.wire_frame(frame);
             let request = pb::SuggestPlaceRequest {
                 object_type: self.object_type.clone(),
-                cloud: Some(pb::PointCloud {
-                    data: frame.to_pointcloud2_bytes(),
-                    point_step: POINT_STEP as u32,
-                    width: frame.width,
-                    height: frame.height,
-                    frame_id: "camera".into(),
-                }),
+                cloud,
                 sensor_pose: Some(pose_from_isometry(&frame.world_from_sensor)),
+                depth,
             };
             let suggested = match self.client.suggest_place(request).await {
                 Ok(s) => s.pose.as_ref().and_then(isometry_from_pose),

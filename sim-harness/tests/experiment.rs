@@ -24,6 +24,7 @@ async fn a_short_experiment_learns_belt_and_fixture_crops_the_cloud_and_fills_th
         max_iterations: 40,
         sensor: Sensor::default(),
         wire: sim_harness::sim::Wire::Cloud,
+        max_instances: 0,
     };
     let experiment = run_experiment(&server.url(), &config, |_| {})
         .await
@@ -104,5 +105,55 @@ async fn a_short_experiment_learns_belt_and_fixture_crops_the_cloud_and_fills_th
         assert!(std::fs::metadata(f).unwrap().len() > 100, "{}", f.display());
     }
 
+    server.stop().await.unwrap();
+}
+
+/// `--wire depth`: Locate and SuggestPlace get 16UC1 depth images with the
+/// camera's intrinsics, not clouds. The loop picks, places and learns the
+/// belt from them; a SuggestPlace the server refused (anything but NOT_FOUND
+/// or FAILED_PRECONDITION) would end the run with an error.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_depth_wire_locates_and_suggests_places_from_depth_images() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = RunningServer::start(Config::for_data_dir(dir.path().join("store")))
+        .await
+        .unwrap();
+    let (width, height) = (320, 240);
+    let config = ExperimentConfig {
+        scenario: Scenario::Paper,
+        repetitions: 1,
+        width,
+        height,
+        seed: 1,
+        max_iterations: 8,
+        sensor: Sensor::default(),
+        wire: sim_harness::sim::Wire::Depth,
+        max_instances: 0,
+    };
+    let experiment = run_experiment(&server.url(), &config, |_| {})
+        .await
+        .unwrap();
+    let with = experiment
+        .runs
+        .iter()
+        .find(|r| r.mode == Mode::WithConstraints)
+        .unwrap();
+    let summary: Vec<_> = with
+        .iterations
+        .iter()
+        .map(|i| (i.path, i.found, i.success, i.place))
+        .collect();
+    // Every pixel of the image reached the server as a point.
+    for l in &with.locates {
+        assert_eq!(l.points_in, u64::from(width * height));
+    }
+    let placed = with.iterations.iter().filter(|i| i.success).count();
+    assert!(placed >= 5, "{placed} placed: {summary:?}");
+    assert!(
+        with.iterations
+            .iter()
+            .any(|i| i.success && i.path == pb::LocatePath::Constraint),
+        "no pick from the learned crops: {summary:?}"
+    );
     server.stop().await.unwrap();
 }

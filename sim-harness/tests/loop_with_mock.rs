@@ -390,6 +390,7 @@ async fn the_loop_fills_the_fixture_refilling_the_belt_and_placing_by_vision_the
         // estimator: the loop is under test, not the sensor.
         sensor: Sensor::Ideal,
         wire: sim_harness::sim::Wire::Cloud,
+        max_instances: 0,
     };
     let experiment = run_experiment(&url, &config, |_| {}).await.unwrap();
     for run in &experiment.runs {
@@ -449,6 +450,7 @@ async fn the_feeder_wide_belt_and_fixture_to_fixture_cells_run_and_place_parts()
             // estimator: the loop is under test, not the sensor.
             sensor: Sensor::Ideal,
             wire: sim_harness::sim::Wire::Cloud,
+            max_instances: 0,
         };
         let experiment = run_experiment(&url, &config, |_| {}).await.unwrap();
         for run in &experiment.runs {

@@ -740,6 +740,47 @@ async fn every_kind_of_bad_input_gets_its_status_and_changes_nothing() {
             depth: depth(&|d| d.encoding = "32FC3".into()).depth,
         })
     );
+    // SuggestPlace takes a depth image too (its vision), checked the same.
+    let sp = "locus.v1.SuggestPlaceRequest";
+    let suggest = |depth: Option<pb::DepthImage>, cloud_too: bool| pb::SuggestPlaceRequest {
+        object_type: "gear".into(),
+        cloud: cloud_too.then(|| cloud(10, 10, 1)),
+        sensor_pose: Some(pose_from_isometry(&Isometry3::identity())),
+        depth,
+    };
+    case!(
+        "suggest place: depth with a bad encoding",
+        ia,
+        format!("{sp}.depth.encoding"),
+        holds "32FC3",
+        |c| c.suggest_place(suggest(depth(&|d| d.encoding = "32FC3".into()).depth, false))
+    );
+    case!(
+        "suggest place: depth with a distortion not applied",
+        ia,
+        format!("{sp}.depth.intrinsics.d"),
+        holds "rectify",
+        |c| c.suggest_place(suggest(
+            depth(&|d| d.intrinsics.as_mut().unwrap().d = vec![0.1, 0.0, 0.0, 0.0, 0.0]).depth,
+            false
+        ))
+    );
+    case!(
+        "suggest place: depth and cloud both",
+        ia,
+        format!("{sp}.depth"),
+        holds "one of cloud and depth",
+        |c| c.suggest_place(suggest(depth(&|_| {}).depth, true))
+    );
+    case!(
+        "suggest place: depth without its sensor_pose",
+        ia,
+        format!("{sp}.sensor_pose"),
+        |c| c.suggest_place(pb::SuggestPlaceRequest {
+            sensor_pose: None,
+            ..suggest(depth(&|_| {}).depth, false)
+        })
+    );
 
     // Issue 13.4: inputs that used to be accepted, and wrong messages.
     let far_cube = {

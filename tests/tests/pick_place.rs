@@ -38,6 +38,7 @@ fn suggest(frame: Option<&DepthFrame>) -> pb::SuggestPlaceRequest {
         object_type: TYPE.into(),
         cloud: frame.map(cloud),
         sensor_pose: frame.map(|f| pose_from_isometry(&f.world_from_sensor)),
+        depth: None,
     }
 }
 
@@ -168,6 +169,23 @@ async fn pick_locates_only_the_belt_and_suggest_place_gives_the_first_free_slot(
         "{:?}",
         seen.slots
     );
+    // The same frame as a 16UC1 depth image with the camera's intrinsics.
+    let by_depth = client
+        .suggest_place(pb::SuggestPlaceRequest {
+            cloud: None,
+            depth: Some(sim_harness::sim::depth_image(
+                &frame,
+                &layout.camera().intrinsics,
+            )),
+            ..suggest(Some(&frame))
+        })
+        .await
+        .unwrap();
+    assert_eq!(by_depth.slot_index, seen.slot_index, "{:?}", by_depth.slots);
+    let occupied = |s: &pb::SuggestPlaceResponse| -> Vec<bool> {
+        s.slots.iter().map(|x| x.occupied).collect()
+    };
+    assert_eq!(occupied(&by_depth), occupied(&seen));
 
     // Locate for picking: the belt parts only, none of the six in the fixture.
     let pick = client
@@ -238,6 +256,7 @@ async fn pick_and_place_requests_get_typed_errors() {
                 object_type: TYPE.into(),
                 cloud: Some(locus_client::point_cloud(&points, 100, 1, "camera")),
                 sensor_pose: None,
+                depth: None,
             })
             .await
             .unwrap_err(),

@@ -18,8 +18,10 @@ from locus.types import (
     Constraint,
     ConstraintChange,
     ConstraintKind,
+    ConstraintRole,
     Event,
     LocateMode,
+    LocatePurpose,
     LocateResult,
     ModelInfo,
     OutcomeResult,
@@ -228,16 +230,25 @@ class Locus:
         self,
         object_type: Optional[str] = None,
         kind: Union[ConstraintKind, str, None] = None,
+        role: Union[ConstraintRole, str, None] = None,
         include_retired: bool = False,
     ) -> list[Constraint]:
-        """Learned and declared constraints, optionally of one type and kind."""
+        """Learned and declared constraints, and provisional regions,
+        optionally of one type, kind and role ("source", "target",
+        "observed"). Each has the ε its crop uses in `crop_epsilon`."""
         wire_kind = types_pb2.CONSTRAINT_KIND_UNSPECIFIED
         if kind is not None:
             wire_kind = wire_enum(ConstraintKind, kind, "CONSTRAINT_KIND", types_pb2.ConstraintKind, "kind")
+        wire_role = types_pb2.CONSTRAINT_ROLE_UNSPECIFIED
+        if role is not None:
+            wire_role = wire_enum(ConstraintRole, role, "CONSTRAINT_ROLE", types_pb2.ConstraintRole, "role")
+            if wire_role == types_pb2.CONSTRAINT_ROLE_UNSPECIFIED:
+                raise ValueError("role: 'unspecified' is no filter; give None for every role")
         request = context_pb2.ListConstraintsRequest(
             object_type=object_type or "",
             kind=wire_kind,
             include_retired=include_retired,
+            role=wire_role,
         )
         return [Constraint.from_proto(c) for c in self._call(self._context.ListConstraints, request).constraints]
 
@@ -332,6 +343,8 @@ class Locus:
         mode: Union[LocateMode, str] = LocateMode.AUTO,
         max_instances: int = 0,
         *,
+        purpose: Union[LocatePurpose, str] = LocatePurpose.UNSPECIFIED,
+        resting: bool = False,
         depth: Any = None,
         intrinsics: Optional[cloud.IntrinsicsLike] = None,
     ) -> LocateResult:
@@ -345,7 +358,13 @@ class Locus:
         instead of 12, unprojected by the server. `sensor_pose`:
         world_from_sensor, a 4×4 or a (position, quaternion_xyzw) pair.
         `mode`: "auto", "full_scene" or "constraints_only". `max_instances`
-        0 means 16.
+        0 means 16; with 1 the regions are searched in order of prior and the
+        search stops at the first detection. `purpose`: "pick" crops to the
+        source constraints only and drops parts already placed (in a target
+        region) on the full scene; "inspect" (or "unspecified") searches
+        every constraint. `resting`: the parts rest on supports (not a bin),
+        so a full-scene detection in none of the stable poses predicted from
+        the CAD is dropped (`dropped_stable_pose`).
         """
         if sensor_pose is None:
             raise ValueError("locate: sensor_pose is required")
@@ -354,6 +373,8 @@ class Locus:
             sensor_pose=poses.to_proto(sensor_pose, "sensor_pose"),
             mode=wire_enum(LocateMode, mode, "LOCATE_MODE", perception_pb2.LocateMode, "mode"),
             max_instances=max_instances,
+            purpose=wire_enum(LocatePurpose, purpose, "LOCATE_PURPOSE", perception_pb2.LocatePurpose, "purpose"),
+            resting=resting,
         )
         request = _with_points(head, LOCATE_CLOUD_FIELD, points, depth, intrinsics)
         r: perception_pb2.LocateResponse = self._call(self._locate_bytes, request)
@@ -402,20 +423,26 @@ class Locus:
         object_type: str,
         points: Optional[cloud.PointsLike] = None,
         sensor_pose: Optional[poses.PoseLike] = None,
+        *,
+        depth: Any = None,
+        intrinsics: Optional[cloud.IntrinsicsLike] = None,
     ) -> PlaceSuggestion:
         """Where to place the next part: the next free slot of the type's
-        target fixture, in the learned fill order. With a cloud (and its
-        `sensor_pose`), occupancy is checked by vision. Raises `NotFound`
-        when the type has no target fixture, `FailedPrecondition` when no
-        slot is free."""
-        if points is None:
+        target fixture, in the learned fill order. With a frame of the cell
+        (a cloud, or a `depth` image with its `intrinsics`, as for `locate`)
+        and its `sensor_pose`, occupancy is checked by vision. Raises
+        `NotFound` when the type has no target fixture, `FailedPrecondition`
+        when no slot is free."""
+        if points is None and depth is None:
+            if intrinsics is not None:
+                raise ValueError("suggest_place: intrinsics go with a depth image")
             request = perception_pb2.SuggestPlaceRequest(object_type=object_type)
             r: perception_pb2.SuggestPlaceResponse = self._call(self._perception.SuggestPlace, request)
             return PlaceSuggestion.from_proto(r)
         if sensor_pose is None:
-            raise ValueError("suggest_place: a cloud needs its sensor_pose")
+            raise ValueError("suggest_place: a frame (cloud or depth) needs its sensor_pose")
         head = perception_pb2.SuggestPlaceRequest(object_type=object_type, sensor_pose=poses.to_proto(sensor_pose, "sensor_pose"))
-        body = cloud.encode_request(head.SerializeToString(), SUGGEST_CLOUD_FIELD, points)
+        body = _with_points(head, SUGGEST_CLOUD_FIELD, points, depth, intrinsics)
         return PlaceSuggestion.from_proto(self._call(self._suggest_bytes, body))
 
 

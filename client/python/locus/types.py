@@ -39,6 +39,30 @@ class LocateMode(str, Enum):
     CONSTRAINTS_ONLY = "constraints_only"
 
 
+class LocatePurpose(str, Enum):
+    """What the caller will do with the detections (LocateRequest.purpose)."""
+
+    #: Every constraint of the type (as INSPECT).
+    UNSPECIFIED = "unspecified"
+    #: Parts to pick: crop to SOURCE constraints only; on the full scene,
+    #: detections in a TARGET region are dropped (``dropped_target``).
+    PICK = "pick"
+    #: Everything: every constraint, nothing dropped by role.
+    INSPECT = "inspect"
+
+
+class ConstraintRole(str, Enum):
+    """What a constraint's parts are there for."""
+
+    UNSPECIFIED = "unspecified"
+    #: Learned from picks: where parts are taken from.
+    SOURCE = "source"
+    #: Learned from places: where parts are put (a fixture).
+    TARGET = "target"
+    #: Learned from observations and teleoperated poses.
+    OBSERVED = "observed"
+
+
 class LocatePath(str, Enum):
     UNSPECIFIED = "unspecified"
     CONSTRAINT = "constraint"
@@ -248,6 +272,14 @@ class Constraint:
     origin: str
     rms_residual: float
     geometry: Geometry
+    role: ConstraintRole
+    #: The ε the crop uses (metres): learned from the members for a learned
+    #: constraint of a type with a model, else `epsilon`. Set by
+    #: `Locus.constraints()` only (0 from a watch, and for a retired one).
+    crop_epsilon: float
+    #: A provisional region from a single event, served until a kind is
+    #: fitted (never stored).
+    provisional: bool
     raw: types_pb2.Constraint = field(repr=False)
 
     @classmethod
@@ -266,6 +298,9 @@ class Constraint:
             origin=origin,
             rms_residual=c.rms_residual,
             geometry=_geometry(c),
+            role=ConstraintRole(from_wire(ConstraintRole, "CONSTRAINT_ROLE", types_pb2.ConstraintRole, c.role)),
+            crop_epsilon=c.crop_epsilon,
+            provisional=c.provisional,
             raw=c,
         )
 
@@ -387,6 +422,10 @@ class LocateResult:
     points_searched: int
     dropped_stable_pose: int
     dropped_blacklist: int
+    #: PICK: detections dropped on the full scene as parts already placed.
+    dropped_target: int
+    #: Constraint regions searched (0 on the full scene alone).
+    regions_searched: int
     raw: perception_pb2.LocateResponse = field(repr=False)
 
     @classmethod
@@ -400,6 +439,8 @@ class LocateResult:
             points_searched=r.points_searched,
             dropped_stable_pose=r.dropped_stable_pose,
             dropped_blacklist=r.dropped_blacklist,
+            dropped_target=r.dropped_target,
+            regions_searched=r.regions_searched,
             raw=r,
         )
 

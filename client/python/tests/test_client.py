@@ -347,3 +347,66 @@ def test_locate_and_segment_take_a_depth_image_on_the_wire(client: locus.Locus) 
         client.locate("depth-plane", sensor_pose=np.eye(4), depth=mm)
     with pytest.raises(ValueError, match="uint16 millimetres or float32"):
         client.locate("depth-plane", sensor_pose=np.eye(4), depth=mm.astype(np.int32), intrinsics=k)
+
+
+def test_locate_for_picking_from_one_event_and_the_crop_epsilon(client: locus.Locus) -> None:
+    client.register_model("pick-box", box_stl())
+    truth = yaw_pose(0.3, 0.1, BOX[2] / 2, 0.4)
+    sensor = look_at((0.3, -0.25, 0.45), (0.3, 0.1, 0.0))
+    points = box_view(truth, sensor)
+    # One pick 3 cm from the part: a provisional source region about it,
+    # with the type's ε (the default 0.12 m), until a kind is fitted.
+    client.record_event("pick-box", yaw_pose(0.33, 0.1, BOX[2] / 2, 0.0), action="pick")
+    (region,) = client.constraints("pick-box")
+    assert region.provisional and region.role is locus.ConstraintRole.SOURCE, region
+    assert region.kind is locus.ConstraintKind.POINT and region.id.startswith("pick-box/provisional-source")
+    assert region.crop_epsilon == pytest.approx(0.12) and region.epsilon == pytest.approx(0.12)
+    assert [c.id for c in client.constraints("pick-box", role="source")] == [region.id]
+    assert client.constraints("pick-box", role=locus.ConstraintRole.TARGET) == []
+
+    first = client.locate("pick-box", points, sensor, purpose="pick", max_instances=1)
+    assert first.path is locus.LocatePath.CONSTRAINT and first.regions_searched == 1, first
+    assert len(first.detections) == 1 and first.detections[0].constraint_id == region.id, first
+    assert np.linalg.norm(first.detections[0].pose[:3, 3] - truth[:3, 3]) < 0.005
+    everything = client.locate("pick-box", points, sensor, mode="full_scene", purpose=locus.LocatePurpose.INSPECT, resting=True)
+    assert everything.path is locus.LocatePath.FULL_SCENE and everything.regions_searched == 0
+    assert everything.dropped_target == 0 and len(everything.detections) == 1, everything
+    with pytest.raises(ValueError, match="'grab' is not one of"):
+        client.locate("pick-box", points, sensor, purpose="grab")
+    with pytest.raises(ValueError, match="no filter"):
+        client.constraints("pick-box", role="unspecified")
+
+    # ConfigureObject's ε is the one every crop uses.
+    client.configure_object("pick-box", 0.05)
+    (region,) = client.constraints("pick-box")
+    assert region.crop_epsilon == pytest.approx(0.05)
+
+
+def test_suggest_place_sees_free_slots_in_a_depth_image(client: locus.Locus) -> None:
+    client.register_model("place-box", box_stl())
+    pitch = 0.12
+    for slot in range(12):
+        n, m = slot % 4, slot // 4
+        client.record_event("place-box", yaw_pose(pitch * n, pitch * m, BOX[2] / 2, 0.3), action="place")
+    (fixture,) = client.constraints("place-box", role="target")
+    assert fixture.kind is locus.ConstraintKind.FIXTURE and not fixture.provisional
+    # Full by the events.
+    with pytest.raises(locus.FailedPrecondition):
+        client.suggest_place("place-box")
+    # A camera 1 m above the fixture's centre, looking down, sees an empty
+    # plate (z = 0): vision frees every slot it sees.
+    sensor = np.diag([1.0, -1.0, -1.0, 1.0])
+    sensor[:3, 3] = (1.5 * pitch, pitch, 1.0)
+    h, w, f = 96, 128, 80.0
+    mm = np.full((h, w), 1000, np.uint16)
+    k = (f, f, (w - 1) / 2, (h - 1) / 2)
+    seen = client.suggest_place("place-box", sensor_pose=sensor, depth=mm, intrinsics=k)
+    assert seen.constraint_id == fixture.id
+    vision = [s for s in seen.slots if s.evidence == "vision"]
+    assert len(vision) == 12 and not any(s.occupied for s in vision), seen.slots
+    with pytest.raises(locus.InvalidArgument, match=r"locus\.v1\.SuggestPlaceRequest\.depth\.intrinsics\.fx"):
+        client.suggest_place("place-box", sensor_pose=sensor, depth=mm, intrinsics=(math.nan, f, 63.5, 47.5))
+    with pytest.raises(ValueError, match="sensor_pose"):
+        client.suggest_place("place-box", depth=mm, intrinsics=k)
+    with pytest.raises(ValueError, match="not both"):
+        client.suggest_place("place-box", np.zeros((1, 3)), sensor, depth=mm, intrinsics=k)

@@ -381,6 +381,27 @@ impl Learner {
         })
     }
 
+    /// The members of the type's groups that are no constraint yet (a
+    /// single event, or a few too far apart for a point), with their action,
+    /// stable pose and time, group by group in creation order: where the
+    /// engine serves provisional regions until a kind is fitted.
+    pub fn unfitted_members<'a>(
+        &'a self,
+        object_type: &ObjectType,
+    ) -> impl Iterator<Item = (Action, Point3<f64>, StablePoseId, crate::events::Timestamp)> + 'a
+    {
+        self.types.get(object_type).into_iter().flat_map(|s| {
+            s.groups
+                .iter()
+                .filter(|g| g.learned.is_none())
+                .flat_map(|g| {
+                    g.members
+                        .iter()
+                        .map(|m| (g.action, m.position, m.stable_pose, m.time))
+                })
+        })
+    }
+
     /// The constraint with this id, active or retired.
     #[must_use]
     pub fn constraint(&self, id: &ConstraintId) -> Option<&Constraint> {

@@ -195,14 +195,17 @@ impl Context for ContextService {
         )?;
         let kind = convert::kind_filter(kind, &field::<pb::ListConstraintsRequest>("kind"))?;
         let role = convert::role_filter(role, &field::<pb::ListConstraintsRequest>("role"))?;
-        let learner = self.engine.learner()?;
-        let constraints = learner
-            .constraints()
-            .filter(|c| object_type.as_ref().is_none_or(|t| &c.object_type == t))
-            .filter(|c| kind.is_none_or(|k| c.kind() == k))
-            .filter(|c| role.is_none_or(|r| c.role == r))
-            .filter(|c| include_retired || !c.retired)
-            .map(convert::constraint_to_proto)
+        let constraints = self
+            .engine
+            .listed_constraints(object_type.as_ref(), include_retired)?
+            .into_iter()
+            .filter(|l| kind.is_none_or(|k| l.constraint.kind() == k))
+            .filter(|l| role.is_none_or(|r| l.constraint.role == r))
+            .map(|l| pb::Constraint {
+                crop_epsilon: l.crop_epsilon.unwrap_or(0.0),
+                provisional: l.provisional,
+                ..convert::constraint_to_proto(&l.constraint)
+            })
             .collect();
         Ok(Response::new(pb::ListConstraintsResponse { constraints }))
     }

@@ -388,6 +388,9 @@ pub fn constraint_to_proto(c: &Constraint) -> pb::Constraint {
         rms_residual: *rms_residual,
         geometry: Some(geometry),
         role: role_to_proto(*role).into(),
+        // ListConstraints sets these: the engine knows the crop's ε.
+        crop_epsilon: 0.0,
+        provisional: false,
     }
 }
 

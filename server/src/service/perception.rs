@@ -17,7 +17,7 @@ use crate::perception::{LocateAsk, LocateMode, LocatePath, LocatePurpose};
 
 use super::admission::{Admission, CancelOnDrop};
 use super::convert::{self, FieldViolation, field};
-use super::sensor::{self, cloud_view};
+use super::sensor;
 
 const DEFAULT_MAX_INSTANCES: u32 = 16;
 const MAX_INSTANCES: u32 = 256;
@@ -412,15 +412,14 @@ impl Perception for PerceptionService {
         let object_type =
             convert::object_type(&request.object_type, &format!("{parent}.object_type"))?;
         tracing::Span::current().record("object_type", object_type.as_str());
-        let world_from_sensor = match &request.cloud {
-            None => None,
-            Some(_) => {
-                cloud_view(&request.cloud, &parent, self.max_points)?;
-                Some(convert::pose(
-                    &request.sensor_pose,
-                    &format!("{parent}.sensor_pose"),
-                )?)
-            }
+        let world_from_sensor = if request.cloud.is_none() && request.depth.is_none() {
+            None
+        } else {
+            sensor::check(&request.cloud, &request.depth, &parent, self.max_points)?;
+            Some(convert::pose(
+                &request.sensor_pose,
+                &format!("{parent}.sensor_pose"),
+            )?)
         };
         let engine = self.engine.clone();
         let max_points = self.max_points;
@@ -431,8 +430,15 @@ impl Perception for PerceptionService {
         };
         let s = tokio::task::spawn_blocking(move || -> Result<_, Status> {
             let _slot = permit;
-            let frame = match &world_from_sensor {
-                Some(pose) => Some((cloud_view(&request.cloud, &parent, max_points)?, pose)),
+            let points = match &world_from_sensor {
+                Some(pose) => Some((
+                    sensor::points(&request.cloud, &request.depth, &parent, max_points)?,
+                    pose,
+                )),
+                None => None,
+            };
+            let frame = match &points {
+                Some((points, pose)) => Some((points.view(max_points)?, *pose)),
                 None => None,
             };
             Ok(engine.suggest_place(&object_type, frame.as_ref().map(|(c, p)| (c, *p)))?)

@@ -810,6 +810,7 @@ class SuggestPlaceRequest(_message.Message):
     OBJECT_TYPE_FIELD_NUMBER: _builtins.int
     CLOUD_FIELD_NUMBER: _builtins.int
     SENSOR_POSE_FIELD_NUMBER: _builtins.int
+    DEPTH_FIELD_NUMBER: _builtins.int
     object_type: _builtins.str
     """Required."""
     @_builtins.property
@@ -821,7 +822,14 @@ class SuggestPlaceRequest(_message.Message):
 
     @_builtins.property
     def sensor_pose(self) -> _types_pb2.Pose:
-        """Required with a cloud: world_from_sensor."""
+        """Required with a cloud or a depth image: world_from_sensor."""
+
+    @_builtins.property
+    def depth(self) -> _types_pb2.DepthImage:
+        """Optional, instead of cloud: a depth image with its intrinsics, which the
+        server unprojects (as LocateRequest.depth). At most one of cloud and
+        depth.
+        """
 
     def __init__(
         self,
@@ -829,10 +837,11 @@ class SuggestPlaceRequest(_message.Message):
         object_type: _builtins.str = ...,
         cloud: _types_pb2.PointCloud | None = ...,
         sensor_pose: _types_pb2.Pose | None = ...,
+        depth: _types_pb2.DepthImage | None = ...,
     ) -> None: ...
-    _HasFieldArgType: _TypeAlias = _typing.Literal["cloud", b"cloud", "sensor_pose", b"sensor_pose"]  # noqa: Y015
+    _HasFieldArgType: _TypeAlias = _typing.Literal["cloud", b"cloud", "depth", b"depth", "sensor_pose", b"sensor_pose"]  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["cloud", b"cloud", "object_type", b"object_type", "sensor_pose", b"sensor_pose"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["cloud", b"cloud", "depth", b"depth", "object_type", b"object_type", "sensor_pose", b"sensor_pose"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
     def WhichOneof(self, oneof_group: _Never) -> None: ...
 

@@ -884,6 +884,8 @@ class Constraint(_message.Message):
     TABLE_FIELD_NUMBER: _builtins.int
     FIXTURE_FIELD_NUMBER: _builtins.int
     ROLE_FIELD_NUMBER: _builtins.int
+    CROP_EPSILON_FIELD_NUMBER: _builtins.int
+    PROVISIONAL_FIELD_NUMBER: _builtins.int
     id: _builtins.str
     """Stable for the constraint's lifetime, e.g. "rotorcap/belt-3"."""
     object_type: _builtins.str
@@ -904,6 +906,25 @@ class Constraint(_message.Message):
     """Learned: from the action of its events (the learner never groups two
     actions together: picks make SOURCE, places TARGET, observations and
     teleoperated poses OBSERVED). Declared: as stated (UNSPECIFIED when not).
+    """
+    crop_epsilon: _builtins.float
+    """The ε the crop actually uses, metres (Segment, Locate): for a learned
+    constraint of a type with a registered model, learned from its members
+    (2 × rms_residual + the part's radius + 10 mm, rounded up to the mm,
+    within [20 mm, max(radius + 10 mm, epsilon)]); `epsilon` itself (the
+    type's configured or default ε) when ConfigureObject set the type's ε,
+    when the type has no model, and for a provisional region; the declared ε
+    for a declared constraint. Set in ListConstraints only (0 elsewhere, and
+    for a retired constraint, which no longer crops).
+    """
+    provisional: _builtins.bool
+    """A provisional region: a ball of the type's ε about a part's pose from a
+    single event (or a few too far apart to make a point), served while
+    the type has no fitted constraint of this role. It crops like any other
+    region (a miss falls back to the full scene in LOCATE_MODE_AUTO) and is
+    gone, replaced by the fitted constraint, once the learner fits a kind.
+    Its id is `{type}/provisional-{role}-{k}`; it is never stored, never
+    aged, and not reported by WatchConstraints.
     """
     @_builtins.property
     def first_seen(self) -> _timestamp_pb2.Timestamp: ...
@@ -936,10 +957,12 @@ class Constraint(_message.Message):
         table: Global___TableGeometry | None = ...,
         fixture: Global___FixtureGeometry | None = ...,
         role: Global___ConstraintRole.ValueType = ...,
+        crop_epsilon: _builtins.float = ...,
+        provisional: _builtins.bool = ...,
     ) -> None: ...
     _HasFieldArgType: _TypeAlias = _typing.Literal["belt", b"belt", "first_seen", b"first_seen", "fixture", b"fixture", "geometry", b"geometry", "last_seen", b"last_seen", "point", b"point", "table", b"table"]  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["belt", b"belt", "epsilon", b"epsilon", "first_seen", b"first_seen", "fixture", b"fixture", "geometry", b"geometry", "id", b"id", "kind", b"kind", "last_seen", b"last_seen", "object_type", b"object_type", "origin", b"origin", "point", b"point", "rms_residual", b"rms_residual", "role", b"role", "stable_pose_id", b"stable_pose_id", "structured", b"structured", "support", b"support", "table", b"table"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["belt", b"belt", "crop_epsilon", b"crop_epsilon", "epsilon", b"epsilon", "first_seen", b"first_seen", "fixture", b"fixture", "geometry", b"geometry", "id", b"id", "kind", b"kind", "last_seen", b"last_seen", "object_type", b"object_type", "origin", b"origin", "point", b"point", "provisional", b"provisional", "rms_residual", b"rms_residual", "role", b"role", "stable_pose_id", b"stable_pose_id", "structured", b"structured", "support", b"support", "table", b"table"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
     _WhichOneofReturnType_geometry: _TypeAlias = _typing.Literal["point", "belt", "table", "fixture"]  # noqa: Y015
     _WhichOneofArgType_geometry: _TypeAlias = _typing.Literal["geometry", b"geometry"]  # noqa: Y015
