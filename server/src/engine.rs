@@ -541,8 +541,12 @@ impl Engine {
             .collect();
         drop(learner);
         let stored = constraints.len();
-        if !configured && let Ok(model) = self.models.get(object_type) {
-            let radius = perception::part_radius(&model.prepared);
+        let radius = self
+            .models
+            .get(object_type)
+            .ok()
+            .map(|m| perception::part_radius(&m.prepared));
+        if !configured && let Some(radius) = radius {
             for c in constraints
                 .iter_mut()
                 .filter(|c| c.origin == crate::constraints::Origin::Learned)
@@ -550,7 +554,11 @@ impl Engine {
                 c.epsilon = perception::learned_epsilon(c, radius);
             }
         }
-        constraints.extend(provisional);
+        // The crop holds whole every part that reaches into the ball of ε.
+        constraints.extend(provisional.into_iter().map(|mut c| {
+            c.epsilon += 2.0 * radius.unwrap_or(0.0);
+            c
+        }));
         Ok((constraints, stored))
     }
 
@@ -586,9 +594,14 @@ impl Engine {
                     provisional: false,
                 });
             }
+            // A provisional region's ε is the type's; its crop is wider.
+            let epsilon = learner.epsilon(t);
             drop(learner);
             out.extend(crop[stored..].iter().map(|c| ListedConstraint {
-                constraint: c.clone(),
+                constraint: Constraint {
+                    epsilon,
+                    ..c.clone()
+                },
                 crop_epsilon: Some(c.epsilon),
                 provisional: true,
             }));
@@ -626,7 +639,23 @@ impl Engine {
         ask: LocateAsk,
         stop: &(dyn Fn() -> bool + Sync),
     ) -> Result<LocateOutcome, EngineError> {
-        let constraints = self.crop_constraints(object_type)?;
+        let (constraints, first_provisional) = self.crop_regions(object_type)?;
+        // A provisional region holds the parts that reach into the ball of ε
+        // about its event (centred within ε + r, r the part's radius); it
+        // crops the ball of ε + 2r, so none of them is cut.
+        let provisional: Vec<(crate::constraints::ConstraintId, nalgebra::Point3<f64>)> =
+            constraints[first_provisional..]
+                .iter()
+                .filter_map(|c| match &c.geometry {
+                    Geometry::Point(p) => Some((c.id.clone(), p.center)),
+                    _ => None,
+                })
+                .collect();
+        let member_epsilon = self.learner()?.epsilon(object_type)
+            + self
+                .models
+                .get(object_type)
+                .map_or(0.0, |m| perception::part_radius(&m.prepared));
         if ask.mode == perception::LocateMode::ConstraintsOnly && constraints.is_empty() {
             // Nothing to crop to: a search of 0 points would answer "none".
             return Err(EngineError::NoConstraints(object_type.as_str().to_owned()));
@@ -642,6 +671,12 @@ impl Engine {
         // so a new stable pose — a part that fell over, a bin — can be learned.
         let filter =
             |pose: &nalgebra::Isometry3<f64>, constraint: Option<&Constraint>| -> Verdict {
+                if let Some(c) = constraint
+                    && let Some((_, centre)) = provisional.iter().find(|(id, _)| id == &c.id)
+                    && (pose.translation.vector - centre.coords).norm() >= member_epsilon
+                {
+                    return Verdict::OutsideRegion;
+                }
                 if self.blacklist.contains(object_type, pose, &symmetry, now) {
                     return Verdict::Blacklisted;
                 }

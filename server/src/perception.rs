@@ -266,7 +266,9 @@ pub fn provisional_target(
 /// pick already): the ball of `epsilon` (the type's ε: one event says
 /// nothing of the spread a learned ε needs) about a part acted on once, in
 /// that event's stable pose, with the role of its action. Id
-/// `{type}/provisional-{role}-{k}`.
+/// `{type}/provisional-{role}-{k}`. The engine keeps the detections that
+/// reach into the ball (centred within `epsilon` + r, r the part's radius)
+/// and crops it grown by 2r, so none of them is cut.
 #[must_use]
 pub fn provisional_region(
     object_type: &crate::events::ObjectType,
@@ -316,6 +318,9 @@ pub enum Verdict {
     Keep(Option<StablePoseId>),
     OutsideStablePoses,
     Blacklisted,
+    /// Centred outside the member test of the region it was found in (a
+    /// provisional region crops wider than it holds): not counted.
+    OutsideRegion,
 }
 
 #[derive(Clone, Debug, PartialEq)]
@@ -434,6 +439,8 @@ impl Search<'_> {
                 }),
                 Verdict::OutsideStablePoses => self.out.dropped_stable_pose += 1,
                 Verdict::Blacklisted => self.out.dropped_blacklist += 1,
+                // Another region's part (or the fallback's) seen at the edge.
+                Verdict::OutsideRegion => {}
             }
         }
         Ok(())

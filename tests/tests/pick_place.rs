@@ -333,3 +333,82 @@ async fn pick_and_place_requests_get_typed_errors() {
     assert_eq!(e.code(), tonic::Code::NotFound);
     server.stop().await.unwrap();
 }
+
+/// Issue 14.7 and the crop's ε: one pick serves a provisional region, which
+/// the belt fitted from three replaces; ListConstraints shows the ε each
+/// crop uses, learned or configured.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn one_pick_serves_a_provisional_region_until_a_belt_is_fitted() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = start_server(dir.path()).await;
+    let mut client = connect(&server.url()).await;
+    let model = locus_tests::register_rotorcap(&mut client, TYPE)
+        .await
+        .expect("the rotorcap registers");
+    let list = |c: &mut LocusClient| {
+        let mut c = c.clone();
+        async move {
+            c.list_constraints(Some(TYPE), pb::ConstraintKind::Unspecified, false)
+                .await
+                .unwrap()
+        }
+    };
+    let at = |x: f64| Isometry3::translation(x, 0.22, 0.81);
+    record(&mut client, at(-0.3), pb::Action::Pick).await;
+    // A place serves none (a pick skips recent places already).
+    record(
+        &mut client,
+        at(0.0) * Isometry3::translation(0.0, -0.5, 0.0),
+        pb::Action::Place,
+    )
+    .await;
+    let one = list(&mut client).await;
+    assert_eq!(one.len(), 1, "{one:?}");
+    let p = &one[0];
+    assert!(p.provisional);
+    assert_eq!(p.id, format!("{TYPE}/provisional-source-0"));
+    assert_eq!(
+        (p.kind(), p.role()),
+        (pb::ConstraintKind::Point, pb::ConstraintRole::Source)
+    );
+    assert!((p.epsilon - 0.12).abs() < 1e-9, "{}", p.epsilon);
+    // The crop: ε + twice the part's radius (the farthest surface point
+    // from its origin, at least half its diameter).
+    let grown = p.crop_epsilon - p.epsilon;
+    assert!(
+        grown > 0.0 && grown >= model.diameter - 1e-6 && grown < 0.25,
+        "{grown} {model:?}"
+    );
+    let sources = client
+        .list_constraints_with(pb::ListConstraintsRequest {
+            object_type: TYPE.into(),
+            role: pb::ConstraintRole::Source.into(),
+            ..Default::default()
+        })
+        .await
+        .unwrap();
+    assert_eq!(sources.len(), 1);
+
+    // Two more picks along the belt: a belt, and the provisional region is gone.
+    record(&mut client, at(0.05), pb::Action::Pick).await;
+    let two = list(&mut client).await;
+    assert_eq!(two.iter().filter(|c| c.provisional).count(), 2, "{two:?}");
+    record(&mut client, at(0.4), pb::Action::Pick).await;
+    let belt = list(&mut client).await;
+    assert_eq!(belt.len(), 1, "{belt:?}");
+    assert_eq!(belt[0].kind(), pb::ConstraintKind::Belt);
+    assert!(!belt[0].provisional);
+    // Learned from its members and the part: tighter than the stored 0.12 m.
+    assert!(
+        belt[0].crop_epsilon > 0.0 && belt[0].crop_epsilon < belt[0].epsilon,
+        "{belt:?}"
+    );
+    // ConfigureObject's ε is what every crop then uses.
+    client.configure_object(TYPE, 0.08).await.unwrap();
+    let configured = list(&mut client).await;
+    assert!(
+        (configured[0].crop_epsilon - 0.08).abs() < 1e-9,
+        "{configured:?}"
+    );
+    server.stop().await.unwrap();
+}

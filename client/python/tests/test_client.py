@@ -355,12 +355,15 @@ def test_locate_for_picking_from_one_event_and_the_crop_epsilon(client: locus.Lo
     sensor = look_at((0.3, -0.25, 0.45), (0.3, 0.1, 0.0))
     points = box_view(truth, sensor)
     # One pick 3 cm from the part: a provisional source region about it,
-    # with the type's ε (the default 0.12 m), until a kind is fitted.
+    # with the type's ε (the default 0.12 m), until a kind is fitted. It
+    # holds the parts that reach into that ball (centred within ε + r, r
+    # half the box's diagonal) and crops ε + 2r, so none of them is cut.
     client.record_event("pick-box", yaw_pose(0.33, 0.1, BOX[2] / 2, 0.0), action="pick")
     (region,) = client.constraints("pick-box")
     assert region.provisional and region.role is locus.ConstraintRole.SOURCE, region
     assert region.kind is locus.ConstraintKind.POINT and region.id.startswith("pick-box/provisional-source")
-    assert region.crop_epsilon == pytest.approx(0.12) and region.epsilon == pytest.approx(0.12)
+    radius = math.sqrt(sum(s * s for s in BOX)) / 2
+    assert region.epsilon == pytest.approx(0.12) and region.crop_epsilon == pytest.approx(0.12 + 2 * radius, abs=0.006)
     assert [c.id for c in client.constraints("pick-box", role="source")] == [region.id]
     assert client.constraints("pick-box", role=locus.ConstraintRole.TARGET) == []
 
@@ -379,7 +382,7 @@ def test_locate_for_picking_from_one_event_and_the_crop_epsilon(client: locus.Lo
     # ConfigureObject's ε is the one every crop uses.
     client.configure_object("pick-box", 0.05)
     (region,) = client.constraints("pick-box")
-    assert region.crop_epsilon == pytest.approx(0.05)
+    assert region.epsilon == pytest.approx(0.05) and region.crop_epsilon == pytest.approx(0.05 + 2 * radius, abs=0.006)
 
 
 def test_suggest_place_sees_free_slots_in_a_depth_image(client: locus.Locus) -> None:

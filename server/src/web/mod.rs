@@ -43,6 +43,7 @@ pub struct Slot {
 pub struct ConstraintView {
     pub id: String,
     pub kind: &'static str,
+    /// "learned", "declared" or "provisional" (a region from one event).
     pub origin: &'static str,
     pub role: &'static str,
     /// ε as stored (ListConstraints).
@@ -241,6 +242,10 @@ pub fn state(engine: &Engine) -> Result<State, crate::engine::EngineError> {
             .map(|c| {
                 let mut v = constraint_view(stored.get(&c.id.0).unwrap_or(c), c.epsilon);
                 v.crop_epsilon = c.epsilon;
+                if !stored.contains_key(&c.id.0) {
+                    // A provisional region (Engine::crop_regions).
+                    v.origin = "provisional";
+                }
                 v
             })
             .collect();

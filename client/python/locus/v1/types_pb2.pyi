@@ -912,16 +912,20 @@ class Constraint(_message.Message):
     constraint of a type with a registered model, learned from its members
     (2 × rms_residual + the part's radius + 10 mm, rounded up to the mm,
     within [20 mm, max(radius + 10 mm, epsilon)]); `epsilon` itself (the
-    type's configured or default ε) when ConfigureObject set the type's ε,
-    when the type has no model, and for a provisional region; the declared ε
-    for a declared constraint. Set in ListConstraints only (0 elsewhere, and
-    for a retired constraint, which no longer crops).
+    type's configured or default ε) when ConfigureObject set the type's ε
+    or the type has no model; the declared ε for a declared constraint; for
+    a provisional region, `epsilon` + 2r, r the part's radius (it holds the
+    parts that reach into its ball of `epsilon`, whole). Set in
+    ListConstraints only (0 elsewhere, and for a retired constraint, which
+    no longer crops).
     """
     provisional: _builtins.bool
     """A provisional region: a ball of the type's ε about a part's pose from a
     single event (or a few too far apart to make a point), served while
     the type has no fitted constraint of this role. It crops like any other
-    region (a miss falls back to the full scene in LOCATE_MODE_AUTO) and is
+    region (a miss falls back to the full scene in LOCATE_MODE_AUTO), keeps
+    the detections that reach into the ball (centred within ε + r) and are
+    in the event's stable pose, and is
     gone, replaced by the fitted constraint, once the learner fits a kind.
     Its id is `{type}/provisional-{role}-{k}`; it is never stored, never
     aged, and not reported by WatchConstraints.
