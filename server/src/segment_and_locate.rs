@@ -262,6 +262,39 @@ pub fn provisional_target(
     }
 }
 
+/// A provisional region (issue 14.7; paper IV crops around a part's first
+/// pick already): the ball of `epsilon` (the type's ε: one event says
+/// nothing of the spread a learned ε needs) about a part acted on once, in
+/// that event's stable pose, with the role of its action. Id
+/// `{type}/provisional-{role}-{k}`. The engine keeps the detections that
+/// reach into the ball (centred within `epsilon` + r, r the part's radius)
+/// and crops it grown by 2r, so none of them is cut.
+#[must_use]
+pub fn provisional_region(
+    object_type: &crate::events::ObjectType,
+    role: Role,
+    k: usize,
+    at: Point3<f64>,
+    stable_pose: StablePoseId,
+    epsilon: f64,
+    time: crate::events::Timestamp,
+) -> Constraint {
+    Constraint {
+        id: ConstraintId(format!("{object_type}/provisional-{}-{k}", role.as_str())),
+        object_type: object_type.clone(),
+        geometry: Geometry::Point(crate::constraints::PointConstraint { center: at }),
+        stable_pose: Some(stable_pose),
+        epsilon,
+        support: 1,
+        first_seen: time,
+        last_seen: time,
+        origin: crate::constraints::Provenance::Learned,
+        rms_residual: 0.0,
+        retired: false,
+        role,
+    }
+}
+
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum LocatePath {
     Constraint,
@@ -285,6 +318,9 @@ pub enum Verdict {
     Keep(Option<StablePoseId>),
     OutsideStablePoses,
     Blacklisted,
+    /// Centred outside the member test of the region it was found in (a
+    /// provisional region crops wider than it holds): not counted.
+    OutsideRegion,
 }
 
 #[derive(Clone, Debug, PartialEq)]
@@ -403,6 +439,8 @@ impl Search<'_> {
                 }),
                 Verdict::OutsideStablePoses => self.out.dropped_stable_pose += 1,
                 Verdict::Blacklisted => self.out.dropped_blacklist += 1,
+                // Another region's part (or the fallback's) seen at the edge.
+                Verdict::OutsideRegion => {}
             }
         }
         Ok(())
