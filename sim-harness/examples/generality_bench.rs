@@ -16,14 +16,15 @@
 //! ```text
 //! cargo run --release -p sim-harness --example generality_bench -- \
 //!     [--seeds N] [--category NAME] [--part NAME] [--sensor ideal|realistic] \
-//!     [--held-out-seeds M] [--csv PATH] [--resting]
+//!     [--held-out-seeds M] [--csv PATH] [--resting] [--diagnose PATH]
 //! ```
 //!
 //! Tuning seeds are 1..=N (N = 10 by default), held-out seeds
 //! 1001..=1000+M (M = 5 by default, 0 for none); the held-out part is
 //! reported in its own tables. `--resting` applies the resting rule (the
 //! request field `resting`) outside the bin. The CSV has one row per instance and one
-//! per unmatched detection.
+//! per unmatched detection. `--diagnose` also traces every counted instance
+//! through the estimator's stages (`locate::diagnose`) into a second CSV.
 
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
@@ -59,6 +60,7 @@ struct Args {
     csv: String,
     held_out_seeds: u64,
     resting: bool,
+    diagnose: Option<String>,
 }
 
 fn args() -> anyhow::Result<Args> {
@@ -70,6 +72,7 @@ fn args() -> anyhow::Result<Args> {
         csv: "generality_bench.csv".into(),
         held_out_seeds: 5,
         resting: false,
+        diagnose: None,
     };
     let mut it = std::env::args().skip(1);
     while let Some(flag) = it.next() {
@@ -93,6 +96,7 @@ fn args() -> anyhow::Result<Args> {
             "--csv" => a.csv = value()?,
             "--held-out-seeds" => a.held_out_seeds = value()?.parse()?,
             "--resting" => a.resting = true,
+            "--diagnose" => a.diagnose = Some(value()?),
             other => bail!("unknown argument {other}"),
         }
     }
@@ -388,6 +392,100 @@ fn run_case(
     Ok(t)
 }
 
+/// One `--diagnose` row per counted instance of the case.
+fn trace_case(
+    part: &Part,
+    model: &PreparedModel,
+    pts: &[Point3<f64>],
+    case: &SceneCase,
+    out: &mut String,
+) {
+    let bytes = case.frame.to_pointcloud2_bytes();
+    let Ok(cloud) = CloudView::try_new(
+        &bytes,
+        POINT_STEP as u32,
+        case.frame.width,
+        case.frame.height,
+        usize::MAX,
+    ) else {
+        return;
+    };
+    let world = locus_server::cloud::to_world(&cloud, &case.frame.world_from_sensor);
+    let d = part.diameter();
+    let o = case
+        .frame
+        .world_from_sensor
+        .translation
+        .vector
+        .cast::<f32>();
+    let symmetric = part.symmetry.is_symmetric();
+    let min_visible = case.category.min_visible();
+    let counted: Vec<_> = case
+        .instances
+        .iter()
+        .filter(|i| i.visible_fraction >= min_visible)
+        .collect();
+    let truths: Vec<Isometry3<f64>> = counted.iter().map(|i| i.world_from_object).collect();
+    let (traces, detections) = locus_server::locate::diagnose::diagnose(
+        model,
+        &world.points,
+        Point3::from(o),
+        &locus_server::locate::LocateParams::default(),
+        &truths,
+        &|a, b| pose_error(pts, symmetric, a, b),
+    );
+    for (inst, t) in counted.iter().zip(&traces) {
+        let _ = writeln!(
+            out,
+            "{},{},{},{:.3},{},{},{},{:.4},{},{:.3},{},{:.4},{},{:.4},{},{}",
+            part.name,
+            case.category.name(),
+            case.seed,
+            inst.visible_fraction,
+            inst.points,
+            t.on_part,
+            t.in_blob,
+            t.cluster_err,
+            t.cluster_rank,
+            t.cluster_share,
+            t.clusters_in_blob,
+            t.refined_err,
+            t.refined,
+            t.truth_err,
+            t.truth,
+            judged_cols(&t.truth_judged),
+        );
+    }
+    // Each detection, as "tp" (within the match bound of an instance) or "fp".
+    for det in &detections {
+        let e = case
+            .instances
+            .iter()
+            .map(|i| pose_error(pts, symmetric, &det.world_from_object, &i.world_from_object) / d)
+            .fold(f64::INFINITY, f64::min);
+        let kind = if e < MATCH { "det_tp" } else { "det_fp" };
+        let _ = writeln!(
+            out,
+            "{},{},{},{kind},,,,{e:.4},,{:.3},,,{},,,{}",
+            part.name,
+            case.category.name(),
+            case.seed,
+            det.score,
+            det.judged.verdict,
+            judged_cols(&det.judged),
+        );
+    }
+}
+
+fn judged_cols(j: &locus_server::locate::diagnose::Judged) -> String {
+    let (a, b) = j.outline.unwrap_or((0, 0));
+    let t = j.tally;
+    format!(
+        "{},{},{},{},{},{},{a},{b}",
+        t[0], t[1], t[2], t[3], t[4], t[5]
+    )
+}
+
 fn main() -> anyhow::Result<()> {
     let a = args()?;
     let parts = corpus();
@@ -426,6 +524,9 @@ fn main() -> anyhow::Result<()> {
     let mut by_category: Cells = BTreeMap::new();
     let mut by_part: Cells = BTreeMap::new();
     let started = Instant::now();
+    let mut diag = String::from(
+        "part,category,seed,visible_fraction,points,on_part,in_blob,cluster_err,cluster_rank,cluster_share,clusters_in_blob,refined_err,refined,truth_err,truth,visible,inliers,violations,occluded,unknown,edge,judged,flush\n",
+    );
     for part in &chosen {
         let t = Instant::now();
         let (model, predicted) =
@@ -452,6 +553,9 @@ fn main() -> anyhow::Result<()> {
                     let case = generate(*category, part, &parts, seed, &options);
                     let tally =
                         run_case(part, &model, &predicted, a.resting, &pts, &case, &mut csv)?;
+                    if a.diagnose.is_some() {
+                        trace_case(part, &model, &pts, &case, &mut diag);
+                    }
                     let key = (part.held_out, *held_seeds);
                     by_category
                         .entry(key)
@@ -471,6 +575,9 @@ fn main() -> anyhow::Result<()> {
         }
     }
     std::fs::write(&a.csv, &csv).with_context(|| format!("writing {}", a.csv))?;
+    if let Some(path) = &a.diagnose {
+        std::fs::write(path, &diag).with_context(|| format!("writing {path}"))?;
+    }
     for ((held_part, held_seeds), cells) in &by_category {
         let title = match (held_part, held_seeds) {
             (false, false) => "tuning parts, tuning seeds",

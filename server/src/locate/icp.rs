@@ -67,7 +67,7 @@ pub(crate) fn refine(
                     continue;
                 }
                 let q = pv.world(&model.fine_pts[k]);
-                let Some((j, d2)) = grid.nearest(&q) else {
+                let Some((j, d2)) = grid.nearest_within(&q, reject) else {
                     continue;
                 };
                 if d2 > reject2 {

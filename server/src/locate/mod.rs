@@ -43,6 +43,8 @@
 //! diameter and the sensor's measured pitch and noise (`scale`, `sensor`).
 
 mod cluster;
+#[doc(hidden)]
+pub mod diagnose;
 mod icp;
 mod model;
 mod outline;
@@ -179,7 +181,7 @@ impl Default for LocateParams {
             dense_below_voxels: 1500,
             hypotheses_per_instance: 3,
             min_coverage: 0.5,
-            min_seen_fraction: 0.5,
+            min_seen_fraction: 0.6,
             max_unknown_fraction: 0.25,
             min_inlier_ratio: 0.85,
             max_violation_ratio: 0.08,
@@ -277,42 +279,12 @@ pub fn locate_until(
 ) -> Option<Estimate> {
     let t0 = Instant::now();
     let d = model.diameter;
-    let sensor = SensorScale::estimate(scene_points_world, &sensor_origin_world)
-        .unwrap_or_else(|| SensorScale::assumed(model, scene_points_world, &sensor_origin_world));
-    let scales = Scales::new(model, &sensor);
-    // Counts of scene voxels scale with the part's area in voxels.
-    let area_voxels = (model.step / scales.voxel).powi(2);
-    let sp = SceneParams {
-        step: scales.voxel,
-        plane_dist: scales.plane_distance,
-        plane_cos: params.plane_angle.cos(),
-        plane_min_patch: (std::f32::consts::FRAC_PI_2 * (d / scales.voxel).powi(2)) as usize,
-        // A prior that names the support leaves no plane to search for: the
-        // largest planes left in such a crop are the parts' own coplanar
-        // tops, which must stay.
-        max_planes: if prior.support.is_some() {
-            0
-        } else {
-            params.max_planes
-        },
-        min_blob: ((model.vote_pts.len() as f32 * area_voxels / 20.0) as usize).max(8),
-        // A blob narrower than a third of the part's own second spread is
-        // a rail, an edge or a wire; a pin's strip is as narrow as the pin.
-        min_blob_spread: BLOB_SPREAD_RATIO * model.principal_spreads()[1],
-    };
-    let support = prior.support.map(|plane| {
-        scene::settle_support(
-            scene_points_world,
-            &plane,
-            prior.support_band,
-            scales.plane_distance,
-        )
-    });
-    let scene = Scene::build(
+    let (scales, scene) = build_scene(
+        model,
         scene_points_world,
         sensor_origin_world,
-        support.as_ref(),
-        &sp,
+        prior,
+        params,
     );
     let mut stats = LocateStats {
         voxels: scene.pts.len(),
@@ -343,7 +315,12 @@ pub fn locate_until(
 
     // Refinement and verification.
     let t1 = Instant::now();
-    let depth = DepthMap::build(evidence, sensor_origin_world, scales.depth_pixel);
+    let depth = DepthMap::build(
+        evidence,
+        sensor_origin_world,
+        scales.depth_pixel,
+        scales.edge_slack,
+    );
     let c_obj = Point3::from(model.centroid);
     let radius = model
         .fine_pts
@@ -418,6 +395,57 @@ pub fn locate_until(
         refine_ms: ms(t1),
         stats,
     })
+}
+
+/// The sensor's scale measured on the points, the lengths that follow from
+/// it and the part, and the scene voxelised, its planes removed and its
+/// blobs found.
+fn build_scene(
+    model: &PreparedModel,
+    scene_points_world: &[[f32; 3]],
+    sensor_origin_world: Point3<f32>,
+    prior: &Prior,
+    params: &LocateParams,
+) -> (Scales, Scene) {
+    let d = model.diameter;
+    let sensor = SensorScale::estimate(scene_points_world, &sensor_origin_world)
+        .unwrap_or_else(|| SensorScale::assumed(model, scene_points_world, &sensor_origin_world));
+    let scales = Scales::new(model, &sensor);
+    // Counts of scene voxels scale with the part's area in voxels.
+    let area_voxels = (model.step / scales.voxel).powi(2);
+    let sp = SceneParams {
+        step: scales.voxel,
+        plane_dist: scales.plane_distance,
+        plane_cos: params.plane_angle.cos(),
+        plane_min_patch: (std::f32::consts::FRAC_PI_2 * (d / scales.voxel).powi(2)) as usize,
+        // A prior that names the support leaves no plane to search for: the
+        // largest planes left in such a crop are the parts' own coplanar
+        // tops, which must stay.
+        max_planes: if prior.support.is_some() {
+            0
+        } else {
+            params.max_planes
+        },
+        min_blob: ((model.vote_pts.len() as f32 * area_voxels / 20.0) as usize).max(8),
+        // A blob narrower than a third of the part's own second spread is
+        // a rail, an edge or a wire; a pin's strip is as narrow as the pin.
+        min_blob_spread: BLOB_SPREAD_RATIO * model.principal_spreads()[1],
+    };
+    let support = prior.support.map(|plane| {
+        scene::settle_support(
+            scene_points_world,
+            &plane,
+            prior.support_band,
+            scales.plane_distance,
+        )
+    });
+    let scene = Scene::build(
+        scene_points_world,
+        sensor_origin_world,
+        support.as_ref(),
+        &sp,
+    );
+    (scales, scene)
 }
 
 /// Counters of [`vote_and_cluster`] for [`LocateStats`].
@@ -577,7 +605,7 @@ struct Refiner<'a> {
 
 /// Why a hypothesis was rejected (indexes `LocateStats::rejected`).
 #[derive(Clone, Copy, Debug)]
-enum Reject {
+pub(crate) enum Reject {
     Icp,
     Quick,
     Seen,
@@ -632,6 +660,11 @@ const MIN_DISTINCTIVE_SEEN: u32 = 8;
 
 impl Refiner<'_> {
     fn refine(&self, c: &Cluster) -> Result<Detection, Reject> {
+        self.refine_traced(c).map_err(|(r, _)| r)
+    }
+
+    /// [`Refiner::refine`], with the pose reached when it is rejected.
+    fn refine_traced(&self, c: &Cluster) -> Result<Detection, (Reject, Isometry3<f64>)> {
         let m = self.model;
         let cos45 = std::f32::consts::FRAC_1_SQRT_2;
         let mut pose = c.pose;
@@ -662,7 +695,7 @@ impl Refiner<'_> {
             cos45,
         );
         if pairs < 12 {
-            return Err(Reject::Icp);
+            return Err((Reject::Icp, pose));
         }
         // A cheap early rejection before the yaw sweep.
         let quick = tally(
@@ -674,12 +707,16 @@ impl Refiner<'_> {
             4,
         );
         // The final criteria, relaxed: the yaw and fine ICP are still to come.
+        // Before the yaw sweep, a symmetric part's features (a knob's lobes,
+        // a gear's teeth) may still lie in the gaps between the scene's,
+        // over free space: only its coverage is asked of it yet.
         let seen = quick.seen().max(1) as f64;
+        let sweeps = m.symmetry.is_some() && !m.distinctive.is_empty();
         if quick.seen() < 10
             || (quick.inliers as f64) < 0.6 * self.params.min_coverage * seen
-            || (quick.violations as f64) > 3.0 * self.params.max_violation_ratio * seen
+            || (!sweeps && (quick.violations as f64) > 3.0 * self.params.max_violation_ratio * seen)
         {
-            return Err(Reject::Quick);
+            return Err((Reject::Quick, pose));
         }
         // The yaw is scored on how many distinctive points land within 1.5 σ
         // (half the inlier band): at 3 σ a yaw a few degrees off still
@@ -708,27 +745,56 @@ impl Refiner<'_> {
         if m.symmetry.is_some() && !m.distinctive.is_empty() {
             pose = yaw::refine_local(m, &pose, &self.sensor, self.depth, &yaw_tol, 2.0, 0.5);
         }
-        let pv = PoseView::new(m, &pose, &self.sensor);
+        let j = self.judge(&pose, &scales);
+        if let Some(r) = j.reject {
+            return Err((r, pose));
+        }
+        Ok(Detection {
+            world_from_object: pose,
+            score: j.coverage,
+            yaw_observable,
+        })
+    }
+    /// The verification of a refined pose (see the module doc): the tally,
+    /// the outline, the distinctive points, and the first rule it breaks.
+    fn judge(&self, pose: &Isometry3<f64>, scales: &Scales) -> Judgement {
+        let m = self.model;
+        let tol = Tolerances {
+            inlier: scales.inlier,
+            free_space: scales.free_space,
+        };
+        let pv = PoseView::new(m, pose, &self.sensor);
         let t = tally(m, &pv, self.depth, &tol, None, 1);
         let seen = t.seen() as f64;
+        let mut j = Judgement {
+            tally: t,
+            coverage: t.inliers as f64 / seen.max(1.0),
+            outline: None,
+            reject: None,
+        };
         if seen < 20.0
             || seen < self.params.min_seen_fraction * t.visible as f64
             || f64::from(t.occluded) > MAX_OCCLUDED_SHARE * f64::from(t.visible)
             || t.unknown as f64 > self.params.max_unknown_fraction * t.visible as f64
         {
-            return Err(Reject::Seen);
+            j.reject = Some(Reject::Seen);
+            return j;
         }
-        let coverage = t.inliers as f64 / seen;
         let inlier_ratio = t.inliers as f64 / (t.inliers + t.violations).max(1) as f64;
         let violation_ratio = t.violations as f64 / seen;
         tracing::trace!(
-            centre = ?c.centre, ?t, coverage, inlier_ratio, violation_ratio, "verified hypothesis"
+            ?t,
+            coverage = j.coverage,
+            inlier_ratio,
+            violation_ratio,
+            "verified hypothesis"
         );
-        if coverage < self.params.min_coverage
+        if j.coverage < self.params.min_coverage
             || inlier_ratio < self.params.min_inlier_ratio
             || violation_ratio > self.params.max_violation_ratio
         {
-            return Err(Reject::Verify);
+            j.reject = Some(Reject::Verify);
+            return j;
         }
         // A pose must stand out from its surroundings: a depth step along
         // most of its outline. A flange's face matched onto a box top, or a
@@ -755,33 +821,48 @@ impl Refiner<'_> {
             Continuation::Plane { .. } => (FLAT_MIN_SECTORS, FLAT_MAX_FLUSH),
             Continuation::Tangent => (MIN_OUTLINE_SECTORS, MAX_FLUSH_SHARE),
         };
-        let pinned = evidence.is_some_and(|o| {
+        j.outline = evidence.map(|o| {
             // A part with depth of its own that rises well above its
             // surroundings may sit in a pocket: its rim is an edge too.
             let rims = matches!(flush, Continuation::Tangent)
                 && o.rise
                     >= (POCKET_MIN_RISE_RATIO * m.diameter)
                         .max(POCKET_MIN_RISE_SIGMAS * scales.noise);
-            let (judged, flush) = o.flush_sectors(step_needed, rims);
-            judged >= min_judged && flush as f32 <= max_flush * judged as f32
+            o.flush_sectors(step_needed, rims)
         });
+        // Through a hole, a true part shows what lies behind it.
+        let hole_filled = evidence
+            .and_then(|o| o.hole_step)
+            .is_some_and(|s| s < step_needed);
+        let pinned = !hole_filled
+            && j.outline.is_some_and(|(judged, flush)| {
+                judged >= min_judged && flush as f32 <= max_flush * judged as f32
+            });
         if !pinned {
-            return Err(Reject::Flat);
+            j.reject = Some(Reject::Flat);
+            return j;
         }
         if !m.distinctive.is_empty() {
             let b = tally(m, &pv, self.depth, &tol, Some(&m.distinctive), 1);
             if b.seen() >= MIN_DISTINCTIVE_SEEN
                 && (b.inliers as f64) < self.params.min_distinctive_support * b.seen() as f64
             {
-                return Err(Reject::Distinctive);
+                j.reject = Some(Reject::Distinctive);
             }
         }
-        Ok(Detection {
-            world_from_object: pose,
-            score: coverage,
-            yaw_observable,
-        })
+        j
     }
+}
+
+/// What [`Refiner::judge`] found at a pose.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Judgement {
+    pub(crate) tally: verify::Tally,
+    /// Inliers ÷ seen: the detection's score.
+    pub(crate) coverage: f64,
+    /// Outline sectors (judged, flush), when it came to that.
+    pub(crate) outline: Option<(usize, usize)>,
+    pub(crate) reject: Option<Reject>,
 }
 
 /// ADD: mean distance between the model's surface points under two poses.

@@ -43,6 +43,12 @@ pub(crate) struct Outline {
     /// a part in a pocket rises above the pocket's rim, a pose sunk into a
     /// surface does not.
     pub(crate) rise: f32,
+    /// The median step seen through the pose's holes (pixels inside the
+    /// silhouette that no model point covers, enclosed by it: a nut's bore
+    /// seen from above), as `steps`; `None` with no hole in view. A true
+    /// part shows what lies behind it through a hole; a nut matched onto a
+    /// flat box top shows the box top, flush.
+    pub(crate) hole_step: Option<f32>,
 }
 
 impl Outline {
@@ -175,14 +181,47 @@ pub(crate) fn outline(
             }
         }
     }
+    // Holes are judged on the silhouette of every visible model point, so
+    // that a point the noise left unconfirmed makes no hole, each splatted
+    // a full sampling step wide: neighbouring samples are up to about two
+    // steps apart, and a gap between them is no hole.
+    let cover = (spacing_px.ceil() as i32).clamp(1, MAX_SPLAT);
+    let mut covered = vec![false; w * h];
+    for i in 0..model.fine_pts.len() {
+        if !pv.sees(model, i, 0.1) {
+            continue;
+        }
+        let Some((x, y, _)) = depth.project(&pv.world(&model.fine_pts[i])) else {
+            continue;
+        };
+        let (cx, cy) = (x as i32 - ox, y as i32 - oy);
+        for dy in -cover..=cover {
+            for dx in -cover..=cover {
+                let (px, py) = (cx + dx, cy + dy);
+                if dx * dx + dy * dy <= cover * cover
+                    && px >= 0
+                    && py >= 0
+                    && (px as usize) < w
+                    && (py as usize) < h
+                {
+                    covered[py as usize * w + px as usize] = true;
+                }
+            }
+        }
+    }
+    let enclosed = enclosed_pixels(&covered, &ring, w, h);
     // The silhouette's centre, window pixels.
     let (cx, cy) = (0.5 * (x0 + x1) - ox as f32, 0.5 * (y0 + y1) - oy as f32);
     let mut by_sector: [Vec<f32>; SECTORS] = std::array::from_fn(|_| Vec::new());
     let mut around: Vec<f32> = Vec::new();
+    // Steps seen through holes: on their first ring (mixed and flying
+    // pixels) and deeper in.
+    let mut through_holes: [Vec<f32>; 2] = [Vec::new(), Vec::new()];
     for y in 0..h {
         for x in 0..w {
             let c = y * w + x;
-            if ring[c] <= SKIP_RINGS {
+            let hole = enclosed[c];
+            if ring[c] <= SKIP_RINGS && !(hole && ring[c] > 0) {
                 continue;
             }
             let (mx, my) = (ox + x as i32, oy + y as i32);
@@ -209,7 +248,9 @@ pub(crate) fn outline(
             }
             let level = ((q[0] - o[0]) * n.x + (q[1] - o[1]) * n.y + (q[2] - o[2]) * n.z) / denom;
             let step = obs - level;
-            if level > 0.0 && step > -occluder {
+            if level > 0.0 && step > -occluder && hole {
+                through_holes[usize::from(ring[c] > SKIP_RINGS)].push(step);
+            } else if level > 0.0 && step > -occluder {
                 let angle = (y as f32 - cy).atan2(x as f32 - cx);
                 let k = (((angle + std::f32::consts::PI) / std::f32::consts::TAU * SECTORS as f32)
                     as usize)
@@ -239,7 +280,65 @@ pub(crate) fn outline(
         around.select_nth_unstable_by(mid, f32::total_cmp);
         around[mid] - nearest
     };
-    Some(Outline { steps, rise })
+    let [first, deeper] = through_holes;
+    let mut through = if deeper.len() >= MIN_HOLE_PIXELS {
+        deeper
+    } else {
+        first.into_iter().chain(deeper).collect()
+    };
+    let hole_step = (through.len() >= MIN_HOLE_PIXELS).then(|| {
+        let mid = through.len() / 2;
+        through.select_nth_unstable_by(mid, f32::total_cmp);
+        through[mid]
+    });
+    Some(Outline {
+        steps,
+        rise,
+        hole_step,
+    })
+}
+
+/// A hole is judged on at least this many pixels: fewer are a gap
+/// between splats or a pixel the sensor dropped.
+const MIN_HOLE_PIXELS: usize = 6;
+
+/// The ring pixels (`ring` > 0) that no model point covers and that the
+/// `covered` silhouette encloses: not reachable from the window's border
+/// without crossing a pixel of the part (4-connected).
+fn enclosed_pixels(covered: &[bool], ring: &[u8], w: usize, h: usize) -> Vec<bool> {
+    let part = |c: usize| covered[c];
+    let mut outside = vec![false; w * h];
+    let mut stack: Vec<usize> = Vec::new();
+    for x in 0..w {
+        stack.push(x);
+        stack.push((h - 1) * w + x);
+    }
+    for y in 0..h {
+        stack.push(y * w);
+        stack.push(y * w + w - 1);
+    }
+    while let Some(c) = stack.pop() {
+        if outside[c] || part(c) {
+            continue;
+        }
+        outside[c] = true;
+        let (x, y) = (c % w, c / w);
+        if x > 0 {
+            stack.push(c - 1);
+        }
+        if x + 1 < w {
+            stack.push(c + 1);
+        }
+        if y > 0 {
+            stack.push(c - w);
+        }
+        if y + 1 < h {
+            stack.push(c + w);
+        }
+    }
+    (0..w * h)
+        .map(|c| !outside[c] && !part(c) && ring[c] > 0)
+        .collect()
 }
 
 const NEIGHBOURS: [(i32, i32); 8] = [

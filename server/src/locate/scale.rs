@@ -11,6 +11,7 @@
 //! | support plane | min(inlier, 0.4 × thinnest extent) | a plane fit may not eat a flat part lying on it |
 //! | ICP stages | max(k D, m σ) | coarse to fine, never below the noise |
 //! | depth map pixel | 0.7 θ | a little finer than the sensor: a map pixel seldom mixes two points |
+//! | edge slack | 0.7 θ (one map pixel) | a depth edge is blurred by a pixel or so (mixed and flying pixels, a pose a pixel off): free space seen that close to the surface is no evidence against it |
 
 use super::PreparedModel;
 use super::sensor::SensorScale;
@@ -31,6 +32,7 @@ const ICP_FINE: [(f32, f32); 2] = [(0.1, 4.0), (0.05, 2.5)];
 /// foreground edge into the background); its lookup fills empty pixels from
 /// their 3 × 3 neighbours.
 const DEPTH_PIXEL_PER_PITCH: f32 = 0.7;
+const EDGE_SLACK_PER_PITCH: f32 = 0.7;
 /// How far beyond the model's sphere ICP may look: the coarse rejection
 /// distance and what the pose may still move.
 const ICP_MARGIN_RATIO: f32 = 0.3;
@@ -49,6 +51,9 @@ pub(crate) struct Scales {
     pub(crate) icp_margin: f32,
     /// Angular pixel of the verification depth map, radians.
     pub(crate) depth_pixel: f32,
+    /// How far round a depth-map pixel a surface may be and still count
+    /// as there, radians.
+    pub(crate) edge_slack: f32,
     /// The sensor's pitch (radians) and the range the noise was measured
     /// at (metres).
     pub(crate) pixel_angle: f32,
@@ -110,6 +115,7 @@ impl Scales {
             icp_fine: ICP_FINE.map(stage),
             icp_margin: ICP_MARGIN_RATIO * d,
             depth_pixel: DEPTH_PIXEL_PER_PITCH * pixel_angle,
+            edge_slack: EDGE_SLACK_PER_PITCH * pixel_angle,
             pixel_angle,
             median_range,
         }

@@ -612,7 +612,65 @@ impl LocalGrid<'_> {
         }
         best
     }
+
+    /// The nearest voxel within `reach` (metres) of `q`, at most
+    /// [`MAX_REACH_CELLS`] voxels away: the 2×2×2 block round `q` when it
+    /// holds one within half a voxel (every query of a converged pose),
+    /// else the cube of cells round `q`. ICP's coarse stages start a few
+    /// voxels off, where the block alone finds nothing to pull toward.
+    #[inline]
+    pub(crate) fn nearest_within(&self, q: &[f32; 3], reach: f32) -> Option<(usize, f32)> {
+        let s = self.scene;
+        let step = 1.0 / s.inv_step;
+        let near = self.nearest(q);
+        if near.is_some_and(|(_, d2)| d2 <= 0.25 * step * step) {
+            return near;
+        }
+        let k = ((reach * s.inv_step).ceil() as i32).clamp(1, MAX_REACH_CELLS);
+        let c = cell_of(q, s.inv_step);
+        let r = [0, 1, 2].map(|a| c[a] - self.lo[a]);
+        if (0..3).any(|a| r[a] - k < 0 || r[a] + k >= self.dims[a]) {
+            return near;
+        }
+        // Shell by shell: a voxel mean in shell s + 1 (Chebyshev distance
+        // in cells) is at least s voxels from q, so the search ends once
+        // the best is nearer than that.
+        let mut best = near;
+        for shell in 1..=k {
+            for x in r[0] - shell..=r[0] + shell {
+                let edge_x = (x - r[0]).abs() == shell;
+                for y in r[1] - shell..=r[1] + shell {
+                    let edge_xy = edge_x || (y - r[1]).abs() == shell;
+                    let base = (x * self.dims[1] + y) * self.dims[2];
+                    // Inside the shell's x–y edge only its two z faces.
+                    let zs: &mut dyn Iterator<Item = i32> = if edge_xy {
+                        &mut (r[2] - shell..=r[2] + shell)
+                    } else {
+                        &mut [r[2] - shell, r[2] + shell].into_iter()
+                    };
+                    for z in zs {
+                        let j = self.cells[(base + z) as usize];
+                        if j != u32::MAX {
+                            let j = j as usize;
+                            let d2 = norm2(&sub(&s.pts[j], q));
+                            if best.is_none_or(|b| d2 < b.1) {
+                                best = Some((j, d2));
+                            }
+                        }
+                    }
+                }
+            }
+            let done = shell as f32 * step;
+            if best.is_some_and(|(_, d2)| d2 <= done * done) {
+                break;
+            }
+        }
+        best
+    }
 }
+
+/// How many voxels away [`LocalGrid::nearest_within`] looks, at most.
+const MAX_REACH_CELLS: i32 = 4;
 
 /// Blob voxels sorted into cells of edge ≥ the model diameter, for the
 /// pairing radius query of voting.

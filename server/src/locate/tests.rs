@@ -774,7 +774,7 @@ fn plate_outline(pts: &[[f32; 3]], pose: &Isometry3<f32>) -> outline::Outline {
     let m = plate_model();
     let eye = Point3::from(EYE);
     let sensor = sensor::SensorScale::estimate(pts, &eye).expect("a cloud");
-    let depth = DepthMap::build(pts, eye, sensor.pixel_angle);
+    let depth = DepthMap::build(pts, eye, sensor.pixel_angle, 0.0);
     let pose = pose.cast::<f64>();
     let pv = PoseView::new(m, &pose, &eye);
     let flush = outline::Continuation::Plane {
@@ -815,5 +815,134 @@ fn the_outline_shows_whether_a_flat_face_stands_out() {
     assert!(
         flush >= judged / 3 && flush < judged,
         "{judged} judged, {flush} flush"
+    );
+}
+
+/// ICP's coarse stage pulls a pose that starts several voxels off back in:
+/// its nearest-voxel query looks as far as the stage's rejection distance,
+/// not only in the voxels next to each model point.
+#[test]
+fn icp_pulls_in_a_pose_several_voxels_off() {
+    let m = model();
+    let truth = pose(0.01, -0.02, 40.0);
+    let pts = scene_with(&[(cap_mesh(), truth)]);
+    let sp = SceneParams {
+        step: m.step,
+        plane_dist: 0.003,
+        plane_cos: 15f32.to_radians().cos(),
+        plane_min_patch: usize::MAX,
+        max_planes: 0,
+        min_blob: 8,
+        min_blob_spread: 0.0,
+    };
+    let scene = Scene::build(&pts, Point3::from(EYE), None, &sp);
+    let grid = scene.local_grid(&[-0.15; 3], &[0.15; 3]);
+    let truth = truth.cast::<f64>();
+    let off = 3.0 * f64::from(m.step);
+    let start = Translation3::new(off * 0.8, -off * 0.6, 0.0) * truth;
+    let reach = 4.0 * m.step;
+    let mut refined = start;
+    let pairs = icp::refine(
+        m,
+        &grid,
+        &Point3::from(EYE),
+        &mut refined,
+        &[reach, 0.5 * reach, 0.005, 0.0025],
+        4,
+        4,
+        std::f32::consts::FRAC_1_SQRT_2,
+    );
+    let c = Point3::from(m.centroid).cast::<f64>();
+    let offset = ((refined * c) - (truth * c)).norm();
+    assert!(pairs > 100, "{pairs} pairs");
+    assert!(
+        offset < 0.002,
+        "started {:.1} mm off, still {:.2} mm off",
+        off * 1e3,
+        offset * 1e3
+    );
+}
+
+/// A pose half a pixel off along a depth edge sees the table through its rim;
+/// within the edge slack that is not free space, beyond it it is.
+#[test]
+fn a_pose_a_pixel_off_is_not_seen_through_at_its_edge() {
+    let m = plate_model();
+    let on_table = pose(0.03, -0.02, 25.0);
+    let plate = box_mesh([-0.035, -0.0225, 0.0], [0.035, 0.0225, 0.004]);
+    let pts = scene_with(&[(plate, on_table)]);
+    let eye = Point3::from(EYE);
+    let sensor = sensor::SensorScale::estimate(&pts, &eye).expect("a cloud");
+    // Half a pixel at the plate's range, sideways.
+    let pixel = 0.5 * f64::from(sensor.pixel_angle) * 0.75;
+    let off = Translation3::new(pixel, 0.0, 0.0) * on_table.cast::<f64>();
+    let tol = Tolerances {
+        inlier: 0.0015,
+        free_space: 0.003,
+    };
+    let count = |slack: f32, pose: &Isometry3<f64>| {
+        let depth = DepthMap::build(&pts, eye, 0.7 * sensor.pixel_angle, slack);
+        tally(m, &PoseView::new(m, pose, &eye), &depth, &tol, None, 1)
+    };
+    let strict = count(0.0, &off);
+    let slack = count(0.7 * sensor.pixel_angle, &off);
+    assert!(strict.violations > 10, "{strict:?}");
+    assert!(
+        slack.violations * 10 < strict.violations && slack.edge > 0,
+        "{slack:?} against {strict:?}"
+    );
+    // A pose well off the plate is seen through with or without slack.
+    let far_off = Translation3::new(0.02, 0.0, 0.0) * on_table.cast::<f64>();
+    let t = count(0.7 * sensor.pixel_angle, &far_off);
+    assert!(t.violations > t.seen() / 10, "{t:?}");
+}
+
+/// A square frame, 60 mm across and 4 mm thick, round a 24 mm square hole.
+fn frame_mesh() -> Mesh {
+    merge(&[
+        box_mesh([-0.03, -0.03, 0.0], [0.03, -0.012, 0.004]),
+        box_mesh([-0.03, 0.012, 0.0], [0.03, 0.03, 0.004]),
+        box_mesh([-0.03, -0.012, 0.0], [-0.012, 0.012, 0.004]),
+        box_mesh([0.012, -0.012, 0.0], [0.03, 0.012, 0.004]),
+    ])
+}
+
+/// Through a frame's hole the table shows, 4 mm below its face; the same
+/// pose matched onto a solid block of the frame's size shows the block's
+/// top there, flush: both stand out all round their outline.
+#[test]
+fn a_hole_shows_what_lies_behind_the_part() {
+    static MODEL: OnceLock<PreparedModel> = OnceLock::new();
+    let m = MODEL.get_or_init(|| {
+        let (v, t) = frame_mesh();
+        PreparedModel::prepare(&v, &t, &ModelParams::default()).expect("frame prepares")
+    });
+    let at = pose(0.02, -0.01, 20.0);
+    let eye = Point3::from(EYE);
+    let judge = |pts: &[[f32; 3]]| {
+        let sensor = sensor::SensorScale::estimate(pts, &eye).expect("a cloud");
+        let depth = DepthMap::build(pts, eye, 0.7 * sensor.pixel_angle, 0.0);
+        let pv = PoseView::new(m, &at.cast::<f64>(), &eye);
+        let flush = outline::Continuation::Plane {
+            point: pv.world(&[0.0, 0.0, 0.004]),
+            normal: (pv.rot * Vector3::z()).into(),
+        };
+        outline::outline(m, &pv, &depth, flush, 0.003).expect("the frame projects")
+    };
+    let real = judge(&scene_with(&[(frame_mesh(), at)]));
+    let hole = real.hole_step.expect("the hole is in view");
+    assert!(hole > 0.003, "step {:.1} mm through the hole", hole * 1e3);
+    let block = box_mesh([-0.03, -0.03, 0.0], [0.03, 0.03, 0.004]);
+    let filled = judge(&scene_with(&[(block, at)]));
+    let (judged, flush) = filled.flush_sectors(0.002, false);
+    assert!(
+        judged >= outline::SECTORS - 1 && flush == 0,
+        "{judged} judged, {flush} flush"
+    );
+    let hole = filled.hole_step.expect("the hole is in view");
+    assert!(
+        hole.abs() < 0.001,
+        "step {:.1} mm through the hole",
+        hole * 1e3
     );
 }

@@ -18,12 +18,23 @@ pub(crate) struct DepthMap {
     w: usize,
     h: usize,
     range: Vec<f32>,
+    /// How many pixels round a pixel a surface may be and still count as
+    /// there: a model point seen through only at the edge of its surface,
+    /// by a mixed or flying pixel or a pose a pixel off, is not free space.
+    slack: usize,
 }
 
 const MAX_PIXELS: usize = 4_000_000;
 
 impl DepthMap {
-    pub(crate) fn build(points: &[[f32; 3]], sensor: Point3<f32>, pixel_angle: f32) -> Self {
+    /// `pixel_angle`: the map's pixel; `slack_angle`: how far round a
+    /// pixel a surface may be to count as there (radians).
+    pub(crate) fn build(
+        points: &[[f32; 3]],
+        sensor: Point3<f32>,
+        pixel_angle: f32,
+        slack_angle: f32,
+    ) -> Self {
         let o = [sensor.x, sensor.y, sensor.z];
         // Optical axis: mean viewing direction of a subsample.
         let stride = (points.len() / 4096).max(1);
@@ -91,6 +102,7 @@ impl DepthMap {
                 w: 0,
                 h: 0,
                 range: Vec::new(),
+                slack: 0,
             };
         }
         // Widen by a margin so model points just outside the cloud project.
@@ -118,6 +130,7 @@ impl DepthMap {
                 }
             }
         }
+        let slack = ((slack_angle * f).ceil() as usize).min(8);
         Self {
             origin: o,
             rot,
@@ -127,6 +140,7 @@ impl DepthMap {
             w,
             h,
             range,
+            slack,
         }
     }
 
@@ -195,6 +209,25 @@ impl DepthMap {
     /// value, or the nearest of the 3×3 around it when it is empty.
     #[inline]
     pub(crate) fn lookup(&self, q: &[f32; 3]) -> Option<(f32, f32)> {
+        self.lookup_at(q).map(|(obs, r, _)| (obs, r))
+    }
+
+    /// Whether a pixel within the edge slack of pixel `at` (an index from
+    /// [`DepthMap::lookup_at`]) sees a surface in `lo..=hi` (ranges).
+    #[inline]
+    pub(crate) fn surface_near(&self, at: usize, lo: f32, hi: f32) -> bool {
+        let k = self.slack;
+        let (x, y) = (at % self.w.max(1), at / self.w.max(1));
+        (y.saturating_sub(k)..(y + k + 1).min(self.h)).any(|yy| {
+            self.range[yy * self.w + x.saturating_sub(k)..yy * self.w + (x + k + 1).min(self.w)]
+                .iter()
+                .any(|&v| v >= lo && v <= hi)
+        })
+    }
+
+    /// [`DepthMap::lookup`] with the index of q's pixel.
+    #[inline]
+    pub(crate) fn lookup_at(&self, q: &[f32; 3]) -> Option<(f32, f32, usize)> {
         let o = self.origin;
         let d = [q[0] - o[0], q[1] - o[1], q[2] - o[2]];
         let r = &self.rot;
@@ -211,9 +244,10 @@ impl DepthMap {
         }
         let (x, y) = (x as usize, y as usize);
         let range = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
-        let own = self.range[y * self.w + x];
+        let at = y * self.w + x;
+        let own = self.range[at];
         if own.is_finite() {
-            return Some((own, range));
+            return Some((own, range, at));
         }
         let mut best = f32::INFINITY;
         let mut best_diff = f32::INFINITY;
@@ -226,7 +260,7 @@ impl DepthMap {
                 }
             }
         }
-        best.is_finite().then_some((best, range))
+        best.is_finite().then_some((best, range, at))
     }
 }
 
@@ -245,6 +279,9 @@ pub(crate) struct Tally {
     pub(crate) violations: u32,
     pub(crate) occluded: u32,
     pub(crate) unknown: u32,
+    /// Seen through only at the edge of a surface: within the edge slack of
+    /// the pixel, the surface is there (not judged either way).
+    pub(crate) edge: u32,
     /// Σp and Σppᵀ (xx, xy, xz, yy, yz, zz) of the inliers, object frame.
     sum: [f64; 3],
     sum2: [f64; 6],
@@ -253,7 +290,7 @@ pub(crate) struct Tally {
 impl Tally {
     /// Visible points the camera could have seen (not occluded, not unknown).
     pub(crate) fn seen(&self) -> u32 {
-        self.visible - self.occluded - self.unknown
+        self.visible - self.occluded - self.unknown - self.edge
     }
 
     /// The plane the inliers lie closest to, object frame: their centroid
@@ -348,9 +385,9 @@ pub(crate) fn tally(
         }
         t.visible += 1;
         let q = pv.world(&model.fine_pts[i]);
-        match depth.lookup(&q) {
+        match depth.lookup_at(&q) {
             None => t.unknown += 1,
-            Some((obs, r)) => {
+            Some((obs, r, at)) => {
                 let delta = obs - r;
                 if delta.abs() < tol.inlier {
                     t.inliers += 1;
@@ -366,7 +403,11 @@ pub(crate) fn tally(
                     t.sum2[4] += y * z;
                     t.sum2[5] += z * z;
                 } else if delta > tol.free_space {
-                    t.violations += 1;
+                    if depth.surface_near(at, r - tol.inlier, r + tol.free_space) {
+                        t.edge += 1;
+                    } else {
+                        t.violations += 1;
+                    }
                 } else if delta < -tol.inlier {
                     t.occluded += 1;
                 } else {
