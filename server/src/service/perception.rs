@@ -20,7 +20,7 @@ use super::convert::perception::{
     LocateQuery, ModelExport, ModelRegistration, OutcomeReport, Reported, SegmentQuery,
     locate_response, model_source_to_proto, model_to_proto, segment_response,
 };
-use super::sensor::{self, cloud_view};
+use super::sensor;
 
 pub struct PerceptionService {
     engine: Arc<Engine>,

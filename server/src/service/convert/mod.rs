@@ -578,7 +578,8 @@ pub struct Declaration {
 }
 
 /// Validates a declared constraint. The server sets id, support, times,
-/// origin and slot occupancy; those fields are ignored.
+/// origin, slot occupancy, the crop's ε and whether a region is
+/// provisional; those fields are ignored.
 pub fn declaration(c: &pb::Constraint, parent: &str) -> Checked<Declaration> {
     let pb::Constraint {
         id: _,
@@ -594,6 +595,8 @@ pub fn declaration(c: &pb::Constraint, parent: &str) -> Checked<Declaration> {
         rms_residual: _,
         geometry,
         role: role_code,
+        crop_epsilon: _,
+        provisional: _,
     } = c;
     let object_type = object_type(label, &format!("{parent}.object_type"))?;
     let f = |name: &str| format!("{parent}.{name}");
