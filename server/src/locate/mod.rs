@@ -37,7 +37,9 @@
 //! by a crop's boundary: `max_unknown_fraction`), mostly supported (`min_coverage`), seldom in
 //! free space (`min_inlier_ratio`, `max_violation_ratio`), unless it
 //! stands out: a depth step along most of its outline (`outline`: a plate
-//! on a table has one, a flange's face matched onto a box top has none),
+//! on a table has one, a flange's face matched onto a box top has none)
+//! and, through its holes, what lies behind it (a nut matched onto a flat
+//! top shows the top there),
 //! and, when the symmetry-breaking points are in view, supported there too
 //! (`min_distinctive_support`). Every length comes from the part's
 //! diameter and the sensor's measured pitch and noise (`scale`, `sensor`).

@@ -1,7 +1,9 @@
 //! Verification (POSE_ESTIMATION.md stage 6) against a min-range map
 //! projected from the cloud: each visible model point is an inlier, a
 //! free-space violation (the camera saw through where the model would be),
-//! or occluded.
+//! occluded, or at an edge (seen through, but a pixel next to it holds a
+//! surface at the point's range: a depth edge blurred by mixed and flying
+//! pixels, or a pose a pixel off, is no evidence either way).
 
 use nalgebra::{Isometry3, Matrix3, Point3, Vector3};
 
@@ -403,7 +405,7 @@ pub(crate) fn tally(
                     t.sum2[4] += y * z;
                     t.sum2[5] += z * z;
                 } else if delta > tol.free_space {
-                    if depth.surface_near(at, r - tol.inlier, r + tol.free_space) {
+                    if depth.surface_near(at, r - tol.inlier, r + tol.inlier) {
                         t.edge += 1;
                     } else {
                         t.violations += 1;
