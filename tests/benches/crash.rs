@@ -184,7 +184,15 @@ fn main() -> ExitCode {
         .expect("replays");
     let mut replayed: Vec<pb::Constraint> =
         learner.constraints().map(constraint_to_proto).collect();
-    let mut served = served;
+    // The crop's ε is what the server crops with, not learned state: the
+    // learner alone does not know it.
+    let mut served: Vec<pb::Constraint> = served
+        .into_iter()
+        .map(|c| pb::Constraint {
+            crop_epsilon: 0.0,
+            ..c
+        })
+        .collect();
     replayed.sort_by(|a, b| a.id.cmp(&b.id));
     served.sort_by(|a, b| a.id.cmp(&b.id));
     let constraints_equal = replayed == served;
