@@ -75,20 +75,7 @@ pub fn diagnose(
         .unwrap_or_default();
     let depth = DepthMap::build(points, sensor, scales.depth_pixel, scales.edge_slack);
     let c_obj = Point3::from(model.centroid);
-    let radius = model
-        .fine_pts
-        .iter()
-        .map(|p| (Point3::from(*p) - c_obj).norm())
-        .fold(0.0f32, f32::max);
-    let ctx = Refiner {
-        model,
-        radius,
-        scene: &scene,
-        depth: &depth,
-        sensor,
-        params,
-        scales,
-    };
+    let ctx = Refiner::new(model, &scene, &depth, sensor, params, scales);
     let reason = |r: super::Reject| -> &'static str {
         match r {
             super::Reject::Icp => "icp",

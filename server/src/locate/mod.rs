@@ -324,20 +324,7 @@ pub fn locate_until(
         scales.edge_slack,
     );
     let c_obj = Point3::from(model.centroid);
-    let radius = model
-        .fine_pts
-        .iter()
-        .map(|p| (Point3::from(*p) - c_obj).norm())
-        .fold(0.0f32, f32::max);
-    let ctx = Refiner {
-        model,
-        radius,
-        scene: &scene,
-        depth: &depth,
-        sensor: sensor_origin_world,
-        params,
-        scales,
-    };
+    let ctx = Refiner::new(model, &scene, &depth, sensor_origin_world, params, scales);
     let refined: Vec<(Vec<Detection>, [usize; 6])> = clusters
         .par_iter()
         .map(|cl| {
@@ -603,6 +590,33 @@ struct Refiner<'a> {
     sensor: Point3<f32>,
     params: &'a LocateParams,
     scales: Scales,
+}
+
+impl<'a> Refiner<'a> {
+    fn new(
+        model: &'a PreparedModel,
+        scene: &'a Scene,
+        depth: &'a DepthMap,
+        sensor: Point3<f32>,
+        params: &'a LocateParams,
+        scales: Scales,
+    ) -> Self {
+        let c_obj = Point3::from(model.centroid);
+        let radius = model
+            .fine_pts
+            .iter()
+            .map(|p| (Point3::from(*p) - c_obj).norm())
+            .fold(0.0f32, f32::max);
+        Self {
+            model,
+            radius,
+            scene,
+            depth,
+            sensor,
+            params,
+            scales,
+        }
+    }
 }
 
 /// Why a hypothesis was rejected (indexes `LocateStats::rejected`).

@@ -657,11 +657,8 @@ fn a_stopped_search_gives_up() {
 
 /// ICP leaves the yaw of a nearly symmetric part to the yaw search: started
 /// 6° off in yaw and 3 mm off in x, it corrects the offset and keeps the yaw.
-#[test]
-fn icp_holds_the_yaw_of_a_symmetric_part() {
-    let m = model();
-    let truth = pose(0.01, -0.02, 40.0);
-    let pts = scene_with(&[(cap_mesh(), truth)]);
+/// The scene ICP reads: every voxel, no plane removed.
+fn icp_scene(m: &PreparedModel, pts: &[[f32; 3]]) -> Scene {
     let sp = SceneParams {
         step: m.step,
         plane_dist: 0.003,
@@ -671,7 +668,15 @@ fn icp_holds_the_yaw_of_a_symmetric_part() {
         min_blob: 8,
         min_blob_spread: 0.0,
     };
-    let scene = Scene::build(&pts, Point3::from(EYE), None, &sp);
+    Scene::build(pts, Point3::from(EYE), None, &sp)
+}
+
+#[test]
+fn icp_holds_the_yaw_of_a_symmetric_part() {
+    let m = model();
+    let truth = pose(0.01, -0.02, 40.0);
+    let pts = scene_with(&[(cap_mesh(), truth)]);
+    let scene = icp_scene(m, &pts);
     let grid = scene.local_grid(&[-0.15; 3], &[0.15; 3]);
     let truth = truth.cast::<f64>();
     let start =
@@ -826,16 +831,7 @@ fn icp_pulls_in_a_pose_several_voxels_off() {
     let m = model();
     let truth = pose(0.01, -0.02, 40.0);
     let pts = scene_with(&[(cap_mesh(), truth)]);
-    let sp = SceneParams {
-        step: m.step,
-        plane_dist: 0.003,
-        plane_cos: 15f32.to_radians().cos(),
-        plane_min_patch: usize::MAX,
-        max_planes: 0,
-        min_blob: 8,
-        min_blob_spread: 0.0,
-    };
-    let scene = Scene::build(&pts, Point3::from(EYE), None, &sp);
+    let scene = icp_scene(m, &pts);
     let grid = scene.local_grid(&[-0.15; 3], &[0.15; 3]);
     let truth = truth.cast::<f64>();
     let off = 3.0 * f64::from(m.step);
