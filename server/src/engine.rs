@@ -695,13 +695,18 @@ impl Engine {
         // What a structured crop is known to hold: its stable pose and the
         // plane its parts rest on.
         let stable_poses: Vec<StablePose> = self.learner()?.stable_poses(object_type).to_vec();
-        let prior = |constraint: &Constraint| -> Prior {
+        // Without one, the orientations the part may rest in (its CAD's).
+        let resting = Prior {
+            resting: segment_and_locate::resting_axes(&model.predicted),
+            ..Prior::NONE
+        };
+        let prior = |constraint: Option<&Constraint>| -> Prior {
             constraint
-                .stable_pose
-                .and_then(|id| stable_poses.iter().find(|s| s.id == id))
-                .map_or(Prior::NONE, |s| {
-                    segment_and_locate::structured_prior(&model.prepared, constraint, s)
+                .and_then(|c| {
+                    let s = stable_poses.iter().find(|s| Some(s.id) == c.stable_pose)?;
+                    Some(segment_and_locate::structured_prior(&model.prepared, c, s))
                 })
+                .unwrap_or(resting)
         };
         let segmenter = self.segmenters.get(object_type, &constraints);
         // Picking: recent places are provisional targets, balls of half the

@@ -90,8 +90,27 @@ pub fn structured_prior(
         support,
         support_band: SUPPORT_BAND,
         stable,
+        resting: locate::RestingAxes::NONE,
     }
 }
+
+/// The resting axes a search reads beside its free vote
+/// ([`locate::RestingAxes`]): the part's predicted stable poses, likeliest
+/// first, down to one in [`RESTING_AXIS_MIN_PROBABILITY`]; a pose rarer
+/// than that is left to the free vote.
+#[must_use]
+pub fn resting_axes(predicted: &PredictedStablePoses) -> locate::RestingAxes {
+    locate::RestingAxes::new(
+        predicted
+            .poses()
+            .iter()
+            .filter(|p| p.probability >= RESTING_AXIS_MIN_PROBABILITY)
+            .map(|p| nalgebra::Unit::new_normalize(p.axis_in_object.into_inner().cast::<f32>())),
+    )
+}
+
+/// See [`resting_axes`].
+pub const RESTING_AXIS_MIN_PROBABILITY: f64 = 0.01;
 
 /// The full-scene rule of resting parts (paper III-A, with the stable poses
 /// predicted from the CAD): a part that rests on a support under gravity
@@ -534,7 +553,8 @@ fn by_prior(a: &Constraint, b: &Constraint) -> std::cmp::Ordering {
 /// Segment-and-locate on one cloud. `constraints` are the object type's
 /// active constraints and `segmenter` is prepared from them (the engine
 /// keeps it between calls); `prior` says what each one's crop is known to hold
-/// ([`structured_prior`], or [`Prior::NONE`]); `filter` applies the
+/// ([`structured_prior`], or [`Prior::NONE`]), and with `None` what the
+/// full scene is (the part's [`resting_axes`]); `filter` applies the
 /// stable-pose and blacklist rules to each detection, given the constraint
 /// whose crop it came from (`None` on the full scene), and `resting`, when
 /// given, the [`RestingRule`] to full-scene detections. `stop` is asked
@@ -552,7 +572,7 @@ pub fn segment_and_locate(
     cloud: &CloudView<'_>,
     world_from_sensor: &Isometry3<f64>,
     ask: LocateAsk,
-    prior: &dyn Fn(&Constraint) -> Prior,
+    prior: &dyn Fn(Option<&Constraint>) -> Prior,
     filter: &dyn Fn(&Isometry3<f64>, Option<&Constraint>) -> Verdict,
     resting: Option<RestingRule<'_>>,
     stop: &(dyn Fn() -> bool + Sync),
@@ -623,7 +643,7 @@ pub fn segment_and_locate(
         }
         for (region, constraint) in regions {
             search.out.regions_searched += 1;
-            search.run(&region.points, Some(constraint), &prior(constraint))?;
+            search.run(&region.points, Some(constraint), &prior(Some(constraint)))?;
             if first_only && !search.out.detections.is_empty() {
                 break;
             }
@@ -637,7 +657,7 @@ pub fn segment_and_locate(
         if stop() {
             return Err(Cancelled);
         }
-        search.run(&world.points, None, &Prior::NONE)?;
+        search.run(&world.points, None, &prior(None))?;
         search.out.path = if use_crops {
             LocatePath::Fallback
         } else {

@@ -39,7 +39,7 @@ use locus_server::segment::Segmenter;
 use locus_server::segment_and_locate::{
     LocateAsk, LocateMode, LocateOutcome, LocatePurpose, Verdict, segment_and_locate,
 };
-use locus_server::segment_and_locate::{RESTING_TOLERANCE_DEG, RestingRule};
+use locus_server::segment_and_locate::{RESTING_TOLERANCE_DEG, RestingRule, resting_axes};
 use locus_server::stable_pose::predicted::PredictedStablePoses;
 use nalgebra::{Isometry3, Point3};
 use sim_harness::camera::{POINT_STEP, RenderOptions, Sensor};
@@ -265,7 +265,10 @@ fn run_case(
             purpose: LocatePurpose::Inspect,
             resting,
         },
-        &|_| Prior::NONE,
+        &|_| Prior {
+            resting: resting_axes(predicted),
+            ..Prior::NONE
+        },
         &|_, _| Verdict::Keep(None),
         // `--resting`: as a Locate with `resting` set, except in the bin.
         (resting && case.category != Category::Bin).then_some(RestingRule {
@@ -396,6 +399,7 @@ fn run_case(
 fn trace_case(
     part: &Part,
     model: &PreparedModel,
+    predicted: &PredictedStablePoses,
     pts: &[Point3<f64>],
     case: &SceneCase,
     out: &mut String,
@@ -430,6 +434,10 @@ fn trace_case(
         model,
         &world.points,
         Point3::from(o),
+        &Prior {
+            resting: resting_axes(predicted),
+            ..Prior::NONE
+        },
         &locus_server::locate::LocateParams::default(),
         &truths,
         &|a, b| pose_error(pts, symmetric, a, b),
@@ -554,7 +562,7 @@ fn main() -> anyhow::Result<()> {
                     let tally =
                         run_case(part, &model, &predicted, a.resting, &pts, &case, &mut csv)?;
                     if a.diagnose.is_some() {
-                        trace_case(part, &model, &pts, &case, &mut diag);
+                        trace_case(part, &model, &predicted, &pts, &case, &mut diag);
                     }
                     let key = (part.held_out, *held_seeds);
                     by_category

@@ -3,7 +3,7 @@
 //! their symmetry axes (or, for an asymmetric model, their rotations) within
 //! an angle; yaw about the axis is ignored. Greedy by votes.
 
-use nalgebra::{Isometry3, Point3, Translation3, Vector3};
+use nalgebra::{Isometry3, Point3, Translation3, Unit, Vector3};
 
 use super::PreparedModel;
 
@@ -20,6 +20,9 @@ pub(crate) struct Cluster {
     pub(crate) pose: Isometry3<f64>,
     pub(crate) votes: f32,
     pub(crate) centre: Point3<f32>,
+    /// The support normal (world) of a resting axis's cluster: the part
+    /// rests on it, so its yaw about it is searched before the fine ICP.
+    pub(crate) up: Option<Unit<Vector3<f64>>>,
 }
 
 struct Acc {
@@ -88,7 +91,29 @@ pub(crate) fn cluster(
                 pose: pose.cast::<f64>(),
                 votes: c.votes,
                 centre: Point3::from(mean),
+                up: None,
             }
         })
         .collect()
+}
+
+/// Whether two clusters are the same pose as [`cluster`] groups them:
+/// centroids within `centre_tol`, axes (or rotations) within `angle_tol`.
+pub(crate) fn agree(
+    model: &PreparedModel,
+    a: &Cluster,
+    b: &Cluster,
+    centre_tol: f32,
+    angle_tol: f32,
+) -> bool {
+    if (a.centre - b.centre).norm() > centre_tol {
+        return false;
+    }
+    match &model.symmetry {
+        Some(s) => {
+            let axis = Vector3::from(s.axis).cast::<f64>();
+            (a.pose.rotation * axis).dot(&(b.pose.rotation * axis)) > f64::from(angle_tol).cos()
+        }
+        None => a.pose.rotation.angle_to(&b.pose.rotation) < f64::from(angle_tol),
+    }
 }

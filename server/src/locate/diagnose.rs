@@ -63,14 +63,14 @@ pub fn diagnose(
     model: &PreparedModel,
     points: &[[f32; 3]],
     sensor: Point3<f32>,
+    prior: &Prior,
     params: &LocateParams,
     truths: &[Isometry3<f64>],
     error: &(dyn Fn(&Isometry3<f64>, &Isometry3<f64>) -> f64 + Sync),
 ) -> (Vec<TruthTrace>, Vec<DetectionTrace>) {
-    let prior = Prior::NONE;
     let d = f64::from(model.diameter);
-    let (scales, scene) = build_scene(model, points, sensor, &prior, params);
-    let clusters = vote_and_cluster(model, &scene, &scales, &prior, params, &|| false)
+    let (scales, scene) = build_scene(model, points, sensor, prior, params);
+    let clusters = vote_and_cluster(model, &scene, &scales, prior, params, &|| false)
         .map(|(c, _)| c)
         .unwrap_or_default();
     let depth = DepthMap::build(points, sensor, scales.depth_pixel, scales.edge_slack);
@@ -108,7 +108,7 @@ pub fn diagnose(
         Ok(det) => (det.world_from_object, "ok"),
         Err((r, pose)) => (pose, reason(r)),
     };
-    let found = super::locate(model, points, sensor, &prior, params);
+    let found = super::locate(model, points, sensor, prior, params);
     let detections = found
         .detections
         .iter()
@@ -142,7 +142,7 @@ pub fn diagnose(
                 }
             }
             let mut best: Option<(&Cluster, usize, f32, usize)> = None;
-            for blob in &clusters {
+            for blob in clusters.iter().flatten() {
                 let top = blob.first().map_or(0.0, |c| c.votes);
                 for (rank, c) in blob.iter().enumerate() {
                     let e = error(&c.pose, truth) / d;
@@ -168,6 +168,7 @@ pub fn diagnose(
                 pose: *truth,
                 votes: 0.0,
                 centre: pose * c_obj,
+                up: None,
             };
             let (p, r) = refine(&own);
             t.truth_err = error(&p, truth) / d;

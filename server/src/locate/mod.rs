@@ -63,7 +63,7 @@ pub(crate) mod tests;
 
 use std::time::Instant;
 
-use nalgebra::{Isometry3, Point3, Rotation3, Translation3, Unit, Vector3};
+use nalgebra::{Isometry3, Point3, Rotation3, Translation3, Unit, UnitQuaternion, Vector3};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
@@ -107,6 +107,9 @@ pub struct Prior {
     /// clustering, so fewer voting references suffice
     /// (`LocateParams::stable_reference_stride`).
     pub stable: Option<StableUp>,
+    /// Without a stable pose: the orientations the part may rest in on a
+    /// support (predicted from its CAD), searched beside the free search.
+    pub resting: RestingAxes,
 }
 
 impl Prior {
@@ -115,6 +118,7 @@ impl Prior {
         support: None,
         support_band: 0.0,
         stable: None,
+        resting: RestingAxes::NONE,
     };
 
     /// A support plane known exactly (a declared table).
@@ -124,6 +128,56 @@ impl Prior {
             support: Some(plane),
             ..Self::NONE
         }
+    }
+}
+
+/// The object axes u (u = Rᵀn, paper III-A) that may point along a
+/// support's normal when the part rests on it, most likely first.
+///
+/// A part resting on a support has one degree of rotational freedom left
+/// (its yaw), and seen from above its visible surface may not pin the
+/// other two: a knob or a plate shows flat faces whose pair features match
+/// many places on the model, and the free vote's best hypotheses lie on
+/// their side. The vote is therefore also read once per resting axis, in
+/// the model rows that axis allows ([`ppf::StableRows`]); their hypotheses
+/// are clustered apart from the free vote's, and verification picks. Parts
+/// with an axis of symmetry are not read so (see [`readings`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct RestingAxes {
+    axes: [[f32; 3]; MAX_RESTING_AXES],
+    len: usize,
+}
+
+/// Resting axes read per search: each costs a peak search per reference
+/// point (their clusters share one list).
+pub const MAX_RESTING_AXES: usize = 12;
+
+impl RestingAxes {
+    pub const NONE: RestingAxes = RestingAxes {
+        axes: [[0.0; 3]; MAX_RESTING_AXES],
+        len: 0,
+    };
+
+    /// The first [`MAX_RESTING_AXES`] of `axes` (most likely first).
+    #[must_use]
+    pub fn new(axes: impl IntoIterator<Item = Unit<Vector3<f32>>>) -> Self {
+        let mut out = Self::NONE;
+        for a in axes.into_iter().take(MAX_RESTING_AXES) {
+            out.axes[out.len] = [a.x, a.y, a.z];
+            out.len += 1;
+        }
+        out
+    }
+
+    pub fn axes(&self) -> impl Iterator<Item = Unit<Vector3<f32>>> + '_ {
+        self.axes[..self.len]
+            .iter()
+            .map(|a| Unit::new_normalize(Vector3::from(*a)))
+    }
+
+    #[must_use]
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
     }
 }
 
@@ -327,26 +381,28 @@ pub fn locate_until(
     let ctx = Refiner::new(model, &scene, &depth, sensor_origin_world, params, scales);
     let refined: Vec<(Vec<Detection>, [usize; 6])> = clusters
         .par_iter()
-        .map(|cl| {
+        .map(|lists| {
             let mut found: Vec<Detection> = Vec::new();
             let mut rejected = [0usize; 6];
-            let best_votes = cl.first().map_or(0.0, |c| c.votes);
             if stop() {
                 return (found, rejected);
             }
-            for c in cl {
-                if c.votes < MIN_RELATIVE_VOTES * best_votes {
-                    break;
-                }
-                if found
-                    .iter()
-                    .any(|f| near(&f.world_from_object, &c.centre, model, 0.5 * d))
-                {
-                    continue;
-                }
-                match ctx.refine(c) {
-                    Ok(det) => found.push(det),
-                    Err(r) => rejected[r as usize] += 1,
+            for cl in lists {
+                let best_votes = cl.first().map_or(0.0, |c| c.votes);
+                for c in cl {
+                    if c.votes < MIN_RELATIVE_VOTES * best_votes {
+                        break;
+                    }
+                    if found
+                        .iter()
+                        .any(|f| near(&f.world_from_object, &c.centre, model, 0.5 * d))
+                    {
+                        continue;
+                    }
+                    match ctx.refine(c) {
+                        Ok(det) => found.push(det),
+                        Err(r) => rejected[r as usize] += 1,
+                    }
                 }
             }
             (found, rejected)
@@ -447,9 +503,16 @@ struct Voted {
     cluster_ms: f64,
 }
 
-/// Point-pair-feature voting from every `stride`-th blob voxel, hypotheses
-/// outside the prior's stable pose dropped, then clusters per blob, best
-/// first. `None` once `stop()` says so.
+/// The clusters of one blob, one list per kind of vote reading (the free
+/// vote, then the resting axes'), each list best first: votes are
+/// comparable within a list only.
+pub(crate) type BlobClusters = Vec<Vec<Cluster>>;
+
+/// Point-pair-feature voting from every `stride`-th blob voxel, then
+/// clusters per blob and reading, best first. The accumulator of each
+/// reference point is read once freely, or in the prior's stable pose, and
+/// once more per resting axis on the scene's support ([`RestingAxes`]).
+/// `None` once `stop()` says so.
 fn vote_and_cluster(
     model: &PreparedModel,
     scene: &Scene,
@@ -457,7 +520,7 @@ fn vote_and_cluster(
     prior: &Prior,
     params: &LocateParams,
     stop: &(dyn Fn() -> bool + Sync),
-) -> Option<(Vec<Vec<Cluster>>, Voted)> {
+) -> Option<(Vec<BlobClusters>, Voted)> {
     let t_vote = Instant::now();
     let d = model.diameter;
     // A part shows about 30 % of its surface; in scene voxels.
@@ -487,7 +550,168 @@ fn vote_and_cluster(
         .collect();
     let max_dist2 = d * d;
     let stable_cos = params.stable_pose_tolerance.cos();
-    let model_up_angles: Vec<f32> = prior.stable.map_or_else(Vec::new, |up| {
+    let readings = readings(model, scene, prior);
+    let peaks: Vec<(Readings, u32)> = refs
+        .par_iter()
+        .map(|&v| {
+            let v = v as usize;
+            let sref = SceneRef::new(scene.pts[v], scene.nrm[v]);
+            let mut ranges: [std::ops::Range<usize>; 27] = std::array::from_fn(|_| 0..0);
+            let k = grid.ranges(&scene.pts[v], scene.blob[v], &mut ranges);
+            let mut out: Readings = [([Peak::default(); 3], 0); 1 + MAX_RESTING_AXES];
+            let n_s = &scene.nrm[v];
+            let tol = params.stable_pose_tolerance;
+            VoteScratch::with(&model.table, model.ref_pts.len(), |scratch| {
+                let first = readings[0].rows(n_s, tol);
+                out[0].1 = ppf::vote(
+                    &model.table,
+                    &sref,
+                    &grid.pts,
+                    &grid.nrm,
+                    &ranges[..k],
+                    max_dist2,
+                    params.pair_stride.max(1),
+                    0.9,
+                    first.as_ref(),
+                    scratch,
+                    &mut out[0].0,
+                );
+                for (r, o) in readings.iter().zip(out.iter_mut()).skip(1) {
+                    o.1 = ppf::reread(scratch, 0.9, r.rows(n_s, tol).as_ref(), &mut o.0);
+                }
+            });
+            (out, v as u32)
+        })
+        .collect();
+    voted.vote_ms = ms(t_vote);
+    if stop() {
+        return None;
+    }
+    let t_cluster = Instant::now();
+    let lists = readings.iter().map(|r| r.list + 1).max().unwrap_or(1);
+    let mut per_blob: Vec<Vec<Vec<Hypothesis>>> = vec![vec![Vec::new(); lists]; scene.blobs.len()];
+    for (out, v) in &peaks {
+        let v = *v as usize;
+        let t_s = util::frame_to_x(&Point3::from(scene.pts[v]), &Vector3::from(scene.nrm[v]));
+        let t_s_inv = t_s.inverse();
+        for (reading, (found, n)) in readings.iter().zip(out) {
+            for pk in &found[..*n] {
+                let rx = Rotation3::from_axis_angle(&Vector3::x_axis(), pk.alpha);
+                let pose = t_s_inv
+                    * Isometry3::from_parts(Translation3::identity(), rx.into())
+                    * model_frames[pk.model_ref as usize];
+                if let Some(up) = &reading.up
+                    && (pose.rotation * up.axis_in_object).dot(&up.support_normal) < stable_cos
+                {
+                    continue;
+                }
+                per_blob[scene.blob[v] as usize][reading.list].push(Hypothesis {
+                    pose,
+                    votes: pk.votes,
+                });
+            }
+        }
+    }
+    voted.hypotheses = per_blob.iter().flatten().map(Vec::len).sum();
+    let clusters: Vec<BlobClusters> = per_blob
+        .par_iter_mut()
+        .enumerate()
+        .map(|(b, lists)| {
+            let instances = 1 + (scene.blobs[b].len() as f32 / expected_visible) as usize;
+            let keep = params.hypotheses_per_instance.max(1) * instances;
+            // A resting axis fixes two of the three rotations: its best
+            // cluster per instance is the one to try.
+            lists
+                .iter_mut()
+                .enumerate()
+                .map(|(k, hyps)| {
+                    let up = readings.iter().find(|r| r.list == k).and_then(|r| r.up);
+                    // A blob that would hold more parts than a touching
+                    // group is clutter or a heap: the free vote is left to it.
+                    let keep = match up {
+                        Some(_) if prior.stable.is_none() && instances > MAX_RESTING_INSTANCES => 0,
+                        Some(_) => instances,
+                        None => keep,
+                    };
+                    (
+                        up,
+                        cluster::cluster(model, hyps, 0.1 * d, 15f32.to_radians(), keep),
+                    )
+                })
+                .fold(Vec::new(), |mut lists: BlobClusters, (up, mut found)| {
+                    if let Some(up) = up.filter(|_| prior.stable.is_none()) {
+                        // What an earlier list holds already is refined once.
+                        found.retain(|c| {
+                            !lists
+                                .iter()
+                                .flatten()
+                                .any(|e| cluster::agree(model, e, c, 0.1 * d, 15f32.to_radians()))
+                        });
+                        for c in &mut found {
+                            rest_on(model, c, &up);
+                        }
+                    }
+                    lists.push(found);
+                    lists
+                })
+        })
+        .collect();
+    voted.clusters = clusters.iter().flatten().map(Vec::len).sum();
+    voted.cluster_ms = ms(t_cluster);
+    Some((clusters, voted))
+}
+
+/// Tilts a resting axis's cluster so that its axis points exactly along
+/// the support normal (about its centroid), and marks it for the yaw
+/// search: the vote left it within the stable-pose tolerance.
+fn rest_on(model: &PreparedModel, c: &mut Cluster, up: &StableUp) {
+    let n = up.support_normal.into_inner().cast::<f64>();
+    let u_world = c.pose.rotation * up.axis_in_object.into_inner().cast::<f64>();
+    let Some(tilt) = UnitQuaternion::rotation_between(&u_world, &n) else {
+        return;
+    };
+    let centre = c.pose * Point3::from(model.centroid).cast::<f64>();
+    c.pose = Translation3::from(centre.coords) * tilt * Translation3::from(-centre.coords) * c.pose;
+    c.up = Some(Unit::new_normalize(n));
+}
+
+/// Resting axes are read in blobs that could hold at most this many parts
+/// (a group of touching parts; a row of six on a belt).
+const MAX_RESTING_INSTANCES: usize = 6;
+
+/// The peaks of one reference point, per reading, and how many.
+type Readings = [([Peak; 3], usize); 1 + MAX_RESTING_AXES];
+
+/// One reading of the accumulators: free (`up` none) or in one stable pose,
+/// with ∠(n_m, u) of each model reference point, and the cluster list its
+/// hypotheses join. Each resting axis has its own: pooled, the axes whose
+/// resting part shows the most surface (a knob on its side) out-vote the
+/// one it rests in.
+struct Reading {
+    list: usize,
+    up: Option<StableUp>,
+    model_angles: Vec<f32>,
+}
+
+impl Reading {
+    /// The model rows a scene reference of normal `n_s` may match in this
+    /// reading's stable pose (all of them when free).
+    fn rows(&self, n_s: &[f32; 3], tolerance: f32) -> Option<StableRows<'_>> {
+        self.up.map(|up| StableRows {
+            model_angles: &self.model_angles,
+            scene_angle: util::dot(n_s, &up.support_normal.into_inner().into())
+                .clamp(-1.0, 1.0)
+                .acos(),
+            tolerance,
+        })
+    }
+}
+
+/// The readings of one search: the prior's stable pose alone; or the free
+/// reading, then one per resting axis when the scene shows a support and
+/// the part has no axis of symmetry.
+fn readings(model: &PreparedModel, scene: &Scene, prior: &Prior) -> Vec<Reading> {
+    let angles = |up: &StableUp| -> Vec<f32> {
         model
             .ref_nrm
             .iter()
@@ -497,79 +721,34 @@ fn vote_and_cluster(
                     .acos()
             })
             .collect()
-    });
-    let peaks: Vec<([Peak; 3], usize, u32)> = refs
-        .par_iter()
-        .map(|&v| {
-            let v = v as usize;
-            let sref = SceneRef::new(scene.pts[v], scene.nrm[v]);
-            let mut ranges: [std::ops::Range<usize>; 27] = std::array::from_fn(|_| 0..0);
-            let k = grid.ranges(&scene.pts[v], scene.blob[v], &mut ranges);
-            let mut out = [Peak::default(); 3];
-            let stable = prior.stable.map(|up| StableRows {
-                model_angles: &model_up_angles,
-                scene_angle: util::dot(&scene.nrm[v], &up.support_normal.into_inner().into())
-                    .clamp(-1.0, 1.0)
-                    .acos(),
-                tolerance: params.stable_pose_tolerance,
-            });
-            let n = VoteScratch::with(&model.table, model.ref_pts.len(), |scratch| {
-                ppf::vote(
-                    &model.table,
-                    &sref,
-                    &grid.pts,
-                    &grid.nrm,
-                    &ranges[..k],
-                    max_dist2,
-                    params.pair_stride.max(1),
-                    0.9,
-                    stable.as_ref(),
-                    scratch,
-                    &mut out,
-                )
-            });
-            (out, n, v as u32)
-        })
-        .collect();
-    voted.vote_ms = ms(t_vote);
-    if stop() {
-        return None;
+    };
+    let reading = |list: usize, up: Option<StableUp>| Reading {
+        list,
+        model_angles: up.as_ref().map_or_else(Vec::new, angles),
+        up,
+    };
+    if let Some(up) = prior.stable {
+        return vec![reading(0, Some(up))];
     }
-    let t_cluster = Instant::now();
-    let mut per_blob: Vec<Vec<Hypothesis>> = vec![Vec::new(); scene.blobs.len()];
-    for (out, n, v) in &peaks {
-        let v = *v as usize;
-        let t_s = util::frame_to_x(&Point3::from(scene.pts[v]), &Vector3::from(scene.nrm[v]));
-        let t_s_inv = t_s.inverse();
-        for pk in &out[..*n] {
-            let rx = Rotation3::from_axis_angle(&Vector3::x_axis(), pk.alpha);
-            let pose = t_s_inv
-                * Isometry3::from_parts(Translation3::identity(), rx.into())
-                * model_frames[pk.model_ref as usize];
-            if let Some(up) = &prior.stable
-                && (pose.rotation * up.axis_in_object).dot(&up.support_normal) < stable_cos
-            {
-                continue;
-            }
-            per_blob[scene.blob[v] as usize].push(Hypothesis {
-                pose,
-                votes: pk.votes,
-            });
+    let mut out = vec![reading(0, None)];
+    // A part with an axis of symmetry is voted by its profile, which pins
+    // the axis, and its yaw is swept: the resting readings are for the
+    // others (on the paper cell's empty scene they gave a rotorcap upside
+    // down on a fixture's collar).
+    if model.symmetry.is_some() {
+        return out;
+    }
+    if let Some(n) = scene.support_normal {
+        let support_normal = Unit::new_normalize(Vector3::from(n));
+        for axis_in_object in prior.resting.axes() {
+            let up = StableUp {
+                axis_in_object,
+                support_normal,
+            };
+            out.push(reading(out.len(), Some(up)));
         }
     }
-    voted.hypotheses = per_blob.iter().map(Vec::len).sum();
-    let clusters: Vec<Vec<Cluster>> = per_blob
-        .par_iter_mut()
-        .enumerate()
-        .map(|(b, hyps)| {
-            let instances = 1 + (scene.blobs[b].len() as f32 / expected_visible) as usize;
-            let keep = params.hypotheses_per_instance.max(1) * instances;
-            cluster::cluster(model, hyps, 0.1 * d, 15f32.to_radians(), keep)
-        })
-        .collect();
-    voted.clusters = clusters.iter().map(Vec::len).sum();
-    voted.cluster_ms = ms(t_cluster);
-    Some((clusters, voted))
+    out
 }
 
 fn ms(t: Instant) -> f64 {
@@ -746,6 +925,21 @@ impl Refiner<'_> {
             let y = yaw::sweep(m, &pose, &self.sensor, self.depth, &yaw_tol, 10.0, 2.0);
             pose = y.pose;
             yaw_observable = y.seen >= MIN_DISTINCTIVE_SEEN;
+        } else if let Some(up) = &c.up {
+            // Settling costs some fifty tallies, and a resting axis's best
+            // cluster on a blob of clutter is often sunk into it: what the
+            // final check would reject for hidden surface (loosened by a
+            // quarter: ICP and the yaw are still to come) goes first.
+            let visible = f64::from(quick.visible);
+            if seen < 0.75 * self.params.min_seen_fraction * visible
+                || f64::from(quick.occluded) > 1.25 * MAX_OCCLUDED_SHARE * visible
+                || f64::from(quick.unknown) > 1.25 * self.params.max_unknown_fraction * visible
+            {
+                return Err((Reject::Seen, pose));
+            }
+            // A resting part's flat top leaves ICP its yaw free; its
+            // outline over the support pins it.
+            pose = yaw::settle(m, &pose, up, &self.sensor, self.depth, &tol);
         }
         let fine_stride = (m.fine_pts.len() as f32 / 1300.0).round().max(1.0) as usize;
         icp::refine(
@@ -760,6 +954,8 @@ impl Refiner<'_> {
         );
         if m.symmetry.is_some() && !m.distinctive.is_empty() {
             pose = yaw::refine_local(m, &pose, &self.sensor, self.depth, &yaw_tol, 2.0, 0.5);
+        } else if let Some(up) = &c.up {
+            pose = yaw::settle(m, &pose, up, &self.sensor, self.depth, &tol);
         }
         let j = self.judge(&pose, &scales);
         if let Some(r) = j.reject {

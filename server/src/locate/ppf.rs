@@ -385,6 +385,17 @@ pub(crate) fn vote(
     peaks(&scratch.acc, peak_ratio, stable, out)
 }
 
+/// The peaks of the accumulator [`vote`] left in `scratch`, read again in
+/// other rows (another stable pose): one vote, several readings.
+pub(crate) fn reread(
+    scratch: &VoteScratch,
+    peak_ratio: f32,
+    stable: Option<&StableRows>,
+    out: &mut [Peak; 3],
+) -> usize {
+    peaks(&scratch.acc, peak_ratio, stable, out)
+}
+
 /// The model reference points a scene reference can match in a known stable
 /// pose. A pose R maps the model normal n_m onto the scene normal n_s, so
 /// ∠(n_m, u) = ∠(n_s, R·u); with R·u within `tolerance` of the support normal

@@ -101,6 +101,9 @@ pub(crate) struct Scene {
     pub(crate) blob: Vec<u32>,
     pub(crate) blobs: Vec<Vec<u32>>,
     pub(crate) planes_removed: usize,
+    /// The normal (toward the sensor) of the support the parts rest on:
+    /// the hinted plane, or else the removed plane of most voxels.
+    pub(crate) support_normal: Option<[f32; 3]>,
     pub(crate) voxel_ms: f64,
 }
 
@@ -276,10 +279,11 @@ impl Scene {
             blob: vec![NO_BLOB; n_vox],
             blobs: Vec::new(),
             planes_removed: 0,
+            support_normal: None,
             voxel_ms: t0.elapsed().as_secs_f64() * 1e3,
         };
         let mut active: Vec<bool> = scene.nrm.iter().map(|n| norm2(n) > 0.5).collect();
-        scene.planes_removed = scene.remove_planes(&mut active, hint, p);
+        (scene.planes_removed, scene.support_normal) = scene.remove_planes(&mut active, hint, p);
         scene.label_blobs(&active, p.min_blob, p.min_blob_spread);
         scene
     }
@@ -291,14 +295,16 @@ impl Scene {
     }
 
     /// Removes the hinted plane, then up to `max_planes` large planar
-    /// patches found by normal-aided RANSAC. Returns how many planes.
+    /// patches found by normal-aided RANSAC. Returns how many planes, and
+    /// the support's normal (the hint's, or the largest removed plane's).
     fn remove_planes(
         &self,
         active: &mut [bool],
         hint: Option<&SupportPlane>,
         p: &SceneParams,
-    ) -> usize {
+    ) -> (usize, Option<[f32; 3]>) {
         let mut removed = 0;
+        let mut support: Option<(usize, [f32; 3])> = None;
         if let Some(h) = hint {
             let point = [h.point.x, h.point.y, h.point.z];
             let n = h.normal.into_inner();
@@ -311,12 +317,13 @@ impl Scene {
                 }
             }
             removed += usize::from(any);
+            support = Some((usize::MAX, normal));
         }
 
         let mut rng = SplitMix64::new(0x9a11_7ab1e);
         let mut sampleable: Vec<bool> = active.to_vec();
         if p.max_planes == 0 {
-            return removed;
+            return (removed, support.map(|s| s.1));
         }
         for _ in 0..p.max_planes + 2 {
             if removed >= p.max_planes + usize::from(hint.is_some()) {
@@ -391,19 +398,22 @@ impl Scene {
             } else {
                 self.components(&inliers)
             };
-            let mut any = false;
+            let mut taken = 0usize;
             for v in 0..active.len() {
                 if inliers[v] {
                     sampleable[v] = false;
                     if whole || sizes[labels[v] as usize] as usize >= p.plane_min_patch {
                         active[v] = false;
-                        any = true;
+                        taken += 1;
                     }
                 }
             }
-            removed += usize::from(any);
+            removed += usize::from(taken > 0);
+            if taken > 0 && support.is_none_or(|s| taken > s.0) {
+                support = Some((taken, normal));
+            }
         }
-        removed
+        (removed, support.map(|s| s.1))
     }
 
     /// 26-connected components of the voxels in `mask`.

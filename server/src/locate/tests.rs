@@ -542,6 +542,7 @@ fn up_prior(axis_in_object: Vector3<f32>, guess_height: f32) -> Prior {
             axis_in_object: Unit::new_normalize(axis_in_object),
             support_normal: Vector3::z_axis(),
         }),
+        resting: RestingAxes::NONE,
     }
 }
 
@@ -941,4 +942,110 @@ fn a_hole_shows_what_lies_behind_the_part() {
         "step {:.1} mm through the hole",
         hole * 1e3
     );
+}
+
+/// A 40 × 30 × 8 mm block with a 14 × 14 × 10 mm boss off its centre:
+/// seen from above, two flat faces and little else.
+fn stepped_mesh() -> Mesh {
+    merge(&[
+        box_mesh([-0.02, -0.015, 0.0], [0.02, 0.015, 0.008]),
+        box_mesh([0.001, -0.003, 0.008], [0.015, 0.011, 0.018]),
+    ])
+}
+
+/// A part resting on the table is read in its resting axes: those
+/// readings' clusters lie on the support with the axis exactly along its
+/// normal and repeat none of the free vote's, and `locate` finds the part.
+#[test]
+fn a_resting_axis_reading_gives_the_part_in_its_resting_pose() {
+    let (v, t) = stepped_mesh();
+    let m = PreparedModel::prepare(&v, &t, &ModelParams::default()).expect("block prepares");
+    let d = f64::from(m.diameter());
+    let truth = pose(0.02, 0.01, 35.0);
+    let pts = scene_with(&[(stepped_mesh(), truth)]);
+    let sensor = Point3::from(EYE);
+    let params = LocateParams::default();
+    let prior = Prior {
+        resting: RestingAxes::new([Vector3::z_axis(), -Vector3::z_axis()]),
+        ..Prior::NONE
+    };
+    let (scales, scene) = build_scene(&m, &pts, sensor, &prior, &params);
+    let n = Vector3::from(scene.support_normal.expect("the table is the support"));
+    assert!(n.z > 0.999, "support normal {n:?}");
+    let (clusters, _) =
+        vote_and_cluster(&m, &scene, &scales, &prior, &params, &|| false).expect("not stopped");
+    let resting: Vec<&Cluster> = clusters
+        .iter()
+        .flat_map(|b| b[1..].iter().flatten())
+        .collect();
+    assert!(!resting.is_empty(), "no resting cluster");
+    for c in &resting {
+        let up = c.up.expect("a resting cluster knows its support");
+        let axis = c.pose.rotation * Vector3::z();
+        let down = c.pose.rotation * -Vector3::z();
+        let along = axis.dot(&up).max(down.dot(&up));
+        assert!(
+            along > 1.0 - 1e-6,
+            "axis {axis:?} off the support normal {up:?}"
+        );
+    }
+    let t64 = truth.cast::<f64>();
+    // What the free vote holds already is not refined again.
+    for b in &clusters {
+        for c in b[1..].iter().flatten() {
+            assert!(
+                !b[0]
+                    .iter()
+                    .any(|f| cluster::agree(&m, f, c, 0.1 * m.diameter(), 0.26)),
+                "a resting cluster repeats a free one"
+            );
+        }
+    }
+    let near = clusters.iter().flatten().flatten().any(|c| {
+        add_error(&m, &c.pose, &t64) < 0.1 * d && c.pose.rotation.angle_to(&t64.rotation) < 0.26
+    });
+    assert!(near, "no cluster near the part");
+    let est = locate(&m, &pts, sensor, &prior, &params);
+    let best = est
+        .detections
+        .iter()
+        .map(|det| add_error(&m, &det.world_from_object, &t64) / d)
+        .fold(f64::INFINITY, f64::min);
+    assert!(
+        best < 0.05,
+        "best ADD {best:.3} D of {} detections",
+        est.detections.len()
+    );
+}
+
+/// A resting pose a vote bin off in yaw and a pixel or two off in place
+/// settles back onto the part: its points over the bare table decide.
+#[test]
+fn settling_a_resting_pose_recovers_its_yaw_and_place() {
+    let (v, t) = stepped_mesh();
+    let m = PreparedModel::prepare(&v, &t, &ModelParams::default()).expect("block prepares");
+    let d = f64::from(m.diameter());
+    let truth = pose(-0.01, 0.02, -20.0).cast::<f64>();
+    let pts = scene_with(&[(stepped_mesh(), truth.cast::<f32>())]);
+    let sensor = Point3::from(EYE);
+    let (scales, _) = build_scene(&m, &pts, sensor, &Prior::NONE, &LocateParams::default());
+    let depth = DepthMap::build(&pts, sensor, scales.depth_pixel, scales.edge_slack);
+    let tol = Tolerances {
+        inlier: scales.inlier,
+        free_space: scales.free_space,
+    };
+    let up = Vector3::z_axis();
+    let c = truth * Point3::from(m.centroid).cast::<f64>();
+    let off = Translation3::new(0.0015, -0.001, 0.0)
+        * Translation3::from(c.coords)
+        * UnitQuaternion::from_axis_angle(&up, 8f64.to_radians())
+        * Translation3::from(-c.coords)
+        * truth;
+    let before = add_error(&m, &off, &truth) / d;
+    let settled = yaw::settle(&m, &off, &up, &sensor, &depth, &tol);
+    let after = add_error(&m, &settled, &truth) / d;
+    assert!(before > 0.04, "the start is {before:.3} D off");
+    assert!(after < 0.015, "settled {after:.3} D off (from {before:.3})");
+    let yaw_left = settled.rotation.angle_to(&truth.rotation).to_degrees();
+    assert!(yaw_left < 2.0, "{yaw_left:.1}° of yaw left");
 }

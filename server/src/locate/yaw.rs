@@ -109,3 +109,101 @@ pub(crate) fn refine_local(
     }
     about_axis(model, pose, best)
 }
+
+/// The pose turned by `angle` about the world axis `up` through its
+/// centroid.
+fn about_world_axis(
+    model: &PreparedModel,
+    pose: &Isometry3<f64>,
+    up: &Unit<Vector3<f64>>,
+    angle: f64,
+) -> Isometry3<f64> {
+    let c = (pose * Point3::from(model.centroid).cast::<f64>()).coords;
+    Translation3::from(c)
+        * UnitQuaternion::from_axis_angle(up, angle)
+        * Translation3::from(-c)
+        * pose
+}
+
+/// The yaw and the in-plane position of a part resting on a support of
+/// normal `up`, near the pose: scored on every visible model point (+1
+/// supported, −1 seen through). ICP on a flat top leaves the yaw where the
+/// vote put it, a bin or two off, and the position a pixel off where the
+/// walls are lost at grazing incidence; the points over the support that a
+/// wrong pose leaves in free space decide both. A yaw sweep of
+/// ±`SETTLE_RANGE_DEG`, then a pattern search over (yaw, two translations
+/// in the support plane) with halving steps from `SETTLE_FINE_DEG` and half
+/// the inlier distance.
+pub(crate) fn settle(
+    model: &PreparedModel,
+    pose: &Isometry3<f64>,
+    up: &Unit<Vector3<f64>>,
+    sensor: &Point3<f32>,
+    depth: &DepthMap,
+    tol: &Tolerances,
+) -> Isometry3<f64> {
+    let score = |p: &Isometry3<f64>, stride: usize| {
+        let pv = PoseView::new(model, p, sensor);
+        let t = tally(model, &pv, depth, tol, None, stride);
+        t.inliers as i32 - t.violations as i32
+    };
+    let mut best = (score(pose, 2), 0.0f64);
+    let coarse = (SETTLE_RANGE_DEG / SETTLE_COARSE_DEG).round() as i32;
+    for k in -coarse..=coarse {
+        if k == 0 {
+            continue;
+        }
+        let a = (f64::from(k) * SETTLE_COARSE_DEG).to_radians();
+        let s = score(&about_world_axis(model, pose, up, a), 2);
+        if s > best.0 {
+            best = (s, a);
+        }
+    }
+    // Two directions in the support plane.
+    let e1 = up
+        .cross(&Vector3::x())
+        .try_normalize(1e-6)
+        .unwrap_or_else(|| up.cross(&Vector3::y()).normalize());
+    let e2 = up.cross(&e1);
+    let at = |x: &[f64; 3]| {
+        Translation3::from(e1 * x[1] + e2 * x[2]) * about_world_axis(model, pose, up, x[0])
+    };
+    let mut x = [best.1, 0.0, 0.0];
+    let mut current = score(&at(&x), 1);
+    let mut steps = [
+        SETTLE_FINE_DEG.to_radians(),
+        0.5 * f64::from(tol.inlier),
+        0.5 * f64::from(tol.inlier),
+    ];
+    for _ in 0..SETTLE_HALVINGS {
+        // A few moves per step size: the pose is near, and on a wrong
+        // hypothesis over clutter the score may climb a step at a time.
+        for _ in 0..SETTLE_MOVES {
+            let mut moved = false;
+            for k in 0..3 {
+                for sign in [1.0, -1.0] {
+                    let mut y = x;
+                    y[k] += sign * steps[k];
+                    let s = score(&at(&y), 1);
+                    if s > current {
+                        (x, current, moved) = (y, s, true);
+                        break;
+                    }
+                }
+            }
+            if !moved {
+                break;
+            }
+        }
+        steps = steps.map(|s| 0.5 * s);
+    }
+    at(&x)
+}
+
+/// The settling search: the vote's α bins are 12° wide, and a cluster
+/// averages hypotheses up to 15° apart.
+const SETTLE_RANGE_DEG: f64 = 15.0;
+const SETTLE_COARSE_DEG: f64 = 3.0;
+const SETTLE_FINE_DEG: f64 = 1.5;
+const SETTLE_HALVINGS: usize = 3;
+const SETTLE_MOVES: usize = 4;
