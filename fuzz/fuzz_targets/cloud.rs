@@ -11,7 +11,7 @@ use libfuzzer_sys::fuzz_target;
 use locus_server::cloud::{self, CloudView};
 use locus_server::constraints::{
     BeltConstraint, Constraint, ConstraintId, FixtureConstraint, Geometry, PointConstraint,
-    Provenance, TableConstraint,
+    Provenance, Role, TableConstraint,
 };
 use locus_server::events::{self, ObjectType, Timestamp};
 use locus_server::segment::Segmenter;
@@ -69,6 +69,7 @@ fn constraint(id: &str, geometry: Geometry, epsilon: f64, retired: bool) -> Cons
         origin: Provenance::Learned,
         rms_residual: 0.0,
         retired,
+        role: Role::Source,
     }
 }
 
@@ -210,7 +211,10 @@ fuzz_target!(|input: Input| {
     assert_eq!(bytes.len() % step, 0);
     assert_eq!(view.len(), bytes.len() / step);
     assert!(view.len() <= max_points);
-    assert_eq!(view.is_empty(), view.len() == 0);
+    // The point: `is_empty` agrees with the length.
+    #[allow(clippy::len_zero)]
+    let empty_by_len = view.len() == 0;
+    assert_eq!(view.is_empty(), empty_by_len);
     if width != 0 || height != 0 {
         assert_eq!(u64::from(width) * u64::from(height), view.len() as u64);
     }
