@@ -2,6 +2,7 @@
 //! proto types and the domain types. A violation names the field as
 //! `locus.v1.Type.field` and the rule it broke.
 
+pub mod context;
 pub mod perception;
 
 use locus_proto::v1 as pb;
