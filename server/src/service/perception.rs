@@ -11,14 +11,15 @@ use super::metrics::{LocateTimings, Metrics};
 use crate::blacklist::BlacklistEntry;
 use crate::cloud::CloudView;
 use crate::engine::Engine;
-use crate::events::{PoseEvent, Timestamp};
+use crate::events::{ObjectType, PoseEvent, Timestamp};
+use crate::place::PlaceSuggestion;
 use crate::segment_and_locate::LocateOutcome;
 
 use super::admission::{Admission, CancelOnDrop};
 use super::convert;
 use super::convert::perception::{
-    LocateQuery, ModelExport, ModelRegistration, OutcomeReport, Reported, SegmentQuery,
-    locate_response, model_source_to_proto, model_to_proto, segment_response,
+    LocateQuery, ModelExport, ModelRegistration, OutcomeReport, PlaceFrame, PlaceQuery, Reported,
+    SegmentQuery, locate_response, model_source_to_proto, model_to_proto, segment_response,
 };
 use super::sensor;
 
@@ -136,6 +137,23 @@ fn locate_blocking(
     Ok(locate_response(&o))
 }
 
+/// A SuggestPlace, in the blocking pool: read the frame's points, when sent,
+/// and suggest.
+fn suggest_place_blocking(
+    engine: &Engine,
+    object_type: &ObjectType,
+    frame: Option<&PlaceFrame>,
+    max_points: usize,
+) -> Result<PlaceSuggestion, Status> {
+    let parent = pb::SuggestPlaceRequest::full_name();
+    let Some(frame) = frame else {
+        return Ok(engine.suggest_place(object_type, None)?);
+    };
+    let points = sensor::points(&frame.cloud, &frame.depth, &parent, max_points)?;
+    let cloud = points.view(max_points)?;
+    Ok(engine.suggest_place(object_type, Some((&cloud, &frame.world_from_sensor)))?)
+}
+
 /// What a Locate leaves behind: its span fields, the web view's recent
 /// locates, the metrics, and a log line.
 fn record_locate(
@@ -203,8 +221,9 @@ impl Perception for PerceptionService {
 
     async fn list_models(
         &self,
-        _request: Request<pb::ListModelsRequest>,
+        request: Request<pb::ListModelsRequest>,
     ) -> Result<Response<pb::ListModelsResponse>, Status> {
+        let pb::ListModelsRequest {} = request.into_inner();
         let models = self
             .engine
             .list_models()
@@ -279,41 +298,22 @@ impl Perception for PerceptionService {
         &self,
         request: Request<pb::SuggestPlaceRequest>,
     ) -> Result<Response<pb::SuggestPlaceResponse>, Status> {
-        let request = request.into_inner();
-        let parent = pb::SuggestPlaceRequest::full_name();
-        let object_type =
-            convert::object_type(&request.object_type, &format!("{parent}.object_type"))?;
+        let PlaceQuery { object_type, frame } = request.into_inner().try_into()?;
         tracing::Span::current().record("object_type", object_type.as_str());
-        let world_from_sensor = if request.cloud.is_none() && request.depth.is_none() {
-            None
-        } else {
-            sensor::check(&request.cloud, &request.depth, &parent, self.max_points)?;
-            Some(convert::pose(
-                &request.sensor_pose,
-                &format!("{parent}.sensor_pose"),
-            )?)
-        };
+        let parent = pb::SuggestPlaceRequest::full_name();
+        if let Some(f) = &frame {
+            sensor::check(&f.cloud, &f.depth, &parent, self.max_points)?;
+        }
         let engine = self.engine.clone();
         let max_points = self.max_points;
         // Vision reads a whole cloud: admitted like a Segment.
-        let permit = match world_from_sensor {
+        let permit = match frame {
             Some(_) => Some(self.admission.enter("SuggestPlace").await?),
             None => None,
         };
-        let s = tokio::task::spawn_blocking(move || -> Result<_, Status> {
+        let s = tokio::task::spawn_blocking(move || {
             let _slot = permit;
-            let points = match &world_from_sensor {
-                Some(pose) => Some((
-                    sensor::points(&request.cloud, &request.depth, &parent, max_points)?,
-                    pose,
-                )),
-                None => None,
-            };
-            let frame = match &points {
-                Some((points, pose)) => Some((points.view(max_points)?, *pose)),
-                None => None,
-            };
-            Ok(engine.suggest_place(&object_type, frame.as_ref().map(|(c, p)| (c, *p)))?)
+            suggest_place_blocking(&engine, &object_type, frame.as_ref(), max_points)
         })
         .await
         .map_err(join_error)??;

@@ -409,6 +409,48 @@ pub fn locate_response(o: &LocateOutcome) -> pb::LocateResponse {
     }
 }
 
+// ---- SuggestPlace -------------------------------------------------------------
+
+/// What a SuggestPlace asks for.
+pub struct PlaceQuery {
+    pub object_type: ObjectType,
+    /// A frame of the cell, when sent: its slots are then checked by vision.
+    pub frame: Option<PlaceFrame>,
+}
+
+/// A SuggestPlace's frame: the points as sent (exactly one of the two,
+/// checked by the handler) and where the sensor was.
+pub struct PlaceFrame {
+    pub world_from_sensor: Isometry3<f64>,
+    pub cloud: Option<pb::PointCloud>,
+    pub depth: Option<pb::DepthImage>,
+}
+
+impl TryFrom<pb::SuggestPlaceRequest> for PlaceQuery {
+    type Error = FieldViolation;
+
+    fn try_from(request: pb::SuggestPlaceRequest) -> Checked<Self> {
+        let pb::SuggestPlaceRequest {
+            object_type,
+            cloud,
+            sensor_pose,
+            depth,
+        } = request;
+        let f = field::<pb::SuggestPlaceRequest>;
+        let object_type = super::object_type(&object_type, &f("object_type"))?;
+        let frame = if cloud.is_none() && depth.is_none() {
+            None
+        } else {
+            Some(PlaceFrame {
+                world_from_sensor: super::pose(&sensor_pose, &f("sensor_pose"))?,
+                cloud,
+                depth,
+            })
+        };
+        Ok(Self { object_type, frame })
+    }
+}
+
 // ---- ReportOutcome ------------------------------------------------------------
 
 /// What a ReportOutcome says happened at a pose.
