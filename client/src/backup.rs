@@ -420,41 +420,8 @@ async fn write_backup(
         summary.configs += 1;
     }
 
-    for model in client.list_models().await.map_err(server("ListModels"))? {
-        match client.export_model(&model.object_type).await {
-            Ok(m) => {
-                w.record(Record::Model(m))?;
-                summary.models += 1;
-            }
-            Err(ClientError::Status(s)) if s.code() == tonic::Code::FailedPrecondition => {
-                summary
-                    .skipped_models
-                    .push((model.object_type, s.message().to_owned()));
-            }
-            Err(e) => return Err(server(format!("ExportModel {}", model.object_type))(e)),
-        }
-    }
-
-    let mut token = String::new();
-    loop {
-        let page = client
-            .list_events(None, PAGE_SIZE, &token)
-            .await
-            .map_err(server("ListEvents"))?;
-        for stored in page.events {
-            let event = stored.event.ok_or_else(|| {
-                server("ListEvents")(ClientError::InvalidResponse {
-                    what: "StoredEvent without its event",
-                })
-            })?;
-            w.record(Record::Event(event))?;
-            summary.events += 1;
-        }
-        if page.next_page_token.is_empty() {
-            break;
-        }
-        token = page.next_page_token;
-    }
+    back_up_models(client, &mut w, &mut summary).await?;
+    back_up_events(client, &mut w, &mut summary).await?;
 
     for c in client
         .list_constraints(None, pb::ConstraintKind::Unspecified, false)
@@ -477,6 +444,58 @@ async fn write_backup(
     })?;
     summary.seconds = started.elapsed().as_secs_f64();
     Ok(summary)
+}
+
+/// Every model the server can export; one it cannot (FAILED_PRECONDITION)
+/// is listed as skipped.
+async fn back_up_models(
+    client: &mut LocusClient,
+    w: &mut RecordWriter,
+    summary: &mut BackupSummary,
+) -> Result<(), BackupError> {
+    for model in client.list_models().await.map_err(server("ListModels"))? {
+        match client.export_model(&model.object_type).await {
+            Ok(m) => {
+                w.record(Record::Model(m))?;
+                summary.models += 1;
+            }
+            Err(ClientError::Status(s)) if s.code() == tonic::Code::FailedPrecondition => {
+                summary
+                    .skipped_models
+                    .push((model.object_type, s.message().to_owned()));
+            }
+            Err(e) => return Err(server(format!("ExportModel {}", model.object_type))(e)),
+        }
+    }
+    Ok(())
+}
+
+/// Every event, page by page.
+async fn back_up_events(
+    client: &mut LocusClient,
+    w: &mut RecordWriter,
+    summary: &mut BackupSummary,
+) -> Result<(), BackupError> {
+    let mut token = String::new();
+    loop {
+        let page = client
+            .list_events(None, PAGE_SIZE, &token)
+            .await
+            .map_err(server("ListEvents"))?;
+        for stored in page.events {
+            let event = stored.event.ok_or_else(|| {
+                server("ListEvents")(ClientError::InvalidResponse {
+                    what: "StoredEvent without its event",
+                })
+            })?;
+            w.record(Record::Event(event))?;
+            summary.events += 1;
+        }
+        if page.next_page_token.is_empty() {
+            return Ok(());
+        }
+        token = page.next_page_token;
+    }
 }
 
 /// Checks that the target holds nothing a restore would mix with.
@@ -535,107 +554,11 @@ pub async fn restore(
     }
     let mut summary = RestoreSummary::default();
     let mut reader = RecordReader::open(path)?;
-    let mut pending: Option<Record> = None;
-    // Configs and models.
-    while let Some((record, _)) = reader.next()? {
-        match record.record {
-            Some(Record::Header(_)) | None => {}
-            Some(Record::Config(c)) => {
-                client
-                    .configure_object(&c.object_type, c.epsilon)
-                    .await
-                    .map_err(server(format!("ConfigureObject {}", c.object_type)))?;
-                summary.configs += 1;
-            }
-            Some(Record::Model(m)) => {
-                let format = pb::MeshFormat::try_from(m.format).unwrap_or_default();
-                let units = pb::LengthUnit::try_from(m.units).unwrap_or_default();
-                client
-                    .register_model(&m.object_type, m.mesh, format, units)
-                    .await
-                    .map_err(server(format!("RegisterModel {}", m.object_type)))?;
-                summary.models += 1;
-            }
-            Some(other) => {
-                pending = Some(other);
-                break;
-            }
-        }
-    }
-    // Events, streamed as they are read.
+    let mut pending = restore_configs_and_models(client, &mut reader, &mut summary).await?;
     if matches!(pending, Some(Record::Event(_))) {
-        let (tx, rx) = tokio::sync::mpsc::channel(STREAM_BUFFER);
-        let mut stream_client = client.clone();
-        let call = tokio::spawn(async move {
-            stream_client
-                .context()
-                .record_events(tokio_stream::wrappers::ReceiverStream::new(rx))
-                .await
-        });
-        let mut next = pending.take();
-        loop {
-            match next.take() {
-                Some(Record::Event(event)) => {
-                    let request = pb::RecordEventRequest { event: Some(event) };
-                    if tx.send(request).await.is_err() {
-                        // The call ended early; its answer says why.
-                        break;
-                    }
-                    summary.events += 1;
-                }
-                Some(other) => {
-                    pending = Some(other);
-                    break;
-                }
-                None => {}
-            }
-            match reader.next()? {
-                Some((record, _)) => next = record.record,
-                None => break,
-            }
-        }
-        drop(tx);
-        let response = call
-            .await
-            .map_err(|e| {
-                server("RecordEvents")(ClientError::InvalidResponse {
-                    what: if e.is_panic() {
-                        "stream task panicked"
-                    } else {
-                        "stream task cancelled"
-                    },
-                })
-            })?
-            .map_err(|s| server("RecordEvents")(ClientError::Status(s)))?
-            .into_inner();
-        if response.recorded != summary.events {
-            return Err(server("RecordEvents")(ClientError::InvalidResponse {
-                what: "count of recorded events",
-            }));
-        }
+        pending = restore_events(client, &mut reader, pending, &mut summary).await?;
     }
-    // Declared constraints.
-    let mut next = pending.take();
-    loop {
-        if let Some(Record::DeclaredConstraint(mut c)) = next.take() {
-            let what = format!("DeclareConstraint {}", c.id);
-            // A declared constraint that follows its type's ε shows that ε;
-            // declare it without one so it keeps following.
-            let type_epsilon = client
-                .configure_object(&c.object_type, 0.0)
-                .await
-                .map_err(server(format!("ConfigureObject {}", c.object_type)))?;
-            if c.epsilon == type_epsilon {
-                c.epsilon = 0.0;
-            }
-            client.declare_constraint(c).await.map_err(server(what))?;
-            summary.declared_constraints += 1;
-        }
-        match reader.next()? {
-            Some((record, _)) => next = record.record,
-            None => break,
-        }
-    }
+    restore_declared_constraints(client, &mut reader, pending, &mut summary).await?;
     let restored = (
         summary.configs,
         summary.models,
@@ -655,6 +578,129 @@ pub async fn restore(
     }
     summary.seconds = started.elapsed().as_secs_f64();
     Ok(summary)
+}
+
+/// Configs and models, from the start of the file; returns the first
+/// record of another kind.
+async fn restore_configs_and_models(
+    client: &mut LocusClient,
+    reader: &mut RecordReader,
+    summary: &mut RestoreSummary,
+) -> Result<Option<Record>, BackupError> {
+    while let Some((record, _)) = reader.next()? {
+        match record.record {
+            Some(Record::Header(_)) | None => {}
+            Some(Record::Config(c)) => {
+                client
+                    .configure_object(&c.object_type, c.epsilon)
+                    .await
+                    .map_err(server(format!("ConfigureObject {}", c.object_type)))?;
+                summary.configs += 1;
+            }
+            Some(Record::Model(m)) => {
+                let format = pb::MeshFormat::try_from(m.format).unwrap_or_default();
+                let units = pb::LengthUnit::try_from(m.units).unwrap_or_default();
+                client
+                    .register_model(&m.object_type, m.mesh, format, units)
+                    .await
+                    .map_err(server(format!("RegisterModel {}", m.object_type)))?;
+                summary.models += 1;
+            }
+            Some(other) => return Ok(Some(other)),
+        }
+    }
+    Ok(None)
+}
+
+/// Events, from `first` on, streamed into one RecordEvents call as they are
+/// read; returns the first record of another kind.
+async fn restore_events(
+    client: &mut LocusClient,
+    reader: &mut RecordReader,
+    first: Option<Record>,
+    summary: &mut RestoreSummary,
+) -> Result<Option<Record>, BackupError> {
+    let mut pending = None;
+    let (tx, rx) = tokio::sync::mpsc::channel(STREAM_BUFFER);
+    let mut stream_client = client.clone();
+    let call = tokio::spawn(async move {
+        stream_client
+            .context()
+            .record_events(tokio_stream::wrappers::ReceiverStream::new(rx))
+            .await
+    });
+    let mut next = first;
+    loop {
+        match next.take() {
+            Some(Record::Event(event)) => {
+                let request = pb::RecordEventRequest { event: Some(event) };
+                if tx.send(request).await.is_err() {
+                    // The call ended early; its answer says why.
+                    break;
+                }
+                summary.events += 1;
+            }
+            Some(other) => {
+                pending = Some(other);
+                break;
+            }
+            None => {}
+        }
+        match reader.next()? {
+            Some((record, _)) => next = record.record,
+            None => break,
+        }
+    }
+    drop(tx);
+    let response = call
+        .await
+        .map_err(|e| {
+            server("RecordEvents")(ClientError::InvalidResponse {
+                what: if e.is_panic() {
+                    "stream task panicked"
+                } else {
+                    "stream task cancelled"
+                },
+            })
+        })?
+        .map_err(|s| server("RecordEvents")(ClientError::Status(s)))?
+        .into_inner();
+    if response.recorded != summary.events {
+        return Err(server("RecordEvents")(ClientError::InvalidResponse {
+            what: "count of recorded events",
+        }));
+    }
+    Ok(pending)
+}
+
+/// Declared constraints, from `first` to the end of the file.
+async fn restore_declared_constraints(
+    client: &mut LocusClient,
+    reader: &mut RecordReader,
+    first: Option<Record>,
+    summary: &mut RestoreSummary,
+) -> Result<(), BackupError> {
+    let mut next = first;
+    loop {
+        if let Some(Record::DeclaredConstraint(mut c)) = next.take() {
+            let what = format!("DeclareConstraint {}", c.id);
+            // A declared constraint that follows its type's ε shows that ε;
+            // declare it without one so it keeps following.
+            let type_epsilon = client
+                .configure_object(&c.object_type, 0.0)
+                .await
+                .map_err(server(format!("ConfigureObject {}", c.object_type)))?;
+            if c.epsilon == type_epsilon {
+                c.epsilon = 0.0;
+            }
+            client.declare_constraint(c).await.map_err(server(what))?;
+            summary.declared_constraints += 1;
+        }
+        match reader.next()? {
+            Some((record, _)) => next = record.record,
+            None => return Ok(()),
+        }
+    }
 }
 
 #[cfg(test)]

@@ -135,102 +135,170 @@ enum PcdData {
     BinaryCompressed,
 }
 
+/// A PCD header's lines as written, before defaults and checks.
+#[derive(Default)]
+struct PcdHeaderLines {
+    names: Vec<String>,
+    sizes: Vec<usize>,
+    types: Vec<char>,
+    counts: Vec<usize>,
+    width: Option<usize>,
+    height: Option<usize>,
+    points: Option<usize>,
+    data: Option<PcdData>,
+}
+
+fn pcd_header_err(m: String) -> CloudFileError {
+    CloudFileError::PcdHeader(m)
+}
+
 /// Parses a PCD file (versions 0.6 and 0.7 headers).
 pub fn parse_pcd(bytes: &[u8]) -> Result<CloudFile> {
-    let header_err = |m: String| CloudFileError::PcdHeader(m);
-    let mut names: Vec<String> = Vec::new();
-    let mut sizes: Vec<usize> = Vec::new();
-    let mut types: Vec<char> = Vec::new();
-    let mut counts: Vec<usize> = Vec::new();
-    let (mut width, mut height, mut points) = (None::<usize>, None::<usize>, None::<usize>);
-    let mut data = None;
+    let (lines, at) = read_pcd_header(bytes)?;
+    let PcdHeaderLines {
+        names,
+        sizes,
+        types,
+        counts,
+        width,
+        height,
+        points,
+        data,
+    } = lines;
+    let data = data.unwrap_or(PcdData::Ascii);
+    let fields = pcd_fields(names, sizes, types, counts, data)?;
+    let width = width.ok_or_else(|| pcd_header_err("no WIDTH line".into()))?;
+    let height = height.unwrap_or(1);
+    let n = points.unwrap_or(width * height);
+    if n != width * height {
+        return Err(pcd_header_err(format!(
+            "POINTS {n} is not WIDTH {width} x HEIGHT {height}"
+        )));
+    }
+    let xyz = pcd_xyz(&fields)?;
+    let body = &bytes[at..];
+    let out = match data {
+        PcdData::Ascii => pcd_ascii(body, &fields, &xyz, n)?,
+        PcdData::Binary => pcd_binary(body, &fields, &xyz, n)?,
+        PcdData::BinaryCompressed => pcd_compressed(body, &fields, &xyz, n)?,
+    };
+    Ok(CloudFile {
+        points: out,
+        width: u32::try_from(width).map_err(|_| pcd_header_err("WIDTH is too large".into()))?,
+        height: u32::try_from(height).map_err(|_| pcd_header_err("HEIGHT is too large".into()))?,
+    })
+}
+
+/// Reads the header's lines up to and including DATA; returns them and
+/// where the body starts.
+fn read_pcd_header(bytes: &[u8]) -> Result<(PcdHeaderLines, usize)> {
+    let mut header = PcdHeaderLines::default();
     let mut at = 0;
-    while data.is_none() {
+    while header.data.is_none() {
         let Some(len) = bytes[at..].iter().position(|&b| b == b'\n') else {
-            return Err(header_err("ends before its DATA line".into()));
+            return Err(pcd_header_err("ends before its DATA line".into()));
         };
         let line = std::str::from_utf8(&bytes[at..at + len])
-            .map_err(|_| header_err("a header line is not UTF-8".into()))?
+            .map_err(|_| pcd_header_err("a header line is not UTF-8".into()))?
             .trim();
         at += len + 1;
         if line.is_empty() || line.starts_with('#') {
             continue;
         }
-        let mut words = line.split_whitespace();
-        let key = words.next().unwrap_or_default().to_ascii_uppercase();
-        let rest: Vec<&str> = words.collect();
-        let number = |w: &str, what: &str| -> Result<usize> {
-            w.parse()
-                .map_err(|_| header_err(format!("{what} {w:?} is not a whole number")))
-        };
-        let one = |what: &str| -> Result<usize> {
-            match rest.as_slice() {
-                [w] => number(w, what),
-                _ => Err(header_err(format!("{what} takes one number, got {line:?}"))),
-            }
-        };
-        match key.as_str() {
-            "VERSION" | "VIEWPOINT" => {}
-            "FIELDS" | "COLUMNS" => names = rest.iter().map(|s| (*s).to_owned()).collect(),
-            "SIZE" => {
-                sizes = rest
-                    .iter()
-                    .map(|w| number(w, "SIZE"))
-                    .collect::<Result<_>>()?;
-            }
-            "TYPE" => {
-                types = rest
-                    .iter()
-                    .map(|w| match *w {
-                        "I" | "i" => Ok('I'),
-                        "U" | "u" => Ok('U'),
-                        "F" | "f" => Ok('F'),
-                        other => Err(header_err(format!("TYPE {other:?} is not I, U or F"))),
-                    })
-                    .collect::<Result<_>>()?;
-            }
-            "COUNT" => {
-                counts = rest
-                    .iter()
-                    .map(|w| number(w, "COUNT"))
-                    .collect::<Result<_>>()?;
-            }
-            "WIDTH" => width = Some(one("WIDTH")?),
-            "HEIGHT" => height = Some(one("HEIGHT")?),
-            "POINTS" => points = Some(one("POINTS")?),
-            "DATA" => {
-                data = Some(
-                    match rest.first().map(|s| s.to_ascii_lowercase()).as_deref() {
-                        Some("ascii") => PcdData::Ascii,
-                        Some("binary") => PcdData::Binary,
-                        Some("binary_compressed") => PcdData::BinaryCompressed,
-                        other => {
-                            return Err(header_err(format!(
-                                "DATA {other:?} is not ascii, binary or binary_compressed"
-                            )));
-                        }
-                    },
-                );
-            }
-            other => return Err(header_err(format!("unknown line {other:?}"))),
-        }
+        read_pcd_header_line(&mut header, line)?;
     }
-    let data = data.unwrap_or(PcdData::Ascii);
+    Ok((header, at))
+}
+
+/// One header line (not empty, not a comment) into `header`.
+fn read_pcd_header_line(header: &mut PcdHeaderLines, line: &str) -> Result<()> {
+    let mut words = line.split_whitespace();
+    let key = words.next().unwrap_or_default().to_ascii_uppercase();
+    let rest: Vec<&str> = words.collect();
+    let number = |w: &str, what: &str| -> Result<usize> {
+        w.parse()
+            .map_err(|_| pcd_header_err(format!("{what} {w:?} is not a whole number")))
+    };
+    let one = |what: &str| -> Result<usize> {
+        match rest.as_slice() {
+            [w] => number(w, what),
+            _ => Err(pcd_header_err(format!(
+                "{what} takes one number, got {line:?}"
+            ))),
+        }
+    };
+    match key.as_str() {
+        "VERSION" | "VIEWPOINT" => {}
+        "FIELDS" | "COLUMNS" => header.names = rest.iter().map(|s| (*s).to_owned()).collect(),
+        "SIZE" => {
+            header.sizes = rest
+                .iter()
+                .map(|w| number(w, "SIZE"))
+                .collect::<Result<_>>()?;
+        }
+        "TYPE" => {
+            header.types = rest
+                .iter()
+                .map(|w| match *w {
+                    "I" | "i" => Ok('I'),
+                    "U" | "u" => Ok('U'),
+                    "F" | "f" => Ok('F'),
+                    other => Err(pcd_header_err(format!("TYPE {other:?} is not I, U or F"))),
+                })
+                .collect::<Result<_>>()?;
+        }
+        "COUNT" => {
+            header.counts = rest
+                .iter()
+                .map(|w| number(w, "COUNT"))
+                .collect::<Result<_>>()?;
+        }
+        "WIDTH" => header.width = Some(one("WIDTH")?),
+        "HEIGHT" => header.height = Some(one("HEIGHT")?),
+        "POINTS" => header.points = Some(one("POINTS")?),
+        "DATA" => {
+            header.data = Some(
+                match rest.first().map(|s| s.to_ascii_lowercase()).as_deref() {
+                    Some("ascii") => PcdData::Ascii,
+                    Some("binary") => PcdData::Binary,
+                    Some("binary_compressed") => PcdData::BinaryCompressed,
+                    other => {
+                        return Err(pcd_header_err(format!(
+                            "DATA {other:?} is not ascii, binary or binary_compressed"
+                        )));
+                    }
+                },
+            );
+        }
+        other => return Err(pcd_header_err(format!("unknown line {other:?}"))),
+    }
+    Ok(())
+}
+
+/// The fields from FIELDS, SIZE, TYPE and COUNT, with their defaults (one
+/// value each; F 4 in an ascii file without SIZE and TYPE).
+fn pcd_fields(
+    names: Vec<String>,
+    mut sizes: Vec<usize>,
+    mut types: Vec<char>,
+    mut counts: Vec<usize>,
+    data: PcdData,
+) -> Result<Vec<PcdField>> {
     if names.is_empty() {
-        return Err(header_err("no FIELDS line".into()));
+        return Err(pcd_header_err("no FIELDS line".into()));
     }
     if counts.is_empty() {
         counts = vec![1; names.len()];
     }
     if data != PcdData::Ascii && (sizes.is_empty() || types.is_empty()) {
-        return Err(header_err("a binary PCD needs SIZE and TYPE".into()));
+        return Err(pcd_header_err("a binary PCD needs SIZE and TYPE".into()));
     }
     if sizes.is_empty() {
         sizes = vec![4; names.len()];
         types = vec!['F'; names.len()];
     }
     if sizes.len() != names.len() || types.len() != names.len() || counts.len() != names.len() {
-        return Err(header_err(format!(
+        return Err(pcd_header_err(format!(
             "{} FIELDS but {} SIZE, {} TYPE and {} COUNT",
             names.len(),
             sizes.len(),
@@ -252,7 +320,7 @@ pub fn parse_pcd(bytes: &[u8]) -> Result<CloudFile> {
             ('F', 4) => Scalar::F32,
             ('F', 8) => Scalar::F64,
             _ => {
-                return Err(header_err(format!(
+                return Err(pcd_header_err(format!(
                     "field {name:?}: TYPE {ty} with SIZE {size} is not a PCD type"
                 )));
             }
@@ -263,15 +331,11 @@ pub fn parse_pcd(bytes: &[u8]) -> Result<CloudFile> {
             count,
         });
     }
-    let width = width.ok_or_else(|| header_err("no WIDTH line".into()))?;
-    let height = height.unwrap_or(1);
-    let n = points.unwrap_or(width * height);
-    if n != width * height {
-        return Err(header_err(format!(
-            "POINTS {n} is not WIDTH {width} x HEIGHT {height}"
-        )));
-    }
-    // Where x, y, z are: (field index, byte offset in a point, scalar).
+    Ok(fields)
+}
+
+/// Where x, y, z are: (field index, byte offset in a point, scalar).
+fn pcd_xyz(fields: &[PcdField]) -> Result<[(usize, usize, Scalar); 3]> {
     let mut xyz = [(0usize, 0usize, Scalar::F32); 3];
     for (slot, axis) in xyz.iter_mut().zip(["x", "y", "z"]) {
         let mut offset = 0;
@@ -279,7 +343,7 @@ pub fn parse_pcd(bytes: &[u8]) -> Result<CloudFile> {
         for (i, f) in fields.iter().enumerate() {
             if f.name == axis {
                 if !f.scalar.is_float() || f.count != 1 {
-                    return Err(header_err(format!(
+                    return Err(pcd_header_err(format!(
                         "field {axis:?} must be one F 4 or F 8 value"
                     )));
                 }
@@ -290,35 +354,32 @@ pub fn parse_pcd(bytes: &[u8]) -> Result<CloudFile> {
             offset += f.scalar.size() * f.count;
         }
         if !found {
-            return Err(header_err(format!("no {axis:?} field")));
+            return Err(pcd_header_err(format!("no {axis:?} field")));
         }
     }
-    let body = &bytes[at..];
-    let out = match data {
-        PcdData::Ascii => pcd_ascii(body, &fields, &xyz, n)?,
-        PcdData::Binary => {
-            let step: usize = fields.iter().map(|f| f.scalar.size() * f.count).sum();
-            let need = step * n;
-            if body.len() < need {
-                return Err(CloudFileError::PcdData(format!(
-                    "{} bytes for {n} points of {step} bytes ({need})",
-                    body.len()
-                )));
-            }
-            (0..n)
-                .map(|i| {
-                    let p = &body[i * step..];
-                    xyz.map(|(_, off, s)| s.read(&p[off..], false) as f32)
-                })
-                .collect()
-        }
-        PcdData::BinaryCompressed => pcd_compressed(body, &fields, &xyz, n)?,
-    };
-    Ok(CloudFile {
-        points: out,
-        width: u32::try_from(width).map_err(|_| header_err("WIDTH is too large".into()))?,
-        height: u32::try_from(height).map_err(|_| header_err("HEIGHT is too large".into()))?,
-    })
+    Ok(xyz)
+}
+
+fn pcd_binary(
+    body: &[u8],
+    fields: &[PcdField],
+    xyz: &[(usize, usize, Scalar); 3],
+    n: usize,
+) -> Result<Vec<[f32; 3]>> {
+    let step: usize = fields.iter().map(|f| f.scalar.size() * f.count).sum();
+    let need = step * n;
+    if body.len() < need {
+        return Err(CloudFileError::PcdData(format!(
+            "{} bytes for {n} points of {step} bytes ({need})",
+            body.len()
+        )));
+    }
+    Ok((0..n)
+        .map(|i| {
+            let p = &body[i * step..];
+            xyz.map(|(_, off, s)| s.read(&p[off..], false) as f32)
+        })
+        .collect())
 }
 
 fn pcd_ascii(
@@ -487,7 +548,38 @@ fn ply_scalar(word: &str) -> Result<Scalar> {
 
 /// Parses the `vertex` element of a PLY file (faces, if any, are ignored).
 pub fn parse_ply(bytes: &[u8]) -> Result<CloudFile> {
-    let header_err = |m: String| CloudFileError::PlyHeader(m);
+    let (format, elements, at) = read_ply_header(bytes)?;
+    let vertex_index = elements
+        .iter()
+        .position(|e| e.name == "vertex")
+        .ok_or_else(|| ply_header_err("no vertex element".into()))?;
+    let axes = ply_axes(&elements[vertex_index])?;
+    let body = &bytes[at..];
+    // Every element up to the vertices is read, to find where they start.
+    let elements = &elements[..=vertex_index];
+    let points = match format {
+        PlyFormat::Ascii => ply_ascii(body, elements, &axes)?,
+        PlyFormat::Little | PlyFormat::Big => {
+            ply_binary(body, elements, &axes, format == PlyFormat::Big)?
+        }
+    };
+    let width = u32::try_from(points.len())
+        .map_err(|_| CloudFileError::PlyData("too many vertices".into()))?;
+    Ok(CloudFile {
+        points,
+        width,
+        height: 1,
+    })
+}
+
+fn ply_header_err(m: String) -> CloudFileError {
+    CloudFileError::PlyHeader(m)
+}
+
+/// Reads the header up to `end_header`: the format, the elements, and
+/// where the body starts.
+fn read_ply_header(bytes: &[u8]) -> Result<(PlyFormat, Vec<PlyElement>, usize)> {
+    let header_err = ply_header_err;
     let mut format = None;
     let mut elements: Vec<PlyElement> = Vec::new();
     let mut at = 0;
@@ -536,96 +628,106 @@ pub fn parse_ply(bytes: &[u8]) -> Result<CloudFile> {
         }
     }
     let format = format.ok_or_else(|| header_err("no format line".into()))?;
-    let vertex_index = elements
-        .iter()
-        .position(|e| e.name == "vertex")
-        .ok_or_else(|| header_err("no vertex element".into()))?;
-    let vertex = &elements[vertex_index];
+    Ok((format, elements, at))
+}
+
+/// The indices of the vertex's x, y and z properties.
+fn ply_axes(vertex: &PlyElement) -> Result<[usize; 3]> {
     let mut axes = [usize::MAX; 3];
     for (slot, axis) in axes.iter_mut().zip(["x", "y", "z"]) {
         *slot = vertex
             .properties
             .iter()
             .position(|p| matches!(p, PlyProperty::Scalar(n, _) if n == axis))
-            .ok_or_else(|| header_err(format!("vertex has no {axis:?} property")))?;
+            .ok_or_else(|| ply_header_err(format!("vertex has no {axis:?} property")))?;
     }
-    let body = &bytes[at..];
+    Ok(axes)
+}
+
+/// The vertices of an ascii body; `elements` ends with the vertex element.
+fn ply_ascii(body: &[u8], elements: &[PlyElement], axes: &[usize; 3]) -> Result<Vec<[f32; 3]>> {
     let data_err = |m: String| CloudFileError::PlyData(m);
-    let mut points = Vec::with_capacity(vertex.count);
-    if format == PlyFormat::Ascii {
-        let text = std::str::from_utf8(body).map_err(|_| data_err("not UTF-8".into()))?;
-        let mut lines = text.lines().map(str::trim).filter(|l| !l.is_empty());
-        for e in &elements[..=vertex_index] {
-            for row in 0..e.count {
-                let line = lines
-                    .next()
-                    .ok_or_else(|| data_err(format!("{} {row} is missing", e.name)))?;
-                if e.name != "vertex" {
-                    continue;
+    let mut points = Vec::new();
+    let text = std::str::from_utf8(body).map_err(|_| data_err("not UTF-8".into()))?;
+    let mut lines = text.lines().map(str::trim).filter(|l| !l.is_empty());
+    for e in elements {
+        for row in 0..e.count {
+            let line = lines
+                .next()
+                .ok_or_else(|| data_err(format!("{} {row} is missing", e.name)))?;
+            if e.name != "vertex" {
+                continue;
+            }
+            let values: Vec<&str> = line.split_whitespace().collect();
+            let mut p = [0f32; 3];
+            for (v, &col) in p.iter_mut().zip(axes) {
+                // Lists come after x, y, z in every vertex layout we know;
+                // a list before them shifts the columns, so refuse it.
+                if e.properties[..col]
+                    .iter()
+                    .any(|p| matches!(p, PlyProperty::List { .. }))
+                {
+                    return Err(ply_header_err(
+                        "a vertex list property before x, y, z".into(),
+                    ));
                 }
-                let values: Vec<&str> = line.split_whitespace().collect();
-                let mut p = [0f32; 3];
-                for (v, &col) in p.iter_mut().zip(&axes) {
-                    // Lists come after x, y, z in every vertex layout we know;
-                    // a list before them shifts the columns, so refuse it.
-                    if vertex.properties[..col]
-                        .iter()
-                        .any(|p| matches!(p, PlyProperty::List { .. }))
-                    {
-                        return Err(header_err("a vertex list property before x, y, z".into()));
+                let word = values
+                    .get(col)
+                    .ok_or_else(|| data_err(format!("vertex {row} has {} values", values.len())))?;
+                *v = word
+                    .parse()
+                    .map_err(|_| data_err(format!("vertex {row}: {word:?} is not a number")))?;
+            }
+            points.push(p);
+        }
+    }
+    Ok(points)
+}
+
+/// The vertices of a binary body (`big`-endian or little); `elements` ends
+/// with the vertex element.
+fn ply_binary(
+    body: &[u8],
+    elements: &[PlyElement],
+    axes: &[usize; 3],
+    big: bool,
+) -> Result<Vec<[f32; 3]>> {
+    let data_err = |m: String| CloudFileError::PlyData(m);
+    let mut points = Vec::new();
+    let mut i = 0;
+    let take = |i: &mut usize, n: usize| -> Result<&[u8]> {
+        let s = body
+            .get(*i..*i + n)
+            .ok_or_else(|| data_err(format!("ends at byte {}", *i)))?;
+        *i += n;
+        Ok(s)
+    };
+    for e in elements {
+        for _ in 0..e.count {
+            let mut p = [0f32; 3];
+            for (k, prop) in e.properties.iter().enumerate() {
+                match prop {
+                    PlyProperty::Scalar(_, s) => {
+                        let b = take(&mut i, s.size())?;
+                        if let Some(axis) = axes.iter().position(|&a| a == k) {
+                            p[axis] = s.read(b, big) as f32;
+                        }
                     }
-                    let word = values.get(col).ok_or_else(|| {
-                        data_err(format!("vertex {row} has {} values", values.len()))
-                    })?;
-                    *v = word
-                        .parse()
-                        .map_err(|_| data_err(format!("vertex {row}: {word:?} is not a number")))?;
+                    PlyProperty::List { count, item } => {
+                        let c = count.read(take(&mut i, count.size())?, big);
+                        if !(0.0..=1e7).contains(&c) {
+                            return Err(data_err(format!("a list of {c} items")));
+                        }
+                        take(&mut i, item.size() * c as usize)?;
+                    }
                 }
+            }
+            if e.name == "vertex" {
                 points.push(p);
             }
         }
-    } else {
-        let big = format == PlyFormat::Big;
-        let mut i = 0;
-        let take = |i: &mut usize, n: usize| -> Result<&[u8]> {
-            let s = body
-                .get(*i..*i + n)
-                .ok_or_else(|| data_err(format!("ends at byte {}", *i)))?;
-            *i += n;
-            Ok(s)
-        };
-        for e in &elements[..=vertex_index] {
-            for _ in 0..e.count {
-                let mut p = [0f32; 3];
-                for (k, prop) in e.properties.iter().enumerate() {
-                    match prop {
-                        PlyProperty::Scalar(_, s) => {
-                            let b = take(&mut i, s.size())?;
-                            if let Some(axis) = axes.iter().position(|&a| a == k) {
-                                p[axis] = s.read(b, big) as f32;
-                            }
-                        }
-                        PlyProperty::List { count, item } => {
-                            let c = count.read(take(&mut i, count.size())?, big);
-                            if !(0.0..=1e7).contains(&c) {
-                                return Err(data_err(format!("a list of {c} items")));
-                            }
-                            take(&mut i, item.size() * c as usize)?;
-                        }
-                    }
-                }
-                if e.name == "vertex" {
-                    points.push(p);
-                }
-            }
-        }
     }
-    let width = u32::try_from(points.len()).map_err(|_| data_err("too many vertices".into()))?;
-    Ok(CloudFile {
-        points,
-        width,
-        height: 1,
-    })
+    Ok(points)
 }
 
 #[cfg(test)]
