@@ -190,9 +190,26 @@ fn finish(raw: RawMesh, scale: f64) -> Result<Mesh, MeshError> {
     if raw.triangles.is_empty() {
         return Err(MeshError::Empty { what: "triangles" });
     }
-    let mut vertices = Vec::with_capacity(raw.vertices.len());
+    let (vertices, bounds) = scaled_vertices(&raw.vertices, scale)?;
+    check_extent(&bounds)?;
+    let triangles = kept_triangles(&raw.triangles, &vertices)?;
+    if triangles.is_empty() {
+        return Err(MeshError::AllDegenerate {
+            triangles: raw.triangles.len(),
+        });
+    }
+    Ok(Mesh {
+        vertices,
+        triangles,
+    })
+}
+
+/// The vertices in metres as f32, tiny coordinates flushed to zero, and
+/// their bounding box.
+fn scaled_vertices(raw: &[[f64; 3]], scale: f64) -> Result<(Vec<Point3<f32>>, Bounds), MeshError> {
+    let mut vertices = Vec::with_capacity(raw.len());
     let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
-    for (i, v) in raw.vertices.iter().enumerate() {
+    for (i, v) in raw.iter().enumerate() {
         let m = v.map(|c| {
             let c = c * scale;
             if c.abs() < FLUSH_TO_ZERO_M { 0.0 } else { c }
@@ -210,6 +227,19 @@ fn finish(raw: RawMesh, scale: f64) -> Result<Mesh, MeshError> {
         }
         vertices.push(Point3::new(m[0] as f32, m[1] as f32, m[2] as f32));
     }
+    Ok((vertices, Bounds { lo, hi }))
+}
+
+/// A box, (lo, hi) per axis, metres.
+struct Bounds {
+    lo: [f64; 3],
+    hi: [f64; 3],
+}
+
+/// A part's size within [`MIN_EXTENT_M`, `MAX_EXTENT_M`], its box near its
+/// origin.
+fn check_extent(bounds: &Bounds) -> Result<(), MeshError> {
+    let Bounds { lo, hi } = bounds;
     let extent = (0..3).map(|k| hi[k] - lo[k]).fold(0.0, f64::max);
     if extent > MAX_EXTENT_M {
         return Err(MeshError::TooLarge {
@@ -235,9 +265,15 @@ fn finish(raw: RawMesh, scale: f64) -> Result<Mesh, MeshError> {
             limit_m: MAX_EXTENT_M,
         });
     }
+    Ok(())
+}
+
+/// The triangles whose indices are in range, without the degenerate ones
+/// (a repeated corner, or a cross product under [`DEGENERATE_CROSS`]).
+fn kept_triangles(raw: &[[u32; 3]], vertices: &[Point3<f32>]) -> Result<Vec<[u32; 3]>, MeshError> {
     let n = vertices.len();
-    let mut triangles = Vec::with_capacity(raw.triangles.len());
-    for (face, t) in raw.triangles.iter().enumerate() {
+    let mut triangles = Vec::with_capacity(raw.len());
+    for (face, t) in raw.iter().enumerate() {
         if let Some(&bad) = t.iter().find(|&&i| i as usize >= n) {
             return Err(MeshError::IndexOutOfRange {
                 face,
@@ -255,15 +291,7 @@ fn finish(raw: RawMesh, scale: f64) -> Result<Mesh, MeshError> {
         }
         triangles.push(*t);
     }
-    if triangles.is_empty() {
-        return Err(MeshError::AllDegenerate {
-            triangles: raw.triangles.len(),
-        });
-    }
-    Ok(Mesh {
-        vertices,
-        triangles,
-    })
+    Ok(triangles)
 }
 
 fn check_triangle_count(count: u64) -> Result<(), MeshError> {
@@ -585,7 +613,6 @@ enum PlyEncoding {
 
 /// Reads the header; returns the encoding, the elements and the body offset.
 fn ply_header(bytes: &[u8]) -> Result<(PlyEncoding, Vec<Element>, usize), MeshError> {
-    let unsupported = |message: String| MeshError::UnsupportedPly { message };
     let end = find(bytes, b"end_header").ok_or_else(|| MeshError::Truncated {
         what: "PLY header has no end_header".to_owned(),
     })?;
@@ -601,64 +628,7 @@ fn ply_header(bytes: &[u8]) -> Result<(PlyEncoding, Vec<Element>, usize), MeshEr
     let mut encoding = None;
     let mut elements: Vec<Element> = Vec::new();
     for (i, line) in header.lines().enumerate() {
-        let syntax = |message: String| MeshError::Syntax {
-            format: "PLY",
-            at: format!("header line {}", i + 1),
-            message,
-        };
-        let words: Vec<&str> = line.split_whitespace().collect();
-        match words.as_slice() {
-            [] | ["ply"] | ["comment", ..] | ["obj_info", ..] => {}
-            ["format", "ascii", _] => encoding = Some(PlyEncoding::Ascii),
-            ["format", "binary_little_endian", _] => {
-                encoding = Some(PlyEncoding::BinaryLittleEndian);
-            }
-            ["format", other, ..] => {
-                return Err(unsupported(format!(
-                    "format {other} (ascii and binary_little_endian are supported)"
-                )));
-            }
-            ["element", name, count] => {
-                let count = count
-                    .parse()
-                    .map_err(|_| syntax(format!("element count {count:?} is not a number")))?;
-                elements.push(Element {
-                    name: (*name).to_owned(),
-                    count,
-                    properties: Vec::new(),
-                });
-            }
-            ["property", "list", count, item, name] => {
-                let (Some(count), Some(item)) = (Scalar::parse(count), Scalar::parse(item)) else {
-                    return Err(syntax(format!("unknown list types in {line:?}")));
-                };
-                if !count.is_integer() {
-                    return Err(syntax(format!(
-                        "list count type must be an integer in {line:?}"
-                    )));
-                }
-                let element = elements
-                    .last_mut()
-                    .ok_or_else(|| syntax("property before any element".to_owned()))?;
-                element.properties.push(Property::List {
-                    name: (*name).to_owned(),
-                    count,
-                    item,
-                });
-            }
-            ["property", ty, name] => {
-                let ty = Scalar::parse(ty)
-                    .ok_or_else(|| syntax(format!("unknown property type {ty:?}")))?;
-                let element = elements
-                    .last_mut()
-                    .ok_or_else(|| syntax("property before any element".to_owned()))?;
-                element.properties.push(Property::Scalar {
-                    name: (*name).to_owned(),
-                    ty,
-                });
-            }
-            _ => return Err(syntax(format!("unexpected header line {line:?}"))),
-        }
+        ply_header_line(line, i, &mut encoding, &mut elements)?;
     }
     let encoding = encoding.ok_or_else(|| MeshError::Syntax {
         format: "PLY",
@@ -666,6 +636,75 @@ fn ply_header(bytes: &[u8]) -> Result<(PlyEncoding, Vec<Element>, usize), MeshEr
         message: "no format line".to_owned(),
     })?;
     Ok((encoding, elements, body))
+}
+
+/// Header line `i` (from 0) into the encoding or the elements.
+fn ply_header_line(
+    line: &str,
+    i: usize,
+    encoding: &mut Option<PlyEncoding>,
+    elements: &mut Vec<Element>,
+) -> Result<(), MeshError> {
+    let unsupported = |message: String| MeshError::UnsupportedPly { message };
+    let syntax = |message: String| MeshError::Syntax {
+        format: "PLY",
+        at: format!("header line {}", i + 1),
+        message,
+    };
+    let words: Vec<&str> = line.split_whitespace().collect();
+    match words.as_slice() {
+        [] | ["ply"] | ["comment", ..] | ["obj_info", ..] => {}
+        ["format", "ascii", _] => *encoding = Some(PlyEncoding::Ascii),
+        ["format", "binary_little_endian", _] => {
+            *encoding = Some(PlyEncoding::BinaryLittleEndian);
+        }
+        ["format", other, ..] => {
+            return Err(unsupported(format!(
+                "format {other} (ascii and binary_little_endian are supported)"
+            )));
+        }
+        ["element", name, count] => {
+            let count = count
+                .parse()
+                .map_err(|_| syntax(format!("element count {count:?} is not a number")))?;
+            elements.push(Element {
+                name: (*name).to_owned(),
+                count,
+                properties: Vec::new(),
+            });
+        }
+        ["property", "list", count, item, name] => {
+            let (Some(count), Some(item)) = (Scalar::parse(count), Scalar::parse(item)) else {
+                return Err(syntax(format!("unknown list types in {line:?}")));
+            };
+            if !count.is_integer() {
+                return Err(syntax(format!(
+                    "list count type must be an integer in {line:?}"
+                )));
+            }
+            let element = elements
+                .last_mut()
+                .ok_or_else(|| syntax("property before any element".to_owned()))?;
+            element.properties.push(Property::List {
+                name: (*name).to_owned(),
+                count,
+                item,
+            });
+        }
+        ["property", ty, name] => {
+            let ty =
+                Scalar::parse(ty).ok_or_else(|| syntax(format!("unknown property type {ty:?}")))?;
+            let element = elements
+                .last_mut()
+                .ok_or_else(|| syntax("property before any element".to_owned()))?;
+            element.properties.push(Property::Scalar {
+                name: (*name).to_owned(),
+                ty,
+            });
+        }
+        _ => return Err(syntax(format!("unexpected header line {line:?}"))),
+    }
+    Ok(())
 }
 
 fn find(haystack: &[u8], needle: &[u8]) -> Option<usize> {
@@ -741,11 +780,39 @@ fn parse_ply(bytes: &[u8]) -> Result<RawMesh, MeshError> {
             .filter(|e| e.name == "vertex")
             .fold(0u64, |total, e| total.saturating_add(e.count)),
     )?;
-    let mut vertices: Vec<[f64; 3]> = Vec::new();
-    let mut triangles: Vec<[u32; 3]> = Vec::new();
+    let mut mesh = RawMesh {
+        vertices: Vec::new(),
+        triangles: Vec::new(),
+    };
     let mut seen_vertex = false;
     let mut corners: Vec<u32> = Vec::new();
     for element in &elements {
+        let layout = PlyLayout::of(element, &mut seen_vertex)?;
+        // A row with no property reads nothing: without this, `element foo
+        // 18446744073709551615` alone would spin for centuries.
+        if element.properties.is_empty() {
+            continue;
+        }
+        for row in 0..element.count {
+            read_ply_row(&mut reader, element, &layout, row, &mut corners, &mut mesh)?;
+        }
+    }
+    Ok(mesh)
+}
+
+/// Where an element keeps what a mesh needs: a vertex's x, y, z, a face's
+/// index list.
+struct PlyLayout {
+    is_vertex: bool,
+    is_face: bool,
+    xyz: [Option<usize>; 3],
+    indices: Option<usize>,
+}
+
+impl PlyLayout {
+    /// Checks a vertex element has x, y, z and a face element an index list,
+    /// after the vertices; `seen_vertex` is set at the first vertex element.
+    fn of(element: &Element, seen_vertex: &mut bool) -> Result<Self, MeshError> {
         let is_vertex = element.name == "vertex";
         let is_face = element.name == "face";
         let xyz: [Option<usize>; 3] = ["x", "y", "z"].map(|axis| {
@@ -761,7 +828,7 @@ fn parse_ply(bytes: &[u8]) -> Result<RawMesh, MeshError> {
                 });
             }
             check_vertex_count(element.count)?;
-            seen_vertex = true;
+            *seen_vertex = true;
         }
         let indices = element.properties.iter().position(|p| {
             matches!(p, Property::List { name, .. } if name == "vertex_indices" || name == "vertex_index")
@@ -772,81 +839,90 @@ fn parse_ply(bytes: &[u8]) -> Result<RawMesh, MeshError> {
                     message: "the face element lacks a vertex_indices list".to_owned(),
                 });
             }
-            if !seen_vertex {
+            if !*seen_vertex {
                 return Err(MeshError::UnsupportedPly {
                     message: "faces come before vertices".to_owned(),
                 });
             }
             check_triangle_count(element.count)?;
         }
-        // A row with no property reads nothing: without this, `element foo
-        // 18446744073709551615` alone would spin for centuries.
-        if element.properties.is_empty() {
-            continue;
-        }
-        for row in 0..element.count {
-            let mut v = [0.0f64; 3];
-            for (p, property) in element.properties.iter().enumerate() {
-                match property {
-                    Property::Scalar { name, ty } => {
-                        let value = reader
-                            .value(*ty, &|| format!("{} {row} property {name}", element.name))?;
-                        if is_vertex {
-                            for (k, slot) in xyz.iter().enumerate() {
-                                if *slot == Some(p) {
-                                    v[k] = value;
-                                }
-                            }
-                        }
-                    }
-                    Property::List { name, count, item } => {
-                        let what = || format!("{} {row} list {name}", element.name);
-                        let n = reader.value(*count, &what)?;
-                        if !(0.0..=f64::from(u32::MAX)).contains(&n) {
-                            return Err(MeshError::Syntax {
-                                format: "PLY",
-                                at: what(),
-                                message: format!("list length {n}"),
-                            });
-                        }
-                        let take = is_face && indices == Some(p);
-                        corners.clear();
-                        for _ in 0..n as u64 {
-                            let index = reader.value(*item, &what)?;
-                            if take {
-                                if !(0.0..f64::from(u32::MAX)).contains(&index)
-                                    || index >= vertices.len() as f64
-                                {
-                                    return Err(MeshError::IndexOutOfRange {
-                                        face: row as usize,
-                                        index: index as i64,
-                                        vertices: vertices.len(),
-                                    });
-                                }
-                                corners.push(index as u32);
-                            }
-                        }
-                        if take {
-                            if corners.len() < 3 {
-                                return Err(MeshError::FaceTooSmall {
-                                    face: row as usize,
-                                    corners: corners.len(),
-                                });
-                            }
-                            fan(&corners, &mut triangles)?;
+        Ok(Self {
+            is_vertex,
+            is_face,
+            xyz,
+            indices,
+        })
+    }
+}
+
+/// Row `row` of `element`: a vertex is added to the mesh, a face's polygon
+/// fanned into its triangles, anything else read past. `corners` is
+/// scratch space.
+fn read_ply_row(
+    reader: &mut PlyReader<'_>,
+    element: &Element,
+    layout: &PlyLayout,
+    row: u64,
+    corners: &mut Vec<u32>,
+    mesh: &mut RawMesh,
+) -> Result<(), MeshError> {
+    let mut v = [0.0f64; 3];
+    for (p, property) in element.properties.iter().enumerate() {
+        match property {
+            Property::Scalar { name, ty } => {
+                let value =
+                    reader.value(*ty, &|| format!("{} {row} property {name}", element.name))?;
+                if layout.is_vertex {
+                    for (k, slot) in layout.xyz.iter().enumerate() {
+                        if *slot == Some(p) {
+                            v[k] = value;
                         }
                     }
                 }
             }
-            if is_vertex {
-                vertices.push(v);
+            Property::List { name, count, item } => {
+                let what = || format!("{} {row} list {name}", element.name);
+                let n = reader.value(*count, &what)?;
+                if !(0.0..=f64::from(u32::MAX)).contains(&n) {
+                    return Err(MeshError::Syntax {
+                        format: "PLY",
+                        at: what(),
+                        message: format!("list length {n}"),
+                    });
+                }
+                let take = layout.is_face && layout.indices == Some(p);
+                corners.clear();
+                for _ in 0..n as u64 {
+                    let index = reader.value(*item, &what)?;
+                    if take {
+                        if !(0.0..f64::from(u32::MAX)).contains(&index)
+                            || index >= mesh.vertices.len() as f64
+                        {
+                            return Err(MeshError::IndexOutOfRange {
+                                face: row as usize,
+                                index: index as i64,
+                                vertices: mesh.vertices.len(),
+                            });
+                        }
+                        corners.push(index as u32);
+                    }
+                }
+                if take {
+                    if corners.len() < 3 {
+                        return Err(MeshError::FaceTooSmall {
+                            face: row as usize,
+                            corners: corners.len(),
+                        });
+                    }
+                    fan(corners, &mut mesh.triangles)?;
+                }
             }
         }
     }
-    Ok(RawMesh {
-        vertices,
-        triangles,
-    })
+    if layout.is_vertex {
+        mesh.vertices.push(v);
+    }
+    Ok(())
 }
 
 // ---- writing ----

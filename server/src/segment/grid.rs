@@ -56,112 +56,20 @@ impl CellGrid {
             .iter()
             .fold(Aabb::EMPTY, |acc, (_, t)| acc.union(&t.aabb));
         if union.is_empty() {
-            return Self {
-                lo: [f32::INFINITY; 3],
-                hi: [f32::NEG_INFINITY; 3],
-                inv_edge: [0.0; 3],
-                last: [0; 3],
-                stride: [1, 1, 1],
-                offsets: vec![0, 0],
-                entries: Vec::new(),
-            };
+            return Self::empty();
         }
-        let extent: [f64; 3] = std::array::from_fn(|k| union.hi[k] - union.lo[k]);
-        let volume: f64 = extent.iter().map(|e| e.max(MIN_CELL_EDGE)).product();
-        let mut edge = (volume / MAX_CELLS as f64).cbrt().max(MIN_CELL_EDGE);
-        let dims = loop {
-            let dims: [usize; 3] =
-                std::array::from_fn(|k| ((extent[k] / edge).ceil() as usize).clamp(1, MAX_CELLS));
-            if dims.iter().product::<usize>() <= MAX_CELLS {
-                break dims;
-            }
-            edge *= 1.1;
-        };
-        let size: [f64; 3] = std::array::from_fn(|k| extent[k] / dims[k] as f64);
-        let half_diagonal = 0.5 * size.iter().map(|s| s * s).sum::<f64>().sqrt();
-
+        let layout = Layout::over(&union);
         // Per region, its (cell, entry) pairs, in parallel; regions stay in
         // order within each cell.
         let per_test: Vec<Vec<(u32, Entry)>> = tests
             .par_iter()
             .enumerate()
-            .map(|(index, (constraint, test))| {
-                let range: [(usize, usize); 3] = std::array::from_fn(|k| {
-                    let cell = |v: f64| {
-                        if size[k] > 0.0 {
-                            (((v - union.lo[k]) / size[k]).floor().max(0.0) as usize)
-                                .min(dims[k] - 1)
-                        } else {
-                            0
-                        }
-                    };
-                    (cell(test.aabb.lo[k]), cell(test.aabb.hi[k]))
-                });
-                let eps = constraint.epsilon;
-                let reach = test.lipschitz * half_diagonal;
-                // A fixture's nodes, to keep per cell only those that reach it.
-                let nodes: Vec<Point3<f64>> = match &constraint.geometry {
-                    Geometry::Fixture(f) if test.classifiable => fixture_nodes(f).collect(),
-                    _ => Vec::new(),
-                };
-                let nodes = if nodes.len() <= 64 { nodes } else { Vec::new() };
-                let mut out = Vec::new();
-                for iz in range[2].0..=range[2].1 {
-                    for iy in range[1].0..=range[1].1 {
-                        for ix in range[0].0..=range[0].1 {
-                            let cell = ix + dims[0] * (iy + dims[1] * iz);
-                            let mut entry = Entry {
-                                test: index as u32,
-                                nodes: u64::MAX,
-                            };
-                            if test.classifiable {
-                                let centre = Point3::new(
-                                    union.lo[0] + (ix as f64 + 0.5) * size[0],
-                                    union.lo[1] + (iy as f64 + 0.5) * size[1],
-                                    union.lo[2] + (iz as f64 + 0.5) * size[2],
-                                );
-                                let d = constraint.geometry.distance(&centre);
-                                if d - reach > eps + BOX_MARGIN {
-                                    continue;
-                                }
-                                if d + reach + BOX_MARGIN < eps {
-                                    entry.test |= ALL_IN;
-                                }
-                                if !nodes.is_empty() {
-                                    entry.nodes = nodes
-                                        .iter()
-                                        .enumerate()
-                                        .filter(|(_, q)| {
-                                            (centre - **q).norm() - reach <= eps + BOX_MARGIN
-                                        })
-                                        .fold(0, |m, (j, _)| m | 1 << j);
-                                }
-                            }
-                            out.push((cell as u32, entry));
-                        }
-                    }
-                }
-                out
-            })
+            .map(|(index, (constraint, test))| layout.entries(index, constraint, test))
             .collect();
-
-        let cells = dims.iter().product::<usize>();
-        let mut offsets = vec![0u32; cells + 1];
-        for &(cell, _) in per_test.iter().flatten() {
-            offsets[cell as usize + 1] += 1;
-        }
-        for k in 0..cells {
-            offsets[k + 1] += offsets[k];
-        }
-        let mut fill = offsets.clone();
-        let mut entries = vec![Entry { test: 0, nodes: 0 }; offsets[cells] as usize];
-        for &(cell, entry) in per_test.iter().flatten() {
-            let slot = &mut fill[cell as usize];
-            entries[*slot as usize] = entry;
-            *slot += 1;
-        }
+        let (offsets, entries) = pack(&per_test, layout.dims.iter().product());
+        let Layout { lo, dims, size, .. } = layout;
         Self {
-            lo: union.lo.map(|v| v as f32),
+            lo: lo.map(|v| v as f32),
             hi: union.hi.map(|v| v as f32),
             inv_edge: std::array::from_fn(|k| {
                 if size[k] > 0.0 {
@@ -174,6 +82,19 @@ impl CellGrid {
             stride: [1, dims[0] as u32, (dims[0] * dims[1]) as u32],
             offsets,
             entries,
+        }
+    }
+
+    /// No cells: every point is [`OUTSIDE`].
+    fn empty() -> Self {
+        Self {
+            lo: [f32::INFINITY; 3],
+            hi: [f32::NEG_INFINITY; 3],
+            inv_edge: [0.0; 3],
+            last: [0; 3],
+            stride: [1, 1, 1],
+            offsets: vec![0, 0],
+            entries: Vec::new(),
         }
     }
 
@@ -219,6 +140,131 @@ impl CellGrid {
         let all_in = self.entries.iter().filter(|e| e.test & ALL_IN != 0).count();
         (self.offsets.len() - 1, self.entries.len(), all_in)
     }
+}
+
+/// How a non-empty box is cut into cells, in f64.
+struct Layout {
+    lo: [f64; 3],
+    dims: [usize; 3],
+    /// A cell's edges, metres.
+    size: [f64; 3],
+    half_diagonal: f64,
+}
+
+impl Layout {
+    /// Cubic-ish cells of at least [`MIN_CELL_EDGE`], at most
+    /// [`MAX_CELLS`] of them.
+    fn over(union: &Aabb) -> Self {
+        let extent: [f64; 3] = std::array::from_fn(|k| union.hi[k] - union.lo[k]);
+        let volume: f64 = extent.iter().map(|e| e.max(MIN_CELL_EDGE)).product();
+        let mut edge = (volume / MAX_CELLS as f64).cbrt().max(MIN_CELL_EDGE);
+        let dims = loop {
+            let dims: [usize; 3] =
+                std::array::from_fn(|k| ((extent[k] / edge).ceil() as usize).clamp(1, MAX_CELLS));
+            if dims.iter().product::<usize>() <= MAX_CELLS {
+                break dims;
+            }
+            edge *= 1.1;
+        };
+        let size: [f64; 3] = std::array::from_fn(|k| extent[k] / dims[k] as f64);
+        let half_diagonal = 0.5 * size.iter().map(|s| s * s).sum::<f64>().sqrt();
+        Self {
+            lo: union.lo,
+            dims,
+            size,
+            half_diagonal,
+        }
+    }
+
+    /// The cell index range on each axis that `aabb` covers.
+    fn cell_range(&self, aabb: &Aabb) -> [(usize, usize); 3] {
+        std::array::from_fn(|k| {
+            let cell = |v: f64| {
+                if self.size[k] > 0.0 {
+                    (((v - self.lo[k]) / self.size[k]).floor().max(0.0) as usize)
+                        .min(self.dims[k] - 1)
+                } else {
+                    0
+                }
+            };
+            (cell(aabb.lo[k]), cell(aabb.hi[k]))
+        })
+    }
+
+    /// Test `index`'s (cell, entry) pairs: every cell of its box that it can
+    /// reach, marked [`ALL_IN`] where it holds the whole cell.
+    fn entries(
+        &self,
+        index: usize,
+        constraint: &Constraint,
+        test: &RegionTest,
+    ) -> Vec<(u32, Entry)> {
+        let (dims, size, lo) = (self.dims, self.size, self.lo);
+        let range = self.cell_range(&test.aabb);
+        let eps = constraint.epsilon;
+        let reach = test.lipschitz * self.half_diagonal;
+        // A fixture's nodes, to keep per cell only those that reach it.
+        let nodes: Vec<Point3<f64>> = match &constraint.geometry {
+            Geometry::Fixture(f) if test.classifiable => fixture_nodes(f).collect(),
+            _ => Vec::new(),
+        };
+        let nodes = if nodes.len() <= 64 { nodes } else { Vec::new() };
+        let mut out = Vec::new();
+        for iz in range[2].0..=range[2].1 {
+            for iy in range[1].0..=range[1].1 {
+                for ix in range[0].0..=range[0].1 {
+                    let cell = ix + dims[0] * (iy + dims[1] * iz);
+                    let mut entry = Entry {
+                        test: index as u32,
+                        nodes: u64::MAX,
+                    };
+                    if test.classifiable {
+                        let centre = Point3::new(
+                            lo[0] + (ix as f64 + 0.5) * size[0],
+                            lo[1] + (iy as f64 + 0.5) * size[1],
+                            lo[2] + (iz as f64 + 0.5) * size[2],
+                        );
+                        let d = constraint.geometry.distance(&centre);
+                        if d - reach > eps + BOX_MARGIN {
+                            continue;
+                        }
+                        if d + reach + BOX_MARGIN < eps {
+                            entry.test |= ALL_IN;
+                        }
+                        if !nodes.is_empty() {
+                            entry.nodes = nodes
+                                .iter()
+                                .enumerate()
+                                .filter(|(_, q)| (centre - **q).norm() - reach <= eps + BOX_MARGIN)
+                                .fold(0, |m, (j, _)| m | 1 << j);
+                        }
+                    }
+                    out.push((cell as u32, entry));
+                }
+            }
+        }
+        out
+    }
+}
+
+/// The regions' (cell, entry) pairs as offsets and entries: cell k's are
+/// `entries[offsets[k]..offsets[k + 1]]`, in region order.
+fn pack(per_test: &[Vec<(u32, Entry)>], cells: usize) -> (Vec<u32>, Vec<Entry>) {
+    let mut offsets = vec![0u32; cells + 1];
+    for &(cell, _) in per_test.iter().flatten() {
+        offsets[cell as usize + 1] += 1;
+    }
+    for k in 0..cells {
+        offsets[k + 1] += offsets[k];
+    }
+    let mut fill = offsets.clone();
+    let mut entries = vec![Entry { test: 0, nodes: 0 }; offsets[cells] as usize];
+    for &(cell, entry) in per_test.iter().flatten() {
+        let slot = &mut fill[cell as usize];
+        entries[*slot as usize] = entry;
+        *slot += 1;
+    }
+    (offsets, entries)
 }
 
 #[cfg(test)]

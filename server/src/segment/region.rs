@@ -8,7 +8,9 @@
 
 use nalgebra::{Matrix3, Point3, Vector3};
 
-use crate::constraints::{Constraint, FixtureConstraint, Geometry};
+use crate::constraints::{
+    BeltConstraint, Constraint, FixtureConstraint, Geometry, TableConstraint,
+};
 
 /// Extra growth of every box, metres, so f32 rounding never cuts a member.
 pub(crate) const BOX_MARGIN: f64 = 1e-4;
@@ -127,6 +129,115 @@ fn f32x3(v: &Vector3<f64>) -> [f32; 3] {
     [v.x as f32, v.y as f32, v.z as f32]
 }
 
+/// What [`RegionTest::new`] derives from a geometry, before its checks.
+struct Prepared {
+    centre: Point3<f64>,
+    shape: Shape,
+    aabb: Aabb,
+    lipschitz: f64,
+    classifiable: bool,
+}
+
+impl Prepared {
+    /// A capsule; `None` for an empty or non-finite extent.
+    fn belt(b: &BeltConstraint, grow: f64) -> Option<Self> {
+        if !(b.t_min.is_finite() && b.t_max.is_finite()) || b.t_min > b.t_max {
+            return None;
+        }
+        let s = b.direction.into_inner();
+        let centre = b.point + s * (0.5 * (b.t_min + b.t_max));
+        let h = 0.5 * (b.t_max - b.t_min);
+        let ends = [b.point + s * b.t_min, b.point + s * b.t_max];
+        let shape = Shape::Capsule {
+            s: f32x3(&s),
+            h: h as f32,
+        };
+        Some(Self {
+            centre,
+            shape,
+            aabb: Aabb::of_points(ends, grow),
+            lipschitz: 1.0,
+            classifiable: true,
+        })
+    }
+
+    /// A slab; `None` when the axes are not independent.
+    fn table(t: &TableConstraint, grow: f64) -> Option<Self> {
+        let (u, w, n) = (
+            t.axis_u.into_inner(),
+            t.axis_w.into_inner(),
+            t.normal.into_inner(),
+        );
+        let ca = 0.5 * (t.u_min + t.u_max);
+        let cb = 0.5 * (t.w_min + t.w_max);
+        let hu = 0.5 * (t.u_max - t.u_min);
+        let hw = 0.5 * (t.w_max - t.w_min);
+        // M's rows are u, w, n: M (p − v) = (a, b, z) of the
+        // reference. The centre c has coordinates (c_a, c_b, 0), so
+        // that (p − c)·u = a − c_a even when the axes are not
+        // orthogonal.
+        let m = Matrix3::from_rows(&[u.transpose(), w.transpose(), n.transpose()]);
+        if m.determinant().abs() < 1e-6 {
+            return None;
+        }
+        let m_inv = m.try_inverse()?;
+        let centre = t.point + m_inv * Vector3::new(ca, cb, 0.0);
+        // Members satisfy |a − c_a| < |h_u| + ε, |b − c_b| < |h_w| + ε,
+        // |z| < ε: a parallelepiped with vertices c + M⁻¹ (±…, ±…, ±…).
+        let half = Vector3::new(hu.abs() + grow, hw.abs() + grow, grow);
+        let corners = (0..8).map(|i| {
+            let sign = |bit: usize| if i & bit == 0 { -1.0 } else { 1.0 };
+            let local = Vector3::new(sign(1) * half.x, sign(2) * half.y, sign(4) * half.z);
+            centre + m_inv * local
+        });
+        let aabb = Aabb::of_points(corners, 0.0);
+        let lipschitz = m.singular_values().max().max(1.0);
+        let shape = Shape::Slab {
+            u: f32x3(&u),
+            w: f32x3(&w),
+            n: f32x3(&n),
+            hu: hu as f32,
+            hw: hw as f32,
+        };
+        Some(Self {
+            centre,
+            shape,
+            aabb,
+            lipschitz,
+            classifiable: true,
+        })
+    }
+
+    /// Nodes; `None` for an empty extent or more than
+    /// [`MAX_FIXTURE_NODES`] nodes.
+    fn fixture(f: &FixtureConstraint, grow: f64) -> Option<Self> {
+        if f.n_min > f.n_max || f.m_min > f.m_max {
+            return None;
+        }
+        let count = (i64::from(f.n_max) - i64::from(f.n_min) + 1)
+            * (i64::from(f.m_max) - i64::from(f.m_min) + 1);
+        if count > MAX_FIXTURE_NODES as i64 {
+            return None;
+        }
+        let centre = f.origin;
+        let nodes: Vec<[f32; 3]> = fixture_nodes(f).map(|q| f32x3(&(q - centre))).collect();
+        let corners = [
+            f.node(f.n_min, f.m_min),
+            f.node(f.n_max, f.m_min),
+            f.node(f.n_min, f.m_max),
+            f.node(f.n_max, f.m_max),
+        ];
+        let classifiable = count <= MAX_CLASSIFIED_NODES as i64;
+        Some(Self {
+            centre,
+            shape: Shape::Nodes { nodes },
+            aabb: Aabb::of_points(corners, grow),
+            lipschitz: 1.0,
+            classifiable,
+        })
+    }
+}
+
 impl RegionTest {
     /// Prepares `constraint`, or `None` when it can hold no point: ε not a
     /// positive finite number, parameters not finite, an empty extent (belt
@@ -138,93 +249,23 @@ impl RegionTest {
             return None;
         }
         let grow = eps + BOX_MARGIN;
-        let (centre, shape, aabb, lipschitz, classifiable) = match &constraint.geometry {
-            Geometry::Point(c) => (
-                c.center,
-                Shape::Ball,
-                Aabb::of_points([c.center], grow),
-                1.0,
-                true,
-            ),
-            Geometry::Belt(b) => {
-                if !(b.t_min.is_finite() && b.t_max.is_finite()) || b.t_min > b.t_max {
-                    return None;
-                }
-                let s = b.direction.into_inner();
-                let centre = b.point + s * (0.5 * (b.t_min + b.t_max));
-                let h = 0.5 * (b.t_max - b.t_min);
-                let ends = [b.point + s * b.t_min, b.point + s * b.t_max];
-                let shape = Shape::Capsule {
-                    s: f32x3(&s),
-                    h: h as f32,
-                };
-                (centre, shape, Aabb::of_points(ends, grow), 1.0, true)
-            }
-            Geometry::Table(t) => {
-                let (u, w, n) = (
-                    t.axis_u.into_inner(),
-                    t.axis_w.into_inner(),
-                    t.normal.into_inner(),
-                );
-                let ca = 0.5 * (t.u_min + t.u_max);
-                let cb = 0.5 * (t.w_min + t.w_max);
-                let hu = 0.5 * (t.u_max - t.u_min);
-                let hw = 0.5 * (t.w_max - t.w_min);
-                // M's rows are u, w, n: M (p − v) = (a, b, z) of the
-                // reference. The centre c has coordinates (c_a, c_b, 0), so
-                // that (p − c)·u = a − c_a even when the axes are not
-                // orthogonal.
-                let m = Matrix3::from_rows(&[u.transpose(), w.transpose(), n.transpose()]);
-                if m.determinant().abs() < 1e-6 {
-                    return None;
-                }
-                let m_inv = m.try_inverse()?;
-                let centre = t.point + m_inv * Vector3::new(ca, cb, 0.0);
-                // Members satisfy |a − c_a| < |h_u| + ε, |b − c_b| < |h_w| + ε,
-                // |z| < ε: a parallelepiped with vertices c + M⁻¹ (±…, ±…, ±…).
-                let half = Vector3::new(hu.abs() + grow, hw.abs() + grow, grow);
-                let corners = (0..8).map(|i| {
-                    let sign = |bit: usize| if i & bit == 0 { -1.0 } else { 1.0 };
-                    let local = Vector3::new(sign(1) * half.x, sign(2) * half.y, sign(4) * half.z);
-                    centre + m_inv * local
-                });
-                let aabb = Aabb::of_points(corners, 0.0);
-                let lipschitz = m.singular_values().max().max(1.0);
-                let shape = Shape::Slab {
-                    u: f32x3(&u),
-                    w: f32x3(&w),
-                    n: f32x3(&n),
-                    hu: hu as f32,
-                    hw: hw as f32,
-                };
-                (centre, shape, aabb, lipschitz, true)
-            }
-            Geometry::Fixture(f) => {
-                if f.n_min > f.n_max || f.m_min > f.m_max {
-                    return None;
-                }
-                let count = (i64::from(f.n_max) - i64::from(f.n_min) + 1)
-                    * (i64::from(f.m_max) - i64::from(f.m_min) + 1);
-                if count > MAX_FIXTURE_NODES as i64 {
-                    return None;
-                }
-                let centre = f.origin;
-                let nodes: Vec<[f32; 3]> = fixture_nodes(f).map(|q| f32x3(&(q - centre))).collect();
-                let corners = [
-                    f.node(f.n_min, f.m_min),
-                    f.node(f.n_max, f.m_min),
-                    f.node(f.n_min, f.m_max),
-                    f.node(f.n_max, f.m_max),
-                ];
-                let classifiable = count <= MAX_CLASSIFIED_NODES as i64;
-                (
-                    centre,
-                    Shape::Nodes { nodes },
-                    Aabb::of_points(corners, grow),
-                    1.0,
-                    classifiable,
-                )
-            }
+        let Prepared {
+            centre,
+            shape,
+            aabb,
+            lipschitz,
+            classifiable,
+        } = match &constraint.geometry {
+            Geometry::Point(c) => Prepared {
+                centre: c.center,
+                shape: Shape::Ball,
+                aabb: Aabb::of_points([c.center], grow),
+                lipschitz: 1.0,
+                classifiable: true,
+            },
+            Geometry::Belt(b) => Prepared::belt(b, grow)?,
+            Geometry::Table(t) => Prepared::table(t, grow)?,
+            Geometry::Fixture(f) => Prepared::fixture(f, grow)?,
         };
         if !aabb.is_finite() || aabb.is_empty() || !centre.iter().all(|v| v.is_finite()) {
             return None;
