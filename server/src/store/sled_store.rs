@@ -89,6 +89,84 @@ fn index_entry(id: EventId, bytes: &[u8]) -> Result<(Vec<u8>, [u8; 8]), StoreErr
     Ok((type_index_key(ty, id), time.0.to_le_bytes()))
 }
 
+/// The store's schema version: `true` when the per-type index is still to
+/// be built; a new store is stamped with [`SCHEMA_VERSION`].
+fn check_schema(meta: &sled::Tree, shown: &str) -> Result<bool, StoreError> {
+    match meta.get(META_SCHEMA).map_err(io)? {
+        Some(v) => {
+            let found = <[u8; 4]>::try_from(v.as_ref())
+                .map(u32::from_le_bytes)
+                .map_err(|_| StoreError::Corrupt("schema version is not 4 bytes".into()))?;
+            match found {
+                SCHEMA_VERSION => Ok(false),
+                SCHEMA_WITHOUT_TYPE_INDEX => Ok(true),
+                _ => Err(StoreError::SchemaVersion {
+                    path: shown.to_owned(),
+                    found,
+                    expected: SCHEMA_VERSION,
+                }),
+            }
+        }
+        None => {
+            meta.insert(META_SCHEMA, &SCHEMA_VERSION.to_le_bytes())
+                .map_err(io)?;
+            Ok(false)
+        }
+    }
+}
+
+/// Re-applies what the log holds: events acknowledged after the last
+/// checkpoint. Inserting the same bytes again is harmless.
+fn replay(
+    db: &sled::Db,
+    events: &sled::Tree,
+    by_type: &sled::Tree,
+    records: &[(EventId, Vec<u8>)],
+) -> Result<(), StoreError> {
+    if records.is_empty() {
+        return Ok(());
+    }
+    for chunk in records.chunks(APPLY_CHUNK) {
+        let mut batch = sled::Batch::default();
+        let mut index = sled::Batch::default();
+        for (id, payload) in chunk {
+            decode_event(*id, payload)?;
+            batch.insert(&event_key(*id), payload.as_slice());
+            let (key, time) = index_entry(*id, payload)?;
+            index.insert(key, &time);
+        }
+        events.apply_batch(batch).map_err(io)?;
+        by_type.apply_batch(index).map_err(io)?;
+    }
+    db.flush().map_err(io)?;
+    tracing::info!(events = records.len(), "replayed the write-ahead log");
+    Ok(())
+}
+
+/// Builds the per-type index of a store from before it, then stamps the
+/// version.
+fn upgrade_to_type_index(
+    db: &sled::Db,
+    meta: &sled::Tree,
+    events: &sled::Tree,
+    by_type: &sled::Tree,
+) -> Result<(), StoreError> {
+    let started = std::time::Instant::now();
+    let n = build_type_index(events, by_type)?;
+    // The index is on disk before the version says it exists.
+    db.flush().map_err(io)?;
+    meta.insert(META_SCHEMA, &SCHEMA_VERSION.to_le_bytes())
+        .map_err(io)?;
+    tracing::info!(
+        events = n,
+        seconds = started.elapsed().as_secs_f64(),
+        from = SCHEMA_WITHOUT_TYPE_INDEX,
+        to = SCHEMA_VERSION,
+        "built the per-type event index"
+    );
+    Ok(())
+}
+
 /// Builds the per-type index from every stored event (a version-1 store).
 /// Inserting an entry twice is harmless, so an interrupted build simply runs
 /// again at the next open.
@@ -129,48 +207,9 @@ impl SledStore {
             path: shown.clone(),
             reason: format!("cannot create the directory: {e}"),
         })?;
-        let db = match Self::open_db(&path, cache_bytes) {
-            Ok(db) => db,
-            Err(first) => {
-                let moved = move_aside_unfinished_snapshots(&path);
-                if moved == 0 {
-                    return Err(StoreError::Open {
-                        path: shown,
-                        reason: first.to_string(),
-                    });
-                }
-                tracing::warn!(path = %shown, moved, error = %first,
-                    "sled refused to open; moved unfinished snapshot files aside and retried");
-                Self::open_db(&path, cache_bytes).map_err(|e| StoreError::Open {
-                    path: shown.clone(),
-                    reason: e.to_string(),
-                })?
-            }
-        };
+        let db = Self::open_or_recover(&path, &shown, cache_bytes)?;
         let meta = db.open_tree("meta").map_err(io)?;
-        let build_index = match meta.get(META_SCHEMA).map_err(io)? {
-            Some(v) => {
-                let found = <[u8; 4]>::try_from(v.as_ref())
-                    .map(u32::from_le_bytes)
-                    .map_err(|_| StoreError::Corrupt("schema version is not 4 bytes".into()))?;
-                match found {
-                    SCHEMA_VERSION => false,
-                    SCHEMA_WITHOUT_TYPE_INDEX => true,
-                    _ => {
-                        return Err(StoreError::SchemaVersion {
-                            path: shown,
-                            found,
-                            expected: SCHEMA_VERSION,
-                        });
-                    }
-                }
-            }
-            None => {
-                meta.insert(META_SCHEMA, &SCHEMA_VERSION.to_le_bytes())
-                    .map_err(io)?;
-                false
-            }
-        };
+        let build_index = check_schema(&meta, &shown)?;
         let events = db.open_tree("events").map_err(io)?;
         let by_type = db.open_tree("events_by_type").map_err(io)?;
         let blobs = db.open_tree("blobs").map_err(io)?;
@@ -181,36 +220,9 @@ impl SledStore {
             path: shown.clone(),
             reason: format!("cannot read the write-ahead log: {e}"),
         })?;
-        if !records.is_empty() {
-            for chunk in records.chunks(APPLY_CHUNK) {
-                let mut batch = sled::Batch::default();
-                let mut index = sled::Batch::default();
-                for (id, payload) in chunk {
-                    decode_event(*id, payload)?;
-                    batch.insert(&event_key(*id), payload.as_slice());
-                    let (key, time) = index_entry(*id, payload)?;
-                    index.insert(key, &time);
-                }
-                events.apply_batch(batch).map_err(io)?;
-                by_type.apply_batch(index).map_err(io)?;
-            }
-            db.flush().map_err(io)?;
-            tracing::info!(events = records.len(), "replayed the write-ahead log");
-        }
+        replay(&db, &events, &by_type, &records)?;
         if build_index {
-            let started = std::time::Instant::now();
-            let n = build_type_index(&events, &by_type)?;
-            // The index is on disk before the version says it exists.
-            db.flush().map_err(io)?;
-            meta.insert(META_SCHEMA, &SCHEMA_VERSION.to_le_bytes())
-                .map_err(io)?;
-            tracing::info!(
-                events = n,
-                seconds = started.elapsed().as_secs_f64(),
-                from = SCHEMA_WITHOUT_TYPE_INDEX,
-                to = SCHEMA_VERSION,
-                "built the per-type event index"
-            );
+            upgrade_to_type_index(&db, &meta, &events, &by_type)?;
         }
         let last = match events.last().map_err(io)? {
             Some((k, _)) => decode_key(&k)?.0,
@@ -238,6 +250,29 @@ impl SledStore {
         // Checkpoint: sled now holds the replayed records durably.
         store.sync()?;
         Ok(store)
+    }
+
+    /// Opens sled; when it refuses, moves unfinished snapshot files aside
+    /// and tries once more.
+    fn open_or_recover(path: &Path, shown: &str, cache_bytes: u64) -> Result<sled::Db, StoreError> {
+        match Self::open_db(path, cache_bytes) {
+            Ok(db) => Ok(db),
+            Err(first) => {
+                let moved = move_aside_unfinished_snapshots(path);
+                if moved == 0 {
+                    return Err(StoreError::Open {
+                        path: shown.to_owned(),
+                        reason: first.to_string(),
+                    });
+                }
+                tracing::warn!(path = %shown, moved, error = %first,
+                    "sled refused to open; moved unfinished snapshot files aside and retried");
+                Self::open_db(path, cache_bytes).map_err(|e| StoreError::Open {
+                    path: shown.to_owned(),
+                    reason: e.to_string(),
+                })
+            }
+        }
     }
 
     fn open_db(path: &Path, cache_bytes: u64) -> sled::Result<sled::Db> {
