@@ -640,17 +640,6 @@ impl Engine {
         stop: &(dyn Fn() -> bool + Sync),
     ) -> Result<LocateOutcome, EngineError> {
         let (constraints, first_provisional) = self.crop_regions(object_type)?;
-        // A provisional region holds the parts that reach into the ball of ε
-        // about its event (centred within ε + r, r the part's radius); it
-        // crops the ball of ε + 2r, so none of them is cut.
-        let provisional: Vec<(crate::constraints::ConstraintId, nalgebra::Point3<f64>)> =
-            constraints[first_provisional..]
-                .iter()
-                .filter_map(|c| match &c.geometry {
-                    Geometry::Point(p) => Some((c.id.clone(), p.center)),
-                    _ => None,
-                })
-                .collect();
         let member_epsilon = self.learner()?.epsilon(object_type)
             + self
                 .models
@@ -662,36 +651,17 @@ impl Engine {
         }
         let model = self.models.get(object_type)?;
         let now = Timestamp::now();
-        let symmetry = PoseSymmetry::of(&model.prepared);
-        // The stable-pose rule (paper IV: detections are filtered by the
-        // expected stable poses): in the crop of a structured constraint a
-        // detection must be in that constraint's stable pose, in an
-        // unstructured crop in any known stable pose of the type. On the full
-        // scene an unknown orientation is kept (verified by the cell's pick),
-        // so a new stable pose — a part that fell over, a bin — can be learned.
-        let filter =
-            |pose: &nalgebra::Isometry3<f64>, constraint: Option<&Constraint>| -> Verdict {
-                if let Some(c) = constraint
-                    && let Some((_, centre)) = provisional.iter().find(|(id, _)| id == &c.id)
-                    && (pose.translation.vector - centre.coords).norm() >= member_epsilon
-                {
-                    return Verdict::OutsideRegion;
-                }
-                if self.blacklist.contains(object_type, pose, &symmetry, now) {
-                    return Verdict::Blacklisted;
-                }
-                let Ok(learner) = self.learner() else {
-                    return Verdict::Keep(None);
-                };
-                let known = !learner.stable_poses(object_type).is_empty();
-                let class = learner.classify_stable_pose(object_type, &pose.rotation);
-                match (constraint.map(|c| c.stable_pose), class) {
-                    (Some(Some(expected)), Some(id)) if id == expected => Verdict::Keep(Some(id)),
-                    (Some(Some(_)), _) => Verdict::OutsideStablePoses,
-                    (Some(None), None) if known => Verdict::OutsideStablePoses,
-                    (_, class) => Verdict::Keep(class),
-                }
-            };
+        let rule = DetectionRule {
+            engine: self,
+            object_type,
+            provisional: provisional_centres(&constraints[first_provisional..]),
+            member_epsilon,
+            symmetry: PoseSymmetry::of(&model.prepared),
+            now,
+        };
+        let filter = |pose: &nalgebra::Isometry3<f64>, constraint: Option<&Constraint>| {
+            rule.verdict(pose, constraint)
+        };
         // What a structured crop is known to hold: its stable pose and the
         // plane its parts rest on.
         let stable_poses: Vec<StablePose> = self.learner()?.stable_poses(object_type).to_vec();
@@ -818,5 +788,69 @@ impl Engine {
         }
         write_snapshot(self.store.as_ref(), &*self.learner()?)?;
         Ok(self.store.sync()?)
+    }
+}
+
+/// A provisional region holds the parts that reach into the ball of ε
+/// about its event (centred within ε + r, r the part's radius); it crops
+/// the ball of ε + 2r, so none of them is cut. Its id and centre.
+fn provisional_centres(
+    provisional: &[Constraint],
+) -> Vec<(crate::constraints::ConstraintId, nalgebra::Point3<f64>)> {
+    provisional
+        .iter()
+        .filter_map(|c| match &c.geometry {
+            Geometry::Point(p) => Some((c.id.clone(), p.center)),
+            _ => None,
+        })
+        .collect()
+}
+
+/// What a Locate keeps of a detection.
+struct DetectionRule<'a> {
+    engine: &'a Engine,
+    object_type: &'a ObjectType,
+    /// The provisional regions' ids and centres ([`provisional_centres`]).
+    provisional: Vec<(crate::constraints::ConstraintId, nalgebra::Point3<f64>)>,
+    /// A provisional region's members are centred within this, metres.
+    member_epsilon: f64,
+    symmetry: PoseSymmetry,
+    now: Timestamp,
+}
+
+impl DetectionRule<'_> {
+    /// The stable-pose rule (paper IV: detections are filtered by the
+    /// expected stable poses): in the crop of a structured constraint a
+    /// detection must be in that constraint's stable pose, in an
+    /// unstructured crop in any known stable pose of the type. On the full
+    /// scene an unknown orientation is kept (verified by the cell's pick),
+    /// so a new stable pose — a part that fell over, a bin — can be learned.
+    /// Before it: a provisional region's centre and the blacklist.
+    fn verdict(&self, pose: &nalgebra::Isometry3<f64>, constraint: Option<&Constraint>) -> Verdict {
+        let object_type = self.object_type;
+        if let Some(c) = constraint
+            && let Some((_, centre)) = self.provisional.iter().find(|(id, _)| id == &c.id)
+            && (pose.translation.vector - centre.coords).norm() >= self.member_epsilon
+        {
+            return Verdict::OutsideRegion;
+        }
+        if self
+            .engine
+            .blacklist
+            .contains(object_type, pose, &self.symmetry, self.now)
+        {
+            return Verdict::Blacklisted;
+        }
+        let Ok(learner) = self.engine.learner() else {
+            return Verdict::Keep(None);
+        };
+        let known = !learner.stable_poses(object_type).is_empty();
+        let class = learner.classify_stable_pose(object_type, &pose.rotation);
+        match (constraint.map(|c| c.stable_pose), class) {
+            (Some(Some(expected)), Some(id)) if id == expected => Verdict::Keep(Some(id)),
+            (Some(Some(_)), _) => Verdict::OutsideStablePoses,
+            (Some(None), None) if known => Verdict::OutsideStablePoses,
+            (_, class) => Verdict::Keep(class),
+        }
     }
 }

@@ -342,6 +342,26 @@ pub struct LocateOutcome {
     pub regions_searched: u32,
 }
 
+impl LocateOutcome {
+    /// Before the search: no detection, the full scene, no time spent.
+    fn nothing_yet(points_in: usize) -> Self {
+        Self {
+            detections: Vec::new(),
+            path: LocatePath::FullScene,
+            segment_ms: 0.0,
+            estimate_ms: 0.0,
+            refine_ms: 0.0,
+            total_ms: 0.0,
+            points_in,
+            points_searched: 0,
+            dropped_stable_pose: 0,
+            dropped_blacklist: 0,
+            dropped_target: 0,
+            regions_searched: 0,
+        }
+    }
+}
+
 /// The caller gave up (its client went away or its deadline passed) and the
 /// search stopped.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, thiserror::Error)]
@@ -364,6 +384,43 @@ struct Search<'a> {
 }
 
 impl Search<'_> {
+    /// Segments the cloud and searches each region of a `searched`
+    /// constraint big enough to hold a part; `first_only` (one instance
+    /// asked) searches them by prior and stops at the first found.
+    fn search_crops(
+        &mut self,
+        segmenter: &Segmenter,
+        constraints: &[Constraint],
+        searched: &dyn Fn(&Constraint) -> bool,
+        first_only: bool,
+        prior: &dyn Fn(&Constraint) -> Prior,
+    ) -> Result<(), Cancelled> {
+        let t0 = Instant::now();
+        let segmentation = segmenter.segment(self.cloud, self.world_from_sensor);
+        self.out.segment_ms = t0.elapsed().as_secs_f64() * 1e3;
+        let mut regions: Vec<(&crate::segment::Region, &Constraint)> = segmentation
+            .regions
+            .iter()
+            .filter(|r| r.points.len() >= MIN_REGION_POINTS)
+            .filter_map(|r| {
+                let c = constraints.iter().find(|c| c.id == r.constraint_id)?;
+                searched(c).then_some((r, c))
+            })
+            .collect();
+        if first_only {
+            // Stable: equal priors keep the segmenter's order.
+            regions.sort_by(|a, b| by_prior(a.1, b.1));
+        }
+        for (region, constraint) in regions {
+            self.out.regions_searched += 1;
+            self.run(&region.points, Some(constraint), &prior(constraint))?;
+            if first_only && !self.out.detections.is_empty() {
+                break;
+            }
+        }
+        Ok(())
+    }
+
     /// The cloud's points within a diameter of the box round `points`.
     fn surroundings(&self, points: &[[f32; 3]]) -> Vec<[f32; 3]> {
         let grow = self.model.diameter();
@@ -587,47 +644,11 @@ pub fn segment_and_locate(
         } else {
             Vec::new()
         },
-        out: LocateOutcome {
-            detections: Vec::new(),
-            path: LocatePath::FullScene,
-            segment_ms: 0.0,
-            estimate_ms: 0.0,
-            refine_ms: 0.0,
-            total_ms: 0.0,
-            points_in: cloud.len(),
-            points_searched: 0,
-            dropped_stable_pose: 0,
-            dropped_blacklist: 0,
-            dropped_target: 0,
-            regions_searched: 0,
-        },
+        out: LocateOutcome::nothing_yet(cloud.len()),
     };
     let use_crops = mode != LocateMode::FullScene && constraints.iter().any(searched);
     if use_crops {
-        let t0 = Instant::now();
-        let segmentation = segmenter.segment(cloud, world_from_sensor);
-        search.out.segment_ms = t0.elapsed().as_secs_f64() * 1e3;
-        let mut regions: Vec<(&crate::segment::Region, &Constraint)> = segmentation
-            .regions
-            .iter()
-            .filter(|r| r.points.len() >= MIN_REGION_POINTS)
-            .filter_map(|r| {
-                let c = constraints.iter().find(|c| c.id == r.constraint_id)?;
-                searched(c).then_some((r, c))
-            })
-            .collect();
-        let first_only = max_instances <= 1;
-        if first_only {
-            // Stable: equal priors keep the segmenter's order.
-            regions.sort_by(|a, b| by_prior(a.1, b.1));
-        }
-        for (region, constraint) in regions {
-            search.out.regions_searched += 1;
-            search.run(&region.points, Some(constraint), &prior(constraint))?;
-            if first_only && !search.out.detections.is_empty() {
-                break;
-            }
-        }
+        search.search_crops(segmenter, constraints, &searched, max_instances <= 1, prior)?;
         search.out.path = LocatePath::Constraint;
     } else if mode == LocateMode::ConstraintsOnly {
         search.out.path = LocatePath::Constraint;
