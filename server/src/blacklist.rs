@@ -193,65 +193,13 @@ impl Blacklist {
         now: Timestamp,
     ) -> Result<Self, StoreError> {
         let max_per_type = max_per_type.max(1);
-        let mut live = Live::default();
-        let mut remove: Vec<Vec<u8>> = Vec::new();
-        let mut unreadable = 0usize;
-        for (k, v) in store.blacklist_entries()? {
-            let entry = serde_json::from_slice::<BlacklistEntry>(&v);
-            match (seq_of(&k), entry) {
-                (Some(seq), Ok(entry)) => {
-                    live.next_seq = live.next_seq.max(seq + 1);
-                    if entry.expires > now && key(&entry.object_type, seq) == k {
-                        live.by_type
-                            .entry(entry.object_type.clone())
-                            .or_default()
-                            .push_back(Stored { seq, entry });
-                        continue;
-                    }
-                }
-                _ => unreadable += 1,
-            }
-            remove.push(k);
-        }
-        if unreadable > 0 {
-            tracing::warn!(unreadable, "dropped unreadable blacklist entries");
-        }
+        let (mut live, mut remove) = read_entries(store.as_ref(), now)?;
         // Keys iterate in order, so each type's entries are oldest first.
-        let mut insert: Vec<(Vec<u8>, Vec<u8>)> = Vec::new();
         let old_blob = store.get_blob(OLD_BLOB_KEY)?;
-        if let Some(bytes) = &old_blob {
-            match serde_json::from_slice::<Vec<OldEntry>>(bytes) {
-                Ok(old) => {
-                    let total = old.len();
-                    let mut kept = 0usize;
-                    for o in old.into_iter().filter(|o| o.expires > now) {
-                        let entry = BlacklistEntry::at_position(
-                            o.object_type,
-                            o.position,
-                            o.radius,
-                            o.expires,
-                        );
-                        let seq = live.next_seq;
-                        live.next_seq += 1;
-                        insert.push((key(&entry.object_type, seq), encode(&entry)?));
-                        live.by_type
-                            .entry(entry.object_type.clone())
-                            .or_default()
-                            .push_back(Stored { seq, entry });
-                        kept += 1;
-                    }
-                    tracing::info!(
-                        total,
-                        kept,
-                        bytes = bytes.len(),
-                        "converted the single-value blacklist to one key per entry \
-                         (expired entries dropped)"
-                    );
-                }
-                Err(e) => tracing::warn!(error = %e, bytes = bytes.len(),
-                    "the single-value blacklist is unreadable; dropped it"),
-            }
-        }
+        let mut insert = match &old_blob {
+            Some(bytes) => convert_old_blob(bytes, now, &mut live)?,
+            None => Vec::new(),
+        };
         for q in live.by_type.values_mut() {
             while q.len() > max_per_type {
                 if let Some(s) = q.pop_front() {
@@ -403,6 +351,77 @@ impl Blacklist {
     pub fn is_empty(&self) -> bool {
         self.len() == 0
     }
+}
+
+/// The stored entries still live at `now`, and the keys of the others
+/// (expired, unreadable, or under a key that does not match).
+fn read_entries(store: &dyn Store, now: Timestamp) -> Result<(Live, Vec<Vec<u8>>), StoreError> {
+    let mut live = Live::default();
+    let mut remove: Vec<Vec<u8>> = Vec::new();
+    let mut unreadable = 0usize;
+    for (k, v) in store.blacklist_entries()? {
+        let entry = serde_json::from_slice::<BlacklistEntry>(&v);
+        match (seq_of(&k), entry) {
+            (Some(seq), Ok(entry)) => {
+                live.next_seq = live.next_seq.max(seq + 1);
+                if entry.expires > now && key(&entry.object_type, seq) == k {
+                    live.by_type
+                        .entry(entry.object_type.clone())
+                        .or_default()
+                        .push_back(Stored { seq, entry });
+                    continue;
+                }
+            }
+            _ => unreadable += 1,
+        }
+        remove.push(k);
+    }
+    if unreadable > 0 {
+        tracing::warn!(unreadable, "dropped unreadable blacklist entries");
+    }
+    Ok((live, remove))
+}
+
+/// A stored entry's key and value.
+type KeyValue = (Vec<u8>, Vec<u8>);
+
+/// The single-value blacklist of older stores: its live entries join
+/// `live` and are returned as (key, value) pairs to store. An unreadable
+/// one is dropped.
+fn convert_old_blob(
+    bytes: &[u8],
+    now: Timestamp,
+    live: &mut Live,
+) -> Result<Vec<KeyValue>, StoreError> {
+    let mut insert: Vec<KeyValue> = Vec::new();
+    match serde_json::from_slice::<Vec<OldEntry>>(bytes) {
+        Ok(old) => {
+            let total = old.len();
+            let mut kept = 0usize;
+            for o in old.into_iter().filter(|o| o.expires > now) {
+                let entry =
+                    BlacklistEntry::at_position(o.object_type, o.position, o.radius, o.expires);
+                let seq = live.next_seq;
+                live.next_seq += 1;
+                insert.push((key(&entry.object_type, seq), encode(&entry)?));
+                live.by_type
+                    .entry(entry.object_type.clone())
+                    .or_default()
+                    .push_back(Stored { seq, entry });
+                kept += 1;
+            }
+            tracing::info!(
+                total,
+                kept,
+                bytes = bytes.len(),
+                "converted the single-value blacklist to one key per entry \
+                 (expired entries dropped)"
+            );
+        }
+        Err(e) => tracing::warn!(error = %e, bytes = bytes.len(),
+            "the single-value blacklist is unreadable; dropped it"),
+    }
+    Ok(insert)
 }
 
 #[cfg(test)]

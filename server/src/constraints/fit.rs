@@ -628,54 +628,15 @@ pub fn best_lattice(points: &[Point3<f64>], tol: &SelectionTolerances) -> Option
         }
     }
     let diffs = &storage[..count];
-    let length = |i: usize| diffs[i].norm_squared();
-    // The three shortest differences (ties: the first), without sorting.
-    let mut shortest = [usize::MAX; 3];
-    for i in 0..diffs.len() {
-        let mut candidate = i;
-        for slot in &mut shortest {
-            if *slot == usize::MAX || length(candidate) < length(*slot) {
-                std::mem::swap(slot, &mut candidate);
-                if candidate == usize::MAX {
-                    break;
-                }
-            }
-        }
-    }
     let loose = 2.0 * tol.lattice;
-    let loose_sq = loose * loose;
     let mut best: Option<(u32, f64, Lattice)> = None;
-    for &a in shortest.iter().filter(|&&a| a != usize::MAX) {
-        let s1 = &diffs[a];
-        // On a lattice with two rows and two columns each of two nodes, a
-        // span recurs: some other difference is ±s₁ (within 2τ_g).
-        let recurs = diffs.iter().enumerate().any(|(b, d)| {
-            b != a && ((d - s1).norm_squared() <= loose_sq || (d + s1).norm_squared() <= loose_sq)
-        });
-        if !recurs {
-            continue;
-        }
-        let Some(s1_unit) = Unit::try_new(*s1, 1e-12) else {
+    for a in three_shortest(diffs)
+        .into_iter()
+        .filter(|&a| a != usize::MAX)
+    {
+        let Some((s1, s2)) = span_pair(diffs, a, tol, loose) else {
             continue;
         };
-        // s₂: the shortest difference not parallel to s₁.
-        let mut s2: Option<Vector3<f64>> = None;
-        for (b, d) in diffs.iter().enumerate() {
-            let perpendicular = d - s1_unit.into_inner() * d.dot(&s1_unit);
-            if b != a
-                && perpendicular.norm() >= tol.min_span
-                && s2.is_none_or(|s| d.norm_squared() < s.norm_squared())
-            {
-                s2 = Some(*d);
-            }
-        }
-        let Some(s2) = s2 else {
-            continue;
-        };
-        let (s1, s2) = gauss_reduce(*s1, s2);
-        if s1.norm() < tol.min_span || s2.norm() < tol.min_span {
-            continue;
-        }
         for origin in points {
             let lattice = Lattice {
                 origin: *origin,
@@ -692,10 +653,85 @@ pub fn best_lattice(points: &[Point3<f64>], tol: &SelectionTolerances) -> Option
             }
         }
     }
-    let (mut mask, _, mut lattice) = best?;
+    let (mask, _, lattice) = best?;
+    let (lattice, mask, indices) = refine_lattice(lattice, mask, points, [loose, tol.lattice])?;
+    if lattice.span1.norm() < tol.min_span || lattice.span2.norm() < tol.min_span {
+        return None;
+    }
+    Some(orient(lattice, mask, indices, points.len()))
+}
+
+/// The indices of the three shortest differences (ties: the first;
+/// `usize::MAX` where there are fewer), without sorting.
+fn three_shortest(diffs: &[Vector3<f64>]) -> [usize; 3] {
+    let length = |i: usize| diffs[i].norm_squared();
+    let mut shortest = [usize::MAX; 3];
+    for i in 0..diffs.len() {
+        let mut candidate = i;
+        for slot in &mut shortest {
+            if *slot == usize::MAX || length(candidate) < length(*slot) {
+                std::mem::swap(slot, &mut candidate);
+                if candidate == usize::MAX {
+                    break;
+                }
+            }
+        }
+    }
+    shortest
+}
+
+/// The spans s₁ = `diffs[a]` and s₂, the shortest difference not parallel
+/// to it, Gauss-reduced; `None` when s₁ does not recur (within `loose`)
+/// or either span is under `min_span`.
+fn span_pair(
+    diffs: &[Vector3<f64>],
+    a: usize,
+    tol: &SelectionTolerances,
+    loose: f64,
+) -> Option<(Vector3<f64>, Vector3<f64>)> {
+    let loose_sq = loose * loose;
+    let s1 = &diffs[a];
+    // On a lattice with two rows and two columns each of two nodes, a
+    // span recurs: some other difference is ±s₁ (within 2τ_g).
+    let recurs = diffs.iter().enumerate().any(|(b, d)| {
+        b != a && ((d - s1).norm_squared() <= loose_sq || (d + s1).norm_squared() <= loose_sq)
+    });
+    if !recurs {
+        return None;
+    }
+    let s1_unit = Unit::try_new(*s1, 1e-12)?;
+    // s₂: the shortest difference not parallel to s₁.
+    let mut s2: Option<Vector3<f64>> = None;
+    for (b, d) in diffs.iter().enumerate() {
+        let perpendicular = d - s1_unit.into_inner() * d.dot(&s1_unit);
+        if b != a
+            && perpendicular.norm() >= tol.min_span
+            && s2.is_none_or(|s| d.norm_squared() < s.norm_squared())
+        {
+            s2 = Some(*d);
+        }
+    }
+    let (s1, s2) = gauss_reduce(*s1, s2?);
+    if s1.norm() < tol.min_span || s2.norm() < tol.min_span {
+        return None;
+    }
+    Some((s1, s2))
+}
+
+/// Each member's integer indices (n, m) on a lattice.
+type LatticeIndices = [(i32, i32); MAX_MEMBERS];
+
+/// Least squares over the integer indices of the members in `mask`, then
+/// the members recounted, once per tolerance in turn.
+fn refine_lattice(
+    mut lattice: Lattice,
+    mut mask: u32,
+    points: &[Point3<f64>],
+    tolerances: [f64; 2],
+) -> Option<(Lattice, u32, LatticeIndices)> {
     let mut indices;
-    (_, indices, _) = assign(&lattice, points, loose);
-    for tolerance in [loose, tol.lattice] {
+    (_, indices, _) = assign(&lattice, points, tolerances[0]);
+    for tolerance in tolerances {
         let mut moments = LatticeMoments::new(lattice.origin);
         for (i, p) in points.iter().enumerate() {
             if mask & (1 << i) != 0 {
@@ -705,10 +741,7 @@ pub fn best_lattice(points: &[Point3<f64>], tol: &SelectionTolerances) -> Option
         lattice = moments.solve()?;
         (mask, indices, _) = assign(&lattice, points, tolerance);
     }
-    if lattice.span1.norm() < tol.min_span || lattice.span2.norm() < tol.min_span {
-        return None;
-    }
-    Some(orient(lattice, mask, indices, points.len()))
+    Some((lattice, mask, indices))
 }
 
 /// Orients a lattice canonically and moves its origin to the lowest indices.

@@ -116,15 +116,12 @@ fn is_flat(points: &[Point3<f32>]) -> bool {
     largest <= 0.0 || smallest.sqrt() <= 1e-6 * largest.sqrt()
 }
 
-/// Region growing over the hull's triangle adjacency, largest triangle
-/// first: a neighbour joins a facet when its normal is within the angle of
-/// the facet's area-weighted normal and its corners within the distance of
-/// the facet's plane.
-fn merge_coplanar(
+/// Each triangle's unit normal pointing away from the vertices' centroid
+/// (`None` when degenerate) and its area.
+fn outward_normals_and_areas(
     vertices: &[Point3<f64>],
     triangles: &[[u32; 3]],
-    tolerance: FacetTolerance,
-) -> Vec<HullFacet> {
+) -> (Vec<Option<Vector3<f64>>>, Vec<f64>) {
     let interior =
         vertices.iter().fold(Vector3::zeros(), |s, p| s + p.coords) / vertices.len() as f64;
     let corner = |t: &[u32; 3], k: usize| vertices[t[k] as usize];
@@ -142,6 +139,11 @@ fn merge_coplanar(
         areas.push(0.5 * cross.norm());
         normals.push(outward.try_normalize(1e-300));
     }
+    (normals, areas)
+}
+
+/// The triangles on each edge, the edge's vertex indices in order.
+fn triangles_by_edge(triangles: &[[u32; 3]]) -> HashMap<(u32, u32), Vec<usize>> {
     let mut by_edge: HashMap<(u32, u32), Vec<usize>> = HashMap::new();
     for (i, t) in triangles.iter().enumerate() {
         for k in 0..3 {
@@ -149,6 +151,21 @@ fn merge_coplanar(
             by_edge.entry((a.min(b), a.max(b))).or_default().push(i);
         }
     }
+    by_edge
+}
+
+/// Region growing over the hull's triangle adjacency, largest triangle
+/// first: a neighbour joins a facet when its normal is within the angle of
+/// the facet's area-weighted normal and its corners within the distance of
+/// the facet's plane.
+fn merge_coplanar(
+    vertices: &[Point3<f64>],
+    triangles: &[[u32; 3]],
+    tolerance: FacetTolerance,
+) -> Vec<HullFacet> {
+    let corner = |t: &[u32; 3], k: usize| vertices[t[k] as usize];
+    let (normals, areas) = outward_normals_and_areas(vertices, triangles);
+    let by_edge = triangles_by_edge(triangles);
     let mut order: Vec<usize> = (0..triangles.len()).collect();
     order.sort_by(|&a, &b| areas[b].total_cmp(&areas[a]));
     let cos_max = tolerance.angle.cos();

@@ -194,6 +194,39 @@ fn constraint_view(c: &Constraint, crop_epsilon: f64) -> ConstraintView {
 /// Everything the page shows but the picture.
 pub fn state(engine: &Engine) -> Result<State, crate::engine::EngineError> {
     let recent = engine.recent_locates();
+    let (mut types, last_event_id) = type_views(engine)?;
+    for (t, view) in &mut types {
+        view.constraints = constraint_views(engine, t)?;
+        if let Some(model) = engine.predicted_stable_poses(t) {
+            view.predicted_poses = model
+                .predicted
+                .poses()
+                .iter()
+                .enumerate()
+                .map(|(index, p)| PredictedPose {
+                    index,
+                    probability: p.probability,
+                    axis_in_object: p.axis_in_object.into_inner().into(),
+                })
+                .collect();
+        }
+    }
+    add_recent_events(engine, last_event_id, &mut types)?;
+    Ok(State {
+        version: env!("CARGO_PKG_VERSION"),
+        events_stored: engine.event_count(),
+        last_event_id,
+        types: types.into_values().collect(),
+        locates: recent.summaries(),
+        picture_seq: recent.picture().map(|p| p.seq),
+    })
+}
+
+/// A view per type the learner knows (with its learned poses) or a model
+/// is registered for, and the last event's id.
+fn type_views(
+    engine: &Engine,
+) -> Result<(BTreeMap<ObjectType, TypeView>, u64), crate::engine::EngineError> {
     let learner = engine.learner()?;
     let last_event_id = learner.last_event_id().map_or(0, |id| id.0);
     let mut types: BTreeMap<ObjectType, TypeView> = BTreeMap::new();
@@ -229,40 +262,42 @@ pub fn state(engine: &Engine) -> Result<State, crate::engine::EngineError> {
             .or_insert_with(|| empty(&t, default_epsilon))
             .has_model = true;
     }
-    for (t, view) in &mut types {
-        // The crop's ε per constraint, with the stored one beside it.
-        let stored: BTreeMap<String, Constraint> = engine
-            .learner()?
-            .constraints_of(t)
-            .map(|c| (c.id.0.clone(), c.clone()))
-            .collect();
-        let crop = engine.crop_constraints(t)?;
-        view.constraints = crop
-            .iter()
-            .map(|c| {
-                let mut v = constraint_view(stored.get(&c.id.0).unwrap_or(c), c.epsilon);
-                v.crop_epsilon = c.epsilon;
-                if !stored.contains_key(&c.id.0) {
-                    // A provisional region (Engine::crop_regions).
-                    v.origin = "provisional";
-                }
-                v
-            })
-            .collect();
-        if let Some(model) = engine.predicted_stable_poses(t) {
-            view.predicted_poses = model
-                .predicted
-                .poses()
-                .iter()
-                .enumerate()
-                .map(|(index, p)| PredictedPose {
-                    index,
-                    probability: p.probability,
-                    axis_in_object: p.axis_in_object.into_inner().into(),
-                })
-                .collect();
-        }
-    }
+    Ok((types, last_event_id))
+}
+
+/// The regions `t`'s crop uses, each with its crop ε and the stored
+/// constraint beside it (a provisional region has none).
+fn constraint_views(
+    engine: &Engine,
+    t: &ObjectType,
+) -> Result<Vec<ConstraintView>, crate::engine::EngineError> {
+    let stored: BTreeMap<String, Constraint> = engine
+        .learner()?
+        .constraints_of(t)
+        .map(|c| (c.id.0.clone(), c.clone()))
+        .collect();
+    let crop = engine.crop_constraints(t)?;
+    Ok(crop
+        .iter()
+        .map(|c| {
+            let mut v = constraint_view(stored.get(&c.id.0).unwrap_or(c), c.epsilon);
+            v.crop_epsilon = c.epsilon;
+            if !stored.contains_key(&c.id.0) {
+                // A provisional region (Engine::crop_regions).
+                v.origin = "provisional";
+            }
+            v
+        })
+        .collect())
+}
+
+/// The last [`EVENTS_PER_TYPE`] events of each type among the last
+/// [`EVENT_WINDOW`], oldest first.
+fn add_recent_events(
+    engine: &Engine,
+    last_event_id: u64,
+    types: &mut BTreeMap<ObjectType, TypeView>,
+) -> Result<(), crate::engine::EngineError> {
     let window = engine.list_events(&EventQuery {
         object_type: None,
         after: last_event_id
@@ -290,12 +325,5 @@ pub fn state(engine: &Engine) -> Result<State, crate::engine::EngineError> {
     for view in types.values_mut() {
         view.events.reverse();
     }
-    Ok(State {
-        version: env!("CARGO_PKG_VERSION"),
-        events_stored: engine.event_count(),
-        last_event_id,
-        types: types.into_values().collect(),
-        locates: recent.summaries(),
-        picture_seq: recent.picture().map(|p| p.seq),
-    })
+    Ok(())
 }

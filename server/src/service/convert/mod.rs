@@ -316,7 +316,6 @@ pub fn kind_filter(code: i32, field: &str) -> Checked<Option<ConstraintKind>> {
 }
 
 pub fn constraint_to_proto(c: &Constraint) -> pb::Constraint {
-    use pb::constraint::Geometry as G;
     let Constraint {
         id,
         object_type,
@@ -331,7 +330,34 @@ pub fn constraint_to_proto(c: &Constraint) -> pb::Constraint {
         retired: _,
         role,
     } = c;
-    let geometry = match geometry {
+    let geometry = geometry_to_proto(geometry);
+    pb::Constraint {
+        id: id.0.clone(),
+        object_type: object_type.as_str().to_owned(),
+        kind: kind_to_proto(c.kind()).into(),
+        structured: stable_pose.is_some(),
+        stable_pose_id: stable_pose.map_or(0, |s| s.0),
+        epsilon: *epsilon,
+        support: *support,
+        first_seen: Some(timestamp_to_proto(*first_seen)),
+        last_seen: Some(timestamp_to_proto(*last_seen)),
+        origin: match origin {
+            Provenance::Learned => pb::ConstraintOrigin::Learned,
+            Provenance::Declared => pb::ConstraintOrigin::Declared,
+        }
+        .into(),
+        rms_residual: *rms_residual,
+        geometry: Some(geometry),
+        role: role_to_proto(*role).into(),
+        // ListConstraints sets these: the engine knows the crop's ε.
+        crop_epsilon: 0.0,
+        provisional: false,
+    }
+}
+
+fn geometry_to_proto(geometry: &Geometry) -> pb::constraint::Geometry {
+    use pb::constraint::Geometry as G;
+    match geometry {
         Geometry::Point(p) => G::Point(pb::PointGeometry {
             center: Some(point3(&p.center)),
         }),
@@ -372,28 +398,6 @@ pub fn constraint_to_proto(c: &Constraint) -> pb::Constraint {
                 })
                 .collect(),
         }),
-    };
-    pb::Constraint {
-        id: id.0.clone(),
-        object_type: object_type.as_str().to_owned(),
-        kind: kind_to_proto(c.kind()).into(),
-        structured: stable_pose.is_some(),
-        stable_pose_id: stable_pose.map_or(0, |s| s.0),
-        epsilon: *epsilon,
-        support: *support,
-        first_seen: Some(timestamp_to_proto(*first_seen)),
-        last_seen: Some(timestamp_to_proto(*last_seen)),
-        origin: match origin {
-            Provenance::Learned => pb::ConstraintOrigin::Learned,
-            Provenance::Declared => pb::ConstraintOrigin::Declared,
-        }
-        .into(),
-        rms_residual: *rms_residual,
-        geometry: Some(geometry),
-        role: role_to_proto(*role).into(),
-        // ListConstraints sets these: the engine knows the crop's ε.
-        crop_epsilon: 0.0,
-        provisional: false,
     }
 }
 

@@ -100,6 +100,10 @@ fn methods_of(descriptor_sets: &[&[u8]]) -> HashSet<String> {
 impl Metrics {
     /// The metrics of a server serving the methods described in
     /// `descriptor_sets` (encoded `FileDescriptorSet`s).
+    ///
+    /// Longer than 80 lines on purpose: a flat table of registrations, one
+    /// metric, its name and its help a step, read top to bottom like the
+    /// `/metrics` page.
     #[must_use]
     pub fn new(descriptor_sets: &[&[u8]]) -> Self {
         let mut registry = Registry::default();
