@@ -28,6 +28,7 @@ use locus_proto::v1::perception_server::PerceptionServer;
 use tokio::net::TcpListener;
 use tokio::sync::oneshot;
 use tonic::transport::server::TcpIncoming;
+use tonic_reflection::server::Builder;
 
 use crate::config::Config;
 use crate::engine::{Engine, EngineConfig, EngineError};
@@ -162,15 +163,9 @@ async fn serve_and_tell(
     let (reflection_v1, reflection_v1alpha) = if config.access.no_reflection {
         (None, None)
     } else {
-        let v1 = reflection()
-            .build_v1()
-            .map_err(|e| ServeError::Reflection(e.to_string()))?;
-        let v1alpha = reflection()
-            .build_v1alpha()
-            .map_err(|e| ServeError::Reflection(e.to_string()))?;
         (
-            Some(EndStreamsOnShutdown::new(v1, drain.clone())),
-            Some(EndStreamsOnShutdown::new(v1alpha, drain.clone())),
+            Some(reflection(Builder::build_v1, &drain)?),
+            Some(reflection(Builder::build_v1alpha, &drain)?),
         )
     };
 
@@ -363,10 +358,17 @@ fn transport(access: &Access) -> Result<tonic::transport::Server, ServeError> {
 
 /// The reflection builder over our descriptors and health's; the v1 and
 /// v1alpha services are each built from one.
-fn reflection() -> tonic_reflection::server::Builder<'static> {
-    tonic_reflection::server::Builder::configure()
+/// A reflection service of our protos and health's, built by `build` (one
+/// per reflection version), its streams ended when the drain begins.
+fn reflection<S>(
+    build: impl FnOnce(Builder<'static>) -> Result<S, tonic_reflection::server::Error>,
+    drain: &tokio_util::sync::CancellationToken,
+) -> Result<EndStreamsOnShutdown<S>, ServeError> {
+    let builder = Builder::configure()
         .register_encoded_file_descriptor_set(locus_proto::FILE_DESCRIPTOR_SET)
-        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET);
+    let service = build(builder).map_err(|e| ServeError::Reflection(e.to_string()))?;
+    Ok(EndStreamsOnShutdown::new(service, drain.clone()))
 }
 
 fn engine_config(config: &Config) -> EngineConfig {
