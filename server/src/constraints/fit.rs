@@ -46,10 +46,11 @@
 //! (±27 mm on the simulated 0.18 m belt) must still make a line — and τ_g (the lattice tolerance) is
 //! max(5 mm, 4σ) for position noise σ; see [`SelectionTolerances`].
 
-use nalgebra::{Matrix2, Matrix3, Point3, SymmetricEigen, Unit, Vector2, Vector3};
+use nalgebra::{Matrix2, Matrix3, Point3, Unit, Vector2, Vector3};
 use serde::{Deserialize, Serialize};
 
 use super::ConstraintKind;
+use crate::maths::sorted_eigen;
 
 /// The longest member list a group keeps for model selection.
 pub const MAX_MEMBERS: usize = 12;
@@ -206,7 +207,7 @@ impl PositionMoments {
     #[must_use]
     pub fn line(&self) -> (Point3<f64>, Unit<Vector3<f64>>, f64) {
         let (values, vectors) = sorted_eigen(&self.covariance());
-        let direction = canonical(vectors[2]);
+        let direction = canonical(vectors.column(2).into_owned());
         (
             self.mean(),
             direction,
@@ -221,20 +222,10 @@ impl PositionMoments {
         let (values, vectors) = sorted_eigen(&self.covariance());
         (
             self.mean(),
-            canonical(vectors[0]),
+            canonical(vectors.column(0).into_owned()),
             values[0].max(0.0).sqrt(),
         )
     }
-}
-
-/// Eigenvalues ascending with their unit eigenvectors.
-fn sorted_eigen(m: &Matrix3<f64>) -> ([f64; 3], [Vector3<f64>; 3]) {
-    let eigen = SymmetricEigen::new(*m);
-    let mut order = [0usize, 1, 2];
-    order.sort_by(|&a, &b| eigen.eigenvalues[a].total_cmp(&eigen.eigenvalues[b]));
-    let values = order.map(|i| eigen.eigenvalues[i]);
-    let vectors = order.map(|i| eigen.eigenvectors.column(i).into_owned());
-    (values, vectors)
 }
 
 /// A unit vector with its largest component positive, so that fits of the

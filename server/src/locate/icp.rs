@@ -14,8 +14,8 @@ use nalgebra::{Isometry3, Matrix6, Point3, Translation3, UnitQuaternion, Vector3
 
 use super::PreparedModel;
 use super::scene::LocalGrid;
-use super::util::dot;
 use super::verify::PoseView;
+use crate::maths::dot;
 
 /// Penalty on rotation about the symmetry axis, relative to the mean
 /// diagonal of the normal equations.

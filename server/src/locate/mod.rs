@@ -51,11 +51,12 @@ mod icp;
 mod model;
 mod outline;
 mod ppf;
+mod sampling;
 mod scale;
 mod scene;
 mod sensor;
-mod util;
 mod verify;
+mod voxel;
 mod yaw;
 
 #[cfg(test)]
@@ -76,6 +77,8 @@ use scale::Scales;
 use scene::{CoarseGrid, Scene, SceneParams};
 use sensor::SensorScale;
 use verify::{DepthMap, PoseView, Tolerances, tally};
+
+use crate::maths::dot;
 
 /// A known support plane (a table constraint): a point on it and its normal,
 /// world frame, the normal pointing toward the side the parts rest on.
@@ -483,7 +486,7 @@ fn vote_and_cluster(
         .ref_pts
         .iter()
         .zip(&model.ref_nrm)
-        .map(|(p, n)| util::frame_to_x(&Point3::from(*p), &Vector3::from(*n)))
+        .map(|(p, n)| ppf::frame_to_x(&Point3::from(*p), &Vector3::from(*n)))
         .collect();
     let max_dist2 = d * d;
     let stable_cos = params.stable_pose_tolerance.cos();
@@ -492,7 +495,7 @@ fn vote_and_cluster(
             .ref_nrm
             .iter()
             .map(|n| {
-                util::dot(n, &up.axis_in_object.into_inner().into())
+                dot(n, &up.axis_in_object.into_inner().into())
                     .clamp(-1.0, 1.0)
                     .acos()
             })
@@ -508,7 +511,7 @@ fn vote_and_cluster(
             let mut out = [Peak::default(); 3];
             let stable = prior.stable.map(|up| StableRows {
                 model_angles: &model_up_angles,
-                scene_angle: util::dot(&scene.nrm[v], &up.support_normal.into_inner().into())
+                scene_angle: dot(&scene.nrm[v], &up.support_normal.into_inner().into())
                     .clamp(-1.0, 1.0)
                     .acos(),
                 tolerance: params.stable_pose_tolerance,
@@ -539,7 +542,7 @@ fn vote_and_cluster(
     let mut per_blob: Vec<Vec<Hypothesis>> = vec![Vec::new(); scene.blobs.len()];
     for (out, n, v) in &peaks {
         let v = *v as usize;
-        let t_s = util::frame_to_x(&Point3::from(scene.pts[v]), &Vector3::from(scene.nrm[v]));
+        let t_s = ppf::frame_to_x(&Point3::from(scene.pts[v]), &Vector3::from(scene.nrm[v]));
         let t_s_inv = t_s.inverse();
         for pk in &out[..*n] {
             let rx = Rotation3::from_axis_angle(&Vector3::x_axis(), pk.alpha);

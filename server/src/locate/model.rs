@@ -9,9 +9,9 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::ppf::{PpfTable, Quantizer};
-use super::util::{
-    KeyIndex, SplitMix64, cell_of, dot, icosphere, norm2, sorted_eigen, sub, voxel_key,
-};
+use super::sampling::SplitMix64;
+use super::voxel::{KeyIndex, cell_of, voxel_key};
+use crate::maths::{dot, norm2, sorted_eigen, sub};
 
 /// How a model is prepared. Lengths are ratios of the model diameter D.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -878,4 +878,80 @@ fn view_bits(
         }
     }
     bits
+}
+
+/// Vertices of an icosphere with `subdivisions` levels (12, 42, 162, 642 …).
+pub(crate) fn icosphere(subdivisions: u32) -> Vec<Vector3<f32>> {
+    let t = (1.0 + 5f32.sqrt()) / 2.0;
+    let mut verts: Vec<Vector3<f32>> = [
+        [-1.0, t, 0.0],
+        [1.0, t, 0.0],
+        [-1.0, -t, 0.0],
+        [1.0, -t, 0.0],
+        [0.0, -1.0, t],
+        [0.0, 1.0, t],
+        [0.0, -1.0, -t],
+        [0.0, 1.0, -t],
+        [t, 0.0, -1.0],
+        [t, 0.0, 1.0],
+        [-t, 0.0, -1.0],
+        [-t, 0.0, 1.0],
+    ]
+    .iter()
+    .map(|v| Vector3::new(v[0], v[1], v[2]).normalize())
+    .collect();
+    let mut faces: Vec<[usize; 3]> = vec![
+        [0, 11, 5],
+        [0, 5, 1],
+        [0, 1, 7],
+        [0, 7, 10],
+        [0, 10, 11],
+        [1, 5, 9],
+        [5, 11, 4],
+        [11, 10, 2],
+        [10, 7, 6],
+        [7, 1, 8],
+        [3, 9, 4],
+        [3, 4, 2],
+        [3, 2, 6],
+        [3, 6, 8],
+        [3, 8, 9],
+        [4, 9, 5],
+        [2, 4, 11],
+        [6, 2, 10],
+        [8, 6, 7],
+        [9, 8, 1],
+    ];
+    for _ in 0..subdivisions {
+        let mut mid = std::collections::HashMap::new();
+        let mut next = Vec::with_capacity(faces.len() * 4);
+        let mut midpoint = |a: usize, b: usize, verts: &mut Vec<Vector3<f32>>| -> usize {
+            let k = (a.min(b), a.max(b));
+            *mid.entry(k).or_insert_with(|| {
+                verts.push((verts[a] + verts[b]).normalize());
+                verts.len() - 1
+            })
+        };
+        for f in &faces {
+            let ab = midpoint(f[0], f[1], &mut verts);
+            let bc = midpoint(f[1], f[2], &mut verts);
+            let ca = midpoint(f[2], f[0], &mut verts);
+            next.push([f[0], ab, ca]);
+            next.push([f[1], bc, ab]);
+            next.push([f[2], ca, bc]);
+            next.push([ab, bc, ca]);
+        }
+        faces = next;
+    }
+    verts
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn an_icosphere_of_two_levels_has_162_vertices() {
+        assert_eq!(icosphere(2).len(), 162);
+    }
 }

@@ -8,8 +8,8 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::util::{dot, frame_to_x, norm2, sub};
-use nalgebra::{Point3, Vector3};
+use crate::maths::{dot, norm2, sub};
+use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
 
 /// Bins of α over [0, 2π) (12°).
 pub(crate) const ALPHA_BINS: usize = 30;
@@ -462,10 +462,35 @@ fn peaks(acc: &[u16], ratio: f32, stable: Option<&StableRows>, out: &mut [Peak; 
     k
 }
 
+/// The rigid transform T with T·p = 0 and T·n = +x (Drost et al. 2010, Fig. 3).
+pub(crate) fn frame_to_x(p: &Point3<f32>, n: &Vector3<f32>) -> Isometry3<f32> {
+    let rot = UnitQuaternion::rotation_between(n, &Vector3::x()).unwrap_or_else(|| {
+        // n = −x: any half turn about an axis ⟂ x.
+        UnitQuaternion::from_axis_angle(&Vector3::z_axis(), std::f32::consts::PI)
+    });
+    let t = -(rot * p.coords);
+    Isometry3::from_parts(Translation3::from(t), rot)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use nalgebra::{Isometry3, Rotation3, Translation3, UnitQuaternion};
+
+    #[test]
+    fn frame_to_x_maps_point_and_normal() {
+        let p = Point3::new(0.1, -0.2, 0.3);
+        for n in [
+            Vector3::new(0.0, 0.0, 1.0),
+            Vector3::new(-1.0, 0.0, 0.0),
+            Vector3::new(1.0, 0.0, 0.0),
+            Vector3::new(0.3, -0.4, 0.5).normalize(),
+        ] {
+            let t = frame_to_x(&p, &n);
+            assert!((t * p).coords.norm() < 1e-6);
+            assert!((t * n - Vector3::x()).norm() < 1e-5);
+        }
+    }
 
     #[test]
     fn angle_bins_match_acos() {

@@ -6,10 +6,9 @@ use nalgebra::{Matrix3, Point3, Vector3};
 use rayon::prelude::*;
 
 use super::SupportPlane;
-use super::util::{
-    KEY_BITS, KeyIndex, SplitMix64, cell_of, dot, norm2, smallest_eigenvector, sorted_eigen, sub,
-    voxel_key,
-};
+use super::sampling::SplitMix64;
+use super::voxel::{KEY_BITS, KeyIndex, cell_of, voxel_key};
+use crate::maths::{dot, norm2, smallest_eigenvector, sorted_eigen, sub};
 
 /// Voxel of a block with fewer points than this gets no normal.
 const MIN_BLOCK_POINTS: u32 = 5;

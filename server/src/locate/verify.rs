@@ -8,6 +8,7 @@
 use nalgebra::{Isometry3, Matrix3, Point3, Vector3};
 
 use super::PreparedModel;
+use crate::maths::{dot, sorted_eigen};
 
 /// A pinhole min-range image of the cloud around the sensor.
 pub(crate) struct DepthMap {
@@ -300,7 +301,7 @@ impl Tally {
     pub(crate) fn plane(&self) -> ([f64; 3], [f64; 3]) {
         let n = self.inliers.max(1) as f64;
         let m = [self.sum[0] / n, self.sum[1] / n, self.sum[2] / n];
-        let (_, vecs) = super::util::sorted_eigen(&self.covariance());
+        let (_, vecs) = sorted_eigen(&self.covariance());
         (m, [vecs[(0, 0)], vecs[(1, 0)], vecs[(2, 0)]])
     }
 
@@ -325,7 +326,7 @@ impl Tally {
     /// The smallest principal standard deviation of the inliers (metres):
     /// near zero when all the support lies in one plane.
     pub(crate) fn thickness(&self) -> f64 {
-        super::util::sorted_eigen(&self.covariance()).0[0]
+        crate::maths::sorted_eigen(&self.covariance()).0[0]
             .max(0.0)
             .sqrt()
     }
@@ -367,7 +368,7 @@ impl PoseView {
     /// `min_cos` (object-frame approximation of the view ray).
     #[inline]
     pub(crate) fn sees(&self, model: &PreparedModel, i: usize, min_cos: f32) -> bool {
-        model.visible(self.view, i) && super::util::dot(&model.fine_nrm[i], &self.dir_obj) > min_cos
+        model.visible(self.view, i) && dot(&model.fine_nrm[i], &self.dir_obj) > min_cos
     }
 }
 

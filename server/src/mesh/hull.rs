@@ -3,10 +3,11 @@
 
 use std::collections::{HashMap, VecDeque};
 
-use nalgebra::{Matrix3, Point2, Point3, SymmetricEigen, Unit, Vector3};
+use nalgebra::{Point2, Point3, SymmetricEigen, Unit, Vector3};
 use parry3d::transformation::try_convex_hull;
 
 use super::Mesh;
+use crate::maths::centred_covariance;
 
 /// When two hull triangles lie in one facet.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -100,17 +101,8 @@ pub fn hull_facets(mesh: &Mesh, tolerance: FacetTolerance) -> Result<Vec<HullFac
 
 /// Whether the points lie within a millionth of their extent of one plane.
 fn is_flat(points: &[Point3<f32>]) -> bool {
-    let n = points.len() as f64;
-    let mean = points
-        .iter()
-        .fold(Vector3::zeros(), |s, p| s + p.coords.cast::<f64>())
-        / n;
-    let mut scatter = Matrix3::zeros();
-    for p in points {
-        let d = p.coords.cast::<f64>() - mean;
-        scatter += d * d.transpose();
-    }
-    let eigen = SymmetricEigen::new(scatter / n);
+    let (_, covariance) = centred_covariance(points);
+    let eigen = SymmetricEigen::new(covariance);
     let largest = eigen.eigenvalues.max();
     let smallest = eigen.eigenvalues.min().max(0.0);
     largest <= 0.0 || smallest.sqrt() <= 1e-6 * largest.sqrt()

@@ -9,12 +9,13 @@
 
 use std::f64::consts::TAU;
 
-use nalgebra::{Matrix3, Point3, Rotation3, SymmetricEigen, Unit, Vector3};
+use nalgebra::{Point3, Rotation3, SymmetricEigen, Unit, Vector3};
 use parry3d::query::PointQuery;
 use parry3d::shape::TriMesh;
 use serde::{Deserialize, Serialize};
 
 use super::Mesh;
+use crate::maths::centred_covariance;
 
 /// How symmetry is tested. Lengths are ratios of the diameter D.
 #[derive(Clone, Debug, PartialEq)]
@@ -209,17 +210,8 @@ fn surface_samples(mesh: &Mesh, count: usize) -> Vec<Point3<f32>> {
 /// distinct first, without those whose eigenvalue another shares (within
 /// 1 %), as their directions are arbitrary.
 fn principal_axes(samples: &[Point3<f32>]) -> Vec<(Point3<f64>, Unit<Vector3<f64>>)> {
-    let n = samples.len() as f64;
-    let centroid = samples
-        .iter()
-        .fold(Vector3::zeros(), |s, p| s + p.coords.cast::<f64>())
-        / n;
-    let mut scatter = Matrix3::zeros();
-    for p in samples {
-        let d = p.coords.cast::<f64>() - centroid;
-        scatter += d * d.transpose();
-    }
-    let eigen = SymmetricEigen::new(scatter / n);
+    let (centroid, covariance) = centred_covariance(samples);
+    let eigen = SymmetricEigen::new(covariance);
     let values = eigen.eigenvalues;
     let scale = values.max().max(1e-30);
     let mut axes: Vec<(f64, Point3<f64>, Unit<Vector3<f64>>)> = (0..3)

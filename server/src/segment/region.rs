@@ -8,6 +8,8 @@
 
 use nalgebra::{Matrix3, Point3, Vector3};
 
+use crate::maths::{dot, f32x3, sub};
+
 use crate::constraints::{
     BeltConstraint, Constraint, FixtureConstraint, Geometry, TableConstraint,
 };
@@ -100,22 +102,12 @@ pub(crate) struct RegionTest {
     pub classifiable: bool,
 }
 
-#[inline(always)]
-fn sub(a: [f32; 3], b: [f32; 3]) -> [f32; 3] {
-    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
-}
-
-#[inline(always)]
-fn dot(a: [f32; 3], b: [f32; 3]) -> f32 {
-    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-}
-
 /// The bit mask of the points p of `run` (at most 64) with `inside(p − c)`.
 #[inline(always)]
 fn select_with(run: &[[f32; 3]], c: [f32; 3], inside: impl Fn([f32; 3]) -> bool) -> u64 {
     let mut mask = 0u64;
     for (i, &p) in run.iter().take(64).enumerate() {
-        mask |= u64::from(inside(sub(p, c))) << i;
+        mask |= u64::from(inside(sub(&p, &c))) << i;
     }
     mask
 }
@@ -123,10 +115,6 @@ fn select_with(run: &[[f32; 3]], c: [f32; 3], inside: impl Fn([f32; 3]) -> bool)
 /// A fixture's nodes in the order of its tests: row-major over (m, n).
 pub(crate) fn fixture_nodes(f: &FixtureConstraint) -> impl Iterator<Item = Point3<f64>> + '_ {
     (f.m_min..=f.m_max).flat_map(move |m| (f.n_min..=f.n_max).map(move |n| f.node(n, m)))
-}
-
-fn f32x3(v: &Vector3<f64>) -> [f32; 3] {
-    [v.x as f32, v.y as f32, v.z as f32]
 }
 
 /// What [`RegionTest::new`] derives from a geometry, before its checks.
@@ -290,24 +278,24 @@ impl RegionTest {
         let c = self.centre;
         let eps2 = self.eps2;
         match &self.shape {
-            Shape::Ball => select_with(run, c, |d| dot(d, d) < eps2),
+            Shape::Ball => select_with(run, c, |d| dot(&d, &d) < eps2),
             Shape::Capsule { s, h } => select_with(run, c, |d| {
-                let t = dot(d, *s).max(-*h).min(*h);
+                let t = dot(&d, s).max(-*h).min(*h);
                 let e = [d[0] - t * s[0], d[1] - t * s[1], d[2] - t * s[2]];
-                dot(e, e) < eps2
+                dot(&e, &e) < eps2
             }),
             Shape::Slab { u, w, n, hu, hw } => select_with(run, c, |d| {
-                let z = dot(d, *n);
-                let da = (dot(d, *u).abs() - hu).max(0.0);
-                let db = (dot(d, *w).abs() - hw).max(0.0);
+                let z = dot(&d, n);
+                let da = (dot(&d, u).abs() - hu).max(0.0);
+                let db = (dot(&d, w).abs() - hw).max(0.0);
                 da * da + db * db + z * z < eps2
             }),
             Shape::Nodes { nodes } if nodes.len() <= 64 => select_with(run, c, |d| {
                 let mut m = node_mask;
                 while m != 0 {
                     if let Some(q) = nodes.get(m.trailing_zeros() as usize) {
-                        let e = sub(d, *q);
-                        if dot(e, e) < eps2 {
+                        let e = sub(&d, q);
+                        if dot(&e, &e) < eps2 {
                             return true;
                         }
                     }
@@ -317,8 +305,8 @@ impl RegionTest {
             }),
             Shape::Nodes { nodes } => select_with(run, c, |d| {
                 nodes.iter().any(|q| {
-                    let e = sub(d, *q);
-                    dot(e, e) < eps2
+                    let e = sub(&d, q);
+                    dot(&e, &e) < eps2
                 })
             }),
         }
