@@ -51,11 +51,12 @@ mod icp;
 mod model;
 mod outline;
 mod ppf;
+mod sampling;
 mod scale;
 mod scene;
 mod sensor;
-mod util;
 mod verify;
+mod voxel;
 mod yaw;
 
 #[cfg(test)]
@@ -76,6 +77,8 @@ use scale::Scales;
 use scene::{CoarseGrid, Scene, SceneParams};
 use sensor::SensorScale;
 use verify::{DepthMap, PoseView, Tolerances, tally};
+
+use crate::maths::dot;
 
 /// A known support plane (a table constraint): a point on it and its normal,
 /// world frame, the normal pointing toward the side the parts rest on.
@@ -546,7 +549,7 @@ fn vote_and_cluster(
         .ref_pts
         .iter()
         .zip(&model.ref_nrm)
-        .map(|(p, n)| util::frame_to_x(&Point3::from(*p), &Vector3::from(*n)))
+        .map(|(p, n)| ppf::frame_to_x(&Point3::from(*p), &Vector3::from(*n)))
         .collect();
     let max_dist2 = d * d;
     let stable_cos = params.stable_pose_tolerance.cos();
@@ -592,7 +595,7 @@ fn vote_and_cluster(
     let mut per_blob: Vec<Vec<Vec<Hypothesis>>> = vec![vec![Vec::new(); lists]; scene.blobs.len()];
     for (out, v) in &peaks {
         let v = *v as usize;
-        let t_s = util::frame_to_x(&Point3::from(scene.pts[v]), &Vector3::from(scene.nrm[v]));
+        let t_s = ppf::frame_to_x(&Point3::from(scene.pts[v]), &Vector3::from(scene.nrm[v]));
         let t_s_inv = t_s.inverse();
         for (reading, (found, n)) in readings.iter().zip(out) {
             for pk in &found[..*n] {
@@ -699,7 +702,7 @@ impl Reading {
     fn rows(&self, n_s: &[f32; 3], tolerance: f32) -> Option<StableRows<'_>> {
         self.up.map(|up| StableRows {
             model_angles: &self.model_angles,
-            scene_angle: util::dot(n_s, &up.support_normal.into_inner().into())
+            scene_angle: dot(n_s, &up.support_normal.into_inner().into())
                 .clamp(-1.0, 1.0)
                 .acos(),
             tolerance,
@@ -716,7 +719,7 @@ fn readings(model: &PreparedModel, scene: &Scene, prior: &Prior) -> Vec<Reading>
             .ref_nrm
             .iter()
             .map(|n| {
-                util::dot(n, &up.axis_in_object.into_inner().into())
+                dot(n, &up.axis_in_object.into_inner().into())
                     .clamp(-1.0, 1.0)
                     .acos()
             })

@@ -3,10 +3,11 @@
 
 use std::collections::{HashMap, VecDeque};
 
-use nalgebra::{Matrix3, Point2, Point3, SymmetricEigen, Unit, Vector3};
+use nalgebra::{Point2, Point3, SymmetricEigen, Unit, Vector3};
 use parry3d::transformation::try_convex_hull;
 
 use super::Mesh;
+use crate::maths::centred_covariance;
 
 /// When two hull triangles lie in one facet.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -100,31 +101,19 @@ pub fn hull_facets(mesh: &Mesh, tolerance: FacetTolerance) -> Result<Vec<HullFac
 
 /// Whether the points lie within a millionth of their extent of one plane.
 fn is_flat(points: &[Point3<f32>]) -> bool {
-    let n = points.len() as f64;
-    let mean = points
-        .iter()
-        .fold(Vector3::zeros(), |s, p| s + p.coords.cast::<f64>())
-        / n;
-    let mut scatter = Matrix3::zeros();
-    for p in points {
-        let d = p.coords.cast::<f64>() - mean;
-        scatter += d * d.transpose();
-    }
-    let eigen = SymmetricEigen::new(scatter / n);
+    let (_, covariance) = centred_covariance(points);
+    let eigen = SymmetricEigen::new(covariance);
     let largest = eigen.eigenvalues.max();
     let smallest = eigen.eigenvalues.min().max(0.0);
     largest <= 0.0 || smallest.sqrt() <= 1e-6 * largest.sqrt()
 }
 
-/// Region growing over the hull's triangle adjacency, largest triangle
-/// first: a neighbour joins a facet when its normal is within the angle of
-/// the facet's area-weighted normal and its corners within the distance of
-/// the facet's plane.
-fn merge_coplanar(
+/// Each triangle's unit normal pointing away from the vertices' centroid
+/// (`None` when degenerate) and its area.
+fn outward_normals_and_areas(
     vertices: &[Point3<f64>],
     triangles: &[[u32; 3]],
-    tolerance: FacetTolerance,
-) -> Vec<HullFacet> {
+) -> (Vec<Option<Vector3<f64>>>, Vec<f64>) {
     let interior =
         vertices.iter().fold(Vector3::zeros(), |s, p| s + p.coords) / vertices.len() as f64;
     let corner = |t: &[u32; 3], k: usize| vertices[t[k] as usize];
@@ -142,6 +131,11 @@ fn merge_coplanar(
         areas.push(0.5 * cross.norm());
         normals.push(outward.try_normalize(1e-300));
     }
+    (normals, areas)
+}
+
+/// The triangles on each edge, the edge's vertex indices in order.
+fn triangles_by_edge(triangles: &[[u32; 3]]) -> HashMap<(u32, u32), Vec<usize>> {
     let mut by_edge: HashMap<(u32, u32), Vec<usize>> = HashMap::new();
     for (i, t) in triangles.iter().enumerate() {
         for k in 0..3 {
@@ -149,6 +143,21 @@ fn merge_coplanar(
             by_edge.entry((a.min(b), a.max(b))).or_default().push(i);
         }
     }
+    by_edge
+}
+
+/// Region growing over the hull's triangle adjacency, largest triangle
+/// first: a neighbour joins a facet when its normal is within the angle of
+/// the facet's area-weighted normal and its corners within the distance of
+/// the facet's plane.
+fn merge_coplanar(
+    vertices: &[Point3<f64>],
+    triangles: &[[u32; 3]],
+    tolerance: FacetTolerance,
+) -> Vec<HullFacet> {
+    let corner = |t: &[u32; 3], k: usize| vertices[t[k] as usize];
+    let (normals, areas) = outward_normals_and_areas(vertices, triangles);
+    let by_edge = triangles_by_edge(triangles);
     let mut order: Vec<usize> = (0..triangles.len()).collect();
     order.sort_by(|&a, &b| areas[b].total_cmp(&areas[a]));
     let cos_max = tolerance.angle.cos();
