@@ -1,4 +1,4 @@
-//! Symmetry-aware pose clustering (POSE_ESTIMATION.md stage 3): hypotheses
+//! Symmetry-aware pose clustering (docs/pose-estimation.md, step 3): hypotheses
 //! agree when their transformed model centroids are within a distance and
 //! their symmetry axes (or, for an asymmetric model, their rotations) within
 //! an angle; yaw about the axis is ignored. Greedy by votes.

@@ -1,4 +1,4 @@
-//! Point-to-plane ICP (POSE_ESTIMATION.md stages 4–5): visible fine model
+//! Point-to-plane ICP (docs/pose-estimation.md, step 4): visible fine model
 //! points against scene voxel means and normals, Huber weights, a damped
 //! small-angle 6×6 solve about the model's centre.
 //!

@@ -1,13 +1,15 @@
 //! CAD-based detection and 6D pose of every instance of a rigid part in a
-//! (cropped) point cloud (paper Section IV, step "estimate"; plan in
-//! `POSE_ESTIMATION.md`).
+//! (cropped) point cloud (paper Section IV, step "estimate"; described in
+//! `docs/pose-estimation.md`).
 //!
 //! Pipeline: voxelise at s ≈ 0.05 D with PCA normals toward the sensor →
 //! remove large support planes → 26-connected blobs → point-pair-feature
 //! voting (Drost et al. 2010) for axis and centre with a symmetry-reduced
-//! model reference set → symmetry-aware clustering per blob → point-to-plane
-//! ICP → yaw sweep on the distinctive points → verification against a range
-//! map projected from the cloud → instance suppression.
+//! model reference set, read freely and in each resting axis on the support
+//! → symmetry-aware clustering per blob and reading → point-to-plane ICP →
+//! yaw sweep on the distinctive points, or a resting pose settled on its
+//! support → verification against a range map projected from the cloud →
+//! instance suppression.
 //!
 //! All poses are world_from_object: object coordinates are the mesh's.
 //!

@@ -1,4 +1,4 @@
-//! Offline preparation of a CAD model (POSE_ESTIMATION.md stage 0): surface
+//! Offline preparation of a CAD model (docs/pose-estimation.md, inputs): surface
 //! samples with outward normals, the diameter, the symmetry axis and the
 //! distinctive points that break it, the PPF table and per-view visibility.
 

@@ -1,4 +1,4 @@
-//! Scene preparation (POSE_ESTIMATION.md stage 1), O(N): voxelisation with
+//! Scene preparation (docs/pose-estimation.md, step 1), O(N): voxelisation with
 //! moments in f64, PCA normals toward the sensor, support-plane removal and
 //! 26-connected blobs.
 

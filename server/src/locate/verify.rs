@@ -1,4 +1,4 @@
-//! Verification (POSE_ESTIMATION.md stage 6) against a min-range map
+//! Verification (docs/pose-estimation.md, step 5) against a min-range map
 //! projected from the cloud: each visible model point is an inlier, a
 //! free-space violation (the camera saw through where the model would be),
 //! occluded, or at an edge (seen through, but a pixel next to it holds a

@@ -1,4 +1,4 @@
-//! Yaw search (POSE_ESTIMATION.md stage 5): with axis and centre known, sweep
+//! Yaw search (docs/pose-estimation.md, step 4): with axis and centre known, sweep
 //! the rotation about the symmetry axis and score each yaw by the visible
 //! distinctive points: +1 supported, −1 in free space.
 
