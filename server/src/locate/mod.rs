@@ -624,17 +624,20 @@ fn vote_and_cluster(
         .map(|(b, lists)| {
             let instances = 1 + (scene.blobs[b].len() as f32 / expected_visible) as usize;
             let keep = params.hypotheses_per_instance.max(1) * instances;
-            // A resting axis fixes two of the three rotations: its best
-            // cluster per instance is the one to try.
             lists
                 .iter_mut()
                 .enumerate()
                 .map(|(k, hyps)| {
-                    let up = readings.iter().find(|r| r.list == k).and_then(|r| r.up);
-                    // A blob that would hold more parts than a touching
-                    // group is clutter or a heap: the free vote is left to it.
+                    // A resting axis fixes two of the three rotations, so
+                    // its reading (not the prior's stable pose, which is
+                    // the only reading then) keeps its best cluster per
+                    // part; a blob that would hold more parts
+                    // than a touching group is clutter or a heap, and the
+                    // free vote is left to it.
+                    let resting = readings[k].up.is_some() && prior.stable.is_none();
+                    let up = readings[k].up.filter(|_| resting);
                     let keep = match up {
-                        Some(_) if prior.stable.is_none() && instances > MAX_RESTING_INSTANCES => 0,
+                        Some(_) if instances > MAX_RESTING_INSTANCES => 0,
                         Some(_) => instances,
                         None => keep,
                     };
@@ -644,7 +647,7 @@ fn vote_and_cluster(
                     )
                 })
                 .fold(Vec::new(), |mut lists: BlobClusters, (up, mut found)| {
-                    if let Some(up) = up.filter(|_| prior.stable.is_none()) {
+                    if let Some(up) = up {
                         // What an earlier list holds already is refined once.
                         found.retain(|c| {
                             !lists
