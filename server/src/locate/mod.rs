@@ -634,8 +634,7 @@ fn vote_and_cluster(
                     // part; a blob that would hold more parts
                     // than a touching group is clutter or a heap, and the
                     // free vote is left to it.
-                    let resting = readings[k].up.is_some() && prior.stable.is_none();
-                    let up = readings[k].up.filter(|_| resting);
+                    let up = readings[k].up.filter(|_| prior.stable.is_none());
                     let keep = match up {
                         Some(_) if instances > MAX_RESTING_INSTANCES => 0,
                         Some(_) => instances,
@@ -938,11 +937,7 @@ impl Refiner<'_> {
             // cluster on a blob of clutter is often sunk into it: what the
             // final check would reject for hidden surface (loosened by a
             // quarter: ICP and the yaw are still to come) goes first.
-            let visible = f64::from(quick.visible);
-            if seen < 0.75 * self.params.min_seen_fraction * visible
-                || f64::from(quick.occluded) > 1.25 * MAX_OCCLUDED_SHARE * visible
-                || f64::from(quick.unknown) > 1.25 * self.params.max_unknown_fraction * visible
-            {
+            if self.hides_too_much(&quick, 0.75, 1.25) {
                 return Err((Reject::Seen, pose));
             }
             // A resting part's flat top leaves ICP its yaw free; its
@@ -975,6 +970,17 @@ impl Refiner<'_> {
             yaw_observable,
         })
     }
+    /// The `Seen` rule: too little of the visible surface seen, or too much
+    /// of it hidden behind observed surfaces or where the cloud has no data;
+    /// its seen bound scaled by `seen_scale`, its hidden bounds by
+    /// `hidden_scale` (the final check is 1, 1).
+    fn hides_too_much(&self, t: &verify::Tally, seen_scale: f64, hidden_scale: f64) -> bool {
+        let visible = f64::from(t.visible);
+        f64::from(t.seen()) < seen_scale * self.params.min_seen_fraction * visible
+            || f64::from(t.occluded) > hidden_scale * MAX_OCCLUDED_SHARE * visible
+            || f64::from(t.unknown) > hidden_scale * self.params.max_unknown_fraction * visible
+    }
+
     /// The verification of a refined pose (see the module doc): the tally,
     /// the outline, the distinctive points, and the first rule it breaks.
     fn judge(&self, pose: &Isometry3<f64>, scales: &Scales) -> Judgement {
@@ -992,11 +998,7 @@ impl Refiner<'_> {
             outline: None,
             reject: None,
         };
-        if seen < 20.0
-            || seen < self.params.min_seen_fraction * t.visible as f64
-            || f64::from(t.occluded) > MAX_OCCLUDED_SHARE * f64::from(t.visible)
-            || t.unknown as f64 > self.params.max_unknown_fraction * t.visible as f64
-        {
+        if seen < 20.0 || self.hides_too_much(&t, 1.0, 1.0) {
             j.reject = Some(Reject::Seen);
             return j;
         }
