@@ -57,6 +57,7 @@ mod sampling;
 mod scale;
 mod scene;
 mod sensor;
+mod top;
 mod verify;
 mod voxel;
 mod yaw;
@@ -480,6 +481,8 @@ fn build_scene(
         // A blob narrower than a third of the part's own second spread is
         // a rail, an edge or a wire; a pin's strip is as narrow as the pin.
         min_blob_spread: BLOB_SPREAD_RATIO * model.principal_spreads()[1],
+        min_blob_rise: (BLOB_RISE_RATIO * model.thinnest_extent())
+            .min(BLOB_RISE_SIGMAS * scales.noise),
     };
     let support = prior.support.map(|plane| {
         scene::settle_support(
@@ -618,7 +621,7 @@ fn vote_and_cluster(
         }
     }
     voted.hypotheses = per_blob.iter().flatten().map(Vec::len).sum();
-    let clusters: Vec<BlobClusters> = per_blob
+    let mut clusters: Vec<BlobClusters> = per_blob
         .par_iter_mut()
         .enumerate()
         .map(|(b, lists)| {
@@ -663,10 +666,67 @@ fn vote_and_cluster(
                 })
         })
         .collect();
+    add_top_clusters(model, scene, scales, prior, expected_visible, &mut clusters);
     voted.clusters = clusters.iter().flatten().map(Vec::len).sum();
     voted.cluster_ms = ms(t_cluster);
     Some((clusters, voted))
 }
+
+/// Placements of the part's up-facing faces in its resting axes on the
+/// blobs' up-facing patches ([`top`]), a list of their own after the
+/// vote's, without what those hold already: a flat top the vote cannot
+/// see. At most [`TOP_PER_INSTANCE`] per part the blob could hold.
+fn add_top_clusters(
+    model: &PreparedModel,
+    scene: &Scene,
+    scales: &Scales,
+    prior: &Prior,
+    expected_visible: f32,
+    clusters: &mut [BlobClusters],
+) {
+    let Some(n) = scene.support_normal else {
+        return;
+    };
+    // As the resting readings (`readings`): a part with an axis of
+    // symmetry is found by its profile; on the paper cell's empty scene a
+    // rotorcap's top placed on a fixture's collar verified on its side.
+    if prior.stable.is_some() || prior.resting.is_empty() || model.symmetry.is_some() {
+        return;
+    }
+    let n = Unit::new_normalize(Vector3::from(n).cast::<f64>());
+    let d = model.diameter;
+    let tops = top::top_clusters(
+        model,
+        scene,
+        prior.resting.axes(),
+        n,
+        &scene.sensor,
+        scales.pixel_angle,
+        scales.voxel,
+        scales.inlier,
+    );
+    for (b, (lists, found)) in clusters.iter_mut().zip(tops).enumerate() {
+        let instances = 1 + (scene.blobs[b].len() as f32 / expected_visible) as usize;
+        let mut list: Vec<Cluster> = Vec::new();
+        for (_, c) in found {
+            if list.len() >= TOP_PER_INSTANCE * instances {
+                break;
+            }
+            let known = lists
+                .iter()
+                .flatten()
+                .chain(&list)
+                .any(|e| cluster::agree(model, e, &c, 0.1 * d, 15f32.to_radians()));
+            if !known {
+                list.push(c);
+            }
+        }
+        lists.push(list);
+    }
+}
+
+/// Top-face placements refined per part a blob could hold.
+const TOP_PER_INSTANCE: usize = 8;
 
 /// Tilts a resting axis's cluster so that its axis points exactly along
 /// the support normal (about its centroid), and marks it for the yaw
@@ -827,6 +887,15 @@ const FLAT_SUPPORT_RATIO: f64 = 0.07;
 /// A blob's second principal spread ÷ the model's, below which it cannot
 /// hold the part.
 const BLOB_SPREAD_RATIO: f32 = 0.3;
+/// A blob must reach this share of the part's thinnest extent above the
+/// support (the plane removal keeps what lies beyond 0.4 of it, `scale`,
+/// so a flat part on the support reaches past 0.5), or this many times
+/// the noise σ measured at the median range, if less: the support's noise
+/// left behind reaches about 4σ at the far clamp of 1.5 σ (`Scales`),
+/// while a lower piece of a part cut off from its top by occlusion (a
+/// knob's lobes below its stem) may be less than half its extent high.
+const BLOB_RISE_RATIO: f32 = 0.5;
+const BLOB_RISE_SIGMAS: f32 = 6.0;
 
 /// A pose's outline must be judged (seen, not occluded) in at least half
 /// of its sectors, at most this share of them flush (a depth step below the

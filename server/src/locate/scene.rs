@@ -8,7 +8,7 @@ use rayon::prelude::*;
 use super::SupportPlane;
 use super::sampling::SplitMix64;
 use super::voxel::{KEY_BITS, KeyIndex, cell_of, voxel_key};
-use crate::maths::{dot, norm2, smallest_eigenvector, sorted_eigen, sub};
+use crate::maths::{centred_covariance, dot, norm2, smallest_eigenvector, sorted_eigen, sub};
 
 /// Voxel of a block with fewer points than this gets no normal.
 const MIN_BLOCK_POINTS: u32 = 5;
@@ -22,6 +22,8 @@ const RANSAC_HYPOTHESES: usize = 64;
 const RANSAC_PROBE: usize = 1500;
 /// A plane with this many minimum patches of inliers is removed whole.
 const HUGE_PLANE_PATCHES: usize = 10;
+/// Least-squares refits of the support found (`Scene::refit_support`).
+const SUPPORT_REFITS: usize = 3;
 
 /// Heights of the support histogram, metres per bin.
 const SUPPORT_BIN: f32 = 0.001;
@@ -103,10 +105,17 @@ pub(crate) struct Scene {
     /// The normal (toward the sensor) of the support the parts rest on:
     /// the hinted plane, or else the removed plane of most voxels.
     pub(crate) support_normal: Option<[f32; 3]>,
+    /// A point of that support.
+    pub(crate) support_point: Option<[f32; 3]>,
+    /// Where the cloud was seen from, world frame.
+    pub(crate) sensor: Point3<f32>,
     pub(crate) voxel_ms: f64,
 }
 
 pub(crate) const NO_BLOB: u32 = u32::MAX;
+
+/// A support plane: its normal (toward the sensor) and a point of it.
+type Support = ([f32; 3], [f32; 3]);
 
 /// Moments of one voxel: count, mean (world, f64), central scatter.
 /// Raw moments of one voxel relative to the scene origin O (f64): count,
@@ -129,6 +138,8 @@ pub(crate) struct SceneParams {
     pub(crate) min_blob: usize,
     /// Second principal standard deviation a blob needs, metres.
     pub(crate) min_blob_spread: f32,
+    /// How far above the support a blob must reach, metres.
+    pub(crate) min_blob_rise: f32,
 }
 
 impl Scene {
@@ -279,11 +290,22 @@ impl Scene {
             blobs: Vec::new(),
             planes_removed: 0,
             support_normal: None,
+            support_point: None,
+            sensor,
             voxel_ms: t0.elapsed().as_secs_f64() * 1e3,
         };
         let mut active: Vec<bool> = scene.nrm.iter().map(|n| norm2(n) > 0.5).collect();
-        (scene.planes_removed, scene.support_normal) = scene.remove_planes(&mut active, hint, p);
-        scene.label_blobs(&active, p.min_blob, p.min_blob_spread);
+        let (removed, support) = scene.remove_planes(&mut active, hint, p);
+        // A hinted support is known; a found one is refitted on everything
+        // near it.
+        let support = match hint {
+            Some(_) => support,
+            None => support.map(|(n, o)| scene.refit_support(n, o, p.plane_dist)),
+        };
+        scene.planes_removed = removed;
+        scene.support_normal = support.map(|s| s.0);
+        scene.support_point = support.map(|s| s.1);
+        scene.label_blobs(&active, p);
         scene
     }
 
@@ -295,15 +317,16 @@ impl Scene {
 
     /// Removes the hinted plane, then up to `max_planes` large planar
     /// patches found by normal-aided RANSAC. Returns how many planes, and
-    /// the support's normal (the hint's, or the largest removed plane's).
+    /// the support's normal and a point of it (the hint's, or the largest
+    /// removed plane's).
     fn remove_planes(
         &self,
         active: &mut [bool],
         hint: Option<&SupportPlane>,
         p: &SceneParams,
-    ) -> (usize, Option<[f32; 3]>) {
+    ) -> (usize, Option<Support>) {
         let mut removed = 0;
-        let mut support: Option<(usize, [f32; 3])> = None;
+        let mut support: Option<(usize, [f32; 3], [f32; 3])> = None;
         if let Some(h) = hint {
             let point = [h.point.x, h.point.y, h.point.z];
             let n = h.normal.into_inner();
@@ -316,13 +339,13 @@ impl Scene {
                 }
             }
             removed += usize::from(any);
-            support = Some((usize::MAX, normal));
+            support = Some((usize::MAX, normal, point));
         }
 
         let mut rng = SplitMix64::new(0x9a11_7ab1e);
         let mut sampleable: Vec<bool> = active.to_vec();
         if p.max_planes == 0 {
-            return (removed, support.map(|s| s.1));
+            return (removed, support.map(|s| (s.1, s.2)));
         }
         for _ in 0..p.max_planes + 2 {
             if removed >= p.max_planes + usize::from(hint.is_some()) {
@@ -409,14 +432,44 @@ impl Scene {
             }
             removed += usize::from(taken > 0);
             if taken > 0 && support.is_none_or(|s| taken > s.0) {
-                support = Some((taken, normal));
+                support = Some((taken, normal, point));
             }
         }
-        (removed, support.map(|s| s.1))
+        (removed, support.map(|s| (s.1, s.2)))
+    }
+
+    /// The support plane least-squares fitted to every voxel within twice
+    /// `band` of it, normals aside, three times over. RANSAC's refit keeps
+    /// only the voxels inside the band of its own first guess, and of a
+    /// noisy table only those whose noisy normals agree: a tilt of a tenth
+    /// of a degree survives it, a millimetre or two across the table,
+    /// which is the height of a small part's first layer.
+    fn refit_support(&self, normal: [f32; 3], point: [f32; 3], band: f32) -> Support {
+        let (mut n, mut o) = (normal, point);
+        for _ in 0..SUPPORT_REFITS {
+            let near = |v: &usize| dot(&sub(&self.pts[*v], &o), &n).abs() < 2.0 * band;
+            let members: Vec<Point3<f32>> = (0..self.pts.len())
+                .filter(near)
+                .map(|v| Point3::from(self.pts[v]))
+                .collect();
+            if members.len() < 3 {
+                break;
+            }
+            let (c, cov) = centred_covariance(&members);
+            let Some(mut m) = smallest_eigenvector(&cov) else {
+                break;
+            };
+            if m.dot(&Vector3::from(n).cast::<f64>()) < 0.0 {
+                m = -m;
+            }
+            n = [m.x as f32, m.y as f32, m.z as f32];
+            o = [c.x as f32, c.y as f32, c.z as f32];
+        }
+        (n, o)
     }
 
     /// 26-connected components of the voxels in `mask`.
-    fn components(&self, mask: &[bool]) -> (Vec<u32>, Vec<u32>) {
+    pub(crate) fn components(&self, mask: &[bool]) -> (Vec<u32>, Vec<u32>) {
         // Union-find over the masked voxels only (a plane's inliers are a
         // fraction of the scene); each joins its 26 neighbours found by a
         // monotone walk over their sorted keys (no hashing).
@@ -459,10 +512,25 @@ impl Scene {
     }
 
     /// Blobs of at least `min_blob` voxels whose second principal spread
-    /// is at least `min_spread` (drops rails, edges and wires that cannot
-    /// hold the model).
-    fn label_blobs(&mut self, active: &[bool], min_blob: usize, min_spread: f32) {
+    /// is at least `min_blob_spread` (drops rails, edges and wires that
+    /// cannot hold the model), and that rise at least `min_blob_rise` above
+    /// the support: a part resting on it stands at least its thinnest
+    /// extent tall, while the support's own noise, where its normals are
+    /// too noisy for the plane test, leaves patches within a few σ of it.
+    fn label_blobs(&mut self, active: &[bool], p: &SceneParams) {
+        let (min_blob, min_spread) = (p.min_blob, p.min_blob_spread);
         let (labels, sizes) = self.components(active);
+        let mut rise = vec![f32::NEG_INFINITY; sizes.len()];
+        if let (Some(n), Some(o)) = (self.support_normal, self.support_point) {
+            for (v, &l) in labels.iter().enumerate() {
+                if l != NO_BLOB {
+                    let h = dot(&sub(&self.pts[v], &o), &n);
+                    rise[l as usize] = rise[l as usize].max(h);
+                }
+            }
+        } else {
+            rise.fill(f32::INFINITY);
+        }
         // Per component: Σp, Σppᵀ about the first voxel (f64).
         let mut first = vec![u32::MAX; sizes.len()];
         let mut sums = vec![(Vector3::<f64>::zeros(), Matrix3::<f64>::zeros()); sizes.len()];
@@ -481,7 +549,7 @@ impl Scene {
         }
         let mut remap = vec![NO_BLOB; sizes.len()];
         for (i, &s) in sizes.iter().enumerate() {
-            if (s as usize) < min_blob {
+            if (s as usize) < min_blob || rise[i] < p.min_blob_rise {
                 continue;
             }
             let n = s as f64;
@@ -877,6 +945,7 @@ mod tests {
             max_planes: 0,
             min_blob: 1,
             min_blob_spread: 0.0,
+            min_blob_rise: f32::NEG_INFINITY,
         }
     }
 

@@ -668,6 +668,7 @@ fn icp_scene(m: &PreparedModel, pts: &[[f32; 3]]) -> Scene {
         max_planes: 0,
         min_blob: 8,
         min_blob_spread: 0.0,
+        min_blob_rise: f32::NEG_INFINITY,
     };
     Scene::build(pts, Point3::from(EYE), None, &sp)
 }
@@ -1048,4 +1049,87 @@ fn settling_a_resting_pose_recovers_its_yaw_and_place() {
     assert!(after < 0.015, "settled {after:.3} D off (from {before:.3})");
     let yaw_left = settled.rotation.angle_to(&truth.rotation).to_degrees();
     assert!(yaw_left < 2.0, "{yaw_left:.1}° of yaw left");
+}
+
+/// The plate's ADD ÷ D from a truth, or from the truth turned half round
+/// about the plate's normal (a plain box's top outline cannot tell).
+fn plate_error(m: &PreparedModel, pose: &Isometry3<f64>, truth: &Isometry3<f64>) -> f64 {
+    let half = Isometry3::rotation(Vector3::z() * std::f64::consts::PI);
+    let d = f64::from(m.diameter());
+    (add_error(m, pose, truth) / d).min(add_error(m, pose, &(truth * half)) / d)
+}
+
+/// A plate face up shows one plane: the vote has no pair to go on, but its
+/// top face's outline, matched on the up-facing patch, places it, and
+/// `locate` finds it.
+#[test]
+fn a_flat_top_is_placed_by_its_outline() {
+    let m = plate_model();
+    let truth = pose(0.01, 0.02, 30.0);
+    let plate = box_mesh([-0.035, -0.0225, 0.0], [0.035, 0.0225, 0.004]);
+    let pts = scene_with(&[(plate, truth)]);
+    let sensor = Point3::from(EYE);
+    let params = LocateParams::default();
+    let prior = Prior {
+        resting: RestingAxes::new([Vector3::z_axis(), -Vector3::z_axis()]),
+        ..Prior::NONE
+    };
+    let t64 = truth.cast::<f64>();
+    let (scales, scene) = build_scene(m, &pts, sensor, &prior, &params);
+    let n = Unit::new_normalize(Vector3::from(scene.support_normal.expect("a table")).cast());
+    let tops = top::top_clusters(
+        m,
+        &scene,
+        prior.resting.axes(),
+        n,
+        &scene.sensor,
+        scales.pixel_angle,
+        scales.voxel,
+        scales.inlier,
+    );
+    let best = tops
+        .iter()
+        .flatten()
+        .map(|(_, c)| plate_error(m, &c.pose, &t64))
+        .fold(f64::INFINITY, f64::min);
+    assert!(best < 0.05, "nearest top placement {best:.3} D");
+    let est = locate(m, &pts, sensor, &prior, &params);
+    assert_eq!(est.detections.len(), 1, "{:?}", est.detections);
+    let e = plate_error(m, &est.detections[0].world_from_object, &t64);
+    assert!(e < 0.03, "ADD {e:.3} D");
+}
+
+/// A box top larger than the plate is flat all round a plate-sized piece
+/// of it: no placement of the plate's face on it scores, and nothing is
+/// found.
+#[test]
+fn a_larger_flat_top_gives_no_placement() {
+    let m = plate_model();
+    let slab = box_mesh([-0.07, -0.05, 0.0], [0.07, 0.05, 0.004]);
+    let pts = scene_with(&[(slab, pose(0.0, 0.0, 20.0))]);
+    let sensor = Point3::from(EYE);
+    let params = LocateParams::default();
+    let prior = Prior {
+        resting: RestingAxes::new([Vector3::z_axis(), -Vector3::z_axis()]),
+        ..Prior::NONE
+    };
+    let (scales, scene) = build_scene(m, &pts, sensor, &prior, &params);
+    let n = Unit::new_normalize(Vector3::from(scene.support_normal.expect("a table")).cast());
+    let tops = top::top_clusters(
+        m,
+        &scene,
+        prior.resting.axes(),
+        n,
+        &scene.sensor,
+        scales.pixel_angle,
+        scales.voxel,
+        scales.inlier,
+    );
+    assert!(
+        tops.iter().all(Vec::is_empty),
+        "{} placements",
+        tops.iter().map(Vec::len).sum::<usize>()
+    );
+    let est = locate(m, &pts, sensor, &prior, &params);
+    assert!(est.detections.is_empty(), "{:?}", est.detections);
 }
