@@ -1133,3 +1133,40 @@ fn a_larger_flat_top_gives_no_placement() {
     let est = locate(m, &pts, sensor, &prior, &params);
     assert!(est.detections.is_empty(), "{:?}", est.detections);
 }
+
+/// A small part on a noisy table: the table's noise, where its voxel
+/// normals are too noisy for the plane test, leaves no blob (every blob is
+/// the part's), and the support is refitted level.
+#[test]
+fn the_tables_noise_leaves_no_blob_and_a_level_support() {
+    let part = box_mesh([-0.01, -0.01, 0.0], [0.01, 0.01, 0.008]);
+    let (v, t) = part.clone();
+    let m = PreparedModel::prepare(&v, &t, &ModelParams::default()).expect("block prepares");
+    let truth = pose(0.02, -0.01, 10.0);
+    let pts = scene_with(&[(part, truth)]);
+    let (_, scene) = build_scene(
+        &m,
+        &pts,
+        Point3::from(EYE),
+        &Prior::NONE,
+        &LocateParams::default(),
+    );
+    let n = Vector3::from(scene.support_normal.expect("the table is the support"));
+    assert!(
+        n.z > (0.05f32).to_radians().cos(),
+        "support tilted {:.3}°",
+        n.z.acos().to_degrees()
+    );
+    assert!(!scene.blobs.is_empty(), "the part has no blob");
+    let centre = truth.translation.vector;
+    for b in &scene.blobs {
+        let far = b
+            .iter()
+            .filter(|&&v| {
+                let p = Vector3::from(scene.pts[v as usize]);
+                (p.xy() - centre.xy()).norm() > 0.03
+            })
+            .count();
+        assert_eq!(far, 0, "a blob of {} voxels lies off the part", b.len());
+    }
+}
