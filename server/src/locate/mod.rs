@@ -477,7 +477,11 @@ fn build_scene(
         } else {
             params.max_planes
         },
-        min_blob: ((model.vote_pts.len() as f32 * area_voxels / 20.0) as usize).max(8),
+        // A blob of 2.5 % of the part's surface: a visible surface is cut
+        // into pieces where voxel normals are unknown (a nut's top ring
+        // into arcs at its hole and chamfer, 35–58 voxels against the 61
+        // a 5 % bound asked of it).
+        min_blob: ((model.vote_pts.len() as f32 * area_voxels / 40.0) as usize).max(8),
         // A blob narrower than a third of the part's own second spread is
         // a rail, an edge or a wire; a pin's strip is as narrow as the pin.
         min_blob_spread: BLOB_SPREAD_RATIO * model.principal_spreads()[1],
