@@ -152,6 +152,8 @@ pub fn corpus() -> Vec<Part> {
         gear(),
         housing(),
         knob(),
+        washer(),
+        wedge(),
     ]
 }
 
@@ -575,6 +577,91 @@ pub fn knob() -> Part {
     }
 }
 
+/// An M12 flat washer, ⌀24 / ⌀13 × 2.5 mm (ASCII PLY, mm): one plane from
+/// above, with an axis of symmetry. Held out of all tuning; added after the
+/// flat tops, which leave symmetric parts out.
+#[must_use]
+pub fn washer() -> Part {
+    let mm = 1e-3;
+    let angles = uniform_angles(96);
+    let ring =
+        |z: f64, r: f64| -> Vec<[f64; 3]> { angles.iter().map(|&t| polar(t, r, z)).collect() };
+    let levels = vec![ring(0.0, 12.0 * mm), ring(2.5 * mm, 12.0 * mm)];
+    let bore = vec![ring(0.0, 6.5 * mm), ring(2.5 * mm, 6.5 * mm)];
+    Part {
+        name: "washer",
+        mesh: stacked(&levels, Some(bore.as_slice())),
+        symmetry: Symmetry::Continuous { axis: Vector3::z() },
+        stable_poses: vec![
+            pose("face down", [0.0, 0.0, -1.0]),
+            pose("other face down", [0.0, 0.0, 1.0]),
+        ],
+        format: FileFormat::AsciiPly,
+        units: FileUnits::Millimetres,
+        held_out: true,
+    }
+}
+
+/// A wedge: a right triangle with legs of 60 and 30 mm, extruded 20 mm
+/// (binary STL, m), the origin at the triangle's centroid. No symmetry,
+/// flat faces only. Held out of all tuning; added after the flat tops.
+#[must_use]
+pub fn wedge() -> Part {
+    let mm = 1e-3;
+    let corners: [[f64; 2]; 3] = [
+        [-20.0 * mm, -10.0 * mm],
+        [40.0 * mm, -10.0 * mm],
+        [-20.0 * mm, 20.0 * mm],
+    ];
+    // Each edge as (outward unit normal, offset): the polygon is
+    // n · p ≤ h for every edge.
+    let edges: Vec<([f64; 2], f64)> = (0..3)
+        .map(|k| {
+            let (a, b) = (corners[k], corners[(k + 1) % 3]);
+            let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
+            let len = dx.hypot(dy);
+            let n = [dy / len, -dx / len];
+            (n, n[0] * a[0] + n[1] * a[1])
+        })
+        .collect();
+    let radius = |t: f64| {
+        let (s, c) = t.sin_cos();
+        edges
+            .iter()
+            .filter_map(|(n, h)| {
+                let along = n[0] * c + n[1] * s;
+                (along > 1e-12).then(|| h / along)
+            })
+            .fold(f64::INFINITY, f64::min)
+    };
+    let mut angles = uniform_angles(96);
+    angles.extend(corners.iter().map(|c| f64::atan2(c[1], c[0])));
+    let angles = sorted_angles(angles);
+    let levels: Vec<Vec<[f64; 3]>> = [0.0, 20.0 * mm]
+        .iter()
+        .map(|&z| angles.iter().map(|&t| polar(t, radius(t), z)).collect())
+        .collect();
+    let side = |k: usize| {
+        let (n, _) = edges[k];
+        [n[0], n[1], 0.0]
+    };
+    Part {
+        name: "wedge",
+        mesh: stacked(&levels, None),
+        symmetry: Symmetry::None,
+        stable_poses: vec![
+            pose("triangle down", [0.0, 0.0, -1.0]),
+            pose("other triangle down", [0.0, 0.0, 1.0]),
+            pose("on the long leg", side(0)),
+            pose("on the slope", side(1)),
+            pose("on the short leg", side(2)),
+        ],
+        format: FileFormat::BinaryStl,
+        units: FileUnits::Metres,
+        held_out: true,
+    }
+}
+
 fn polar(t: f64, r: f64, z: f64) -> [f64; 3] {
     let (s, c) = t.sin_cos();
     [r * c, r * s, z]
@@ -817,6 +904,8 @@ mod tests {
             ("gear", 60.8),
             ("housing", 180.5),
             ("knob", 40.0),
+            ("washer", 24.0),
+            ("wedge", 72.0),
         ];
         for (name, d_mm) in expect {
             let part = by_name(name).expect("a corpus part");
@@ -826,7 +915,7 @@ mod tests {
                 "{name}: D = {d:.1} mm, documented {d_mm}"
             );
         }
-        assert_eq!(corpus().iter().filter(|p| p.held_out).count(), 1);
+        assert_eq!(corpus().iter().filter(|p| p.held_out).count(), 3);
     }
 
     #[test]
