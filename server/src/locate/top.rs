@@ -17,8 +17,9 @@ use super::cluster::Cluster;
 use super::scene::{NO_BLOB, Scene};
 
 /// A face or a scene patch points up when its normal is this close to the
-/// support normal (degrees): the plane search's own angle, so that what it
-/// would call coplanar with the support counts as facing up.
+/// support normal (degrees): a little wider than the plane search's 15°,
+/// as a small top's voxel normals are noisy; the patch only seeds a height,
+/// and the top is then every blob voxel at that height.
 const UP_DEG: f32 = 20.0;
 /// Heights within this fraction of a cell are one face.
 const FACE_BAND_CELLS: f64 = 0.25;
