@@ -1059,6 +1059,32 @@ fn plate_error(m: &PreparedModel, pose: &Isometry3<f64>, truth: &Isometry3<f64>)
     (add_error(m, pose, truth) / d).min(add_error(m, pose, &(truth * half)) / d)
 }
 
+/// The plate resting face up or down, as a full-scene Locate's prior has it.
+fn plate_prior() -> Prior {
+    Prior {
+        resting: RestingAxes::new([Vector3::z_axis(), -Vector3::z_axis()]),
+        ..Prior::NONE
+    }
+}
+
+/// The plate's flat-top placements in a cloud, per blob.
+fn plate_tops(pts: &[[f32; 3]]) -> Vec<Vec<(f64, Cluster)>> {
+    let m = plate_model();
+    let prior = plate_prior();
+    let (scales, scene) = build_scene(m, pts, Point3::from(EYE), &prior, &LocateParams::default());
+    let n = Unit::new_normalize(Vector3::from(scene.support_normal.expect("a table")).cast());
+    top::top_clusters(
+        m,
+        &scene,
+        prior.resting.axes(),
+        n,
+        &scene.sensor,
+        scales.pixel_angle,
+        scales.voxel,
+        scales.inlier,
+    )
+}
+
 /// A plate face up shows one plane: the vote has no pair to go on, but its
 /// top face's outline, matched on the up-facing patch, places it, and
 /// `locate` finds it.
@@ -1068,32 +1094,21 @@ fn a_flat_top_is_placed_by_its_outline() {
     let truth = pose(0.01, 0.02, 30.0);
     let plate = box_mesh([-0.035, -0.0225, 0.0], [0.035, 0.0225, 0.004]);
     let pts = scene_with(&[(plate, truth)]);
-    let sensor = Point3::from(EYE);
-    let params = LocateParams::default();
-    let prior = Prior {
-        resting: RestingAxes::new([Vector3::z_axis(), -Vector3::z_axis()]),
-        ..Prior::NONE
-    };
     let t64 = truth.cast::<f64>();
-    let (scales, scene) = build_scene(m, &pts, sensor, &prior, &params);
-    let n = Unit::new_normalize(Vector3::from(scene.support_normal.expect("a table")).cast());
-    let tops = top::top_clusters(
-        m,
-        &scene,
-        prior.resting.axes(),
-        n,
-        &scene.sensor,
-        scales.pixel_angle,
-        scales.voxel,
-        scales.inlier,
-    );
+    let tops = plate_tops(&pts);
     let best = tops
         .iter()
         .flatten()
         .map(|(_, c)| plate_error(m, &c.pose, &t64))
         .fold(f64::INFINITY, f64::min);
     assert!(best < 0.05, "nearest top placement {best:.3} D");
-    let est = locate(m, &pts, sensor, &prior, &params);
+    let est = locate(
+        m,
+        &pts,
+        Point3::from(EYE),
+        &plate_prior(),
+        &LocateParams::default(),
+    );
     assert_eq!(est.detections.len(), 1, "{:?}", est.detections);
     let e = plate_error(m, &est.detections[0].world_from_object, &t64);
     assert!(e < 0.03, "ADD {e:.3} D");
@@ -1107,30 +1122,19 @@ fn a_larger_flat_top_gives_no_placement() {
     let m = plate_model();
     let slab = box_mesh([-0.07, -0.05, 0.0], [0.07, 0.05, 0.004]);
     let pts = scene_with(&[(slab, pose(0.0, 0.0, 20.0))]);
-    let sensor = Point3::from(EYE);
-    let params = LocateParams::default();
-    let prior = Prior {
-        resting: RestingAxes::new([Vector3::z_axis(), -Vector3::z_axis()]),
-        ..Prior::NONE
-    };
-    let (scales, scene) = build_scene(m, &pts, sensor, &prior, &params);
-    let n = Unit::new_normalize(Vector3::from(scene.support_normal.expect("a table")).cast());
-    let tops = top::top_clusters(
-        m,
-        &scene,
-        prior.resting.axes(),
-        n,
-        &scene.sensor,
-        scales.pixel_angle,
-        scales.voxel,
-        scales.inlier,
-    );
+    let tops = plate_tops(&pts);
     assert!(
         tops.iter().all(Vec::is_empty),
         "{} placements",
         tops.iter().map(Vec::len).sum::<usize>()
     );
-    let est = locate(m, &pts, sensor, &prior, &params);
+    let est = locate(
+        m,
+        &pts,
+        Point3::from(EYE),
+        &plate_prior(),
+        &LocateParams::default(),
+    );
     assert!(est.detections.is_empty(), "{:?}", est.detections);
 }
 
