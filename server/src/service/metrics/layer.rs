@@ -8,10 +8,13 @@
 //!   the body and reads the trailers as they pass. A body that ends without
 //!   a status counts as `UNKNOWN`; one dropped before its trailers (the
 //!   client went away mid-stream) as `CANCELLED`, or as `DEADLINE_EXCEEDED`
-//!   when its `grpc-timeout` has passed or is within [`DEADLINE_SLACK`] of
-//!   passing: a client's deadline timer starts before the server sees the
-//!   call, so its cancel (tonic's client resets the stream) arrives up to a
-//!   network delay before the server's own timer would fire.
+//!   when its `grpc-timeout` has passed or is within [`DEADLINE_SLACK`] or
+//!   half the timeout, the larger, of passing: a client's deadline timer
+//!   starts before the server sees the call, so its cancel (tonic's client
+//!   resets the stream) arrives before the server's own timer would fire,
+//!   by the transport time and by however long the server's I/O threads
+//!   waited for a core (a search holds both cores between its stage checks;
+//!   CI saw a call counted `CANCELLED` with the fixed 10 ms alone).
 //! - **Latency** is measured from the request to the response headers: the
 //!   server's work for a unary RPC, the time to open a stream for a
 //!   streaming one (a WatchConstraints stream lives as long as its client,
@@ -30,8 +33,8 @@ use tower::{Layer, Service};
 use super::{Metrics, code_name};
 use crate::service::deadline::parse_grpc_timeout;
 
-/// How close to its deadline a dropped call counts as `DEADLINE_EXCEEDED`
-/// (at most this, and at most the timeout itself).
+/// How close to its deadline a dropped call counts as `DEADLINE_EXCEEDED`:
+/// this, or half the timeout when that is more (see the module doc).
 pub const DEADLINE_SLACK: std::time::Duration = std::time::Duration::from_millis(10);
 
 /// Wraps the tonic router; pass-through when metrics are off.
@@ -88,7 +91,7 @@ where
                     .get("grpc-timeout")
                     .and_then(|v| v.to_str().ok())
                     .and_then(parse_grpc_timeout)
-                    .map(|t| started + t - t.min(DEADLINE_SLACK)),
+                    .map(|t| started + t - DEADLINE_SLACK.max(t / 2).min(t)),
                 counted: false,
             }
         });
