@@ -10,6 +10,13 @@
 //! rotation about its normal free). A part sunk into a larger surface (a
 //! nut's top flush with a table, matched within a noisy sensor's
 //! tolerance) shows the same: no step round it.
+//!
+//! A curved rim cannot be continued by its own tangent: at a silhouette the
+//! surface turns away along the view ray. There the scene's surface is
+//! continued instead, in along its own slope from just outside: where it
+//! runs on into the part's rim (a pin matched into a box's convex edge,
+//! which a 12 mm cylinder fits within a noisy sensor's tolerance) the
+//! silhouette is no edge of anything seen.
 
 use super::PreparedModel;
 use super::verify::{DepthMap, PoseView};
@@ -49,6 +56,12 @@ pub(crate) struct Outline {
     /// part shows what lies behind it through a hole; a nut matched onto a
     /// flat box top shows the box top, flush.
     pub(crate) hole_step: Option<f32>,
+    /// Per sector, the median of (the observed surface outside, continued
+    /// in to the silhouette along its own slope − the part's range there):
+    /// about zero where the scene's surface runs on into the part's rim
+    /// (a pin matched into a box's edge, a face onto a larger one), a
+    /// step where the silhouette is an edge of the observed surface.
+    pub(crate) continued: [Option<f32>; SECTORS],
 }
 
 impl Outline {
@@ -57,14 +70,19 @@ impl Outline {
     /// edge too (short of an occluder): the rim of a pocket the part sits
     /// in, a fixture's collar or a tray's wall, ends the scene's surface
     /// where the part's silhouette ends. Only a surface going on flush says
-    /// the silhouette is not an edge of anything.
+    /// the silhouette is not an edge of anything; a sector whose surface
+    /// outside, continued in along its slope, meets the rim within `step`
+    /// is flush too.
     pub(crate) fn flush_sectors(&self, step: f32, rims: bool) -> (usize, usize) {
         let judged = self.steps.iter().flatten().count();
         let flush = self
             .steps
             .iter()
-            .flatten()
-            .filter(|&&s| if rims { s.abs() < step } else { s < step })
+            .zip(&self.continued)
+            .filter_map(|(s, c)| s.map(|s| (s, *c)))
+            .filter(|&(s, c)| {
+                (if rims { s.abs() < step } else { s < step }) || c.is_some_and(|c| c.abs() < step)
+            })
             .count();
         (judged, flush)
     }
@@ -143,7 +161,7 @@ pub(crate) fn outline(
     const NONE: u32 = u32::MAX;
     let mut range = vec![f32::INFINITY; w * h];
     let mut source = vec![NONE; w * h];
-    for &(x, y, r, i) in &proj {
+    for (k, &(x, y, r, _)) in proj.iter().enumerate() {
         let (cx, cy) = (x as i32 - ox, y as i32 - oy);
         for dy in -splat..=splat {
             for dx in -splat..=splat {
@@ -153,7 +171,7 @@ pub(crate) fn outline(
                 let c = (cy + dy) as usize * w + (cx + dx) as usize;
                 if r < range[c] {
                     range[c] = r;
-                    source[c] = i;
+                    source[c] = k as u32;
                 }
             }
         }
@@ -213,6 +231,7 @@ pub(crate) fn outline(
     // The silhouette's centre, window pixels.
     let (cx, cy) = (0.5 * (x0 + x1) - ox as f32, 0.5 * (y0 + y1) - oy as f32);
     let mut by_sector: [Vec<f32>; SECTORS] = std::array::from_fn(|_| Vec::new());
+    let mut cont_sector: [Vec<f32>; SECTORS] = std::array::from_fn(|_| Vec::new());
     let mut around: Vec<f32> = Vec::new();
     // Steps seen through holes: on their first ring (mixed and flying
     // pixels) and deeper in.
@@ -234,7 +253,7 @@ pub(crate) fn outline(
             let (q, n) = match flush {
                 Continuation::Plane { point, normal } => (point, nalgebra::Vector3::from(normal)),
                 Continuation::Tangent => {
-                    let i = source[c] as usize;
+                    let i = proj[source[c] as usize].3 as usize;
                     (
                         pv.world(&model.fine_pts[i]),
                         pv.rot * nalgebra::Vector3::from(model.fine_nrm[i]),
@@ -257,9 +276,47 @@ pub(crate) fn outline(
                     .min(SECTORS - 1);
                 by_sector[k].push(step);
                 around.push(obs);
+                // The surface outside continued in along its own slope: a
+                // second sample CONTINUE_PIXELS farther out along the ray
+                // from the silhouette point that casts this pixel.
+                let (sx, sy, sr, _) = proj[source[c] as usize];
+                let (ux, uy) = (mx as f32 + 0.5 - sx, my as f32 + 0.5 - sy);
+                let da = ux.hypot(uy);
+                if da > 0.5 {
+                    let (ux, uy) = (ux / da, uy / da);
+                    let bx = (mx as f32 + 0.5 + CONTINUE_PIXELS * ux).floor() as i32;
+                    let by = (my as f32 + 0.5 + CONTINUE_PIXELS * uy).floor() as i32;
+                    let (wx, wy) = (bx - ox, by - oy);
+                    let on_part = wx >= 0
+                        && wy >= 0
+                        && (wx as usize) < w
+                        && (wy as usize) < h
+                        && source[wy as usize * w + wx as usize] != NONE
+                        && ring[wy as usize * w + wx as usize] == 0;
+                    if !on_part
+                        && bx >= 0
+                        && by >= 0
+                        && (bx as usize) < map_w
+                        && (by as usize) < map_h
+                        && let Some(obs_b) = depth.observed(bx as usize, by as usize)
+                    {
+                        let db = (bx as f32 + 0.5 - sx) * ux + (by as f32 + 0.5 - sy) * uy;
+                        if db - da >= 1.0 {
+                            let at_rim = obs - (obs_b - obs) * da / (db - da);
+                            cont_sector[k].push(at_rim - sr);
+                        }
+                    }
+                }
             }
         }
     }
+    let continued = cont_sector.map(|mut v| {
+        (v.len() >= MIN_CONTINUED_SAMPLES).then(|| {
+            let mid = v.len() / 2;
+            v.select_nth_unstable_by(mid, f32::total_cmp);
+            v[mid]
+        })
+    });
     let steps = by_sector.map(|mut v| {
         (v.len() >= MIN_SECTOR_SAMPLES).then(|| {
             let mid = v.len() / 2;
@@ -295,6 +352,7 @@ pub(crate) fn outline(
         steps,
         rise,
         hole_step,
+        continued,
     })
 }
 
@@ -355,3 +413,12 @@ const NEIGHBOURS: [(i32, i32); 8] = [
 /// A tangent plane within acos(this) of parallel to a ray cannot be
 /// continued along it.
 const MIN_RAY_COS: f32 = 0.2;
+
+/// How much farther out than an outline pixel the surface outside is
+/// sampled again, to continue it in along its slope (pixels).
+const CONTINUE_PIXELS: f32 = 2.0;
+/// A sector's continuation is judged on at least this many pixels: each
+/// carries about twice the sensor's noise (the slope is extrapolated over
+/// about its own length), and a flying pixel left on the second ring
+/// bends it onto the part's rim.
+const MIN_CONTINUED_SAMPLES: usize = 6;

@@ -825,6 +825,70 @@ fn the_outline_shows_whether_a_flat_face_stands_out() {
     );
 }
 
+/// A rod 12 mm across and 120 mm long, its axis along z.
+fn rod_mesh() -> Mesh {
+    revolve(
+        &[(0.0, 0.0), (0.006, 0.0), (0.006, 0.12), (0.0, 0.12)],
+        0.0,
+        0.0,
+        48,
+    )
+}
+
+fn rod_model() -> &'static PreparedModel {
+    static MODEL: OnceLock<PreparedModel> = OnceLock::new();
+    MODEL.get_or_init(|| {
+        let (v, t) = rod_mesh();
+        PreparedModel::prepare(&v, &t, &ModelParams::default()).expect("rod prepares")
+    })
+}
+
+/// Flush sectors of a rod pose's outline, each silhouette point's tangent
+/// continued.
+fn rod_flush(pts: &[[f32; 3]], pose: &Isometry3<f32>) -> (usize, usize) {
+    let m = rod_model();
+    let eye = Point3::from(EYE);
+    let sensor = sensor::SensorScale::estimate(pts, &eye).expect("a cloud");
+    let depth = DepthMap::build(pts, eye, sensor.pixel_angle, 0.0);
+    let pv = PoseView::new(m, &pose.cast::<f64>(), &eye);
+    outline::outline(m, &pv, &depth, outline::Continuation::Tangent, 0.003)
+        .expect("the rod projects")
+        .flush_sectors(0.002, false)
+}
+
+/// A rod's curved side leaves its silhouette grazing, where its tangent
+/// plane cannot be continued; a rod matched into a box's edge fits both
+/// faces within a noisy sensor's tolerance. The scene's own surface,
+/// continued in along its slope, tells them apart: on the table the rod's
+/// rim stands out of what is behind it, in the box's edge the faces run
+/// on into it.
+#[test]
+fn a_surface_running_on_into_the_rim_is_flush() {
+    // Lying along x: the rod's z axis turned onto x.
+    let lying = |y: f32, z: f32| {
+        Translation3::new(-0.06, y, z)
+            * UnitQuaternion::from_axis_angle(&Vector3::y_axis(), std::f32::consts::FRAC_PI_2)
+    };
+    let on_table = lying(-0.05, 0.006);
+    let with_rod = scene_with(&[(rod_mesh(), on_table)]);
+    let (judged, flush) = rod_flush(&with_rod, &on_table);
+    assert!(
+        judged >= outline::SECTORS / 3 && 4 * flush <= judged,
+        "on the table: {judged} judged, {flush} flush"
+    );
+
+    // A box 60 mm tall whose edge facing the camera runs along x at
+    // y = 0, z = 60 mm; the rod's axis 4 mm inside it both ways.
+    let block = box_mesh([-0.15, 0.0, 0.0], [0.15, 0.2, 0.06]);
+    let in_edge = lying(0.004, 0.056);
+    let edge = scene_with(&[(block, Isometry3::identity())]);
+    let (judged, flush) = rod_flush(&edge, &in_edge);
+    assert!(
+        judged >= outline::SECTORS / 3 && 2 * flush >= judged,
+        "in the box's edge: {judged} judged, {flush} flush"
+    );
+}
+
 /// ICP's coarse stage pulls a pose that starts several voxels off back in:
 /// its nearest-voxel query looks as far as the stage's rejection distance,
 /// not only in the voxels next to each model point.
