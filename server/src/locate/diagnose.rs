@@ -105,7 +105,7 @@ pub fn diagnose(
         }
     };
     let refine = |c: &Cluster| match ctx.refine_traced(c) {
-        Ok(det) => (det.world_from_object, "ok"),
+        Ok(v) => (v.detection.world_from_object, "ok"),
         Err((r, pose)) => (pose, reason(r)),
     };
     let found = super::locate(model, points, sensor, prior, params);

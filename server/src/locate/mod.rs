@@ -383,12 +383,11 @@ pub fn locate_until(
         scales.depth_pixel,
         scales.edge_slack,
     );
-    let c_obj = Point3::from(model.centroid);
     let ctx = Refiner::new(model, &scene, &depth, sensor_origin_world, params, scales);
-    let refined: Vec<(Vec<Detection>, [usize; 6])> = clusters
+    let refined: Vec<(Vec<Verified>, [usize; 6])> = clusters
         .par_iter()
         .map(|lists| {
-            let mut found: Vec<Detection> = Vec::new();
+            let mut found: Vec<Verified> = Vec::new();
             let mut rejected = [0usize; 6];
             if stop() {
                 return (found, rejected);
@@ -399,11 +398,19 @@ pub fn locate_until(
                     if c.votes < MIN_RELATIVE_VOTES * best_votes {
                         break;
                     }
-                    if found
-                        .iter()
-                        .any(|f| near(&f.world_from_object, &c.centre, model, 0.5 * d))
+                    // The first pose verified at a place need not be the
+                    // right one (a plate turned over where its hole cannot
+                    // be seen, a pose hiding its unsupported side in a
+                    // neighbour): a few more of the place's hypotheses are
+                    // refined, and `suppress` keeps the best supported.
+                    if let Some(f) = found
+                        .iter_mut()
+                        .find(|f| near(&f.detection.world_from_object, &c.centre, model, 0.5 * d))
                     {
-                        continue;
+                        if f.rivals >= MAX_RIVALS {
+                            continue;
+                        }
+                        f.rivals += 1;
                     }
                     match ctx.refine(c) {
                         Ok(det) => found.push(det),
@@ -424,22 +431,8 @@ pub fn locate_until(
     if stop() {
         return None;
     }
-    let mut all: Vec<Detection> = refined.into_iter().flat_map(|r| r.0).collect();
-    all.sort_by(|a, b| b.score.total_cmp(&a.score));
-    let mut detections: Vec<Detection> = Vec::new();
-    for det in all {
-        if detections.len() >= params.max_instances {
-            break;
-        }
-        let c = (det.world_from_object.cast::<f32>()) * c_obj;
-        if detections
-            .iter()
-            .any(|k| near(&k.world_from_object, &c, model, 0.5 * d))
-        {
-            continue;
-        }
-        detections.push(det);
-    }
+    let all: Vec<Verified> = refined.into_iter().flat_map(|r| r.0).collect();
+    let detections = suppress(model, all, params.max_instances);
     Some(Estimate {
         detections,
         estimate_ms,
@@ -822,6 +815,36 @@ fn readings(model: &PreparedModel, scene: &Scene, prior: &Prior) -> Vec<Reading>
     out
 }
 
+/// Detections best first, none within 0.5 D of a better one, at most
+/// `max_instances`. Of poses at one place the one the scene supports at
+/// the most model points wins: coverage (inliers ÷ seen) rewards a pose for
+/// hiding its unsupported surface behind observed surfaces. The result is
+/// ordered by score.
+fn suppress(model: &PreparedModel, mut all: Vec<Verified>, max_instances: usize) -> Vec<Detection> {
+    let d = model.diameter;
+    let c_obj = Point3::from(model.centroid);
+    all.sort_by(|a, b| {
+        b.support
+            .cmp(&a.support)
+            .then(b.detection.score.total_cmp(&a.detection.score))
+    });
+    let mut kept: Vec<Detection> = Vec::new();
+    for det in all.into_iter().map(|v| v.detection) {
+        if kept.len() >= max_instances {
+            break;
+        }
+        let c = det.world_from_object.cast::<f32>() * c_obj;
+        if !kept
+            .iter()
+            .any(|k| near(&k.world_from_object, &c, model, 0.5 * d))
+        {
+            kept.push(det);
+        }
+    }
+    kept.sort_by(|a, b| b.score.total_cmp(&a.score));
+    kept
+}
+
 fn ms(t: Instant) -> f64 {
     t.elapsed().as_secs_f64() * 1e3
 }
@@ -934,12 +957,12 @@ const MAX_OCCLUDED_SHARE: f64 = 0.3;
 const MIN_DISTINCTIVE_SEEN: u32 = 8;
 
 impl Refiner<'_> {
-    fn refine(&self, c: &Cluster) -> Result<Detection, Reject> {
+    fn refine(&self, c: &Cluster) -> Result<Verified, Reject> {
         self.refine_traced(c).map_err(|(r, _)| r)
     }
 
     /// [`Refiner::refine`], with the pose reached when it is rejected.
-    fn refine_traced(&self, c: &Cluster) -> Result<Detection, (Reject, Isometry3<f64>)> {
+    fn refine_traced(&self, c: &Cluster) -> Result<Verified, (Reject, Isometry3<f64>)> {
         let m = self.model;
         let cos45 = std::f32::consts::FRAC_1_SQRT_2;
         let mut pose = c.pose;
@@ -1037,10 +1060,14 @@ impl Refiner<'_> {
         if let Some(r) = j.reject {
             return Err((r, pose));
         }
-        Ok(Detection {
-            world_from_object: pose,
-            score: j.coverage,
-            yaw_observable,
+        Ok(Verified {
+            detection: Detection {
+                world_from_object: pose,
+                score: j.coverage,
+                yaw_observable,
+            },
+            support: j.tally.inliers,
+            rivals: 0,
         })
     }
     /// The `Seen` rule: too little of the visible surface seen, or too much
@@ -1148,6 +1175,22 @@ impl Refiner<'_> {
         j
     }
 }
+
+/// A refined detection and what ranks it against others at its place.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Verified {
+    pub(crate) detection: Detection,
+    /// Visible model points the scene supports (the inliers).
+    pub(crate) support: u32,
+    /// Hypotheses at its place refined after it.
+    pub(crate) rivals: usize,
+}
+
+/// Hypotheses refined at a place after a pose there verified. On the
+/// generality bench's 3 seeds: 0 rivals 636 found and 52 false positives,
+/// 1–2 rivals 638 and 51, 4 rivals 641 and 48, all of them 642 and 48 at
+/// 9 % more CPU (4: none measurable).
+const MAX_RIVALS: usize = 4;
 
 /// What [`Refiner::judge`] found at a pose.
 #[derive(Clone, Copy, Debug)]

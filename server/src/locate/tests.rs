@@ -889,6 +889,34 @@ fn a_surface_running_on_into_the_rim_is_flush() {
     );
 }
 
+/// Of two poses at one place, the one the scene supports at more model
+/// points is kept, though the other scores higher on what it leaves in
+/// view; a pose elsewhere is kept too, and the result is ordered by score.
+#[test]
+fn suppression_keeps_the_best_supported_pose_at_a_place() {
+    let m = model();
+    let verified = |x: f64, yaw: f64, score: f64, support: u32| Verified {
+        detection: Detection {
+            world_from_object: Isometry3::new(Vector3::new(x, 0.0, 0.0), Vector3::z() * yaw),
+            score,
+            yaw_observable: true,
+        },
+        support,
+        rivals: 0,
+    };
+    let hiding = verified(0.0, 0.0, 0.99, 300);
+    let supported = verified(0.002, 1.0, 0.95, 500);
+    let elsewhere = verified(0.3, 0.0, 0.97, 200);
+    let kept = suppress(m, vec![hiding, supported, elsewhere], 16);
+    assert_eq!(kept.len(), 2, "{kept:?}");
+    assert_eq!(kept[0], elsewhere.detection);
+    assert_eq!(kept[1], supported.detection);
+    assert_eq!(
+        suppress(m, vec![hiding, supported, elsewhere], 1),
+        vec![supported.detection]
+    );
+}
+
 /// ICP's coarse stage pulls a pose that starts several voxels off back in:
 /// its nearest-voxel query looks as far as the stage's rejection distance,
 /// not only in the voxels next to each model point.
@@ -1117,10 +1145,23 @@ fn settling_a_resting_pose_recovers_its_yaw_and_place() {
 
 /// The plate's ADD ÷ D from a truth, or from the truth turned half round
 /// about the plate's normal (a plain box's top outline cannot tell).
+/// ADD ÷ D up to the box plate's symmetries: a half turn about each of its
+/// axes through its centre (upside down is the same plate).
 fn plate_error(m: &PreparedModel, pose: &Isometry3<f64>, truth: &Isometry3<f64>) -> f64 {
-    let half = Isometry3::rotation(Vector3::z() * std::f64::consts::PI);
     let d = f64::from(m.diameter());
-    (add_error(m, pose, truth) / d).min(add_error(m, pose, &(truth * half)) / d)
+    let centre = Translation3::new(0.0, 0.0, 0.002);
+    let half = |axis: Vector3<f64>| {
+        centre * Isometry3::rotation(axis * std::f64::consts::PI) * centre.inverse()
+    };
+    [
+        Isometry3::identity(),
+        half(Vector3::x()),
+        half(Vector3::y()),
+        half(Vector3::z()),
+    ]
+    .iter()
+    .map(|s| add_error(m, pose, &(truth * s)) / d)
+    .fold(f64::INFINITY, f64::min)
 }
 
 /// The plate resting face up or down, as a full-scene Locate's prior has it.
