@@ -190,7 +190,9 @@ impl RestingAxes {
 /// Thresholds of `locate`. Distances in metres.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct LocateParams {
-    /// At most this many detections, best first.
+    /// At most this many detections, ordered by score; when there are more
+    /// places, the ones kept are those the scene supports at the most
+    /// model points (see `suppress`).
     pub max_instances: usize,
     /// Every n-th voxel of a blob is a voting reference point…
     pub reference_stride: usize,
@@ -402,7 +404,10 @@ pub fn locate_until(
                     // right one (a plate turned over where its hole cannot
                     // be seen, a pose hiding its unsupported side in a
                     // neighbour): a few more of the place's hypotheses are
-                    // refined, and `suppress` keeps the best supported.
+                    // refined, and `suppress` keeps the best supported. A
+                    // rival that verifies is a place of its own, with its
+                    // own budget, so a place whose poses drift apart gets
+                    // more than MAX_RIVALS.
                     if let Some(f) = found
                         .iter_mut()
                         .find(|f| near(&f.detection.world_from_object, &c.centre, model, 0.5 * d))
@@ -1186,7 +1191,8 @@ pub(crate) struct Verified {
     pub(crate) rivals: usize,
 }
 
-/// Hypotheses refined at a place after a pose there verified. On the
+/// Hypotheses refined at a place after a pose there verified, charged to
+/// the first found pose within 0.5 D (`stats.refined` counts them). On the
 /// generality bench's 3 seeds: 0 rivals 636 found and 52 false positives,
 /// 1–2 rivals 638 and 51, 4 rivals 641 and 48, all of them 642 and 48 at
 /// 9 % more CPU (4: none measurable).

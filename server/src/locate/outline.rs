@@ -11,12 +11,14 @@
 //! nut's top flush with a table, matched within a noisy sensor's
 //! tolerance) shows the same: no step round it.
 //!
-//! A curved rim cannot be continued by its own tangent: at a silhouette the
-//! surface turns away along the view ray. There the scene's surface is
-//! continued instead, in along its own slope from just outside: where it
-//! runs on into the part's rim (a pin matched into a box's convex edge,
-//! which a 12 mm cylinder fits within a noisy sensor's tolerance) the
-//! silhouette is no edge of anything seen.
+//! A thin curved part's support is judged as one plane, and a plane fitted
+//! through a pin's visible arc falls away from both faces of a box's convex
+//! edge (which a 12 mm cylinder fits within a noisy sensor's tolerance):
+//! the outline reads a step all round. So the scene's own surface is
+//! continued too, in along its slope from just outside: where it runs on
+//! into the part's rim, the silhouette is no edge of anything seen. This
+//! is read only where the continuation above is (a pixel whose tangent
+//! plane runs along its ray is skipped by both), and with `rims` as without.
 
 use super::PreparedModel;
 use super::verify::{DepthMap, PoseView};
@@ -418,7 +420,8 @@ const MIN_RAY_COS: f32 = 0.2;
 /// sampled again, to continue it in along its slope (pixels).
 const CONTINUE_PIXELS: f32 = 2.0;
 /// A sector's continuation is judged on at least this many pixels: each
-/// carries about twice the sensor's noise (the slope is extrapolated over
-/// about its own length), and a flying pixel left on the second ring
-/// bends it onto the part's rim.
+/// carries several times the sensor's noise (the slope, taken over
+/// `CONTINUE_PIXELS`, is extrapolated back to the silhouette point that
+/// casts the pixel, up to a splat and the rings away), and a flying pixel
+/// left on the second ring bends it onto the part's rim.
 const MIN_CONTINUED_SAMPLES: usize = 6;
