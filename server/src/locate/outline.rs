@@ -21,6 +21,7 @@
 //! plane runs along its ray is skipped by both), and with `rims` as without.
 
 use super::PreparedModel;
+use super::sensor::median;
 use super::verify::{DepthMap, PoseView};
 
 /// Pixels beyond the silhouette that are looked at: the first ring is
@@ -302,30 +303,19 @@ pub(crate) fn outline(
                         && (by as usize) < map_h
                         && let Some(obs_b) = depth.observed(bx as usize, by as usize)
                     {
+                        // B's centre is within half a pixel of the point
+                        // CONTINUE_PIXELS out on each axis: db − da ≥ 1.29.
                         let db = (bx as f32 + 0.5 - sx) * ux + (by as f32 + 0.5 - sy) * uy;
-                        if db - da >= 1.0 {
-                            let at_rim = obs - (obs_b - obs) * da / (db - da);
-                            cont_sector[k].push(at_rim - sr);
-                        }
+                        let at_rim = obs - (obs_b - obs) * da / (db - da);
+                        cont_sector[k].push(at_rim - sr);
                     }
                 }
             }
         }
     }
-    let continued = cont_sector.map(|mut v| {
-        (v.len() >= MIN_CONTINUED_SAMPLES).then(|| {
-            let mid = v.len() / 2;
-            v.select_nth_unstable_by(mid, f32::total_cmp);
-            v[mid]
-        })
-    });
-    let steps = by_sector.map(|mut v| {
-        (v.len() >= MIN_SECTOR_SAMPLES).then(|| {
-            let mid = v.len() / 2;
-            v.select_nth_unstable_by(mid, f32::total_cmp);
-            v[mid]
-        })
-    });
+    let continued =
+        cont_sector.map(|mut v| (v.len() >= MIN_CONTINUED_SAMPLES).then(|| median(&mut v)));
+    let steps = by_sector.map(|mut v| (v.len() >= MIN_SECTOR_SAMPLES).then(|| median(&mut v)));
     // The part's near side, robust to the noise: the 10th percentile of
     // its confirmed ranges (their minimum is the noise's extreme).
     let mut ranges: Vec<f32> = proj.iter().map(|p| p.2).collect();
@@ -335,9 +325,7 @@ pub(crate) fn outline(
     let rise = if around.is_empty() {
         0.0
     } else {
-        let mid = around.len() / 2;
-        around.select_nth_unstable_by(mid, f32::total_cmp);
-        around[mid] - nearest
+        median(&mut around) - nearest
     };
     let [first, deeper] = through_holes;
     let mut through = if deeper.len() >= MIN_HOLE_PIXELS {
@@ -345,11 +333,7 @@ pub(crate) fn outline(
     } else {
         first.into_iter().chain(deeper).collect()
     };
-    let hole_step = (through.len() >= MIN_HOLE_PIXELS).then(|| {
-        let mid = through.len() / 2;
-        through.select_nth_unstable_by(mid, f32::total_cmp);
-        through[mid]
-    });
+    let hole_step = (through.len() >= MIN_HOLE_PIXELS).then(|| median(&mut through));
     Some(Outline {
         steps,
         rise,

@@ -247,7 +247,8 @@ fn density_pitch(points: &[[f32; 3]], o: &[f32; 3]) -> Option<f32> {
     None
 }
 
-fn median(v: &mut [f32]) -> f32 {
+/// The upper median, reordering `v`; `v` must not be empty.
+pub(super) fn median(v: &mut [f32]) -> f32 {
     let mid = v.len() / 2;
     v.select_nth_unstable_by(mid, f32::total_cmp);
     v[mid]

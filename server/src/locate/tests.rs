@@ -90,13 +90,18 @@ fn cap_mesh() -> Mesh {
     merge(&[body, boss])
 }
 
-fn plain_cylinder_mesh() -> Mesh {
+/// A closed cylinder of radius `r` and height `h` on z = 0, axis z.
+fn cylinder_mesh(r: f32, h: f32, segments: usize) -> Mesh {
     revolve(
-        &[(0.0, 0.0), (0.040, 0.0), (0.040, 0.040), (0.0, 0.040)],
+        &[(0.0, 0.0), (r, 0.0), (r, h), (0.0, h)],
         0.0,
         0.0,
-        72,
+        segments,
     )
+}
+
+fn plain_cylinder_mesh() -> Mesh {
+    cylinder_mesh(0.040, 0.040, 72)
 }
 
 /// An axis-aligned box from `lo` to `hi`, outward triangles.
@@ -827,12 +832,7 @@ fn the_outline_shows_whether_a_flat_face_stands_out() {
 
 /// A rod 12 mm across and 120 mm long, its axis along z.
 fn rod_mesh() -> Mesh {
-    revolve(
-        &[(0.0, 0.0), (0.006, 0.0), (0.006, 0.12), (0.0, 0.12)],
-        0.0,
-        0.0,
-        48,
-    )
+    cylinder_mesh(0.006, 0.12, 48)
 }
 
 fn rod_model() -> &'static PreparedModel {
