@@ -191,6 +191,14 @@ fn build_type_index(events: &sled::Tree, by_type: &sled::Tree) -> Result<u64, St
     Ok(n)
 }
 
+/// How long [`SledStore::open`] waits for sled's file lock.
+const LOCK_WAIT: std::time::Duration = std::time::Duration::from_secs(2);
+
+/// Whether sled refused to open because another handle holds its lock.
+fn is_lock_held(e: &sled::Error) -> bool {
+    matches!(e, sled::Error::Io(io) if io.to_string().contains("could not acquire lock"))
+}
+
 impl SledStore {
     /// Opens (or creates) the store in `path`, with the default cache.
     pub fn open(path: impl AsRef<Path>) -> Result<Self, StoreError> {
@@ -275,14 +283,28 @@ impl SledStore {
         }
     }
 
+    /// Opens sled, waiting a bounded time for its file lock: a `Db` dropped
+    /// in this process releases the lock only when sled's own I/O threads
+    /// let go of the file, a moment after the drop. Another process holding
+    /// the store still fails, after [`LOCK_WAIT`].
     fn open_db(path: &Path, cache_bytes: u64) -> sled::Result<sled::Db> {
-        sled::Config::new()
+        let config = sled::Config::new()
             .path(path)
             .mode(sled::Mode::HighThroughput)
             // We flush and fsync ourselves, once per group commit.
             .flush_every_ms(None)
-            .cache_capacity(cache_bytes)
-            .open()
+            .cache_capacity(cache_bytes);
+        let start = std::time::Instant::now();
+        let mut pause = std::time::Duration::from_millis(2);
+        loop {
+            match config.open() {
+                Err(e) if is_lock_held(&e) && start.elapsed() < LOCK_WAIT => {
+                    std::thread::sleep(pause);
+                    pause = (pause * 2).min(std::time::Duration::from_millis(50));
+                }
+                done => return done,
+            }
+        }
     }
 
     #[must_use]
@@ -797,6 +819,30 @@ mod tests {
                     assert_eq!(pages, expected.len().div_ceil(page_size).max(1));
                 }
             }
+        }
+    }
+
+    /// Reopening right after a drop waits out sled's lock; a store that is
+    /// still open is refused with an error that says so, after a bounded
+    /// wait rather than never.
+    #[test]
+    fn a_store_still_open_is_refused_and_a_dropped_one_reopens() {
+        let dir = tempfile::tempdir().unwrap();
+        let held = SledStore::open(dir.path()).unwrap();
+        match SledStore::open(dir.path()) {
+            Err(StoreError::Open { reason, .. }) => {
+                assert!(reason.contains("could not acquire lock"), "{reason}");
+            }
+            Err(other) => panic!("expected an open error, got {other}"),
+            Ok(_) => panic!("a second handle opened a store that is held"),
+        }
+        held.append(&[event("a", 0.0, 1)]).unwrap();
+        drop(held);
+        // Each handle is dropped at the end of its turn and the next opens
+        // at once.
+        for _ in 0..5 {
+            let store = SledStore::open(dir.path()).unwrap();
+            assert_eq!(store.count.load(Ordering::Relaxed), 1);
         }
     }
 
