@@ -423,6 +423,27 @@ pub fn locate_until(
                     }
                 }
             }
+            // Each pose's twins are refined too: the one feature that
+            // tells a part from itself turned over (a plate's hole, a
+            // wedge's slope) is a few per cent of its surface, too little
+            // for the votes to tell, and `suppress` keeps the twin the
+            // scene supports best.
+            for i in 0..found.len() {
+                let base = found[i].detection.world_from_object;
+                let centre = base.cast::<f32>() * Point3::from(model.centroid);
+                for twin in &ctx.twins {
+                    let c = Cluster {
+                        pose: base * twin,
+                        votes: 0.0,
+                        centre,
+                        up: None,
+                    };
+                    match ctx.refine(&c) {
+                        Ok(det) => found.push(det),
+                        Err(r) => rejected[r as usize] += 1,
+                    }
+                }
+            }
             (found, rejected)
         })
         .collect();
@@ -868,6 +889,38 @@ struct Refiner<'a> {
     sensor: Point3<f32>,
     params: &'a LocateParams,
     scales: Scales,
+    /// Half turns about the model's principal axes through its centroid,
+    /// object frame (`twins`).
+    twins: Vec<Isometry3<f64>>,
+}
+
+/// Half turns about the model's principal axes through its centroid: the
+/// poses a part is most often confused with, its faces swapped. About a
+/// symmetry axis a half turn changes nothing, and about the two axes across
+/// it the turns differ by a symmetry: one is kept.
+fn twins(model: &PreparedModel) -> Vec<Isometry3<f64>> {
+    let mut c = Vector3::from(model.centroid).cast::<f64>();
+    let (_, axes) = model.principal_axes();
+    let sym = model
+        .symmetry_axis()
+        .zip(model.symmetry_axis_point())
+        .map(|(a, p)| (a.into_inner().cast::<f64>(), p.coords.cast::<f64>()));
+    let mut out = Vec::new();
+    for k in 0..3 {
+        let mut axis = axes.column(k).into_owned();
+        if let Some((s, p)) = &sym {
+            // Across the symmetry axis, exactly, and through it.
+            if axis.dot(s).abs() > 0.9 || !out.is_empty() {
+                continue;
+            }
+            axis -= *s * axis.dot(s);
+            c = p + *s * (c - p).dot(s);
+        }
+        let turn =
+            UnitQuaternion::from_axis_angle(&Unit::new_normalize(axis), std::f64::consts::PI);
+        out.push(Translation3::from(c) * turn * Translation3::from(-c));
+    }
+    out
 }
 
 impl<'a> Refiner<'a> {
@@ -893,6 +946,7 @@ impl<'a> Refiner<'a> {
             sensor,
             params,
             scales,
+            twins: twins(model),
         }
     }
 }

@@ -228,8 +228,8 @@ impl PreparedModel {
         self.principal_axes().0.map(|v| v.max(0.0).sqrt() as f32)
     }
 
-    /// Eigen-decomposition of the surface samples' covariance.
-    fn principal_axes(&self) -> ([f64; 3], Matrix3<f64>) {
+    /// Eigen-decomposition of the surface samples' covariance, ascending.
+    pub(crate) fn principal_axes(&self) -> ([f64; 3], Matrix3<f64>) {
         let c = Vector3::from(self.centroid).cast::<f64>();
         let mut cov = Matrix3::<f64>::zeros();
         for p in &self.fine_pts {

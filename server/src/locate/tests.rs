@@ -1279,3 +1279,41 @@ fn the_tables_noise_leaves_no_blob_and_a_level_support() {
         assert_eq!(far, 0, "a blob of {} voxels lies off the part", b.len());
     }
 }
+
+/// An asymmetric part's twins are the three half turns about its principal
+/// axes through its centroid; a part with an axis of symmetry has one, and
+/// it turns that axis over.
+#[test]
+fn twins_are_half_turns_about_the_principal_axes() {
+    let wedge = {
+        let (v, t) = box_mesh([-0.03, -0.01, 0.0], [0.03, 0.01, 0.02]);
+        // Lean the box's vertices into an asymmetric solid: x scaled by height.
+        let v: Vec<Point3<f32>> = v
+            .iter()
+            .map(|p| Point3::new(p.x * (1.0 + 20.0 * p.z) + 5.0 * p.y * p.y, p.y, p.z))
+            .collect();
+        PreparedModel::prepare(&v, &t, &ModelParams::default()).expect("prepares")
+    };
+    assert!(wedge.symmetry_axis().is_none());
+    let c = Point3::from(wedge.centroid).cast::<f64>();
+    let (_, axes) = wedge.principal_axes();
+    let turns = twins(&wedge);
+    assert_eq!(turns.len(), 3);
+    for (k, t) in turns.iter().enumerate() {
+        assert!((t * c - c).norm() < 1e-9, "twin {k} moves the centroid");
+        assert!((t.rotation.angle() - std::f64::consts::PI).abs() < 1e-9);
+        let a = axes.column(k).into_owned();
+        assert!(
+            (t.rotation * a - a).norm() < 1e-9,
+            "twin {k} turns about axis {k}"
+        );
+    }
+    let cap = model();
+    let axis = cap
+        .symmetry_axis()
+        .expect("the cap is symmetric")
+        .cast::<f64>();
+    let turns = twins(cap);
+    assert_eq!(turns.len(), 1);
+    assert!((turns[0].rotation * axis.into_inner() + axis.into_inner()).norm() < 1e-6);
+}
