@@ -385,7 +385,8 @@ pub fn locate_until(
         scales.depth_pixel,
         scales.edge_slack,
     );
-    let ctx = Refiner::new(model, &scene, &depth, sensor_origin_world, params, scales);
+    let mut ctx = Refiner::new(model, &scene, &depth, sensor_origin_world, params, scales);
+    ctx.twins = twins(model, prior.stable.as_ref());
     let refined: Vec<(Vec<Verified>, [usize; 6])> = clusters
         .par_iter()
         .map(|lists| {
@@ -897,8 +898,10 @@ struct Refiner<'a> {
 /// Half turns about the model's principal axes through its centroid: the
 /// poses a part is most often confused with, its faces swapped. About a
 /// symmetry axis a half turn changes nothing, and about the two axes across
-/// it the turns differ by a symmetry: one is kept.
-fn twins(model: &PreparedModel) -> Vec<Isometry3<f64>> {
+/// it the turns differ by a symmetry: one is kept. When a structured
+/// constraint fixes the stable pose, a turn of its up axis over leaves it,
+/// and would cost a refinement on the crop path for nothing.
+fn twins(model: &PreparedModel, stable: Option<&StableUp>) -> Vec<Isometry3<f64>> {
     let mut c = Vector3::from(model.centroid).cast::<f64>();
     let (_, axes) = model.principal_axes();
     let sym = model
@@ -919,6 +922,10 @@ fn twins(model: &PreparedModel) -> Vec<Isometry3<f64>> {
         let turn =
             UnitQuaternion::from_axis_angle(&Unit::new_normalize(axis), std::f64::consts::PI);
         out.push(Translation3::from(c) * turn * Translation3::from(-c));
+    }
+    if let Some(up) = stable {
+        let u = up.axis_in_object.into_inner().cast::<f64>();
+        out.retain(|t| (t.rotation * u).dot(&u) > 0.9);
     }
     out
 }
@@ -946,7 +953,7 @@ impl<'a> Refiner<'a> {
             sensor,
             params,
             scales,
-            twins: twins(model),
+            twins: twins(model, None),
         }
     }
 }

@@ -1297,7 +1297,7 @@ fn twins_are_half_turns_about_the_principal_axes() {
     assert!(wedge.symmetry_axis().is_none());
     let c = Point3::from(wedge.centroid).cast::<f64>();
     let (_, axes) = wedge.principal_axes();
-    let turns = twins(&wedge);
+    let turns = twins(&wedge, None);
     assert_eq!(turns.len(), 3);
     for (k, t) in turns.iter().enumerate() {
         assert!((t * c - c).norm() < 1e-9, "twin {k} moves the centroid");
@@ -1313,7 +1313,17 @@ fn twins_are_half_turns_about_the_principal_axes() {
         .symmetry_axis()
         .expect("the cap is symmetric")
         .cast::<f64>();
-    let turns = twins(cap);
+    let turns = twins(cap, None);
     assert_eq!(turns.len(), 1);
     assert!((turns[0].rotation * axis.into_inner() + axis.into_inner()).norm() < 1e-6);
+    // In a known stable pose only the turns that keep its up axis are left:
+    // none of the cap's, one of the wedge's.
+    let up = |u: Vector3<f64>| StableUp {
+        axis_in_object: Unit::new_normalize(u.cast::<f32>()),
+        support_normal: Vector3::z_axis(),
+    };
+    assert!(twins(cap, Some(&up(axis.into_inner()))).is_empty());
+    let kept = twins(&wedge, Some(&up(axes.column(0).into_owned())));
+    assert_eq!(kept.len(), 1);
+    assert!((kept[0].rotation * axes.column(0) - axes.column(0)).norm() < 1e-9);
 }
