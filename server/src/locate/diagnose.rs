@@ -75,7 +75,7 @@ pub fn diagnose(
         .unwrap_or_default();
     let depth = DepthMap::build(points, sensor, scales.depth_pixel, scales.edge_slack);
     let c_obj = Point3::from(model.centroid);
-    let ctx = Refiner::new(model, &scene, &depth, sensor, params, scales);
+    let ctx = Refiner::new(model, &scene, &depth, sensor, prior, params, scales);
     let reason = |r: super::Reject| -> &'static str {
         match r {
             super::Reject::Icp => "icp",

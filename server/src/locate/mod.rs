@@ -385,8 +385,15 @@ pub fn locate_until(
         scales.depth_pixel,
         scales.edge_slack,
     );
-    let mut ctx = Refiner::new(model, &scene, &depth, sensor_origin_world, params, scales);
-    ctx.twins = twins(model, prior.stable.as_ref());
+    let ctx = Refiner::new(
+        model,
+        &scene,
+        &depth,
+        sensor_origin_world,
+        prior,
+        params,
+        scales,
+    );
     let refined: Vec<(Vec<Verified>, [usize; 6])> = clusters
         .par_iter()
         .map(|lists| {
@@ -936,6 +943,7 @@ impl<'a> Refiner<'a> {
         scene: &'a Scene,
         depth: &'a DepthMap,
         sensor: Point3<f32>,
+        prior: &Prior,
         params: &'a LocateParams,
         scales: Scales,
     ) -> Self {
@@ -953,7 +961,7 @@ impl<'a> Refiner<'a> {
             sensor,
             params,
             scales,
-            twins: twins(model, None),
+            twins: twins(model, prior.stable.as_ref()),
         }
     }
 }
