@@ -265,6 +265,12 @@ impl SledStore {
     fn open_or_recover(path: &Path, shown: &str, cache_bytes: u64) -> Result<sled::Db, StoreError> {
         match Self::open_db(path, cache_bytes) {
             Ok(db) => Ok(db),
+            // Another handle holds the store: its snapshot in progress is
+            // not ours to move.
+            Err(first) if is_lock_held(&first) => Err(StoreError::Open {
+                path: shown.to_owned(),
+                reason: first.to_string(),
+            }),
             Err(first) => {
                 let moved = move_aside_unfinished_snapshots(path);
                 if moved == 0 {
@@ -829,6 +835,9 @@ mod tests {
     fn a_store_still_open_is_refused_and_a_dropped_one_reopens() {
         let dir = tempfile::tempdir().unwrap();
         let held = SledStore::open(dir.path()).unwrap();
+        // A snapshot the holder is writing is left where it is.
+        let snapshot = dir.path().join("snap.00000000001.generating");
+        std::fs::write(&snapshot, b"in progress").unwrap();
         match SledStore::open(dir.path()) {
             Err(StoreError::Open { reason, .. }) => {
                 assert!(reason.contains("could not acquire lock"), "{reason}");
@@ -836,6 +845,8 @@ mod tests {
             Err(other) => panic!("expected an open error, got {other}"),
             Ok(_) => panic!("a second handle opened a store that is held"),
         }
+        assert!(snapshot.exists(), "the holder's snapshot was moved aside");
+        std::fs::remove_file(&snapshot).unwrap();
         held.append(&[event("a", 0.0, 1)]).unwrap();
         drop(held);
         // Each handle is dropped at the end of its turn and the next opens
