@@ -1,8 +1,9 @@
 //! Small linear algebra shared by the constraint fits, the mesh checks, the
 //! segmenter and the pose estimator: the sorted eigen-decomposition of a
 //! symmetric 3×3 and the smallest eigenvector of a scatter matrix, the
-//! covariance of a point set about its centroid, and `[f32; 3]`
-//! arithmetic for the loops that keep points as contiguous f32 triples.
+//! covariance of a point set about its centroid, raw second moments that
+//! add up point by point and block by block, and `[f32; 3]` arithmetic for
+//! the loops that keep points as contiguous f32 triples.
 
 use nalgebra::{Matrix3, Point3, Vector3};
 
@@ -80,6 +81,74 @@ pub(crate) fn centred_covariance(points: &[Point3<f32>]) -> (Vector3<f64>, Matri
     (centroid, scatter / n)
 }
 
+/// Count, Σq and the upper triangle of Σqqᵀ (xx, xy, xz, yy, yz, zz) of
+/// points q, in f64: what a plane or normal fit needs, gathered in one pass
+/// with no allocation. The moments of disjoint sets add
+/// ([`RawMoments::merge`]). Keep q small (relative to a point nearby):
+/// the central moments are differences of raw ones.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub(crate) struct RawMoments {
+    n: u32,
+    sum: [f64; 3],
+    sum2: [f64; 6],
+}
+
+impl RawMoments {
+    #[inline]
+    pub(crate) fn add(&mut self, x: f64, y: f64, z: f64) {
+        self.n += 1;
+        self.sum[0] += x;
+        self.sum[1] += y;
+        self.sum[2] += z;
+        self.sum2[0] += x * x;
+        self.sum2[1] += x * y;
+        self.sum2[2] += x * z;
+        self.sum2[3] += y * y;
+        self.sum2[4] += y * z;
+        self.sum2[5] += z * z;
+    }
+
+    #[inline]
+    pub(crate) fn merge(&mut self, other: &Self) {
+        self.n += other.n;
+        for (a, b) in self.sum.iter_mut().zip(&other.sum) {
+            *a += b;
+        }
+        for (a, b) in self.sum2.iter_mut().zip(&other.sum2) {
+            *a += b;
+        }
+    }
+
+    pub(crate) fn count(&self) -> u32 {
+        self.n
+    }
+
+    /// Σq / N (the origin of an empty set).
+    pub(crate) fn mean(&self) -> [f64; 3] {
+        let n = f64::from(self.n.max(1));
+        self.sum.map(|s| s / n)
+    }
+
+    /// The scatter about the mean, Σ(q − q̄)(q − q̄)ᵀ = Σqqᵀ − ΣqΣqᵀ/N, m²:
+    /// the covariance times N, for fits that need only its eigenvectors.
+    pub(crate) fn scatter(&self) -> Matrix3<f64> {
+        let (s, s2) = (&self.sum, &self.sum2);
+        let k = 1.0 / f64::from(self.n.max(1));
+        let c = |a: usize, i: usize, j: usize| s2[a] - s[i] * s[j] * k;
+        let (xy, xz, yz) = (c(1, 0, 1), c(2, 0, 2), c(4, 1, 2));
+        Matrix3::new(c(0, 0, 0), xy, xz, xy, c(3, 1, 1), yz, xz, yz, c(5, 2, 2))
+    }
+
+    /// The covariance about the mean, Σqqᵀ/N − q̄q̄ᵀ, m².
+    pub(crate) fn covariance(&self) -> Matrix3<f64> {
+        let n = f64::from(self.n.max(1));
+        let m = self.mean();
+        let c = |a: usize, i: usize, j: usize| self.sum2[a] / n - m[i] * m[j];
+        let (xy, xz, yz) = (c(1, 0, 1), c(2, 0, 2), c(4, 1, 2));
+        Matrix3::new(c(0, 0, 0), xy, xz, xy, c(3, 1, 1), yz, xz, yz, c(5, 2, 2))
+    }
+}
+
 #[inline]
 pub(crate) fn sub(a: &[f32; 3], b: &[f32; 3]) -> [f32; 3] {
     [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
@@ -106,6 +175,40 @@ mod tests {
     use super::*;
     use rand::{Rng, SeedableRng};
     use rand_pcg::Pcg64;
+
+    #[test]
+    fn raw_moments_agree_with_the_centred_covariance_and_add_by_blocks() {
+        let mut rng = Pcg64::seed_from_u64(5);
+        let pts: Vec<Point3<f32>> = (0..300)
+            .map(|_| {
+                Point3::new(
+                    0.1 * rng.random::<f32>(),
+                    0.02 * rng.random::<f32>(),
+                    0.05 * rng.random::<f32>() - 0.03,
+                )
+            })
+            .collect();
+        let (mut all, mut head, mut tail) = Default::default();
+        for (i, p) in pts.iter().enumerate() {
+            let q = p.coords.cast::<f64>();
+            RawMoments::add(&mut all, q.x, q.y, q.z);
+            let part: &mut RawMoments = if i < 100 { &mut head } else { &mut tail };
+            part.add(q.x, q.y, q.z);
+        }
+        head.merge(&tail);
+        assert_eq!(head.count(), 300);
+        let (centroid, cov) = centred_covariance(&pts);
+        for k in 0..3 {
+            assert!((all.mean()[k] - centroid[k]).abs() < 1e-12);
+            assert!((head.mean()[k] - centroid[k]).abs() < 1e-12);
+        }
+        assert!((all.covariance() - cov).abs().max() < 1e-12);
+        assert!((head.scatter() / 300.0 - cov).abs().max() < 1e-12);
+        // The thinnest axis is z's spread, not y's: y spans 0.02, z 0.05.
+        let (vals, vecs) = sorted_eigen(&all.covariance());
+        assert!(vecs[(1, 0)].abs() > 0.99, "{vecs}");
+        assert!(vals[0] > 0.0 && vals[0] < vals[1]);
+    }
 
     #[test]
     fn adjugate_eigenvector_matches_nalgebra() {

@@ -8,7 +8,9 @@ use rayon::prelude::*;
 use super::SupportPlane;
 use super::sampling::SplitMix64;
 use super::voxel::{KEY_BITS, KeyIndex, cell_of, voxel_key};
-use crate::maths::{centred_covariance, dot, norm2, smallest_eigenvector, sorted_eigen, sub};
+use crate::maths::{
+    RawMoments, centred_covariance, dot, norm2, smallest_eigenvector, sorted_eigen, sub,
+};
 
 /// Voxel of a block with fewer points than this gets no normal.
 const MIN_BLOCK_POINTS: u32 = 5;
@@ -117,17 +119,6 @@ pub(crate) const NO_BLOB: u32 = u32::MAX;
 /// A support plane: its normal (toward the sensor) and a point of it.
 type Support = ([f32; 3], [f32; 3]);
 
-/// Moments of one voxel: count, mean (world, f64), central scatter.
-/// Raw moments of one voxel relative to the scene origin O (f64): count,
-/// Σq and Σqqᵀ (xx, xy, xz, yy, yz, zz) with q = p − O. Sums of blocks are
-/// plain adds.
-#[derive(Clone, Copy)]
-struct Moments {
-    n: u32,
-    s: [f64; 3],
-    s2: [f64; 6],
-}
-
 pub(crate) struct SceneParams {
     pub(crate) step: f32,
     pub(crate) plane_dist: f32,
@@ -187,27 +178,15 @@ impl Scene {
         let o = keyed
             .first()
             .map_or([0.0f64; 3], |&(_, i)| points[i as usize].map(f64::from));
-        let moments: Vec<Moments> = (0..n_vox)
+        // Each voxel's raw moments relative to the scene origin O (the
+        // first point): sums over a block of voxels are plain adds.
+        let moments: Vec<RawMoments> = (0..n_vox)
             .into_par_iter()
             .map(|v| {
-                let mut m = Moments {
-                    n: 0,
-                    s: [0.0; 3],
-                    s2: [0.0; 6],
-                };
+                let mut m = RawMoments::default();
                 for &(_, i) in &keyed[starts[v]..starts[v + 1]] {
                     let q = points[i as usize];
-                    let (x, y, z) = (q[0] as f64 - o[0], q[1] as f64 - o[1], q[2] as f64 - o[2]);
-                    m.n += 1;
-                    m.s[0] += x;
-                    m.s[1] += y;
-                    m.s[2] += z;
-                    m.s2[0] += x * x;
-                    m.s2[1] += x * y;
-                    m.s2[2] += x * z;
-                    m.s2[3] += y * y;
-                    m.s2[4] += y * z;
-                    m.s2[5] += z * z;
+                    m.add(q[0] as f64 - o[0], q[1] as f64 - o[1], q[2] as f64 - o[2]);
                 }
                 m
             })
@@ -219,33 +198,20 @@ impl Scene {
         let origin = sensor.coords.cast::<f64>();
         let keys: Vec<u64> = starts[..n_vox].iter().map(|&s| keyed[s].0).collect();
         let normal_of = |v: usize, nb: &[u32]| -> ([f32; 3], [f32; 3]) {
-            let own = &moments[v];
-            let inv = 1.0 / own.n as f64;
+            let own = moments[v].mean();
             let p = [
-                (o[0] + own.s[0] * inv) as f32,
-                (o[1] + own.s[1] * inv) as f32,
-                (o[2] + own.s[2] * inv) as f32,
+                (o[0] + own[0]) as f32,
+                (o[1] + own[1]) as f32,
+                (o[2] + own[2]) as f32,
             ];
-            let mut n = 0u32;
-            let mut s = [0.0f64; 3];
-            let mut s2 = [0.0f64; 6];
+            let mut block = RawMoments::default();
             for &j in nb {
-                let m = &moments[j as usize];
-                n += m.n;
-                for (acc, x) in s.iter_mut().zip(&m.s) {
-                    *acc += x;
-                }
-                for (acc, x) in s2.iter_mut().zip(&m.s2) {
-                    *acc += x;
-                }
+                block.merge(&moments[j as usize]);
             }
-            if n < MIN_BLOCK_POINTS {
+            if block.count() < MIN_BLOCK_POINTS {
                 return (p, [0.0; 3]);
             }
-            let k = 1.0 / n as f64;
-            let c = |a: usize, i: usize, j: usize| s2[a] - s[i] * s[j] * k;
-            let (xy, xz, yz) = (c(1, 0, 1), c(2, 0, 2), c(4, 1, 2));
-            let cov = Matrix3::new(c(0, 0, 0), xy, xz, xy, c(3, 1, 1), yz, xz, yz, c(5, 2, 2));
+            let cov = block.scatter();
             let Some(mut nv) = smallest_eigenvector(&cov) else {
                 return (p, [0.0; 3]);
             };

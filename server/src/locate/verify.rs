@@ -8,7 +8,7 @@
 use nalgebra::{Isometry3, Matrix3, Point3, Vector3};
 
 use super::PreparedModel;
-use crate::maths::{dot, sorted_eigen};
+use crate::maths::{RawMoments, dot, sorted_eigen};
 
 /// A pinhole min-range image of the cloud around the sensor.
 pub(crate) struct DepthMap {
@@ -285,9 +285,8 @@ pub(crate) struct Tally {
     /// Seen through only at the edge of a surface: within the edge slack of
     /// the pixel, the surface is there (not judged either way).
     pub(crate) edge: u32,
-    /// Σp and Σppᵀ (xx, xy, xz, yy, yz, zz) of the inliers, object frame.
-    sum: [f64; 3],
-    sum2: [f64; 6],
+    /// The inliers' moments, object frame.
+    support: RawMoments,
 }
 
 impl Tally {
@@ -299,34 +298,17 @@ impl Tally {
     /// The plane the inliers lie closest to, object frame: their centroid
     /// and the axis of their smallest spread.
     pub(crate) fn plane(&self) -> ([f64; 3], [f64; 3]) {
-        let n = self.inliers.max(1) as f64;
-        let m = [self.sum[0] / n, self.sum[1] / n, self.sum[2] / n];
-        let (_, vecs) = sorted_eigen(&self.covariance());
-        (m, [vecs[(0, 0)], vecs[(1, 0)], vecs[(2, 0)]])
-    }
-
-    /// The inliers' covariance, object frame.
-    fn covariance(&self) -> nalgebra::Matrix3<f64> {
-        let n = self.inliers.max(1) as f64;
-        let m = [self.sum[0] / n, self.sum[1] / n, self.sum[2] / n];
-        let s = &self.sum2;
-        nalgebra::Matrix3::new(
-            s[0] / n - m[0] * m[0],
-            s[1] / n - m[0] * m[1],
-            s[2] / n - m[0] * m[2],
-            s[1] / n - m[0] * m[1],
-            s[3] / n - m[1] * m[1],
-            s[4] / n - m[1] * m[2],
-            s[2] / n - m[0] * m[2],
-            s[4] / n - m[1] * m[2],
-            s[5] / n - m[2] * m[2],
+        let (_, vecs) = sorted_eigen(&self.support.covariance());
+        (
+            self.support.mean(),
+            [vecs[(0, 0)], vecs[(1, 0)], vecs[(2, 0)]],
         )
     }
 
     /// The smallest principal standard deviation of the inliers (metres):
     /// near zero when all the support lies in one plane.
     pub(crate) fn thickness(&self) -> f64 {
-        crate::maths::sorted_eigen(&self.covariance()).0[0]
+        sorted_eigen(&self.support.covariance()).0[0]
             .max(0.0)
             .sqrt()
     }
@@ -395,16 +377,7 @@ pub(crate) fn tally(
                 if delta.abs() < tol.inlier {
                     t.inliers += 1;
                     let p = &model.fine_pts[i];
-                    let (x, y, z) = (p[0] as f64, p[1] as f64, p[2] as f64);
-                    t.sum[0] += x;
-                    t.sum[1] += y;
-                    t.sum[2] += z;
-                    t.sum2[0] += x * x;
-                    t.sum2[1] += x * y;
-                    t.sum2[2] += x * z;
-                    t.sum2[3] += y * y;
-                    t.sum2[4] += y * z;
-                    t.sum2[5] += z * z;
+                    t.support.add(p[0] as f64, p[1] as f64, p[2] as f64);
                 } else if delta > tol.free_space {
                     if depth.surface_near(at, r - tol.inlier, r + tol.inlier) {
                         t.edge += 1;
