@@ -73,7 +73,13 @@ pub fn diagnose(
     let clusters = vote_and_cluster(model, &scene, &scales, prior, params, &|| false)
         .map(|(c, _)| c)
         .unwrap_or_default();
-    let depth = DepthMap::build(points, sensor, scales.depth_pixel, scales.edge_slack);
+    let depth = DepthMap::build(
+        points,
+        sensor,
+        scales.depth_pixel,
+        scales.edge_slack,
+        scales.flying_reach,
+    );
     let c_obj = Point3::from(model.centroid);
     let ctx = Refiner::new(model, &scene, &depth, sensor, prior, params, scales);
     let reason = |r: super::Reject| -> &'static str {

@@ -384,6 +384,7 @@ pub fn locate_until(
         sensor_origin_world,
         scales.depth_pixel,
         scales.edge_slack,
+        scales.flying_reach,
     );
     let ctx = Refiner::new(
         model,
@@ -1027,6 +1028,14 @@ const POCKET_MIN_RISE_SIGMAS: f32 = 5.0;
 /// `min_seen_fraction` bounds hidden and unknown together).
 const MAX_OCCLUDED_SHARE: f64 = 0.3;
 
+/// A near miss (a point seen behind the model by 3 to 5 σ: past the inlier
+/// band, short of the free-space one) counts this much of a violation.
+/// A true surface seldom reads there (0.13 % of its points under Gaussian
+/// noise), but a depth edge's mixed pixels often do; a face fitted a step
+/// of the scene away, where a sensor's noise at range makes that step only
+/// 5 σ (a cap's 8 mm flange at 1 m), reads there all over.
+const NEAR_MISS_WEIGHT: f64 = 0.3;
+
 /// Distinctive points that must be seen for the yaw to count as observed.
 const MIN_DISTINCTIVE_SEEN: u32 = 8;
 
@@ -1177,7 +1186,7 @@ impl Refiner<'_> {
             return j;
         }
         let inlier_ratio = t.inliers as f64 / (t.inliers + t.violations).max(1) as f64;
-        let violation_ratio = t.violations as f64 / seen;
+        let violation_ratio = (t.violations as f64 + NEAR_MISS_WEIGHT * t.near as f64) / seen;
         tracing::trace!(
             ?t,
             coverage = j.coverage,

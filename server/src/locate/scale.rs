@@ -12,6 +12,7 @@
 //! | ICP stages | max(k D, m σ) | coarse to fine, never below the noise |
 //! | depth map pixel | 0.7 θ | a little finer than the sensor: a map pixel seldom mixes two points |
 //! | edge slack | 0.7 θ (one map pixel) | a depth edge is blurred by a pixel or so (mixed and flying pixels, a pose a pixel off): free space seen that close to the surface is no evidence against it |
+//! | flying reach | 1.5 θ | a pixel seen behind the model with the model's surface and a farther one within the next sensor pixel is a flying pixel between them, no evidence against it |
 
 use super::PreparedModel;
 use super::sensor::SensorScale;
@@ -33,6 +34,9 @@ const ICP_FINE: [(f32, f32); 2] = [(0.1, 4.0), (0.05, 2.5)];
 /// their 3 × 3 neighbours.
 const DEPTH_PIXEL_PER_PITCH: f32 = 0.7;
 const EDGE_SLACK_PER_PITCH: f32 = 0.7;
+/// A flying pixel's rim and background are within the next sensor pixel,
+/// diagonals too.
+const FLYING_REACH_PER_PITCH: f32 = 1.5;
 /// How far beyond the model's sphere ICP may look: the coarse rejection
 /// distance and what the pose may still move.
 const ICP_MARGIN_RATIO: f32 = 0.3;
@@ -54,6 +58,9 @@ pub(crate) struct Scales {
     /// How far round a depth-map pixel a surface may be and still count
     /// as there, radians.
     pub(crate) edge_slack: f32,
+    /// How far round a pixel seen behind the model a flying pixel's rim and
+    /// background are looked for (radians).
+    pub(crate) flying_reach: f32,
     /// The sensor's pitch (radians) and the range the noise was measured
     /// at (metres).
     pub(crate) pixel_angle: f32,
@@ -116,6 +123,7 @@ impl Scales {
             icp_margin: ICP_MARGIN_RATIO * d,
             depth_pixel: DEPTH_PIXEL_PER_PITCH * pixel_angle,
             edge_slack: EDGE_SLACK_PER_PITCH * pixel_angle,
+            flying_reach: FLYING_REACH_PER_PITCH * pixel_angle,
             pixel_angle,
             median_range,
         }

@@ -786,7 +786,7 @@ fn plate_outline(pts: &[[f32; 3]], pose: &Isometry3<f32>) -> outline::Outline {
     let m = plate_model();
     let eye = Point3::from(EYE);
     let sensor = sensor::SensorScale::estimate(pts, &eye).expect("a cloud");
-    let depth = DepthMap::build(pts, eye, sensor.pixel_angle, 0.0);
+    let depth = DepthMap::build(pts, eye, sensor.pixel_angle, 0.0, 0.0);
     let pose = pose.cast::<f64>();
     let pv = PoseView::new(m, &pose, &eye);
     let flush = outline::Continuation::Plane {
@@ -849,7 +849,7 @@ fn rod_flush(pts: &[[f32; 3]], pose: &Isometry3<f32>) -> (usize, usize) {
     let m = rod_model();
     let eye = Point3::from(EYE);
     let sensor = sensor::SensorScale::estimate(pts, &eye).expect("a cloud");
-    let depth = DepthMap::build(pts, eye, sensor.pixel_angle, 0.0);
+    let depth = DepthMap::build(pts, eye, sensor.pixel_angle, 0.0, 0.0);
     let pv = PoseView::new(m, &pose.cast::<f64>(), &eye);
     outline::outline(m, &pv, &depth, outline::Continuation::Tangent, 0.003)
         .expect("the rod projects")
@@ -971,7 +971,7 @@ fn a_pose_a_pixel_off_is_not_seen_through_at_its_edge() {
         free_space: 0.003,
     };
     let count = |slack: f32, pose: &Isometry3<f64>| {
-        let depth = DepthMap::build(&pts, eye, 0.7 * sensor.pixel_angle, slack);
+        let depth = DepthMap::build(&pts, eye, 0.7 * sensor.pixel_angle, slack, 0.0);
         tally(m, &PoseView::new(m, pose, &eye), &depth, &tol, None, 1)
     };
     let strict = count(0.0, &off);
@@ -1011,7 +1011,7 @@ fn a_hole_shows_what_lies_behind_the_part() {
     let eye = Point3::from(EYE);
     let judge = |pts: &[[f32; 3]]| {
         let sensor = sensor::SensorScale::estimate(pts, &eye).expect("a cloud");
-        let depth = DepthMap::build(pts, eye, 0.7 * sensor.pixel_angle, 0.0);
+        let depth = DepthMap::build(pts, eye, 0.7 * sensor.pixel_angle, 0.0, 0.0);
         let pv = PoseView::new(m, &at.cast::<f64>(), &eye);
         let flush = outline::Continuation::Plane {
             point: pv.world(&[0.0, 0.0, 0.004]),
@@ -1122,7 +1122,13 @@ fn settling_a_resting_pose_recovers_its_yaw_and_place() {
     let pts = scene_with(&[(stepped_mesh(), truth.cast::<f32>())]);
     let sensor = Point3::from(EYE);
     let (scales, _) = build_scene(&m, &pts, sensor, &Prior::NONE, &LocateParams::default());
-    let depth = DepthMap::build(&pts, sensor, scales.depth_pixel, scales.edge_slack);
+    let depth = DepthMap::build(
+        &pts,
+        sensor,
+        scales.depth_pixel,
+        scales.edge_slack,
+        scales.flying_reach,
+    );
     let tol = Tolerances {
         inlier: scales.inlier,
         free_space: scales.free_space,

@@ -25,18 +25,29 @@ pub(crate) struct DepthMap {
     /// there: a model point seen through only at the edge of its surface,
     /// by a mixed or flying pixel or a pose a pixel off, is not free space.
     slack: usize,
+    /// The reach of [`DepthMap::flying`], map pixels.
+    fly_slack: usize,
 }
 
 const MAX_PIXELS: usize = 4_000_000;
 
+/// A pixel seen behind the model is a flying pixel only if fewer than one
+/// in this many of the pixels round it are at its range, and at least one
+/// in this many at the model's: a rim is a surface, and a flying pixel
+/// sits on none (the scene's own flying pixels, at random ranges, are no
+/// rim).
+const FLYING_SHARE: usize = 4;
+
 impl DepthMap {
     /// `pixel_angle`: the map's pixel; `slack_angle`: how far round a
-    /// pixel a surface may be to count as there (radians).
+    /// pixel a surface may be to count as there; `flying_angle`: how far
+    /// round it [`DepthMap::flying`] looks (radians).
     pub(crate) fn build(
         points: &[[f32; 3]],
         sensor: Point3<f32>,
         pixel_angle: f32,
         slack_angle: f32,
+        flying_angle: f32,
     ) -> Self {
         let o = [sensor.x, sensor.y, sensor.z];
         // Optical axis: mean viewing direction of a subsample.
@@ -106,6 +117,7 @@ impl DepthMap {
                 h: 0,
                 range: Vec::new(),
                 slack: 0,
+                fly_slack: 0,
             };
         }
         // Widen by a margin so model points just outside the cloud project.
@@ -134,6 +146,7 @@ impl DepthMap {
             }
         }
         let slack = ((slack_angle * f).ceil() as usize).min(8);
+        let fly_slack = ((flying_angle * f).ceil() as usize).min(8);
         Self {
             origin: o,
             rot,
@@ -144,6 +157,7 @@ impl DepthMap {
             h,
             range,
             slack,
+            fly_slack,
         }
     }
 
@@ -228,6 +242,35 @@ impl DepthMap {
         })
     }
 
+    /// Whether pixel `at`, seen at range `obs` behind a model point at range
+    /// `r`, may be a flying pixel of the model's own rim: within the map's
+    /// flying reach of it (`Scales::flying_reach`), a surface within `tol`
+    /// of `r` (the rim it flew from), one behind `obs` (the background it
+    /// flew towards), and few pixels near `obs` itself: a flying pixel
+    /// lies between surfaces, on none (`FLYING_SHARE`). A pose overhanging
+    /// a real rim sees a surface there, which its neighbours continue.
+    #[inline]
+    pub(crate) fn flying(&self, at: usize, r: f32, obs: f32, tol: f32) -> bool {
+        let k = self.fly_slack;
+        let (x, y) = (at % self.w.max(1), at / self.w.max(1));
+        let mut behind = false;
+        let (mut populated, mut on_obs, mut rim) = (0usize, 0usize, 0usize);
+        for yy in y.saturating_sub(k)..(y + k + 1).min(self.h) {
+            let row = yy * self.w;
+            for xx in x.saturating_sub(k)..(x + k + 1).min(self.w) {
+                let v = self.range[row + xx];
+                if !v.is_finite() || row + xx == at {
+                    continue;
+                }
+                populated += 1;
+                rim += usize::from((v - r).abs() <= tol);
+                behind |= v > obs + tol;
+                on_obs += usize::from((v - obs).abs() <= tol);
+            }
+        }
+        behind && on_obs * FLYING_SHARE < populated && rim * FLYING_SHARE >= populated
+    }
+
     /// [`DepthMap::lookup`] with the index of q's pixel.
     #[inline]
     pub(crate) fn lookup_at(&self, q: &[f32; 3]) -> Option<(f32, f32, usize)> {
@@ -285,6 +328,9 @@ pub(crate) struct Tally {
     /// Seen through only at the edge of a surface: within the edge slack of
     /// the pixel, the surface is there (not judged either way).
     pub(crate) edge: u32,
+    /// Of the unknown: seen behind the model by more than the inlier band
+    /// and less than the free-space band (a near miss).
+    pub(crate) near: u32,
     /// The inliers' moments, object frame.
     support: RawMoments,
 }
@@ -379,7 +425,9 @@ pub(crate) fn tally(
                     let p = &model.fine_pts[i];
                     t.support.add(p[0] as f64, p[1] as f64, p[2] as f64);
                 } else if delta > tol.free_space {
-                    if depth.surface_near(at, r - tol.inlier, r + tol.inlier) {
+                    if depth.surface_near(at, r - tol.inlier, r + tol.inlier)
+                        || depth.flying(at, r, obs, tol.inlier)
+                    {
                         t.edge += 1;
                     } else {
                         t.violations += 1;
@@ -388,6 +436,7 @@ pub(crate) fn tally(
                     t.occluded += 1;
                 } else {
                     t.unknown += 1;
+                    t.near += u32::from(delta > 0.0);
                 }
             }
         }
@@ -402,4 +451,64 @@ pub(crate) fn tally(
             .for_each(visit),
     }
     t
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A sensor at the origin looking along +z, pixels `pitch` apart: a
+    /// surface at 0.5 m left of column 20, one at 0.6 m right of it, and
+    /// column 20 flown to 0.55 m between them.
+    fn edge_map(pitch: f32) -> DepthMap {
+        let mut pts = Vec::new();
+        for j in 0..40 {
+            for i in 0..40 {
+                let range = match i {
+                    0..20 => 0.5,
+                    20 => 0.55,
+                    _ => 0.6,
+                };
+                let d = Vector3::new((i as f32 - 20.0) * pitch, (j as f32 - 20.0) * pitch, 1.0)
+                    .normalize();
+                pts.push((d * range).into());
+            }
+        }
+        DepthMap::build(
+            &pts,
+            Point3::origin(),
+            0.7 * pitch,
+            0.7 * pitch,
+            1.5 * pitch,
+        )
+    }
+
+    /// Where a model point at `range` in the direction of pixel (i, 20) looks.
+    fn at(map: &DepthMap, pitch: f32, i: f32, range: f32) -> (f32, f32, usize) {
+        let d = Vector3::new((i - 20.0) * pitch, 0.0, 1.0).normalize() * range;
+        map.lookup_at(&[d.x, d.y, d.z]).expect("inside the map")
+    }
+
+    /// The rim's own pixel, flown back towards the background, is no
+    /// evidence against the rim; a pose overhanging the rim sees the
+    /// background itself, with nothing behind it, and is.
+    #[test]
+    fn a_flying_pixel_is_told_from_a_pose_overhanging_a_rim() {
+        let pitch = 0.002;
+        let map = edge_map(pitch);
+        let tol = 0.002;
+        let (obs, r, px) = at(&map, pitch, 20.0, 0.5);
+        assert!(
+            (obs - 0.55).abs() < 1e-3 && (r - 0.5).abs() < 1e-3,
+            "{obs} {r}"
+        );
+        assert!(map.flying(px, r, obs, tol));
+        // One pixel past the rim: the rim is in reach, nothing behind 0.6 m.
+        let (obs, r, px) = at(&map, pitch, 21.0, 0.5);
+        assert!((obs - 0.6).abs() < 1e-3, "{obs}");
+        assert!(!map.flying(px, r, obs, tol));
+        // Deep in the background: no rim in reach.
+        let (obs, r, px) = at(&map, pitch, 30.0, 0.5);
+        assert!(!map.flying(px, r, obs - 0.05, tol));
+    }
 }
