@@ -987,6 +987,44 @@ fn a_pose_a_pixel_off_is_not_seen_through_at_its_edge() {
     assert!(t.violations > t.seen() / 10, "{t:?}");
 }
 
+/// A plate lifted toward the camera by between the inlier and the
+/// free-space distance is a near miss nearly all over its face: neither
+/// supported nor seen through, the evidence the near-miss weight counts
+/// (`NEAR_MISS_WEIGHT`); on its true place almost none is.
+#[test]
+fn a_pose_lifted_within_the_free_space_band_is_a_near_miss() {
+    let m = plate_model();
+    let on_table = pose(0.03, -0.02, 25.0);
+    let plate = box_mesh([-0.035, -0.0225, 0.0], [0.035, 0.0225, 0.004]);
+    let pts = scene_with(&[(plate, on_table)]);
+    let eye = Point3::from(EYE);
+    let sensor = sensor::SensorScale::estimate(&pts, &eye).expect("a cloud");
+    // The scene's noise is 1 mm along the ray: 3 and 5 σ.
+    let tol = Tolerances {
+        inlier: 0.003,
+        free_space: 0.005,
+    };
+    let depth = DepthMap::build(
+        &pts,
+        eye,
+        0.7 * sensor.pixel_angle,
+        0.7 * sensor.pixel_angle,
+        1.5 * sensor.pixel_angle,
+    );
+    let at = |lift: f64| {
+        let pose = Translation3::new(0.0, 0.0, lift) * on_table.cast::<f64>();
+        tally(m, &PoseView::new(m, &pose, &eye), &depth, &tol, None, 1)
+    };
+    let truth = at(0.0);
+    assert!(truth.near * 20 < truth.visible, "{truth:?}");
+    assert!(truth.inliers * 10 > truth.visible * 9, "{truth:?}");
+    // 4 mm up is about 3.7 mm nearer along the oblique rays.
+    let lifted = at(0.004);
+    assert!(lifted.near * 2 > lifted.visible, "{lifted:?}");
+    assert!(lifted.violations * 10 < lifted.visible, "{lifted:?}");
+    assert!(lifted.near <= lifted.unknown);
+}
+
 /// A square frame, 60 mm across and 4 mm thick, round a 24 mm square hole.
 fn frame_mesh() -> Mesh {
     merge(&[
