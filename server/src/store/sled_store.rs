@@ -263,30 +263,27 @@ impl SledStore {
     /// Opens sled; when it refuses, moves unfinished snapshot files aside
     /// and tries once more.
     fn open_or_recover(path: &Path, shown: &str, cache_bytes: u64) -> Result<sled::Db, StoreError> {
-        match Self::open_db(path, cache_bytes) {
-            Ok(db) => Ok(db),
-            // Another handle holds the store: its snapshot in progress is
-            // not ours to move.
-            Err(first) if is_lock_held(&first) => Err(StoreError::Open {
-                path: shown.to_owned(),
-                reason: first.to_string(),
-            }),
-            Err(first) => {
-                let moved = move_aside_unfinished_snapshots(path);
-                if moved == 0 {
-                    return Err(StoreError::Open {
-                        path: shown.to_owned(),
-                        reason: first.to_string(),
-                    });
-                }
-                tracing::warn!(path = %shown, moved, error = %first,
-                    "sled refused to open; moved unfinished snapshot files aside and retried");
-                Self::open_db(path, cache_bytes).map_err(|e| StoreError::Open {
-                    path: shown.to_owned(),
-                    reason: e.to_string(),
-                })
-            }
+        let refused = |e: sled::Error| StoreError::Open {
+            path: shown.to_owned(),
+            reason: e.to_string(),
+        };
+        let first = match Self::open_db(path, cache_bytes) {
+            Ok(db) => return Ok(db),
+            Err(e) => e,
+        };
+        // Another handle holds the store: its snapshot in progress is not
+        // ours to move.
+        let moved = if is_lock_held(&first) {
+            0
+        } else {
+            move_aside_unfinished_snapshots(path)
+        };
+        if moved == 0 {
+            return Err(refused(first));
         }
+        tracing::warn!(path = %shown, moved, error = %first,
+            "sled refused to open; moved unfinished snapshot files aside and retried");
+        Self::open_db(path, cache_bytes).map_err(refused)
     }
 
     /// Opens sled, waiting a bounded time for its file lock: a `Db` dropped
