@@ -204,7 +204,7 @@ mod tests {
         }
         assert!((all.covariance() - cov).abs().max() < 1e-12);
         assert!((head.scatter() / 300.0 - cov).abs().max() < 1e-12);
-        // The thinnest axis is z's spread, not y's: y spans 0.02, z 0.05.
+        // The thinnest axis is y: y spans 0.02, z 0.05, x 0.1.
         let (vals, vecs) = sorted_eigen(&all.covariance());
         assert!(vecs[(1, 0)].abs() > 0.99, "{vecs}");
         assert!(vals[0] > 0.0 && vals[0] < vals[1]);

@@ -12,7 +12,7 @@
 //! | ICP stages | max(k D, m σ) | coarse to fine, never below the noise |
 //! | depth map pixel | 0.7 θ | a little finer than the sensor: a map pixel seldom mixes two points |
 //! | edge slack | 0.7 θ (one map pixel) | a depth edge is blurred by a pixel or so (mixed and flying pixels, a pose a pixel off): free space seen that close to the surface is no evidence against it |
-//! | flying reach | 1.5 θ | a pixel seen behind the model with the model's surface and a farther one within the next sensor pixel is a flying pixel between them, no evidence against it |
+//! | flying reach | 1.5 θ (3 map pixels each way at 0.7 θ) | a pixel seen behind the model, with a quarter of the pixels round it at the model's range, one behind it, and under a quarter at its own range, is a flying pixel between the model's rim and the background, no evidence against it |
 
 use super::PreparedModel;
 use super::sensor::SensorScale;

@@ -674,6 +674,7 @@ fn icp_scene(m: &PreparedModel, pts: &[[f32; 3]]) -> Scene {
         min_blob: 8,
         min_blob_spread: 0.0,
         min_blob_rise: f32::NEG_INFINITY,
+        part_heights: Vec::new(),
     };
     Scene::build(pts, Point3::from(EYE), None, &sp)
 }
@@ -988,9 +989,10 @@ fn a_pose_a_pixel_off_is_not_seen_through_at_its_edge() {
 }
 
 /// A plate lifted toward the camera by between the inlier and the
-/// free-space distance is a near miss nearly all over its face: neither
-/// supported nor seen through, the evidence the near-miss weight counts
-/// (`NEAR_MISS_WEIGHT`); on its true place almost none is.
+/// free-space distance is a near miss over most of its face: neither
+/// supported nor seen through (a pose with that many is rejected for its
+/// unknown share; one with a few is charged `NEAR_MISS_WEIGHT` of a
+/// violation for each); on its true place almost none is.
 #[test]
 fn a_pose_lifted_within_the_free_space_band_is_a_near_miss() {
     let m = plate_model();
@@ -1022,7 +1024,6 @@ fn a_pose_lifted_within_the_free_space_band_is_a_near_miss() {
     let lifted = at(0.004);
     assert!(lifted.near * 2 > lifted.visible, "{lifted:?}");
     assert!(lifted.violations * 10 < lifted.visible, "{lifted:?}");
-    assert!(lifted.near <= lifted.unknown);
 }
 
 /// A square frame, 60 mm across and 4 mm thick, round a 24 mm square hole.

@@ -458,15 +458,16 @@ mod tests {
     use super::*;
 
     /// A sensor at the origin looking along +z, pixels `pitch` apart: a
-    /// surface at 0.5 m left of column 20, one at 0.6 m right of it, and
-    /// column 20 flown to 0.55 m between them.
-    fn edge_map(pitch: f32) -> DepthMap {
+    /// surface at 0.5 m left of column 20, one at 0.6 m right of the
+    /// columns `middle`, and those at 0.55 m between them (one column: a
+    /// flying pixel; more: a ledge).
+    fn edge_map_with(pitch: f32, middle: std::ops::Range<usize>) -> DepthMap {
         let mut pts = Vec::new();
         for j in 0..40 {
             for i in 0..40 {
                 let range = match i {
                     0..20 => 0.5,
-                    20 => 0.55,
+                    i if middle.contains(&i) => 0.55,
                     _ => 0.6,
                 };
                 let d = Vector3::new((i as f32 - 20.0) * pitch, (j as f32 - 20.0) * pitch, 1.0)
@@ -481,6 +482,10 @@ mod tests {
             0.7 * pitch,
             1.5 * pitch,
         )
+    }
+
+    fn edge_map(pitch: f32) -> DepthMap {
+        edge_map_with(pitch, 20..21)
     }
 
     /// Where a model point at `range` in the direction of pixel (i, 20) looks.
@@ -510,5 +515,11 @@ mod tests {
         // Deep in the background: no rim in reach.
         let (obs, r, px) = at(&map, pitch, 30.0, 0.5);
         assert!(!map.flying(px, r, obs - 0.05, tol));
+        // A ledge two pixels wide at 0.55 m, the rim and the background both
+        // in reach: a surface, which its own pixels continue.
+        let ledge = edge_map_with(pitch, 20..22);
+        let (obs, r, px) = at(&ledge, pitch, 20.0, 0.5);
+        assert!((obs - 0.55).abs() < 1e-3, "{obs}");
+        assert!(!ledge.flying(px, r, obs, tol));
     }
 }
