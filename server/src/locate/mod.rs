@@ -215,13 +215,15 @@ pub struct LocateParams {
     /// surfaces (a cap sunk into a look-alike cylinder) explains nothing.
     pub min_seen_fraction: f64,
     /// Accept: at most this fraction of the model points facing the camera
-    /// may fall where the cloud has no data. A part cut by a crop's boundary
+    /// may fall where the cloud has no data or is a near miss (seen behind
+    /// them between the inlier and free-space distances). A part cut by a crop's boundary
     /// has its far side there: nothing can contradict a wrong pose on it, so
     /// a wrong yaw would verify as well as the right one.
     pub max_unknown_fraction: f64,
     /// Accept: inliers ÷ (inliers + violations).
     pub min_inlier_ratio: f64,
-    /// Accept: violations ÷ seen visible model points.
+    /// Accept: (violations + `NEAR_MISS_WEIGHT` × near misses) ÷ seen
+    /// visible model points.
     pub max_violation_ratio: f64,
     /// Accept: when enough distinctive points are seen, this fraction of
     /// them must be supported.
@@ -515,6 +517,22 @@ fn build_scene(
         min_blob_spread: BLOB_SPREAD_RATIO * model.principal_spreads()[1],
         min_blob_rise: (BLOB_RISE_RATIO * model.thinnest_extent())
             .min(BLOB_RISE_SIGMAS * scales.noise),
+        // The part's height in each resting axis: the extent of the model
+        // along it.
+        part_heights: prior
+            .resting
+            .axes()
+            .map(|u| {
+                let (lo, hi) = model.fine_pts.iter().fold(
+                    (f32::INFINITY, f32::NEG_INFINITY),
+                    |(lo, hi), p| {
+                        let h = p[0] * u.x + p[1] * u.y + p[2] * u.z;
+                        (lo.min(h), hi.max(h))
+                    },
+                );
+                hi - lo
+            })
+            .collect(),
     };
     let support = prior.support.map(|plane| {
         scene::settle_support(

@@ -131,6 +131,10 @@ pub(crate) struct SceneParams {
     pub(crate) min_blob_spread: f32,
     /// How far above the support a blob must reach, metres.
     pub(crate) min_blob_rise: f32,
+    /// The part's heights on the support, one per resting axis (metres): a
+    /// plane patch at one of them is the tops of parts side by side (a row
+    /// of plates on a belt), kept however large.
+    pub(crate) part_heights: Vec<f32>,
 }
 
 impl Scene {
@@ -386,11 +390,22 @@ impl Scene {
             } else {
                 self.components(&inliers)
             };
+            // A patch level with the parts' tops, parallel to the support,
+            // is those tops.
+            let tops = match support {
+                Some((_, up, at)) if !whole && dot(&up, &normal).abs() > p.plane_cos => {
+                    self.patches_at_heights(&labels, sizes.len(), &inliers, up, at, p)
+                }
+                _ => Vec::new(),
+            };
             let mut taken = 0usize;
             for v in 0..active.len() {
                 if inliers[v] {
                     sampleable[v] = false;
-                    if whole || sizes[labels[v] as usize] as usize >= p.plane_min_patch {
+                    if whole
+                        || (sizes[labels[v] as usize] as usize >= p.plane_min_patch
+                            && !tops.get(labels[v] as usize).copied().unwrap_or(false))
+                    {
                         active[v] = false;
                         taken += 1;
                     }
@@ -402,6 +417,38 @@ impl Scene {
             }
         }
         (removed, support.map(|s| (s.1, s.2)))
+    }
+
+    /// Which of the connected patches (`labels`, `count` of them) of the
+    /// plane's `inliers` stand, on average, at one of the part's heights
+    /// above the support (`up` and a point `at` of it), within the plane
+    /// distance.
+    fn patches_at_heights(
+        &self,
+        labels: &[u32],
+        count: usize,
+        inliers: &[bool],
+        up: [f32; 3],
+        at: [f32; 3],
+        p: &SceneParams,
+    ) -> Vec<bool> {
+        if p.part_heights.is_empty() {
+            return Vec::new();
+        }
+        let mut sum = vec![(0.0f64, 0u32); count];
+        for (v, &inlier) in inliers.iter().enumerate() {
+            if inlier {
+                let e = &mut sum[labels[v] as usize];
+                e.0 += f64::from(dot(&sub(&self.pts[v], &at), &up).abs());
+                e.1 += 1;
+            }
+        }
+        sum.iter()
+            .map(|&(h, n)| {
+                let h = (h / f64::from(n.max(1))) as f32;
+                n > 0 && p.part_heights.iter().any(|t| (h - t).abs() < p.plane_dist)
+            })
+            .collect()
     }
 
     /// The support plane least-squares fitted to every voxel within twice
@@ -912,6 +959,7 @@ mod tests {
             min_blob: 1,
             min_blob_spread: 0.0,
             min_blob_rise: f32::NEG_INFINITY,
+            part_heights: Vec::new(),
         }
     }
 
@@ -979,6 +1027,53 @@ mod tests {
                 "unmasked voxels carry no label"
             );
         }
+    }
+
+    /// A table with two large flat patches on it, 7 and 17 mm up: the tops
+    /// of a row of plates and a box's top, 600 voxels each. Both are removed
+    /// as planes (but for a rim of voxels whose normals lean over the
+    /// step), except the one level with the part's height, which stays to
+    /// be searched.
+    #[test]
+    fn a_plane_patch_at_the_parts_height_is_kept() {
+        let mut pts = Vec::new();
+        let grid = |x0: f32, x1: f32, y0: f32, y1: f32, z: f32, pts: &mut Vec<[f32; 3]>| {
+            let (nx, ny) = (((x1 - x0) / 0.002) as usize, ((y1 - y0) / 0.002) as usize);
+            for i in 0..nx {
+                for j in 0..ny {
+                    pts.push([x0 + 0.002 * i as f32, y0 + 0.002 * j as f32, z]);
+                }
+            }
+        };
+        grid(-0.3, 0.3, -0.3, 0.3, 0.0, &mut pts);
+        // The camera sees no table under the tops.
+        pts.retain(|p| !(p[0].abs() < 0.15 && p[1].abs() > 0.05 && p[1].abs() < 0.1));
+        grid(-0.15, 0.15, 0.05, 0.1, 0.007, &mut pts);
+        grid(-0.15, 0.15, -0.1, -0.05, 0.017, &mut pts);
+        // Voxels left in blobs on the row's top and on the box's.
+        let kept = |heights: Vec<f32>| {
+            let p = SceneParams {
+                plane_dist: 0.0015,
+                plane_min_patch: 100,
+                max_planes: 3,
+                part_heights: heights,
+                ..params()
+            };
+            let scene = Scene::build(&pts, Point3::new(0.0, 0.0, 1.0), None, &p);
+            let on = |lo: f32, hi: f32| {
+                (0..scene.pts.len())
+                    .filter(|&v| scene.blob[v] != NO_BLOB)
+                    .filter(|&v| (lo..hi).contains(&scene.pts[v][2]))
+                    .count()
+            };
+            (on(0.005, 0.010), on(0.015, 0.020))
+        };
+        let (row, top) = kept(Vec::new());
+        assert!(row < 150 && top < 150, "{row} {top}");
+        let (row, top) = kept(vec![0.0071]);
+        assert!(row > 400 && top < 150, "{row} {top}");
+        let (row, top) = kept(vec![0.0165]);
+        assert!(row < 150 && top > 400, "{row} {top}");
     }
 
     /// The dense box answers every query as the hash does, inside it, at its
