@@ -421,8 +421,8 @@ impl Scene {
 
     /// Which of the connected patches (`labels`, `count` of them) of the
     /// plane's `inliers` stand, on average, at one of the part's heights
-    /// above the support (`up` and a point `at` of it), within the plane
-    /// distance.
+    /// above the support (`up`, toward the sensor, and a point `at` of it),
+    /// within the plane distance. A patch below the support is none.
     fn patches_at_heights(
         &self,
         labels: &[u32],
@@ -439,7 +439,7 @@ impl Scene {
         for (v, &inlier) in inliers.iter().enumerate() {
             if inlier {
                 let e = &mut sum[labels[v] as usize];
-                e.0 += f64::from(dot(&sub(&self.pts[v], &at), &up).abs());
+                e.0 += f64::from(dot(&sub(&self.pts[v], &at), &up));
                 e.1 += 1;
             }
         }
@@ -1030,10 +1030,10 @@ mod tests {
     }
 
     /// A table with two large flat patches on it, 7 and 17 mm up: the tops
-    /// of a row of plates and a box's top, 600 voxels each. Both are removed
-    /// as planes (but for a rim of voxels whose normals lean over the
-    /// step), except the one level with the part's height, which stays to
-    /// be searched.
+    /// of a row of plates and a box's top, 600 voxels each, and one 7 mm
+    /// below it (a floor seen past the table's edge). All are removed as
+    /// planes except the one level with the part's height above the table,
+    /// which stays to be searched.
     #[test]
     fn a_plane_patch_at_the_parts_height_is_kept() {
         let mut pts = Vec::new();
@@ -1050,12 +1050,13 @@ mod tests {
         pts.retain(|p| !(p[0].abs() < 0.15 && p[1].abs() > 0.05 && p[1].abs() < 0.1));
         grid(-0.15, 0.15, 0.05, 0.1, 0.007, &mut pts);
         grid(-0.15, 0.15, -0.1, -0.05, 0.017, &mut pts);
+        grid(-0.15, 0.15, 0.35, 0.4, -0.007, &mut pts);
         // Voxels left in blobs on the row's top and on the box's.
         let kept = |heights: Vec<f32>| {
             let p = SceneParams {
                 plane_dist: 0.0015,
                 plane_min_patch: 100,
-                max_planes: 3,
+                max_planes: 4,
                 part_heights: heights,
                 ..params()
             };
@@ -1066,14 +1067,14 @@ mod tests {
                     .filter(|&v| (lo..hi).contains(&scene.pts[v][2]))
                     .count()
             };
-            (on(0.005, 0.010), on(0.015, 0.020))
+            (on(0.005, 0.010), on(0.015, 0.020), on(-0.010, -0.005))
         };
-        let (row, top) = kept(Vec::new());
-        assert!(row < 150 && top < 150, "{row} {top}");
-        let (row, top) = kept(vec![0.0071]);
-        assert!(row > 400 && top < 150, "{row} {top}");
-        let (row, top) = kept(vec![0.0165]);
-        assert!(row < 150 && top > 400, "{row} {top}");
+        let (row, top, below) = kept(Vec::new());
+        assert!(row < 150 && top < 150 && below < 150, "{row} {top} {below}");
+        let (row, top, below) = kept(vec![0.0071]);
+        assert!(row > 400 && top < 150 && below < 150, "{row} {top} {below}");
+        let (row, top, below) = kept(vec![0.0165]);
+        assert!(row < 150 && top > 400 && below < 150, "{row} {top} {below}");
     }
 
     /// The dense box answers every query as the hash does, inside it, at its
