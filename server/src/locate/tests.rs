@@ -954,14 +954,20 @@ fn icp_pulls_in_a_pose_several_voxels_off() {
     );
 }
 
+/// The 70 × 45 × 4 mm plate on the table, turned 25°: its pose and the
+/// rendered cloud.
+fn plate_on_table() -> (Isometry3<f32>, Vec<[f32; 3]>) {
+    let on_table = pose(0.03, -0.02, 25.0);
+    let plate = box_mesh([-0.035, -0.0225, 0.0], [0.035, 0.0225, 0.004]);
+    (on_table, scene_with(&[(plate, on_table)]))
+}
+
 /// A pose half a pixel off along a depth edge sees the table through its rim;
 /// within the edge slack that is not free space, beyond it it is.
 #[test]
 fn a_pose_a_pixel_off_is_not_seen_through_at_its_edge() {
     let m = plate_model();
-    let on_table = pose(0.03, -0.02, 25.0);
-    let plate = box_mesh([-0.035, -0.0225, 0.0], [0.035, 0.0225, 0.004]);
-    let pts = scene_with(&[(plate, on_table)]);
+    let (on_table, pts) = plate_on_table();
     let eye = Point3::from(EYE);
     let sensor = sensor::SensorScale::estimate(&pts, &eye).expect("a cloud");
     // Half a pixel at the plate's range, sideways.
@@ -996,9 +1002,7 @@ fn a_pose_a_pixel_off_is_not_seen_through_at_its_edge() {
 #[test]
 fn a_pose_lifted_within_the_free_space_band_is_a_near_miss() {
     let m = plate_model();
-    let on_table = pose(0.03, -0.02, 25.0);
-    let plate = box_mesh([-0.035, -0.0225, 0.0], [0.035, 0.0225, 0.004]);
-    let pts = scene_with(&[(plate, on_table)]);
+    let (on_table, pts) = plate_on_table();
     let eye = Point3::from(EYE);
     let sensor = sensor::SensorScale::estimate(&pts, &eye).expect("a cloud");
     // The scene's noise is 1 mm along the ray: 3 and 5 σ.
