@@ -353,22 +353,14 @@ impl Scene {
             let (_, mut point, mut normal) = best;
             // Least-squares refit on the inliers, twice.
             for _ in 0..2 {
-                let inl: Vec<usize> = (0..active.len())
+                let inl: Vec<Point3<f32>> = (0..active.len())
                     .filter(|&v| active[v] && self.plane_inlier(v, &point, &normal, p))
+                    .map(|v| Point3::from(self.pts[v]))
                     .collect();
                 if inl.len() < 3 {
                     break;
                 }
-                let mut c = Vector3::<f64>::zeros();
-                for &v in &inl {
-                    c += Vector3::from(self.pts[v]).cast::<f64>();
-                }
-                c /= inl.len() as f64;
-                let mut cov = Matrix3::<f64>::zeros();
-                for &v in &inl {
-                    let d = Vector3::from(self.pts[v]).cast::<f64>() - c;
-                    cov += d * d.transpose();
-                }
+                let (c, cov) = centred_covariance(&inl);
                 let (_, vecs) = sorted_eigen(&cov);
                 let mut n = vecs.column(0).into_owned().cast::<f32>();
                 if n.dot(&Vector3::from(normal)) < 0.0 {
