@@ -39,10 +39,12 @@ pub struct TruthTrace {
 }
 
 /// A pose's verification numbers: the tally (visible, inliers, violations,
-/// occluded, unknown, edge) and the outline sectors (judged, flush).
+/// occluded, unknown, edge, and near: the unknown points seen just behind
+/// the model, which weigh into the violation ratio) and the outline sectors
+/// (judged, flush).
 #[derive(Clone, Copy, Debug, Default)]
 pub struct Judged {
-    pub tally: [u32; 6],
+    pub tally: [u32; 7],
     pub outline: Option<(usize, usize)>,
     pub verdict: &'static str,
 }
@@ -105,6 +107,7 @@ pub fn diagnose(
                 y.occluded,
                 y.unknown,
                 y.edge,
+                y.near,
             ],
             outline: j.outline,
             verdict: j.reject.map_or("ok", reason),
