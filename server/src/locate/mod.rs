@@ -65,6 +65,7 @@ mod yaw;
 #[cfg(test)]
 pub(crate) mod tests;
 
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Instant;
 
 use nalgebra::{Isometry3, Point3, Rotation3, Translation3, Unit, UnitQuaternion, Vector3};
@@ -397,13 +398,32 @@ pub fn locate_until(
         params,
         scales,
     );
-    let refined: Vec<(Vec<Verified>, [usize; 6])> = clusters
+    // Places verified so far, over all blobs. Once `max_instances` of them
+    // are, no new place is started (a first part for a pick is found and
+    // the rest of the crop is not searched, issue 14.3); the places found
+    // still get their rivals and twins, so the best-supported pose of each
+    // is kept. The blobs are started best-voted first, and their results
+    // are put back in blob order, so that a search that never gets enough
+    // places returns what it returned before.
+    let places = AtomicUsize::new(0);
+    let enough = || places.load(Ordering::Relaxed) >= params.max_instances;
+    let best_votes = |b: usize| {
+        clusters[b]
+            .iter()
+            .filter_map(|l| l.first())
+            .map(|c| c.votes)
+            .fold(0.0f32, f32::max)
+    };
+    let mut order: Vec<usize> = (0..clusters.len()).collect();
+    order.sort_by(|&a, &b| best_votes(b).total_cmp(&best_votes(a)));
+    let mut refined: Vec<(usize, Vec<Verified>, [usize; 6])> = order
         .par_iter()
-        .map(|lists| {
+        .map(|&b| {
+            let lists = &clusters[b];
             let mut found: Vec<Verified> = Vec::new();
             let mut rejected = [0usize; 6];
             if stop() {
-                return (found, rejected);
+                return (b, found, rejected);
             }
             for cl in lists {
                 let best_votes = cl.first().map_or(0.0, |c| c.votes);
@@ -419,17 +439,37 @@ pub fn locate_until(
                     // rival that verifies is a place of its own, with its
                     // own budget, so a place whose poses drift apart gets
                     // more than MAX_RIVALS.
-                    if let Some(f) = found
+                    let place = found
                         .iter_mut()
-                        .find(|f| near(&f.detection.world_from_object, &c.centre, model, 0.5 * d))
-                    {
+                        .find(|f| near(&f.detection.world_from_object, &c.centre, model, 0.5 * d));
+                    let new_place = place.is_none();
+                    if let Some(f) = place {
                         if f.rivals >= MAX_RIVALS {
                             continue;
                         }
                         f.rivals += 1;
+                    } else if enough() {
+                        continue;
                     }
                     match ctx.refine(c) {
-                        Ok(det) => found.push(det),
+                        Ok(det) => {
+                            // A rival that verifies away from its place is
+                            // a place of its own.
+                            let own = new_place
+                                || !found.iter().any(|f| {
+                                    near(
+                                        &f.detection.world_from_object,
+                                        &(det.detection.world_from_object.cast::<f32>()
+                                            * Point3::from(model.centroid)),
+                                        model,
+                                        0.5 * d,
+                                    )
+                                });
+                            if own {
+                                places.fetch_add(1, Ordering::Relaxed);
+                            }
+                            found.push(det);
+                        }
                         Err(r) => rejected[r as usize] += 1,
                     }
                 }
@@ -455,20 +495,21 @@ pub fn locate_until(
                     }
                 }
             }
-            (found, rejected)
+            (b, found, rejected)
         })
         .collect();
-    for (_, r) in &refined {
+    refined.sort_unstable_by_key(|r| r.0);
+    for (_, _, r) in &refined {
         for (total, n) in stats.rejected.iter_mut().zip(r) {
             *total += n;
         }
     }
     stats.refined =
-        stats.rejected.iter().sum::<usize>() + refined.iter().map(|r| r.0.len()).sum::<usize>();
+        stats.rejected.iter().sum::<usize>() + refined.iter().map(|r| r.1.len()).sum::<usize>();
     if stop() {
         return None;
     }
-    let all: Vec<Verified> = refined.into_iter().flat_map(|r| r.0).collect();
+    let all: Vec<Verified> = refined.into_iter().flat_map(|r| r.1).collect();
     let detections = suppress(model, all, params.max_instances);
     Some(Estimate {
         detections,

@@ -346,6 +346,49 @@ fn several_caps_side_by_side_are_all_found() {
     assert_eq!(extra, 0, "false positives: {:?}", est.detections);
 }
 
+/// Asked for one part, the search stops starting new places once one has
+/// verified: it refines fewer hypotheses than the search for all of them,
+/// and what it returns is one of the caps, as well placed.
+#[test]
+fn one_instance_asked_for_stops_at_the_first_verified_place() {
+    let truths = [
+        pose(-0.105, 0.0, 10.0),
+        pose(0.0, 0.0, 150.0),
+        pose(0.102, 0.01, 275.0),
+        pose(0.0, 0.13, 200.0),
+    ];
+    let parts: Vec<(Mesh, Isometry3<f32>)> = truths.iter().map(|t| (cap_mesh(), *t)).collect();
+    let pts = scene_with(&parts);
+    let all = locate(
+        model(),
+        &pts,
+        Point3::from(EYE),
+        &Prior::NONE,
+        &LocateParams::default(),
+    );
+    let one = locate(
+        model(),
+        &pts,
+        Point3::from(EYE),
+        &Prior::NONE,
+        &LocateParams {
+            max_instances: 1,
+            ..LocateParams::default()
+        },
+    );
+    assert_eq!(all.detections.len(), truths.len(), "{:?}", all.stats);
+    assert_eq!(one.detections.len(), 1, "{:?}", one.stats);
+    assert!(
+        one.stats.refined < all.stats.refined,
+        "refined {} of one against {} of all",
+        one.stats.refined,
+        all.stats.refined
+    );
+    let (errs, _) = score(&one, &truths);
+    let best = errs.iter().copied().fold(f64::INFINITY, f64::min);
+    assert!(best < 0.1, "ADD/D {errs:?}");
+}
+
 #[test]
 fn the_support_plane_hint_gives_the_same_answer() {
     let truth = pose(-0.05, 0.05, 200.0);
