@@ -78,6 +78,15 @@ pub struct Config {
     #[arg(long, env = "LOCUS_LOCATE_QUEUE", default_value_t = 16)]
     pub locate_queue: usize,
 
+    /// Most bytes of clouds and depth images held by the queued Locate and
+    /// Segment calls together (each waits holding its whole request); a call
+    /// that would pass it is refused at once with RESOURCE_EXHAUSTED. A call
+    /// that finds a free slot runs whatever its size. At least 1: use
+    /// --locate-queue 0 for no queue. The default, 256 MiB, is twice
+    /// --max-message-bytes' default.
+    #[arg(long, env = "LOCUS_LOCATE_QUEUE_BYTES", default_value_t = DEFAULT_LOCATE_QUEUE_BYTES)]
+    pub locate_queue_bytes: usize,
+
     /// Most CAD models in the store.
     #[arg(long, env = "LOCUS_MAX_MODELS", default_value_t = 64)]
     pub max_models: usize,
@@ -163,6 +172,7 @@ impl Config {
             max_points: DEFAULT_MAX_POINTS,
             max_concurrent_locates: 0,
             locate_queue: 16,
+            locate_queue_bytes: DEFAULT_LOCATE_QUEUE_BYTES,
             max_models: 64,
             max_object_types: 1024,
             max_mesh_triangles: crate::mesh::MAX_TRIANGLES,
@@ -186,6 +196,12 @@ impl Config {
         }
         if self.max_points == 0 {
             return Err("--max-points must be at least 1".into());
+        }
+        if self.locate_queue_bytes == 0 {
+            return Err(
+                "--locate-queue-bytes must be at least 1 (for no queue, use --locate-queue 0)"
+                    .into(),
+            );
         }
         if self.snapshot_every == 0 {
             return Err("--snapshot-every must be at least 1".into());
@@ -299,6 +315,16 @@ pub const DEFAULT_MAX_MESSAGE_BYTES: usize = 128 * 1024 * 1024;
 /// The default `--max-points`: 6 M, above a 5 MP camera's 2448 x 2048.
 pub const DEFAULT_MAX_POINTS: usize = 6_000_000;
 
+/// The default `--locate-queue-bytes`: 256 MiB. The queued requests are the
+/// server's memory under load (a soak: each waiting Locate holds its cloud),
+/// and 16 queued clouds of the largest size `--max-points` allows (6 M
+/// points × 16 B, 96 MB) would be about 1.5 GB. 256 MiB still queues all 16
+/// of a 640×480 camera's clouds (4.9 MB each, 79 MB) and three 5 MP colour
+/// clouds (80 MB each), and it is twice the default `--max-message-bytes`,
+/// so by default any request the server accepts can wait behind one other
+/// that large.
+pub const DEFAULT_LOCATE_QUEUE_BYTES: usize = 256 * 1024 * 1024;
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -334,6 +360,30 @@ mod tests {
         assert_eq!(config.drain_timeout, DEFAULT_DRAIN_TIMEOUT);
         let config = Config::try_parse_from(["locus-server", "--drain-timeout", "250ms"]).unwrap();
         assert_eq!(config.drain_timeout, Duration::from_millis(250));
+    }
+
+    #[test]
+    fn the_locate_queue_bytes_hold_the_largest_clouds_and_refuse_0() {
+        let config = Config::try_parse_from(["locus-server"]).unwrap();
+        assert_eq!(config.locate_queue_bytes, DEFAULT_LOCATE_QUEUE_BYTES);
+        assert_eq!(
+            Config::for_data_dir("d").locate_queue_bytes,
+            DEFAULT_LOCATE_QUEUE_BYTES
+        );
+        // Two of the largest messages accepted can wait, and a 640×480
+        // camera's whole default queue.
+        assert!(config.locate_queue_bytes >= 2 * config.max_message_bytes);
+        assert!(config.locate_queue_bytes >= config.locate_queue * 640 * 480 * 16);
+        let mut config =
+            Config::try_parse_from(["locus-server", "--locate-queue-bytes", "1048576"]).unwrap();
+        assert_eq!(config.locate_queue_bytes, 1 << 20);
+        assert!(config.validate().is_ok());
+        config.locate_queue_bytes = 0;
+        let err = config.validate().unwrap_err();
+        assert!(
+            err.contains("--locate-queue-bytes must be at least 1"),
+            "{err}"
+        );
     }
 
     #[test]

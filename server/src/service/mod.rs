@@ -399,7 +399,11 @@ fn open_services(
         PerceptionServer::new(
             PerceptionService::new(engine.clone(), config.max_points)
                 .with_metrics(metrics.cloned())
-                .with_admission(config.locate_slots(), config.locate_queue),
+                .with_admission(
+                    config.locate_slots(),
+                    config.locate_queue,
+                    config.locate_queue_bytes,
+                ),
         )
         .max_decoding_message_size(limit)
         .max_encoding_message_size(limit),

@@ -10,6 +10,7 @@ use tonic::{Request, Response, Status};
 use super::metrics::{LocateTimings, Metrics};
 use crate::blacklist::BlacklistEntry;
 use crate::cloud::CloudView;
+use crate::config::DEFAULT_LOCATE_QUEUE_BYTES;
 use crate::engine::Engine;
 use crate::events::{ObjectType, PoseEvent, Timestamp};
 use crate::place::PlaceSuggestion;
@@ -32,7 +33,8 @@ pub struct PerceptionService {
 }
 
 impl PerceptionService {
-    /// A service admitting one heavy call per core and 16 more queued; see
+    /// A service admitting one heavy call per core and 16 more queued,
+    /// holding at most [`DEFAULT_LOCATE_QUEUE_BYTES`] of clouds; see
     /// [`PerceptionService::with_admission`].
     pub fn new(engine: Arc<Engine>, max_points: usize) -> Self {
         let cores = std::thread::available_parallelism().map_or(1, std::num::NonZero::get);
@@ -40,15 +42,16 @@ impl PerceptionService {
             engine,
             max_points,
             metrics: None,
-            admission: Arc::new(Admission::new(cores, 16)),
+            admission: Arc::new(Admission::new(cores, 16, DEFAULT_LOCATE_QUEUE_BYTES)),
         }
     }
 
-    /// `slots` Locate/Segment calls at once, `queue` more waiting, the rest
+    /// `slots` Locate/Segment calls at once, `queue` more waiting while
+    /// their clouds and depth images total at most `queue_bytes`, the rest
     /// refused with RESOURCE_EXHAUSTED.
     #[must_use]
-    pub fn with_admission(mut self, slots: usize, queue: usize) -> Self {
-        self.admission = Arc::new(Admission::new(slots, queue));
+    pub fn with_admission(mut self, slots: usize, queue: usize, queue_bytes: usize) -> Self {
+        self.admission = Arc::new(Admission::new(slots, queue, queue_bytes));
         self
     }
 
@@ -257,7 +260,8 @@ impl Perception for PerceptionService {
         sensor::check(&query.cloud, &query.depth, &parent, self.max_points)?;
         let engine = self.engine.clone();
         let max_points = self.max_points;
-        let permit = self.admission.enter("Segment").await?;
+        let bytes = sensor::held_bytes(&query.cloud, &query.depth);
+        let permit = self.admission.enter("Segment", bytes).await?;
         let response = tokio::task::spawn_blocking(move || {
             let _slot = permit;
             segment_blocking(&engine, &query, max_points)
@@ -277,7 +281,8 @@ impl Perception for PerceptionService {
         let engine = self.engine.clone();
         let max_points = self.max_points;
         let metrics = self.metrics.clone();
-        let permit = self.admission.enter("Locate").await?;
+        let bytes = sensor::held_bytes(&query.cloud, &query.depth);
+        let permit = self.admission.enter("Locate", bytes).await?;
         // Dropped with this future when the client goes away or its deadline
         // passes (`deadline::DeadlineLayer` answers DEADLINE_EXCEEDED): the
         // search then stops.
@@ -307,8 +312,11 @@ impl Perception for PerceptionService {
         let engine = self.engine.clone();
         let max_points = self.max_points;
         // Vision reads a whole cloud: admitted like a Segment.
-        let permit = match frame {
-            Some(_) => Some(self.admission.enter("SuggestPlace").await?),
+        let permit = match &frame {
+            Some(f) => {
+                let bytes = sensor::held_bytes(&f.cloud, &f.depth);
+                Some(self.admission.enter("SuggestPlace", bytes).await?)
+            }
             None => None,
         };
         let s = tokio::task::spawn_blocking(move || {

@@ -152,6 +152,15 @@ pub fn check(
     validate(cloud, depth, parent, max_points).map(|_| ())
 }
 
+/// The bytes of points a request holds, its cloud's data and its depth
+/// image's: what a call waiting for admission keeps in memory.
+#[must_use]
+pub fn held_bytes(cloud: &Option<pb::PointCloud>, depth: &Option<pb::DepthImage>) -> usize {
+    let cloud = cloud.as_ref().map_or(0, |c| c.data.len());
+    let depth = depth.as_ref().map_or(0, |d| d.data.len());
+    cloud.saturating_add(depth)
+}
+
 /// A request's points: its cloud as sent, or its depth image unprojected.
 pub fn points<'a>(
     cloud: &'a Option<pb::PointCloud>,
