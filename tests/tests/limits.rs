@@ -96,6 +96,57 @@ async fn locates_beyond_the_slots_and_queue_are_refused_at_once() {
     server.stop().await.unwrap();
 }
 
+/// One slot, a queue of 16 calls but bytes for one and a half clouds: of
+/// several locates sent at once, one runs, one can wait, and the others are
+/// refused at once for the bytes, not the count, naming the flag.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn locates_beyond_the_queued_bytes_are_refused_at_once() {
+    let frame = frame();
+    let cloud_bytes = locate_request(&frame).cloud.unwrap().data.len();
+    let dir = tempfile::tempdir().unwrap();
+    let server = RunningServer::start(Config {
+        max_concurrent_locates: 1,
+        locate_queue: 16,
+        locate_queue_bytes: cloud_bytes * 3 / 2,
+        ..Config::for_data_dir(dir.path())
+    })
+    .await
+    .unwrap();
+    let mut client = connect(&server.url()).await;
+    register(&mut client, "rotorcap").await.unwrap();
+    let calls = (0..6).map(|_| {
+        let url = server.url();
+        let request = locate_request(&frame);
+        async move {
+            let mut c = LocusClient::connect(url).await.unwrap();
+            c.locate(request).await
+        }
+    });
+    let results = futures::future::join_all(calls).await;
+    let served = results.iter().filter(|r| r.is_ok()).count();
+    let refused: Vec<String> = results
+        .into_iter()
+        .filter_map(Result::err)
+        .map(code)
+        .map(|(c, m)| {
+            assert_eq!(c, Code::ResourceExhausted, "{m}");
+            m
+        })
+        .collect();
+    assert!(served >= 1, "at least the first is served");
+    assert!(!refused.is_empty(), "six clouds at once cannot all fit");
+    for m in &refused {
+        assert!(
+            m.starts_with("Locate: all 1 slots are busy and the queued calls hold"),
+            "{m}"
+        );
+        assert!(m.contains("raise --locate-queue-bytes"), "{m}");
+    }
+    // The bytes come back once the queue drains.
+    assert!(client.locate(locate_request(&frame)).await.is_ok());
+    server.stop().await.unwrap();
+}
+
 /// The value of one sample line of `/metrics`, 0 when the series is absent.
 async fn metric(addr: std::net::SocketAddr, series: &str) -> f64 {
     let (status, body) = locus_tests::http_get(addr, "/metrics")
