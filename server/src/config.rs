@@ -78,8 +78,8 @@ pub struct Config {
     #[arg(long, env = "LOCUS_LOCATE_QUEUE", default_value_t = 16)]
     pub locate_queue: usize,
 
-    /// Most bytes of clouds and depth images held by the queued Locate and
-    /// Segment calls together (each waits holding its whole request); a call
+    /// Most bytes of clouds and depth images held by the queued Locate,
+    /// Segment and SuggestPlace calls together (each waits holding its whole request); a call
     /// that would pass it is refused at once with RESOURCE_EXHAUSTED. A call
     /// that finds a free slot runs whatever its size. At least 1: use
     /// --locate-queue 0 for no queue. The default, 256 MiB, is twice
