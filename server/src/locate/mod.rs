@@ -65,7 +65,6 @@ mod yaw;
 #[cfg(test)]
 pub(crate) mod tests;
 
-use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Instant;
 
 use nalgebra::{Isometry3, Point3, Rotation3, Translation3, Unit, UnitQuaternion, Vector3};
@@ -191,9 +190,10 @@ impl RestingAxes {
 /// Thresholds of `locate`. Distances in metres.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct LocateParams {
-    /// At most this many detections, ordered by score; when there are more
-    /// places, the ones kept are those the scene supports at the most
-    /// model points (see `suppress`).
+    /// At most this many detections, ordered by score. The blobs are
+    /// refined best-voted first, in waves, and no wave starts once this
+    /// many places have verified; of the places found, the ones kept are
+    /// those the scene supports at the most model points (see `suppress`).
     pub max_instances: usize,
     /// Every n-th voxel of a blob is a voting reference point…
     pub reference_stride: usize,
@@ -398,106 +398,98 @@ pub fn locate_until(
         params,
         scales,
     );
-    // Places verified so far, over all blobs. Once `max_instances` of them
-    // are, no new place is started (a first part for a pick is found and
-    // the rest of the crop is not searched, issue 14.3); the places found
-    // still get their rivals and twins, so the best-supported pose of each
-    // is kept. The blobs are started best-voted first, and their results
-    // are put back in blob order, so that a search that never gets enough
-    // places returns what it returned before.
-    let places = AtomicUsize::new(0);
-    let enough = || places.load(Ordering::Relaxed) >= params.max_instances;
-    let best_votes = |b: usize| {
-        clusters[b]
-            .iter()
-            .filter_map(|l| l.first())
-            .map(|c| c.votes)
-            .fold(0.0f32, f32::max)
-    };
-    let mut order: Vec<usize> = (0..clusters.len()).collect();
-    order.sort_by(|&a, &b| best_votes(b).total_cmp(&best_votes(a)));
-    let mut refined: Vec<(usize, Vec<Verified>, [usize; 6])> = order
-        .par_iter()
-        .map(|&b| {
-            let lists = &clusters[b];
-            let mut found: Vec<Verified> = Vec::new();
-            let mut rejected = [0usize; 6];
-            if stop() {
-                return (b, found, rejected);
-            }
-            for cl in lists {
-                let best_votes = cl.first().map_or(0.0, |c| c.votes);
-                for c in cl {
-                    if c.votes < MIN_RELATIVE_VOTES * best_votes {
-                        break;
-                    }
-                    // The first pose verified at a place need not be the
-                    // right one (a plate turned over where its hole cannot
-                    // be seen, a pose hiding its unsupported side in a
-                    // neighbour): a few more of the place's hypotheses are
-                    // refined, and `suppress` keeps the best supported. A
-                    // rival that verifies is a place of its own, with its
-                    // own budget, so a place whose poses drift apart gets
-                    // more than MAX_RIVALS.
-                    let place = found
-                        .iter_mut()
-                        .find(|f| near(&f.detection.world_from_object, &c.centre, model, 0.5 * d));
-                    let new_place = place.is_none();
-                    if let Some(f) = place {
-                        if f.rivals >= MAX_RIVALS {
-                            continue;
-                        }
-                        f.rivals += 1;
-                    } else if enough() {
-                        continue;
-                    }
-                    match ctx.refine(c) {
-                        Ok(det) => {
-                            // A rival that verifies away from its place is
-                            // a place of its own.
-                            let own = new_place
-                                || !found.iter().any(|f| {
-                                    near(
-                                        &f.detection.world_from_object,
-                                        &(det.detection.world_from_object.cast::<f32>()
-                                            * Point3::from(model.centroid)),
-                                        model,
-                                        0.5 * d,
-                                    )
-                                });
-                            if own {
-                                places.fetch_add(1, Ordering::Relaxed);
-                            }
-                            found.push(det);
-                        }
-                        Err(r) => rejected[r as usize] += 1,
-                    }
-                }
-            }
-            // Each pose's twins are refined too: the one feature that
-            // tells a part from itself turned over (a plate's hole, a
-            // wedge's slope) is a few per cent of its surface, too little
-            // for the votes to tell, and `suppress` keeps the twin the
-            // scene supports best.
-            for i in 0..found.len() {
-                let base = found[i].detection.world_from_object;
-                let centre = base.cast::<f32>() * Point3::from(model.centroid);
-                for twin in &ctx.twins {
-                    let c = Cluster {
-                        pose: base * twin,
-                        votes: 0.0,
-                        centre,
-                        up: None,
-                    };
-                    match ctx.refine(&c) {
-                        Ok(det) => found.push(det),
-                        Err(r) => rejected[r as usize] += 1,
-                    }
-                }
-            }
-            (b, found, rejected)
+    // Blobs are refined in waves, best-voted first; once `suppress` would
+    // keep `max_instances` places of what has verified, no further wave
+    // starts (a first part for a pick is found and the rest of the crop is
+    // not searched, issue 14.3). A wave's blobs are refined whole and a
+    // wave's size is fixed, so what is found depends neither on which
+    // thread finishes first nor on the machine's cores, and the places
+    // found keep their rivals and twins. The results are put back in blob
+    // order: a search that never has enough places returns what it
+    // returned before.
+    let blob_votes: Vec<f32> = clusters
+        .iter()
+        .map(|lists| {
+            lists
+                .iter()
+                .filter_map(|l| l.first())
+                .map(|c| c.votes)
+                .fold(0.0f32, f32::max)
         })
         .collect();
+    let mut order: Vec<usize> = (0..clusters.len()).collect();
+    order.sort_by(|&a, &b| blob_votes[b].total_cmp(&blob_votes[a]));
+    let refine_blob = |b: usize| {
+        let lists = &clusters[b];
+        let mut found: Vec<Verified> = Vec::new();
+        let mut rejected = [0usize; 6];
+        if stop() {
+            return (b, found, rejected);
+        }
+        for cl in lists {
+            let best_votes = cl.first().map_or(0.0, |c| c.votes);
+            for c in cl {
+                if c.votes < MIN_RELATIVE_VOTES * best_votes {
+                    break;
+                }
+                // The first pose verified at a place need not be the
+                // right one (a plate turned over where its hole cannot
+                // be seen, a pose hiding its unsupported side in a
+                // neighbour): a few more of the place's hypotheses are
+                // refined, and `suppress` keeps the best supported. A
+                // rival that verifies is a place of its own, with its
+                // own budget, so a place whose poses drift apart gets
+                // more than MAX_RIVALS.
+                if let Some(f) = found
+                    .iter_mut()
+                    .find(|f| near(&f.detection.world_from_object, &c.centre, model, 0.5 * d))
+                {
+                    if f.rivals >= MAX_RIVALS {
+                        continue;
+                    }
+                    f.rivals += 1;
+                }
+                match ctx.refine(c) {
+                    Ok(det) => found.push(det),
+                    Err(r) => rejected[r as usize] += 1,
+                }
+            }
+        }
+        // Each pose's twins are refined too: the one feature that
+        // tells a part from itself turned over (a plate's hole, a
+        // wedge's slope) is a few per cent of its surface, too little
+        // for the votes to tell, and `suppress` keeps the twin the
+        // scene supports best.
+        for i in 0..found.len() {
+            let base = found[i].detection.world_from_object;
+            let centre = base.cast::<f32>() * Point3::from(model.centroid);
+            for twin in &ctx.twins {
+                let c = Cluster {
+                    pose: base * twin,
+                    votes: 0.0,
+                    centre,
+                    up: None,
+                };
+                match ctx.refine(&c) {
+                    Ok(det) => found.push(det),
+                    Err(r) => rejected[r as usize] += 1,
+                }
+            }
+        }
+        (b, found, rejected)
+    };
+    let wave = params.max_instances.max(REFINE_WAVE);
+    let mut refined: Vec<(usize, Vec<Verified>, [usize; 6])> = Vec::new();
+    for blobs in order.chunks(wave) {
+        // The places found so far, as `suppress` will count them.
+        let so_far: Vec<Verified> = refined.iter().flat_map(|r| r.1.iter().copied()).collect();
+        if !so_far.is_empty()
+            && suppress(model, so_far, params.max_instances).len() >= params.max_instances
+        {
+            break;
+        }
+        refined.par_extend(blobs.par_iter().map(|&b| refine_blob(b)));
+    }
     refined.sort_unstable_by_key(|r| r.0);
     for (_, _, r) in &refined {
         for (total, n) in stats.rejected.iter_mut().zip(r) {
@@ -1327,6 +1319,11 @@ pub(crate) struct Verified {
     /// Hypotheses at its place refined after it.
     pub(crate) rivals: usize,
 }
+
+/// Blobs refined at once (in parallel) before the search looks whether it
+/// has `max_instances` places, when that is fewer: fixed, not the number of
+/// cores, so that a search finds the same on every machine.
+const REFINE_WAVE: usize = 2;
 
 /// Hypotheses refined at a place after a pose there verified, charged to
 /// the first found pose within 0.5 D (`stats.refined` counts them). On the

@@ -346,16 +346,18 @@ fn several_caps_side_by_side_are_all_found() {
     assert_eq!(extra, 0, "false positives: {:?}", est.detections);
 }
 
-/// Asked for one part, the search stops starting new places once one has
-/// verified: it refines fewer hypotheses than the search for all of them,
-/// and what it returns is one of the caps, as well placed.
+/// Asked for fewer parts than the scene holds, the search stops once it has
+/// them: it refines fewer hypotheses than the search for all of them, it
+/// returns exactly as many as asked, each one of the caps, as well placed,
+/// and the same each time.
 #[test]
-fn one_instance_asked_for_stops_at_the_first_verified_place() {
+fn a_search_asked_for_fewer_parts_stops_when_it_has_them() {
+    // Four caps apart, each a blob of its own.
     let truths = [
-        pose(-0.105, 0.0, 10.0),
-        pose(0.0, 0.0, 150.0),
-        pose(0.102, 0.01, 275.0),
-        pose(0.0, 0.13, 200.0),
+        pose(-0.2, -0.12, 10.0),
+        pose(0.2, -0.12, 150.0),
+        pose(-0.16, 0.14, 275.0),
+        pose(0.16, 0.14, 200.0),
     ];
     let parts: Vec<(Mesh, Isometry3<f32>)> = truths.iter().map(|t| (cap_mesh(), *t)).collect();
     let pts = scene_with(&parts);
@@ -366,27 +368,32 @@ fn one_instance_asked_for_stops_at_the_first_verified_place() {
         &Prior::NONE,
         &LocateParams::default(),
     );
-    let one = locate(
-        model(),
-        &pts,
-        Point3::from(EYE),
-        &Prior::NONE,
-        &LocateParams {
-            max_instances: 1,
-            ..LocateParams::default()
-        },
-    );
     assert_eq!(all.detections.len(), truths.len(), "{:?}", all.stats);
-    assert_eq!(one.detections.len(), 1, "{:?}", one.stats);
-    assert!(
-        one.stats.refined < all.stats.refined,
-        "refined {} of one against {} of all",
-        one.stats.refined,
-        all.stats.refined
-    );
-    let (errs, _) = score(&one, &truths);
-    let best = errs.iter().copied().fold(f64::INFINITY, f64::min);
-    assert!(best < 0.1, "ADD/D {errs:?}");
+    let (errs, _) = score(&all, &truths);
+    assert!(errs.iter().all(|e| *e < 0.1), "ADD/D {errs:?}");
+    for asked in [1, 2] {
+        let params = LocateParams {
+            max_instances: asked,
+            ..LocateParams::default()
+        };
+        let few = locate(model(), &pts, Point3::from(EYE), &Prior::NONE, &params);
+        assert_eq!(few.detections.len(), asked, "{:?}", few.stats);
+        assert!(
+            few.stats.refined < all.stats.refined,
+            "asked for {asked}: refined {} against {} for all",
+            few.stats.refined,
+            all.stats.refined
+        );
+        let (errs, extra) = score(&few, &truths);
+        assert_eq!(extra, 0, "{:?}", few.detections);
+        assert_eq!(
+            errs.iter().filter(|e| **e < 0.1).count(),
+            asked,
+            "ADD/D {errs:?}"
+        );
+        let again = locate(model(), &pts, Point3::from(EYE), &Prior::NONE, &params);
+        assert_eq!(again.detections, few.detections, "asked for {asked}");
+    }
 }
 
 #[test]

@@ -57,8 +57,8 @@ impl Drop for QueuedBytes<'_> {
 
 impl Admission {
     /// `slots` calls at once (at least 1), `queue` more waiting, holding at
-    /// most `queue_bytes` of clouds between them (0: no call may wait,
-    /// whatever `queue` says).
+    /// most `queue_bytes` of clouds between them (0: no call with a cloud
+    /// may wait, whatever `queue` says; the config refuses 0).
     #[must_use]
     pub fn new(slots: usize, queue: usize, queue_bytes: usize) -> Self {
         Self {
@@ -356,7 +356,8 @@ mod tests {
                 .expect("the slot is free again"),
         );
 
-        // A budget of 0: no call may wait, but a free slot still admits.
+        // A budget of 0: no call with a cloud may wait, but a free slot
+        // still admits.
         let none = Admission::new(1, 4, 0);
         let _held = none.enter("Locate", 5000).await.expect("a free slot");
         refused_at_once(&none, "Locate", 1).await;
