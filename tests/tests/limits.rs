@@ -50,6 +50,38 @@ fn code(e: ClientError) -> (Code, String) {
     }
 }
 
+/// `n` full-scene locates of `frame` sent at once, each on its own
+/// connection: how many were served, and the messages of those refused
+/// (each RESOURCE_EXHAUSTED).
+async fn locates_at_once(
+    server: &RunningServer,
+    frame: &DepthFrame,
+    n: usize,
+) -> (usize, Vec<String>) {
+    let calls = (0..n).map(|_| {
+        let url = server.url();
+        let request = locate_request(frame);
+        async move {
+            let mut c = LocusClient::connect(url)
+                .await
+                .expect("the server accepts a connection");
+            c.locate(request).await
+        }
+    });
+    let results = futures::future::join_all(calls).await;
+    let served = results.iter().filter(|r| r.is_ok()).count();
+    let refused = results
+        .into_iter()
+        .filter_map(Result::err)
+        .map(code)
+        .map(|(c, m)| {
+            assert_eq!(c, Code::ResourceExhausted, "{m}");
+            m
+        })
+        .collect();
+    (served, refused)
+}
+
 /// One slot and no queue: of several full-scene locates sent at once, the
 /// ones that find the slot busy are refused at once, the others served.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -65,25 +97,7 @@ async fn locates_beyond_the_slots_and_queue_are_refused_at_once() {
     let mut client = connect(&server.url()).await;
     register(&mut client, "rotorcap").await.unwrap();
     let frame = frame();
-    let calls = (0..6).map(|_| {
-        let url = server.url();
-        let request = locate_request(&frame);
-        async move {
-            let mut c = LocusClient::connect(url).await.unwrap();
-            c.locate(request).await
-        }
-    });
-    let results = futures::future::join_all(calls).await;
-    let served = results.iter().filter(|r| r.is_ok()).count();
-    let refused: Vec<String> = results
-        .into_iter()
-        .filter_map(Result::err)
-        .map(code)
-        .map(|(c, m)| {
-            assert_eq!(c, Code::ResourceExhausted, "{m}");
-            m
-        })
-        .collect();
+    let (served, refused) = locates_at_once(&server, &frame, 6).await;
     assert!(served >= 1, "at least the first is served");
     assert!(!refused.is_empty(), "six at once cannot all get one slot");
     assert!(
@@ -114,25 +128,7 @@ async fn locates_beyond_the_queued_bytes_are_refused_at_once() {
     .unwrap();
     let mut client = connect(&server.url()).await;
     register(&mut client, "rotorcap").await.unwrap();
-    let calls = (0..6).map(|_| {
-        let url = server.url();
-        let request = locate_request(&frame);
-        async move {
-            let mut c = LocusClient::connect(url).await.unwrap();
-            c.locate(request).await
-        }
-    });
-    let results = futures::future::join_all(calls).await;
-    let served = results.iter().filter(|r| r.is_ok()).count();
-    let refused: Vec<String> = results
-        .into_iter()
-        .filter_map(Result::err)
-        .map(code)
-        .map(|(c, m)| {
-            assert_eq!(c, Code::ResourceExhausted, "{m}");
-            m
-        })
-        .collect();
+    let (served, refused) = locates_at_once(&server, &frame, 6).await;
     assert!(served >= 1, "at least the first is served");
     assert!(!refused.is_empty(), "six clouds at once cannot all fit");
     for m in &refused {
