@@ -481,14 +481,12 @@ pub fn locate_until(
     let wave = params.max_instances.max(REFINE_WAVE);
     let mut refined: Vec<(usize, Vec<Verified>, [usize; 6])> = Vec::new();
     for blobs in order.chunks(wave) {
+        refined.par_extend(blobs.par_iter().map(|&b| refine_blob(b)));
         // The places found so far, as `suppress` will count them.
         let so_far: Vec<Verified> = refined.iter().flat_map(|r| r.1.iter().copied()).collect();
-        if !so_far.is_empty()
-            && suppress(model, so_far, params.max_instances).len() >= params.max_instances
-        {
+        if suppress(model, so_far, params.max_instances).len() >= params.max_instances {
             break;
         }
-        refined.par_extend(blobs.par_iter().map(|&b| refine_blob(b)));
     }
     refined.sort_unstable_by_key(|r| r.0);
     for (_, _, r) in &refined {
