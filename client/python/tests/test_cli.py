@@ -19,7 +19,7 @@ from pypcd4 import Encoding, PointCloud  # type: ignore[attr-defined]
 from scene import BOX, box_stl, box_view, look_at, yaw_pose
 
 import locus
-from locus.v1 import types_pb2
+from locus.v1 import perception_pb2, types_pb2
 
 IDENTITY = "0,0,0,0,0,0,1"
 
@@ -94,6 +94,9 @@ def test_segment_reads_pcd_as_pypcd4_writes_it(
     r = cli_json(server, "segment", "--type", "cli", "--cloud", str(path), "--sensor-pose", IDENTITY)
     assert (r["points_in"], r["points_nonfinite"], r["points_kept"]) == (400, 10, segmented.points_kept)
     assert r["regions"][0]["kind"] == "point"
+    assert set(r) == set(perception_pb2.SegmentResponse.DESCRIPTOR.fields_by_name)
+    # A region's points are only sent with return_points, which the CLI does not ask for.
+    assert set(r["regions"][0]) == set(perception_pb2.Region.DESCRIPTOR.fields_by_name) - {"points"}
 
 
 @pytest.mark.parametrize("text,byte_order", [(True, "="), (False, "<"), (False, ">")])
@@ -141,8 +144,15 @@ def test_locate_on_a_recorded_pcd_prints_the_detections(server: Server, tmp_path
     r = cli_json(server, *args)
     assert r["path"] == "full_scene" and r["points_in"] == len(view) and len(r["detections"]) == 1, r
     assert np.linalg.norm(np.asarray(r["detections"][0]["position"]) - truth[:3, 3]) < 0.005
+    # Every field of the response, by its proto name.
+    assert set(r) == {*perception_pb2.LocateResponse.DESCRIPTOR.fields_by_name, "rtt_ms"}, sorted(r)
+    # A pose is its position and orientation; has_stable_pose is stable_pose_id null or not.
+    detection_fields = set(perception_pb2.Detection.DESCRIPTOR.fields_by_name) - {"pose", "has_stable_pose"}
+    assert set(r["detections"][0]) == detection_fields | {"position", "orientation"}
+    assert (r["regions_searched"], r["dropped_target"]) == (0, 0)
     table = cli(server, *args).stdout
-    assert "SCORE" in table and "1 detections, path full_scene" in table
+    assert "SCORE" in table and f"1 detection, path full_scene, {len(view)} points in; " in table, table
+    assert "points searched (the full scene); dropped 0 (stable pose), 0 (blacklist), 0 (target)" in table, table
 
 
 def test_files_it_cannot_read_fail_with_the_reason(server: Server, tmp_path: Path) -> None:

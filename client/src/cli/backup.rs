@@ -2,6 +2,8 @@
 
 use locus_client::LocusClient;
 
+use super::counted;
+
 #[derive(clap::Args)]
 pub struct BackupArgs {
     /// The backup file (written as FILE.partial, renamed when complete).
@@ -33,11 +35,11 @@ pub async fn run(
         );
     } else {
         println!(
-            "backed up {} events, {} models, {} declared constraints, {} configs to {} ({} bytes) in {:.2} s",
-            s.events,
-            s.models,
-            s.declared_constraints,
-            s.configs,
+            "backed up {}, {}, {}, {} to {} ({} bytes) in {:.2} s",
+            counted(s.events, "event"),
+            counted(s.models, "model"),
+            counted(s.declared_constraints, "declared constraint"),
+            counted(s.configs, "config"),
             s.path.display(),
             s.bytes,
             s.seconds

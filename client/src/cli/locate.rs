@@ -4,7 +4,7 @@ use clap::ValueEnum;
 use locus_client::{LocusClient, pb};
 
 use super::cloud_args::CloudArgs;
-use super::{table, v3};
+use super::{counted, table, v3};
 
 #[derive(clap::Args)]
 pub struct LocateArgs {
@@ -79,29 +79,57 @@ fn print_locate(r: &pb::LocateResponse, rtt_ms: f64, json: bool) -> anyhow::Resu
     Ok(())
 }
 
+/// Every field of the response, by name: a field added to the proto breaks
+/// the build here until it is printed. `points_searched` counts every point
+/// each search looked at (each region's crop, then the whole cloud on the
+/// fallback path), so it can exceed `points_in`.
 fn locate_json(r: &pb::LocateResponse, rtt_ms: f64) -> serde_json::Value {
-    let t = r.timings.unwrap_or_default();
-    let detections: Vec<_> = r
-        .detections
-        .iter()
-        .map(|d| {
-            let pose = d.pose.unwrap_or_default();
-            let p = pose.position.unwrap_or_default();
-            let q = pose.orientation.unwrap_or_default();
-            serde_json::json!({
-                "position": [p.x, p.y, p.z], "orientation": [q.x, q.y, q.z, q.w],
-                "score": d.score, "stable_pose_id": d.has_stable_pose.then_some(d.stable_pose_id),
-                "constraint_id": d.constraint_id, "yaw_observable": d.yaw_observable,
-            })
-        })
-        .collect();
+    let pb::LocateResponse {
+        detections,
+        path,
+        timings,
+        points_in,
+        points_searched,
+        dropped_stable_pose,
+        dropped_blacklist,
+        dropped_target,
+        regions_searched,
+    } = r;
+    let pb::Timings {
+        segment_ms,
+        estimate_ms,
+        refine_ms,
+        total_ms,
+    } = timings.unwrap_or_default();
+    let detections: Vec<_> = detections.iter().map(detection_json).collect();
     serde_json::json!({
-        "detections": detections, "path": path_name(r.path),
-        "points_in": r.points_in, "points_searched": r.points_searched,
-        "dropped_stable_pose": r.dropped_stable_pose, "dropped_blacklist": r.dropped_blacklist,
-        "timings": { "segment_ms": t.segment_ms, "estimate_ms": t.estimate_ms,
-                     "refine_ms": t.refine_ms, "total_ms": t.total_ms },
+        "detections": detections, "path": path_name(*path),
+        "points_in": points_in, "points_searched": points_searched,
+        "regions_searched": regions_searched,
+        "dropped_stable_pose": dropped_stable_pose, "dropped_blacklist": dropped_blacklist,
+        "dropped_target": dropped_target,
+        "timings": { "segment_ms": segment_ms, "estimate_ms": estimate_ms,
+                     "refine_ms": refine_ms, "total_ms": total_ms },
         "rtt_ms": rtt_ms,
+    })
+}
+
+fn detection_json(d: &pb::Detection) -> serde_json::Value {
+    let pb::Detection {
+        pose,
+        score,
+        has_stable_pose,
+        stable_pose_id,
+        constraint_id,
+        yaw_observable,
+    } = d;
+    let pose = pose.unwrap_or_default();
+    let p = pose.position.unwrap_or_default();
+    let q = pose.orientation.unwrap_or_default();
+    serde_json::json!({
+        "position": [p.x, p.y, p.z], "orientation": [q.x, q.y, q.z, q.w],
+        "score": score, "stable_pose_id": has_stable_pose.then_some(*stable_pose_id),
+        "constraint_id": constraint_id, "yaw_observable": yaw_observable,
     })
 }
 
@@ -146,19 +174,35 @@ fn print_locate_table(r: &pb::LocateResponse, rtt_ms: f64) {
         &rows,
     );
     println!(
-        "{} detections, path {}, {} of {} points searched, dropped {} (stable pose) {} (blacklist); \
+        "{}, path {}, {} in; {}; dropped {} (stable pose), {} (blacklist), {} (target); \
          server {:.1} ms (segment {:.1}, estimate {:.1}, refine {:.1}), round trip {rtt_ms:.1} ms",
-        r.detections.len(),
+        counted(r.detections.len(), "detection"),
         path_name(r.path),
-        r.points_searched,
-        r.points_in,
+        counted(r.points_in, "point"),
+        searched(r),
         r.dropped_stable_pose,
         r.dropped_blacklist,
+        r.dropped_target,
         t.total_ms,
         t.segment_ms,
         t.estimate_ms,
         t.refine_ms
     );
+}
+
+/// What was searched: points summed over the searches, so a fallback
+/// (the crops, then the whole cloud) reads as two steps, not "x of y".
+fn searched(r: &pb::LocateResponse) -> String {
+    let points = counted(r.points_searched, "point");
+    let regions = counted(r.regions_searched, "region");
+    match pb::LocatePath::try_from(r.path) {
+        Ok(pb::LocatePath::Constraint) => format!("{points} searched in {regions}"),
+        Ok(pb::LocatePath::Fallback) => {
+            format!("{points} searched: {regions}, then the full scene")
+        }
+        Ok(pb::LocatePath::FullScene) => format!("{points} searched (the full scene)"),
+        _ => format!("{points} searched"),
+    }
 }
 
 fn path_name(path: i32) -> &'static str {

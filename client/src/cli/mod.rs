@@ -48,6 +48,12 @@ pub fn kind_name(kind: i32) -> &'static str {
     }
 }
 
+/// `n` and the noun, plural unless `n` is 1: "1 detection", "0 detections".
+pub fn counted<T: std::fmt::Display + PartialEq + From<u8>>(n: T, noun: &str) -> String {
+    let s = if n == T::from(1) { "" } else { "s" };
+    format!("{n} {noun}{s}")
+}
+
 pub fn v3(v: &Option<pb::Vec3>) -> String {
     v.as_ref().map_or_else(
         || "-".into(),

@@ -2,6 +2,8 @@
 
 use locus_client::LocusClient;
 
+use super::counted;
+
 #[derive(clap::Args)]
 pub struct RestoreArgs {
     /// The backup file.
@@ -27,8 +29,12 @@ pub async fn run(client: &mut LocusClient, args: RestoreArgs, json: bool) -> any
         );
     } else {
         println!(
-            "restored {} events, {} models, {} declared constraints, {} configs in {:.2} s",
-            s.events, s.models, s.declared_constraints, s.configs, s.seconds
+            "restored {}, {}, {}, {} in {:.2} s",
+            counted(s.events, "event"),
+            counted(s.models, "model"),
+            counted(s.declared_constraints, "declared constraint"),
+            counted(s.configs, "config"),
+            s.seconds
         );
     }
     Ok(())

@@ -3,7 +3,7 @@
 use locus_client::{LocusClient, pb};
 
 use super::cloud_args::CloudArgs;
-use super::{kind_name, table};
+use super::{counted, kind_name, table};
 
 #[derive(clap::Args)]
 pub struct SegmentArgs {
@@ -30,20 +30,7 @@ pub async fn run(client: &mut LocusClient, args: SegmentArgs, json: bool) -> any
 
 fn print_segment(r: &pb::SegmentResponse, json: bool) -> anyhow::Result<()> {
     if json {
-        let regions: Vec<_> = r
-            .regions
-            .iter()
-            .map(|g| {
-                serde_json::json!({
-                    "constraint_id": g.constraint_id, "kind": kind_name(g.kind), "point_count": g.point_count,
-                })
-            })
-            .collect();
-        let out = serde_json::json!({
-            "regions": regions, "points_in": r.points_in, "points_kept": r.points_kept,
-            "points_nonfinite": r.points_nonfinite, "segment_ms": r.segment_ms,
-        });
-        println!("{}", serde_json::to_string_pretty(&out)?);
+        println!("{}", serde_json::to_string_pretty(&segment_json(r))?);
         return Ok(());
     }
     let rows: Vec<Vec<String>> = r
@@ -59,8 +46,43 @@ fn print_segment(r: &pb::SegmentResponse, json: bool) -> anyhow::Result<()> {
         .collect();
     table(&["CONSTRAINT", "KIND", "POINTS"], &rows);
     println!(
-        "{} points in ({} not finite), {} kept, {:.1} ms",
-        r.points_in, r.points_nonfinite, r.points_kept, r.segment_ms
+        "{} in ({} not finite), {} kept in {}, {:.1} ms",
+        counted(r.points_in, "point"),
+        r.points_nonfinite,
+        r.points_kept,
+        counted(r.regions.len(), "region"),
+        r.segment_ms
     );
     Ok(())
+}
+
+/// Every field of the response, by name (a new proto field breaks the
+/// build here). A region's points are never asked for (`return_points`
+/// false), so they are not printed.
+fn segment_json(r: &pb::SegmentResponse) -> serde_json::Value {
+    let pb::SegmentResponse {
+        regions,
+        points_in,
+        points_kept,
+        points_nonfinite,
+        segment_ms,
+    } = r;
+    let regions: Vec<_> = regions
+        .iter()
+        .map(|g| {
+            let pb::Region {
+                constraint_id,
+                kind,
+                point_count,
+                points: _,
+            } = g;
+            serde_json::json!({
+                "constraint_id": constraint_id, "kind": kind_name(*kind), "point_count": point_count,
+            })
+        })
+        .collect();
+    serde_json::json!({
+        "regions": regions, "points_in": points_in, "points_kept": points_kept,
+        "points_nonfinite": points_nonfinite, "segment_ms": segment_ms,
+    })
 }
