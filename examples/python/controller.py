@@ -31,6 +31,10 @@ def yaw(x: float, y: float, z: float, angle: float) -> npt.NDArray[np.float64]:
     return locus.matrix_from_quaternion((x, y, z), (0.0, 0.0, math.sin(angle / 2), math.cos(angle / 2)))
 
 
+def plural(n: int, noun: str) -> str:
+    return f"{n} {noun}{'' if n == 1 else 's'}"
+
+
 def box_stl() -> bytes:
     """The part's CAD model: a binary STL of the box, centred on its origin."""
     h = [s / 2 for s in SIZE]
@@ -109,9 +113,16 @@ def main() -> None:
         points = camera_cloud(truth, world_from_sensor)
 
         result = cell.locate(PART, points, world_from_sensor)
+        # points_searched sums the searches: the crops, then on a fallback
+        # the whole cloud too, so it can exceed points_in.
+        searched = {
+            locus.LocatePath.CONSTRAINT: f"in {plural(result.regions_searched, 'region')}",
+            locus.LocatePath.FALLBACK: f"in {plural(result.regions_searched, 'region')}, then the full scene",
+        }.get(result.path, "on the full scene")
         print(
-            f"locate: path {result.path.value}, {result.points_searched} of {result.points_in} points searched, "
-            f"{result.timings.total_ms:.1f} ms, {len(result.detections)} detections"
+            f"locate: path {result.path.value}, {result.points_in} points in, "
+            f"{result.points_searched} searched {searched}, {result.timings.total_ms:.1f} ms, "
+            f"{plural(len(result.detections), 'detection')}"
         )
         for d in result.detections:
             p = d.pose[:3, 3]

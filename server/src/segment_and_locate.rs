@@ -351,6 +351,9 @@ pub struct LocateOutcome {
     pub refine_ms: f64,
     pub total_ms: f64,
     pub points_in: usize,
+    /// Points searched, summed over the searches: each crop's (a point in
+    /// two crops counts twice), then the full scene's finite points when
+    /// the search fell back, so a fallback gives more than `points_in`.
     pub points_searched: usize,
     pub dropped_stable_pose: u32,
     pub dropped_blacklist: u32,

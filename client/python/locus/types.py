@@ -418,7 +418,10 @@ class LocateResult:
     detections: list[Detection]
     path: LocatePath
     timings: Timings
+    #: Points in the cloud, finite or not.
     points_in: int
+    #: Points searched, summed over the searches: each crop's, then the full
+    #: scene's on the fallback path, so a fallback gives more than `points_in`.
     points_searched: int
     dropped_stable_pose: int
     dropped_blacklist: int

@@ -674,7 +674,12 @@ class LocateResponse(_message.Message):
     points_in: _builtins.int
     """Points in the cloud."""
     points_searched: _builtins.int
-    """Points the estimator searched (the crop, or the full scene)."""
+    """Points the estimator searched, summed over its searches: each crop's
+    points (a point in two overlapping crops counts twice), then, on
+    LOCATE_PATH_FALLBACK, the full scene's too. So it can exceed points_in:
+    a fallback searched the crops and then the whole cloud. On
+    LOCATE_PATH_FULL_SCENE it is the cloud's finite points.
+    """
     dropped_stable_pose: _builtins.int
     """Detections dropped by the stable-pose filter and the blacklist."""
     dropped_blacklist: _builtins.int
