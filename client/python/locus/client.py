@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import datetime as dt
+import sys
 from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import Any, Optional, TypeVar, Union
@@ -11,7 +12,7 @@ import grpc
 from google.protobuf import duration_pb2
 
 from locus import cloud, poses
-from locus.errors import LocusError, from_rpc_error
+from locus.errors import InvalidArgument, LocusError, from_rpc_error
 from locus.types import (
     Action,
     ChangeType,
@@ -185,19 +186,54 @@ class Locus:
         """
         pose: poses.PoseLike = position if _is_matrix(position) else (position, orientation_xyzw)
         event = Event(object_type, pose, action, time, source)
-        return self._call(self._context.RecordEvent, context_pb2.RecordEventRequest(event=event.to_proto())).event_id
+        return self._call(self._context.RecordEvent, _event_request(event)).event_id
 
     def record_events(self, events: Iterable[EventLike]) -> RecordEventsResult:
         """Bulk import in order: `Event`s or ``(object_type, pose, action[, time[, source]])``
-        tuples. The first invalid one aborts the stream (INVALID_ARGUMENT
-        naming its index); those before it are kept."""
+        tuples, streamed as the iterable gives them.
+
+        The first invalid one ends the stream; those before it are stored,
+        and `InvalidArgument` names its index (from 0) and field, whether
+        the client found it (``event #3 of the stream (the 3 before it are
+        stored): locus.v1.RecordEventRequest.event.action: 'jump' is not one
+        of …``) or the server did (a quaternion that is not unit). An
+        exception the iterable itself raises ends the stream the same way
+        and is raised as it is."""
+        items = iter(events)
+        failed: list[tuple[int, Exception, bool]] = []
 
         def requests() -> Iterator[context_pb2.RecordEventRequest]:
-            for e in events:
-                ev = e if isinstance(e, Event) else Event(*e)
-                yield context_pb2.RecordEventRequest(event=ev.to_proto())
+            # Nothing may escape: grpc would report it as an opaque UNKNOWN
+            # "Exception iterating requests!". End the stream instead and
+            # raise once the server has answered.
+            index = 0
+            while True:
+                try:
+                    item = next(items)
+                except StopIteration:
+                    return
+                except Exception as e:  # the caller's iterable failed
+                    failed.append((index, e, False))
+                    return
+                try:
+                    request = _event_request(item)
+                except ValueError as e:
+                    failed.append((index, e, True))
+                    return
+                yield request
+                index += 1
 
         r = self._call(self._context.RecordEvents, requests())
+        if failed:
+            index, error, invalid = failed[0]
+            stored = f"the {r.recorded} before it are stored"
+            if invalid:
+                raise InvalidArgument(
+                    grpc.StatusCode.INVALID_ARGUMENT, f"event #{index} of the stream ({stored}): {error}"
+                ) from error
+            if sys.version_info >= (3, 11):
+                error.add_note(f"locus: raised by the iterable at event #{index} of the stream; {stored}")
+            raise error
         return RecordEventsResult(r.recorded, r.first_event_id, r.last_event_id)
 
     def list_events(
@@ -460,6 +496,22 @@ def _with_points(
     if points is None:
         raise ValueError("give points (a cloud) or depth (with intrinsics)")
     return cloud.encode_request(head.SerializeToString(), cloud_field, points)
+
+
+def _event_request(item: Any) -> context_pb2.RecordEventRequest:
+    """One event for RecordEvent(s): an `Event`, or a tuple of its fields;
+    anything else is a `ValueError` naming the field."""
+    field = "locus.v1.RecordEventRequest.event"
+    if isinstance(item, Event):
+        event = item
+    elif isinstance(item, (tuple, list)) and 3 <= len(item) <= 5:
+        event = Event(*item)
+    else:
+        raise ValueError(
+            f"{field}: expected a locus.Event or an (object_type, pose, action[, time[, source]]) tuple, "
+            f"got {type(item).__name__}" + (f" of {len(item)}" if isinstance(item, (tuple, list)) else "")
+        )
+    return context_pb2.RecordEventRequest(event=event.to_proto(field))
 
 
 def _is_matrix(value: Any) -> bool:

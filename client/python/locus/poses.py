@@ -67,14 +67,20 @@ def split_pose(pose: PoseLike, what: str = "pose") -> tuple[npt.NDArray[np.float
     (the server checks that it is within 1e-3 of unit length).
     """
     if isinstance(pose, tuple) and len(pose) == 2:
-        position = np.asarray(pose[0], dtype=np.float64)
-        quaternion = np.asarray(pose[1], dtype=np.float64)
+        try:
+            position = np.asarray(pose[0], dtype=np.float64)
+            quaternion = np.asarray(pose[1], dtype=np.float64)
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"{what}: expected (position of 3, quaternion xyzw of 4) numbers: {e}") from None
         if position.shape != (3,) or quaternion.shape != (4,):
             raise ValueError(
                 f"{what}: expected (position of 3, quaternion xyzw of 4), got shapes {position.shape} and {quaternion.shape}"
             )
         return position, quaternion
-    t = np.asarray(pose, dtype=np.float64)
+    try:
+        t = np.asarray(pose, dtype=np.float64)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{what}: expected a 4x4 matrix or a (position, quaternion_xyzw) pair of numbers: {e}") from None
     if t.shape != (4, 4):
         raise ValueError(f"{what}: expected a 4x4 matrix or a (position, quaternion_xyzw) pair, got shape {t.shape}")
     if not np.all(np.isfinite(t)):

@@ -133,14 +133,21 @@ class Event:
     time: Union[dt.datetime, float, None] = None
     source: str = ""
 
-    def to_proto(self) -> types_pb2.PoseEvent:
-        return types_pb2.PoseEvent(
-            object_type=self.object_type,
-            pose=poses.to_proto(self.pose, "locus.v1.PoseEvent.pose"),
-            action=wire_enum(Action, self.action, "ACTION", types_pb2.Action, "action"),
-            time=to_timestamp(self.time),
-            source=self.source,
-        )
+    def to_proto(self, field: str = "locus.v1.PoseEvent") -> types_pb2.PoseEvent:
+        """The wire event. A value that cannot be sent is a `ValueError`
+        naming the field: `field` (the event's place in the request) and
+        the member, e.g. ``locus.v1.RecordEventRequest.event.action: …``."""
+        for name in ("object_type", "source"):
+            value = getattr(self, name)
+            if not isinstance(value, str):
+                raise ValueError(f"{field}.{name}: expected a str, got {type(value).__name__} {value!r}")
+        pose = poses.to_proto(self.pose, f"{field}.pose")
+        action = wire_enum(Action, self.action, "ACTION", types_pb2.Action, f"{field}.action")
+        try:
+            time = to_timestamp(self.time)
+        except (TypeError, ValueError, OverflowError) as e:
+            raise ValueError(f"{field}.time: expected a datetime or Unix seconds, got {self.time!r} ({e})") from None
+        return types_pb2.PoseEvent(object_type=self.object_type, pose=pose, action=action, time=time, source=self.source)
 
 
 @dataclass(frozen=True)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import datetime as dt
 import math
+from collections.abc import Iterator
 
 import numpy as np
 import pytest
@@ -98,6 +99,40 @@ def test_bad_input_raises_exceptions_with_the_code_and_the_field(client: locus.L
         client.locate("x", np.zeros((10, 3)), np.diag([1.0, 2.0, 1.0, 1.0]))
     with pytest.raises(ValueError, match="'jump' is not one of"):
         client.record_event("x", (0, 0, 0), action="jump")
+
+
+def test_a_bad_item_of_record_events_is_named_by_its_index_and_field(client: locus.Locus) -> None:
+    good = ("bulk-items", yaw_pose(0.1, 0.2, 0.3, 0.4), "pick")
+    # Found by the client: the stream ends there, those before are stored.
+    with pytest.raises(locus.InvalidArgument) as e:
+        client.record_events([good, good, ("bulk-items", yaw_pose(0, 0, 0, 0), "jump"), good])
+    assert e.value.code_name == "INVALID_ARGUMENT"
+    assert e.value.message.startswith(
+        "event #2 of the stream (the 2 before it are stored): locus.v1.RecordEventRequest.event.action: 'jump' is not one of"
+    ), e.value.message
+    assert len(list(client.list_events("bulk-items"))) == 2
+    field = "locus.v1.RecordEventRequest.event"
+    for item, named in [
+        (("bulk-items", "not a pose", "pick"), rf"{field}\.pose: expected a 4x4"),
+        (("bulk-items", ((0, 0), (0, 0, 0, 1)), "pick"), rf"{field}\.pose: expected \(position of 3"),
+        ((42, yaw_pose(0, 0, 0, 0), "pick"), rf"{field}\.object_type: expected a str, got int"),
+        (("bulk-items", yaw_pose(0, 0, 0, 0), "pick", "yesterday"), rf"{field}\.time: expected a datetime"),
+        (("bulk-items", yaw_pose(0, 0, 0, 0), "pick", None, 7), rf"{field}\.source: expected a str"),
+        (("bulk-items",), rf"{field}: expected a locus.Event or .* got tuple of 1"),
+    ]:
+        prefix = r"^INVALID_ARGUMENT: event #1 of the stream \(the 1 before it are stored\): "
+        with pytest.raises(locus.InvalidArgument, match=prefix + named):
+            client.record_events([good, item])
+    assert len(list(client.list_events("bulk-items"))) == 2 + 6
+
+    # An exception the iterable raises comes out as itself, not as UNKNOWN.
+    def camera_feed() -> Iterator[locus.Event]:
+        yield locus.Event(*good)
+        raise KeyError("camera unplugged")
+
+    with pytest.raises(KeyError, match="camera unplugged"):
+        client.record_events(camera_feed())
+    assert len(list(client.list_events("bulk-items"))) == 2 + 6 + 1
 
 
 def test_models_locate_segment_and_outcomes(client: locus.Locus) -> None:
