@@ -14,7 +14,7 @@ use tokio::sync::broadcast;
 
 use crate::blacklist::{Blacklist, BlacklistEntry, PoseSymmetry};
 use crate::cloud::CloudView;
-use crate::constraints::{Constraint, Geometry, Role};
+use crate::constraints::{Constraint, Geometry, Provenance, Role};
 use crate::events::{EventId, ObjectType, PoseEvent, StoredEvent, Timestamp};
 use crate::learner::snapshot::{load_learner, write_snapshot};
 use crate::learner::{ConstraintChange, Learner, LearnerConfig, LearnerError};
@@ -36,6 +36,27 @@ pub struct ListedConstraint {
     pub crop_epsilon: Option<f64>,
     /// A provisional region, not a stored constraint.
     pub provisional: bool,
+}
+
+/// The ε a type's stored constraint crops with: a learned one's is learned
+/// from its members and the part ([`segment_and_locate::learned_epsilon`])
+/// unless `ConfigureObject` set the type's ε, which then holds; without a
+/// model (no part radius), and for a declared one, it is as stored.
+#[derive(Clone, Copy, Debug)]
+struct CropRule {
+    configured: bool,
+    part_radius: Option<f64>,
+}
+
+impl CropRule {
+    fn epsilon(&self, c: &Constraint) -> f64 {
+        match self.part_radius {
+            Some(radius) if !self.configured && c.origin == Provenance::Learned => {
+                segment_and_locate::learned_epsilon(c, radius)
+            }
+            _ => c.epsilon,
+        }
+    }
 }
 
 /// Changes buffered per watcher before it is told it fell behind.
@@ -541,25 +562,49 @@ impl Engine {
             .collect();
         drop(learner);
         let stored = constraints.len();
-        let radius = self
-            .models
-            .get(object_type)
-            .ok()
-            .map(|m| segment_and_locate::part_radius(&m.prepared));
-        if !configured && let Some(radius) = radius {
-            for c in constraints
-                .iter_mut()
-                .filter(|c| c.origin == crate::constraints::Provenance::Learned)
-            {
-                c.epsilon = segment_and_locate::learned_epsilon(c, radius);
-            }
+        let rule = self.crop_rule(object_type, configured);
+        for c in &mut constraints {
+            c.epsilon = rule.epsilon(c);
         }
         // The crop holds whole every part that reaches into the ball of ε.
         constraints.extend(provisional.into_iter().map(|mut c| {
-            c.epsilon += 2.0 * radius.unwrap_or(0.0);
+            c.epsilon += 2.0 * rule.part_radius.unwrap_or(0.0);
             c
         }));
         Ok((constraints, stored))
+    }
+
+    /// How `object_type`'s stored constraints crop ([`CropRule`]);
+    /// `configured`: `ConfigureObject` set its ε.
+    fn crop_rule(&self, object_type: &ObjectType, configured: bool) -> CropRule {
+        CropRule {
+            configured,
+            part_radius: self
+                .models
+                .get(object_type)
+                .ok()
+                .map(|m| segment_and_locate::part_radius(&m.prepared)),
+        }
+    }
+
+    /// A stored constraint as ListConstraints shows it, with the ε its crop
+    /// uses (`None` once retired: it no longer crops). WatchConstraints and
+    /// DeclareConstraint answer with it too, so every RPC that returns a
+    /// constraint gives the same `crop_epsilon`.
+    pub fn listed_constraint(
+        &self,
+        constraint: Constraint,
+    ) -> Result<ListedConstraint, EngineError> {
+        let configured = self
+            .learner()?
+            .configured_epsilons()
+            .any(|(t, _)| t == &constraint.object_type);
+        let rule = self.crop_rule(&constraint.object_type, configured);
+        Ok(ListedConstraint {
+            crop_epsilon: (!constraint.retired).then(|| rule.epsilon(&constraint)),
+            constraint,
+            provisional: false,
+        })
     }
 
     /// What ListConstraints shows: the constraints (of one type, or of
@@ -578,19 +623,18 @@ impl Engine {
         let mut out = Vec::new();
         for t in &types {
             let (crop, stored) = self.crop_regions(t)?;
+            // The models are read with no learner lock held, as crop_regions does.
+            let configured = self.learner()?.configured_epsilons().any(|(c, _)| c == t);
+            let rule = self.crop_rule(t, configured);
             let learner = self.learner()?;
             for c in learner
                 .constraints()
                 .filter(|c| &c.object_type == t)
                 .filter(|c| include_retired || !c.retired)
             {
-                let crop_epsilon = crop[..stored]
-                    .iter()
-                    .find(|a| a.id == c.id)
-                    .map(|a| a.epsilon);
                 out.push(ListedConstraint {
                     constraint: c.clone(),
-                    crop_epsilon,
+                    crop_epsilon: (!c.retired).then(|| rule.epsilon(c)),
                     provisional: false,
                 });
             }

@@ -2,6 +2,7 @@
 //! Locate for picking crops to the source only, SuggestPlace gives the next
 //! free slot of the target fixture, from the events or from vision.
 
+use futures::StreamExt;
 use locus_client::{ClientError, Event, LocusClient, isometry_from_pose, pb, pose_from_isometry};
 use locus_tests::{connect, start_server};
 use nalgebra::{Isometry3, Point3};
@@ -334,9 +335,18 @@ async fn pick_and_place_requests_get_typed_errors() {
     server.stop().await.unwrap();
 }
 
+/// The next change of a watch, within 5 s.
+async fn next_change(watch: &mut tonic::Streaming<pb::ConstraintChange>) -> pb::ConstraintChange {
+    tokio::time::timeout(std::time::Duration::from_secs(5), watch.next())
+        .await
+        .expect("a change within 5 s")
+        .expect("the watch is open")
+        .expect("a change, not an error")
+}
+
 /// Issue 14.7 and the crop's ε: one pick serves a provisional region, which
 /// the belt fitted from three replaces; ListConstraints shows the ε each
-/// crop uses, learned or configured.
+/// crop uses, learned or configured, and WatchConstraints the same.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn one_pick_serves_a_provisional_region_until_a_belt_is_fitted() {
     let dir = tempfile::tempdir().unwrap();
@@ -345,6 +355,7 @@ async fn one_pick_serves_a_provisional_region_until_a_belt_is_fitted() {
     let model = locus_tests::register_rotorcap(&mut client, TYPE)
         .await
         .expect("the rotorcap registers");
+    let mut watch = client.watch_constraints(Some(TYPE), false).await.unwrap();
     let list = |c: &mut LocusClient| {
         let mut c = c.clone();
         async move {
@@ -403,6 +414,16 @@ async fn one_pick_serves_a_provisional_region_until_a_belt_is_fitted() {
         belt[0].crop_epsilon > 0.0 && belt[0].crop_epsilon < belt[0].epsilon,
         "{belt:?}"
     );
+    // The watch saw the belt created with the crop's ε ListConstraints shows
+    // (no change is sent for a provisional region).
+    let created = next_change(&mut watch).await;
+    let watched = created.constraint.clone().unwrap();
+    assert_eq!(
+        (created.r#type(), &watched.id),
+        (pb::ChangeType::Created, &belt[0].id)
+    );
+    assert_eq!(watched.crop_epsilon, belt[0].crop_epsilon, "{created:?}");
+    assert!(!watched.provisional);
     // ConfigureObject's ε is what every crop then uses.
     client.configure_object(TYPE, 0.08).await.unwrap();
     let configured = list(&mut client).await;
@@ -410,5 +431,16 @@ async fn one_pick_serves_a_provisional_region_until_a_belt_is_fitted() {
         (configured[0].crop_epsilon - 0.08).abs() < 1e-9,
         "{configured:?}"
     );
+    let updated = next_change(&mut watch).await;
+    assert_eq!(updated.r#type(), pb::ChangeType::Updated, "{updated:?}");
+    assert_eq!(
+        updated.constraint.unwrap().crop_epsilon,
+        configured[0].crop_epsilon
+    );
+    // A new watcher's initial state is what ListConstraints lists.
+    let mut initial = client.watch_constraints(Some(TYPE), true).await.unwrap();
+    let first = next_change(&mut initial).await;
+    assert_eq!(first.r#type(), pb::ChangeType::Created);
+    assert_eq!(first.constraint.as_ref(), Some(&configured[0]));
     server.stop().await.unwrap();
 }

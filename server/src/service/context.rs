@@ -12,12 +12,12 @@ use crate::events::PoseEvent;
 use crate::learner::ConstraintChange;
 use crate::store::EventQuery;
 
+use super::convert::Declaration;
 use super::convert::context::{
     ConstraintFilter, ConstraintWatch, ObjectConfiguration, ObjectForget, StablePosesQuery,
     forgotten_to_proto, learned_stable_poses_to_proto, list_events_response,
     listed_constraint_to_proto, stable_poses_response,
 };
-use super::convert::{self, Declaration};
 
 /// Events per append while importing a stream: large enough to amortise the
 /// fsync, small enough to bound memory.
@@ -155,14 +155,16 @@ impl Context for ContextService {
         // Subscribe before reading the initial state, so no change falls in
         // between (a change may then arrive twice, never not at all).
         let mut changes = self.engine.watch();
+        // Constraints as ListConstraints gives them (crop_epsilon filled),
+        // but not the provisional regions: no change is ever sent for those.
         let initial: Vec<pb::ConstraintChange> = if send_initial {
-            let learner = self.engine.learner()?;
-            learner
-                .constraints()
-                .filter(|c| !c.retired && object_type.as_ref().is_none_or(|t| &c.object_type == t))
-                .map(|c| pb::ConstraintChange {
+            self.engine
+                .listed_constraints(object_type.as_ref(), false)?
+                .iter()
+                .filter(|l| !l.provisional)
+                .map(|l| pb::ConstraintChange {
                     r#type: pb::ChangeType::Created.into(),
-                    constraint: Some(convert::constraint_to_proto(c)),
+                    constraint: Some(listed_constraint_to_proto(l)),
                 })
                 .collect()
         } else {
@@ -170,6 +172,7 @@ impl Context for ContextService {
         };
         let (tx, rx) = tokio::sync::mpsc::channel(64);
         let shutdown = self.engine.shutdown_token();
+        let engine = self.engine.clone();
         tokio::spawn(async move {
             for change in initial {
                 if tx.send(Ok(change)).await.is_err() {
@@ -207,9 +210,16 @@ impl Context for ContextService {
                 {
                     continue;
                 }
+                let listed = match engine.listed_constraint(constraint) {
+                    Ok(listed) => listed,
+                    Err(e) => {
+                        let _ = tx.send(Err(Status::from(e))).await;
+                        return;
+                    }
+                };
                 let message = pb::ConstraintChange {
                     r#type: kind.into(),
-                    constraint: Some(convert::constraint_to_proto(&constraint)),
+                    constraint: Some(listed_constraint_to_proto(&listed)),
                 };
                 if tx.send(Ok(message)).await.is_err() {
                     return;
@@ -234,7 +244,9 @@ impl Context for ContextService {
         .await
         .map_err(|e| Status::internal(format!("declare task failed: {e}")))??;
         Ok(Response::new(pb::DeclareConstraintResponse {
-            constraint: Some(convert::constraint_to_proto(&c)),
+            constraint: Some(listed_constraint_to_proto(
+                &self.engine.listed_constraint(c)?,
+            )),
         }))
     }
 

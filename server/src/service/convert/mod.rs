@@ -349,7 +349,8 @@ pub fn constraint_to_proto(c: &Constraint) -> pb::Constraint {
         rms_residual: *rms_residual,
         geometry: Some(geometry),
         role: role_to_proto(*role).into(),
-        // ListConstraints sets these: the engine knows the crop's ε.
+        // listed_constraint_to_proto sets these (every RPC that answers with
+        // a constraint uses it): the engine knows the crop's ε.
         crop_epsilon: 0.0,
         provisional: false,
     }
