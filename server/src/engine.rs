@@ -326,6 +326,16 @@ impl Engine {
         Ok(self.store.list(query)?)
     }
 
+    /// The newest `limit` events of `object_type`, oldest first
+    /// ([`Store::latest_of_type`]: `limit` reads, whatever the store holds).
+    pub fn latest_events(
+        &self,
+        object_type: &ObjectType,
+        limit: usize,
+    ) -> Result<Vec<StoredEvent>, EngineError> {
+        Ok(self.store.latest_of_type(object_type, limit)?)
+    }
+
     /// A receiver of every constraint change from now on.
     #[must_use]
     pub fn watch(&self) -> broadcast::Receiver<ConstraintChange> {

@@ -157,6 +157,22 @@ fn main() {
         state_bytes = n;
         picture_bytes = get(web, "/api/picture").1;
     }
+    // Every type has its dots, the first recorded as the last.
+    let state = runtime
+        .block_on(locus_tests::http_get(web, "/api/state"))
+        .expect("the state");
+    let state: serde_json::Value = serde_json::from_str(&state.1).expect("JSON");
+    let dots: Vec<usize> = state["types"]
+        .as_array()
+        .expect("types")
+        .iter()
+        .map(|t| t["events"].as_array().map_or(0, Vec::len))
+        .collect();
+    assert_eq!(
+        dots,
+        vec![locus_server::web::EVENTS_PER_TYPE.min(EVENTS_PER_TYPE); TYPES],
+        "dots per type"
+    );
     println!(
         "GET /api/state: median {:.1} ms over 20, {} kB; /api/picture {} kB",
         median(state_ms),

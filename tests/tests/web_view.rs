@@ -219,3 +219,63 @@ async fn the_page_shows_the_belt_the_fixture_and_the_last_locate_in_a_browser() 
     eprintln!("screenshot: {}", png.display());
     server.stop().await.unwrap();
 }
+
+/// The dots are per type: a type recorded first keeps its last events on
+/// the page after more events of another type than any window of the newest
+/// overall would hold (the view once read the newest 5 000 of all types).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn every_type_shows_its_own_last_events_whatever_came_after() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = RunningServer::start(Config {
+        http_listen: Some(SocketAddr::from(([127, 0, 0, 1], 0))),
+        ..Config::for_data_dir(dir.path())
+    })
+    .await
+    .expect("server starts");
+    let web = server.web_addr.expect("the web view is served");
+    let mut client = LocusClient::connect_with(server.url(), &ClientOptions::default())
+        .await
+        .expect("connects");
+    let at = |i: usize| nalgebra::Isometry3::translation(i as f64 * 1e-3, 0.2, 0.8);
+    let (early, late) = (400, 5200);
+    let early_events: Vec<Event> = (0..early)
+        .map(|i| Event::new("early", at(i), pb::Action::Pick))
+        .collect();
+    let first = client.record_events(early_events).await.expect("recorded");
+    for chunk in (0..late).collect::<Vec<_>>().chunks(1000) {
+        let events = chunk
+            .iter()
+            .map(|&i| Event::new("late", at(i), pb::Action::Place))
+            .collect();
+        client.record_events(events).await.expect("recorded");
+    }
+    let (status, body) = locus_tests::http_get(web, "/api/state").await.unwrap();
+    assert_eq!(status, 200);
+    let state: serde_json::Value = serde_json::from_str(&body).expect("JSON");
+    let dots = |ty: &str| -> Vec<u64> {
+        state["types"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|v| v["object_type"] == ty)
+            .unwrap_or_else(|| panic!("no {ty} in {body:.300}"))["events"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|e| e["id"].as_u64().unwrap())
+            .collect()
+    };
+    let per_type = locus_server::web::EVENTS_PER_TYPE as u64;
+    // The early type's newest, oldest first, though 5 200 events came after.
+    let last_early = first.last_event_id;
+    assert_eq!(
+        dots("early"),
+        (last_early + 1 - per_type..=last_early).collect::<Vec<_>>()
+    );
+    let last = last_early + late as u64;
+    assert_eq!(
+        dots("late"),
+        (last + 1 - per_type..=last).collect::<Vec<_>>()
+    );
+    server.stop().await.unwrap();
+}

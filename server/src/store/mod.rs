@@ -99,6 +99,14 @@ pub trait Store: Send + Sync + 'static {
     fn apply(&self, logged: &Logged) -> Result<(), StoreError>;
     /// Events matching `query`, in id order.
     fn list(&self, query: &EventQuery) -> Result<EventPage, StoreError>;
+    /// The newest `limit` events of `object_type`, oldest first (the web
+    /// view's dots): a walk back along the type's index, so it reads
+    /// `limit` events however many the store holds of it and of other types.
+    fn latest_of_type(
+        &self,
+        object_type: &ObjectType,
+        limit: usize,
+    ) -> Result<Vec<StoredEvent>, StoreError>;
     /// Calls `f` on every event with id > `after`, in id order (for replay).
     fn for_each_after(
         &self,

@@ -505,6 +505,30 @@ impl Store for SledStore {
         Ok(page)
     }
 
+    fn latest_of_type(
+        &self,
+        object_type: &ObjectType,
+        limit: usize,
+    ) -> Result<Vec<StoredEvent>, StoreError> {
+        let ty = object_type.as_str().as_bytes();
+        let from = type_index_key(ty, EventId(0));
+        let to = type_index_key(ty, EventId(u64::MAX));
+        let mut out = Vec::with_capacity(limit.min(1024));
+        for item in self.by_type.range(from..=to).rev() {
+            if out.len() == limit {
+                break;
+            }
+            let (k, _) = item.map_err(io)?;
+            let id = decode_type_index_key(&k)?;
+            let Some(bytes) = self.events.get(event_key(id)).map_err(io)? else {
+                continue; // left by a crash mid-forget
+            };
+            out.push(decode_event(id, &bytes)?);
+        }
+        out.reverse();
+        Ok(out)
+    }
+
     fn for_each_after(
         &self,
         after: Option<EventId>,
@@ -823,6 +847,41 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn latest_of_type_is_the_types_newest_oldest_first_whatever_came_after() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = SledStore::open(dir.path()).unwrap();
+        // "a" first, then many of "ab" (an index prefix of "a"'s neighbour)
+        // and "b", then a last "a" and a forgotten type.
+        let mut events: Vec<PoseEvent> = (0..50).map(|i| event("a", f64::from(i), 0)).collect();
+        events.extend((0..500).map(|i| event(["ab", "b"][i % 2], 0.0, 0)));
+        events.push(event("a", 99.0, 0));
+        events.push(event("gone", 0.0, 0));
+        store.append(&events).unwrap();
+        store
+            .delete_object_type(&ObjectType::try_new("gone").unwrap())
+            .unwrap();
+        let latest = |ty: &str, n: usize| -> Vec<u64> {
+            store
+                .latest_of_type(&ObjectType::try_new(ty).unwrap(), n)
+                .unwrap()
+                .iter()
+                .map(|e| e.id.0)
+                .collect()
+        };
+        assert_eq!(latest("a", 3), vec![49, 50, 551]);
+        assert_eq!(latest("a", 1000).len(), 51);
+        assert_eq!(latest("ab", 2), vec![547, 549]);
+        assert_eq!(latest("b", 1), vec![550]);
+        assert!(latest("gone", 10).is_empty());
+        assert!(latest("none", 10).is_empty());
+        assert!(latest("a", 0).is_empty());
+        let last = store
+            .latest_of_type(&ObjectType::try_new("a").unwrap(), 1)
+            .unwrap();
+        assert_eq!(last[0].event.world_from_object.translation.x, 99.0);
     }
 
     /// Reopening right after a drop waits out sled's lock; a store that is

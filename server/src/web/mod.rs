@@ -17,12 +17,11 @@ use serde::Serialize;
 
 use crate::constraints::{Constraint, Geometry, Provenance};
 use crate::engine::Engine;
-use crate::events::{EventId, ObjectType};
-use crate::store::EventQuery;
+use crate::events::ObjectType;
 
-/// Events read back from the newest, for the dots.
-pub const EVENT_WINDOW: u64 = 5000;
-/// Dots per object type.
+/// Dots per object type: its newest events, read from the type's index
+/// (so a type recorded long ago, before many events of others, has its dots
+/// too, and the page costs this many reads a type however large the store).
 pub const EVENTS_PER_TYPE: usize = 300;
 
 /// The page: HTML, CSS and JS in one file, no build step.
@@ -94,8 +93,7 @@ pub struct TypeView {
     pub constraints: Vec<ConstraintView>,
     pub learned_poses: Vec<LearnedPose>,
     pub predicted_poses: Vec<PredictedPose>,
-    /// The type's events among the newest [`EVENT_WINDOW`], at most
-    /// [`EVENTS_PER_TYPE`], oldest first.
+    /// The type's newest [`EVENTS_PER_TYPE`] events, oldest first.
     pub events: Vec<EventDot>,
 }
 
@@ -211,7 +209,7 @@ pub fn state(engine: &Engine) -> Result<State, crate::engine::EngineError> {
                 .collect();
         }
     }
-    add_recent_events(engine, last_event_id, &mut types)?;
+    add_recent_events(engine, &mut types)?;
     Ok(State {
         version: env!("CARGO_PKG_VERSION"),
         events_stored: engine.event_count(),
@@ -291,39 +289,25 @@ fn constraint_views(
         .collect())
 }
 
-/// The last [`EVENTS_PER_TYPE`] events of each type among the last
-/// [`EVENT_WINDOW`], oldest first.
+/// The last [`EVENTS_PER_TYPE`] events of each type, oldest first.
 fn add_recent_events(
     engine: &Engine,
-    last_event_id: u64,
     types: &mut BTreeMap<ObjectType, TypeView>,
 ) -> Result<(), crate::engine::EngineError> {
-    let window = engine.list_events(&EventQuery {
-        object_type: None,
-        after: last_event_id
-            .checked_sub(EVENT_WINDOW)
-            .filter(|a| *a > 0)
-            .map(EventId),
-        since: None,
-        until: None,
-        limit: usize::try_from(EVENT_WINDOW).unwrap_or(usize::MAX),
-    })?;
-    for e in window.events.iter().rev() {
-        let Some(view) = types.get_mut(&e.event.object_type) else {
-            continue;
-        };
-        if view.events.len() < EVENTS_PER_TYPE {
-            let p = e.event.world_from_object.translation.vector;
-            view.events.push(EventDot {
-                id: e.id.0,
-                action: e.event.action.as_str(),
-                x: p.x,
-                y: p.y,
-            });
-        }
-    }
-    for view in types.values_mut() {
-        view.events.reverse();
+    for (t, view) in types.iter_mut() {
+        view.events = engine
+            .latest_events(t, EVENTS_PER_TYPE)?
+            .iter()
+            .map(|e| {
+                let p = e.event.world_from_object.translation.vector;
+                EventDot {
+                    id: e.id.0,
+                    action: e.event.action.as_str(),
+                    x: p.x,
+                    y: p.y,
+                }
+            })
+            .collect();
     }
     Ok(())
 }
