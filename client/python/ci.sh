@@ -2,7 +2,10 @@
 # The Python client's checks, run by .ci/run after the Rust tests: a venv with
 # the pinned tools, the package installed as integrators install it
 # (pip install ./client/python), the stubs compared with proto/, ruff, mypy,
-# then pytest against the built locus-server and locus binaries.
+# then pytest against the built locus-server and locus binaries, which also
+# runs examples/python/controller.py --check against a fresh server
+# (tests/test_example.py: it fails unless the example finds the part and
+# records the pick).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 venv=${LOCUS_PY_VENV:-target/py-venv}

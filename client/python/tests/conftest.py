@@ -82,6 +82,15 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
     _stop(s)
 
 
+@pytest.fixture
+def fresh_server(tmp_path: Path) -> Iterator[Server]:
+    """A server of its own, on an empty store (for a whole program such as
+    the example, which expects to start from nothing)."""
+    s = _start(tmp_path / "store")
+    yield s
+    _stop(s)
+
+
 @pytest.fixture(scope="session")
 def auth_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
     """Tokens on writes and reads."""
