@@ -528,7 +528,6 @@ fn build_scene(
     let sp = SceneParams {
         step: scales.voxel,
         plane_dist: scales.plane_distance,
-        support_band: scales.inlier.max(scales.plane_distance),
         plane_cos: params.plane_angle.cos(),
         plane_min_patch: (std::f32::consts::FRAC_PI_2 * (d / scales.voxel).powi(2)) as usize,
         // A prior that names the support leaves no plane to search for: the
@@ -769,21 +768,10 @@ fn add_top_clusters(
     let Some(n) = scene.support_normal else {
         return;
     };
-    if prior.stable.is_some() || prior.resting.is_empty() {
-        return;
-    }
-    // A part with an axis of symmetry has its tops placed only in the
-    // resting axes along that axis (a washer or a gear face up, a pin on
-    // its end), where its profile shows nothing the vote can pair. Across
-    // it the profile pins the pose, and on the paper cell's empty scene a
+    // As the resting readings (`readings`): a part with an axis of
+    // symmetry is found by its profile; on the paper cell's empty scene a
     // rotorcap's top placed on a fixture's collar verified on its side.
-    let along = model.symmetry_axis();
-    let axes: Vec<_> = prior
-        .resting
-        .axes()
-        .filter(|a| along.is_none_or(|s| a.dot(&s).abs() > 0.985))
-        .collect();
-    if axes.is_empty() {
+    if prior.stable.is_some() || prior.resting.is_empty() || model.symmetry.is_some() {
         return;
     }
     let n = Unit::new_normalize(Vector3::from(n).cast::<f64>());
@@ -791,7 +779,7 @@ fn add_top_clusters(
     let tops = top::top_clusters(
         model,
         scene,
-        axes.into_iter(),
+        prior.resting.axes(),
         n,
         &scene.sensor,
         scales.pixel_angle,

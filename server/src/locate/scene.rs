@@ -122,11 +122,6 @@ type Support = ([f32; 3], [f32; 3]);
 pub(crate) struct SceneParams {
     pub(crate) step: f32,
     pub(crate) plane_dist: f32,
-    /// Within this of a support removed whole, voxels seed and count for
-    /// no further plane (the inlier distance, 3σ): the support's noise
-    /// beyond the plane distance is left, and a plane fitted to it is
-    /// tilted through the parts' lowest layer.
-    pub(crate) support_band: f32,
     pub(crate) plane_cos: f32,
     /// Connected plane patches at least this many voxels are removed.
     pub(crate) plane_min_patch: usize,
@@ -356,11 +351,10 @@ impl Scene {
                 break;
             }
             let (_, mut point, mut normal) = best;
-            // Least-squares refit on the inliers, twice; of the voxels no
-            // plane has claimed (a kept top is no later plane's either).
+            // Least-squares refit on the inliers, twice.
             for _ in 0..2 {
-                let inl: Vec<Point3<f32>> = (0..sampleable.len())
-                    .filter(|&v| sampleable[v] && self.plane_inlier(v, &point, &normal, p))
+                let inl: Vec<Point3<f32>> = (0..active.len())
+                    .filter(|&v| active[v] && self.plane_inlier(v, &point, &normal, p))
                     .map(|v| Point3::from(self.pts[v]))
                     .collect();
                 if inl.len() < 3 {
@@ -375,31 +369,13 @@ impl Scene {
                 point = [c.x as f32, c.y as f32, c.z as f32];
                 normal = n.into();
             }
-            let mut inliers: Vec<bool> = (0..sampleable.len())
-                .map(|v| sampleable[v] && self.plane_inlier(v, &point, &normal, p))
+            let inliers: Vec<bool> = (0..active.len())
+                .map(|v| active[v] && self.plane_inlier(v, &point, &normal, p))
                 .collect();
             // A plane this large is a support: remove all of it. Smaller
             // ones lose only their large connected patches, so that the
             // coplanar tops of parts standing side by side survive.
-            let mut count = inliers.iter().filter(|&&i| i).count();
-            if count >= HUGE_PLANE_PATCHES * p.plane_min_patch {
-                // A support is fitted as `refit_support` fits it before it
-                // goes. The refit above keeps the voxels whose noisy normals
-                // agree, and left a table tilted by half a degree: its band
-                // took a slanted slice, then the next plane another, each
-                // cutting through whatever lay a millimetre or two above
-                // the table (a washer's top). Within the plane distance
-                // only: a wider band pulls a bin's floor down onto the
-                // table beside it.
-                let (n, o) = self.refit_plane(Some(&sampleable), normal, point, p.plane_dist);
-                let refitted: Vec<bool> = (0..sampleable.len())
-                    .map(|v| sampleable[v] && self.plane_inlier(v, &o, &n, p))
-                    .collect();
-                let c = refitted.iter().filter(|&&i| i).count();
-                if c >= count {
-                    (normal, point, inliers, count) = (n, o, refitted, c);
-                }
-            }
+            let count = inliers.iter().filter(|&&i| i).count();
             let whole = count >= HUGE_PLANE_PATCHES * p.plane_min_patch;
             let (labels, sizes) = if whole {
                 (Vec::new(), Vec::new())
@@ -414,16 +390,6 @@ impl Scene {
                 }
                 _ => Vec::new(),
             };
-            // The support's noise beyond the plane distance stays (a part's
-            // lowest layer is as near), but seeds and counts for no other
-            // plane: fitted to it, a plane is tilted through that layer.
-            if whole {
-                for (v, s) in sampleable.iter_mut().enumerate() {
-                    if dot(&sub(&self.pts[v], &point), &normal).abs() < p.support_band {
-                        *s = false;
-                    }
-                }
-            }
             let mut taken = 0usize;
             for v in 0..active.len() {
                 if inliers[v] {
@@ -484,23 +450,9 @@ impl Scene {
     /// of a degree survives it, a millimetre or two across the table,
     /// which is the height of a small part's first layer.
     fn refit_support(&self, normal: [f32; 3], point: [f32; 3], band: f32) -> Support {
-        self.refit_plane(None, normal, point, 2.0 * band)
-    }
-
-    /// A plane least-squares fitted to the voxels (of `mask`, when given)
-    /// within `band` of it, normals aside, [`SUPPORT_REFITS`] times over.
-    fn refit_plane(
-        &self,
-        mask: Option<&[bool]>,
-        normal: [f32; 3],
-        point: [f32; 3],
-        band: f32,
-    ) -> Support {
         let (mut n, mut o) = (normal, point);
         for _ in 0..SUPPORT_REFITS {
-            let near = |v: &usize| {
-                mask.is_none_or(|m| m[*v]) && dot(&sub(&self.pts[*v], &o), &n).abs() < band
-            };
+            let near = |v: &usize| dot(&sub(&self.pts[*v], &o), &n).abs() < 2.0 * band;
             let members: Vec<Point3<f32>> = (0..self.pts.len())
                 .filter(near)
                 .map(|v| Point3::from(self.pts[v]))
@@ -993,7 +945,6 @@ mod tests {
         SceneParams {
             step: STEP,
             plane_dist: 0.003,
-            support_band: 0.003,
             plane_cos: 0.96,
             plane_min_patch: usize::MAX,
             max_planes: 0,
@@ -1116,72 +1067,6 @@ mod tests {
         assert!(row > 400 && top < 150 && below < 150, "{row} {top} {below}");
         let (row, top, below) = kept(vec![0.0165]);
         assert!(row < 150 && top > 400 && below < 150, "{row} {top} {below}");
-    }
-
-    /// Washers 2.5 mm thick, 5 × 5 of them across a noisy table (σ 0.5 mm,
-    /// as at 0.7 m), the plane distance 1 mm: the table goes in one plane,
-    /// and each washer's top stays, whole, in one blob. The table fitted by
-    /// RANSAC's own refit (on the voxels whose noisy normals agree) was
-    /// tilted by half a degree; a slanted slice of it went, then the next,
-    /// each cutting through the washers where it passed a millimetre or two
-    /// above the table, and leaving them in pieces too small to search.
-    #[test]
-    fn thin_parts_survive_the_removal_of_a_noisy_table() {
-        use rand_distr::{Distribution, Normal};
-        let mut rng = rand_pcg::Pcg64::seed_from_u64(3);
-        let noise = Normal::new(0.0f32, 0.0005).unwrap();
-        let centres: Vec<[f32; 2]> = (0..25)
-            .map(|k| [0.09 * (k % 5 - 2) as f32, 0.09 * (k / 5 - 2) as f32])
-            .collect();
-        let ring = |x: f32, y: f32| {
-            centres
-                .iter()
-                .position(|c| (0.0065..0.012).contains(&(x - c[0]).hypot(y - c[1])))
-        };
-        // Off the voxel grid, as a camera's pixels are.
-        let pitch = 0.0011f32;
-        let mut pts = Vec::new();
-        let n = (0.5 / pitch) as i32;
-        for i in -n / 2..n / 2 {
-            for j in -n / 2..n / 2 {
-                let (x, y) = ((i as f32 + 0.3) * pitch, (j as f32 + 0.6) * pitch);
-                let z = if ring(x, y).is_some() { 0.0025 } else { 0.0 };
-                pts.push([x, y, z + noise.sample(&mut rng)]);
-            }
-        }
-        let p = SceneParams {
-            step: 0.0012,
-            plane_dist: 0.001,
-            support_band: 0.0015,
-            plane_min_patch: 400,
-            max_planes: 8,
-            min_blob: 20,
-            min_blob_rise: 0.00125,
-            ..params()
-        };
-        let scene = Scene::build(&pts, Point3::new(0.0, 0.0, 0.7), None, &p);
-        // Per washer: its top's voxels, and how many each blob holds.
-        let mut tops = vec![(0usize, HashMap::<u32, usize>::new()); centres.len()];
-        for (v, q) in scene.pts.iter().enumerate() {
-            let Some(w) = ring(q[0], q[1]).filter(|_| q[2] > 0.0015) else {
-                continue;
-            };
-            let c = centres[w];
-            if !(0.007..0.0115).contains(&(q[0] - c[0]).hypot(q[1] - c[1])) {
-                continue;
-            }
-            tops[w].0 += 1;
-            if scene.blob[v] != NO_BLOB {
-                *tops[w].1.entry(scene.blob[v]).or_default() += 1;
-            }
-        }
-        for (w, (all, per_blob)) in tops.iter().enumerate() {
-            let largest = per_blob.values().copied().max().unwrap_or(0);
-            assert!(
-                largest * 10 >= all * 9,
-                "washer {w}: {largest} of its {all} top voxels in its largest blob ({per_blob:?})"
-            );
-        }
     }
 
     /// The dense box answers every query as the hash does, inside it, at its

@@ -718,7 +718,6 @@ fn icp_scene(m: &PreparedModel, pts: &[[f32; 3]]) -> Scene {
     let sp = SceneParams {
         step: m.step,
         plane_dist: 0.003,
-        support_band: 0.003,
         plane_cos: 15f32.to_radians().cos(),
         plane_min_patch: usize::MAX,
         max_planes: 0,
@@ -1426,51 +1425,4 @@ fn twins_are_half_turns_about_the_principal_axes() {
     let kept = twins(&wedge, Some(&up(axes.column(0).into_owned())));
     assert_eq!(kept.len(), 1);
     assert!((kept[0].rotation * axes.column(0) - axes.column(0)).norm() < 1e-9);
-}
-
-/// A disc ⌀60 mm, 3 mm thick, face up: a part with an axis of symmetry
-/// that shows one plane from above. The vote has no pair across it to go
-/// on (it found nothing); its top face's outline, in the resting axis along
-/// its symmetry axis, places it, and `locate` finds it.
-#[test]
-fn a_symmetric_flat_part_is_placed_by_its_top() {
-    let (v, t) = revolve(
-        &[(0.0, 0.0), (0.030, 0.0), (0.030, 0.003), (0.0, 0.003)],
-        0.0,
-        0.0,
-        72,
-    );
-    let m = PreparedModel::prepare(&v, &t, &ModelParams::default()).expect("disc prepares");
-    assert!(m.symmetry_axis().is_some(), "the disc is symmetric");
-    let truth = pose(0.02, -0.01, 0.0);
-    let pts = scene_with(&[((v, t), truth)]);
-    let prior = Prior {
-        resting: RestingAxes::new([Vector3::z_axis(), -Vector3::z_axis()]),
-        ..Prior::NONE
-    };
-    let est = locate(
-        &m,
-        &pts,
-        Point3::from(EYE),
-        &prior,
-        &LocateParams::default(),
-    );
-    assert_eq!(
-        est.detections.len(),
-        1,
-        "{:?} {:?}",
-        est.detections,
-        est.stats
-    );
-    // Up to its symmetries: the centre, and the axis up or down.
-    let found = est.detections[0].world_from_object.cast::<f32>();
-    let c = Point3::from(m.centroid);
-    let off = (found * c - truth * c).norm();
-    let axis = (found.rotation * Vector3::z()).z.abs();
-    assert!(off < 0.002, "{:.1} mm off", off * 1e3);
-    assert!(
-        axis > 5f32.to_radians().cos(),
-        "axis {:.1}° off",
-        axis.acos().to_degrees()
-    );
 }
