@@ -60,26 +60,57 @@ pub enum ServeError {
     Transport(#[from] tonic::transport::Error),
 }
 
-/// Binds `--metrics-listen`, when set.
-async fn bind_metrics(config: &Config) -> Result<Option<TcpListener>, ServeError> {
-    let Some(addr) = config.metrics_listen else {
-        return Ok(None);
-    };
+/// Binds `addr`.
+async fn bind(addr: SocketAddr) -> Result<TcpListener, ServeError> {
     TcpListener::bind(addr)
         .await
-        .map(Some)
         .map_err(|source| ServeError::Bind { addr, source })
 }
 
-/// Binds `--http-listen` (the web view), when set.
-async fn bind_web(config: &Config) -> Result<Option<TcpListener>, ServeError> {
-    let Some(addr) = config.http_listen else {
-        return Ok(None);
-    };
-    TcpListener::bind(addr)
-        .await
-        .map(Some)
-        .map_err(|source| ServeError::Bind { addr, source })
+/// Binds `addr`, when set (`--metrics-listen`, `--http-listen`).
+async fn bind_optional(addr: Option<SocketAddr>) -> Result<Option<TcpListener>, ServeError> {
+    match addr {
+        Some(addr) => bind(addr).await.map(Some),
+        None => Ok(None),
+    }
+}
+
+/// The server's listeners: the gRPC port, and `/metrics` and the web view
+/// when set.
+struct Listeners {
+    grpc: TcpListener,
+    metrics: Option<TcpListener>,
+    web: Option<TcpListener>,
+}
+
+/// Where the server listens.
+#[derive(Clone, Copy, Debug)]
+struct Addrs {
+    grpc: SocketAddr,
+    metrics: Option<SocketAddr>,
+    web: Option<SocketAddr>,
+}
+
+impl Listeners {
+    /// The bound addresses (port 0 resolved).
+    fn addrs(&self, config: &Config) -> Result<Addrs, ServeError> {
+        let grpc = self.grpc.local_addr().map_err(|source| ServeError::Bind {
+            addr: config.listen,
+            source,
+        })?;
+        let metrics = self
+            .metrics
+            .as_ref()
+            .map(|l| {
+                l.local_addr().map_err(|source| ServeError::Bind {
+                    addr: config.metrics_listen.unwrap_or(grpc),
+                    source,
+                })
+            })
+            .transpose()?;
+        let web = self.web.as_ref().and_then(|l| l.local_addr().ok());
+        Ok(Addrs { grpc, metrics, web })
+    }
 }
 
 /// Opens the store and serves until the first item of `shutdown` (or its
@@ -92,7 +123,7 @@ pub async fn serve(
     listener: TcpListener,
     shutdown: impl Stream<Item = ()> + Send,
 ) -> Result<(), ServeError> {
-    let metrics_listener = bind_metrics(&config).await?;
+    let metrics_listener = bind_optional(config.metrics_listen).await?;
     serve_with_listeners(config, listener, metrics_listener, shutdown).await
 }
 
@@ -110,173 +141,211 @@ pub async fn serve_with_listeners(
     metrics_listener: Option<TcpListener>,
     shutdown: impl Stream<Item = ()> + Send,
 ) -> Result<(), ServeError> {
-    let web_listener = bind_web(&config).await?;
-    serve_and_tell(
-        config,
-        listener,
-        metrics_listener,
-        web_listener,
-        shutdown,
-        None,
-    )
-    .await
+    let listeners = Listeners {
+        grpc: listener,
+        metrics: metrics_listener,
+        web: bind_optional(config.http_listen).await?,
+    };
+    serve_and_tell(config, listeners, shutdown, None).await
 }
 
-/// [`serve_with_listeners`], sending on `serving` once health is SERVING.
-///
-/// Longer than 80 lines on purpose: the steps (transport, reflection,
-/// [`open_engine`], [`open_services`], [`log_serving`], [`drive`]) are
-/// named functions; what stays is the layered router, whose tonic type
-/// (`Router<Stack<…>>`) cannot be named to return it, and the pinned serving
-/// future and signal stream the steps share.
+/// [`serve_with_listeners`], sending on `serving_sent` once health is SERVING.
 async fn serve_and_tell(
     config: Config,
-    listener: TcpListener,
-    metrics_listener: Option<TcpListener>,
-    web_listener: Option<TcpListener>,
+    listeners: Listeners,
     shutdown: impl Stream<Item = ()> + Send,
     serving_sent: Option<oneshot::Sender<()>>,
 ) -> Result<(), ServeError> {
     config.validate().map_err(ServeError::Config)?;
-    // NOT_SERVING until the store is open and replayed.
-    let health = HealthState::new().await;
-    let access = Access::load(&config.access).map_err(ServeError::Config)?;
-    let server = transport(&access)?;
-    // Cancelled when the drain begins: every long-lived stream ends on it.
-    // The engine takes it as its own shutdown token once open.
-    let drain = tokio_util::sync::CancellationToken::new();
-    let addr = listener.local_addr().map_err(|source| ServeError::Bind {
-        addr: config.listen,
-        source,
-    })?;
-    let metrics_addr = metrics_listener
-        .as_ref()
-        .map(|l| {
-            l.local_addr().map_err(|source| ServeError::Bind {
-                addr: config.metrics_listen.unwrap_or(addr),
-                source,
-            })
-        })
-        .transpose()?;
-    let web_addr = web_listener.as_ref().and_then(|l| l.local_addr().ok());
-
-    let (reflection_v1, reflection_v1alpha) = if config.access.no_reflection {
-        (None, None)
-    } else {
-        (
-            Some(reflection(Builder::build_v1, &drain)?),
-            Some(reflection(Builder::build_v1alpha, &drain)?),
-        )
-    };
-
-    let metrics = metrics_listener.as_ref().map(|_| {
-        Arc::new(Metrics::new(&[
-            locus_proto::FILE_DESCRIPTOR_SET,
-            tonic_health::pb::FILE_DESCRIPTOR_SET,
-            tonic_reflection::pb::v1::FILE_DESCRIPTOR_SET,
-            tonic_reflection::pb::v1alpha::FILE_DESCRIPTOR_SET,
-        ]))
-    });
-
-    // Context and Perception need the engine: until it is open they answer
-    // UNAVAILABLE.
-    let context = UntilOpen::<ContextServer<ContextService>>::default();
-    let perception = UntilOpen::<PerceptionServer<PerceptionService>>::default();
-
-    // Metrics outermost, so calls the auth layer refuses are counted (as
-    // UNAUTHENTICATED) like any other, and calls past their deadline as
-    // DEADLINE_EXCEEDED (the deadline layer answers them inside metrics).
-    let router = server
-        .trace_fn(|request| {
-            tracing::info_span!(
-                "rpc",
-                path = %request.uri().path(),
-                object_type = tracing::field::Empty,
-                points_in = tracing::field::Empty,
-                points_out = tracing::field::Empty,
-            )
-        })
-        .layer(RpcMetricsLayer::new(metrics.clone()))
-        .layer(deadline::DeadlineLayer)
-        .layer(AuthLayer::new(access.policy.clone()))
-        .add_service(health::health_service(&health, drain.clone()))
-        .add_optional_service(reflection_v1)
-        .add_optional_service(reflection_v1alpha)
-        .add_service(context.clone())
-        .add_service(perception.clone());
-    // TCP_NODELAY on every accepted connection (the builder's `tcp_nodelay`
-    // is ignored for a listener we bound ourselves): without it a response's
-    // last frames wait for the client's delayed ACK, ~40 ms on every call.
-    let force = tokio_util::sync::CancellationToken::new();
-    let incoming = TcpIncoming::from(listener).with_nodelay(Some(true)).map({
-        let force = force.clone();
-        move |conn| conn.map(|c| ForceClosable::new(c, &force))
-    });
-    let serving = router.serve_with_incoming_shutdown(incoming, drain.clone().cancelled_owned());
-    let mut serving = std::pin::pin!(serving);
+    let port = GrpcPort::new(&config, listeners.metrics.is_some()).await?;
+    let addrs = listeners.addrs(&config)?;
+    let Listeners {
+        grpc: listener,
+        metrics: metrics_listener,
+        web: web_listener,
+    } = listeners;
+    let mut serving = std::pin::pin!(port.serve(&config, listener)?);
     let mut signals = std::pin::pin!(shutdown);
     tracing::info!(
-        %addr,
+        addr = %addrs.grpc,
         data_dir = %config.data_dir.display(),
-        metrics_addr = metrics_addr.map(|a| a.to_string()),
-        web_addr = web_addr.map(|a| a.to_string()),
+        metrics_addr = addrs.metrics.map(|a| a.to_string()),
+        web_addr = addrs.web.map(|a| a.to_string()),
         "locus-server listening; replaying the store (health NOT_SERVING until done)"
     );
 
-    let engine = match open_engine(
-        &config,
-        serving.as_mut(),
-        signals.as_mut(),
-        &health,
-        &drain,
-        &force,
-    )
-    .await?
-    {
+    let engine = match open_engine(&config, serving.as_mut(), signals.as_mut(), &port).await? {
         Opening::Open(engine) => engine,
         Opening::Ended(result) => return result,
     };
-    let metrics_stop = tokio_util::sync::CancellationToken::new();
-    let metrics_task = match (metrics_listener, &metrics) {
-        (Some(l), Some(m)) => Some(tokio::spawn(metrics::http::serve(
-            l,
-            m.clone(),
-            engine.clone(),
-            metrics_stop.clone(),
-        ))),
-        _ => None,
-    };
-    let web_task = web_listener.map(|l| {
-        tokio::spawn(crate::web::http::serve(
-            l,
-            engine.clone(),
-            access.policy.clone(),
-            metrics_stop.clone(),
-        ))
-    });
-
-    open_services(&config, &engine, metrics.as_ref(), &context, &perception);
-    health.serving().await;
-    log_serving(&config, &access, &engine, addr, metrics_addr, web_addr);
+    let http = HttpServers::spawn(
+        metrics_listener.zip(port.metrics.clone()),
+        web_listener,
+        &engine,
+        port.access.policy.clone(),
+    );
+    port.open(&config, &engine);
+    port.health.serving().await;
+    log_serving(&config, &port.access, &engine, addrs);
 
     if let Some(tx) = serving_sent {
         let _ = tx.send(());
     }
-    let result = drive(
-        serving,
-        signals,
-        &health,
-        &drain,
-        &force,
-        config.drain_timeout,
-    )
-    .await;
-    metrics_stop.cancel();
-    for task in [metrics_task, web_task].into_iter().flatten() {
-        let _ = task.await;
-    }
+    let result = drive(serving, signals, &port, config.drain_timeout).await;
+    http.stop().await;
     close_engine(engine).await?;
     result.map_err(ServeError::from)
+}
+
+/// The gRPC port before the engine is open: health, access, metrics, the
+/// Context and Perception services (UNAVAILABLE until [`GrpcPort::open`]),
+/// and the tokens that end it.
+struct GrpcPort {
+    /// NOT_SERVING until the store is open and replayed.
+    health: HealthState,
+    access: Access,
+    metrics: Option<Arc<Metrics>>,
+    context: UntilOpen<ContextServer<ContextService>>,
+    perception: UntilOpen<PerceptionServer<PerceptionService>>,
+    /// Cancelled when the drain begins: every long-lived stream ends on it.
+    /// The engine takes it as its own shutdown token once open.
+    drain: tokio_util::sync::CancellationToken,
+    /// Cancelled when the drain is cut short: closes every connection left.
+    force: tokio_util::sync::CancellationToken,
+}
+
+impl GrpcPort {
+    /// Health NOT_SERVING, the access files read, and metrics when
+    /// `with_metrics` (`/metrics` is served).
+    async fn new(config: &Config, with_metrics: bool) -> Result<Self, ServeError> {
+        let health = HealthState::new().await;
+        let access = Access::load(&config.access).map_err(ServeError::Config)?;
+        let metrics = with_metrics.then(|| {
+            Arc::new(Metrics::new(&[
+                locus_proto::FILE_DESCRIPTOR_SET,
+                tonic_health::pb::FILE_DESCRIPTOR_SET,
+                tonic_reflection::pb::v1::FILE_DESCRIPTOR_SET,
+                tonic_reflection::pb::v1alpha::FILE_DESCRIPTOR_SET,
+            ]))
+        });
+        Ok(Self {
+            health,
+            access,
+            metrics,
+            context: UntilOpen::default(),
+            perception: UntilOpen::default(),
+            drain: tokio_util::sync::CancellationToken::new(),
+            force: tokio_util::sync::CancellationToken::new(),
+        })
+    }
+
+    /// Serves health, reflection (unless `--no-reflection`), Context and
+    /// Perception on `listener` until the drain begins.
+    fn serve(
+        &self,
+        config: &Config,
+        listener: TcpListener,
+    ) -> Result<impl Future<Output = Result<(), tonic::transport::Error>> + use<>, ServeError> {
+        let server = transport(&self.access)?;
+        let (reflection_v1, reflection_v1alpha) = if config.access.no_reflection {
+            (None, None)
+        } else {
+            (
+                Some(reflection(Builder::build_v1, &self.drain)?),
+                Some(reflection(Builder::build_v1alpha, &self.drain)?),
+            )
+        };
+        // Metrics outermost, so calls the auth layer refuses are counted (as
+        // UNAUTHENTICATED) like any other, and calls past their deadline as
+        // DEADLINE_EXCEEDED (the deadline layer answers them inside metrics).
+        let router = server
+            .trace_fn(|request| {
+                tracing::info_span!(
+                    "rpc",
+                    path = %request.uri().path(),
+                    object_type = tracing::field::Empty,
+                    points_in = tracing::field::Empty,
+                    points_out = tracing::field::Empty,
+                )
+            })
+            .layer(RpcMetricsLayer::new(self.metrics.clone()))
+            .layer(deadline::DeadlineLayer)
+            .layer(AuthLayer::new(self.access.policy.clone()))
+            .add_service(health::health_service(&self.health, self.drain.clone()))
+            .add_optional_service(reflection_v1)
+            .add_optional_service(reflection_v1alpha)
+            .add_service(self.context.clone())
+            .add_service(self.perception.clone());
+        // TCP_NODELAY on every accepted connection (the builder's `tcp_nodelay`
+        // is ignored for a listener we bound ourselves): without it a response's
+        // last frames wait for the client's delayed ACK, ~40 ms on every call.
+        let force = self.force.clone();
+        let incoming = TcpIncoming::from(listener)
+            .with_nodelay(Some(true))
+            .map(move |conn| conn.map(|c| ForceClosable::new(c, &force)));
+        Ok(router.serve_with_incoming_shutdown(incoming, self.drain.clone().cancelled_owned()))
+    }
+
+    /// Context and Perception stop answering UNAVAILABLE: the engine is open.
+    fn open(&self, config: &Config, engine: &Arc<Engine>) {
+        let limit = config.max_message_bytes;
+        self.context.open(
+            ContextServer::new(ContextService::new(engine.clone()))
+                .max_decoding_message_size(limit)
+                .max_encoding_message_size(limit),
+        );
+        self.perception.open(
+            PerceptionServer::new(
+                PerceptionService::new(engine.clone(), config.max_points)
+                    .with_metrics(self.metrics.clone())
+                    .with_admission(
+                        config.locate_slots(),
+                        config.locate_queue,
+                        config.locate_queue_bytes,
+                    ),
+            )
+            .max_decoding_message_size(limit)
+            .max_encoding_message_size(limit),
+        );
+    }
+}
+
+/// The plain-HTTP servers beside the gRPC port, `/metrics` and the web
+/// view, once the engine is open; they stop together.
+struct HttpServers {
+    stop: tokio_util::sync::CancellationToken,
+    tasks: Vec<tokio::task::JoinHandle<()>>,
+}
+
+impl HttpServers {
+    fn spawn(
+        metrics: Option<(TcpListener, Arc<Metrics>)>,
+        web_listener: Option<TcpListener>,
+        engine: &Arc<Engine>,
+        policy: Option<Arc<access::AuthPolicy>>,
+    ) -> Self {
+        let stop = tokio_util::sync::CancellationToken::new();
+        let metrics_task = metrics
+            .map(|(l, m)| tokio::spawn(metrics::http::serve(l, m, engine.clone(), stop.clone())));
+        let web_task = web_listener.map(|l| {
+            tokio::spawn(crate::web::http::serve(
+                l,
+                engine.clone(),
+                policy,
+                stop.clone(),
+            ))
+        });
+        let tasks = [metrics_task, web_task].into_iter().flatten().collect();
+        Self { stop, tasks }
+    }
+
+    /// Stops both and waits for them.
+    async fn stop(self) {
+        self.stop.cancel();
+        for task in self.tasks {
+            let _ = task.await;
+        }
+    }
 }
 
 /// How the replay ended: the engine open, or the server already stopped
@@ -293,12 +362,10 @@ async fn open_engine(
     config: &Config,
     mut serving: Pin<&mut impl Future<Output = Result<(), tonic::transport::Error>>>,
     mut signals: Pin<&mut impl Stream<Item = ()>>,
-    health: &HealthState,
-    drain: &tokio_util::sync::CancellationToken,
-    force: &tokio_util::sync::CancellationToken,
+    port: &GrpcPort,
 ) -> Result<Opening, ServeError> {
     let engine_config = engine_config(config);
-    let engine_drain = drain.clone();
+    let engine_drain = port.drain.clone();
     let mut opening = tokio::task::spawn_blocking(move || {
         Engine::open_with_shutdown(&engine_config, engine_drain)
     });
@@ -316,15 +383,9 @@ async fn open_engine(
             tracing::info!(
                 "signal during the replay: draining now, exiting once the replay has ended"
             );
-            let drained = drain_then_stop(
-                serving.as_mut(),
-                signals.as_mut(),
-                health,
-                drain,
-                force,
-                config.drain_timeout,
-            )
-            .await;
+            let drained =
+                drain_then_stop(serving.as_mut(), signals.as_mut(), port, config.drain_timeout)
+                    .await;
             let engine = opening
                 .await
                 .map_err(|e| ServeError::Config(format!("store open task failed: {e}")))??;
@@ -356,8 +417,6 @@ fn transport(access: &Access) -> Result<tonic::transport::Server, ServeError> {
     })
 }
 
-/// The reflection builder over our descriptors and health's; the v1 and
-/// v1alpha services are each built from one.
 /// A reflection service of our protos and health's, built by `build` (one
 /// per reflection version), its streams ended when the drain begins.
 fn reflection<S>(
@@ -381,49 +440,14 @@ fn engine_config(config: &Config) -> EngineConfig {
     }
 }
 
-/// Context and Perception stop answering UNAVAILABLE: the engine is open.
-fn open_services(
-    config: &Config,
-    engine: &Arc<Engine>,
-    metrics: Option<&Arc<Metrics>>,
-    context: &UntilOpen<ContextServer<ContextService>>,
-    perception: &UntilOpen<PerceptionServer<PerceptionService>>,
-) {
-    let limit = config.max_message_bytes;
-    context.open(
-        ContextServer::new(ContextService::new(engine.clone()))
-            .max_decoding_message_size(limit)
-            .max_encoding_message_size(limit),
-    );
-    perception.open(
-        PerceptionServer::new(
-            PerceptionService::new(engine.clone(), config.max_points)
-                .with_metrics(metrics.cloned())
-                .with_admission(
-                    config.locate_slots(),
-                    config.locate_queue,
-                    config.locate_queue_bytes,
-                ),
-        )
-        .max_decoding_message_size(limit)
-        .max_encoding_message_size(limit),
-    );
-}
-
 /// The start-up line once serving, and the access warnings.
-fn log_serving(
-    config: &Config,
-    access: &Access,
-    engine: &Engine,
-    addr: SocketAddr,
-    metrics_addr: Option<SocketAddr>,
-    web_addr: Option<SocketAddr>,
-) {
+fn log_serving(config: &Config, access: &Access, engine: &Engine, addrs: Addrs) {
+    let addr = addrs.grpc;
     tracing::info!(
         version = env!("CARGO_PKG_VERSION"),
         %addr,
-        metrics_addr = metrics_addr.map(|a| a.to_string()),
-        web_addr = web_addr.map(|a| a.to_string()),
+        metrics_addr = addrs.metrics.map(|a| a.to_string()),
+        web_addr = addrs.web.map(|a| a.to_string()),
         data_dir = %config.data_dir.display(),
         events = engine.event_count(),
         snapshot_event = engine.startup().snapshot_event_id.map_or(0, |id| id.0),
@@ -462,39 +486,35 @@ const FORCE_CLOSE_GRACE: Duration = Duration::from_secs(1);
 async fn drive(
     mut serving: Pin<&mut impl Future<Output = Result<(), tonic::transport::Error>>>,
     mut signals: Pin<&mut impl Stream<Item = ()>>,
-    health: &HealthState,
-    drain: &tokio_util::sync::CancellationToken,
-    force: &tokio_util::sync::CancellationToken,
+    port: &GrpcPort,
     timeout: Duration,
 ) -> Result<(), tonic::transport::Error> {
     tokio::select! {
         result = serving.as_mut() => return result,
         _ = signals.next() => {}
     }
-    drain_then_stop(serving, signals, health, drain, force, timeout).await
+    drain_then_stop(serving, signals, port, timeout).await
 }
 
 /// A signal has come; drains:
 /// 1. health goes NOT_SERVING (watchers are told);
-/// 2. the `drain` token is cancelled: the listener closes, every connection
+/// 2. `port.drain` is cancelled: the listener closes, every connection
 ///    gets a GOAWAY, and the long-lived streams end (each Watch sends
 ///    NOT_SERVING, then UNAVAILABLE);
 /// 3. calls in flight finish, for at most `timeout`, or until a second
-///    signal; then `force` closes every connection left.
+///    signal; then `port.force` closes every connection left.
 async fn drain_then_stop(
     mut serving: Pin<&mut impl Future<Output = Result<(), tonic::transport::Error>>>,
     mut signals: Pin<&mut impl Stream<Item = ()>>,
-    health: &HealthState,
-    drain: &tokio_util::sync::CancellationToken,
-    force: &tokio_util::sync::CancellationToken,
+    port: &GrpcPort,
     timeout: Duration,
 ) -> Result<(), tonic::transport::Error> {
     tracing::info!(
         drain_timeout_s = timeout.as_secs_f64(),
         "shutting down: health NOT_SERVING, streams ended, draining calls in flight"
     );
-    health.not_serving().await;
-    drain.cancel();
+    port.health.not_serving().await;
+    port.drain.cancel();
     let started = Instant::now();
     let second_signal = async {
         if signals.next().await.is_none() {
@@ -513,7 +533,7 @@ async fn drain_then_stop(
         drain_s = started.elapsed().as_secs_f64(),
         "{cut}: closing every connection left"
     );
-    force.cancel();
+    port.force.cancel();
     match tokio::time::timeout(FORCE_CLOSE_GRACE, serving).await {
         Ok(result) => result,
         Err(_) => {
@@ -539,28 +559,17 @@ impl RunningServer {
     /// Binds `config.listen` (use port 0), serves in a task, and returns
     /// once the store is open and health says SERVING.
     pub async fn start(config: Config) -> Result<Self, ServeError> {
-        let listener =
-            TcpListener::bind(config.listen)
-                .await
-                .map_err(|source| ServeError::Bind {
-                    addr: config.listen,
-                    source,
-                })?;
-        let addr = listener.local_addr().map_err(|source| ServeError::Bind {
-            addr: config.listen,
-            source,
-        })?;
-        let metrics_listener = bind_metrics(&config).await?;
-        let metrics_addr = metrics_listener.as_ref().and_then(|l| l.local_addr().ok());
-        let web_listener = bind_web(&config).await?;
-        let web_addr = web_listener.as_ref().and_then(|l| l.local_addr().ok());
+        let listeners = Listeners {
+            grpc: bind(config.listen).await?,
+            metrics: bind_optional(config.metrics_listen).await?,
+            web: bind_optional(config.http_listen).await?,
+        };
+        let addrs = listeners.addrs(&config)?;
         let (stop, stopped) = oneshot::channel::<()>();
         let (serving_sent, serving) = oneshot::channel::<()>();
         let mut task = tokio::spawn(serve_and_tell(
             config,
-            listener,
-            metrics_listener,
-            web_listener,
+            listeners,
             futures::stream::once(async {
                 let _ = stopped.await;
             }),
@@ -576,9 +585,9 @@ impl RunningServer {
             });
         }
         Ok(Self {
-            addr,
-            metrics_addr,
-            web_addr,
+            addr: addrs.grpc,
+            metrics_addr: addrs.metrics,
+            web_addr: addrs.web,
             stop: Some(stop),
             task,
         })
