@@ -4,11 +4,13 @@ use std::sync::Arc;
 
 use locus_proto::v1 as pb;
 use locus_proto::v1::context_server::Context;
+use tokio::sync::broadcast::{self, error::RecvError};
+use tokio::sync::mpsc;
 use tokio_stream::StreamExt;
 use tonic::{Request, Response, Status, Streaming};
 
 use crate::engine::Engine;
-use crate::events::PoseEvent;
+use crate::events::{ObjectType, PoseEvent};
 use crate::learner::ConstraintChange;
 use crate::store::EventQuery;
 
@@ -154,78 +156,20 @@ impl Context for ContextService {
         } = request.into_inner().try_into()?;
         // Subscribe before reading the initial state, so no change falls in
         // between (a change may then arrive twice, never not at all).
-        let mut changes = self.engine.watch();
-        // Constraints as ListConstraints gives them (crop_epsilon filled),
-        // but not the provisional regions: no change is ever sent for those.
-        let initial: Vec<pb::ConstraintChange> = if send_initial {
-            self.engine
-                .listed_constraints(object_type.as_ref(), false)?
-                .iter()
-                .filter(|l| !l.provisional)
-                .map(|l| pb::ConstraintChange {
-                    r#type: pb::ChangeType::Created.into(),
-                    constraint: Some(listed_constraint_to_proto(l)),
-                })
-                .collect()
+        let changes = self.engine.watch();
+        let initial = if send_initial {
+            initial_changes(&self.engine, object_type.as_ref())?
         } else {
             Vec::new()
         };
-        let (tx, rx) = tokio::sync::mpsc::channel(64);
-        let shutdown = self.engine.shutdown_token();
-        let engine = self.engine.clone();
-        tokio::spawn(async move {
-            for change in initial {
-                if tx.send(Ok(change)).await.is_err() {
-                    return;
-                }
-            }
-            loop {
-                let change = tokio::select! {
-                    // Stop as soon as the client goes away.
-                    () = tx.closed() => return,
-                    // End the stream so the server's graceful drain can finish.
-                    () = shutdown.cancelled() => {
-                        let _ = tx.send(Err(Status::unavailable("the server is shutting down; watch again"))).await;
-                        return;
-                    }
-                    c = changes.recv() => c,
-                };
-                let (kind, constraint) = match change {
-                    Ok(ConstraintChange::Created(c)) => (pb::ChangeType::Created, c),
-                    Ok(ConstraintChange::Updated(c)) => (pb::ChangeType::Updated, c),
-                    Ok(ConstraintChange::Retired(c)) => (pb::ChangeType::Retired, c),
-                    Err(tokio::sync::broadcast::error::RecvError::Lagged(n)) => {
-                        let _ = tx
-                            .send(Err(Status::aborted(format!(
-                                "this watcher fell {n} changes behind; watch again with send_initial"
-                            ))))
-                            .await;
-                        return;
-                    }
-                    Err(tokio::sync::broadcast::error::RecvError::Closed) => return,
-                };
-                if object_type
-                    .as_ref()
-                    .is_some_and(|t| &constraint.object_type != t)
-                {
-                    continue;
-                }
-                let listed = match engine.listed_constraint(constraint) {
-                    Ok(listed) => listed,
-                    Err(e) => {
-                        let _ = tx.send(Err(Status::from(e))).await;
-                        return;
-                    }
-                };
-                let message = pb::ConstraintChange {
-                    r#type: kind.into(),
-                    constraint: Some(listed_constraint_to_proto(&listed)),
-                };
-                if tx.send(Ok(message)).await.is_err() {
-                    return;
-                }
-            }
-        });
+        let (tx, rx) = mpsc::channel(64);
+        tokio::spawn(forward_changes(
+            self.engine.clone(),
+            changes,
+            object_type,
+            initial,
+            tx,
+        ));
         Ok(Response::new(Box::pin(
             tokio_stream::wrappers::ReceiverStream::new(rx),
         )))
@@ -302,5 +246,106 @@ impl Context for ContextService {
         Ok(Response::new(pb::PingResponse {
             version: env!("CARGO_PKG_VERSION").into(),
         }))
+    }
+}
+
+/// A watch's first messages, with `send_initial`: each constraint as
+/// ListConstraints gives it (crop_epsilon filled), as CREATED; not the
+/// provisional regions, for which no change is ever sent.
+fn initial_changes(
+    engine: &Engine,
+    object_type: Option<&ObjectType>,
+) -> Result<Vec<pb::ConstraintChange>, Status> {
+    Ok(engine
+        .listed_constraints(object_type, false)?
+        .iter()
+        .filter(|l| !l.provisional)
+        .map(|l| pb::ConstraintChange {
+            r#type: pb::ChangeType::Created.into(),
+            constraint: Some(listed_constraint_to_proto(l)),
+        })
+        .collect())
+}
+
+/// Sends `initial`, then each change of `object_type` (of every type when
+/// `None`) as it comes, until the client goes away, the server drains
+/// (UNAVAILABLE), or the watcher falls behind (ABORTED).
+async fn forward_changes(
+    engine: Arc<Engine>,
+    mut changes: broadcast::Receiver<ConstraintChange>,
+    object_type: Option<ObjectType>,
+    initial: Vec<pb::ConstraintChange>,
+    tx: mpsc::Sender<Result<pb::ConstraintChange, Status>>,
+) {
+    for change in initial {
+        if tx.send(Ok(change)).await.is_err() {
+            return;
+        }
+    }
+    let shutdown = engine.shutdown_token();
+    loop {
+        let next = tokio::select! {
+            // Stop as soon as the client goes away.
+            () = tx.closed() => return,
+            // End the stream so the server's graceful drain can finish.
+            () = shutdown.cancelled() => {
+                WatchNext::End(Some(Status::unavailable("the server is shutting down; watch again")))
+            }
+            change = changes.recv() => watch_message(&engine, object_type.as_ref(), change),
+        };
+        match next {
+            WatchNext::Send(message) => {
+                if tx.send(Ok(*message)).await.is_err() {
+                    return;
+                }
+            }
+            WatchNext::Skip => {}
+            WatchNext::End(status) => {
+                if let Some(status) = status {
+                    let _ = tx.send(Err(status)).await;
+                }
+                return;
+            }
+        }
+    }
+}
+
+/// What a watcher is sent for one change.
+enum WatchNext {
+    /// Boxed: a change is large beside the other variants.
+    Send(Box<pb::ConstraintChange>),
+    /// A change of another object type.
+    Skip,
+    /// The stream ends, with this status last when there is one.
+    End(Option<Status>),
+}
+
+/// One change from the engine's broadcast, as a watcher of `object_type`
+/// is sent it: with the ε its crop uses, like ListConstraints.
+fn watch_message(
+    engine: &Engine,
+    object_type: Option<&ObjectType>,
+    change: Result<ConstraintChange, RecvError>,
+) -> WatchNext {
+    let (kind, constraint) = match change {
+        Ok(ConstraintChange::Created(c)) => (pb::ChangeType::Created, c),
+        Ok(ConstraintChange::Updated(c)) => (pb::ChangeType::Updated, c),
+        Ok(ConstraintChange::Retired(c)) => (pb::ChangeType::Retired, c),
+        Err(RecvError::Lagged(n)) => {
+            return WatchNext::End(Some(Status::aborted(format!(
+                "this watcher fell {n} changes behind; watch again with send_initial"
+            ))));
+        }
+        Err(RecvError::Closed) => return WatchNext::End(None),
+    };
+    if object_type.is_some_and(|t| &constraint.object_type != t) {
+        return WatchNext::Skip;
+    }
+    match engine.listed_constraint(constraint) {
+        Ok(listed) => WatchNext::Send(Box::new(pb::ConstraintChange {
+            r#type: kind.into(),
+            constraint: Some(listed_constraint_to_proto(&listed)),
+        })),
+        Err(e) => WatchNext::End(Some(Status::from(e))),
     }
 }
