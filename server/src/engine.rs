@@ -57,6 +57,26 @@ impl CropRule {
             _ => c.epsilon,
         }
     }
+
+    /// A stored constraint as ListConstraints shows it: with the ε its crop
+    /// uses, `None` once retired (it no longer crops).
+    fn listed(&self, constraint: Constraint) -> ListedConstraint {
+        ListedConstraint {
+            crop_epsilon: (!constraint.retired).then(|| self.epsilon(&constraint)),
+            constraint,
+            provisional: false,
+        }
+    }
+}
+
+/// What a type's crop is made of ([`Engine::crop_regions`]).
+struct CropRegions {
+    /// The active constraints, then the provisional regions.
+    constraints: Vec<Constraint>,
+    /// Where the provisional regions start.
+    stored: usize,
+    /// How the active constraints' ε was set.
+    rule: CropRule,
 }
 
 /// Changes buffered per watcher before it is told it fell behind.
@@ -544,8 +564,20 @@ impl Engine {
         &self,
         object_type: &ObjectType,
     ) -> Result<(Vec<Constraint>, usize), EngineError> {
+        let CropRegions {
+            constraints,
+            stored,
+            rule: _,
+        } = self.crop_regions_by_rule(object_type)?;
+        Ok((constraints, stored))
+    }
+
+    /// [`Engine::crop_regions`], with the rule the active constraints'
+    /// ε came from. The learner is read under one lock; the models after
+    /// it is released.
+    fn crop_regions_by_rule(&self, object_type: &ObjectType) -> Result<CropRegions, EngineError> {
         let learner = self.learner()?;
-        let configured = learner.configured_epsilons().any(|(t, _)| t == object_type);
+        let configured = learner.epsilon_configured(object_type);
         let mut constraints: Vec<Constraint> =
             learner.constraints_of(object_type).cloned().collect();
         let epsilon = learner.epsilon(object_type);
@@ -581,11 +613,17 @@ impl Engine {
             c.epsilon += 2.0 * rule.part_radius.unwrap_or(0.0);
             c
         }));
-        Ok((constraints, stored))
+        Ok(CropRegions {
+            constraints,
+            stored,
+            rule,
+        })
     }
 
     /// How `object_type`'s stored constraints crop ([`CropRule`]);
-    /// `configured`: `ConfigureObject` set its ε.
+    /// `configured`: `ConfigureObject` set its ε
+    /// ([`Learner::epsilon_configured`]), read by the caller under its
+    /// learner lock. The models are read here, with that lock released.
     fn crop_rule(&self, object_type: &ObjectType, configured: bool) -> CropRule {
         CropRule {
             configured,
@@ -605,16 +643,10 @@ impl Engine {
         &self,
         constraint: Constraint,
     ) -> Result<ListedConstraint, EngineError> {
-        let configured = self
-            .learner()?
-            .configured_epsilons()
-            .any(|(t, _)| t == &constraint.object_type);
-        let rule = self.crop_rule(&constraint.object_type, configured);
-        Ok(ListedConstraint {
-            crop_epsilon: (!constraint.retired).then(|| rule.epsilon(&constraint)),
-            constraint,
-            provisional: false,
-        })
+        let configured = self.learner()?.epsilon_configured(&constraint.object_type);
+        Ok(self
+            .crop_rule(&constraint.object_type, configured)
+            .listed(constraint))
     }
 
     /// What ListConstraints shows: the constraints (of one type, or of
@@ -632,22 +664,19 @@ impl Engine {
         };
         let mut out = Vec::new();
         for t in &types {
-            let (crop, stored) = self.crop_regions(t)?;
-            // The models are read with no learner lock held, as crop_regions does.
-            let configured = self.learner()?.configured_epsilons().any(|(c, _)| c == t);
-            let rule = self.crop_rule(t, configured);
+            let CropRegions {
+                constraints: crop,
+                stored,
+                rule,
+            } = self.crop_regions_by_rule(t)?;
             let learner = self.learner()?;
-            for c in learner
-                .constraints()
-                .filter(|c| &c.object_type == t)
-                .filter(|c| include_retired || !c.retired)
-            {
-                out.push(ListedConstraint {
-                    constraint: c.clone(),
-                    crop_epsilon: (!c.retired).then(|| rule.epsilon(c)),
-                    provisional: false,
-                });
-            }
+            out.extend(
+                learner
+                    .constraints()
+                    .filter(|c| &c.object_type == t)
+                    .filter(|c| include_retired || !c.retired)
+                    .map(|c| rule.listed(c.clone())),
+            );
             // A provisional region's ε is the type's; its crop is wider.
             let epsilon = learner.epsilon(t);
             drop(learner);

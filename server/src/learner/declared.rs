@@ -47,17 +47,26 @@ impl Learner {
             .unwrap_or(self.config.default_epsilon)
     }
 
-    /// The object types whose ε was set with [`Learner::set_epsilon`], and
-    /// that ε, in label order.
     /// Object types with events, constraints or settings, in label order.
     pub fn object_types(&self) -> impl Iterator<Item = &ObjectType> {
         self.types.keys()
     }
 
+    /// The object types whose ε was set with [`Learner::set_epsilon`], and
+    /// that ε, in label order.
     pub fn configured_epsilons(&self) -> impl Iterator<Item = (&ObjectType, f64)> {
         self.types
             .iter()
             .filter_map(|(t, s)| s.epsilon.map(|e| (t, e)))
+    }
+
+    /// Whether [`Learner::set_epsilon`] set `object_type`'s ε (then it holds
+    /// over a learned one when cropping).
+    #[must_use]
+    pub fn epsilon_configured(&self, object_type: &ObjectType) -> bool {
+        self.types
+            .get(object_type)
+            .is_some_and(|s| s.epsilon.is_some())
     }
 
     /// Sets ε for an object type; its learned constraints, and declared ones
