@@ -395,6 +395,35 @@ fn inliers(model: &Model, points: &[Point3<f64>], tolerance: f64) -> u32 {
     mask
 }
 
+/// The robust searches' running best: the inlier mask of the candidate
+/// with the most members within τ so far.
+struct MostInliers<'a> {
+    points: &'a [Point3<f64>],
+    tolerance: f64,
+    best: u32,
+}
+
+impl<'a> MostInliers<'a> {
+    fn new(points: &'a [Point3<f64>], tolerance: f64) -> Self {
+        Self {
+            points,
+            tolerance,
+            best: 0,
+        }
+    }
+
+    /// Keeps `candidate`'s inliers when they outnumber the best so far;
+    /// `true` once every member is one (no candidate can do better).
+    fn offer(&mut self, candidate: &Model) -> bool {
+        let mask = inliers(candidate, self.points, self.tolerance);
+        if mask.count_ones() > self.best.count_ones() {
+            self.best = mask;
+            return self.best.count_ones() as usize == self.points.len();
+        }
+        false
+    }
+}
+
 fn moments_of(points: &[Point3<f64>], mask: u32) -> PositionMoments {
     let mut moments = PositionMoments::new(points[mask.trailing_zeros() as usize]);
     for (i, p) in points.iter().enumerate() {
@@ -461,55 +490,41 @@ fn refine(
 /// members within τ, refined to their centroid.
 #[must_use]
 pub fn best_point(points: &[Point3<f64>], tol: &SelectionTolerances) -> Option<Fit> {
-    let mut best = 0u32;
+    let mut most = MostInliers::new(points, tol.shape);
     for c in points {
-        let mask = inliers(&Model::Point { center: *c }, points, tol.shape);
-        if mask.count_ones() > best.count_ones() {
-            best = mask;
-            if best.count_ones() as usize == points.len() {
-                break;
-            }
+        if most.offer(&Model::Point { center: *c }) {
+            break;
         }
     }
-    refine(ConstraintKind::Point, best, points, tol.shape)
+    refine(ConstraintKind::Point, most.best, points, tol.shape)
 }
 
 /// Eq. (2), robustly: the line through the pair of members with the most
 /// members within τ, refined by least squares.
 #[must_use]
 pub fn best_line(points: &[Point3<f64>], tol: &SelectionTolerances) -> Option<Fit> {
-    let mut best = 0u32;
-    let all = points.len() as u32;
+    let mut most = MostInliers::new(points, tol.shape);
     'search: for (i, a) in points.iter().enumerate() {
         for b in &points[i + 1..] {
             let Some(direction) = Unit::try_new(b - a, tol.shape) else {
                 continue;
             };
-            let mask = inliers(
-                &Model::Line {
-                    point: *a,
-                    direction,
-                },
-                points,
-                tol.shape,
-            );
-            if mask.count_ones() > best.count_ones() {
-                best = mask;
-                if best.count_ones() == all {
-                    break 'search;
-                }
+            if most.offer(&Model::Line {
+                point: *a,
+                direction,
+            }) {
+                break 'search;
             }
         }
     }
-    refine(ConstraintKind::Belt, best, points, tol.shape)
+    refine(ConstraintKind::Belt, most.best, points, tol.shape)
 }
 
 /// Eq. (3), robustly: the plane through the triple of members with the most
 /// members within τ, refined by least squares.
 #[must_use]
 pub fn best_plane(points: &[Point3<f64>], tol: &SelectionTolerances) -> Option<Fit> {
-    let mut best = 0u32;
-    let all = points.len() as u32;
+    let mut most = MostInliers::new(points, tol.shape);
     'search: for (i, a) in points.iter().enumerate() {
         for (j, b) in points.iter().enumerate().skip(i + 1) {
             let ab = b - a;
@@ -523,24 +538,16 @@ pub fn best_plane(points: &[Point3<f64>], tol: &SelectionTolerances) -> Option<F
                 if cross.norm() < tol.shape * ab_len {
                     continue;
                 }
-                let mask = inliers(
-                    &Model::Plane {
-                        point: *a,
-                        normal: Unit::new_normalize(cross),
-                    },
-                    points,
-                    tol.shape,
-                );
-                if mask.count_ones() > best.count_ones() {
-                    best = mask;
-                    if best.count_ones() == all {
-                        break 'search;
-                    }
+                if most.offer(&Model::Plane {
+                    point: *a,
+                    normal: Unit::new_normalize(cross),
+                }) {
+                    break 'search;
                 }
             }
         }
     }
-    refine(ConstraintKind::Table, best, points, tol.shape)
+    refine(ConstraintKind::Table, most.best, points, tol.shape)
 }
 
 /// Lagrange–Gauss reduction of a 2-D lattice basis: afterwards |s₁| ≤ |s₂|
