@@ -210,6 +210,119 @@ async fn a_locate_past_its_deadline_is_deadline_exceeded_for_the_client_and_the_
     server.stop().await.unwrap();
 }
 
+/// A unary gRPC call over a bare HTTP/2 connection, with `grpc-timeout` but
+/// no timer of the client's own (tonic's channel, and every gRPC library,
+/// cancels the call itself at the deadline, so its caller never sees what
+/// the server answered): the server's `grpc-status` and `grpc-message`.
+async fn raw_unary(
+    addr: std::net::SocketAddr,
+    path: &str,
+    message: &impl prost::Message,
+    grpc_timeout: &str,
+) -> (String, String) {
+    use http_body_util::BodyExt as _;
+    let tcp = tokio::net::TcpStream::connect(addr)
+        .await
+        .expect("the server accepts a connection");
+    tcp.set_nodelay(true).expect("TCP_NODELAY");
+    let (mut sender, connection) = hyper::client::conn::http2::handshake(
+        hyper_util::rt::TokioExecutor::new(),
+        hyper_util::rt::TokioIo::new(tcp),
+    )
+    .await
+    .expect("an HTTP/2 handshake");
+    tokio::spawn(connection);
+    let encoded = message.encode_to_vec();
+    // The gRPC frame: uncompressed, big-endian length, the message.
+    let mut frame = vec![0u8];
+    frame.extend_from_slice(
+        &u32::try_from(encoded.len())
+            .expect("a message under 4 GiB")
+            .to_be_bytes(),
+    );
+    frame.extend_from_slice(&encoded);
+    let request = http::Request::post(format!("http://{addr}{path}"))
+        .header("content-type", "application/grpc")
+        .header("te", "trailers")
+        .header("grpc-timeout", grpc_timeout)
+        .body(http_body_util::Full::new(bytes::Bytes::from(frame)))
+        .expect("a valid request");
+    let response = sender
+        .send_request(request)
+        .await
+        .expect("the server answers");
+    let (parts, body) = response.into_parts();
+    // A trailers-only answer has its status in the headers; else trailers.
+    let trailers = body
+        .collect()
+        .await
+        .expect("the body ends")
+        .trailers()
+        .cloned();
+    let headers = if parts.headers.contains_key("grpc-status") {
+        parts.headers
+    } else {
+        trailers.expect("a gRPC answer ends with trailers")
+    };
+    let field = |name: &str| {
+        headers
+            .get(name)
+            .map(|v| v.to_str().expect("ASCII").to_owned())
+            .unwrap_or_default()
+    };
+    (field("grpc-status"), field("grpc-message"))
+}
+
+/// The server's own answer at a Locate's deadline, with no client timer to
+/// get there first: 30 full-scene locates (hundreds of ms each) with
+/// deadlines of 1 to 20 ms, one slot, so the later ones pass their deadline
+/// queued behind a stopping search. Every one is answered DEADLINE_EXCEEDED
+/// (grpc-status 4) by the server, none CANCELLED "Timeout expired" (tonic's
+/// own server timeout, racing ours, answered that), and the metrics count
+/// exactly 30 DEADLINE_EXCEEDED and no CANCELLED: each answer is counted
+/// before it is sent, so no wait is needed.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_server_itself_answers_deadline_exceeded_at_every_locate_deadline() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = RunningServer::start(Config {
+        max_concurrent_locates: 1,
+        locate_queue: 4,
+        metrics_listen: Some(std::net::SocketAddr::from(([127, 0, 0, 1], 0))),
+        ..Config::for_data_dir(dir.path())
+    })
+    .await
+    .unwrap();
+    let metrics = server.metrics_addr.expect("metrics are served");
+    let mut client = connect(&server.url()).await;
+    register(&mut client, "rotorcap").await.unwrap();
+    let request = locate_request(&frame());
+    const CALLS: usize = 30;
+    for i in 0..CALLS {
+        let timeout = ["1m", "2m", "5m", "10m", "20m"][i % 5];
+        let (status, message) = raw_unary(
+            server.addr,
+            "/locus.v1.Perception/Locate",
+            &request,
+            timeout,
+        )
+        .await;
+        assert_eq!(status, "4", "call {i} ({timeout}): {status} {message:?}");
+        assert!(message.contains("deadline"), "call {i}: {message:?}");
+    }
+    let series = |code: &str| {
+        format!(r#"locus_rpc_requests_total{{method="/locus.v1.Perception/Locate",code="{code}"}}"#)
+    };
+    assert_eq!(
+        metric(metrics, &series("DEADLINE_EXCEEDED")).await,
+        CALLS as f64
+    );
+    assert_eq!(metric(metrics, &series("CANCELLED")).await, 0.0);
+    // The slot comes back: a call with no deadline is served.
+    let response = client.locate(request).await.unwrap();
+    assert!(!response.detections.is_empty());
+    server.stop().await.unwrap();
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn models_object_types_and_mesh_size_are_bounded() {
     let dir = tempfile::tempdir().unwrap();

@@ -8,10 +8,18 @@
 //! whose future is dropped, counts `CANCELLED`. [`DeadlineLayer`] sits
 //! inside the metrics layer and enforces the same header first: it starts
 //! its timer in `call`, which tonic's timeout runs before starting its own,
-//! so its timer is never the later one; and tonic's timeout polls the call
-//! before its timer, so once the deadline has passed the call answers
-//! `DEADLINE_EXCEEDED` before tonic's timer is looked at. The call's future
-//! is dropped as before, which stops a Locate's search.
+//! so its deadline is never the later one; and tonic's timeout polls the
+//! call before its timer, so once the deadline has passed the call answers
+//! `DEADLINE_EXCEEDED` before tonic's timer is looked at: checked before
+//! the call is polled and again after it, since the deadline can pass during
+//! a poll (decoding and checking a cloud takes ms) and tonic, looking at its
+//! timer right after, may find it fired (the end-to-end test over bare
+//! HTTP/2 caught "Timeout expired" so, 1 call in 30). "Passed" is read
+//! from the clock as well as from the timer: tokio fires the timers of one
+//! tick in batches of 32 wakers, so tonic's timer can be seen fired while
+//! ours, due in the same tick, is not yet; the clock is past both by then
+//! (a timer fires once the clock is past its deadline). The call's future is
+//! dropped as before, which stops a Locate's search.
 
 use std::future::Future;
 use std::pin::Pin;
@@ -107,15 +115,30 @@ where
 
     fn poll(self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<Self::Output> {
         let this = self.project();
-        if let Some((timeout, sleep)) = this.sleep
-            && sleep.as_mut().poll(cx).is_ready()
-        {
+        let exceeded = |timeout: &Duration| {
             let status = Status::deadline_exceeded(format!(
                 "the call's deadline (grpc-timeout {timeout:?}) passed before it finished"
             ));
-            return Poll::Ready(Ok(status.into_http()));
+            Poll::Ready(Ok(status.into_http()))
+        };
+        if let Some((timeout, sleep)) = this.sleep
+            && (sleep.as_mut().poll(cx).is_ready()
+                || tokio::time::Instant::now() >= sleep.deadline())
+        {
+            return exceeded(timeout);
         }
-        this.inner.poll(cx)
+        match this.inner.poll(cx) {
+            Poll::Ready(output) => Poll::Ready(output),
+            // The deadline passed while the call was being polled (decoding
+            // and checking a 4.9 MB cloud takes ms): tonic polls its timer
+            // right after this, so answer now.
+            Poll::Pending => match this.sleep {
+                Some((timeout, sleep)) if tokio::time::Instant::now() >= sleep.deadline() => {
+                    exceeded(timeout)
+                }
+                _ => Poll::Pending,
+            },
+        }
     }
 }
 
