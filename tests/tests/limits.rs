@@ -323,6 +323,79 @@ async fn the_server_itself_answers_deadline_exceeded_at_every_locate_deadline() 
     server.stop().await.unwrap();
 }
 
+/// The admission gauges on `/metrics`: (running, waiting, queued bytes).
+async fn admission_gauges(addr: std::net::SocketAddr) -> (f64, f64, f64) {
+    (
+        metric(addr, "locus_admission_running_calls").await,
+        metric(addr, "locus_admission_waiting_calls").await,
+        metric(addr, "locus_admission_queued_bytes").await,
+    )
+}
+
+/// One slot, three full-scene locates at once: while the first runs, a
+/// scrape shows one call running and the others waiting with their clouds'
+/// bytes; once all are served, every gauge is back to 0, and the limits
+/// read as configured.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_admission_gauges_show_the_running_and_waiting_locates() {
+    let frame = frame();
+    let cloud_bytes = locate_request(&frame).cloud.unwrap().data.len() as f64;
+    let dir = tempfile::tempdir().unwrap();
+    let server = RunningServer::start(Config {
+        max_concurrent_locates: 1,
+        locate_queue: 4,
+        metrics_listen: Some(std::net::SocketAddr::from(([127, 0, 0, 1], 0))),
+        ..Config::for_data_dir(dir.path())
+    })
+    .await
+    .unwrap();
+    let metrics = server.metrics_addr.expect("metrics are served");
+    let mut client = connect(&server.url()).await;
+    register(&mut client, "rotorcap").await.unwrap();
+    assert_eq!(admission_gauges(metrics).await, (0.0, 0.0, 0.0));
+    assert_eq!(metric(metrics, "locus_admission_slots").await, 1.0);
+    assert_eq!(
+        metric(metrics, "locus_admission_queue_limit_calls").await,
+        4.0
+    );
+
+    let calls = tokio::spawn({
+        let server_url = server.url();
+        let frame = frame.clone();
+        async move {
+            let calls = (0..3).map(|_| {
+                let url = server_url.clone();
+                let request = locate_request(&frame);
+                async move {
+                    let mut c = LocusClient::connect(url).await.expect("connects");
+                    c.locate(request).await
+                }
+            });
+            futures::future::join_all(calls).await
+        }
+    });
+    // Three calls on one slot: two wait while the first runs (each takes
+    // hundreds of ms), so a scrape sees them waiting; the counters are read
+    // one by one, so a call may pass from waiting to running between two.
+    let seen = loop {
+        let (running, waiting, queued) = admission_gauges(metrics).await;
+        assert!(running <= 1.0 && waiting <= 2.0, "{running} {waiting}");
+        assert!(queued <= 2.0 * cloud_bytes, "{queued} > 2 clouds");
+        if running == 1.0 && waiting >= 1.0 && queued >= cloud_bytes {
+            break (running, waiting, queued);
+        }
+        assert!(!calls.is_finished(), "no scrape saw a call waiting");
+        tokio::time::sleep(Duration::from_millis(2)).await;
+    };
+    let results = calls.await.unwrap();
+    assert!(
+        results.iter().all(Result::is_ok),
+        "{results:?} (seen {seen:?})"
+    );
+    assert_eq!(admission_gauges(metrics).await, (0.0, 0.0, 0.0));
+    server.stop().await.unwrap();
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn models_object_types_and_mesh_size_are_bounded() {
     let dir = tempfile::tempdir().unwrap();

@@ -141,6 +141,24 @@ impl Admission {
     pub fn queued_bytes(&self) -> usize {
         self.queued_bytes.load(Ordering::Acquire)
     }
+
+    /// Calls that may run at once.
+    #[must_use]
+    pub fn slots(&self) -> usize {
+        self.total
+    }
+
+    /// Calls that may wait for a slot.
+    #[must_use]
+    pub fn queue_limit(&self) -> usize {
+        self.queue
+    }
+
+    /// Bytes of clouds and depth images the waiting calls may hold.
+    #[must_use]
+    pub fn queue_bytes_limit(&self) -> usize {
+        self.queue_bytes
+    }
 }
 
 /// Raised when the handler's future is dropped before the work finished:

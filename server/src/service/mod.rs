@@ -294,18 +294,20 @@ impl GrpcPort {
                 .max_decoding_message_size(limit)
                 .max_encoding_message_size(limit),
         );
+        let service = PerceptionService::new(engine.clone(), config.max_points)
+            .with_metrics(self.metrics.clone())
+            .with_admission(
+                config.locate_slots(),
+                config.locate_queue,
+                config.locate_queue_bytes,
+            );
+        if let Some(metrics) = &self.metrics {
+            metrics.watch_admission(service.admission());
+        }
         self.perception.open(
-            PerceptionServer::new(
-                PerceptionService::new(engine.clone(), config.max_points)
-                    .with_metrics(self.metrics.clone())
-                    .with_admission(
-                        config.locate_slots(),
-                        config.locate_queue,
-                        config.locate_queue_bytes,
-                    ),
-            )
-            .max_decoding_message_size(limit)
-            .max_encoding_message_size(limit),
+            PerceptionServer::new(service)
+                .max_decoding_message_size(limit)
+                .max_encoding_message_size(limit),
         );
     }
 }

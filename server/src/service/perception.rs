@@ -61,6 +61,12 @@ impl PerceptionService {
         self.metrics = metrics;
         self
     }
+
+    /// The admission of the heavy calls, for the metrics to read.
+    #[must_use]
+    pub fn admission(&self) -> Arc<Admission> {
+        self.admission.clone()
+    }
 }
 
 fn join_error(e: tokio::task::JoinError) -> Status {

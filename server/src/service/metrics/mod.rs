@@ -1,6 +1,7 @@
 //! Prometheus metrics: the registry, the per-RPC tower layer ([`layer`]), the
-//! locate timings the Perception service records, the store gauges refreshed
-//! at every scrape, and the plain-HTTP `GET /metrics` endpoint ([`http`]).
+//! locate timings the Perception service records, the store and admission
+//! gauges refreshed at every scrape, and the plain-HTTP `GET /metrics`
+//! endpoint ([`http`]).
 //!
 //! The domain modules know nothing of this module: the gRPC layer records
 //! what it sees, and the store gauges are read from the [`Engine`] when
@@ -11,6 +12,7 @@ pub mod http;
 pub mod layer;
 
 use std::collections::HashSet;
+use std::sync::{Arc, OnceLock};
 
 use prometheus_client::encoding::text::encode;
 use prometheus_client::metrics::counter::Counter;
@@ -22,6 +24,7 @@ use prometheus_client::registry::Registry;
 use crate::constraints::{ConstraintKind, Provenance, Role};
 use crate::engine::Engine;
 use crate::segment_and_locate::LocatePath;
+use crate::service::admission::Admission;
 
 pub use layer::RpcMetricsLayer;
 
@@ -63,6 +66,74 @@ pub struct Metrics {
     store_bytes: Gauge,
     constraints: Family<Labels, Gauge>,
     constraints_by_role: Family<Labels, Gauge>,
+    admission_gauges: AdmissionGauges,
+    /// The Perception service's admission, read at every scrape; set once
+    /// the service is open ([`Metrics::watch_admission`]).
+    admission: OnceLock<Arc<Admission>>,
+}
+
+/// The admission gauges of the heavy calls (Locate, Segment, SuggestPlace
+/// with a frame): what runs and waits now, and the limits they run under.
+#[derive(Default)]
+struct AdmissionGauges {
+    running: Gauge,
+    waiting: Gauge,
+    queued_bytes: Gauge,
+    slots: Gauge,
+    queue_limit: Gauge,
+    queue_bytes_limit: Gauge,
+}
+
+impl AdmissionGauges {
+    fn register(registry: &mut Registry) -> Self {
+        let g = Self::default();
+        let table: [(&str, &str, &Gauge); 6] = [
+            (
+                "locus_admission_running_calls",
+                "Locate, Segment and SuggestPlace calls holding a slot now",
+                &g.running,
+            ),
+            (
+                "locus_admission_waiting_calls",
+                "Locate, Segment and SuggestPlace calls waiting in the queue for a slot now",
+                &g.waiting,
+            ),
+            (
+                "locus_admission_queued_bytes",
+                "Bytes of clouds and depth images held by the waiting calls now",
+                &g.queued_bytes,
+            ),
+            (
+                "locus_admission_slots",
+                "Slots for the heavy calls (--max-concurrent-locates)",
+                &g.slots,
+            ),
+            (
+                "locus_admission_queue_limit_calls",
+                "Calls that may wait for a slot (--locate-queue)",
+                &g.queue_limit,
+            ),
+            (
+                "locus_admission_queue_limit_bytes",
+                "Bytes of clouds and depth images the waiting calls may hold (--locate-queue-bytes)",
+                &g.queue_bytes_limit,
+            ),
+        ];
+        for (name, help, gauge) in table {
+            registry.register(name, help, gauge.clone());
+        }
+        g
+    }
+
+    fn set(&self, admission: &Admission) {
+        let n = |v: usize| i64::try_from(v).unwrap_or(i64::MAX);
+        self.running.set(n(admission.running()));
+        self.waiting.set(n(admission.waiting()));
+        self.queued_bytes.set(n(admission.queued_bytes()));
+        self.slots.set(n(admission.slots()));
+        self.queue_limit.set(n(admission.queue_limit()));
+        self.queue_bytes_limit.set(n(admission.queue_bytes_limit()));
+    }
 }
 
 impl std::fmt::Debug for Metrics {
@@ -178,6 +249,7 @@ impl Metrics {
             "Active (not retired) constraints, by role (source, target, observed, unspecified)",
             constraints_by_role.clone(),
         );
+        let admission_gauges = AdmissionGauges::register(&mut registry);
         Self {
             registry,
             methods: methods_of(descriptor_sets),
@@ -192,6 +264,21 @@ impl Metrics {
             store_bytes,
             constraints,
             constraints_by_role,
+            admission_gauges,
+            admission: OnceLock::new(),
+        }
+    }
+
+    /// Reads the admission gauges from `admission` at every scrape from now
+    /// on (the first call wins: a server has one Perception service).
+    pub fn watch_admission(&self, admission: Arc<Admission>) {
+        let _ = self.admission.set(admission);
+    }
+
+    /// Sets the admission gauges from the watched admission, if any.
+    fn refresh_admission(&self) {
+        if let Some(admission) = self.admission.get() {
+            self.admission_gauges.set(admission);
         }
     }
 
@@ -252,8 +339,10 @@ impl Metrics {
         }
     }
 
-    /// Reads the store gauges from the engine (at scrape time).
+    /// Reads the store gauges from the engine and the admission gauges
+    /// from the admission (at scrape time).
     pub fn refresh(&self, engine: &Engine) {
+        self.refresh_admission();
         self.events_stored
             .set(i64::try_from(engine.event_count()).unwrap_or(i64::MAX));
         self.store_bytes
@@ -395,6 +484,57 @@ mod tests {
                 || text.contains(r#"locus_locate_crop_ratio_bucket{path="constraint",le="0.3"} 1"#),
             "{text}"
         );
+    }
+
+    /// The value of one sample line, `None` when the series is absent.
+    fn sample(text: &str, series: &str) -> Option<i64> {
+        text.lines()
+            .find_map(|l| l.strip_prefix(series)?.strip_prefix(' ')?.parse().ok())
+    }
+
+    /// One slot held, one call waiting with its 600 bytes: the gauges read
+    /// so at the next scrape, and read 0 again once both are gone; the
+    /// limits read as configured.
+    #[tokio::test]
+    async fn the_admission_gauges_read_what_runs_and_waits_at_each_scrape() {
+        use std::pin::pin;
+
+        let m = Metrics::new(&[]);
+        let text = m.encode().unwrap();
+        assert_eq!(sample(&text, "locus_admission_running_calls"), Some(0));
+
+        let admission = Arc::new(Admission::new(1, 4, 1000));
+        m.watch_admission(admission.clone());
+        let running = admission.enter("Locate", 5000).await.expect("a free slot");
+        let mut waiting = pin!(admission.enter("Locate", 600));
+        assert!(futures::poll!(waiting.as_mut()).is_pending(), "it waits");
+        m.refresh_admission();
+        let text = m.encode().unwrap();
+        for (series, value) in [
+            ("locus_admission_running_calls", 1),
+            ("locus_admission_waiting_calls", 1),
+            ("locus_admission_queued_bytes", 600),
+            ("locus_admission_slots", 1),
+            ("locus_admission_queue_limit_calls", 4),
+            ("locus_admission_queue_limit_bytes", 1000),
+        ] {
+            assert_eq!(sample(&text, series), Some(value), "{series}\n{text}");
+        }
+
+        // The waiter gets the slot: one runs, none waits.
+        drop(running);
+        let futures::task::Poll::Ready(Ok(second)) = futures::poll!(waiting.as_mut()) else {
+            panic!("the waiter gets the freed slot");
+        };
+        m.refresh_admission();
+        let text = m.encode().unwrap();
+        assert_eq!(sample(&text, "locus_admission_running_calls"), Some(1));
+        assert_eq!(sample(&text, "locus_admission_waiting_calls"), Some(0));
+        assert_eq!(sample(&text, "locus_admission_queued_bytes"), Some(0));
+        drop(second);
+        m.refresh_admission();
+        let text = m.encode().unwrap();
+        assert_eq!(sample(&text, "locus_admission_running_calls"), Some(0));
     }
 
     #[test]
