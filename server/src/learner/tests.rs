@@ -854,3 +854,52 @@ proptest! {
         }
     }
 }
+
+/// The soak's load on one type: picks anywhere along the belt at random
+/// yaws, places into random slots of the 3×4 fixture. The learner keeps
+/// O(1) state per group whatever the event count (moments, not member
+/// lists): after 20 000 events each group still holds at most
+/// [`MAX_MEMBERS`] members, and the whole learner serializes (as its
+/// snapshot does) to the bytes it took after 2 000, within 10 %.
+#[test]
+fn the_learners_state_stays_the_same_size_as_events_grow() {
+    use crate::constraints::fit::MAX_MEMBERS;
+    let mut learner = Learner::new(LearnerConfig::default());
+    let mut cell = Cell::new(7);
+    let mut feed = |learner: &mut Learner, events: usize| {
+        for _ in 0..events / 2 {
+            let t = cell.uniform(0.0, 0.6);
+            learner.observe(&cell.event("rotorcap", Action::Pick, belt_point(t), lying(), true));
+            let n = cell.rng.random_range(0..3);
+            let m = cell.rng.random_range(0..4);
+            learner.observe(&cell.event(
+                "rotorcap",
+                Action::Place,
+                slot_point(n, m),
+                lying(),
+                false,
+            ));
+        }
+    };
+    let state = |learner: &Learner| {
+        let groups = &learner.types[&rotorcap()].groups;
+        let most_members = groups.iter().map(|g| g.members.len()).max().unwrap_or(0);
+        // What a snapshot writes.
+        let bytes = serde_json::to_vec(learner).expect("serializes").len();
+        (groups.len(), most_members, bytes)
+    };
+    feed(&mut learner, 2_000);
+    let (groups_2k, members_2k, bytes_2k) = state(&learner);
+    feed(&mut learner, 18_000);
+    let (groups_20k, members_20k, bytes_20k) = state(&learner);
+    let kinds: Vec<_> = active(&learner).iter().map(|c| c.kind()).collect();
+    assert_eq!(kinds, vec![ConstraintKind::Belt, ConstraintKind::Fixture]);
+    assert!(active(&learner).iter().all(|c| c.support > 5_000));
+    assert!(members_2k <= MAX_MEMBERS && members_20k <= MAX_MEMBERS);
+    assert_eq!(groups_20k, groups_2k, "no group piles up");
+    // JSON: longer counters, and floats of 15 to 17 digits either way.
+    assert!(
+        bytes_20k * 10 <= bytes_2k * 11,
+        "the learner grew from {bytes_2k} to {bytes_20k} bytes"
+    );
+}
