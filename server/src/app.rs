@@ -71,6 +71,13 @@ fn init_tracing(format: LogFormat) {
 pub fn main() -> ExitCode {
     let config = Config::parse();
     init_tracing(config.log_format);
+    // The heap's free pages go back every so often (see `malloc`).
+    let trimming = crate::malloc::spawn_trimmer(config.malloc_trim_every);
+    tracing::debug!(
+        trimming,
+        every_s = config.malloc_trim_every.as_secs_f64(),
+        "malloc trim"
+    );
     let runtime = match tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()

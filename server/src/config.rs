@@ -114,6 +114,13 @@ pub struct Config {
     #[arg(long, env = "LOCUS_SLED_CACHE_MB", default_value_t = crate::store::DEFAULT_CACHE_MB)]
     pub sled_cache_mb: u64,
 
+    /// How often the heap's free memory is given back to the kernel
+    /// (glibc's `malloc_trim`, from a thread of its own), so the clouds of
+    /// finished Locate calls do not stay in RSS: seconds (`10`, `2.5s`) or
+    /// milliseconds (`500ms`); 0 never. Nothing off glibc.
+    #[arg(long, env = "LOCUS_MALLOC_TRIM_EVERY", default_value = "10s", value_parser = parse_duration)]
+    pub malloc_trim_every: Duration,
+
     /// Serve Prometheus metrics (`GET /metrics`, plain HTTP) on this address,
     /// e.g. 0.0.0.0:9090. Off when unset.
     #[arg(long, env = "LOCUS_METRICS_LISTEN")]
@@ -179,6 +186,7 @@ impl Config {
             max_blacklist_entries: crate::blacklist::DEFAULT_MAX_PER_TYPE,
             snapshot_every: 10_000,
             sled_cache_mb: crate::store::DEFAULT_CACHE_MB,
+            malloc_trim_every: crate::malloc::DEFAULT_TRIM_EVERY,
             metrics_listen: None,
             http_listen: None,
             drain_timeout: DEFAULT_DRAIN_TIMEOUT,
@@ -400,5 +408,18 @@ mod tests {
         config.sled_cache_mb = 0;
         let err = config.validate().unwrap_err();
         assert!(err.contains("--sled-cache-mb is 0"), "{err}");
+    }
+
+    #[test]
+    fn the_malloc_trim_interval_defaults_to_ten_seconds_and_0_is_never() {
+        let config = Config::try_parse_from(["locus-server"]).unwrap();
+        assert_eq!(config.malloc_trim_every, crate::malloc::DEFAULT_TRIM_EVERY);
+        assert_eq!(
+            Config::for_data_dir("d").malloc_trim_every,
+            crate::malloc::DEFAULT_TRIM_EVERY
+        );
+        let config = Config::try_parse_from(["locus-server", "--malloc-trim-every", "0"]).unwrap();
+        assert!(config.malloc_trim_every.is_zero());
+        assert!(Config::try_parse_from(["locus-server", "--malloc-trim-every", "-1"]).is_err());
     }
 }

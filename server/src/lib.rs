@@ -16,6 +16,7 @@ pub mod events;
 pub mod http1;
 pub mod learner;
 pub mod locate;
+pub mod malloc;
 pub(crate) mod maths;
 pub mod mesh;
 pub mod model_registry;
