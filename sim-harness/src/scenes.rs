@@ -20,6 +20,7 @@ use rand::Rng;
 use rand_pcg::Pcg32;
 
 use crate::camera::{Camera, DepthFrame, Intrinsics, RenderOptions, look_at, render};
+use crate::mesh::tube_mesh;
 use crate::parts::Part;
 use crate::scene::{ObjectId, ObjectKind, Scene, mesh_shape};
 
@@ -43,7 +44,9 @@ pub enum Category {
     /// 2–3 parts each touching clutter: boxes, cylinders and a different
     /// corpus part of similar size.
     Clutter,
-    /// Flat-topped clutter and no part: every detection is false.
+    /// No part: flat-topped clutter (even seeds) or an empty fixture whose
+    /// nests fit the part's footprint (odd seeds). Every detection is
+    /// false.
     Trap,
     /// Flat-topped clutter with 2–3 parts resting on the tops.
     OnClutter,
@@ -148,6 +151,7 @@ pub fn generate(
         Category::Isolated => isolated(&mut b, &mut rng),
         Category::Touching => touching(&mut b, &mut rng, seed),
         Category::Clutter => clutter(&mut b, &mut rng, part, corpus),
+        Category::Trap if seed % 2 == 1 => empty_fixture(&mut b, &mut rng),
         Category::Trap => flat_tops(&mut b, &mut rng, 0),
         Category::OnClutter => {
             let n = rng.random_range(2..=3);
@@ -647,6 +651,47 @@ fn flat_tops(b: &mut Builder<'_>, rng: &mut Pcg32, parts: usize) -> Camera {
             b.add_part(pose);
             placed += 1;
         }
+    }
+    camera_over(b, 0.8)
+}
+
+/// An empty fixture: a plate on the table with a 2 × 2 grid of nests, each a
+/// collar ringing the footprint of the part's first stable pose a small gap
+/// out (as the paper cell's slots ring the rotorcap's flange). Inside a nest
+/// the plate shows a disc of about the part's footprint, recessed below the
+/// collar: where a part's face sunk into the plate would fit.
+fn empty_fixture(b: &mut Builder<'_>, rng: &mut Pcg32) -> Camera {
+    let d = b.d;
+    let r0 = b.part.stable_poses[0].rotation();
+    let (lo, hi) = rotated_bounds(b.part, &r0);
+    let c = 0.5 * (lo + hi);
+    let footprint = b
+        .part
+        .mesh
+        .vertices
+        .iter()
+        .map(|v| {
+            let p = r0 * v.coords.cast::<f64>() - c;
+            p.x.hypot(p.y)
+        })
+        .fold(0.0, f64::max);
+    let inner = footprint + (0.02 * d).max(0.001);
+    let outer = inner + (0.06 * d).max(0.003);
+    let collar_height = (0.1 * d).clamp(0.004, 0.015);
+    let pitch = 2.0 * outer + rng.random_range(0.2..0.5) * d;
+    let plate = Vector3::new(pitch + outer + 0.3 * d, pitch + outer + 0.3 * d, 0.005);
+    let (x0, y0, yaw) = (
+        rng.random_range(-0.5..0.5) * d,
+        rng.random_range(-0.5..0.5) * d,
+        random_yaw(rng),
+    );
+    box_at(b, "fixture plate", 0.5 * plate, x0, y0, yaw);
+    let turn = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw);
+    let collar = mesh_shape(&tube_mesh(inner, outer, collar_height, 96));
+    for (i, j) in [(-0.5, -0.5), (0.5, -0.5), (-0.5, 0.5), (0.5, 0.5)] {
+        let at = turn * Vector3::new(i * pitch, j * pitch, 0.0);
+        let pose = Isometry3::translation(x0 + at.x, y0 + at.y, plate.z + 2e-4);
+        b.add_clutter("nest collar", collar.clone(), collar.clone(), pose);
     }
     camera_over(b, 0.8)
 }
