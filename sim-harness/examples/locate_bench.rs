@@ -2,7 +2,8 @@
 //! full 640×480 scene against the constraint crop (points within 0.12 m of the
 //! belt line) searched with the belt's structured prior (its stable pose and
 //! support plane, as the service does) and without it, and the cell with no
-//! parts.
+//! parts. The full scene and the empty cell get the service's full-scene
+//! prior: the resting axes of the stable poses predicted from the CAD.
 //!
 //! `cargo run --release -p sim-harness --example locate_bench -- [seeds] [runs]`
 //!
@@ -18,15 +19,22 @@
 use std::time::Instant;
 
 use anyhow::Context;
+use locus_server::cloud::CloudView;
 use locus_server::constraints::{BeltConstraint, Constraint, ConstraintId, Geometry, Provenance};
 use locus_server::events::{ObjectType, Timestamp};
 use locus_server::locate::{
     Estimate, LocateParams, ModelParams, PreparedModel, Prior, add_error, locate,
 };
-use locus_server::segment_and_locate::structured_prior;
+use locus_server::mesh::{MeshFormat, Units, parse};
+use locus_server::model_registry::predict;
+use locus_server::segment::Segmenter;
+use locus_server::segment_and_locate::{
+    LocateAsk, LocateMode, LocateOutcome, LocatePurpose, Verdict, resting_axes, segment_and_locate,
+    structured_prior,
+};
 use locus_server::stable_pose::{StablePose, StablePoseId};
 use nalgebra::{Isometry3, Point3, Vector3};
-use sim_harness::camera::{RenderOptions, Sensor, render};
+use sim_harness::camera::{POINT_STEP, RenderOptions, Sensor, render};
 use sim_harness::cell::{CellLayout, paper_cell_scene};
 use sim_harness::output::process_cpu_ms;
 use sim_harness::rotorcap::rotorcap_mesh;
@@ -118,10 +126,22 @@ fn main() -> anyhow::Result<()> {
     let seeds: u64 = args.next().map(|s| s.parse()).transpose()?.unwrap_or(5);
     let runs: usize = args.next().map(|s| s.parse()).transpose()?.unwrap_or(10);
 
-    let mesh = rotorcap_mesh();
+    // Registered as RegisterModel registers it: from its STL file.
+    let mesh = parse(
+        &rotorcap_mesh().to_stl_bytes(),
+        MeshFormat::Stl,
+        Units::Metres,
+    )?;
     let t = Instant::now();
-    let model = PreparedModel::prepare(&mesh.vertices, &mesh.indices, &ModelParams::default())
+    let model = PreparedModel::prepare(&mesh.vertices, &mesh.triangles, &ModelParams::default())
         .context("preparing the rotorcap")?;
+    // The full scene is searched as the service searches it: with the
+    // resting axes of the stable poses RegisterModel predicts from the CAD.
+    let (predicted, _) = predict(&mesh, &model);
+    let full_prior = Prior {
+        resting: resting_axes(&predicted),
+        ..Prior::NONE
+    };
     println!(
         "model: prepared in {:.0} ms; D {:.1} mm, {} surface points, {} voting points, {} reference points, {} table entries, {} distinctive points, symmetry axis {:?}; {} threads",
         t.elapsed().as_secs_f64() * 1e3,
@@ -173,7 +193,7 @@ fn main() -> anyhow::Result<()> {
         // stable pose (the axis that points up in every one of them).
         let prior = belt_prior(&model, &truth.parts, c, belt.length)?;
         for (k, (name, pts, prior)) in [
-            ("full", &world, &Prior::NONE),
+            ("full", &world, &full_prior),
             ("crop", &crop, &prior),
             ("crop, no prior", &crop, &Prior::NONE),
         ]
@@ -230,7 +250,7 @@ fn main() -> anyhow::Result<()> {
             world,
             visible,
         } = view(&scene, &camera, RenderOptions::default().seed, &truth.parts);
-        let r = timed(&model, &world, sensor, &Prior::NONE, runs);
+        let r = timed(&model, &world, sensor, &full_prior, runs);
         let (found, worst, mean, fp, unobs, deg) = score(&model, &r.est, &visible);
         println!(
             "| 1+fixture | full | {} | {found} / {} | {worst:.3} | {mean:.3} | {deg:.1} | {fp} | {unobs} | {:.1} | {:.1} | {:.1} + {:.1} |",
@@ -242,20 +262,41 @@ fn main() -> anyhow::Result<()> {
             r.est.refine_ms
         );
     }
-    // The cell with no parts: every detection is a false positive.
+    // The cell with no parts: every detection is a false positive. Searched
+    // as a full-scene Locate searches it (`segment_and_locate` on the
+    // organised cloud, whose pixel grid is the depth map verification reads),
+    // at the camera's 640 × 480 and at 320 × 240 (the end-to-end tests'
+    // size), whose coarser pixels blur a fixture's collar.
     if only.is_empty() || only == "full" {
         let (scene, _) = layout.static_scene();
-        let View { sensor, world, .. } = view(&scene, &camera, RenderOptions::default().seed, &[]);
-        let r = timed(&model, &world, sensor, &Prior::NONE, runs);
-        println!(
-            "| - | empty cell | {} | 0 / 0 | - | - | - | {} | - | {:.1} | {:.1} | {:.1} + {:.1} |",
-            world.len(),
-            r.est.detections.len(),
-            r.wall_ms,
-            r.cpu_ms,
-            r.est.estimate_ms,
-            r.est.refine_ms
-        );
+        for (name, camera) in [
+            ("empty cell", layout.camera()),
+            ("empty cell, 320 × 240", layout.camera_sized(320, 240)),
+        ] {
+            let frame = render(
+                &scene,
+                &camera,
+                &RenderOptions {
+                    sensor: Sensor::from_env(),
+                    ..RenderOptions::default()
+                },
+            );
+            let (outcome, wall_ms, cpu_ms) = full_scene_locate(&model, &full_prior, &frame, runs)?;
+            println!(
+                "| - | {name} | {} | 0 / 0 | - | - | - | {} | - | {wall_ms:.1} | {cpu_ms:.1} | {:.1} + {:.1} |",
+                outcome.points_in,
+                outcome.detections.len(),
+                outcome.estimate_ms,
+                outcome.refine_ms
+            );
+            for det in &outcome.detections {
+                let t = det.world_from_object.translation.vector;
+                println!(
+                    "    false positive at ({:.3}, {:.3}, {:.3}), score {:.2}",
+                    t.x, t.y, t.z, det.score
+                );
+            }
+        }
     }
     let n = seeds.max(1) as f64;
     for (k, name) in ["full", "crop", "crop, no prior"].into_iter().enumerate() {
@@ -320,6 +361,58 @@ fn view(
             .map(|(_, p)| *p)
             .collect(),
     }
+}
+
+/// A `LOCATE_MODE_FULL_SCENE` Locate of `frame` as the service runs it
+/// (16 instances, no constraints): its outcome, and the median wall and the
+/// mean CPU time (ms) of `runs` calls after one.
+fn full_scene_locate(
+    model: &PreparedModel,
+    prior: &Prior,
+    frame: &sim_harness::camera::DepthFrame,
+    runs: usize,
+) -> anyhow::Result<(LocateOutcome, f64, f64)> {
+    let bytes = frame.to_pointcloud2_bytes();
+    let cloud = CloudView::try_new(
+        &bytes,
+        POINT_STEP as u32,
+        frame.width,
+        frame.height,
+        usize::MAX,
+    )?;
+    let segmenter = Segmenter::new(&[]);
+    let call = || {
+        segment_and_locate(
+            model,
+            &[],
+            &segmenter,
+            &cloud,
+            &frame.world_from_sensor,
+            LocateAsk {
+                mode: LocateMode::FullScene,
+                max_instances: 16,
+                purpose: LocatePurpose::Inspect,
+                resting: false,
+            },
+            &|_| *prior,
+            &|_, _| Verdict::Keep(None),
+            None,
+            &|| false,
+        )
+        .map_err(|e| anyhow::anyhow!("{e}"))
+    };
+    let mut outcome = call()?;
+    let mut walls = Vec::with_capacity(runs);
+    let c0 = process_cpu_ms();
+    for _ in 0..runs {
+        let t = Instant::now();
+        outcome = call()?;
+        walls.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    let cpu = (process_cpu_ms() - c0) / runs.max(1) as f64;
+    walls.sort_by(f64::total_cmp);
+    let wall = walls.get(walls.len() / 2).copied().unwrap_or(0.0);
+    Ok((outcome, wall, cpu))
 }
 
 /// The structured prior of a belt learned from `parts`: the line along the
