@@ -757,6 +757,20 @@ fn vote_and_cluster(
 /// blobs' up-facing patches ([`top`]), a list of their own after the
 /// vote's, without what those hold already: a flat top the vote cannot
 /// see. At most [`TOP_PER_INSTANCE`] per part the blob could hold.
+/// The resting axes whose flat tops are placed. A part with an axis of
+/// symmetry has its tops placed only in the resting axes along that axis (a
+/// washer or a gear face up, a pin on its end), where its profile shows
+/// nothing the vote can pair. Across it the profile pins the pose, and on
+/// the paper cell's empty scene a rotorcap's top placed on a fixture's
+/// collar verified on its side.
+fn top_axes(model: &PreparedModel, resting: &RestingAxes) -> Vec<Unit<Vector3<f32>>> {
+    let along = model.symmetry_axis();
+    resting
+        .axes()
+        .filter(|a| along.is_none_or(|s| a.dot(&s).abs() > 0.985))
+        .collect()
+}
+
 fn add_top_clusters(
     model: &PreparedModel,
     scene: &Scene,
@@ -768,10 +782,11 @@ fn add_top_clusters(
     let Some(n) = scene.support_normal else {
         return;
     };
-    // As the resting readings (`readings`): a part with an axis of
-    // symmetry is found by its profile; on the paper cell's empty scene a
-    // rotorcap's top placed on a fixture's collar verified on its side.
-    if prior.stable.is_some() || prior.resting.is_empty() || model.symmetry.is_some() {
+    if prior.stable.is_some() || prior.resting.is_empty() {
+        return;
+    }
+    let axes = top_axes(model, &prior.resting);
+    if axes.is_empty() {
         return;
     }
     let n = Unit::new_normalize(Vector3::from(n).cast::<f64>());
@@ -779,7 +794,7 @@ fn add_top_clusters(
     let tops = top::top_clusters(
         model,
         scene,
-        prior.resting.axes(),
+        axes.into_iter(),
         n,
         &scene.sensor,
         scales.pixel_angle,
@@ -1258,6 +1273,8 @@ impl Refiner<'_> {
         // any other against each silhouette point's tangent plane.
         let flush = if t.thickness() < FLAT_SUPPORT_RATIO * f64::from(m.diameter) {
             let (c, n) = t.plane();
+            let (c, n) =
+                verify::face_plane(m, &pv, self.depth, &tol, n, t.inliers).unwrap_or((c, n));
             let to_f32 = |v: [f64; 3]| Vector3::new(v[0] as f32, v[1] as f32, v[2] as f32);
             Continuation::Plane {
                 point: pv.world(&to_f32(c).into()),

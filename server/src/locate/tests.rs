@@ -881,6 +881,39 @@ fn the_outline_shows_whether_a_flat_face_stands_out() {
     );
 }
 
+/// The plane a flat support is judged against is its face's. The plate sunk
+/// flush into the bare table shows its top face and, within the inlier band
+/// of the table in front of it, the upper part of its near side walls: with
+/// them, the support's least-spread axis tilts (about 1° for these 4 mm
+/// walls, 4° for a rotorcap's 8 mm flange seen at 320 × 240), and 50 mm out
+/// a plane tilted 4° reads a 3.5 mm step where the surface goes on flush.
+/// The face's own points do not tilt.
+#[test]
+fn a_flat_supports_plane_is_its_faces() {
+    let m = plate_model();
+    let bare = scene_with(&[]);
+    let sunk = Translation3::new(0.0, 0.0, -0.004) * pose(0.03, -0.02, 25.0);
+    let eye = Point3::from(EYE);
+    let sensor = sensor::SensorScale::estimate(&bare, &eye).expect("a cloud");
+    let depth = DepthMap::build(&bare, eye, sensor.pixel_angle, 0.0, 0.0);
+    let pv = PoseView::new(m, &sunk.cast::<f64>(), &eye);
+    let tol = verify::Tolerances {
+        inlier: 0.005,
+        free_space: 0.01,
+    };
+    let t = verify::tally(m, &pv, &depth, &tol, None, 1);
+    let (_, support) = t.plane();
+    let (_, face) =
+        verify::face_plane(m, &pv, &depth, &tol, support, t.inliers).expect("the face is seen");
+    let tilt = |n: [f64; 3]| n[2].abs().min(1.0).acos().to_degrees();
+    assert!(
+        tilt(face) < 0.2 && tilt(support) > 0.5,
+        "face tilted {:.2}°, support {:.2}°",
+        tilt(face),
+        tilt(support)
+    );
+}
+
 /// A rod 12 mm across and 120 mm long, its axis along z.
 fn rod_mesh() -> Mesh {
     cylinder_mesh(0.006, 0.12, 48)
@@ -1425,4 +1458,25 @@ fn twins_are_half_turns_about_the_principal_axes() {
     let kept = twins(&wedge, Some(&up(axes.column(0).into_owned())));
     assert_eq!(kept.len(), 1);
     assert!((kept[0].rotation * axes.column(0) - axes.column(0)).norm() < 1e-9);
+}
+
+/// A disc ⌀60 mm, 3 mm thick, has an axis of symmetry: its flat tops are
+/// placed face up or down (the resting axes along its axis), not on its
+/// edge; a plate's, with none, in every resting axis.
+#[test]
+fn a_symmetric_parts_tops_are_placed_along_its_axis_only() {
+    let (v, t) = revolve(
+        &[(0.0, 0.0), (0.030, 0.0), (0.030, 0.003), (0.0, 0.003)],
+        0.0,
+        0.0,
+        72,
+    );
+    let disc = PreparedModel::prepare(&v, &t, &ModelParams::default()).expect("disc prepares");
+    let axis = disc.symmetry_axis().expect("the disc is symmetric");
+    let resting = RestingAxes::new([Vector3::z_axis(), -Vector3::z_axis(), Vector3::x_axis()]);
+    let kept = top_axes(&disc, &resting);
+    assert_eq!(kept.len(), 2, "{kept:?}");
+    assert!(kept.iter().all(|a| a.dot(&axis).abs() > 0.99), "{kept:?}");
+    assert!(plate_model().symmetry_axis().is_none());
+    assert_eq!(top_axes(plate_model(), &resting).len(), 3);
 }

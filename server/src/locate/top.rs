@@ -441,7 +441,14 @@ struct Placement {
 
 /// The best placements of `face` about a chunk's centroid: every yaw at
 /// ±1 cell, then the best few yaws refined by ±`FINE_YAW_DEG` and ±3 cells.
-fn place(face: &Face, map: &Bitmap, at: [f64; 2], chunk: usize, cell: f64) -> Vec<Placement> {
+fn place(
+    face: &Face,
+    map: &Bitmap,
+    at: [f64; 2],
+    chunk: usize,
+    cell: f64,
+    yaws: usize,
+) -> Vec<Placement> {
     // The share of the face on the patch (of the chunk, when that is the
     // larger), less the share of the cells round its outline that are
     // patch too: a face inside a larger flat surface is not pinned by it.
@@ -460,8 +467,8 @@ fn place(face: &Face, map: &Bitmap, at: [f64; 2], chunk: usize, cell: f64) -> Ve
             }
         }
     };
-    let step = std::f64::consts::TAU / YAW_STEPS as f64;
-    let mut coarse: Vec<Placement> = (0..YAW_STEPS)
+    let step = std::f64::consts::TAU / yaws as f64;
+    let mut coarse: Vec<Placement> = (0..yaws)
         .map(|k| {
             let mut best = Placement {
                 score: 0.0,
@@ -517,6 +524,13 @@ pub(crate) fn top_clusters(
     band: f32,
 ) -> Vec<Vec<(f64, Cluster)>> {
     let axes: Vec<Unit<Vector3<f32>>> = axes.collect();
+    // Turned about its axis of symmetry a face is itself: one yaw places
+    // it (36 cost a full-scene search of the paper cell 100 ms).
+    let yaws = if model.symmetry.is_some() {
+        1
+    } else {
+        YAW_STEPS
+    };
     let frame = Frame::new(n);
     let mut out: Vec<Vec<(f64, Cluster)>> = vec![Vec::new(); scene.blobs.len()];
     let c_obj = Vector3::from(model.centroid).cast::<f64>();
@@ -574,7 +588,7 @@ pub(crate) fn top_clusters(
             let parts = split[k].get_or_insert_with(|| chunks(&patch.plane, k));
             for &(at, voxels) in parts.iter() {
                 let size = (voxels as f64 * per_voxel).round() as usize;
-                for p in place(f, &map, at, size, cell) {
+                for p in place(f, &map, at, size, cell, yaws) {
                     let yaw = UnitQuaternion::from_axis_angle(&n, p.yaw);
                     let rot = yaw * f.rest;
                     // The face's centroid lands at the placement, at the

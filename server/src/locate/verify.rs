@@ -453,6 +453,48 @@ pub(crate) fn tally(
     t
 }
 
+/// The plane of the face a flat support lies on, object frame: the inliers
+/// whose normal is within `FACE_COS` of `normal` (the support's least-spread
+/// axis, `Tally::plane`), their centroid and least-spread axis; `None` when
+/// they are under `FACE_SHARE` of the support's `inliers` (a curved strip,
+/// a pin's top matched onto a rail, is no face: its least-spread plane
+/// stays). The walls seen at a face's edge (a flange's rim, a
+/// bore's near side) are inliers too, within the inlier band of the surface
+/// the face lies on: on one side of it they tilt the support's plane by a
+/// few degrees, and 50 mm out a plane tilted 4° is 3.5 mm off the surface
+/// it continues.
+pub(crate) fn face_plane(
+    model: &PreparedModel,
+    pv: &PoseView,
+    depth: &DepthMap,
+    tol: &Tolerances,
+    normal: [f64; 3],
+    inliers: u32,
+) -> Option<([f64; 3], [f64; 3])> {
+    const FACE_COS: f64 = 0.9;
+    const FACE_SHARE: f64 = 0.8;
+    let n = Vector3::from(normal);
+    let mut face = RawMoments::default();
+    for i in 0..model.fine_pts.len() {
+        let m = Vector3::from(model.fine_nrm[i]).cast::<f64>();
+        if m.dot(&n).abs() < FACE_COS || !pv.sees(model, i, 0.2) {
+            continue;
+        }
+        let q = pv.world(&model.fine_pts[i]);
+        if let Some((obs, r, _)) = depth.lookup_at(&q)
+            && (obs - r).abs() < tol.inlier
+        {
+            let p = &model.fine_pts[i];
+            face.add(f64::from(p[0]), f64::from(p[1]), f64::from(p[2]));
+        }
+    }
+    if face.count() < 3 || f64::from(face.count()) < FACE_SHARE * f64::from(inliers) {
+        return None;
+    }
+    let (_, vecs) = sorted_eigen(&face.covariance());
+    Some((face.mean(), [vecs[(0, 0)], vecs[(1, 0)], vecs[(2, 0)]]))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
