@@ -139,6 +139,13 @@ impl RawMoments {
         Matrix3::new(c(0, 0, 0), xy, xz, xy, c(3, 1, 1), yz, xz, yz, c(5, 2, 2))
     }
 
+    /// The plane the points lie closest to: their mean and the axis of
+    /// their smallest spread.
+    pub(crate) fn plane(&self) -> ([f64; 3], [f64; 3]) {
+        let (_, vecs) = sorted_eigen(&self.covariance());
+        (self.mean(), [vecs[(0, 0)], vecs[(1, 0)], vecs[(2, 0)]])
+    }
+
     /// The covariance about the mean, Σqqᵀ/N − q̄q̄ᵀ, m².
     pub(crate) fn covariance(&self) -> Matrix3<f64> {
         let n = f64::from(self.n.max(1));

@@ -154,6 +154,37 @@ async fn metric(addr: std::net::SocketAddr, series: &str) -> f64 {
         .unwrap_or(0.0)
 }
 
+/// A server with one Locate slot, a queue of 4 and `/metrics`, the
+/// rotorcap registered: its data directory (kept for the server's life),
+/// the server, the metrics address and a client.
+async fn one_slot_with_metrics() -> (
+    tempfile::TempDir,
+    RunningServer,
+    std::net::SocketAddr,
+    LocusClient,
+) {
+    let dir = tempfile::tempdir().expect("a temporary directory");
+    let server = RunningServer::start(Config {
+        max_concurrent_locates: 1,
+        locate_queue: 4,
+        metrics_listen: Some(std::net::SocketAddr::from(([127, 0, 0, 1], 0))),
+        ..Config::for_data_dir(dir.path())
+    })
+    .await
+    .expect("the server starts");
+    let metrics = server.metrics_addr.expect("metrics are served");
+    let mut client = connect(&server.url()).await;
+    register(&mut client, "rotorcap")
+        .await
+        .expect("the rotorcap registers");
+    (dir, server, metrics, client)
+}
+
+/// The request counter of Locate calls answered `code`.
+fn locate_series(code: &str) -> String {
+    format!(r#"locus_rpc_requests_total{{method="/locus.v1.Perception/Locate",code="{code}"}}"#)
+}
+
 /// A full-scene locate of a 720 × 540 cloud with a 50 ms deadline (it takes
 /// hundreds; with 1 ms, on a loaded machine, the client's timer can fire
 /// before the call reaches the server, which then has nothing to count): the
@@ -163,22 +194,8 @@ async fn metric(addr: std::net::SocketAddr, series: &str) -> f64 {
 /// is served.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_locate_past_its_deadline_is_deadline_exceeded_for_the_client_and_the_metrics() {
-    let dir = tempfile::tempdir().unwrap();
-    let server = RunningServer::start(Config {
-        max_concurrent_locates: 1,
-        locate_queue: 4,
-        metrics_listen: Some(std::net::SocketAddr::from(([127, 0, 0, 1], 0))),
-        ..Config::for_data_dir(dir.path())
-    })
-    .await
-    .unwrap();
-    let metrics = server.metrics_addr.expect("metrics are served");
-    let mut client = connect(&server.url()).await;
-    register(&mut client, "rotorcap").await.unwrap();
+    let (_dir, server, metrics, mut client) = one_slot_with_metrics().await;
     let frame = frame();
-    let series = |code: &str| {
-        format!(r#"locus_rpc_requests_total{{method="/locus.v1.Perception/Locate",code="{code}"}}"#)
-    };
     for _ in 0..3 {
         let mut request = tonic::Request::new(locate_request(&frame));
         request.set_timeout(Duration::from_millis(50));
@@ -192,7 +209,7 @@ async fn a_locate_past_its_deadline_is_deadline_exceeded_for_the_client_and_the_
     // at least one of the three, not all, must be counted, and none as
     // CANCELLED.
     let deadline = std::time::Instant::now() + Duration::from_secs(10);
-    while metric(metrics, &series("DEADLINE_EXCEEDED")).await < 1.0 {
+    while metric(metrics, &locate_series("DEADLINE_EXCEEDED")).await < 1.0 {
         if std::time::Instant::now() >= deadline {
             let (_, body) = locus_tests::http_get(metrics, "/metrics")
                 .await
@@ -202,8 +219,8 @@ async fn a_locate_past_its_deadline_is_deadline_exceeded_for_the_client_and_the_
         }
         tokio::time::sleep(Duration::from_millis(5)).await;
     }
-    assert!(metric(metrics, &series("DEADLINE_EXCEEDED")).await <= 3.0);
-    assert_eq!(metric(metrics, &series("CANCELLED")).await, 0.0);
+    assert!(metric(metrics, &locate_series("DEADLINE_EXCEEDED")).await <= 3.0);
+    assert_eq!(metric(metrics, &locate_series("CANCELLED")).await, 0.0);
     // Queued behind the stopped search, this one is served.
     let response = client.locate(locate_request(&frame)).await.unwrap();
     assert!(!response.detections.is_empty());
@@ -283,18 +300,7 @@ async fn raw_unary(
 /// before it is sent, so no wait is needed.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_server_itself_answers_deadline_exceeded_at_every_locate_deadline() {
-    let dir = tempfile::tempdir().unwrap();
-    let server = RunningServer::start(Config {
-        max_concurrent_locates: 1,
-        locate_queue: 4,
-        metrics_listen: Some(std::net::SocketAddr::from(([127, 0, 0, 1], 0))),
-        ..Config::for_data_dir(dir.path())
-    })
-    .await
-    .unwrap();
-    let metrics = server.metrics_addr.expect("metrics are served");
-    let mut client = connect(&server.url()).await;
-    register(&mut client, "rotorcap").await.unwrap();
+    let (_dir, server, metrics, mut client) = one_slot_with_metrics().await;
     let request = locate_request(&frame());
     const CALLS: usize = 30;
     for i in 0..CALLS {
@@ -309,14 +315,11 @@ async fn the_server_itself_answers_deadline_exceeded_at_every_locate_deadline() 
         assert_eq!(status, "4", "call {i} ({timeout}): {status} {message:?}");
         assert!(message.contains("deadline"), "call {i}: {message:?}");
     }
-    let series = |code: &str| {
-        format!(r#"locus_rpc_requests_total{{method="/locus.v1.Perception/Locate",code="{code}"}}"#)
-    };
     assert_eq!(
-        metric(metrics, &series("DEADLINE_EXCEEDED")).await,
+        metric(metrics, &locate_series("DEADLINE_EXCEEDED")).await,
         CALLS as f64
     );
-    assert_eq!(metric(metrics, &series("CANCELLED")).await, 0.0);
+    assert_eq!(metric(metrics, &locate_series("CANCELLED")).await, 0.0);
     // The slot comes back: a call with no deadline is served.
     let response = client.locate(request).await.unwrap();
     assert!(!response.detections.is_empty());
@@ -340,18 +343,7 @@ async fn admission_gauges(addr: std::net::SocketAddr) -> (f64, f64, f64) {
 async fn the_admission_gauges_show_the_running_and_waiting_locates() {
     let frame = frame();
     let cloud_bytes = locate_request(&frame).cloud.unwrap().data.len() as f64;
-    let dir = tempfile::tempdir().unwrap();
-    let server = RunningServer::start(Config {
-        max_concurrent_locates: 1,
-        locate_queue: 4,
-        metrics_listen: Some(std::net::SocketAddr::from(([127, 0, 0, 1], 0))),
-        ..Config::for_data_dir(dir.path())
-    })
-    .await
-    .unwrap();
-    let metrics = server.metrics_addr.expect("metrics are served");
-    let mut client = connect(&server.url()).await;
-    register(&mut client, "rotorcap").await.unwrap();
+    let (_dir, server, metrics, _client) = one_slot_with_metrics().await;
     assert_eq!(admission_gauges(metrics).await, (0.0, 0.0, 0.0));
     assert_eq!(metric(metrics, "locus_admission_slots").await, 1.0);
     assert_eq!(

@@ -753,10 +753,6 @@ fn vote_and_cluster(
     Some((clusters, voted))
 }
 
-/// Placements of the part's up-facing faces in its resting axes on the
-/// blobs' up-facing patches ([`top`]), a list of their own after the
-/// vote's, without what those hold already: a flat top the vote cannot
-/// see. At most [`TOP_PER_INSTANCE`] per part the blob could hold.
 /// The resting axes whose flat tops are placed. A part with an axis of
 /// symmetry has its tops placed only in the resting axes along that axis (a
 /// washer or a gear face up, a pin on its end), where its profile shows
@@ -771,6 +767,10 @@ fn top_axes(model: &PreparedModel, resting: &RestingAxes) -> Vec<Unit<Vector3<f3
         .collect()
 }
 
+/// Placements of the part's up-facing faces in its resting axes on the
+/// blobs' up-facing patches ([`top`]), a list of their own after the
+/// vote's, without what those hold already: a flat top the vote cannot
+/// see. At most [`TOP_PER_INSTANCE`] per part the blob could hold.
 fn add_top_clusters(
     model: &PreparedModel,
     scene: &Scene,

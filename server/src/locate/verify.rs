@@ -344,11 +344,7 @@ impl Tally {
     /// The plane the inliers lie closest to, object frame: their centroid
     /// and the axis of their smallest spread.
     pub(crate) fn plane(&self) -> ([f64; 3], [f64; 3]) {
-        let (_, vecs) = sorted_eigen(&self.support.covariance());
-        (
-            self.support.mean(),
-            [vecs[(0, 0)], vecs[(1, 0)], vecs[(2, 0)]],
-        )
+        self.support.plane()
     }
 
     /// The smallest principal standard deviation of the inliers (metres):
@@ -491,8 +487,7 @@ pub(crate) fn face_plane(
     if face.count() < 3 || f64::from(face.count()) < FACE_SHARE * f64::from(inliers) {
         return None;
     }
-    let (_, vecs) = sorted_eigen(&face.covariance());
-    Some((face.mean(), [vecs[(0, 0)], vecs[(1, 0)], vecs[(2, 0)]]))
+    Some(face.plane())
 }
 
 #[cfg(test)]
