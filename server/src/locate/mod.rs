@@ -1142,22 +1142,21 @@ impl Refiner<'_> {
         if pairs < 12 {
             return Err((Reject::Icp, pose));
         }
-        // A cheap early rejection before the yaw sweep.
-        let quick = tally(
-            m,
-            &PoseView::new(m, &pose, &self.sensor),
-            self.depth,
-            &tol,
-            None,
-            4,
-        );
+        // A cheap early rejection before the yaw sweep, on a quarter of the
+        // points; on all of them when a quarter are too few to judge by (a
+        // pin on its end shows its top disc, some thirty points).
+        let pv = PoseView::new(m, &pose, &self.sensor);
+        let mut quick = tally(m, &pv, self.depth, &tol, None, QUICK_STRIDE);
+        if quick.seen() < MIN_SEEN {
+            quick = tally(m, &pv, self.depth, &tol, None, 1);
+        }
         // The final criteria, relaxed: the yaw and fine ICP are still to come.
         // Before the yaw sweep, a symmetric part's features (a knob's lobes,
         // a gear's teeth) may still lie in the gaps between the scene's,
         // over free space: only its coverage is asked of it yet.
         let seen = quick.seen().max(1) as f64;
         let sweeps = m.symmetry.is_some() && !m.distinctive.is_empty();
-        if quick.seen() < 10
+        if quick.seen() < MIN_SEEN
             || (quick.inliers as f64) < 0.6 * self.params.min_coverage * seen
             || (!sweeps && (quick.violations as f64) > 3.0 * self.params.max_violation_ratio * seen)
         {
@@ -1245,7 +1244,7 @@ impl Refiner<'_> {
             outline: None,
             reject: None,
         };
-        if seen < 20.0 || self.hides_too_much(&t, 1.0, 1.0) {
+        if t.seen() < MIN_SEEN || self.hides_too_much(&t, 1.0, 1.0) {
             j.reject = Some(Reject::Seen);
             return j;
         }
@@ -1334,6 +1333,12 @@ pub(crate) struct Verified {
     /// Hypotheses at its place refined after it.
     pub(crate) rivals: usize,
 }
+
+/// A pose is judged on at least this many seen model points.
+const MIN_SEEN: u32 = 20;
+
+/// The quick check before the yaw sweep tallies every n-th model point.
+const QUICK_STRIDE: usize = 4;
 
 /// Blobs refined at once (in parallel) before the search looks whether it
 /// has `max_instances` places, when that is fewer: fixed, not the number of

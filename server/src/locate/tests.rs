@@ -1480,3 +1480,81 @@ fn a_symmetric_parts_tops_are_placed_along_its_axis_only() {
     assert!(plate_model().symmetry_axis().is_none());
     assert_eq!(top_axes(plate_model(), &resting).len(), 3);
 }
+
+/// A plate's face seen at 75° incidence returns nothing (a structured-light
+/// sensor drops it past about 70°). Where its pixels hold no return, the
+/// table the lookup borrows from beside them is no evidence against the
+/// pose; a return of the pixel's own behind it is (nothing is there), and
+/// so is a borrowed one at a pose facing the camera.
+#[test]
+fn a_dropped_grazing_face_is_not_seen_through() {
+    let m = plate_model();
+    let eye = Point3::from(EYE);
+    let centre = Point3::new(0.0, 0.0, 0.03);
+    let to_eye = (eye - centre).normalize();
+    let across = to_eye.cross(&Vector3::z()).normalize();
+    let posed = |incidence_deg: f32| {
+        let n = UnitQuaternion::from_axis_angle(
+            &nalgebra::Unit::new_normalize(across),
+            incidence_deg.to_radians(),
+        ) * to_eye;
+        let rot = UnitQuaternion::rotation_between(&Vector3::z(), &n).expect("not opposite");
+        // The top face's centre at `centre`.
+        let pose = Isometry3::from_parts(Translation3::from(centre.coords), rot)
+            * Translation3::new(0.0, 0.0, -0.004);
+        let cos = (pose.rotation * Vector3::z()).dot(&to_eye);
+        assert!((cos - incidence_deg.to_radians().cos()).abs() < 1e-3);
+        pose
+    };
+    let table = scene_with(&[]);
+    // The table less what the plate at `pose` would hide: the plate is
+    // there, and its face returned nothing.
+    let dropped = |pose: &Isometry3<f32>| -> Vec<[f32; 3]> {
+        let (v, t) = transformed(
+            &box_mesh([-0.035, -0.0225, 0.0], [0.035, 0.0225, 0.004]),
+            pose,
+        );
+        let plate = TriMesh::new(v, t).expect("plate mesh");
+        table
+            .iter()
+            .copied()
+            .filter(|p| {
+                let d = Point3::from(*p) - eye;
+                let ray = Ray::new(eye, d.normalize());
+                plate.cast_local_ray(&ray, d.norm(), false).is_none()
+            })
+            .collect()
+    };
+    let sensor = sensor::SensorScale::estimate(&table, &eye).expect("a cloud");
+    let tol = Tolerances {
+        inlier: 0.003,
+        free_space: 0.005,
+    };
+    let count = |pts: &[[f32; 3]], pose: &Isometry3<f32>| {
+        let depth = DepthMap::build(pts, eye, 0.7 * sensor.pixel_angle, 0.0, 0.0);
+        tally(
+            m,
+            &PoseView::new(m, &pose.cast::<f64>(), &eye),
+            &depth,
+            &tol,
+            None,
+            1,
+        )
+    };
+    let grazing = posed(75.0);
+    let t = count(&dropped(&grazing), &grazing);
+    assert!(t.visible > 50, "{t:?}");
+    assert!(t.violations * 20 < t.visible, "{t:?}");
+    assert!(
+        t.edge > 3 * t.violations,
+        "borrowed returns judged as edges: {t:?}"
+    );
+    // With nothing there, the table behind is seen through: in the map
+    // pixels with returns of their own, about half of them (the map is
+    // finer than the sensor's pixels), which is still far past any bound.
+    let bare = count(&table, &grazing);
+    assert!(bare.violations * 3 > bare.visible, "{bare:?}");
+    let facing = posed(20.0);
+    let f = count(&dropped(&facing), &facing);
+    assert!(f.violations > 10, "{f:?}");
+}

@@ -200,6 +200,13 @@ impl DepthMap {
     }
 
     /// The sensor origin, world frame.
+    /// Whether map pixel `at` holds a return of its own (not one borrowed
+    /// from a neighbour by `lookup_at`).
+    #[inline]
+    pub(crate) fn returned(&self, at: usize) -> bool {
+        self.range.get(at).is_some_and(|r| r.is_finite())
+    }
+
     pub(crate) fn origin(&self) -> [f32; 3] {
         self.origin
     }
@@ -423,6 +430,8 @@ pub(crate) fn tally(
                 } else if delta > tol.free_space {
                     if depth.surface_near(at, r - tol.inlier, r + tol.inlier)
                         || depth.flying(at, r, obs, tol.inlier)
+                        || (!depth.returned(at)
+                            && grazing(pv, &model.fine_nrm[i], &q, &depth.origin()))
                     {
                         t.edge += 1;
                     } else {
@@ -447,6 +456,28 @@ pub(crate) fn tally(
             .for_each(visit),
     }
     t
+}
+
+/// Past this incidence (70°) a depth sensor's return is unreliable:
+/// structured light and time of flight drop most of it, and the surface
+/// projects into less than a pixel of its own. Where such a point's own
+/// map pixel holds no return, the range `lookup_at` borrows from a
+/// neighbour is what lies beside or behind the dropped surface, no evidence
+/// against the pose: at true poses on the generality bench nearly all the
+/// free-space violations were such points (a bracket upright: 44 of 46).
+/// A return of its own behind it still is (a part sunk into a nest). The
+/// map is finer than the sensor (`DEPTH_PIXEL_PER_PITCH`), so on a surface
+/// that did return about half the map pixels hold one: a grazing face over
+/// bare table is still seen through at about half its points, one in a
+/// dropout at none.
+const GRAZING_COS: f32 = 0.34;
+
+/// Whether the surface at model point `q` (world), with object-frame normal
+/// `n`, is seen at grazing incidence from `origin`.
+fn grazing(pv: &PoseView, n: &[f32; 3], q: &[f32; 3], origin: &[f32; 3]) -> bool {
+    let v = Vector3::new(origin[0] - q[0], origin[1] - q[1], origin[2] - q[2]);
+    let n = pv.rot * Vector3::from(*n);
+    n.dot(&v) < GRAZING_COS * v.norm()
 }
 
 /// The plane of the face a flat support lies on, object frame: the inliers
