@@ -323,6 +323,12 @@ impl SledStore {
         self.data_file.sync_data().map_err(io)
     }
 
+    /// The highest id logged (0 before any): with `write_lock` held, every
+    /// event the log can hold is at or below it.
+    fn last_logged(&self) -> EventId {
+        EventId(self.next_id.load(Ordering::Acquire) - 1)
+    }
+
     /// Waits until every logged batch is applied to sled. The caller holds
     /// `write_lock`, so nothing new is logged meanwhile; the applier needs
     /// neither lock, so it always gets there.
@@ -342,7 +348,7 @@ impl SledStore {
     fn checkpoint(&self, wal: &mut Wal) -> Result<(), StoreError> {
         self.wait_applied(wal)?;
         self.flush_and_fsync()?;
-        wal.reset().map_err(io)
+        wal.reset(self.last_logged()).map_err(io)
     }
 
     /// fsync every file of the store and the directory itself.
@@ -593,7 +599,7 @@ impl Store for SledStore {
         self.flush_and_fsync()?;
         // The log may hold the deleted events: empty it now that sled has
         // everything, or a replay would bring them back.
-        wal.reset().map_err(io)?;
+        wal.reset(self.last_logged()).map_err(io)?;
         self.count.fetch_sub(n, Ordering::AcqRel);
         Ok(n)
     }
@@ -658,7 +664,7 @@ impl Store for SledStore {
         let mut wal = self.write_lock.lock().map_err(|_| StoreError::Closed)?;
         self.wait_applied(&wal)?;
         self.fsync_all()?;
-        wal.reset().map_err(io)
+        wal.truncate().map_err(io)
     }
 }
 

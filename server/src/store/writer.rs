@@ -231,4 +231,119 @@ mod tests {
         assert_eq!(*seen.lock().unwrap(), (1..=400).collect::<Vec<u64>>());
         assert_eq!(store.event_count(), 400);
     }
+
+    fn event_of(task: usize, i: usize) -> PoseEvent {
+        PoseEvent {
+            object_type: ObjectType::try_new(format!("t{task}")).unwrap(),
+            world_from_object: nalgebra::Isometry3::translation(i as f64 * 1e-3, 0.0, 0.8),
+            action: Action::Observe,
+            time: Timestamp(i as i64),
+            // Sources of varying length, so a checkpoint's records and the
+            // ones written over them in place do not line up.
+            source: format!("{task}/{i}/{}", "x".repeat((task * 7 + i) % 23)),
+        }
+    }
+
+    /// Concurrent writers while the log is emptied again and again under
+    /// them, in place (forgets) and truncated (syncs): after a reopen every acknowledged
+    /// event is there, with what was sent, each type's events in the order
+    /// they were recorded, and the forgotten type's events, though their
+    /// bytes may still be in the log file, do not come back.
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn acknowledged_events_survive_reopen_across_checkpoints_in_order() {
+        const TASKS: usize = 6;
+        const PER_TASK: usize = 120;
+        let dir = tempfile::tempdir().unwrap();
+        let store: Arc<dyn Store> = Arc::new(SledStore::open(dir.path()).unwrap());
+        let (writer, handle) = EventWriter::spawn(store.clone(), |_: &[StoredEvent]| {});
+        let mut tasks = Vec::new();
+        for task in 0..TASKS {
+            let writer = writer.clone();
+            tasks.push(tokio::spawn(async move {
+                let mut acked = Vec::new();
+                let mut i = 0;
+                while i < PER_TASK {
+                    // One, then two events per call, alternately.
+                    let n = 1 + i % 2;
+                    let batch: Vec<PoseEvent> = (i..(i + n).min(PER_TASK))
+                        .map(|i| event_of(task, i))
+                        .collect();
+                    let len = batch.len();
+                    let ids = writer.append(batch).await.unwrap();
+                    assert_eq!(ids.len(), len);
+                    acked.extend(ids.into_iter().zip(i..i + len));
+                    i += len;
+                }
+                acked
+            }));
+        }
+        // Empty the log under the writers, many times: forget a type that
+        // is still being written (in place), or sync (truncated).
+        let syncer = {
+            let store = store.clone();
+            tokio::task::spawn_blocking(move || {
+                for round in 0..40 {
+                    if round % 2 == 0 {
+                        store
+                            .delete_object_type(&ObjectType::try_new("forgotten").unwrap())
+                            .unwrap();
+                    } else {
+                        store.sync().unwrap();
+                    }
+                    std::thread::yield_now();
+                }
+            })
+        };
+        let forgotten = {
+            let writer = writer.clone();
+            tokio::spawn(async move {
+                for i in 0..200 {
+                    let mut e = event_of(0, i);
+                    e.object_type = ObjectType::try_new("forgotten").unwrap();
+                    writer.append(vec![e]).await.unwrap();
+                }
+            })
+        };
+        let mut acked = Vec::new();
+        for t in tasks {
+            acked.push(t.await.unwrap());
+        }
+        syncer.await.unwrap();
+        forgotten.await.unwrap();
+        // What the forget did not see is forgotten now.
+        let ty = ObjectType::try_new("forgotten").unwrap();
+        store.delete_object_type(&ty).unwrap();
+        drop(writer);
+        handle.join().unwrap();
+        drop(store);
+        let store = SledStore::open(dir.path()).unwrap();
+        let total: usize = acked.iter().map(Vec::len).sum();
+        assert_eq!(total, TASKS * PER_TASK);
+        assert_eq!(store.event_count(), total as u64);
+        for (task, acked) in acked.iter().enumerate() {
+            let listed = store
+                .list(&crate::store::EventQuery {
+                    object_type: Some(ObjectType::try_new(format!("t{task}")).unwrap()),
+                    limit: 10_000,
+                    ..Default::default()
+                })
+                .unwrap()
+                .events;
+            // The type's events, in id order, are the task's in the order it
+            // sent them, each with the id it was acknowledged with.
+            assert_eq!(listed.len(), acked.len(), "t{task}");
+            for (stored, &(id, i)) in listed.iter().zip(acked) {
+                assert_eq!(stored.id, id, "t{task} #{i}");
+                assert_eq!(stored.event, event_of(task, i), "t{task} #{i}");
+            }
+        }
+        let gone = store
+            .list(&crate::store::EventQuery {
+                object_type: Some(ty),
+                limit: 10,
+                ..Default::default()
+            })
+            .unwrap();
+        assert!(gone.events.is_empty(), "a forgotten event came back");
+    }
 }
