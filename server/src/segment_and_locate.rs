@@ -402,6 +402,8 @@ struct Search<'a> {
     resting: Option<RestingRule<'a>>,
     /// PICK: the target regions whose detections are dropped.
     targets: Vec<&'a Constraint>,
+    /// The cloud round the crops, from the segmentation's pass.
+    around: crate::segment::Around,
     out: LocateOutcome,
 }
 
@@ -418,7 +420,11 @@ impl Search<'_> {
         prior: &dyn Fn(Option<&Constraint>) -> Prior,
     ) -> Result<(), Cancelled> {
         let t0 = Instant::now();
-        let segmentation = segmenter.segment(self.cloud, self.world_from_sensor);
+        // The crops, and in the same pass the points round them that their
+        // surroundings are cut from.
+        let (segmentation, around) =
+            segmenter.segment_around(self.cloud, self.world_from_sensor, self.model.diameter());
+        self.around = around;
         self.out.segment_ms = t0.elapsed().as_secs_f64() * 1e3;
         let mut regions: Vec<(&crate::segment::Region, &Constraint)> = segmentation
             .regions
@@ -435,7 +441,32 @@ impl Search<'_> {
         }
         for (region, constraint) in regions {
             self.out.regions_searched += 1;
-            self.run(&region.points, Some(constraint), &prior(Some(constraint)))?;
+            let prior = prior(Some(constraint));
+            if first_only {
+                // The first part: the stretches of a long crop that show
+                // parts standing on its support go first, each alone.
+                // A stretch is voted on as sparsely as its crop would be:
+                // the dense voting of small scenes is for crops that hold
+                // a part or two, not for a piece of a long one.
+                let sparse = LocateParams {
+                    dense_below_voxels: 0,
+                    ..self.params.clone()
+                };
+                let whole = std::mem::replace(&mut self.params, sparse);
+                let mut found = Ok(());
+                for stretch in stretches(self.model, &region.points, constraint, &prior) {
+                    found = self.run(&stretch, Some(constraint), &prior);
+                    if found.is_err() || !self.out.detections.is_empty() {
+                        break;
+                    }
+                }
+                self.params = whole;
+                found?;
+                if !self.out.detections.is_empty() {
+                    return Ok(());
+                }
+            }
+            self.run(&region.points, Some(constraint), &prior)?;
             if first_only && !self.out.detections.is_empty() {
                 break;
             }
@@ -456,12 +487,10 @@ impl Search<'_> {
         if lo[0] > hi[0] {
             return Vec::new();
         }
-        cloud::to_world_within(
-            self.cloud,
-            self.world_from_sensor,
-            lo.map(|v| v - grow),
-            hi.map(|v| v + grow),
-        )
+        let (lo, hi) = (lo.map(|v| v - grow), hi.map(|v| v + grow));
+        self.around
+            .within(lo, hi)
+            .unwrap_or_else(|| cloud::to_world_within(self.cloud, self.world_from_sensor, lo, hi))
     }
 
     fn run(
@@ -524,6 +553,90 @@ impl Search<'_> {
         }
         Ok(())
     }
+}
+
+/// A stretch of a belt's crop is this many part diameters long…
+const STRETCH_DIAMETERS: f32 = 3.0;
+/// …and overlaps the next by this many, so that a part (at most a diameter
+/// along the belt) lies whole in one of them.
+const STRETCH_OVERLAP_DIAMETERS: f32 = 1.0;
+/// A point stands on the support when it is higher above it than this share
+/// of the part's height in its stable pose.
+const STANDING_HEIGHT_SHARE: f32 = 0.5;
+
+/// The first part to pick (max_instances 1) on a belt whose crop is more
+/// than a stretch long, with the structured prior's stable pose and support:
+/// the crop's points in stretches along the belt, [`STRETCH_DIAMETERS`] long,
+/// overlapping by [`STRETCH_OVERLAP_DIAMETERS`], those with the most points
+/// standing above the support (higher than [`STANDING_HEIGHT_SHARE`] of the
+/// part's height) first, and none that has no such point. Each is searched
+/// alone until one gives a detection, and the whole crop after them: a
+/// part is found in the stretch that shows it, at a fraction of the cost
+/// of the whole crop. Empty otherwise.
+fn stretches(
+    model: &PreparedModel,
+    points: &[[f32; 3]],
+    constraint: &Constraint,
+    prior: &Prior,
+) -> Vec<Vec<[f32; 3]>> {
+    let (Geometry::Belt(belt), Some(stable), Some(support)) = (
+        &constraint.geometry,
+        prior.stable.as_ref(),
+        prior.support.as_ref(),
+    ) else {
+        return Vec::new();
+    };
+    let d = model.diameter();
+    let (length, step) = (
+        STRETCH_DIAMETERS * d,
+        (STRETCH_DIAMETERS - STRETCH_OVERLAP_DIAMETERS) * d,
+    );
+    let dir = belt.direction.into_inner().cast::<f32>();
+    let o = belt.point.cast::<f32>();
+    let along = |p: &[f32; 3]| dir.x * (p[0] - o.x) + dir.y * (p[1] - o.y) + dir.z * (p[2] - o.z);
+    let (lo, hi) = points
+        .iter()
+        .map(along)
+        .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), t| {
+            (lo.min(t), hi.max(t))
+        });
+    let long = hi - lo > length + step && step > 0.0;
+    if !long {
+        return Vec::new();
+    }
+    let u = stable.axis_in_object.into_inner();
+    let (bottom, top) = model
+        .surface()
+        .iter()
+        .map(|p| u.dot(&nalgebra::Vector3::from(*p)))
+        .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), h| {
+            (lo.min(h), hi.max(h))
+        });
+    let standing = STANDING_HEIGHT_SHARE * (top - bottom);
+    let n = support.normal.into_inner();
+    let height = |p: &[f32; 3]| {
+        n.x * (p[0] - support.point.x)
+            + n.y * (p[1] - support.point.y)
+            + n.z * (p[2] - support.point.z)
+    };
+    let count = ((hi - lo - length) / step).ceil().max(0.0) as usize + 1;
+    let mut found: Vec<(usize, usize, Vec<[f32; 3]>)> = (0..count)
+        .map(|k| {
+            let start = lo + k as f32 * step;
+            let end = if k + 1 == count { hi } else { start + length };
+            let stretch: Vec<[f32; 3]> = points
+                .iter()
+                .filter(|p| (start..=end).contains(&along(p)))
+                .copied()
+                .collect();
+            let standing = stretch.iter().filter(|p| height(p) > standing).count();
+            (standing, k, stretch)
+        })
+        .filter(|(standing, _, stretch)| *standing > 0 && stretch.len() >= MIN_REGION_POINTS)
+        .collect();
+    // Most standing points first; equal ones in order along the belt.
+    found.sort_by(|a, b| b.0.cmp(&a.0).then(a.1.cmp(&b.1)));
+    found.into_iter().map(|(_, _, s)| s).collect()
 }
 
 /// Keeps the best-scoring detection of each instance, best first.
@@ -667,6 +780,7 @@ pub fn segment_and_locate(
         } else {
             Vec::new()
         },
+        around: crate::segment::Around::default(),
         out: LocateOutcome::nothing_yet(cloud.len()),
     };
     let use_crops = mode != LocateMode::FullScene && constraints.iter().any(searched);
@@ -808,6 +922,55 @@ mod tests {
             assert!((up.axis_in_object.into_inner() - u.cast::<f32>()).norm() < 1e-6);
             assert_eq!(prior.support_band, SUPPORT_BAND);
         }
+    }
+
+    /// A long belt crop is cut into overlapping stretches along the belt;
+    /// the one holding a standing part whole comes first, and one with no
+    /// standing point, or a crop no longer than two stretches, gives none.
+    #[test]
+    fn the_first_part_is_searched_in_the_stretch_that_shows_it() {
+        let model = box_model();
+        let d = model.diameter();
+        let c = belt(Vector3::x());
+        let prior = structured_prior(&model, &c, &stable(Vector3::z()));
+        // The support under the belt (20 mm below the origins, 0.48 m), from
+        // x = −0.1 to 0.5, and a box's top 40 mm above it at x 0.32–0.38.
+        let mut points: Vec<[f32; 3]> = (0..=120)
+            .flat_map(|i| {
+                (0..5).map(move |j| [-0.1 + 0.005 * i as f32, 0.09 + 0.005 * j as f32, 0.48])
+            })
+            .collect();
+        let part: Vec<[f32; 3]> = (0..=12)
+            .flat_map(|i| {
+                (0..=12).map(move |j| [0.32 + 0.005 * i as f32, 0.07 + 0.005 * j as f32, 0.52])
+            })
+            .collect();
+        points.extend(&part);
+        let found = stretches(&model, &points, &c, &prior);
+        assert_eq!(found.len(), 2, "the stretch at the far end has no part");
+        for p in &part {
+            assert!(
+                found[0].contains(p),
+                "the first stretch holds the part whole"
+            );
+        }
+        for stretch in &found {
+            let (lo, hi) = stretch
+                .iter()
+                .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), p| {
+                    (lo.min(p[0]), hi.max(p[0]))
+                });
+            assert!(hi - lo <= STRETCH_DIAMETERS * d + 1e-4, "{lo}..{hi}");
+        }
+        // Short: one stretch and a bit.
+        let short: Vec<[f32; 3]> = points.iter().filter(|p| p[0] >= 0.1).copied().collect();
+        assert!(stretches(&model, &short, &c, &prior).is_empty());
+        // Without the structured prior's support: no stretches.
+        let loose = Prior {
+            support: None,
+            ..prior
+        };
+        assert!(stretches(&model, &points, &c, &loose).is_empty());
     }
 
     #[test]

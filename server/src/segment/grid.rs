@@ -98,6 +98,11 @@ impl CellGrid {
         }
     }
 
+    /// The grid's box (empty, lo > hi, without regions).
+    pub(crate) fn bounds(&self) -> ([f32; 3], [f32; 3]) {
+        (self.lo, self.hi)
+    }
+
     /// The cell holding `q`, or [`OUTSIDE`] when no region can hold it (or a
     /// coordinate is NaN). Branch-free.
     #[inline(always)]

@@ -70,6 +70,34 @@ pub struct Segmentation {
     pub non_finite: usize,
 }
 
+/// The finite world-frame points of a cloud inside a box round its
+/// regions, kept by [`Segmenter::segment_around`] in cloud order.
+#[derive(Clone, Debug, Default)]
+pub struct Around {
+    lo: [f32; 3],
+    hi: [f32; 3],
+    /// Per chunk of the cloud, its points in the box (and some beyond it).
+    chunks: Vec<Vec<[f32; 3]>>,
+}
+
+impl Around {
+    /// The cloud's finite world-frame points inside `[lo, hi]`, in cloud
+    /// order, as [`crate::cloud::to_world_within`] gives them; `None` when
+    /// that box is not inside the one kept.
+    #[must_use]
+    pub fn within(&self, lo: [f32; 3], hi: [f32; 3]) -> Option<Vec<[f32; 3]>> {
+        if (0..3).any(|k| !(lo[k] >= self.lo[k] && hi[k] <= self.hi[k])) {
+            return None;
+        }
+        let inside = |q: &[f32; 3]| (0..3).all(|k| q[k] >= lo[k] && q[k] <= hi[k]);
+        let mut out = Vec::new();
+        for chunk in &self.chunks {
+            out.extend(chunk.iter().filter(|q| inside(q)));
+        }
+        Some(out)
+    }
+}
+
 /// Constraints prepared once for many clouds: f32 parameters and boxes.
 ///
 /// Build it when the constraint set changes and reuse it per cloud; [`segment`]
@@ -157,15 +185,40 @@ impl Segmenter {
         cloud: &CloudView<'_>,
         world_from_sensor: &Isometry3<f64>,
     ) -> Segmentation {
+        self.segment_impl::<false>(cloud, world_from_sensor, 0.0).0
+    }
+
+    /// [`Segmenter::segment`], and in the same pass the cloud's finite
+    /// world-frame points within `grow` metres (per axis) of the box round
+    /// the regions: what [`Around::within`] answers a box of, so that the
+    /// surroundings of a crop need no second pass over the cloud.
+    #[must_use]
+    pub fn segment_around(
+        &self,
+        cloud: &CloudView<'_>,
+        world_from_sensor: &Isometry3<f64>,
+        grow: f32,
+    ) -> (Segmentation, Around) {
+        self.segment_impl::<true>(cloud, world_from_sensor, grow)
+    }
+
+    fn segment_impl<const AROUND: bool>(
+        &self,
+        cloud: &CloudView<'_>,
+        world_from_sensor: &Isometry3<f64>,
+        grow: f32,
+    ) -> (Segmentation, Around) {
         let rigid = RigidF32::new(world_from_sensor);
+        let (lo, hi) = self.grid.bounds();
+        let around = (lo.map(|v| v - grow), hi.map(|v| v + grow));
         let parallel = cloud.len() > POINTS_PER_CHUNK;
         let chunks: Vec<ChunkOut> = if parallel {
             cloud
                 .par_record_chunks(POINTS_PER_CHUNK)
-                .map(|bytes| self.test_chunk(bytes, cloud.point_step(), &rigid))
+                .map(|bytes| self.test_chunk::<AROUND>(bytes, cloud.point_step(), &rigid, &around))
                 .collect()
         } else {
-            vec![self.test_chunk(cloud.data(), cloud.point_step(), &rigid)]
+            vec![self.test_chunk::<AROUND>(cloud.data(), cloud.point_step(), &rigid, &around)]
         };
 
         let gather = |r: usize| {
@@ -185,7 +238,7 @@ impl Segmenter {
             (0..self.outputs.len()).map(gather).collect()
         };
 
-        Segmentation {
+        let segmentation = Segmentation {
             regions: self
                 .outputs
                 .iter()
@@ -199,14 +252,33 @@ impl Segmenter {
             points_in: cloud.len(),
             points_kept: chunks.iter().map(|c| c.kept).sum(),
             non_finite: chunks.iter().map(|c| c.non_finite).sum(),
-        }
+        };
+        let around = Around {
+            lo: around.0,
+            hi: around.1,
+            chunks: if AROUND {
+                chunks.into_iter().map(|c| c.points).collect()
+            } else {
+                Vec::new()
+            },
+        };
+        (segmentation, around)
     }
 
     /// The first pass over one chunk. A branch-free loop decodes, transforms
     /// and finds the cell of every point, keeping those inside the grid;
     /// then runs of consecutive points in one cell (organised clouds have
     /// long runs) are each tested once per region of their cell.
-    fn test_chunk(&self, bytes: &[u8], step: usize, rigid: &RigidF32) -> ChunkOut {
+    ///
+    /// With `AROUND`, the points inside the box `around` are kept too
+    /// (with the cell [`OUTSIDE`] when outside the grid), for [`Around`].
+    fn test_chunk<const AROUND: bool>(
+        &self,
+        bytes: &[u8],
+        step: usize,
+        rigid: &RigidF32,
+        around: &([f32; 3], [f32; 3]),
+    ) -> ChunkOut {
         let regions = self.outputs.len();
         let n = bytes.len() / step;
         // Decode into coordinate lanes (x, y, z), so that the finite count,
@@ -236,7 +308,9 @@ impl Segmenter {
             [*x, *y, *z] = q;
             *c = self.grid.cell_of(q);
         }
-        // Keep the points inside the grid, in order (cells compacted in place).
+        // Keep the points inside the grid (and, with `AROUND`, the box
+        // round it), in order (cells compacted in place).
+        let (alo, ahi) = *around;
         let mut points = vec![[0.0f32; 3]; n];
         let mut kept_points = 0usize;
         for i in 0..n {
@@ -250,7 +324,18 @@ impl Segmenter {
                 *slot = [x, y, z];
                 *c = cell;
             }
-            kept_points += usize::from(cell != OUTSIDE);
+            let keep = if AROUND {
+                (cell != OUTSIDE)
+                    | ((x >= alo[0])
+                        & (x <= ahi[0])
+                        & (y >= alo[1])
+                        & (y <= ahi[1])
+                        & (z >= alo[2])
+                        & (z <= ahi[2]))
+            } else {
+                cell != OUTSIDE
+            };
+            kept_points += usize::from(keep);
         }
         points.truncate(kept_points);
         cells.truncate(kept_points);
@@ -270,7 +355,9 @@ impl Segmenter {
             while end < limit && cells[end] == cell {
                 end += 1;
             }
-            self.test_run(&mut out, start, end - start, cell);
+            if !AROUND || cell != OUTSIDE {
+                self.test_run(&mut out, start, end - start, cell);
+            }
             start = end;
         }
         out

@@ -229,6 +229,64 @@ fn large_cloud_matches_the_reference_in_order() {
     assert_eq!(segmenter.segment(&cloud, &world_from_sensor), seg);
 }
 
+/// `segment_around` gives the segmentation `segment` gives, and the box
+/// round each region's points exactly the points `to_world_within` reads
+/// from the whole cloud, in the same order; a box reaching beyond the one
+/// kept is refused.
+#[test]
+fn the_points_round_the_crops_are_those_of_a_second_pass() {
+    let cs = [
+        constraint("b", belt_x(0.3, -0.4, 0.4), 0.06),
+        constraint("p", ball([-0.5, -0.4, 0.0]), 0.08),
+    ];
+    let world_from_sensor = Isometry3::from_parts(
+        Translation3::new(0.1, 0.0, 1.2),
+        UnitQuaternion::from_euler_angles(std::f64::consts::PI, 0.05, 0.2),
+    );
+    let sensor_from_world = world_from_sensor.inverse();
+    let (w, h) = (320usize, 240usize);
+    let mut pts = Vec::with_capacity(w * h);
+    for j in 0..h {
+        for i in 0..w {
+            let x = -1.2 + 2.4 * i as f64 / w as f64;
+            let y = -1.0 + 2.0 * j as f64 / h as f64;
+            let z = 0.2 * ((6.0 * x).sin() * (4.0 * y).cos());
+            let p = sensor_from_world * Point3::new(x, y, z);
+            pts.push(match (i * 31 + j * 17) % 89 {
+                0 => [f32::NAN, 0.0, 0.0],
+                1 => [f32::INFINITY, 0.0, 1.0],
+                _ => [p.x as f32, p.y as f32, p.z as f32],
+            });
+        }
+    }
+    let data = encode(&pts, 16);
+    let cloud = CloudView::try_new(&data, 16, w as u32, h as u32, w * h).expect("valid");
+    let segmenter = Segmenter::new(&cs);
+    let grow = 0.1f32;
+    let (seg, around) = segmenter.segment_around(&cloud, &world_from_sensor, grow);
+    assert_eq!(seg, segmenter.segment(&cloud, &world_from_sensor));
+    for region in &seg.regions {
+        assert!(!region.points.is_empty(), "{}", region.constraint_id);
+        let (mut lo, mut hi) = ([f32::INFINITY; 3], [f32::NEG_INFINITY; 3]);
+        for p in &region.points {
+            for k in 0..3 {
+                lo[k] = lo[k].min(p[k]);
+                hi[k] = hi[k].max(p[k]);
+            }
+        }
+        let (lo, hi) = (lo.map(|v| v - grow), hi.map(|v| v + grow));
+        let want = crate::cloud::to_world_within(&cloud, &world_from_sensor, lo, hi);
+        assert!(want.len() > region.points.len(), "{}", region.constraint_id);
+        assert_eq!(
+            around.within(lo, hi),
+            Some(want),
+            "{}",
+            region.constraint_id
+        );
+        assert_eq!(around.within(lo, hi.map(|v| v + 2.0 * grow)), None);
+    }
+}
+
 #[test]
 fn the_grid_drops_far_cells_and_marks_inner_cells_all_in() {
     let cs = [
