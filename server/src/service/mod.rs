@@ -400,9 +400,22 @@ async fn open_engine(
     Ok(Opening::Open(engine))
 }
 
+/// HTTP/2 flow-control windows and the largest frame the server accepts: a
+/// Locate's 640 × 480 cloud is 4.9 MB, which hyper's defaults (1 MiB
+/// windows, 16 KiB frames) cut into some 300 frames and several window
+/// updates, each a wake-up of both ends. The windows bound what a client
+/// may send ahead of the server reading it, which `--max-message-bytes`
+/// bounds per call anyway.
+const STREAM_WINDOW_BYTES: u32 = 8 << 20;
+const CONNECTION_WINDOW_BYTES: u32 = 16 << 20;
+const MAX_FRAME_BYTES: u32 = 1 << 20;
+
 /// The transport, with TLS when `--tls-cert`/`--tls-key` are given.
 fn transport(access: &Access) -> Result<tonic::transport::Server, ServeError> {
-    let server = tonic::transport::Server::builder();
+    let server = tonic::transport::Server::builder()
+        .initial_stream_window_size(STREAM_WINDOW_BYTES)
+        .initial_connection_window_size(CONNECTION_WINDOW_BYTES)
+        .max_frame_size(MAX_FRAME_BYTES);
     let Some(tls) = access.tls.clone() else {
         return Ok(server);
     };
