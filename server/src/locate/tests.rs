@@ -824,10 +824,15 @@ fn a_part_cut_by_the_crop_is_not_given_a_wrong_pose() {
 }
 
 /// A 70 × 45 × 4 mm plate: one large face, seen from above a single plane.
+/// A 70 × 45 × 4 mm plate, its bottom face on z = 0.
+fn plate_mesh() -> Mesh {
+    box_mesh([-0.035, -0.0225, 0.0], [0.035, 0.0225, 0.004])
+}
+
 fn plate_model() -> &'static PreparedModel {
     static MODEL: OnceLock<PreparedModel> = OnceLock::new();
     MODEL.get_or_init(|| {
-        let (v, t) = box_mesh([-0.035, -0.0225, 0.0], [0.035, 0.0225, 0.004]);
+        let (v, t) = plate_mesh();
         PreparedModel::prepare(&v, &t, &ModelParams::default()).expect("plate prepares")
     })
 }
@@ -853,7 +858,7 @@ fn plate_outline(pts: &[[f32; 3]], pose: &Isometry3<f32>) -> outline::Outline {
 #[test]
 fn the_outline_shows_whether_a_flat_face_stands_out() {
     let on_table = pose(0.03, -0.02, 25.0);
-    let plate = box_mesh([-0.035, -0.0225, 0.0], [0.035, 0.0225, 0.004]);
+    let plate = plate_mesh();
     let with_plate = scene_with(&[(plate, on_table)]);
     let (judged, flush) = plate_outline(&with_plate, &on_table).flush_sectors(0.002, false);
     assert!(
@@ -1041,7 +1046,7 @@ fn icp_pulls_in_a_pose_several_voxels_off() {
 /// rendered cloud.
 fn plate_on_table() -> (Isometry3<f32>, Vec<[f32; 3]>) {
     let on_table = pose(0.03, -0.02, 25.0);
-    let plate = box_mesh([-0.035, -0.0225, 0.0], [0.035, 0.0225, 0.004]);
+    let plate = plate_mesh();
     (on_table, scene_with(&[(plate, on_table)]))
 }
 
@@ -1329,7 +1334,7 @@ fn plate_tops(pts: &[[f32; 3]]) -> Vec<Vec<(f64, Cluster)>> {
 fn a_flat_top_is_placed_by_its_outline() {
     let m = plate_model();
     let truth = pose(0.01, 0.02, 30.0);
-    let plate = box_mesh([-0.035, -0.0225, 0.0], [0.035, 0.0225, 0.004]);
+    let plate = plate_mesh();
     let pts = scene_with(&[(plate, truth)]);
     let t64 = truth.cast::<f64>();
     let tops = plate_tops(&pts);
@@ -1510,10 +1515,7 @@ fn a_dropped_grazing_face_is_not_seen_through() {
     // The table less what the plate at `pose` would hide: the plate is
     // there, and its face returned nothing.
     let dropped = |pose: &Isometry3<f32>| -> Vec<[f32; 3]> {
-        let (v, t) = transformed(
-            &box_mesh([-0.035, -0.0225, 0.0], [0.035, 0.0225, 0.004]),
-            pose,
-        );
+        let (v, t) = transformed(&plate_mesh(), pose);
         let plate = TriMesh::new(v, t).expect("plate mesh");
         table
             .iter()
