@@ -924,7 +924,7 @@ fn suppress(model: &PreparedModel, mut all: Vec<Verified>, max_instances: usize)
     let c_obj = Point3::from(model.centroid);
     all.sort_by(|a, b| {
         b.support
-            .cmp(&a.support)
+            .total_cmp(&a.support)
             .then(b.detection.score.total_cmp(&a.detection.score))
     });
     let mut kept: Vec<Detection> = Vec::new();
@@ -1212,7 +1212,7 @@ impl Refiner<'_> {
                 score: j.coverage,
                 yaw_observable,
             },
-            support: j.tally.inliers,
+            support: j.tally.fit,
             rivals: 0,
         })
     }
@@ -1328,8 +1328,9 @@ impl Refiner<'_> {
 #[derive(Clone, Copy, Debug)]
 pub(crate) struct Verified {
     pub(crate) detection: Detection,
-    /// Visible model points the scene supports (the inliers).
-    pub(crate) support: u32,
+    /// Visible model points the scene supports, weighted by how well
+    /// they fit (`Tally::fit`).
+    pub(crate) support: f64,
     /// Hypotheses at its place refined after it.
     pub(crate) rivals: usize,
 }

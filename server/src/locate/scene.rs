@@ -24,6 +24,10 @@ const RANSAC_HYPOTHESES: usize = 64;
 const RANSAC_PROBE: usize = 1500;
 /// A plane with this many minimum patches of inliers is removed whole.
 const HUGE_PLANE_PATCHES: usize = 10;
+/// Least-squares refits of a RANSAC plane (`Scene::remove_planes`), and the
+/// normal change (cos) under which it has settled (0.01°).
+const PLANE_REFITS: usize = 6;
+const PLANE_SETTLED_COS: f32 = 0.999_999_98;
 /// Least-squares refits of the support found (`Scene::refit_support`).
 const SUPPORT_REFITS: usize = 3;
 
@@ -351,10 +355,25 @@ impl Scene {
                 break;
             }
             let (_, mut point, mut normal) = best;
-            // Least-squares refit on the inliers, twice.
-            for _ in 0..2 {
+            // Least-squares refit: first on the hypothesis's inliers, then
+            // on every voxel within twice the plane distance of the last
+            // fit, until it settles. Inliers of a band select themselves:
+            // a hypothesis tilted by its seed's noisy normal (a degree or
+            // two) keeps only the strip of a table its band crosses, and a
+            // refit on that strip alone keeps the tilt. The table is then
+            // removed in strips, one plane each, and a flat part lying on
+            // it is swallowed by a strip tilted up to its height.
+            for k in 0..PLANE_REFITS {
+                let band = 2.0 * p.plane_dist;
                 let inl: Vec<Point3<f32>> = (0..active.len())
-                    .filter(|&v| active[v] && self.plane_inlier(v, &point, &normal, p))
+                    .filter(|&v| {
+                        active[v]
+                            && if k == 0 {
+                                self.plane_inlier(v, &point, &normal, p)
+                            } else {
+                                dot(&sub(&self.pts[v], &point), &normal).abs() < band
+                            }
+                    })
                     .map(|v| Point3::from(self.pts[v]))
                     .collect();
                 if inl.len() < 3 {
@@ -366,8 +385,12 @@ impl Scene {
                 if n.dot(&Vector3::from(normal)) < 0.0 {
                     n = -n;
                 }
+                let settled = n.dot(&Vector3::from(normal)) > PLANE_SETTLED_COS;
                 point = [c.x as f32, c.y as f32, c.z as f32];
                 normal = n.into();
+                if k > 0 && settled {
+                    break;
+                }
             }
             let inliers: Vec<bool> = (0..active.len())
                 .map(|v| active[v] && self.plane_inlier(v, &point, &normal, p))
@@ -525,16 +548,27 @@ impl Scene {
     fn label_blobs(&mut self, active: &[bool], p: &SceneParams) {
         let (min_blob, min_spread) = (p.min_blob, p.min_blob_spread);
         let (labels, sizes) = self.components(active);
-        let mut rise = vec![f32::NEG_INFINITY; sizes.len()];
+        // Each component's largest connected patch of voxels standing
+        // `min_blob_rise` above the support: a blob needs one of `min_blob`
+        // voxels. Hysteresis, as an edge detector's: the support's noise
+        // left by the plane removal, a few σ beyond the plane distance,
+        // forms components of hundreds of voxels whose highest are as high
+        // as a washer's top (some tens of them, scattered one or two
+        // together), while a part's top is one patch.
+        let mut standing = vec![0u32; sizes.len()];
         if let (Some(n), Some(o)) = (self.support_normal, self.support_point) {
+            let up: Vec<bool> = (0..active.len())
+                .map(|v| active[v] && dot(&sub(&self.pts[v], &o), &n) >= p.min_blob_rise)
+                .collect();
+            let (patch, patch_sizes) = self.components(&up);
             for (v, &l) in labels.iter().enumerate() {
-                if l != NO_BLOB {
-                    let h = dot(&sub(&self.pts[v], &o), &n);
-                    rise[l as usize] = rise[l as usize].max(h);
+                if l != NO_BLOB && patch[v] != NO_BLOB {
+                    let s = &mut standing[l as usize];
+                    *s = (*s).max(patch_sizes[patch[v] as usize]);
                 }
             }
         } else {
-            rise.fill(f32::INFINITY);
+            standing.copy_from_slice(&sizes);
         }
         // Per component: Σp, Σppᵀ about the first voxel (f64).
         let mut first = vec![u32::MAX; sizes.len()];
@@ -554,7 +588,7 @@ impl Scene {
         }
         let mut remap = vec![NO_BLOB; sizes.len()];
         for (i, &s) in sizes.iter().enumerate() {
-            if (s as usize) < min_blob || rise[i] < p.min_blob_rise {
+            if (s as usize) < min_blob || (standing[i] as usize) < min_blob {
                 continue;
             }
             let n = s as f64;
@@ -1067,6 +1101,73 @@ mod tests {
         assert!(row > 400 && top < 150 && below < 150, "{row} {top} {below}");
         let (row, top, below) = kept(vec![0.0165]);
         assert!(row < 150 && top > 400 && below < 150, "{row} {top} {below}");
+    }
+
+    /// A washer, ⌀24 / ⌀13 × 2.5 mm, on a 0.4 m table seen from 0.7 m with a
+    /// structured-light sensor's noise (σ 0.6 mm, about 4 σ under the
+    /// washer's top; 1 mm points), nothing known of the support. The table
+    /// is one plane, however its seeds' noisy normals tilt the first guess,
+    /// so the washer's top survives the removal; and the table's noise left
+    /// beyond the plane distance makes no blob of its own.
+    #[test]
+    fn a_washer_survives_a_noisy_tables_removal() {
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(5);
+        let sigma = 0.0006f32;
+        let mut noise = || {
+            // Box–Muller.
+            let (u, v): (f32, f32) = (rng.random_range(1e-6..1.0), rng.random());
+            sigma * (-2.0 * u.ln()).sqrt() * (std::f32::consts::TAU * v).cos()
+        };
+        let centre = [0.05f32, -0.03];
+        let mut pts = Vec::new();
+        for i in 0..400 {
+            for j in 0..400 {
+                let (x, y) = (-0.2 + 0.001 * i as f32, -0.2 + 0.001 * j as f32);
+                let r = ((x - centre[0]).powi(2) + (y - centre[1]).powi(2)).sqrt();
+                let z = if (0.0065..0.012).contains(&r) {
+                    0.0025
+                } else {
+                    0.0
+                };
+                pts.push([x, y, z + noise()]);
+            }
+        }
+        let p = SceneParams {
+            step: 0.0012,
+            plane_dist: 0.001,
+            plane_cos: 15f32.to_radians().cos(),
+            plane_min_patch: 628,
+            max_planes: 10,
+            min_blob: 20,
+            min_blob_spread: 0.002,
+            min_blob_rise: 0.00125,
+            part_heights: Vec::new(),
+        };
+        let scene = Scene::build(&pts, Point3::new(0.0, 0.0, 0.7), None, &p);
+        let off_centre = |v: usize| {
+            let q = scene.pts[v];
+            ((q[0] - centre[0]).powi(2) + (q[1] - centre[1]).powi(2)).sqrt()
+        };
+        let top: Vec<usize> = (0..scene.pts.len())
+            .filter(|&v| (0.007..0.0115).contains(&off_centre(v)) && scene.pts[v][2] > 0.0018)
+            .collect();
+        let kept = top.iter().filter(|&&v| scene.blob[v] != NO_BLOB).count();
+        assert!(
+            kept * 10 >= top.len() * 8,
+            "{kept} of the washer top's {} voxels in a blob",
+            top.len()
+        );
+        // Every blob holds some of the washer (with the noise beside it).
+        let noise_blobs = scene
+            .blobs
+            .iter()
+            .filter(|b| b.iter().all(|&v| off_centre(v as usize) > 0.015))
+            .map(Vec::len)
+            .collect::<Vec<_>>();
+        assert!(
+            noise_blobs.is_empty(),
+            "blobs of the table's noise: {noise_blobs:?}"
+        );
     }
 
     /// The dense box answers every query as the hash does, inside it, at its

@@ -978,13 +978,13 @@ fn a_surface_running_on_into_the_rim_is_flush() {
     );
 }
 
-/// Of two poses at one place, the one the scene supports at more model
+/// Of two poses at one place, the one the scene supports better (its fit)
 /// points is kept, though the other scores higher on what it leaves in
 /// view; a pose elsewhere is kept too, and the result is ordered by score.
 #[test]
 fn suppression_keeps_the_best_supported_pose_at_a_place() {
     let m = model();
-    let verified = |x: f64, yaw: f64, score: f64, support: u32| Verified {
+    let verified = |x: f64, yaw: f64, score: f64, support: f64| Verified {
         detection: Detection {
             world_from_object: Isometry3::new(Vector3::new(x, 0.0, 0.0), Vector3::z() * yaw),
             score,
@@ -993,9 +993,9 @@ fn suppression_keeps_the_best_supported_pose_at_a_place() {
         support,
         rivals: 0,
     };
-    let hiding = verified(0.0, 0.0, 0.99, 300);
-    let supported = verified(0.002, 1.0, 0.95, 500);
-    let elsewhere = verified(0.3, 0.0, 0.97, 200);
+    let hiding = verified(0.0, 0.0, 0.99, 300.0);
+    let supported = verified(0.002, 1.0, 0.95, 500.0);
+    let elsewhere = verified(0.3, 0.0, 0.97, 200.0);
     let kept = suppress(m, vec![hiding, supported, elsewhere], 16);
     assert_eq!(kept.len(), 2, "{kept:?}");
     assert_eq!(kept[0], elsewhere.detection);
@@ -1559,4 +1559,42 @@ fn a_dropped_grazing_face_is_not_seen_through() {
     let facing = posed(20.0);
     let f = count(&dropped(&facing), &facing);
     assert!(f.violations > 10, "{f:?}");
+}
+
+/// Two poses whose visible surfaces are nearly all within the inlier band
+/// (3 mm, 1 mm noise) are told apart by how well the points fit: the plate
+/// where it lies against the same plate 2 mm up, where a turned-over twin
+/// lands when its hole is within the band of the real top. `suppress`
+/// ranks by that weight, not by the count.
+#[test]
+fn the_fit_tells_a_pose_from_one_within_the_band() {
+    let m = plate_model();
+    let eye = Point3::from(EYE);
+    let lying = Isometry3::identity();
+    let pts = scene_with(&[(plate_mesh(), lying)]);
+    let sensor = sensor::SensorScale::estimate(&pts, &eye).expect("a cloud");
+    let depth = DepthMap::build(&pts, eye, 0.7 * sensor.pixel_angle, 0.0, 0.0);
+    let tol = Tolerances {
+        inlier: 0.003,
+        free_space: 0.005,
+    };
+    let at = |pose: &Isometry3<f32>| {
+        let pv = PoseView::new(m, &pose.cast::<f64>(), &eye);
+        tally(m, &pv, &depth, &tol, None, 1)
+    };
+    let (truth, raised) = (at(&lying), at(&Isometry3::translation(0.0, 0.0, 0.002)));
+    assert!(truth.seen() > 200, "{truth:?}");
+    // The count barely tells them apart …
+    assert!(
+        raised.inliers * 10 > truth.inliers * 7,
+        "{truth:?} {raised:?}"
+    );
+    // … the fit does.
+    assert!(
+        truth.fit > 1.25 * raised.fit,
+        "{} {}",
+        truth.fit,
+        raised.fit
+    );
+    assert!(truth.fit > 0.8 * f64::from(truth.inliers), "{truth:?}");
 }

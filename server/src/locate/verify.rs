@@ -338,6 +338,13 @@ pub(crate) struct Tally {
     /// Of the unknown: seen behind the model by more than the inlier band
     /// and less than the free-space band (a near miss).
     pub(crate) near: u32,
+    /// Σ over the inliers of 1 − (δ / inlier band)², δ the range residual:
+    /// the inliers weighted by how well they fit. A true pose's residuals
+    /// are the noise (a weight of about 0.9 each); a pose a step of the
+    /// scene off over part of its surface, within the band at range (a
+    /// plate turned over, its hole over the real plate's top, 3 σ at
+    /// 1.2 m), loses that part's weight while its inlier count stays.
+    pub(crate) fit: f64,
     /// The inliers' moments, object frame.
     support: RawMoments,
 }
@@ -425,6 +432,7 @@ pub(crate) fn tally(
                 let delta = obs - r;
                 if delta.abs() < tol.inlier {
                     t.inliers += 1;
+                    t.fit += f64::from(1.0 - (delta / tol.inlier).powi(2));
                     let p = &model.fine_pts[i];
                     t.support.add(p[0] as f64, p[1] as f64, p[2] as f64);
                 } else if delta > tol.free_space {
