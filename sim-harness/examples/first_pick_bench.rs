@@ -14,7 +14,6 @@
 use std::time::Instant;
 
 use anyhow::Context;
-use locus_server::cloud::CloudView;
 use locus_server::constraints::{BeltConstraint, Constraint, ConstraintId, Geometry, Provenance};
 use locus_server::events::{ObjectType, Timestamp};
 use locus_server::locate::{ModelParams, PreparedModel, Prior};
@@ -27,7 +26,7 @@ use locus_server::segment_and_locate::{
 };
 use locus_server::stable_pose::{StablePose, StablePoseId};
 use nalgebra::{Point3, Vector3};
-use sim_harness::camera::{POINT_STEP, RenderOptions, Sensor, render};
+use sim_harness::camera::{RenderOptions, Sensor, render};
 use sim_harness::cell::{CellLayout, paper_cell_scene};
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -73,14 +72,8 @@ fn main() -> anyhow::Result<()> {
                 ..RenderOptions::default()
             },
         );
-        let bytes = frame.to_pointcloud2_bytes();
-        let cloud = CloudView::try_new(
-            &bytes,
-            POINT_STEP as u32,
-            frame.width,
-            frame.height,
-            usize::MAX,
-        )?;
+        let sensor_cloud = frame.to_sensor_cloud();
+        let cloud = sensor_cloud.view()?;
         let first = truth.parts.first().context("no parts")?.1;
         let mean = truth
             .parts

@@ -31,7 +31,6 @@ use std::fmt::Write as _;
 use std::time::Instant;
 
 use anyhow::{Context, bail};
-use locus_server::cloud::CloudView;
 use locus_server::locate::{ModelParams, PreparedModel, Prior};
 use locus_server::mesh::{MeshFormat, Units, parse};
 use locus_server::model_registry::predict;
@@ -42,7 +41,7 @@ use locus_server::segment_and_locate::{
 use locus_server::segment_and_locate::{RESTING_TOLERANCE_DEG, RestingRule, resting_axes};
 use locus_server::stable_pose::predicted::PredictedStablePoses;
 use nalgebra::{Isometry3, Point3};
-use sim_harness::camera::{POINT_STEP, RenderOptions, Sensor};
+use sim_harness::camera::{RenderOptions, Sensor};
 use sim_harness::output::process_cpu_ms;
 use sim_harness::parts::{FileFormat, FileUnits, Part, corpus};
 use sim_harness::scenes::{Category, SceneCase, generate};
@@ -242,14 +241,8 @@ fn run_case(
     let centre = Point3::from(
         pts.iter().map(|p| p.coords).sum::<nalgebra::Vector3<f64>>() / pts.len().max(1) as f64,
     );
-    let bytes = case.frame.to_pointcloud2_bytes();
-    let cloud = CloudView::try_new(
-        &bytes,
-        POINT_STEP as u32,
-        case.frame.width,
-        case.frame.height,
-        usize::MAX,
-    )?;
+    let sensor_cloud = case.frame.to_sensor_cloud();
+    let cloud = sensor_cloud.view()?;
     let segmenter = Segmenter::new(&[]);
     let c0 = process_cpu_ms();
     let t0 = Instant::now();
@@ -404,14 +397,8 @@ fn trace_case(
     case: &SceneCase,
     out: &mut String,
 ) {
-    let bytes = case.frame.to_pointcloud2_bytes();
-    let Ok(cloud) = CloudView::try_new(
-        &bytes,
-        POINT_STEP as u32,
-        case.frame.width,
-        case.frame.height,
-        usize::MAX,
-    ) else {
+    let sensor_cloud = case.frame.to_sensor_cloud();
+    let Ok(cloud) = sensor_cloud.view() else {
         return;
     };
     let world = locus_server::cloud::to_world(&cloud, &case.frame.world_from_sensor);

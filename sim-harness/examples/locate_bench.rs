@@ -19,7 +19,6 @@
 use std::time::Instant;
 
 use anyhow::Context;
-use locus_server::cloud::CloudView;
 use locus_server::constraints::{BeltConstraint, Constraint, ConstraintId, Geometry, Provenance};
 use locus_server::events::{ObjectType, Timestamp};
 use locus_server::locate::{
@@ -34,7 +33,7 @@ use locus_server::segment_and_locate::{
 };
 use locus_server::stable_pose::{StablePose, StablePoseId};
 use nalgebra::{Isometry3, Point3, Vector3};
-use sim_harness::camera::{POINT_STEP, RenderOptions, Sensor, render};
+use sim_harness::camera::{RenderOptions, Sensor, render};
 use sim_harness::cell::{CellLayout, paper_cell_scene};
 use sim_harness::output::process_cpu_ms;
 use sim_harness::rotorcap::rotorcap_mesh;
@@ -372,14 +371,8 @@ fn full_scene_locate(
     frame: &sim_harness::camera::DepthFrame,
     runs: usize,
 ) -> anyhow::Result<(LocateOutcome, f64, f64)> {
-    let bytes = frame.to_pointcloud2_bytes();
-    let cloud = CloudView::try_new(
-        &bytes,
-        POINT_STEP as u32,
-        frame.width,
-        frame.height,
-        usize::MAX,
-    )?;
+    let sensor_cloud = frame.to_sensor_cloud();
+    let cloud = sensor_cloud.view()?;
     let segmenter = Segmenter::new(&[]);
     let call = || {
         segment_and_locate(

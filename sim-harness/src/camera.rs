@@ -6,6 +6,7 @@
 
 use std::collections::HashMap;
 
+use locus_server::cloud::{CloudError, CloudView};
 use nalgebra::{Isometry3, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
 use parry3d::bounding_volume::Aabb;
 use parry3d::math::Isometry;
@@ -386,6 +387,46 @@ impl DepthFrame {
             bytes[RGB_OFFSET..RGB_OFFSET + 4].copy_from_slice(&rgb.to_le_bytes());
         }
         out
+    }
+
+    /// The frame as the server receives it: the
+    /// [`to_pointcloud2_bytes`](Self::to_pointcloud2_bytes) record with its
+    /// organised shape, for [`SensorCloud::view`].
+    #[must_use]
+    pub fn to_sensor_cloud(&self) -> SensorCloud {
+        SensorCloud {
+            bytes: self.to_pointcloud2_bytes(),
+            width: self.width,
+            height: self.height,
+        }
+    }
+}
+
+/// A [`DepthFrame`]'s organised cloud in the `PointCloud2` layout (sensor
+/// frame, [`POINT_STEP`] bytes a point), owning the bytes that a
+/// [`CloudView`] borrows.
+#[derive(Clone, Debug)]
+pub struct SensorCloud {
+    bytes: Vec<u8>,
+    width: u32,
+    height: u32,
+}
+
+impl SensorCloud {
+    /// The cloud as the server's Locate and Segment read it: organised
+    /// `width × height`, no point limit.
+    ///
+    /// # Errors
+    /// Never for a rendered frame; [`CloudError`] if the bytes and the
+    /// shape disagree.
+    pub fn view(&self) -> Result<CloudView<'_>, CloudError> {
+        CloudView::try_new(
+            &self.bytes,
+            POINT_STEP as u32,
+            self.width,
+            self.height,
+            usize::MAX,
+        )
     }
 }
 
@@ -1013,6 +1054,13 @@ mod tests {
             }
         }
         assert_eq!(nan, missing);
+        // The server's view of the same bytes: organised, point for point.
+        let sensor_cloud = frame.to_sensor_cloud();
+        let view = sensor_cloud
+            .view()
+            .expect("a rendered frame is a valid cloud");
+        assert_eq!(view.shape(), Some((200, 150)));
+        assert_eq!(view.data(), &bytes[..]);
     }
 
     #[test]
