@@ -337,18 +337,37 @@ pub const DEFAULT_LOCATE_QUEUE_BYTES: usize = 256 * 1024 * 1024;
 mod tests {
     use super::*;
 
+    /// The server's flags parsed from `args` after the program name.
+    fn parse(args: &[&str]) -> Config {
+        Config::try_parse_from(std::iter::once("locus-server").chain(args.iter().copied()))
+            .expect("valid flags")
+    }
+
+    /// Both ways of getting the defaults, the flags and
+    /// [`Config::for_data_dir`], give `field` the value `want`.
+    fn assert_default<T: PartialEq + std::fmt::Debug>(field: impl Fn(&Config) -> T, want: T) {
+        assert_eq!(field(&parse(&[])), want, "flags' default");
+        assert_eq!(field(&Config::for_data_dir("d")), want, "for_data_dir");
+    }
+
+    /// `config` is valid, and `change` makes it invalid with an error that
+    /// says `says`.
+    fn assert_refused(mut config: Config, change: impl FnOnce(&mut Config), says: &str) {
+        assert!(config.validate().is_ok());
+        change(&mut config);
+        let err = config.validate().unwrap_err();
+        assert!(err.contains(says), "{err}");
+    }
+
     #[test]
     fn the_defaults_accept_a_5_mp_camera_with_colour() {
-        let config = Config::try_parse_from(["locus-server"]).unwrap();
+        let config = parse(&[]);
         let (width, height, point_step) = (2448, 2048, 16);
         assert!(config.max_points >= width * height);
         // The cloud's bytes plus the request's other fields.
         assert!(config.max_message_bytes >= width * height * point_step + 4096);
-        assert_eq!(Config::for_data_dir("x").max_points, config.max_points);
-        assert_eq!(
-            Config::for_data_dir("x").max_message_bytes,
-            config.max_message_bytes
-        );
+        assert_default(|c| c.max_points, config.max_points);
+        assert_default(|c| c.max_message_bytes, config.max_message_bytes);
     }
 
     #[test]
@@ -364,61 +383,41 @@ mod tests {
 
     #[test]
     fn drain_timeout_defaults_to_ten_seconds() {
-        let config = Config::try_parse_from(["locus-server"]).unwrap();
+        let config = parse(&[]);
         assert_eq!(config.drain_timeout, DEFAULT_DRAIN_TIMEOUT);
-        let config = Config::try_parse_from(["locus-server", "--drain-timeout", "250ms"]).unwrap();
+        let config = parse(&["--drain-timeout", "250ms"]);
         assert_eq!(config.drain_timeout, Duration::from_millis(250));
     }
 
     #[test]
     fn the_locate_queue_bytes_hold_the_largest_clouds_and_refuse_0() {
-        let config = Config::try_parse_from(["locus-server"]).unwrap();
-        assert_eq!(config.locate_queue_bytes, DEFAULT_LOCATE_QUEUE_BYTES);
-        assert_eq!(
-            Config::for_data_dir("d").locate_queue_bytes,
-            DEFAULT_LOCATE_QUEUE_BYTES
-        );
+        assert_default(|c| c.locate_queue_bytes, DEFAULT_LOCATE_QUEUE_BYTES);
+        let config = parse(&[]);
         // Two of the largest messages accepted can wait, and a 640×480
         // camera's whole default queue.
         assert!(config.locate_queue_bytes >= 2 * config.max_message_bytes);
         assert!(config.locate_queue_bytes >= config.locate_queue * 640 * 480 * 16);
-        let mut config =
-            Config::try_parse_from(["locus-server", "--locate-queue-bytes", "1048576"]).unwrap();
+        let config = parse(&["--locate-queue-bytes", "1048576"]);
         assert_eq!(config.locate_queue_bytes, 1 << 20);
-        assert!(config.validate().is_ok());
-        config.locate_queue_bytes = 0;
-        let err = config.validate().unwrap_err();
-        assert!(
-            err.contains("--locate-queue-bytes must be at least 1"),
-            "{err}"
+        assert_refused(
+            config,
+            |c| c.locate_queue_bytes = 0,
+            "--locate-queue-bytes must be at least 1",
         );
     }
 
     #[test]
     fn sled_cache_is_a_bounded_flag() {
-        let config = Config::try_parse_from(["locus-server"]).unwrap();
-        assert_eq!(config.sled_cache_mb, crate::store::DEFAULT_CACHE_MB);
-        assert_eq!(
-            Config::for_data_dir("d").sled_cache_mb,
-            crate::store::DEFAULT_CACHE_MB
-        );
-        let mut config = Config::try_parse_from(["locus-server", "--sled-cache-mb", "16"]).unwrap();
+        assert_default(|c| c.sled_cache_mb, crate::store::DEFAULT_CACHE_MB);
+        let config = parse(&["--sled-cache-mb", "16"]);
         assert_eq!(config.sled_cache_mb, 16);
-        assert!(config.validate().is_ok());
-        config.sled_cache_mb = 0;
-        let err = config.validate().unwrap_err();
-        assert!(err.contains("--sled-cache-mb is 0"), "{err}");
+        assert_refused(config, |c| c.sled_cache_mb = 0, "--sled-cache-mb is 0");
     }
 
     #[test]
     fn the_malloc_trim_interval_defaults_to_ten_seconds_and_0_is_never() {
-        let config = Config::try_parse_from(["locus-server"]).unwrap();
-        assert_eq!(config.malloc_trim_every, crate::malloc::DEFAULT_TRIM_EVERY);
-        assert_eq!(
-            Config::for_data_dir("d").malloc_trim_every,
-            crate::malloc::DEFAULT_TRIM_EVERY
-        );
-        let config = Config::try_parse_from(["locus-server", "--malloc-trim-every", "0"]).unwrap();
+        assert_default(|c| c.malloc_trim_every, crate::malloc::DEFAULT_TRIM_EVERY);
+        let config = parse(&["--malloc-trim-every", "0"]);
         assert!(config.malloc_trim_every.is_zero());
         assert!(Config::try_parse_from(["locus-server", "--malloc-trim-every", "-1"]).is_err());
     }

@@ -70,6 +70,44 @@ fn view(data: &[u8], step: u32) -> CloudView<'_> {
     CloudView::try_new(data, step, 0, 0, usize::MAX).expect("valid cloud")
 }
 
+/// `points` as an unorganised cloud of `step`-byte records, segmented with
+/// the sensor at the world origin (sensor frame = world frame).
+fn segment_in_world(points: &[[f32; 3]], step: u32, constraints: &[Constraint]) -> Segmentation {
+    let data = encode(points, step as usize);
+    segment(view(&data, step), &Isometry3::identity(), constraints)
+}
+
+/// The sensor of the two large-cloud tests: 1.2 m above the world origin,
+/// looking down (roll π), slightly tilted.
+fn sensor_above() -> Isometry3<f64> {
+    Isometry3::from_parts(
+        Translation3::new(0.1, 0.0, 1.2),
+        UnitQuaternion::from_euler_angles(std::f64::consts::PI, 0.05, 0.2),
+    )
+}
+
+/// A `w × h` organised cloud (sensor frame) of the world surface
+/// z = `height(x, y)` over x ∈ [−1.2, 1.2), y ∈ [−1.0, 1.0) m, row by row;
+/// pixel (i, j) is `hole(31 i + 17 j)` instead where that gives a point.
+fn surface_cloud(
+    (w, h): (usize, usize),
+    world_from_sensor: &Isometry3<f64>,
+    height: impl Fn(f64, f64) -> f64,
+    hole: impl Fn(usize) -> Option<[f32; 3]>,
+) -> Vec<[f32; 3]> {
+    let sensor_from_world = world_from_sensor.inverse();
+    let mut pts = Vec::with_capacity(w * h);
+    for j in 0..h {
+        for i in 0..w {
+            let x = -1.2 + 2.4 * i as f64 / w as f64;
+            let y = -1.0 + 2.0 * j as f64 / h as f64;
+            let p = sensor_from_world * Point3::new(x, y, height(x, y));
+            pts.push(hole(i * 31 + j * 17).unwrap_or([p.x as f32, p.y as f32, p.z as f32]));
+        }
+    }
+    pts
+}
+
 /// The reference: transform in f64, test with `Constraint::contains`.
 fn reference(
     points: &[[f32; 3]],
@@ -115,8 +153,7 @@ fn each_kind_keeps_its_members() {
         [3.15, 0.0, 0.0],  // none: between nodes
         [3.9, 0.0, 0.0],   // none: past n_max
     ];
-    let data = encode(&pts, 16);
-    let seg = segment(view(&data, 16), &Isometry3::identity(), &cs);
+    let seg = segment_in_world(&pts, 16, &cs);
     let counts: Vec<usize> = seg.regions.iter().map(Region::count).collect();
     assert_eq!(counts, [1, 2, 1, 1]);
     assert_eq!(seg.regions[1].points, vec![pts[2], pts[4]]);
@@ -135,8 +172,7 @@ fn a_point_in_two_regions_goes_to_both_and_is_kept_once() {
         constraint("b", belt_x(0.0, -1.0, 1.0), 0.12),
     ];
     let pts = [[0.2, 0.0, 0.05], [0.2, 0.5, 0.05]];
-    let data = encode(&pts, 12);
-    let seg = segment(view(&data, 12), &Isometry3::identity(), &cs);
+    let seg = segment_in_world(&pts, 12, &cs);
     assert_eq!(seg.regions[0].points, pts.to_vec());
     assert_eq!(seg.regions[1].points, vec![pts[0]]);
     assert_eq!(seg.points_kept, 2);
@@ -147,8 +183,7 @@ fn retired_constraints_are_skipped() {
     let mut old = constraint("old", ball([0.0, 0.0, 0.0]), 0.5);
     old.retired = true;
     let cs = [old, constraint("new", ball([0.0, 0.0, 0.1]), 0.5)];
-    let data = encode(&[[0.0, 0.0, 0.0]], 16);
-    let seg = segment(view(&data, 16), &Isometry3::identity(), &cs);
+    let seg = segment_in_world(&[[0.0, 0.0, 0.0]], 16, &cs);
     assert_eq!(seg.regions.len(), 1);
     assert_eq!(seg.regions[0].constraint_id.0, "new");
     assert_eq!(seg.regions[0].count(), 1);
@@ -163,16 +198,14 @@ fn impossible_constraints_give_empty_regions() {
         constraint("nan-centre", ball([f64::NAN, 0.0, 0.0]), 0.1),
         constraint("ok", ball([0.0; 3]), 0.1),
     ];
-    let data = encode(&[[0.0; 3]], 12);
-    let seg = segment(view(&data, 12), &Isometry3::identity(), &cs);
+    let seg = segment_in_world(&[[0.0; 3]], 12, &cs);
     let counts: Vec<usize> = seg.regions.iter().map(Region::count).collect();
     assert_eq!(counts, [0, 0, 0, 0, 1]);
 }
 
 #[test]
 fn no_constraints_keep_nothing_but_still_count() {
-    let data = encode(&[[0.0; 3], [f32::NAN, 0.0, 0.0]], 12);
-    let seg = segment(view(&data, 12), &Isometry3::identity(), &[]);
+    let seg = segment_in_world(&[[0.0; 3], [f32::NAN, 0.0, 0.0]], 12, &[]);
     assert!(seg.regions.is_empty());
     assert_eq!((seg.points_in, seg.points_kept, seg.non_finite), (2, 0, 1));
 }
@@ -187,26 +220,14 @@ fn large_cloud_matches_the_reference_in_order() {
         constraint("f", fixture([-0.6, -0.6, 0.0], 0.1, 3, 4), 0.05),
         constraint("p", ball([0.7, -0.4, 0.1]), 0.12),
     ];
-    let world_from_sensor = Isometry3::from_parts(
-        Translation3::new(0.1, 0.0, 1.2),
-        UnitQuaternion::from_euler_angles(std::f64::consts::PI, 0.05, 0.2),
-    );
-    let sensor_from_world = world_from_sensor.inverse();
+    let world_from_sensor = sensor_above();
     let (w, h) = (300usize, 200usize);
-    let mut pts = Vec::with_capacity(w * h);
-    for j in 0..h {
-        for i in 0..w {
-            let x = -1.2 + 2.4 * i as f64 / w as f64;
-            let y = -1.0 + 2.0 * j as f64 / h as f64;
-            let z = 0.3 * ((7.0 * x).sin() * (5.0 * y).cos()) - 0.1;
-            let p = sensor_from_world * Point3::new(x, y, z);
-            pts.push(if (i * 31 + j * 17) % 97 == 0 {
-                [f32::NAN, 0.0, 0.0]
-            } else {
-                [p.x as f32, p.y as f32, p.z as f32]
-            });
-        }
-    }
+    let pts = surface_cloud(
+        (w, h),
+        &world_from_sensor,
+        |x, y| 0.3 * ((7.0 * x).sin() * (5.0 * y).cos()) - 0.1,
+        |k| (k % 97 == 0).then_some([f32::NAN, 0.0, 0.0]),
+    );
     let data = encode(&pts, 16);
     let cloud = CloudView::try_new(&data, 16, w as u32, h as u32, w * h).expect("valid");
     let seg = segment(cloud, &world_from_sensor, &cs);
@@ -239,26 +260,18 @@ fn the_points_round_the_crops_are_those_of_a_second_pass() {
         constraint("b", belt_x(0.3, -0.4, 0.4), 0.06),
         constraint("p", ball([-0.5, -0.4, 0.0]), 0.08),
     ];
-    let world_from_sensor = Isometry3::from_parts(
-        Translation3::new(0.1, 0.0, 1.2),
-        UnitQuaternion::from_euler_angles(std::f64::consts::PI, 0.05, 0.2),
-    );
-    let sensor_from_world = world_from_sensor.inverse();
+    let world_from_sensor = sensor_above();
     let (w, h) = (320usize, 240usize);
-    let mut pts = Vec::with_capacity(w * h);
-    for j in 0..h {
-        for i in 0..w {
-            let x = -1.2 + 2.4 * i as f64 / w as f64;
-            let y = -1.0 + 2.0 * j as f64 / h as f64;
-            let z = 0.2 * ((6.0 * x).sin() * (4.0 * y).cos());
-            let p = sensor_from_world * Point3::new(x, y, z);
-            pts.push(match (i * 31 + j * 17) % 89 {
-                0 => [f32::NAN, 0.0, 0.0],
-                1 => [f32::INFINITY, 0.0, 1.0],
-                _ => [p.x as f32, p.y as f32, p.z as f32],
-            });
-        }
-    }
+    let pts = surface_cloud(
+        (w, h),
+        &world_from_sensor,
+        |x, y| 0.2 * ((6.0 * x).sin() * (4.0 * y).cos()),
+        |k| match k % 89 {
+            0 => Some([f32::NAN, 0.0, 0.0]),
+            1 => Some([f32::INFINITY, 0.0, 1.0]),
+            _ => None,
+        },
+    );
     let data = encode(&pts, 16);
     let cloud = CloudView::try_new(&data, 16, w as u32, h as u32, w * h).expect("valid");
     let segmenter = Segmenter::new(&cs);
@@ -320,6 +333,32 @@ fn position() -> impl Strategy<Value = Point3<f64>> {
     (-2.0..2.0f64, -2.0..2.0f64, -2.0..2.0f64).prop_map(|(x, y, z)| Point3::new(x, y, z))
 }
 
+/// A table from its point, normal, u and w axes, and its u and w ranges as
+/// (start, length) (m): the tuple the strategies below draw.
+type TableDraw = (
+    Point3<f64>,
+    Unit<Vector3<f64>>,
+    Unit<Vector3<f64>>,
+    Unit<Vector3<f64>>,
+    f64,
+    f64,
+    f64,
+    f64,
+);
+
+fn table((point, normal, axis_u, axis_w, u0, du, w0, dw): TableDraw) -> Geometry {
+    Geometry::Table(TableConstraint {
+        point,
+        normal,
+        axis_u,
+        axis_w,
+        u_min: u0,
+        u_max: u0 + du,
+        w_min: w0,
+        w_max: w0 + dw,
+    })
+}
+
 fn geometry() -> impl Strategy<Value = Geometry> {
     prop_oneof![
         position().prop_map(|center| Geometry::Point(PointConstraint { center })),
@@ -344,16 +383,7 @@ fn geometry() -> impl Strategy<Value = Geometry> {
             .prop_map(|(point, normal, any, u0, du, w0, dw)| {
                 let axis_u = Unit::new_normalize(normal.cross(&any));
                 let axis_w = Unit::new_normalize(normal.cross(&axis_u));
-                Geometry::Table(TableConstraint {
-                    point,
-                    normal,
-                    axis_u,
-                    axis_w,
-                    u_min: u0,
-                    u_max: u0 + du,
-                    w_min: w0,
-                    w_max: w0 + dw,
-                })
+                table((point, normal, axis_u, axis_w, u0, du, w0, dw))
             }),
         // A table whose axes are unit but not orthogonal: the reference
         // formula still defines it, and the fast test must follow.
@@ -370,18 +400,7 @@ fn geometry() -> impl Strategy<Value = Geometry> {
             .prop_filter("axes independent", |(_, n, u, w, ..)| {
                 n.dot(&u.cross(w)).abs() > 0.3
             })
-            .prop_map(|(point, normal, axis_u, axis_w, u0, du, w0, dw)| {
-                Geometry::Table(TableConstraint {
-                    point,
-                    normal,
-                    axis_u,
-                    axis_w,
-                    u_min: u0,
-                    u_max: u0 + du,
-                    w_min: w0,
-                    w_max: w0 + dw,
-                })
-            }),
+            .prop_map(table),
         (
             position(),
             unit(),
