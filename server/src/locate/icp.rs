@@ -41,97 +41,32 @@ pub(crate) fn refine(
     stride: usize,
     cos_normal: f32,
 ) -> usize {
+    let icp = Icp {
+        model,
+        grid,
+        stride,
+        cos_normal,
+        sym_axis: model
+            .symmetry
+            .as_ref()
+            .map(|s| Vector3::from(s.axis).cast::<f64>().normalize()),
+    };
     let mut stats = 0;
-    let n_pts = model.fine_pts.len();
-    let sym_axis = model
-        .symmetry
-        .as_ref()
-        .map(|s| Vector3::from(s.axis).cast::<f64>().normalize());
     for &reject in stages {
-        let reject2 = reject * reject;
-        let huber = (reject / 3.0) as f64;
+        let gate = Gate::new(reject);
         for _ in 0..iters {
             let pv = PoseView::new(model, pose, sensor);
             let centre = pv.world(&model.centroid);
             let c = Vector3::new(centre[0] as f64, centre[1] as f64, centre[2] as f64);
-            // The normal equations' upper triangle, row-major: JᵀWJ is
-            // symmetric, so 21 of its 36 entries are accumulated.
-            let mut h = [0.0f64; 21];
-            let mut g = [0.0f64; 6];
-            let mut pairs = 0usize;
-            let mut i = 0;
-            while i < n_pts {
-                let k = i;
-                i += stride;
-                if !pv.sees(model, k, 0.1) {
-                    continue;
-                }
-                let q = pv.world(&model.fine_pts[k]);
-                let Some((j, d2)) = grid.nearest_within(&q, reject) else {
-                    continue;
-                };
-                if d2 > reject2 {
-                    continue;
-                }
-                let sn = &grid.scene.nrm[j];
-                let mn = pv.rot * Vector3::from(model.fine_nrm[k]);
-                let mn = [mn.x, mn.y, mn.z];
-                if dot(sn, &mn) < cos_normal {
-                    continue;
-                }
-                let sp = &grid.scene.pts[j];
-                let n = Vector3::new(sn[0] as f64, sn[1] as f64, sn[2] as f64);
-                let qv = Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64);
-                let r = (qv - Vector3::new(sp[0] as f64, sp[1] as f64, sp[2] as f64)).dot(&n);
-                let w = if r.abs() <= huber {
-                    1.0
-                } else {
-                    huber / r.abs()
-                };
-                let a = (qv - c).cross(&n);
-                let jrow = [a.x, a.y, a.z, n.x, n.y, n.z];
-                let mut e = 0;
-                for (row, &jr) in jrow.iter().enumerate() {
-                    let wj = w * jr;
-                    g[row] += wj * r;
-                    for &jc in &jrow[row..] {
-                        h[e] += wj * jc;
-                        e += 1;
-                    }
-                }
-                pairs += 1;
-            }
-            stats = pairs;
-            if pairs < 12 {
+            let equations = icp.normal_equations(&pv, &c, &gate);
+            stats = equations.pairs;
+            if equations.pairs < 12 {
                 return stats;
             }
-            let h = {
-                let mut full = Matrix6::<f64>::zeros();
-                let mut e = 0;
-                for row in 0..6 {
-                    for col in row..6 {
-                        full[(row, col)] = h[e];
-                        full[(col, row)] = h[e];
-                        e += 1;
-                    }
-                }
-                full
-            };
-            let g = Vector6::from(g);
-            let scale = h.trace() / 6.0;
-            let mut hd = h + Matrix6::identity() * (1e-6 * scale + 1e-12);
-            if let Some(a) = &sym_axis {
-                let a = pose.rotation * a;
-                let lock = a * a.transpose() * (YAW_LOCK * scale);
-                let mut block = hd.fixed_view_mut::<3, 3>(0, 0);
-                block += lock;
-            }
-            let Some(chol) = hd.cholesky() else {
+            let held_axis = icp.sym_axis.as_ref().map(|a| pose.rotation * a);
+            let Some((omega, t)) = equations.solve(held_axis) else {
                 return stats;
             };
-            let x = chol.solve(&(-g));
-            let omega = Vector3::new(x[0], x[1], x[2]);
-            let t = Vector3::new(x[3], x[4], x[5]);
             let dr = UnitQuaternion::from_scaled_axis(omega);
             // q' = R(ω)(q − c) + c + t
             let delta = Translation3::from(c + t) * dr * Translation3::from(-c);
@@ -142,4 +77,131 @@ pub(crate) fn refine(
         }
     }
     stats
+}
+
+/// What every iteration of one [`refine`] reads: the model, the scene's
+/// grid, which points take part, and the symmetry axis whose rotation ICP
+/// holds (object frame).
+struct Icp<'a> {
+    model: &'a PreparedModel,
+    grid: &'a LocalGrid<'a>,
+    stride: usize,
+    cos_normal: f32,
+    sym_axis: Option<Vector3<f64>>,
+}
+
+/// One stage's rejection distance (m), its square, and the Huber threshold
+/// (a third of it).
+struct Gate {
+    reject: f32,
+    reject2: f32,
+    huber: f64,
+}
+
+impl Gate {
+    fn new(reject: f32) -> Self {
+        Self {
+            reject,
+            reject2: reject * reject,
+            huber: (reject / 3.0) as f64,
+        }
+    }
+
+    /// The Huber weight of residual `r` (m).
+    fn weight(&self, r: f64) -> f64 {
+        if r.abs() <= self.huber {
+            1.0
+        } else {
+            self.huber / r.abs()
+        }
+    }
+}
+
+impl Icp<'_> {
+    /// The point-to-plane normal equations of the pose `pv` about its
+    /// centre `c` (world, m): each visible fine point paired with its
+    /// nearest scene voxel within the gate whose normal agrees.
+    fn normal_equations(&self, pv: &PoseView, c: &Vector3<f64>, gate: &Gate) -> NormalEquations {
+        let (model, grid) = (self.model, self.grid);
+        let mut equations = NormalEquations::default();
+        for k in (0..model.fine_pts.len()).step_by(self.stride) {
+            if !pv.sees(model, k, 0.1) {
+                continue;
+            }
+            let q = pv.world(&model.fine_pts[k]);
+            let Some((j, d2)) = grid.nearest_within(&q, gate.reject) else {
+                continue;
+            };
+            if d2 > gate.reject2 {
+                continue;
+            }
+            let sn = &grid.scene.nrm[j];
+            let mn = pv.rot * Vector3::from(model.fine_nrm[k]);
+            let mn = [mn.x, mn.y, mn.z];
+            if dot(sn, &mn) < self.cos_normal {
+                continue;
+            }
+            let sp = &grid.scene.pts[j];
+            let n = Vector3::new(sn[0] as f64, sn[1] as f64, sn[2] as f64);
+            let qv = Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64);
+            let r = (qv - Vector3::new(sp[0] as f64, sp[1] as f64, sp[2] as f64)).dot(&n);
+            let a = (qv - c).cross(&n);
+            equations.add([a.x, a.y, a.z, n.x, n.y, n.z], gate.weight(r), r);
+        }
+        equations
+    }
+}
+
+/// JᵀWJ and JᵀWr of the small-angle update x = (ω, t), accumulated pair by
+/// pair. JᵀWJ is symmetric, so only its upper triangle is kept, row-major:
+/// 21 of its 36 entries.
+#[derive(Default)]
+struct NormalEquations {
+    h: [f64; 21],
+    g: [f64; 6],
+    pairs: usize,
+}
+
+impl NormalEquations {
+    /// Adds one pair: Jacobian row `jrow`, weight `w`, residual `r`.
+    fn add(&mut self, jrow: [f64; 6], w: f64, r: f64) {
+        let mut e = 0;
+        for (row, &jr) in jrow.iter().enumerate() {
+            let wj = w * jr;
+            self.g[row] += wj * r;
+            for &jc in &jrow[row..] {
+                self.h[e] += wj * jc;
+                e += 1;
+            }
+        }
+        self.pairs += 1;
+    }
+
+    /// The damped update (ω, t) (rad, m), with the rotation about
+    /// `held_axis` (world) penalised by [`YAW_LOCK`]; `None` if the system
+    /// is not positive definite.
+    fn solve(&self, held_axis: Option<Vector3<f64>>) -> Option<(Vector3<f64>, Vector3<f64>)> {
+        let mut h = Matrix6::<f64>::zeros();
+        let mut e = 0;
+        for row in 0..6 {
+            for col in row..6 {
+                h[(row, col)] = self.h[e];
+                h[(col, row)] = self.h[e];
+                e += 1;
+            }
+        }
+        let g = Vector6::from(self.g);
+        let scale = h.trace() / 6.0;
+        let mut hd = h + Matrix6::identity() * (1e-6 * scale + 1e-12);
+        if let Some(a) = held_axis {
+            let lock = a * a.transpose() * (YAW_LOCK * scale);
+            let mut block = hd.fixed_view_mut::<3, 3>(0, 0);
+            block += lock;
+        }
+        let x = hd.cholesky()?.solve(&(-g));
+        Some((
+            Vector3::new(x[0], x[1], x[2]),
+            Vector3::new(x[3], x[4], x[5]),
+        ))
+    }
 }
