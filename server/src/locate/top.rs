@@ -524,62 +524,126 @@ pub(crate) fn top_clusters(
     band: f32,
 ) -> Vec<Vec<(f64, Cluster)>> {
     let axes: Vec<Unit<Vector3<f32>>> = axes.collect();
-    // Turned about its axis of symmetry a face is itself: one yaw places
-    // it (36 cost a full-scene search of the paper cell 100 ms).
-    let yaws = if model.symmetry.is_some() {
-        1
-    } else {
-        YAW_STEPS
+    let tops = Tops {
+        frame: Frame::new(n),
+        n,
+        c_obj: Vector3::from(model.centroid).cast::<f64>(),
+        // Turned about its axis of symmetry a face is itself: one yaw
+        // places it (36 cost a full-scene search of the paper cell 100 ms).
+        yaws: if model.symmetry.is_some() {
+            1
+        } else {
+            YAW_STEPS
+        },
     };
-    let frame = Frame::new(n);
     let mut out: Vec<Vec<(f64, Cluster)>> = vec![Vec::new(); scene.blobs.len()];
-    let c_obj = Vector3::from(model.centroid).cast::<f64>();
-    // The faces rasterised per cell size, made as patches ask for them.
-    let mut by_cell: Vec<Option<(Vec<Face>, f64)>> = (0..=MAX_CELL_STEPS).map(|_| None).collect();
+    let mut faces_by_cell = FacesByCell::new();
     let sensor = sensor.coords.cast::<f64>();
-    for patch in patches(scene, &frame, f64::from(band)) {
-        // Where the sensor's points are sparser than the voxels, a top's
-        // cells would be a sieve: its cells are at least 1.5 pixels wide.
-        let m = patch.plane.len() as f64;
-        let centroid = patch
-            .plane
-            .iter()
-            .map(|a| a[0] * frame.e1 + a[1] * frame.e2)
-            .sum::<Vector3<f64>>()
-            / m
-            + frame.n * (patch.heights.iter().sum::<f64>() / m);
-        let spacing = (centroid - sensor).norm() * f64::from(pixel_angle);
-        let step = (0..=MAX_CELL_STEPS)
-            .find(|&k| f64::from(voxel) * CELL_GROWTH.powi(k as i32) >= CELL_PIXELS * spacing)
-            .unwrap_or(MAX_CELL_STEPS);
-        let cell = f64::from(voxel) * CELL_GROWTH.powi(step as i32);
-        let (faces, radius) = by_cell[step].get_or_insert_with(|| {
-            let faces = faces(model, axes.iter().copied(), &frame, cell);
+    for patch in patches(scene, &tops.frame, f64::from(band)) {
+        let spacing = (patch.centroid(&tops.frame) - sensor).norm() * f64::from(pixel_angle);
+        let (step, cell) = cell_for(spacing, voxel);
+        let (faces, radius) = faces_by_cell.get(step, || {
+            faces(model, axes.iter().copied(), &tops.frame, cell)
+        });
+        if faces.is_empty() {
+            continue;
+        }
+        tops.place_on(&patch, faces, *radius, cell, &mut out[patch.blob as usize]);
+    }
+    for list in &mut out {
+        list.sort_by(|a, b| b.0.total_cmp(&a.0));
+    }
+    out
+}
+
+/// Where the sensor's points are sparser than the voxels, a top's cells
+/// would be a sieve: its cells are at least [`CELL_PIXELS`] pixels wide
+/// (`spacing`, m, is one pixel's at the patch). The step of the voxel's
+/// growth, and the cell (m).
+fn cell_for(spacing: f64, voxel: f32) -> (usize, f64) {
+    let step = (0..=MAX_CELL_STEPS)
+        .find(|&k| f64::from(voxel) * CELL_GROWTH.powi(k as i32) >= CELL_PIXELS * spacing)
+        .unwrap_or(MAX_CELL_STEPS);
+    (step, f64::from(voxel) * CELL_GROWTH.powi(step as i32))
+}
+
+/// The part's faces rasterised per cell step, made as patches ask for
+/// them, with the radius their cells reach from their centres (m).
+struct FacesByCell(Vec<Option<(Vec<Face>, f64)>>);
+
+impl FacesByCell {
+    fn new() -> Self {
+        Self((0..=MAX_CELL_STEPS).map(|_| None).collect())
+    }
+
+    fn get(&mut self, step: usize, make: impl FnOnce() -> Vec<Face>) -> &(Vec<Face>, f64) {
+        self.0[step].get_or_insert_with(|| {
+            let faces = make();
             let radius = faces
                 .iter()
                 .flat_map(|f| f.cells.iter())
                 .map(|a| a[0].hypot(a[1]))
                 .fold(0.0, f64::max);
             (faces, radius)
-        });
-        if faces.is_empty() {
-            continue;
-        }
+        })
+    }
+}
+
+impl Patch {
+    /// The patch's centroid (world, m).
+    fn centroid(&self, frame: &Frame) -> Vector3<f64> {
+        let m = self.plane.len() as f64;
+        self.plane
+            .iter()
+            .map(|a| a[0] * frame.e1 + a[1] * frame.e2)
+            .sum::<Vector3<f64>>()
+            / m
+            + frame.n * (self.heights.iter().sum::<f64>() / m)
+    }
+
+    /// The median of its voxels' heights along n (m).
+    fn median_height(&self) -> f64 {
+        let mut sorted = self.heights.clone();
+        sorted.sort_by(f64::total_cmp);
+        sorted[sorted.len() / 2]
+    }
+}
+
+/// What placing faces on every patch reads: the support's frame and
+/// normal `n`, the model's centroid (object frame) and the yaws of the
+/// coarse match.
+struct Tops {
+    frame: Frame,
+    n: Unit<Vector3<f64>>,
+    c_obj: Vector3<f64>,
+    yaws: usize,
+}
+
+impl Tops {
+    /// Appends to `out` the clusters of each face placed on `patch` (split
+    /// into as many chunks as the face fits times in it), rasterised at
+    /// `cell` (m); `radius` is the faces' reach (m).
+    fn place_on(
+        &self,
+        patch: &Patch,
+        faces: &[Face],
+        radius: f64,
+        cell: f64,
+        out: &mut Vec<(f64, Cluster)>,
+    ) {
         let map = Bitmap::new(
             &patch.plane,
             cell,
-            *radius + f64::from(FINE_SHIFT + 1) * cell,
+            radius + f64::from(FINE_SHIFT + 1) * cell,
         );
-        let mut sorted = patch.heights.clone();
-        sorted.sort_by(f64::total_cmp);
-        let height = sorted[sorted.len() / 2];
+        let height = patch.median_height();
         // A flat patch straddles two voxel layers where it is not level
         // with the grid: its area is counted in cells of the plane, as the
         // faces' are, not in voxels.
         let area = map.bits.iter().filter(|&&b| b).count();
         let per_voxel = area as f64 / patch.plane.len() as f64;
         let mut split: Vec<Option<Vec<Chunk>>> = vec![None; MAX_PARTS_PER_PATCH + 1];
-        for f in faces.iter() {
+        for f in faces {
             let share = area as f64 / f.area as f64;
             if !(MIN_PATCH_SHARE..=MAX_PARTS_PER_PATCH as f64 + 0.5).contains(&share) {
                 continue;
@@ -588,31 +652,28 @@ pub(crate) fn top_clusters(
             let parts = split[k].get_or_insert_with(|| chunks(&patch.plane, k));
             for &(at, voxels) in parts.iter() {
                 let size = (voxels as f64 * per_voxel).round() as usize;
-                for p in place(f, &map, at, size, cell, yaws) {
-                    let yaw = UnitQuaternion::from_axis_angle(&n, p.yaw);
-                    let rot = yaw * f.rest;
-                    // The face's centroid lands at the placement, at the
-                    // patch's height.
-                    let c = yaw * (f.centre[0] * frame.e1 + f.centre[1] * frame.e2);
-                    let t =
-                        p.at[0] * frame.e1 + p.at[1] * frame.e2 - c + (height - f.height) * frame.n;
-                    let pose = Translation3::from(t) * rot;
-                    let centre = pose * Point3::from(c_obj);
-                    out[patch.blob as usize].push((
-                        p.score,
-                        Cluster {
-                            pose,
-                            votes: p.score as f32,
-                            centre: centre.cast::<f32>(),
-                            up: Some(n),
-                        },
-                    ));
+                for p in place(f, &map, at, size, cell, self.yaws) {
+                    out.push((p.score, self.cluster(f, &p, height)));
                 }
             }
         }
     }
-    for list in &mut out {
-        list.sort_by(|a, b| b.0.total_cmp(&a.0));
+
+    /// The cluster of face `f` at placement `p` on a patch at `height`
+    /// (m): the face's centroid lands at the placement, at that height.
+    fn cluster(&self, f: &Face, p: &Placement, height: f64) -> Cluster {
+        let frame = &self.frame;
+        let yaw = UnitQuaternion::from_axis_angle(&self.n, p.yaw);
+        let rot = yaw * f.rest;
+        let c = yaw * (f.centre[0] * frame.e1 + f.centre[1] * frame.e2);
+        let t = p.at[0] * frame.e1 + p.at[1] * frame.e2 - c + (height - f.height) * frame.n;
+        let pose = Translation3::from(t) * rot;
+        let centre = pose * Point3::from(self.c_obj);
+        Cluster {
+            pose,
+            votes: p.score as f32,
+            centre: centre.cast::<f32>(),
+            up: Some(self.n),
+        }
     }
-    out
 }
