@@ -6,10 +6,11 @@
 use nalgebra::{Isometry3, Point3};
 
 use super::cluster::Cluster;
-use super::scene::NO_BLOB;
+use super::scene::{NO_BLOB, Scene};
 use super::verify::DepthMap;
 use super::{
-    LocateParams, MIN_RELATIVE_VOTES, PreparedModel, Prior, Refiner, build_scene, vote_and_cluster,
+    BlobClusters, LocateParams, MIN_RELATIVE_VOTES, PreparedModel, Prior, Refiner, Reject,
+    build_scene, vote_and_cluster,
 };
 
 /// One true instance, traced through the stages.
@@ -57,6 +58,10 @@ pub struct DetectionTrace {
     pub judged: Judged,
 }
 
+/// The pose error a [`diagnose`] caller scores with (ADD or ADD-S), in
+/// metres.
+type PoseError<'a> = &'a (dyn Fn(&Isometry3<f64>, &Isometry3<f64>) -> f64 + Sync);
+
 /// Traces each of `truths` through `locate`'s stages on the same input.
 /// `error(a, b)` is the pose error the caller scores with (ADD or ADD-S),
 /// in metres.
@@ -68,9 +73,8 @@ pub fn diagnose(
     prior: &Prior,
     params: &LocateParams,
     truths: &[Isometry3<f64>],
-    error: &(dyn Fn(&Isometry3<f64>, &Isometry3<f64>) -> f64 + Sync),
+    error: PoseError<'_>,
 ) -> (Vec<TruthTrace>, Vec<DetectionTrace>) {
-    let d = f64::from(model.diameter);
     let (scales, scene) = build_scene(model, points, sensor, prior, params);
     let clusters = vote_and_cluster(model, &scene, &scales, prior, params, &|| false)
         .map(|(c, _)| c)
@@ -82,22 +86,68 @@ pub fn diagnose(
         scales.edge_slack,
         scales.flying_reach,
     );
-    let c_obj = Point3::from(model.centroid);
-    let ctx = Refiner::new(model, &scene, &depth, sensor, prior, params, scales);
-    let reason = |r: super::Reject| -> &'static str {
-        match r {
-            super::Reject::Icp => "icp",
-            super::Reject::Quick => "quick",
-            super::Reject::Seen => "seen",
-            super::Reject::Verify => "verify",
-            super::Reject::Distinctive => "distinctive",
-            super::Reject::Flat => "flat",
-        }
+    let tracer = Tracer {
+        model,
+        scene: &scene,
+        clusters,
+        sensor,
+        error,
+        ctx: Refiner::new(model, &scene, &depth, sensor, prior, params, scales),
     };
-    let judged = |pose: &Isometry3<f64>| {
+    let found = super::locate(model, points, sensor, prior, params);
+    let detections = found
+        .detections
+        .iter()
+        .map(|det| DetectionTrace {
+            world_from_object: det.world_from_object,
+            score: det.score,
+            judged: tracer.judged(&det.world_from_object),
+        })
+        .collect();
+    let truths = truths.iter().map(|truth| tracer.trace(truth)).collect();
+    (truths, detections)
+}
+
+/// The name a trace gives a rejection.
+fn reason(r: Reject) -> &'static str {
+    match r {
+        Reject::Icp => "icp",
+        Reject::Quick => "quick",
+        Reject::Seen => "seen",
+        Reject::Verify => "verify",
+        Reject::Distinctive => "distinctive",
+        Reject::Flat => "flat",
+    }
+}
+
+/// One [`diagnose`] call's search, stage by stage: the scene, the clusters
+/// the vote kept, and the refiner and verifier `locate` uses.
+struct Tracer<'a> {
+    model: &'a PreparedModel,
+    scene: &'a Scene,
+    clusters: Vec<BlobClusters>,
+    sensor: Point3<f32>,
+    error: PoseError<'a>,
+    ctx: Refiner<'a>,
+}
+
+/// The cluster nearest a true pose: its error ÷ D, its rank in its blob,
+/// its votes ÷ the blob's best, and the clusters kept in that blob.
+struct Nearest<'c> {
+    cluster: &'c Cluster,
+    err: f64,
+    rank: usize,
+    share: f32,
+    in_blob: usize,
+}
+
+impl Tracer<'_> {
+    /// The verification numbers of `pose` (world_from_object), unrefined.
+    fn judged(&self, pose: &Isometry3<f64>) -> Judged {
+        let model = self.model;
         let c = pose.cast::<f32>() * Point3::from(model.centroid);
-        let sc = ctx.scales.at_range(model, (c - sensor).norm());
-        let j = ctx.judge(pose, &sc);
+        let sc = self.ctx.scales.at_range(model, (c - self.sensor).norm());
+        let j = self.ctx.judge(pose, &sc);
         let y = j.tally;
         Judged {
             tally: [
@@ -112,79 +162,98 @@ pub fn diagnose(
             outline: j.outline,
             verdict: j.reject.map_or("ok", reason),
         }
-    };
-    let refine = |c: &Cluster| match ctx.refine_traced(c) {
-        Ok(v) => (v.detection.world_from_object, "ok"),
-        Err((r, pose)) => (pose, reason(r)),
-    };
-    let found = super::locate(model, points, sensor, prior, params);
-    let detections = found
-        .detections
-        .iter()
-        .map(|det| DetectionTrace {
-            world_from_object: det.world_from_object,
-            score: det.score,
-            judged: judged(&det.world_from_object),
-        })
-        .collect();
-    let truths = truths
-        .iter()
-        .map(|truth| {
-            let mut t = TruthTrace {
-                cluster_err: f64::INFINITY,
-                refined_err: f64::INFINITY,
-                refined: "none",
-                ..TruthTrace::default()
+    }
+
+    /// Refines `c` as `locate` does: the pose it ends at, and "ok" or why
+    /// it was rejected.
+    fn refine(&self, c: &Cluster) -> (Isometry3<f64>, &'static str) {
+        match self.ctx.refine_traced(c) {
+            Ok(v) => (v.detection.world_from_object, "ok"),
+            Err((r, pose)) => (pose, reason(r)),
+        }
+    }
+
+    /// `truth` through the stages: its points in the scene, the nearest
+    /// cluster and what refining it gives, and what refining and verifying
+    /// the true pose itself gives.
+    fn trace(&self, truth: &Isometry3<f64>) -> TruthTrace {
+        let d = f64::from(self.model.diameter);
+        let mut t = TruthTrace {
+            cluster_err: f64::INFINITY,
+            refined_err: f64::INFINITY,
+            refined: "none",
+            ..TruthTrace::default()
+        };
+        (t.on_part, t.in_blob) = self.scene_points_on(truth);
+        if let Some(near) = self.nearest_cluster(truth) {
+            t.cluster_err = near.err;
+            t.cluster_rank = near.rank;
+            t.cluster_share = near.share;
+            t.clusters_in_blob = near.in_blob;
+            let (p, r) = self.refine(near.cluster);
+            t.refined_err = (self.error)(&p, truth) / d;
+            t.refined = if near.share < MIN_RELATIVE_VOTES && r == "ok" {
+                "votes"
+            } else {
+                r
             };
-            let pose = truth.cast::<f32>();
-            let reach2 = scales.inlier.max(scales.voxel).powi(2);
-            let stride = (model.fine_pts.len() / 400).max(1);
-            let mut seen = std::collections::HashSet::new();
-            for p in model.fine_pts.iter().step_by(stride) {
-                let q = pose * Point3::from(*p);
-                if let Some((i, dist2)) = scene.nearest(&[q.x, q.y, q.z])
-                    && dist2 < reach2
-                    && seen.insert(i)
-                {
-                    t.on_part += 1;
-                    t.in_blob += usize::from(scene.blob[i] != NO_BLOB);
+        }
+        let own = Cluster {
+            pose: *truth,
+            votes: 0.0,
+            centre: truth.cast::<f32>() * Point3::from(self.model.centroid),
+            up: None,
+        };
+        let (p, r) = self.refine(&own);
+        t.truth_err = (self.error)(&p, truth) / d;
+        t.truth = r;
+        t.truth_judged = self.judged(truth);
+        t
+    }
+
+    /// The scene voxels within reach (the inlier distance, at least a
+    /// voxel) of ~400 of the model's fine points posed at `truth`, and how
+    /// many of them are in a blob.
+    fn scene_points_on(&self, truth: &Isometry3<f64>) -> (usize, usize) {
+        let (model, scene, scales) = (self.model, self.scene, &self.ctx.scales);
+        let pose = truth.cast::<f32>();
+        let reach2 = scales.inlier.max(scales.voxel).powi(2);
+        let stride = (model.fine_pts.len() / 400).max(1);
+        let mut seen = std::collections::HashSet::new();
+        let (mut on_part, mut in_blob) = (0, 0);
+        for p in model.fine_pts.iter().step_by(stride) {
+            let q = pose * Point3::from(*p);
+            if let Some((i, dist2)) = scene.nearest(&[q.x, q.y, q.z])
+                && dist2 < reach2
+                && seen.insert(i)
+            {
+                on_part += 1;
+                in_blob += usize::from(scene.blob[i] != NO_BLOB);
+            }
+        }
+        (on_part, in_blob)
+    }
+
+    /// The cluster of any blob with the least error to `truth`; `None` if
+    /// none has a finite one.
+    fn nearest_cluster(&self, truth: &Isometry3<f64>) -> Option<Nearest<'_>> {
+        let d = f64::from(self.model.diameter);
+        let mut best: Option<Nearest<'_>> = None;
+        for blob in self.clusters.iter().flatten() {
+            let top = blob.first().map_or(0.0, |c| c.votes);
+            for (rank, c) in blob.iter().enumerate() {
+                let err = (self.error)(&c.pose, truth) / d;
+                if err < best.as_ref().map_or(f64::INFINITY, |b| b.err) {
+                    best = Some(Nearest {
+                        cluster: c,
+                        err,
+                        rank,
+                        share: c.votes / top.max(1e-9),
+                        in_blob: blob.len(),
+                    });
                 }
             }
-            let mut best: Option<(&Cluster, usize, f32, usize)> = None;
-            for blob in clusters.iter().flatten() {
-                let top = blob.first().map_or(0.0, |c| c.votes);
-                for (rank, c) in blob.iter().enumerate() {
-                    let e = error(&c.pose, truth) / d;
-                    if e < t.cluster_err {
-                        t.cluster_err = e;
-                        best = Some((c, rank, c.votes / top.max(1e-9), blob.len()));
-                    }
-                }
-            }
-            if let Some((c, rank, share, n)) = best {
-                t.cluster_rank = rank;
-                t.cluster_share = share;
-                t.clusters_in_blob = n;
-                let (p, r) = refine(c);
-                t.refined_err = error(&p, truth) / d;
-                t.refined = if share < MIN_RELATIVE_VOTES && r == "ok" {
-                    "votes"
-                } else {
-                    r
-                };
-            }
-            let own = Cluster {
-                pose: *truth,
-                votes: 0.0,
-                centre: pose * c_obj,
-                up: None,
-            };
-            let (p, r) = refine(&own);
-            t.truth_err = error(&p, truth) / d;
-            t.truth = r;
-            t.truth_judged = judged(truth);
-            t
-        })
-        .collect();
-    (truths, detections)
+        }
+        best
+    }
 }
