@@ -109,6 +109,129 @@ pub struct PreparedModel {
     pub(crate) words: usize,
 }
 
+/// The model's surface sampled at the fine step (ICP and verification) and
+/// at the voting step s (the pair table), metres, object frame.
+struct Sampled {
+    step: f32,
+    fine_step: f32,
+    fine_pts: Vec<[f32; 3]>,
+    fine_nrm: Vec<[f32; 3]>,
+    vote_pts: Vec<[f32; 3]>,
+    vote_nrm: Vec<[f32; 3]>,
+}
+
+impl Sampled {
+    fn new(
+        vertices: &[Point3<f32>],
+        tris: &[[u32; 3]],
+        diameter: f32,
+        params: &ModelParams,
+    ) -> Result<Self, ModelError> {
+        let step = params.sampling_ratio * diameter;
+        let fine_step = params.fine_ratio * diameter;
+        let (dense, dense_nrm) = sample_surface(vertices, tris, fine_step)?;
+        let (fine_pts, fine_nrm) = downsample(&dense, &dense_nrm, fine_step);
+        let (vote_pts, vote_nrm) = downsample(&dense, &dense_nrm, step);
+        Ok(Self {
+            step,
+            fine_step,
+            fine_pts,
+            fine_nrm,
+            vote_pts,
+            vote_nrm,
+        })
+    }
+
+    /// The distinctive fine points (indices) and the reference points and
+    /// normals of the pair table: for a symmetric model, the voting points
+    /// that break its symmetry (and none distinctive otherwise), else every
+    /// voting point.
+    fn references(
+        &self,
+        symmetry: Option<&Symmetry>,
+        grid: &PointGrid,
+    ) -> (Vec<u32>, Vec<[f32; 3]>, Vec<[f32; 3]>) {
+        let (fine_pts, fine_nrm) = (&self.fine_pts, &self.fine_nrm);
+        match symmetry {
+            Some(sym) => {
+                let distinctive: Vec<u32> = (0..fine_pts.len())
+                    .filter(|&i| {
+                        is_distinctive(&fine_pts[i], &fine_nrm[i], sym, grid, fine_pts, fine_nrm)
+                    })
+                    .map(|i| i as u32)
+                    .collect();
+                let (rp, rn) = symmetric_references(
+                    &self.vote_pts,
+                    &self.vote_nrm,
+                    sym,
+                    self.step,
+                    grid,
+                    fine_pts,
+                    fine_nrm,
+                );
+                (distinctive, rp, rn)
+            }
+            None => (Vec::new(), self.vote_pts.clone(), self.vote_nrm.clone()),
+        }
+    }
+}
+
+/// What the model's views see of its own mesh: the view directions
+/// (object frame, unit) and the lengths the visibility test reads (m).
+struct Seen<'a> {
+    mesh: &'a TriMesh,
+    views: &'a [[f32; 3]],
+    fine_step: f32,
+    diameter: f32,
+}
+
+impl Seen<'_> {
+    /// The pair table of the reference points against the voting points,
+    /// keeping only pairs that some view sees together.
+    fn pair_table(
+        &self,
+        sampled: &Sampled,
+        ref_pts: &[[f32; 3]],
+        ref_nrm: &[[f32; 3]],
+        angle_bins: u32,
+    ) -> PpfTable {
+        let (mesh, views) = (self.mesh, self.views);
+        let (fine_step, diameter) = (self.fine_step, self.diameter);
+        let (vote_pts, vote_nrm) = (&sampled.vote_pts, &sampled.vote_nrm);
+        let ref_views = view_masks(mesh, views, ref_pts, ref_nrm, fine_step, diameter);
+        let vote_views = view_masks(mesh, views, vote_pts, vote_nrm, fine_step, diameter);
+        let vw = views.len().div_ceil(64);
+        let co_visible = |r: usize, i: usize| {
+            (0..vw).any(|w| ref_views[r * vw + w] & vote_views[i * vw + w] != 0)
+        };
+        let quant = Quantizer::new(sampled.step, diameter, angle_bins.max(3));
+        PpfTable::build(ref_pts, ref_nrm, vote_pts, vote_nrm, quant, co_visible)
+    }
+
+    /// The views × words bitset of which fine points each view sees, and
+    /// its words per view.
+    fn visibility(&self, sampled: &Sampled) -> (Vec<u64>, usize) {
+        let (fine_pts, fine_nrm) = (&sampled.fine_pts, &sampled.fine_nrm);
+        let words = fine_pts.len().div_ceil(64);
+        let visibility: Vec<u64> = self
+            .views
+            .par_iter()
+            .flat_map_iter(|v| {
+                view_bits(
+                    self.mesh,
+                    v,
+                    fine_pts,
+                    fine_nrm,
+                    self.fine_step,
+                    self.diameter,
+                    words,
+                )
+            })
+            .collect();
+        (visibility, words)
+    }
+}
+
 impl PreparedModel {
     /// Prepares a mesh given in metres in the object frame.
     pub fn prepare(
@@ -126,30 +249,17 @@ impl PreparedModel {
                 max: params.max_diameter,
             });
         }
-        let step = params.sampling_ratio * diameter;
-        let fine_step = params.fine_ratio * diameter;
-        let (dense, dense_nrm) = sample_surface(vertices, &tris, fine_step)?;
-        let (fine_pts, fine_nrm) = downsample(&dense, &dense_nrm, fine_step);
-        let (vote_pts, vote_nrm) = downsample(&dense, &dense_nrm, step);
-        let centroid = mean(&fine_pts);
-
-        let grid = PointGrid::new(&fine_pts, 1.5 * fine_step);
-        let symmetry = detect_symmetry(&fine_pts, &fine_nrm, centroid, &grid, params);
-        let (distinctive, ref_pts, ref_nrm) = match &symmetry {
-            Some(sym) => {
-                let distinctive: Vec<u32> = (0..fine_pts.len())
-                    .filter(|&i| {
-                        is_distinctive(&fine_pts[i], &fine_nrm[i], sym, &grid, &fine_pts, &fine_nrm)
-                    })
-                    .map(|i| i as u32)
-                    .collect();
-                let (rp, rn) = symmetric_references(
-                    &vote_pts, &vote_nrm, sym, step, &grid, &fine_pts, &fine_nrm,
-                );
-                (distinctive, rp, rn)
-            }
-            None => (Vec::new(), vote_pts.clone(), vote_nrm.clone()),
-        };
+        let sampled = Sampled::new(vertices, &tris, diameter, params)?;
+        let centroid = mean(&sampled.fine_pts);
+        let grid = PointGrid::new(&sampled.fine_pts, 1.5 * sampled.fine_step);
+        let symmetry = detect_symmetry(
+            &sampled.fine_pts,
+            &sampled.fine_nrm,
+            centroid,
+            &grid,
+            params,
+        );
+        let (distinctive, ref_pts, ref_nrm) = sampled.references(symmetry.as_ref(), &grid);
         if ref_pts.len() > u16::MAX as usize {
             return Err(ModelError::TooManyReferencePoints {
                 count: ref_pts.len(),
@@ -162,22 +272,22 @@ impl PreparedModel {
             .into_iter()
             .map(Into::into)
             .collect();
-        // Keep only pairs that some view sees together.
-        let ref_views = view_masks(&mesh, &views, &ref_pts, &ref_nrm, fine_step, diameter);
-        let vote_views = view_masks(&mesh, &views, &vote_pts, &vote_nrm, fine_step, diameter);
-        let vw = views.len().div_ceil(64);
-        let co_visible = |r: usize, i: usize| {
-            (0..vw).any(|w| ref_views[r * vw + w] & vote_views[i * vw + w] != 0)
+        let seen = Seen {
+            mesh: &mesh,
+            views: &views,
+            fine_step: sampled.fine_step,
+            diameter,
         };
-        let quant = Quantizer::new(step, diameter, params.angle_bins.max(3));
-        let table = PpfTable::build(&ref_pts, &ref_nrm, &vote_pts, &vote_nrm, quant, co_visible);
-        let words = fine_pts.len().div_ceil(64);
-        let visibility: Vec<u64> = views
-            .par_iter()
-            .flat_map_iter(|v| {
-                view_bits(&mesh, v, &fine_pts, &fine_nrm, fine_step, diameter, words)
-            })
-            .collect();
+        let table = seen.pair_table(&sampled, &ref_pts, &ref_nrm, params.angle_bins);
+        let (visibility, words) = seen.visibility(&sampled);
+        let Sampled {
+            step,
+            fine_step,
+            fine_pts,
+            fine_nrm,
+            vote_pts,
+            vote_nrm,
+        } = sampled;
 
         Ok(Self {
             diameter,
