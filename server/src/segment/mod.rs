@@ -125,6 +125,84 @@ struct Pick {
     mask: u64,
 }
 
+/// One chunk's points in coordinate lanes (x, y, z), so that the finite
+/// count, the transform and the cell index are plain loops over
+/// contiguous f32 that the compiler vectorises.
+struct Lanes {
+    xs: Vec<f32>,
+    ys: Vec<f32>,
+    zs: Vec<f32>,
+}
+
+impl Lanes {
+    /// Decodes the x y z of every `step`-byte record of `bytes`.
+    #[inline]
+    fn decode(bytes: &[u8], step: usize) -> Self {
+        let n = bytes.len() / step;
+        let (mut xs, mut ys, mut zs) = (vec![0.0f32; n], vec![0.0f32; n], vec![0.0f32; n]);
+        for (record, ((x, y), z)) in bytes
+            .chunks_exact(step)
+            .zip(xs.iter_mut().zip(ys.iter_mut()).zip(zs.iter_mut()))
+        {
+            [*x, *y, *z] = read_xyz(record);
+        }
+        Self { xs, ys, zs }
+    }
+
+    /// How many points have a non-finite coordinate.
+    #[inline]
+    fn non_finite(&self) -> usize {
+        self.xs
+            .iter()
+            .zip(&self.ys)
+            .zip(&self.zs)
+            .map(|((x, y), z)| usize::from(!(x.is_finite() & y.is_finite() & z.is_finite())))
+            .sum()
+    }
+
+    /// The points inside the grid (and, with `AROUND`, the box `around`
+    /// round it), in order, with their `cells` (compacted in place).
+    #[inline]
+    fn keep<const AROUND: bool>(
+        &self,
+        mut cells: Vec<u32>,
+        around: &([f32; 3], [f32; 3]),
+    ) -> (Vec<[f32; 3]>, Vec<u32>) {
+        let (xs, ys, zs) = (&self.xs, &self.ys, &self.zs);
+        let n = xs.len();
+        let (alo, ahi) = *around;
+        let mut points = vec![[0.0f32; 3]; n];
+        let mut kept_points = 0usize;
+        for i in 0..n {
+            let (Some(&cell), Some(&x), Some(&y), Some(&z)) =
+                (cells.get(i), xs.get(i), ys.get(i), zs.get(i))
+            else {
+                break;
+            };
+            if let (Some(slot), Some(c)) = (points.get_mut(kept_points), cells.get_mut(kept_points))
+            {
+                *slot = [x, y, z];
+                *c = cell;
+            }
+            let keep = if AROUND {
+                (cell != OUTSIDE)
+                    | ((x >= alo[0])
+                        & (x <= ahi[0])
+                        & (y >= alo[1])
+                        & (y <= ahi[1])
+                        & (z >= alo[2])
+                        & (z <= ahi[2]))
+            } else {
+                cell != OUTSIDE
+            };
+            kept_points += usize::from(keep);
+        }
+        points.truncate(kept_points);
+        cells.truncate(kept_points);
+        (points, cells)
+    }
+}
+
 /// What the first pass over one chunk of the cloud found.
 struct ChunkOut {
     /// The chunk's finite points inside the grid, world frame, in order.
@@ -280,66 +358,10 @@ impl Segmenter {
         around: &([f32; 3], [f32; 3]),
     ) -> ChunkOut {
         let regions = self.outputs.len();
-        let n = bytes.len() / step;
-        // Decode into coordinate lanes (x, y, z), so that the finite count,
-        // the transform and the cell index below are plain loops over
-        // contiguous f32 that the compiler vectorises.
-        let (mut xs, mut ys, mut zs) = (vec![0.0f32; n], vec![0.0f32; n], vec![0.0f32; n]);
-        for (record, ((x, y), z)) in bytes
-            .chunks_exact(step)
-            .zip(xs.iter_mut().zip(ys.iter_mut()).zip(zs.iter_mut()))
-        {
-            [*x, *y, *z] = read_xyz(record);
-        }
-        let non_finite: usize = xs
-            .iter()
-            .zip(&ys)
-            .zip(&zs)
-            .map(|((x, y), z)| usize::from(!(x.is_finite() & y.is_finite() & z.is_finite())))
-            .sum();
-        let mut cells = vec![OUTSIDE; n];
-        for (((x, y), z), c) in xs
-            .iter_mut()
-            .zip(ys.iter_mut())
-            .zip(zs.iter_mut())
-            .zip(cells.iter_mut())
-        {
-            let q = rigid.apply([*x, *y, *z]);
-            [*x, *y, *z] = q;
-            *c = self.grid.cell_of(q);
-        }
-        // Keep the points inside the grid (and, with `AROUND`, the box
-        // round it), in order (cells compacted in place).
-        let (alo, ahi) = *around;
-        let mut points = vec![[0.0f32; 3]; n];
-        let mut kept_points = 0usize;
-        for i in 0..n {
-            let (Some(&cell), Some(&x), Some(&y), Some(&z)) =
-                (cells.get(i), xs.get(i), ys.get(i), zs.get(i))
-            else {
-                break;
-            };
-            if let (Some(slot), Some(c)) = (points.get_mut(kept_points), cells.get_mut(kept_points))
-            {
-                *slot = [x, y, z];
-                *c = cell;
-            }
-            let keep = if AROUND {
-                (cell != OUTSIDE)
-                    | ((x >= alo[0])
-                        & (x <= ahi[0])
-                        & (y >= alo[1])
-                        & (y <= ahi[1])
-                        & (z >= alo[2])
-                        & (z <= ahi[2]))
-            } else {
-                cell != OUTSIDE
-            };
-            kept_points += usize::from(keep);
-        }
-        points.truncate(kept_points);
-        cells.truncate(kept_points);
-
+        let mut lanes = Lanes::decode(bytes, step);
+        let non_finite = lanes.non_finite();
+        let cells = self.transform_lanes(&mut lanes, rigid);
+        let (points, cells) = lanes.keep::<AROUND>(cells, around);
         let mut out = ChunkOut {
             points,
             picks: vec![Vec::new(); regions],
@@ -347,6 +369,34 @@ impl Segmenter {
             kept: 0,
             non_finite,
         };
+        self.test_runs::<AROUND>(&mut out, &cells);
+        out
+    }
+
+    /// Moves `lanes` into the world frame, in place, and gives each point
+    /// its grid cell ([`OUTSIDE`] when outside the grid).
+    #[inline]
+    fn transform_lanes(&self, lanes: &mut Lanes, rigid: &RigidF32) -> Vec<u32> {
+        let mut cells = vec![OUTSIDE; lanes.xs.len()];
+        for (((x, y), z), c) in lanes
+            .xs
+            .iter_mut()
+            .zip(lanes.ys.iter_mut())
+            .zip(lanes.zs.iter_mut())
+            .zip(cells.iter_mut())
+        {
+            let q = rigid.apply([*x, *y, *z]);
+            [*x, *y, *z] = q;
+            *c = self.grid.cell_of(q);
+        }
+        cells
+    }
+
+    /// Tests each run of consecutive kept points in one cell (at most
+    /// [`MAX_RUN`] long) against its cell's regions; with `AROUND`, the
+    /// points outside the grid are only kept.
+    #[inline]
+    fn test_runs<const AROUND: bool>(&self, out: &mut ChunkOut, cells: &[u32]) {
         let mut start = 0;
         while start < cells.len() {
             let cell = cells[start];
@@ -356,11 +406,10 @@ impl Segmenter {
                 end += 1;
             }
             if !AROUND || cell != OUTSIDE {
-                self.test_run(&mut out, start, end - start, cell);
+                self.test_run(out, start, end - start, cell);
             }
             start = end;
         }
-        out
     }
 
     /// Tests `out.points[start..start + len]` (one cell's run) against the
