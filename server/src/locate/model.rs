@@ -10,7 +10,7 @@ use serde::{Deserialize, Serialize};
 
 use super::ppf::{PpfTable, Quantizer};
 use super::sampling::SplitMix64;
-use super::voxel::{KeyIndex, cell_of, voxel_key};
+use super::voxel::{KeyIndex, cell_of, sorted_by_voxel};
 use crate::maths::{dot, norm2, sorted_eigen, sub};
 
 /// How a model is prepared. Lengths are ratios of the model diameter D.
@@ -594,13 +594,7 @@ fn sample_surface(
 /// cluster (normals > 30° apart stay separate, so thin walls and edges keep
 /// both sides).
 fn downsample(pts: &[[f32; 3]], nrm: &[[f32; 3]], step: f32) -> (Vec<[f32; 3]>, Vec<[f32; 3]>) {
-    let inv = 1.0 / step;
-    let mut keyed: Vec<(u64, u32)> = pts
-        .iter()
-        .enumerate()
-        .filter_map(|(i, p)| voxel_key(cell_of(p, inv)).map(|k| (k, i as u32)))
-        .collect();
-    keyed.sort_unstable();
+    let keyed = sorted_by_voxel(pts, 1.0 / step);
     let cos30 = 30f32.to_radians().cos();
     let mut out_p = Vec::new();
     let mut out_n = Vec::new();
@@ -673,12 +667,7 @@ pub(crate) struct PointGrid {
 impl PointGrid {
     pub(crate) fn new(pts: &[[f32; 3]], cell: f32) -> Self {
         let inv = 1.0 / cell;
-        let mut keyed: Vec<(u64, u32)> = pts
-            .iter()
-            .enumerate()
-            .filter_map(|(i, p)| voxel_key(cell_of(p, inv)).map(|k| (k, i as u32)))
-            .collect();
-        keyed.sort_unstable();
+        let keyed = sorted_by_voxel(pts, inv);
         let mut index = KeyIndex::with_capacity(keyed.len());
         let mut starts = Vec::new();
         let mut order = Vec::with_capacity(keyed.len());

@@ -29,6 +29,19 @@ pub(crate) fn cell_of(p: &[f32; 3], inv_step: f32) -> [i32; 3] {
     ]
 }
 
+/// Each point's voxel key on a grid of pitch `inv_step`⁻¹ with its index,
+/// sorted: a voxel's points are consecutive, in index order. Points beyond
+/// the keys' range are left out.
+pub(crate) fn sorted_by_voxel(pts: &[[f32; 3]], inv_step: f32) -> Vec<(u64, u32)> {
+    let mut keyed: Vec<(u64, u32)> = pts
+        .iter()
+        .enumerate()
+        .filter_map(|(i, p)| voxel_key(cell_of(p, inv_step)).map(|k| (k, i as u32)))
+        .collect();
+    keyed.sort_unstable();
+    keyed
+}
+
 /// An open-addressing map from a voxel key to a dense index (no deletion).
 #[derive(Clone, Debug)]
 pub(crate) struct KeyIndex {
