@@ -16,18 +16,16 @@ use std::time::Instant;
 use anyhow::Context;
 use locus_server::constraints::{BeltConstraint, Constraint, ConstraintId, Geometry, Provenance};
 use locus_server::events::{ObjectType, Timestamp};
-use locus_server::locate::{ModelParams, PreparedModel, Prior};
-use locus_server::mesh::{MeshFormat, Units, parse};
-use locus_server::model_registry::predict;
 use locus_server::segment::Segmenter;
 use locus_server::segment_and_locate::{
-    LocateAsk, LocateMode, LocatePurpose, Verdict, learned_epsilon, part_radius, resting_axes,
+    LocateAsk, LocateMode, LocatePurpose, Verdict, learned_epsilon, part_radius,
     segment_and_locate, structured_prior,
 };
 use locus_server::stable_pose::{StablePose, StablePoseId};
 use nalgebra::{Point3, Vector3};
 use sim_harness::camera::{RenderOptions, Sensor, render};
 use sim_harness::cell::{CellLayout, paper_cell_scene};
+use sim_harness::rotorcap::{RegisteredRotorcap, registered_rotorcap};
 
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);
@@ -40,18 +38,9 @@ fn main() -> anyhow::Result<()> {
     let runs: usize = args.next().map(|s| s.parse()).transpose()?.unwrap_or(10);
     let max_instances: usize = args.next().map(|s| s.parse()).transpose()?.unwrap_or(1);
 
-    let mesh = parse(
-        &sim_harness::rotorcap::rotorcap_mesh().to_stl_bytes(),
-        MeshFormat::Stl,
-        Units::Metres,
-    )?;
-    let model = PreparedModel::prepare(&mesh.vertices, &mesh.triangles, &ModelParams::default())
-        .context("preparing the rotorcap")?;
-    let (predicted, _) = predict(&mesh, &model);
-    let full_prior = Prior {
-        resting: resting_axes(&predicted),
-        ..Prior::NONE
-    };
+    let RegisteredRotorcap {
+        model, full_prior, ..
+    } = registered_rotorcap()?;
     let layout = CellLayout::paper();
     let belt = layout.belt;
     let camera = layout.camera();

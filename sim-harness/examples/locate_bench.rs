@@ -21,14 +21,10 @@ use std::time::Instant;
 use anyhow::Context;
 use locus_server::constraints::{BeltConstraint, Constraint, ConstraintId, Geometry, Provenance};
 use locus_server::events::{ObjectType, Timestamp};
-use locus_server::locate::{
-    Estimate, LocateParams, ModelParams, PreparedModel, Prior, add_error, locate,
-};
-use locus_server::mesh::{MeshFormat, Units, parse};
-use locus_server::model_registry::predict;
+use locus_server::locate::{Estimate, LocateParams, PreparedModel, Prior, add_error, locate};
 use locus_server::segment::Segmenter;
 use locus_server::segment_and_locate::{
-    LocateAsk, LocateMode, LocateOutcome, LocatePurpose, Verdict, resting_axes, segment_and_locate,
+    LocateAsk, LocateMode, LocateOutcome, LocatePurpose, Verdict, segment_and_locate,
     structured_prior,
 };
 use locus_server::stable_pose::{StablePose, StablePoseId};
@@ -36,7 +32,7 @@ use nalgebra::{Isometry3, Point3, Vector3};
 use sim_harness::camera::{RenderOptions, Sensor, render};
 use sim_harness::cell::{CellLayout, paper_cell_scene};
 use sim_harness::output::process_cpu_ms;
-use sim_harness::rotorcap::rotorcap_mesh;
+use sim_harness::rotorcap::{RegisteredRotorcap, registered_rotorcap};
 
 const VISIBLE_POINTS: usize = 400;
 const CROP_RADIUS: f64 = 0.12;
@@ -125,25 +121,17 @@ fn main() -> anyhow::Result<()> {
     let seeds: u64 = args.next().map(|s| s.parse()).transpose()?.unwrap_or(5);
     let runs: usize = args.next().map(|s| s.parse()).transpose()?.unwrap_or(10);
 
-    // Registered as RegisterModel registers it: from its STL file.
-    let mesh = parse(
-        &rotorcap_mesh().to_stl_bytes(),
-        MeshFormat::Stl,
-        Units::Metres,
-    )?;
-    let t = Instant::now();
-    let model = PreparedModel::prepare(&mesh.vertices, &mesh.triangles, &ModelParams::default())
-        .context("preparing the rotorcap")?;
-    // The full scene is searched as the service searches it: with the
-    // resting axes of the stable poses RegisterModel predicts from the CAD.
-    let (predicted, _) = predict(&mesh, &model);
-    let full_prior = Prior {
-        resting: resting_axes(&predicted),
-        ..Prior::NONE
-    };
+    // Registered as RegisterModel registers it: from its STL file. The
+    // full scene is searched as the service searches it: with the resting
+    // axes of the stable poses RegisterModel predicts from the CAD.
+    let RegisteredRotorcap {
+        model,
+        full_prior,
+        registered_ms,
+    } = registered_rotorcap()?;
     println!(
         "model: prepared in {:.0} ms; D {:.1} mm, {} surface points, {} voting points, {} reference points, {} table entries, {} distinctive points, symmetry axis {:?}; {} threads",
-        t.elapsed().as_secs_f64() * 1e3,
+        registered_ms,
         model.diameter() * 1e3,
         model.surface_points(),
         model.voting_points(),

@@ -15,6 +15,13 @@
 //! ```
 
 use std::f64::consts::TAU;
+use std::time::Instant;
+
+use anyhow::Context;
+use locus_server::locate::{ModelParams, PreparedModel, Prior};
+use locus_server::mesh::{MeshFormat, Units, parse};
+use locus_server::model_registry::predict;
+use locus_server::segment_and_locate::resting_axes;
 
 use crate::mesh::{Mesh, MeshBuilder, cylinder_mesh, wall};
 
@@ -125,6 +132,43 @@ pub fn rotorcap_mesh() -> Mesh {
         false,
     );
     b.build()
+}
+
+/// The rotorcap as RegisterModel registers it, and the prior the service
+/// searches a full scene for it with.
+pub struct RegisteredRotorcap {
+    /// Prepared with the default parameters from its STL file (metres).
+    pub model: PreparedModel,
+    /// The resting axes of the stable poses predicted from the CAD.
+    pub full_prior: Prior,
+    /// The wall time of preparing the model and predicting its stable
+    /// poses (ms).
+    pub registered_ms: f64,
+}
+
+/// [`rotorcap_mesh`] registered as RegisterModel registers it.
+///
+/// # Errors
+/// If the STL does not parse or the model cannot be prepared.
+pub fn registered_rotorcap() -> anyhow::Result<RegisteredRotorcap> {
+    let mesh = parse(
+        &rotorcap_mesh().to_stl_bytes(),
+        MeshFormat::Stl,
+        Units::Metres,
+    )?;
+    let t = Instant::now();
+    let model = PreparedModel::prepare(&mesh.vertices, &mesh.triangles, &ModelParams::default())
+        .context("preparing the rotorcap")?;
+    let (predicted, _) = predict(&mesh, &model);
+    let full_prior = Prior {
+        resting: resting_axes(&predicted),
+        ..Prior::NONE
+    };
+    Ok(RegisteredRotorcap {
+        model,
+        full_prior,
+        registered_ms: t.elapsed().as_secs_f64() * 1e3,
+    })
 }
 
 /// The plain-cylinder look-alike: the rotorcap's body size (⌀80 mm, 40 mm
