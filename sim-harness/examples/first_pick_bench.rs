@@ -13,18 +13,14 @@
 
 use std::time::Instant;
 
-use anyhow::Context;
-use locus_server::constraints::{BeltConstraint, Constraint, ConstraintId, Geometry, Provenance};
-use locus_server::events::{ObjectType, Timestamp};
 use locus_server::segment::Segmenter;
 use locus_server::segment_and_locate::{
     LocateAsk, LocateMode, LocatePurpose, Verdict, learned_epsilon, part_radius,
     segment_and_locate, structured_prior,
 };
-use locus_server::stable_pose::{StablePose, StablePoseId};
-use nalgebra::{Point3, Vector3};
+use nalgebra::Point3;
 use sim_harness::camera::{RenderOptions, Sensor, render};
-use sim_harness::cell::{CellLayout, paper_cell_scene};
+use sim_harness::cell::{CellLayout, learned_belt, paper_cell_scene};
 use sim_harness::rotorcap::{RegisteredRotorcap, registered_rotorcap};
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -63,43 +59,8 @@ fn main() -> anyhow::Result<()> {
         );
         let sensor_cloud = frame.to_sensor_cloud();
         let cloud = sensor_cloud.view()?;
-        let first = truth.parts.first().context("no parts")?.1;
-        let mean = truth
-            .parts
-            .iter()
-            .fold(Vector3::zeros(), |a, (_, p)| a + p.translation.vector)
-            / truth.parts.len() as f64;
-        let now = Timestamp::now();
-        let mut constraint = Constraint {
-            id: ConstraintId("bench-belt".into()),
-            object_type: ObjectType::try_new("rotorcap")?,
-            geometry: Geometry::Belt(BeltConstraint {
-                point: Point3::new(belt.top_centre.x, mean.y, mean.z),
-                direction: Vector3::x_axis(),
-                t_min: -0.5 * belt.length,
-                t_max: 0.5 * belt.length,
-            }),
-            stable_pose: Some(StablePoseId(0)),
-            epsilon: 0.12,
-            support: truth.parts.len() as u64,
-            first_seen: now,
-            last_seen: now,
-            origin: Provenance::Learned,
-            rms_residual: 0.002,
-            retired: false,
-            role: locus_server::constraints::Role::Source,
-        };
+        let (mut constraint, stable) = learned_belt(&belt, &truth.parts, 0.12, 0.002)?;
         constraint.epsilon = learned_epsilon(&constraint, part_radius(&model));
-        let up = Vector3::z_axis();
-        let stable = StablePose {
-            id: StablePoseId(0),
-            axis_in_object: first.rotation.inverse() * up,
-            support_normal: up,
-            normal_estimated: false,
-            count: truth.parts.len() as u64,
-            spread: 0.0,
-            example: first,
-        };
         let crop_prior = structured_prior(&model, &constraint, &stable);
         let constraints = vec![constraint];
         let segmenter = Segmenter::new(&constraints);

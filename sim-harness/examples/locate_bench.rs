@@ -18,19 +18,15 @@
 
 use std::time::Instant;
 
-use anyhow::Context;
-use locus_server::constraints::{BeltConstraint, Constraint, ConstraintId, Geometry, Provenance};
-use locus_server::events::{ObjectType, Timestamp};
 use locus_server::locate::{Estimate, LocateParams, PreparedModel, Prior, add_error, locate};
 use locus_server::segment::Segmenter;
 use locus_server::segment_and_locate::{
     LocateAsk, LocateMode, LocateOutcome, LocatePurpose, Verdict, segment_and_locate,
     structured_prior,
 };
-use locus_server::stable_pose::{StablePose, StablePoseId};
-use nalgebra::{Isometry3, Point3, Vector3};
+use nalgebra::{Isometry3, Point3};
 use sim_harness::camera::{RenderOptions, Sensor, render};
-use sim_harness::cell::{CellLayout, paper_cell_scene};
+use sim_harness::cell::{Belt, CellLayout, learned_belt, paper_cell_scene};
 use sim_harness::output::process_cpu_ms;
 use sim_harness::rotorcap::{RegisteredRotorcap, registered_rotorcap};
 
@@ -178,7 +174,7 @@ fn main() -> anyhow::Result<()> {
         // What the service knows of this crop once the belt is learned: the
         // structured belt constraint through the parts' origins and their
         // stable pose (the axis that points up in every one of them).
-        let prior = belt_prior(&model, &truth.parts, c, belt.length)?;
+        let prior = belt_prior(&model, &truth.parts, &belt)?;
         for (k, (name, pts, prior)) in [
             ("full", &world, &full_prior),
             ("crop", &crop, &prior),
@@ -401,43 +397,8 @@ fn full_scene_locate(
 fn belt_prior(
     model: &PreparedModel,
     parts: &[(sim_harness::scene::ObjectId, Isometry3<f64>)],
-    belt_centre: Point3<f64>,
-    belt_length: f64,
+    belt: &Belt,
 ) -> anyhow::Result<Prior> {
-    let first = parts.first().context("no parts on the belt")?.1;
-    let mean = parts
-        .iter()
-        .fold(Vector3::zeros(), |a, (_, p)| a + p.translation.vector)
-        / parts.len() as f64;
-    let now = Timestamp::now();
-    let constraint = Constraint {
-        id: ConstraintId("bench-belt".into()),
-        object_type: ObjectType::try_new("rotorcap")?,
-        geometry: Geometry::Belt(BeltConstraint {
-            point: Point3::new(belt_centre.x, mean.y, mean.z),
-            direction: Vector3::x_axis(),
-            t_min: -0.5 * belt_length,
-            t_max: 0.5 * belt_length,
-        }),
-        stable_pose: Some(StablePoseId(0)),
-        epsilon: CROP_RADIUS,
-        support: parts.len() as u64,
-        first_seen: now,
-        last_seen: now,
-        origin: Provenance::Learned,
-        rms_residual: 0.0,
-        retired: false,
-        role: locus_server::constraints::Role::Source,
-    };
-    let up = Vector3::z_axis();
-    let stable = StablePose {
-        id: StablePoseId(0),
-        axis_in_object: first.rotation.inverse() * up,
-        support_normal: up,
-        normal_estimated: false,
-        count: parts.len() as u64,
-        spread: 0.0,
-        example: first,
-    };
+    let (constraint, stable) = learned_belt(belt, parts, CROP_RADIUS, 0.0)?;
     Ok(structured_prior(model, &constraint, &stable))
 }

@@ -7,6 +7,12 @@
 
 use std::f64::consts::{FRAC_PI_2, TAU};
 
+use anyhow::Context;
+use locus_server::constraints::{
+    BeltConstraint, Constraint, ConstraintId, Geometry, Provenance, Role,
+};
+use locus_server::events::{ObjectType, Timestamp};
+use locus_server::stable_pose::{StablePose, StablePoseId};
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
 use parry3d::shape::SharedShape;
 use rand::{Rng, SeedableRng};
@@ -471,6 +477,57 @@ pub fn paper_cell_scene(seed: u64) -> (Scene, GroundTruth) {
     let mut rng = Pcg64::seed_from_u64(seed);
     truth.parts = layout.refill_belt(&mut scene, &mut rng);
     (scene, truth)
+}
+
+/// What the learner holds once it has seen `parts` (rotorcaps) resting on
+/// `belt`: the belt source constraint along world x through their mean
+/// origin, over the belt's length, with `epsilon` and `rms_residual` (m),
+/// and their common stable pose 0 (u = Rᵀ z, from the first part).
+///
+/// # Errors
+/// Without parts.
+pub fn learned_belt(
+    belt: &Belt,
+    parts: &[(ObjectId, Isometry3<f64>)],
+    epsilon: f64,
+    rms_residual: f64,
+) -> anyhow::Result<(Constraint, StablePose)> {
+    let first = parts.first().context("no parts on the belt")?.1;
+    let mean = parts
+        .iter()
+        .fold(Vector3::zeros(), |a, (_, p)| a + p.translation.vector)
+        / parts.len() as f64;
+    let now = Timestamp::now();
+    let constraint = Constraint {
+        id: ConstraintId("bench-belt".into()),
+        object_type: ObjectType::try_new("rotorcap")?,
+        geometry: Geometry::Belt(BeltConstraint {
+            point: Point3::new(belt.top_centre.x, mean.y, mean.z),
+            direction: Vector3::x_axis(),
+            t_min: -0.5 * belt.length,
+            t_max: 0.5 * belt.length,
+        }),
+        stable_pose: Some(StablePoseId(0)),
+        epsilon,
+        support: parts.len() as u64,
+        first_seen: now,
+        last_seen: now,
+        origin: Provenance::Learned,
+        rms_residual,
+        retired: false,
+        role: Role::Source,
+    };
+    let up = Vector3::z_axis();
+    let stable = StablePose {
+        id: StablePoseId(0),
+        axis_in_object: first.rotation.inverse() * up,
+        support_normal: up,
+        normal_estimated: false,
+        count: parts.len() as u64,
+        spread: 0.0,
+        example: first,
+    };
+    Ok((constraint, stable))
 }
 
 #[cfg(test)]
