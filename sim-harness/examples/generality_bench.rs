@@ -275,6 +275,8 @@ fn run_case(
     let wall = t0.elapsed().as_secs_f64() * 1e3;
     let cpu = process_cpu_ms() - c0;
     let symmetric = part.symmetry.is_symmetric();
+    // ADD (ADD-S for a symmetric part) between two poses, ÷ D.
+    let error = |a: &Isometry3<f64>, b: &Isometry3<f64>| pose_error(pts, symmetric, a, b) / d;
     let min_visible = case.category.min_visible();
     let mut taken = vec![false; case.instances.len()];
     let mut det_match: Vec<Option<(usize, f64)>> = vec![None; outcome.detections.len()];
@@ -292,12 +294,7 @@ fn run_case(
             if apart > 0.6 * d {
                 continue;
             }
-            let e = pose_error(
-                pts,
-                symmetric,
-                &det.world_from_object,
-                &inst.world_from_object,
-            ) / d;
+            let e = error(&det.world_from_object, &inst.world_from_object);
             if e < MATCH && best.is_none_or(|(_, b)| e < b) {
                 best = Some((i, e));
             }
@@ -327,14 +324,7 @@ fn run_case(
         let nearest = outcome
             .detections
             .iter()
-            .map(|det| {
-                pose_error(
-                    pts,
-                    symmetric,
-                    &det.world_from_object,
-                    &inst.world_from_object,
-                ) / d
-            })
+            .map(|det| error(&det.world_from_object, &inst.world_from_object))
             .fold(f64::INFINITY, f64::min);
         let score = hit.map_or(f64::NAN, |(k, _)| outcome.detections[k].score);
         let _ = writeln!(
@@ -359,14 +349,7 @@ fn run_case(
             let nearest = case
                 .instances
                 .iter()
-                .map(|inst| {
-                    pose_error(
-                        pts,
-                        symmetric,
-                        &det.world_from_object,
-                        &inst.world_from_object,
-                    ) / d
-                })
+                .map(|inst| error(&det.world_from_object, &inst.world_from_object))
                 .fold(f64::INFINITY, f64::min);
             let p = det.world_from_object.translation.vector;
             let _ = writeln!(
