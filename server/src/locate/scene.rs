@@ -24,9 +24,11 @@ const RANSAC_HYPOTHESES: usize = 64;
 const RANSAC_PROBE: usize = 1500;
 /// A plane with this many minimum patches of inliers is removed whole.
 const HUGE_PLANE_PATCHES: usize = 10;
-/// Least-squares refits of a RANSAC plane (`Scene::remove_planes`), and the
+/// Least-squares refits of a RANSAC plane (`Scene::remove_planes`): on
+/// its inliers, then in a wide band (a support-sized plane only), and the
 /// normal change (cos) under which it has settled (0.01°).
-const PLANE_REFITS: usize = 6;
+const NARROW_REFITS: usize = 2;
+const PLANE_REFITS: usize = 8;
 const PLANE_SETTLED_COS: f32 = 0.999_999_98;
 /// Least-squares refits of the support found (`Scene::refit_support`).
 const SUPPORT_REFITS: usize = 3;
@@ -355,23 +357,36 @@ impl Scene {
                 break;
             }
             let (_, mut point, mut normal) = best;
-            // Least-squares refit: first on the hypothesis's inliers, then
-            // on every voxel within twice the plane distance of the last
-            // fit, until it settles. Inliers of a band select themselves:
-            // a hypothesis tilted by its seed's noisy normal (a degree or
-            // two) keeps only the strip of a table its band crosses, and a
-            // refit on that strip alone keeps the tilt. The table is then
-            // removed in strips, one plane each, and a flat part lying on
-            // it is swallowed by a strip tilted up to its height.
+            // Least-squares refits: twice on the hypothesis's inliers;
+            // then, for a plane as large as a support, on every voxel within
+            // twice the plane distance of the last fit, until it settles.
+            // Inliers of a band select themselves: a hypothesis tilted by
+            // its seed's noisy normal (a degree or two) keeps only the strip
+            // of a table its band crosses, and a refit on that strip alone
+            // keeps the tilt. The table was then removed in strips, one
+            // plane each, and a flat part lying on it swallowed by a strip
+            // tilted up to its height. A smaller plane keeps the narrow
+            // refit: a wide band across a belt's rails and a fixture's
+            // tops tilts it instead (the paper cell's empty belt at
+            // 320 × 240 gave a false cap).
             for k in 0..PLANE_REFITS {
+                let wide = k >= NARROW_REFITS;
+                if wide
+                    && (0..active.len())
+                        .filter(|&v| active[v] && self.plane_inlier(v, &point, &normal, p))
+                        .count()
+                        < HUGE_PLANE_PATCHES * p.plane_min_patch
+                {
+                    break;
+                }
                 let band = 2.0 * p.plane_dist;
                 let inl: Vec<Point3<f32>> = (0..active.len())
                     .filter(|&v| {
                         active[v]
-                            && if k == 0 {
-                                self.plane_inlier(v, &point, &normal, p)
-                            } else {
+                            && if wide {
                                 dot(&sub(&self.pts[v], &point), &normal).abs() < band
+                            } else {
+                                self.plane_inlier(v, &point, &normal, p)
                             }
                     })
                     .map(|v| Point3::from(self.pts[v]))
@@ -388,7 +403,7 @@ impl Scene {
                 let settled = n.dot(&Vector3::from(normal)) > PLANE_SETTLED_COS;
                 point = [c.x as f32, c.y as f32, c.z as f32];
                 normal = n.into();
-                if k > 0 && settled {
+                if wide && settled {
                     break;
                 }
             }
