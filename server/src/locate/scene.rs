@@ -369,29 +369,26 @@ impl Scene {
             // refit: a wide band across a belt's rails and a fixture's
             // tops tilts it instead (the paper cell's empty belt at
             // 320 × 240 gave a false cap).
+            let band = 2.0 * p.plane_dist;
             for k in 0..PLANE_REFITS {
                 let wide = k >= NARROW_REFITS;
-                if wide
-                    && (0..active.len())
-                        .filter(|&v| active[v] && self.plane_inlier(v, &point, &normal, p))
-                        .count()
-                        < HUGE_PLANE_PATCHES * p.plane_min_patch
-                {
-                    break;
+                // One pass: the members of this refit and, for a wide one,
+                // how many inliers the last fit has (a support's size).
+                let mut inliers = 0usize;
+                let mut inl: Vec<Point3<f32>> = Vec::new();
+                for v in (0..active.len()).filter(|&v| active[v]) {
+                    let inlier = self.plane_inlier(v, &point, &normal, p);
+                    inliers += usize::from(inlier);
+                    let member = if wide {
+                        dot(&sub(&self.pts[v], &point), &normal).abs() < band
+                    } else {
+                        inlier
+                    };
+                    if member {
+                        inl.push(Point3::from(self.pts[v]));
+                    }
                 }
-                let band = 2.0 * p.plane_dist;
-                let inl: Vec<Point3<f32>> = (0..active.len())
-                    .filter(|&v| {
-                        active[v]
-                            && if wide {
-                                dot(&sub(&self.pts[v], &point), &normal).abs() < band
-                            } else {
-                                self.plane_inlier(v, &point, &normal, p)
-                            }
-                    })
-                    .map(|v| Point3::from(self.pts[v]))
-                    .collect();
-                if inl.len() < 3 {
+                if (wide && inliers < HUGE_PLANE_PATCHES * p.plane_min_patch) || inl.len() < 3 {
                     break;
                 }
                 let (c, cov) = centred_covariance(&inl);
@@ -1127,12 +1124,8 @@ mod tests {
     #[test]
     fn a_washer_survives_a_noisy_tables_removal() {
         let mut rng = rand_pcg::Pcg64::seed_from_u64(5);
-        let sigma = 0.0006f32;
-        let mut noise = || {
-            // Box–Muller.
-            let (u, v): (f32, f32) = (rng.random_range(1e-6..1.0), rng.random());
-            sigma * (-2.0 * u.ln()).sqrt() * (std::f32::consts::TAU * v).cos()
-        };
+        let sigma = rand_distr::Normal::new(0.0f32, 0.0006).expect("a valid σ");
+        let mut noise = || rand_distr::Distribution::sample(&sigma, &mut rng);
         let centre = [0.05f32, -0.03];
         let mut pts = Vec::new();
         for i in 0..400 {
