@@ -719,17 +719,36 @@ pub(crate) struct LocalGrid<'a> {
 }
 
 impl LocalGrid<'_> {
-    /// [`Scene::nearest`], from the dense box.
+    /// [`Scene::nearest`], from the dense box: the 2×2×2 block's bounds are
+    /// checked once and its 8 cells read at fixed offsets, in
+    /// [`corner_block`]'s order (ties go to the same voxel).
     #[inline]
     pub(crate) fn nearest(&self, q: &[f32; 3]) -> Option<(usize, f32)> {
         let s = self.scene;
+        let f = [q[0] * s.inv_step, q[1] * s.inv_step, q[2] * s.inv_step];
+        let c = [
+            f[0].floor() as i32,
+            f[1].floor() as i32,
+            f[2].floor() as i32,
+        ];
+        let o = [0, 1, 2].map(|a| if f[a] - c[a] as f32 >= 0.5 { 1 } else { -1 });
+        let r = [0, 1, 2].map(|a| c[a] - self.lo[a]);
+        if (0..3).any(|a| r[a].min(r[a] + o[a]) < 0 || r[a].max(r[a] + o[a]) >= self.dims[a]) {
+            return s.nearest(q);
+        }
+        let base = (r[0] * self.dims[1] + r[1]) * self.dims[2] + r[2];
+        let step = [
+            o[0] * self.dims[1] * self.dims[2],
+            o[1] * self.dims[2],
+            o[2],
+        ];
         let mut best: Option<(usize, f32)> = None;
-        for cell in corner_block(q, s.inv_step) {
-            let r = [0, 1, 2].map(|a| cell[a] - self.lo[a]);
-            if (0..3).any(|a| r[a] < 0 || r[a] >= self.dims[a]) {
-                return s.nearest(q);
-            }
-            let j = self.cells[((r[0] * self.dims[1] + r[1]) * self.dims[2] + r[2]) as usize];
+        for k in 0..8 {
+            let at = base
+                + if k & 4 != 0 { step[0] } else { 0 }
+                + if k & 2 != 0 { step[1] } else { 0 }
+                + if k & 1 != 0 { step[2] } else { 0 };
+            let j = self.cells[at as usize];
             if j != u32::MAX {
                 let j = j as usize;
                 let d2 = norm2(&sub(&s.pts[j], q));
@@ -770,13 +789,7 @@ impl LocalGrid<'_> {
                 for y in r[1] - shell..=r[1] + shell {
                     let edge_xy = edge_x || (y - r[1]).abs() == shell;
                     let base = (x * self.dims[1] + y) * self.dims[2];
-                    // Inside the shell's x–y edge only its two z faces.
-                    let zs: &mut dyn Iterator<Item = i32> = if edge_xy {
-                        &mut (r[2] - shell..=r[2] + shell)
-                    } else {
-                        &mut [r[2] - shell, r[2] + shell].into_iter()
-                    };
-                    for z in zs {
+                    let mut visit = |z: i32| {
                         let j = self.cells[(base + z) as usize];
                         if j != u32::MAX {
                             let j = j as usize;
@@ -785,6 +798,16 @@ impl LocalGrid<'_> {
                                 best = Some((j, d2));
                             }
                         }
+                    };
+                    // Inside the shell's x–y edge only its two z faces
+                    // (plain loops: this is ICP's inner loop).
+                    if edge_xy {
+                        for z in r[2] - shell..=r[2] + shell {
+                            visit(z);
+                        }
+                    } else {
+                        visit(r[2] - shell);
+                        visit(r[2] + shell);
                     }
                 }
             }
