@@ -164,17 +164,17 @@ pub(crate) fn outline(
     const NONE: u32 = u32::MAX;
     let mut range = vec![f32::INFINITY; w * h];
     let mut source = vec![NONE; w * h];
+    // Each disc row as one contiguous span (this is the outline's hot loop).
+    let splat_rows = disc_rows(splat);
     for (k, &(x, y, r, _)) in proj.iter().enumerate() {
         let (cx, cy) = (x as i32 - ox, y as i32 - oy);
-        for dy in -splat..=splat {
-            for dx in -splat..=splat {
-                if dx * dx + dy * dy > splat * splat {
-                    continue;
-                }
-                let c = (cy + dy) as usize * w + (cx + dx) as usize;
-                if r < range[c] {
-                    range[c] = r;
-                    source[c] = k as u32;
+        for &(dy, m) in &splat_rows {
+            let row = (cy + dy) as usize * w;
+            let span = row + (cx - m) as usize..row + (cx + m) as usize + 1;
+            for (near, src) in range[span.clone()].iter_mut().zip(&mut source[span]) {
+                if r < *near {
+                    *near = r;
+                    *src = k as u32;
                 }
             }
         }
@@ -208,6 +208,7 @@ pub(crate) fn outline(
     // steps apart, and a gap between them is no hole.
     let cover = (spacing_px.ceil() as i32).clamp(1, MAX_SPLAT);
     let mut covered = vec![false; w * h];
+    let cover_rows = disc_rows(cover);
     for i in 0..model.fine_pts.len() {
         if !pv.sees(model, i, 0.1) {
             continue;
@@ -216,18 +217,14 @@ pub(crate) fn outline(
             continue;
         };
         let (cx, cy) = (x as i32 - ox, y as i32 - oy);
-        for dy in -cover..=cover {
-            for dx in -cover..=cover {
-                let (px, py) = (cx + dx, cy + dy);
-                if dx * dx + dy * dy <= cover * cover
-                    && px >= 0
-                    && py >= 0
-                    && (px as usize) < w
-                    && (py as usize) < h
-                {
-                    covered[py as usize * w + px as usize] = true;
-                }
+        for &(dy, m) in &cover_rows {
+            let py = cy + dy;
+            let (x0, x1) = ((cx - m).max(0), (cx + m).min(w as i32 - 1));
+            if py < 0 || py as usize >= h || x0 > x1 {
+                continue;
             }
+            let row = py as usize * w;
+            covered[row + x0 as usize..=row + x1 as usize].fill(true);
         }
     }
     let enclosed = enclosed_pixels(&covered, &ring, w, h);
@@ -340,6 +337,21 @@ pub(crate) fn outline(
         hole_step,
         continued,
     })
+}
+
+/// The rows of the pixel disc of radius `r` (the offsets with
+/// dx² + dy² ≤ r²): (dy, m) for dy in −r..=r, its row spanning dx in
+/// −m..=m.
+fn disc_rows(r: i32) -> Vec<(i32, i32)> {
+    (-r..=r)
+        .map(|dy| {
+            let mut m = 0;
+            while (m + 1) * (m + 1) + dy * dy <= r * r {
+                m += 1;
+            }
+            (dy, m)
+        })
+        .collect()
 }
 
 /// A hole is judged on at least this many pixels: fewer are a gap
