@@ -573,18 +573,27 @@ const STANDING_HEIGHT_SHARE: f32 = 0.5;
 /// alone until one gives a detection, and the whole crop after them: a
 /// part is found in the stretch that shows it, at a fraction of the cost
 /// of the whole crop. Empty otherwise.
-fn stretches(
+///
+/// Each point's position along the belt and whether it stands are found
+/// once; a stretch's points are copied out only when it is searched (the
+/// first one usually gives the part).
+fn stretches<'a>(
     model: &PreparedModel,
-    points: &[[f32; 3]],
+    points: &'a [[f32; 3]],
     constraint: &Constraint,
     prior: &Prior,
-) -> Vec<Vec<[f32; 3]>> {
+) -> Stretches<'a> {
+    let none = Stretches {
+        points,
+        along: Vec::new(),
+        bounds: Vec::new().into_iter(),
+    };
     let (Geometry::Belt(belt), Some(stable), Some(support)) = (
         &constraint.geometry,
         prior.stable.as_ref(),
         prior.support.as_ref(),
     ) else {
-        return Vec::new();
+        return none;
     };
     let d = model.diameter();
     let (length, step) = (
@@ -593,16 +602,18 @@ fn stretches(
     );
     let dir = belt.direction.into_inner().cast::<f32>();
     let o = belt.point.cast::<f32>();
-    let along = |p: &[f32; 3]| dir.x * (p[0] - o.x) + dir.y * (p[1] - o.y) + dir.z * (p[2] - o.z);
-    let (lo, hi) = points
+    let along: Vec<f32> = points
         .iter()
-        .map(along)
-        .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), t| {
+        .map(|p| dir.x * (p[0] - o.x) + dir.y * (p[1] - o.y) + dir.z * (p[2] - o.z))
+        .collect();
+    let (lo, hi) = along
+        .iter()
+        .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &t| {
             (lo.min(t), hi.max(t))
         });
     let long = hi - lo > length + step && step > 0.0;
     if !long {
-        return Vec::new();
+        return none;
     }
     let u = stable.axis_in_object.into_inner();
     let (bottom, top) = model
@@ -614,29 +625,76 @@ fn stretches(
         });
     let standing = STANDING_HEIGHT_SHARE * (top - bottom);
     let n = support.normal.into_inner();
-    let height = |p: &[f32; 3]| {
-        n.x * (p[0] - support.point.x)
-            + n.y * (p[1] - support.point.y)
-            + n.z * (p[2] - support.point.z)
-    };
+    let stands: Vec<bool> = points
+        .iter()
+        .map(|p| {
+            n.x * (p[0] - support.point.x)
+                + n.y * (p[1] - support.point.y)
+                + n.z * (p[2] - support.point.z)
+                > standing
+        })
+        .collect();
     let count = ((hi - lo - length) / step).ceil().max(0.0) as usize + 1;
-    let mut found: Vec<(usize, usize, Vec<[f32; 3]>)> = (0..count)
+    let mut found: Vec<(usize, usize, f32, f32)> = (0..count)
         .map(|k| {
             let start = lo + k as f32 * step;
             let end = if k + 1 == count { hi } else { start + length };
-            let stretch: Vec<[f32; 3]> = points
-                .iter()
-                .filter(|p| (start..=end).contains(&along(p)))
-                .copied()
-                .collect();
-            let standing = stretch.iter().filter(|p| height(p) > standing).count();
-            (standing, k, stretch)
+            // Counted without branches over the whole crop: a handful of
+            // stretches, each a vectorised pass.
+            let (total, standing) =
+                along
+                    .iter()
+                    .zip(&stands)
+                    .fold((0usize, 0usize), |(total, standing), (t, &up)| {
+                        let inside = (start..=end).contains(t);
+                        (
+                            total + usize::from(inside),
+                            standing + usize::from(inside & up),
+                        )
+                    });
+            (standing, total, start, end)
         })
-        .filter(|(standing, _, stretch)| *standing > 0 && stretch.len() >= MIN_REGION_POINTS)
+        .enumerate()
+        .filter(|(_, (standing, total, ..))| *standing > 0 && *total >= MIN_REGION_POINTS)
+        .map(|(k, (standing, _, start, end))| (standing, k, start, end))
         .collect();
     // Most standing points first; equal ones in order along the belt.
     found.sort_by(|a, b| b.0.cmp(&a.0).then(a.1.cmp(&b.1)));
-    found.into_iter().map(|(_, _, s)| s).collect()
+    Stretches {
+        points,
+        along,
+        bounds: found
+            .into_iter()
+            .map(|(.., start, end)| (start, end))
+            .collect::<Vec<_>>()
+            .into_iter(),
+    }
+}
+
+/// The stretches of [`stretches`], in search order, each copied out of the
+/// crop when asked for.
+struct Stretches<'a> {
+    points: &'a [[f32; 3]],
+    /// Each point's position along the belt.
+    along: Vec<f32>,
+    /// Each stretch's `start..=end` along the belt, those not yet given.
+    bounds: std::vec::IntoIter<(f32, f32)>,
+}
+
+impl Iterator for Stretches<'_> {
+    type Item = Vec<[f32; 3]>;
+
+    fn next(&mut self) -> Option<Vec<[f32; 3]>> {
+        let (start, end) = self.bounds.next()?;
+        Some(
+            self.points
+                .iter()
+                .zip(&self.along)
+                .filter(|(_, t)| (start..=end).contains(*t))
+                .map(|(p, _)| *p)
+                .collect(),
+        )
+    }
 }
 
 /// Keeps the best-scoring detection of each instance, best first.
@@ -946,7 +1004,7 @@ mod tests {
             })
             .collect();
         points.extend(&part);
-        let found = stretches(&model, &points, &c, &prior);
+        let found: Vec<Vec<[f32; 3]>> = stretches(&model, &points, &c, &prior).collect();
         assert_eq!(found.len(), 2, "the stretch at the far end has no part");
         for p in &part {
             assert!(
@@ -964,13 +1022,13 @@ mod tests {
         }
         // Short: one stretch and a bit.
         let short: Vec<[f32; 3]> = points.iter().filter(|p| p[0] >= 0.1).copied().collect();
-        assert!(stretches(&model, &short, &c, &prior).is_empty());
+        assert!(stretches(&model, &short, &c, &prior).next().is_none());
         // Without the structured prior's support: no stretches.
         let loose = Prior {
             support: None,
             ..prior
         };
-        assert!(stretches(&model, &points, &c, &loose).is_empty());
+        assert!(stretches(&model, &points, &c, &loose).next().is_none());
     }
 
     #[test]
