@@ -1077,6 +1077,21 @@ const MAX_FLUSH_SHARE: f32 = 0.25;
 const FLAT_MIN_SECTORS: usize = outline::SECTORS / 2;
 const FLAT_MAX_FLUSH: f32 = 1.0 / 8.0;
 const OUTLINE_MIN_STEP_RATIO: f32 = 0.01;
+/// A flat face's surroundings are judged as one plane when at least this
+/// share of its outline lies in it, within 20° of parallel to the face…
+const SURROUND_MIN_SHARE: f32 = 0.5;
+const SURROUND_MIN_TILT_COS: f32 = 0.94;
+/// …and then the face must stand this many steps off it (the plane's
+/// offset averages hundreds of pixels; a face fitted onto noise stands a
+/// fraction of a step off), with up to this share of sectors flush.
+const SURROUND_MIN_OFFSET_STEPS: f32 = 1.5;
+const SURROUND_MAX_FLUSH: f32 = 1.0 / 3.0;
+/// …when at least this share of the outline lies in that plane (a row of
+/// touching plates on a table); less, and the sectors rule as before.
+const SURROUND_CLEAR_SHARE: f32 = 0.75;
+/// …and at least this share of how far the part reaches behind the face,
+/// towards its surroundings: a part lying on them stands that far off.
+const SURROUND_MIN_REACH_SHARE: f32 = 0.5;
 /// A part whose nearest point stands this share of D in front of its
 /// surroundings is not sunk into them: a step up at its outline is the rim
 /// of a pocket it sits in (a fixture's collar), not a surface it is sunk
@@ -1304,7 +1319,38 @@ impl Refiner<'_> {
         let hole_filled = evidence
             .and_then(|o| o.hole_step)
             .is_some_and(|s| s < step_needed);
+        // A flat face whose surroundings fit one plane parallel to it is
+        // judged by that plane's offset: a part lying on its surroundings
+        // stands as far off them as it reaches behind the face (a plate's
+        // thickness, a housing's height); a face matched onto a surface
+        // stands none off it. Most of the outline decides, so neighbours
+        // touching a few sectors (a row of plates) do not, nor a pose a
+        // little tilted within the noise.
+        let surround = match flush {
+            Continuation::Plane { point, normal } => evidence
+                .and_then(|o| o.surround)
+                .filter(|s| s.share >= SURROUND_MIN_SHARE && s.tilt_cos >= SURROUND_MIN_TILT_COS)
+                .map(|s| {
+                    // The face plane in the object frame, its normal towards
+                    // the surroundings.
+                    let inv = pv.rot.transpose();
+                    let n = inv * Vector3::from(normal) * s.offset.signum();
+                    let c = inv * (Vector3::from(point) - pv.trans);
+                    (s, m.reach_past(&c.into(), &n.into()))
+                }),
+            Continuation::Tangent => None,
+        };
+        let stands_off = surround.is_none_or(|(s, reach)| {
+            s.offset.abs()
+                >= (SURROUND_MIN_OFFSET_STEPS * step_needed).max(SURROUND_MIN_REACH_SHARE * reach)
+        });
+        let max_flush = if surround.is_some_and(|(s, _)| s.share >= SURROUND_CLEAR_SHARE) {
+            SURROUND_MAX_FLUSH
+        } else {
+            max_flush
+        };
         let pinned = !hole_filled
+            && stands_off
             && j.outline.is_some_and(|(judged, flush)| {
                 judged >= min_judged && flush as f32 <= max_flush * judged as f32
             });

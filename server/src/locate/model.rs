@@ -309,6 +309,15 @@ impl PreparedModel {
         })
     }
 
+    /// How far the surface reaches past the plane through `point` along its
+    /// unit normal `n` (object frame), metres; 0 when none of it does.
+    pub(crate) fn reach_past(&self, point: &[f32; 3], n: &[f32; 3]) -> f32 {
+        self.fine_pts
+            .iter()
+            .map(|p| (p[0] - point[0]) * n[0] + (p[1] - point[1]) * n[1] + (p[2] - point[2]) * n[2])
+            .fold(0.0, f32::max)
+    }
+
     /// The largest distance between two surface points, metres.
     #[must_use]
     pub fn diameter(&self) -> f32 {

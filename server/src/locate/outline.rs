@@ -65,6 +65,23 @@ pub(crate) struct Outline {
     /// (a pin matched into a box's edge, a face onto a larger one), a
     /// step where the silhouette is an edge of the observed surface.
     pub(crate) continued: [Option<f32>; SECTORS],
+    /// With a [`Continuation::Plane`]: the surface round the silhouette
+    /// fitted as one plane (robustly: what most of the outline rests on),
+    /// against the part's face plane.
+    pub(crate) surround: Option<Surround>,
+}
+
+/// The plane the surroundings of a flat face lie in, against the face's.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub(crate) struct Surround {
+    /// How far it lies from the face plane along its normal at the
+    /// silhouette's centre, metres: about the part's thickness for a flat
+    /// part lying on it, about zero for a face matched onto it.
+    pub(crate) offset: f32,
+    /// The cosine of the angle between the two planes.
+    pub(crate) tilt_cos: f32,
+    /// The share of the outline's pixels within the fit's band.
+    pub(crate) share: f32,
 }
 
 impl Outline {
@@ -232,6 +249,23 @@ pub(crate) fn outline(
     let (cx, cy) = (0.5 * (x0 + x1) - ox as f32, 0.5 * (y0 + y1) - oy as f32);
     let mut by_sector: [Vec<f32>; SECTORS] = std::array::from_fn(|_| Vec::new());
     let mut cont_sector: [Vec<f32>; SECTORS] = std::array::from_fn(|_| Vec::new());
+    // With a plane continuation: each outline pixel's observed point as
+    // (u, v, h) in the face plane's frame, h its height off the plane.
+    let plane_frame = match flush {
+        Continuation::Plane { point, normal } => {
+            let n = nalgebra::Vector3::from(normal);
+            let u = n
+                .cross(&if n.x.abs() < 0.9 {
+                    nalgebra::Vector3::x()
+                } else {
+                    nalgebra::Vector3::y()
+                })
+                .normalize();
+            Some((nalgebra::Vector3::from(point), u, n.cross(&u), n))
+        }
+        Continuation::Tangent => None,
+    };
+    let mut around_pts: Vec<[f32; 3]> = Vec::new();
     let mut around: Vec<f32> = Vec::new();
     // Steps seen through holes: on their first ring (mixed and flying
     // pixels) and deeper in.
@@ -276,6 +310,14 @@ pub(crate) fn outline(
                     .min(SECTORS - 1);
                 by_sector[k].push(step);
                 around.push(obs);
+                if let Some((q0, u, v, n)) = &plane_frame {
+                    let p = nalgebra::Vector3::new(
+                        o[0] + ray[0] * obs,
+                        o[1] + ray[1] * obs,
+                        o[2] + ray[2] * obs,
+                    ) - q0;
+                    around_pts.push([p.dot(u), p.dot(v), p.dot(n)]);
+                }
                 // The surface outside continued in along its own slope: a
                 // second sample CONTINUE_PIXELS farther out along the ray
                 // from the silhouette point that casts this pixel.
@@ -313,6 +355,15 @@ pub(crate) fn outline(
     let continued =
         cont_sector.map(|mut v| (v.len() >= MIN_CONTINUED_SAMPLES).then(|| median(&mut v)));
     let steps = by_sector.map(|mut v| (v.len() >= MIN_SECTOR_SAMPLES).then(|| median(&mut v)));
+    let surround = plane_frame.and_then(|(q0, u, v, _)| {
+        // The silhouette's centre in the plane's frame.
+        let mut c = nalgebra::Vector3::zeros();
+        for &(_, _, _, i) in &proj {
+            c += nalgebra::Vector3::from(pv.world(&model.fine_pts[i as usize])) - q0;
+        }
+        let c = c / proj.len() as f32;
+        fit_surround(&around_pts, 0.5 * occluder, [c.dot(&u), c.dot(&v)])
+    });
     // The part's near side, robust to the noise: the 10th percentile of
     // its confirmed ranges (their minimum is the noise's extreme).
     let mut ranges: Vec<f32> = proj.iter().map(|p| p.2).collect();
@@ -336,6 +387,73 @@ pub(crate) fn outline(
         rise,
         hole_step,
         continued,
+        surround,
+    })
+}
+
+/// The outline is fitted as one plane on at least this many pixels.
+const MIN_SURROUND_PIXELS: usize = 24;
+/// Random triples tried by [`fit_surround`].
+const SURROUND_TRIALS: usize = 64;
+
+/// The plane h = a + b·u + c·v that most of `pts` ((u, v, h) in a face
+/// plane's frame) lie within `band` of: RANSAC over triples (a fixed
+/// sequence, so that a pose is judged the same every time), refitted by
+/// least squares on its inliers; its offset at `at` (u, v).
+fn fit_surround(pts: &[[f32; 3]], band: f32, at: [f32; 2]) -> Option<Surround> {
+    if pts.len() < MIN_SURROUND_PIXELS {
+        return None;
+    }
+    let solve = |sel: &mut dyn Iterator<Item = &[f32; 3]>| -> Option<[f32; 3]> {
+        // Normal equations of h = a + b u + c v, f64.
+        let mut m = nalgebra::Matrix3::<f64>::zeros();
+        let mut r = nalgebra::Vector3::<f64>::zeros();
+        for p in sel {
+            let x = nalgebra::Vector3::new(1.0, f64::from(p[0]), f64::from(p[1]));
+            m += x * x.transpose();
+            r += x * f64::from(p[2]);
+        }
+        let s = m.lu().solve(&r)?;
+        Some([s[0] as f32, s[1] as f32, s[2] as f32])
+    };
+    let count = |f: &[f32; 3]| {
+        pts.iter()
+            .filter(|p| (f[0] + f[1] * p[0] + f[2] * p[1] - p[2]).abs() < band)
+            .count()
+    };
+    let n = pts.len();
+    let mut state: u64 = 0x9E37_79B9_7F4A_7C15 ^ n as u64;
+    let mut next = || {
+        state = state
+            .wrapping_mul(6_364_136_223_846_793_005)
+            .wrapping_add(1_442_695_040_888_963_407);
+        (state >> 33) as usize % n
+    };
+    let mut best: Option<([f32; 3], usize)> = None;
+    for _ in 0..SURROUND_TRIALS {
+        let (i, j, k) = (next(), next(), next());
+        if i == j || j == k || i == k {
+            continue;
+        }
+        let Some(f) = solve(&mut [&pts[i], &pts[j], &pts[k]].into_iter()) else {
+            continue;
+        };
+        let c = count(&f);
+        if best.is_none_or(|(_, b)| c > b) {
+            best = Some((f, c));
+        }
+    }
+    let (f, _) = best?;
+    let f = solve(
+        &mut pts
+            .iter()
+            .filter(|p| (f[0] + f[1] * p[0] + f[2] * p[1] - p[2]).abs() < band),
+    )
+    .unwrap_or(f);
+    Some(Surround {
+        offset: f[0] + f[1] * at[0] + f[2] * at[1],
+        tilt_cos: 1.0 / (1.0 + f[1] * f[1] + f[2] * f[2]).sqrt(),
+        share: count(&f) as f32 / n as f32,
     })
 }
 

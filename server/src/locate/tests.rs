@@ -886,6 +886,38 @@ fn the_outline_shows_whether_a_flat_face_stands_out() {
     );
 }
 
+/// A flat face's surroundings, fitted as one plane, say how far it stands
+/// off them: a plate with a twin touching one long side stands its 4 mm off
+/// the table, though the twin's top goes on flush along that side (which
+/// the sectors alone count against it); the same pose sunk into the bare
+/// table stands none off it.
+#[test]
+fn a_flat_face_stands_its_thickness_off_its_surroundings() {
+    let on_table = pose(0.03, -0.02, 25.0);
+    let twin = on_table * Translation3::new(0.0, 0.0455, 0.0);
+    let row = scene_with(&[(plate_mesh(), on_table), (plate_mesh(), twin)]);
+    let o = plate_outline(&row, &on_table);
+    let s = o
+        .surround
+        .expect("the table round the plate fits one plane");
+    assert!(
+        (s.offset.abs() - 0.004).abs() < 0.001 && s.share >= 0.6 && s.tilt_cos > 0.99,
+        "{s:?}"
+    );
+    let (judged, flush) = o.flush_sectors(0.002, false);
+    assert!(
+        flush >= 1 && (flush as f32) <= judged as f32 / 3.0,
+        "{judged} judged, {flush} flush"
+    );
+
+    let bare = scene_with(&[]);
+    let sunk = Translation3::new(0.0, 0.0, -0.004) * on_table;
+    let s = plate_outline(&bare, &sunk)
+        .surround
+        .expect("the bare table fits one plane");
+    assert!(s.offset.abs() < 0.001 && s.share > 0.8, "{s:?}");
+}
+
 /// The plane a flat support is judged against is its face's. The plate sunk
 /// flush into the bare table shows its top face and, within the inlier band
 /// of the table in front of it, the upper part of its near side walls: with
