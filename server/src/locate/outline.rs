@@ -393,8 +393,12 @@ pub(crate) fn outline(
 
 /// The outline is fitted as one plane on at least this many pixels.
 const MIN_SURROUND_PIXELS: usize = 24;
-/// Random triples tried by [`fit_surround`].
-const SURROUND_TRIALS: usize = 64;
+/// Random triples tried by [`fit_surround`]: with half the pixels in the
+/// plane, one in eight triples lies in it, and 32 miss it once in 70.
+const SURROUND_TRIALS: usize = 32;
+/// The triples are scored on at most this many of the pixels, evenly
+/// spread; the refit and its share use them all.
+const SURROUND_SCORED: usize = 128;
 
 /// The plane h = a + b·u + c·v that most of `pts` ((u, v, h) in a face
 /// plane's frame) lie within `band` of: RANSAC over triples (a fixed
@@ -416,11 +420,10 @@ fn fit_surround(pts: &[[f32; 3]], band: f32, at: [f32; 2]) -> Option<Surround> {
         let s = m.lu().solve(&r)?;
         Some([s[0] as f32, s[1] as f32, s[2] as f32])
     };
-    let count = |f: &[f32; 3]| {
-        pts.iter()
-            .filter(|p| (f[0] + f[1] * p[0] + f[2] * p[1] - p[2]).abs() < band)
-            .count()
-    };
+    let within =
+        |f: &[f32; 3], p: &[f32; 3]| (f[0] + f[1] * p[0] + f[2] * p[1] - p[2]).abs() < band;
+    let stride = pts.len().div_ceil(SURROUND_SCORED);
+    let scored = |f: &[f32; 3]| pts.iter().step_by(stride).filter(|p| within(f, p)).count();
     let n = pts.len();
     let mut state: u64 = 0x9E37_79B9_7F4A_7C15 ^ n as u64;
     let mut next = || {
@@ -438,22 +441,17 @@ fn fit_surround(pts: &[[f32; 3]], band: f32, at: [f32; 2]) -> Option<Surround> {
         let Some(f) = solve(&mut [&pts[i], &pts[j], &pts[k]].into_iter()) else {
             continue;
         };
-        let c = count(&f);
+        let c = scored(&f);
         if best.is_none_or(|(_, b)| c > b) {
             best = Some((f, c));
         }
     }
     let (f, _) = best?;
-    let f = solve(
-        &mut pts
-            .iter()
-            .filter(|p| (f[0] + f[1] * p[0] + f[2] * p[1] - p[2]).abs() < band),
-    )
-    .unwrap_or(f);
+    let f = solve(&mut pts.iter().filter(|p| within(&f, p))).unwrap_or(f);
     Some(Surround {
         offset: f[0] + f[1] * at[0] + f[2] * at[1],
         tilt_cos: 1.0 / (1.0 + f[1] * f[1] + f[2] * f[2]).sqrt(),
-        share: count(&f) as f32 / n as f32,
+        share: pts.iter().filter(|p| within(&f, p)).count() as f32 / n as f32,
     })
 }
 
