@@ -16,6 +16,9 @@ fi
 "$venv/bin/pip" install --quiet --disable-pip-version-check --force-reinstall --no-deps ./client/python
 "$venv/bin/python" client/python/scripts/gen_stubs.py --check
 (cd client/python && "../../$venv/bin/ruff" check . ../../examples/python && "../../$venv/bin/ruff" format --check . ../../examples/python && "../../$venv/bin/mypy")
-cargo build --locked -p locus-server -p locus-client
+# The same feature set as `cargo test --workspace` (dev-dependencies on), so
+# after the tests this only links the binaries; `-p locus-server -p
+# locus-client` resolves other features and recompiled the server (160 s).
+cargo build --locked --workspace --bins --tests
 # Run from tests/ so `import locus` is the installed package, not the source tree.
 (cd client/python && "../../$venv/bin/python" -m pytest -q -p no:cacheprovider tests)
