@@ -458,9 +458,20 @@ fn trace_case(
 fn judged_cols(j: &locus_server::locate::diagnose::Judged) -> String {
     let (a, b) = j.outline.unwrap_or((0, 0));
     let t = j.tally;
+    let f = j.face.unwrap_or_default();
     format!(
-        "{},{},{},{},{},{},{},{a},{b}",
-        t[0], t[1], t[2], t[3], t[4], t[5], t[6]
+        "{},{},{},{},{},{},{},{a},{b},{:.2},{:.4},{:.4},{:.4}",
+        t[0],
+        t[1],
+        t[2],
+        t[3],
+        t[4],
+        t[5],
+        t[6],
+        f.share,
+        f.offset,
+        f.reach,
+        f.hole_step.unwrap_or(f32::NAN)
     )
 }
 
@@ -503,7 +514,7 @@ fn main() -> anyhow::Result<()> {
     let mut by_part: Cells = BTreeMap::new();
     let started = Instant::now();
     let mut diag = String::from(
-        "part,category,seed,visible_fraction,points,on_part,in_blob,cluster_err,cluster_rank,cluster_share,clusters_in_blob,refined_err,refined,truth_err,truth,visible,inliers,violations,occluded,unknown,edge,near,judged,flush\n",
+        "part,category,seed,visible_fraction,points,on_part,in_blob,cluster_err,cluster_rank,cluster_share,clusters_in_blob,refined_err,refined,truth_err,truth,visible,inliers,violations,occluded,unknown,edge,near,judged,flush,share,offset,reach,hole_step\n",
     );
     for part in &chosen {
         let t = Instant::now();

@@ -47,6 +47,7 @@ pub struct TruthTrace {
 pub struct Judged {
     pub tally: [u32; 7],
     pub outline: Option<(usize, usize)>,
+    pub face: Option<super::FaceEvidence>,
     pub verdict: &'static str,
 }
 
@@ -160,6 +161,7 @@ impl Tracer<'_> {
                 y.near,
             ],
             outline: j.outline,
+            face: j.face,
             verdict: j.reject.map_or("ok", reason),
         }
     }

@@ -1092,6 +1092,9 @@ const SURROUND_CLEAR_SHARE: f32 = 0.75;
 /// …and at least this share of how far the part reaches behind the face,
 /// towards its surroundings: a part lying on them stands that far off.
 const SURROUND_MIN_REACH_SHARE: f32 = 0.5;
+/// …or, with less of the outline in it, when the face stands off it by
+/// that reach within a step or this share of it.
+const LIES_ON_TOLERANCE: f32 = 0.25;
 /// A part whose nearest point stands this share of D in front of its
 /// surroundings is not sunk into them: a step up at its outline is the rim
 /// of a pocket it sits in (a fixture's collar), not a surface it is sunk
@@ -1257,6 +1260,7 @@ impl Refiner<'_> {
             tally: t,
             coverage: t.inliers as f64 / seen.max(1.0),
             outline: None,
+            face: None,
             reject: None,
         };
         if t.seen() < MIN_SEEN || self.hides_too_much(&t, 1.0, 1.0) {
@@ -1340,11 +1344,36 @@ impl Refiner<'_> {
                 }),
             Continuation::Tangent => None,
         };
+        if matches!(flush, Continuation::Plane { .. }) {
+            j.face = Some(FaceEvidence {
+                share: evidence.and_then(|o| o.surround).map_or(0.0, |s| s.share),
+                offset: evidence.and_then(|o| o.surround).map_or(0.0, |s| s.offset),
+                reach: surround.map_or(0.0, |(_, r)| r),
+                hole_step: evidence.and_then(|o| o.hole_step),
+            });
+        }
         let stands_off = surround.is_none_or(|(s, reach)| {
             s.offset.abs()
                 >= (SURROUND_MIN_OFFSET_STEPS * step_needed).max(SURROUND_MIN_REACH_SHARE * reach)
         });
-        let max_flush = if surround.is_some_and(|(s, _)| s.share >= SURROUND_CLEAR_SHARE) {
+        // A face standing off that plane by the part's own reach, within
+        // a step or a quarter of it, lies on it: what is flush round the
+        // rest of its outline is neighbours touching (a row of plates
+        // holds a plate on two sides), as when most of the outline is in
+        // it.
+        // Only with its hole in view and open: touching plates without
+        // one, their gaps below the sensor's resolution, are one surface,
+        // and a pose straddling two of them is as flush as a true one.
+        let hole_open = evidence
+            .and_then(|o| o.hole_step)
+            .is_some_and(|s| s >= step_needed);
+        let lies_on = |s: &outline::Surround, reach: f32| {
+            hole_open
+                && (s.offset.abs() - reach).abs() <= step_needed.max(LIES_ON_TOLERANCE * reach)
+        };
+        let max_flush = if surround
+            .is_some_and(|(s, reach)| s.share >= SURROUND_CLEAR_SHARE || lies_on(&s, reach))
+        {
             SURROUND_MAX_FLUSH
         } else {
             max_flush
@@ -1407,7 +1436,21 @@ pub(crate) struct Judgement {
     pub(crate) coverage: f64,
     /// Outline sectors (judged, flush), when it came to that.
     pub(crate) outline: Option<(usize, usize)>,
+    /// A flat face's evidence, when it came to that: the share of the
+    /// outline in one plane, the face's offset off it and how far the
+    /// part reaches behind the face (metres), and the step seen through
+    /// the hole.
+    pub(crate) face: Option<FaceEvidence>,
     pub(crate) reject: Option<Reject>,
+}
+
+/// See [`Judgement::face`].
+#[derive(Clone, Copy, Debug, Default)]
+pub struct FaceEvidence {
+    pub share: f32,
+    pub offset: f32,
+    pub reach: f32,
+    pub hole_step: Option<f32>,
 }
 
 /// ADD: mean distance between the model's surface points under two poses.

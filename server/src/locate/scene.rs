@@ -318,6 +318,9 @@ impl Scene {
             support = Some((usize::MAX, normal, point));
         }
 
+        // The support-sized planes removed so far, each a support a part
+        // may rest on.
+        let mut rested_on: Vec<([f32; 3], [f32; 3])> = support.iter().map(|s| (s.1, s.2)).collect();
         let mut rng = SplitMix64::new(0x9a11_7ab1e);
         let mut sampleable: Vec<bool> = active.to_vec();
         if p.max_planes == 0 {
@@ -417,13 +420,21 @@ impl Scene {
             } else {
                 self.components(&inliers)
             };
-            // A patch level with the parts' tops, parallel to the support,
-            // is those tops.
-            let tops = match support {
-                Some((_, up, at)) if !whole && dot(&up, &normal).abs() > p.plane_cos => {
-                    self.patches_at_heights(&labels, sizes.len(), &inliers, up, at, p)
-                }
-                _ => Vec::new(),
+            // A patch level with the parts' tops, parallel to a support,
+            // is those tops. Any support-sized plane removed before may be
+            // what they rest on: a belt above the floor, not only the
+            // largest. A box top is not one: the clutter's many planes
+            // would keep patches that happen to stand a part's height off
+            // one of them.
+            let under: Vec<([f32; 3], [f32; 3])> = rested_on
+                .iter()
+                .copied()
+                .filter(|(up, _)| dot(up, &normal).abs() > p.plane_cos)
+                .collect();
+            let tops = if whole || under.is_empty() {
+                Vec::new()
+            } else {
+                self.patches_at_heights(&labels, sizes.len(), &inliers, &under, p)
             };
             let mut taken = 0usize;
             for v in 0..active.len() {
@@ -439,6 +450,9 @@ impl Scene {
                 }
             }
             removed += usize::from(taken > 0);
+            if whole {
+                rested_on.push((normal, point));
+            }
             if taken > 0 && support.is_none_or(|s| taken > s.0) {
                 support = Some((taken, normal, point));
             }
@@ -448,32 +462,41 @@ impl Scene {
 
     /// Which of the connected patches (`labels`, `count` of them) of the
     /// plane's `inliers` stand, on average, at one of the part's heights
-    /// above the support (`up`, toward the sensor, and a point `at` of it),
-    /// within the plane distance. A patch below the support is none.
+    /// above one of the planes `under` (each its normal toward the sensor
+    /// and a point of it), within the plane distance. A patch below a
+    /// plane is not above it.
     fn patches_at_heights(
         &self,
         labels: &[u32],
         count: usize,
         inliers: &[bool],
-        up: [f32; 3],
-        at: [f32; 3],
+        under: &[([f32; 3], [f32; 3])],
         p: &SceneParams,
     ) -> Vec<bool> {
         if p.part_heights.is_empty() {
             return Vec::new();
         }
-        let mut sum = vec![(0.0f64, 0u32); count];
+        // Each patch's mean position; its height above a plane is then one
+        // dot product.
+        let mut sum = vec![([0.0f64; 3], 0u32); count];
         for (v, &inlier) in inliers.iter().enumerate() {
             if inlier {
                 let e = &mut sum[labels[v] as usize];
-                e.0 += f64::from(dot(&sub(&self.pts[v], &at), &up));
+                for (s, x) in e.0.iter_mut().zip(self.pts[v]) {
+                    *s += f64::from(x);
+                }
                 e.1 += 1;
             }
         }
         sum.iter()
-            .map(|&(h, n)| {
-                let h = (h / f64::from(n.max(1))) as f32;
-                n > 0 && p.part_heights.iter().any(|t| (h - t).abs() < p.plane_dist)
+            .map(|&(c, n)| {
+                let m = n.max(1) as f64;
+                let c = c.map(|x| (x / m) as f32);
+                n > 0
+                    && under.iter().any(|(up, at)| {
+                        let h = dot(&sub(&c, at), up);
+                        p.part_heights.iter().any(|t| (h - t).abs() < p.plane_dist)
+                    })
             })
             .collect()
     }
@@ -1136,6 +1159,64 @@ mod tests {
         assert!(row > 400 && top < 150 && below < 150, "{row} {top} {below}");
         let (row, top, below) = kept(vec![0.0165]);
         assert!(row < 150 && top > 400 && below < 150, "{row} {top} {below}");
+    }
+
+    /// A belt 30 mm above the floor, a row of plates on it (their tops one
+    /// flat patch 3 mm up, 100 × 30 mm) and a box 60 mm tall with a 3 mm
+    /// slab on its top. The floor is the largest plane, but the row rests
+    /// on the belt: its tops stand the part's height off the belt, so they
+    /// stay to be searched. The box top is no support, so the slab, as
+    /// high off it, is removed with the other planes.
+    #[test]
+    fn a_row_on_a_belt_above_the_floor_keeps_its_tops() {
+        let grid = |x0: f32, x1: f32, y0: f32, y1: f32, z: f32, pts: &mut Vec<[f32; 3]>| {
+            let (nx, ny) = (((x1 - x0) / 0.002) as usize, ((y1 - y0) / 0.002) as usize);
+            for i in 0..nx {
+                for j in 0..ny {
+                    pts.push([x0 + 0.002 * i as f32, y0 + 0.002 * j as f32, z]);
+                }
+            }
+        };
+        let inside = |p: &[f32; 3], x0: f32, x1: f32, y0: f32, y1: f32| {
+            (x0..x1).contains(&p[0]) && (y0..y1).contains(&p[1])
+        };
+        let mut pts = Vec::new();
+        grid(-0.3, 0.3, -0.3, 0.3, 0.0, &mut pts);
+        pts.retain(|p| !inside(p, -0.3, 0.3, -0.05, 0.05) && !inside(p, 0.1, 0.2, 0.1, 0.2));
+        grid(-0.3, 0.3, -0.05, 0.05, 0.03, &mut pts);
+        pts.retain(|p| !inside(p, -0.05, 0.05, -0.015, 0.015));
+        grid(-0.05, 0.05, -0.015, 0.015, 0.033, &mut pts);
+        grid(0.1, 0.2, 0.1, 0.2, 0.06, &mut pts);
+        pts.retain(|p| !inside(p, 0.12, 0.18, 0.12, 0.18));
+        grid(0.12, 0.18, 0.12, 0.18, 0.063, &mut pts);
+        let p = SceneParams {
+            plane_dist: 0.0015,
+            plane_min_patch: 100,
+            max_planes: 6,
+            part_heights: vec![0.003],
+            ..params()
+        };
+        let scene = Scene::build(&pts, Point3::new(0.0, 0.0, 1.0), None, &p);
+        // Voxels (5 mm) at a height, and those of them left in blobs.
+        let at = |lo: f32, hi: f32| {
+            let v: Vec<usize> = (0..scene.pts.len())
+                .filter(|&v| (lo..hi).contains(&scene.pts[v][2]))
+                .collect();
+            let kept = v.iter().filter(|&&v| scene.blob[v] != NO_BLOB).count();
+            (kept, v.len())
+        };
+        let (row, slab) = (at(0.032, 0.034), at(0.062, 0.064));
+        assert!(row.1 >= 100 && slab.1 >= 100, "row {row:?}, slab {slab:?}");
+        assert!(
+            row.0 * 10 >= row.1 * 9 && slab.0 * 10 <= slab.1,
+            "row {row:?}, slab {slab:?} (kept, voxels)"
+        );
+        let n = scene.support_normal.expect("a support");
+        let at = scene.support_point.expect("a support");
+        assert!(
+            n[2] > 0.999 && at[2].abs() < 0.001,
+            "the floor is the support: {n:?} {at:?}"
+        );
     }
 
     /// A washer, ⌀24 / ⌀13 × 2.5 mm, on a 0.4 m table seen from 0.7 m with a
