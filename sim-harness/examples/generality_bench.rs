@@ -32,7 +32,6 @@ use std::time::Instant;
 
 use anyhow::{Context, bail};
 use locus_server::locate::{ModelParams, PreparedModel, Prior};
-use locus_server::mesh::{MeshFormat, Units, parse};
 use locus_server::model_registry::predict;
 use locus_server::segment::Segmenter;
 use locus_server::segment_and_locate::{
@@ -43,7 +42,7 @@ use locus_server::stable_pose::predicted::PredictedStablePoses;
 use nalgebra::{Isometry3, Point3};
 use sim_harness::camera::{RenderOptions, Sensor};
 use sim_harness::output::process_cpu_ms;
-use sim_harness::parts::{FileFormat, FileUnits, Part, corpus};
+use sim_harness::parts::{Part, corpus};
 use sim_harness::scenes::{Category, SceneCase, generate};
 
 /// The service's default `max_instances`.
@@ -105,15 +104,7 @@ fn args() -> anyhow::Result<Args> {
 /// The part registered as RegisterModel registers it, with the stable poses
 /// it predicts from the mesh.
 fn register(part: &Part) -> anyhow::Result<(PreparedModel, PredictedStablePoses)> {
-    let format = match part.format {
-        FileFormat::BinaryStl | FileFormat::AsciiStl => MeshFormat::Stl,
-        FileFormat::AsciiPly => MeshFormat::Ply,
-    };
-    let units = match part.units {
-        FileUnits::Metres => Units::Metres,
-        FileUnits::Millimetres => Units::Millimetres,
-    };
-    let mesh = parse(&part.file_bytes(), format, units)?;
+    let mesh = part.parse_file()?;
     let model = PreparedModel::prepare(&mesh.vertices, &mesh.triangles, &ModelParams::default())?;
     let (predicted, _) = predict(&mesh, &model);
     Ok((model, predicted))

@@ -23,6 +23,7 @@
 use std::f64::consts::{PI, TAU};
 use std::fmt::Write as _;
 
+use locus_server::mesh::{Mesh as ServerMesh, MeshError, MeshFormat, Units, parse};
 use nalgebra::{Point2, Point3, UnitQuaternion, Vector3};
 
 use crate::mesh::{Mesh, MeshBuilder, annulus, fan, wall};
@@ -125,6 +126,23 @@ impl Part {
     #[must_use]
     pub fn centre_of_mass(&self) -> Point3<f64> {
         centre_of_mass(&self.mesh)
+    }
+
+    /// [`Part::file_bytes`] read by the server's parser, as a user's
+    /// registration would: in its declared format and units.
+    ///
+    /// # Errors
+    /// The parser's, if the file does not read back.
+    pub fn parse_file(&self) -> Result<ServerMesh, MeshError> {
+        let format = match self.format {
+            FileFormat::BinaryStl | FileFormat::AsciiStl => MeshFormat::Stl,
+            FileFormat::AsciiPly => MeshFormat::Ply,
+        };
+        let units = match self.units {
+            FileUnits::Metres => Units::Metres,
+            FileUnits::Millimetres => Units::Millimetres,
+        };
+        parse(&self.file_bytes(), format, units)
     }
 
     /// The file a user would register: [`Part::format`] in [`Part::units`].
@@ -880,7 +898,6 @@ pub fn rests(part: &Part, pose: &StablePose, tol: f64) -> bool {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use locus_server::mesh::{MeshFormat, Units, parse};
 
     #[test]
     fn every_part_is_closed_outward_and_watertight() {

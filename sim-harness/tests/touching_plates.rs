@@ -4,12 +4,11 @@
 
 use locus_server::cloud::to_world;
 use locus_server::locate::{LocateParams, ModelParams, PreparedModel, Prior, locate};
-use locus_server::mesh::{MeshFormat, Units, parse};
 use locus_server::model_registry::predict;
 use locus_server::segment_and_locate::resting_axes;
 use nalgebra::{Isometry3, Point3};
 use sim_harness::camera::RenderOptions;
-use sim_harness::parts::{FileFormat, FileUnits, Part, corpus};
+use sim_harness::parts::{Part, corpus};
 use sim_harness::scenes::{Category, generate};
 
 /// ADD between two poses over the part's mesh vertices, metres.
@@ -40,15 +39,7 @@ fn a_row_of_touching_plates_on_a_belt_is_found() {
         .iter()
         .find(|p| p.name == "plate")
         .expect("the corpus has the plate");
-    let format = match plate.format {
-        FileFormat::BinaryStl | FileFormat::AsciiStl => MeshFormat::Stl,
-        FileFormat::AsciiPly => MeshFormat::Ply,
-    };
-    let units = match plate.units {
-        FileUnits::Metres => Units::Metres,
-        FileUnits::Millimetres => Units::Millimetres,
-    };
-    let mesh = parse(&plate.file_bytes(), format, units).expect("the plate's file parses");
+    let mesh = plate.parse_file().expect("the plate's file parses");
     let model = PreparedModel::prepare(&mesh.vertices, &mesh.triangles, &ModelParams::default())
         .expect("prepares");
     let (predicted, _) = predict(&mesh, &model);

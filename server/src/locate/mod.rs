@@ -1320,9 +1320,8 @@ impl Refiner<'_> {
             o.flush_sectors(step_needed, rims)
         });
         // Through a hole, a true part shows what lies behind it.
-        let hole_filled = evidence
-            .and_then(|o| o.hole_step)
-            .is_some_and(|s| s < step_needed);
+        let hole_step = evidence.and_then(|o| o.hole_step);
+        let hole_filled = hole_step.is_some_and(|s| s < step_needed);
         // A flat face whose surroundings fit one plane parallel to it is
         // judged by that plane's offset: a part lying on its surroundings
         // stands as far off them as it reaches behind the face (a plate's
@@ -1330,9 +1329,9 @@ impl Refiner<'_> {
         // stands none off it. Most of the outline decides, so neighbours
         // touching a few sectors (a row of plates) do not, nor a pose a
         // little tilted within the noise.
+        let fitted = evidence.and_then(|o| o.surround);
         let surround = match flush {
-            Continuation::Plane { point, normal } => evidence
-                .and_then(|o| o.surround)
+            Continuation::Plane { point, normal } => fitted
                 .filter(|s| s.share >= SURROUND_MIN_SHARE && s.tilt_cos >= SURROUND_MIN_TILT_COS)
                 .map(|s| {
                     // The face plane in the object frame, its normal towards
@@ -1346,10 +1345,10 @@ impl Refiner<'_> {
         };
         if matches!(flush, Continuation::Plane { .. }) {
             j.face = Some(FaceEvidence {
-                share: evidence.and_then(|o| o.surround).map_or(0.0, |s| s.share),
-                offset: evidence.and_then(|o| o.surround).map_or(0.0, |s| s.offset),
+                share: fitted.map_or(0.0, |s| s.share),
+                offset: fitted.map_or(0.0, |s| s.offset),
                 reach: surround.map_or(0.0, |(_, r)| r),
-                hole_step: evidence.and_then(|o| o.hole_step),
+                hole_step,
             });
         }
         let stands_off = surround.is_none_or(|(s, reach)| {
@@ -1364,9 +1363,7 @@ impl Refiner<'_> {
         // Only with its hole in view and open: touching plates without
         // one, their gaps below the sensor's resolution, are one surface,
         // and a pose straddling two of them is as flush as a true one.
-        let hole_open = evidence
-            .and_then(|o| o.hole_step)
-            .is_some_and(|s| s >= step_needed);
+        let hole_open = hole_step.is_some_and(|s| s >= step_needed);
         let lies_on = |s: &outline::Surround, reach: f32| {
             hole_open
                 && (s.offset.abs() - reach).abs() <= step_needed.max(LIES_ON_TOLERANCE * reach)

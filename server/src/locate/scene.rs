@@ -1113,6 +1113,16 @@ mod tests {
         }
     }
 
+    /// A level rectangle of points on a 2 mm grid, x in x0..x1, y in y0..y1.
+    fn grid(x0: f32, x1: f32, y0: f32, y1: f32, z: f32, pts: &mut Vec<[f32; 3]>) {
+        let (nx, ny) = (((x1 - x0) / 0.002) as usize, ((y1 - y0) / 0.002) as usize);
+        for i in 0..nx {
+            for j in 0..ny {
+                pts.push([x0 + 0.002 * i as f32, y0 + 0.002 * j as f32, z]);
+            }
+        }
+    }
+
     /// A table with two large flat patches on it, 7 and 17 mm up: the tops
     /// of a row of plates and a box's top, 600 voxels each, and one 7 mm
     /// below it (a floor seen past the table's edge). All are removed as
@@ -1121,14 +1131,6 @@ mod tests {
     #[test]
     fn a_plane_patch_at_the_parts_height_is_kept() {
         let mut pts = Vec::new();
-        let grid = |x0: f32, x1: f32, y0: f32, y1: f32, z: f32, pts: &mut Vec<[f32; 3]>| {
-            let (nx, ny) = (((x1 - x0) / 0.002) as usize, ((y1 - y0) / 0.002) as usize);
-            for i in 0..nx {
-                for j in 0..ny {
-                    pts.push([x0 + 0.002 * i as f32, y0 + 0.002 * j as f32, z]);
-                }
-            }
-        };
         grid(-0.3, 0.3, -0.3, 0.3, 0.0, &mut pts);
         // The camera sees no table under the tops.
         pts.retain(|p| !(p[0].abs() < 0.15 && p[1].abs() > 0.05 && p[1].abs() < 0.1));
@@ -1169,14 +1171,6 @@ mod tests {
     /// high off it, is removed with the other planes.
     #[test]
     fn a_row_on_a_belt_above_the_floor_keeps_its_tops() {
-        let grid = |x0: f32, x1: f32, y0: f32, y1: f32, z: f32, pts: &mut Vec<[f32; 3]>| {
-            let (nx, ny) = (((x1 - x0) / 0.002) as usize, ((y1 - y0) / 0.002) as usize);
-            for i in 0..nx {
-                for j in 0..ny {
-                    pts.push([x0 + 0.002 * i as f32, y0 + 0.002 * j as f32, z]);
-                }
-            }
-        };
         let inside = |p: &[f32; 3], x0: f32, x1: f32, y0: f32, y1: f32| {
             (x0..x1).contains(&p[0]) && (y0..y1).contains(&p[1])
         };
