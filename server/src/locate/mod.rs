@@ -345,7 +345,6 @@ pub fn locate_until(
     stop: &(dyn Fn() -> bool + Sync),
 ) -> Option<Estimate> {
     let t0 = Instant::now();
-    let d = model.diameter;
     let (scales, scene) = build_scene(
         model,
         scene_points_world,
@@ -398,97 +397,7 @@ pub fn locate_until(
         params,
         scales,
     );
-    // Blobs are refined in waves, best-voted first; once `suppress` would
-    // keep `max_instances` places of what has verified, no further wave
-    // starts (a first part for a pick is found and the rest of the crop is
-    // not searched, issue 14.3). A wave's blobs are refined whole and a
-    // wave's size is fixed, so what is found depends neither on which
-    // thread finishes first nor on the machine's cores, and the places
-    // found keep their rivals and twins. The results are put back in blob
-    // order: a search that never has enough places returns what it
-    // returned before.
-    let blob_votes: Vec<f32> = clusters
-        .iter()
-        .map(|lists| {
-            lists
-                .iter()
-                .filter_map(|l| l.first())
-                .map(|c| c.votes)
-                .fold(0.0f32, f32::max)
-        })
-        .collect();
-    let mut order: Vec<usize> = (0..clusters.len()).collect();
-    order.sort_by(|&a, &b| blob_votes[b].total_cmp(&blob_votes[a]));
-    let refine_blob = |b: usize| {
-        let lists = &clusters[b];
-        let mut found: Vec<Verified> = Vec::new();
-        let mut rejected = [0usize; 6];
-        if stop() {
-            return (b, found, rejected);
-        }
-        for cl in lists {
-            let best_votes = cl.first().map_or(0.0, |c| c.votes);
-            for c in cl {
-                if c.votes < MIN_RELATIVE_VOTES * best_votes {
-                    break;
-                }
-                // The first pose verified at a place need not be the
-                // right one (a plate turned over where its hole cannot
-                // be seen, a pose hiding its unsupported side in a
-                // neighbour): a few more of the place's hypotheses are
-                // refined, and `suppress` keeps the best supported. A
-                // rival that verifies is a place of its own, with its
-                // own budget, so a place whose poses drift apart gets
-                // more than MAX_RIVALS.
-                if let Some(f) = found
-                    .iter_mut()
-                    .find(|f| near(&f.detection.world_from_object, &c.centre, model, 0.5 * d))
-                {
-                    if f.rivals >= MAX_RIVALS {
-                        continue;
-                    }
-                    f.rivals += 1;
-                }
-                match ctx.refine(c) {
-                    Ok(det) => found.push(det),
-                    Err(r) => rejected[r as usize] += 1,
-                }
-            }
-        }
-        // Each pose's twins are refined too: the one feature that
-        // tells a part from itself turned over (a plate's hole, a
-        // wedge's slope) is a few per cent of its surface, too little
-        // for the votes to tell, and `suppress` keeps the twin the
-        // scene supports best.
-        for i in 0..found.len() {
-            let base = found[i].detection.world_from_object;
-            let centre = base.cast::<f32>() * Point3::from(model.centroid);
-            for twin in &ctx.twins {
-                let c = Cluster {
-                    pose: base * twin,
-                    votes: 0.0,
-                    centre,
-                    up: None,
-                };
-                match ctx.refine(&c) {
-                    Ok(det) => found.push(det),
-                    Err(r) => rejected[r as usize] += 1,
-                }
-            }
-        }
-        (b, found, rejected)
-    };
-    let wave = params.max_instances.max(REFINE_WAVE);
-    let mut refined: Vec<(usize, Vec<Verified>, [usize; 6])> = Vec::new();
-    for blobs in order.chunks(wave) {
-        refined.par_extend(blobs.par_iter().map(|&b| refine_blob(b)));
-        // The places found so far, as `suppress` will count them.
-        let so_far: Vec<Verified> = refined.iter().flat_map(|r| r.1.iter().copied()).collect();
-        if suppress(model, so_far, params.max_instances).len() >= params.max_instances {
-            break;
-        }
-    }
-    refined.sort_unstable_by_key(|r| r.0);
+    let refined = refine_in_waves(&ctx, &clusters, params.max_instances, stop);
     for (_, _, r) in &refined {
         for (total, n) in stats.rejected.iter_mut().zip(r) {
             *total += n;
@@ -507,6 +416,122 @@ pub fn locate_until(
         refine_ms: ms(t1),
         stats,
     })
+}
+
+/// The blobs' refinements, in blob order, per blob: what verified and the
+/// rejections by reason.
+///
+/// Blobs are refined in waves, best-voted first; once `suppress` would
+/// keep `max_instances` places of what has verified, no further wave
+/// starts (a first part for a pick is found and the rest of the crop is
+/// not searched, issue 14.3). A wave's blobs are refined whole and a
+/// wave's size is fixed, so what is found depends neither on which
+/// thread finishes first nor on the machine's cores, and the places
+/// found keep their rivals and twins. The results are put back in blob
+/// order: a search that never has enough places returns what it
+/// returned before.
+fn refine_in_waves(
+    ctx: &Refiner<'_>,
+    clusters: &[BlobClusters],
+    max_instances: usize,
+    stop: &(dyn Fn() -> bool + Sync),
+) -> Vec<(usize, Vec<Verified>, [usize; 6])> {
+    let model = ctx.model;
+    let blob_votes: Vec<f32> = clusters
+        .iter()
+        .map(|lists| {
+            lists
+                .iter()
+                .filter_map(|l| l.first())
+                .map(|c| c.votes)
+                .fold(0.0f32, f32::max)
+        })
+        .collect();
+    let mut order: Vec<usize> = (0..clusters.len()).collect();
+    order.sort_by(|&a, &b| blob_votes[b].total_cmp(&blob_votes[a]));
+    let wave = max_instances.max(REFINE_WAVE);
+    let mut refined: Vec<(usize, Vec<Verified>, [usize; 6])> = Vec::new();
+    for blobs in order.chunks(wave) {
+        refined.par_extend(blobs.par_iter().map(|&b| {
+            let (found, rejected) = refine_blob(ctx, &clusters[b], stop);
+            (b, found, rejected)
+        }));
+        // The places found so far, as `suppress` will count them.
+        let so_far: Vec<Verified> = refined.iter().flat_map(|r| r.1.iter().copied()).collect();
+        if suppress(model, so_far, max_instances).len() >= max_instances {
+            break;
+        }
+    }
+    refined.sort_unstable_by_key(|r| r.0);
+    refined
+}
+
+/// Refines one blob's clusters, list by list, best voted first, with a few
+/// rivals per place found and each found pose's twins: what verified, and
+/// the rejections by reason.
+fn refine_blob(
+    ctx: &Refiner<'_>,
+    lists: &BlobClusters,
+    stop: &(dyn Fn() -> bool + Sync),
+) -> (Vec<Verified>, [usize; 6]) {
+    let model = ctx.model;
+    let d = model.diameter;
+    let mut found: Vec<Verified> = Vec::new();
+    let mut rejected = [0usize; 6];
+    if stop() {
+        return (found, rejected);
+    }
+    for cl in lists {
+        let best_votes = cl.first().map_or(0.0, |c| c.votes);
+        for c in cl {
+            if c.votes < MIN_RELATIVE_VOTES * best_votes {
+                break;
+            }
+            // The first pose verified at a place need not be the
+            // right one (a plate turned over where its hole cannot
+            // be seen, a pose hiding its unsupported side in a
+            // neighbour): a few more of the place's hypotheses are
+            // refined, and `suppress` keeps the best supported. A
+            // rival that verifies is a place of its own, with its
+            // own budget, so a place whose poses drift apart gets
+            // more than MAX_RIVALS.
+            if let Some(f) = found
+                .iter_mut()
+                .find(|f| near(&f.detection.world_from_object, &c.centre, model, 0.5 * d))
+            {
+                if f.rivals >= MAX_RIVALS {
+                    continue;
+                }
+                f.rivals += 1;
+            }
+            match ctx.refine(c) {
+                Ok(det) => found.push(det),
+                Err(r) => rejected[r as usize] += 1,
+            }
+        }
+    }
+    // Each pose's twins are refined too: the one feature that
+    // tells a part from itself turned over (a plate's hole, a
+    // wedge's slope) is a few per cent of its surface, too little
+    // for the votes to tell, and `suppress` keeps the twin the
+    // scene supports best.
+    for i in 0..found.len() {
+        let base = found[i].detection.world_from_object;
+        let centre = base.cast::<f32>() * Point3::from(model.centroid);
+        for twin in &ctx.twins {
+            let c = Cluster {
+                pose: base * twin,
+                votes: 0.0,
+                centre,
+                up: None,
+            };
+            match ctx.refine(&c) {
+                Ok(det) => found.push(det),
+                Err(r) => rejected[r as usize] += 1,
+            }
+        }
+    }
+    (found, rejected)
 }
 
 /// The sensor's scale measured on the points, the lengths that follow from
@@ -631,17 +656,41 @@ fn vote_and_cluster(
         .flat_map(|b| b.iter().step_by(stride).copied())
         .collect();
     voted.reference_points = refs.len();
-    let model_frames: Vec<Isometry3<f32>> = model
-        .ref_pts
-        .iter()
-        .zip(&model.ref_nrm)
-        .map(|(p, n)| ppf::frame_to_x(&Point3::from(*p), &Vector3::from(*n)))
-        .collect();
-    let max_dist2 = d * d;
-    let stable_cos = params.stable_pose_tolerance.cos();
     let readings = readings(model, scene, prior);
-    let peaks: Vec<(Readings, u32)> = refs
-        .par_iter()
+    let peaks = vote(model, scene, &grid, &refs, &readings, params);
+    voted.vote_ms = ms(t_vote);
+    if stop() {
+        return None;
+    }
+    let t_cluster = Instant::now();
+    let per_blob = hypotheses(model, scene, &readings, &peaks, params);
+    voted.hypotheses = per_blob.iter().flatten().map(Vec::len).sum();
+    let mut clusters = cluster_blobs(
+        model,
+        scene,
+        &readings,
+        prior,
+        params,
+        expected_visible,
+        per_blob,
+    );
+    add_top_clusters(model, scene, scales, prior, expected_visible, &mut clusters);
+    voted.clusters = clusters.iter().flatten().map(Vec::len).sum();
+    voted.cluster_ms = ms(t_cluster);
+    Some((clusters, voted))
+}
+
+/// Each reference voxel's accumulator peaks, per reading, and the voxel.
+fn vote(
+    model: &PreparedModel,
+    scene: &Scene,
+    grid: &CoarseGrid,
+    refs: &[u32],
+    readings: &[Reading],
+    params: &LocateParams,
+) -> Vec<(Readings, u32)> {
+    let d = model.diameter;
+    refs.par_iter()
         .map(|&v| {
             let v = v as usize;
             let sref = SceneRef::new(scene.pts[v], scene.nrm[v]);
@@ -658,7 +707,7 @@ fn vote_and_cluster(
                     &grid.pts,
                     &grid.nrm,
                     &ranges[..k],
-                    max_dist2,
+                    d * d,
                     params.pair_stride.max(1),
                     0.9,
                     first.as_ref(),
@@ -671,15 +720,28 @@ fn vote_and_cluster(
             });
             (out, v as u32)
         })
+        .collect()
+}
+
+/// The peaks turned into poses, per blob and cluster list; a resting
+/// reading's only within the stable-pose tolerance of its axis.
+fn hypotheses(
+    model: &PreparedModel,
+    scene: &Scene,
+    readings: &[Reading],
+    peaks: &[(Readings, u32)],
+    params: &LocateParams,
+) -> Vec<Vec<Vec<Hypothesis>>> {
+    let model_frames: Vec<Isometry3<f32>> = model
+        .ref_pts
+        .iter()
+        .zip(&model.ref_nrm)
+        .map(|(p, n)| ppf::frame_to_x(&Point3::from(*p), &Vector3::from(*n)))
         .collect();
-    voted.vote_ms = ms(t_vote);
-    if stop() {
-        return None;
-    }
-    let t_cluster = Instant::now();
+    let stable_cos = params.stable_pose_tolerance.cos();
     let lists = readings.iter().map(|r| r.list + 1).max().unwrap_or(1);
     let mut per_blob: Vec<Vec<Vec<Hypothesis>>> = vec![vec![Vec::new(); lists]; scene.blobs.len()];
-    for (out, v) in &peaks {
+    for (out, v) in peaks {
         let v = *v as usize;
         let t_s = ppf::frame_to_x(&Point3::from(scene.pts[v]), &Vector3::from(scene.nrm[v]));
         let t_s_inv = t_s.inverse();
@@ -701,8 +763,23 @@ fn vote_and_cluster(
             }
         }
     }
-    voted.hypotheses = per_blob.iter().flatten().map(Vec::len).sum();
-    let mut clusters: Vec<BlobClusters> = per_blob
+    per_blob
+}
+
+/// Each blob's hypotheses clustered, per reading, best first: a resting
+/// reading's clusters settled on the support, without what an earlier
+/// list holds.
+fn cluster_blobs(
+    model: &PreparedModel,
+    scene: &Scene,
+    readings: &[Reading],
+    prior: &Prior,
+    params: &LocateParams,
+    expected_visible: f32,
+    mut per_blob: Vec<Vec<Vec<Hypothesis>>>,
+) -> Vec<BlobClusters> {
+    let d = model.diameter;
+    per_blob
         .par_iter_mut()
         .enumerate()
         .map(|(b, lists)| {
@@ -746,11 +823,7 @@ fn vote_and_cluster(
                     lists
                 })
         })
-        .collect();
-    add_top_clusters(model, scene, scales, prior, expected_visible, &mut clusters);
-    voted.clusters = clusters.iter().flatten().map(Vec::len).sum();
-    voted.cluster_ms = ms(t_cluster);
-    Some((clusters, voted))
+        .collect()
 }
 
 /// The resting axes whose flat tops are placed. A part with an axis of
