@@ -32,6 +32,9 @@
 //!   support), blobs that are large and wide enough to hold the model.
 //! - `ppf`: dense keys, duplicate-vote flags per (key, α_s bin), integer α
 //!   bins, a per-thread L1-sized accumulator, rayon over reference points.
+//! - `top`, `face`: hypotheses from flat faces the vote cannot pin (their
+//!   pairs are coplanar), placed by their outline: tops on the support in
+//!   the resting axes, and faces at any tilt in a patch's own plane.
 //! - `cluster`, `icp`, `yaw`, `verify`: as named.
 //!
 //! Verification rejects a pose unless the visible model surface is mostly
@@ -49,6 +52,7 @@
 mod cluster;
 #[doc(hidden)]
 pub mod diagnose;
+mod face;
 mod icp;
 mod model;
 mod outline;
@@ -675,6 +679,7 @@ fn vote_and_cluster(
         per_blob,
     );
     add_top_clusters(model, scene, scales, prior, expected_visible, &mut clusters);
+    add_face_clusters(model, scene, scales, prior, expected_visible, &mut clusters);
     voted.clusters = clusters.iter().flatten().map(Vec::len).sum();
     voted.cluster_ms = ms(t_cluster);
     Some((clusters, voted))
@@ -863,7 +868,6 @@ fn add_top_clusters(
         return;
     }
     let n = Unit::new_normalize(Vector3::from(n).cast::<f64>());
-    let d = model.diameter;
     let tops = top::top_clusters(
         model,
         scene,
@@ -874,7 +878,24 @@ fn add_top_clusters(
         scales.voxel,
         scales.inlier,
     );
-    for (b, (lists, found)) in clusters.iter_mut().zip(tops).enumerate() {
+    push_new_lists(model, scene, expected_visible, clusters, tops);
+}
+
+/// Top-face placements refined per part a blob could hold.
+const TOP_PER_INSTANCE: usize = 8;
+
+/// Appends to each blob's lists its `found` placements (best first) as a
+/// list of their own, without what its lists hold already, at most
+/// [`TOP_PER_INSTANCE`] per part the blob could hold.
+fn push_new_lists(
+    model: &PreparedModel,
+    scene: &Scene,
+    expected_visible: f32,
+    clusters: &mut [BlobClusters],
+    found: Vec<Vec<(f64, Cluster)>>,
+) {
+    let d = model.diameter;
+    for (b, (lists, found)) in clusters.iter_mut().zip(found).enumerate() {
         let instances = 1 + (scene.blobs[b].len() as f32 / expected_visible) as usize;
         let mut list: Vec<Cluster> = Vec::new();
         for (_, c) in found {
@@ -894,8 +915,41 @@ fn add_top_clusters(
     }
 }
 
-/// Top-face placements refined per part a blob could hold.
-const TOP_PER_INSTANCE: usize = 8;
+/// Placements of the part's flat faces on the blobs' flat patches at any
+/// tilt ([`face`]), a list of their own after the others, without what
+/// those hold already: a plate leaning on another, or a face of a part
+/// jumbled in a bin, is one plane the vote cannot pin. Patches facing the
+/// support are left to the tops when those were placed. None in the
+/// prior's stable pose, which fixes the tilt. At most
+/// [`TOP_PER_INSTANCE`] per part the blob could hold.
+fn add_face_clusters(
+    model: &PreparedModel,
+    scene: &Scene,
+    scales: &Scales,
+    prior: &Prior,
+    expected_visible: f32,
+    clusters: &mut [BlobClusters],
+) {
+    if prior.stable.is_some() {
+        return;
+    }
+    let axes = face::face_axes(model);
+    let tops_placed = !prior.resting.is_empty() && !top_axes(model, &prior.resting).is_empty();
+    let skip_up = scene
+        .support_normal
+        .filter(|_| tops_placed)
+        .map(|n| Unit::new_normalize(Vector3::from(n).cast::<f64>()));
+    let found = face::face_clusters(
+        model,
+        scene,
+        &axes,
+        skip_up,
+        scales.pixel_angle,
+        scales.voxel,
+        scales.inlier,
+    );
+    push_new_lists(model, scene, expected_visible, clusters, found);
+}
 
 /// Tilts a resting axis's cluster so that its axis points exactly along
 /// the support normal (about its centroid), and marks it for the yaw

@@ -1230,9 +1230,15 @@ fn a_resting_axis_reading_gives_the_part_in_its_resting_pose() {
     assert!(n.z > 0.999, "support normal {n:?}");
     let (clusters, _) =
         vote_and_cluster(&m, &scene, &scales, &prior, &params, &|| false).expect("not stopped");
+    // The lists after the free vote's are the resting axes' and the tops';
+    // the last is the flat faces at any tilt, which rest on nothing.
+    for b in &clusters {
+        let faces = b.last().expect("a blob has its lists");
+        assert!(faces.iter().all(|c| c.up.is_none()), "a face rests");
+    }
     let resting: Vec<&Cluster> = clusters
         .iter()
-        .flat_map(|b| b[1..].iter().flatten())
+        .flat_map(|b| b[1..b.len() - 1].iter().flatten())
         .collect();
     assert!(!resting.is_empty(), "no resting cluster");
     for c in &resting {
@@ -1629,4 +1635,65 @@ fn the_fit_tells_a_pose_from_one_within_the_band() {
         raised.fit
     );
     assert!(truth.fit > 0.8 * f64::from(truth.inliers), "{truth:?}");
+}
+
+/// A plate leaning 35° on a block shows one tilted plane: the vote has only
+/// coplanar pairs, and the tops are placed on the table only. Its face is
+/// placed in the patch's own plane and found.
+#[test]
+fn a_plate_leaning_on_a_block_is_found_by_its_face() {
+    let m = plate_model();
+    let d = f64::from(m.diameter());
+    let tilt = 35f32.to_radians();
+    // Its low long edge on the table, its underside on the block's edge,
+    // 15 mm up.
+    let truth = Isometry3::from_parts(
+        Translation3::new(0.01, 0.0, 0.0225 * tilt.sin()),
+        UnitQuaternion::from_axis_angle(&Vector3::x_axis(), tilt),
+    );
+    let rest = truth * Point3::new(0.0, (0.015 - 0.0225 * tilt.sin()) / tilt.sin(), 0.0);
+    let block = box_mesh([-0.06, rest.y + 0.0005, 0.0], [0.06, rest.y + 0.04, 0.015]);
+    let pts = scene_with(&[(plate_mesh(), truth), (block, Isometry3::identity())]);
+    let sensor = Point3::from(EYE);
+    let params = LocateParams::default();
+    // As the service searches a part with no constraint: its resting axes
+    // (the plate face up and face down) beside the free vote.
+    let prior = Prior {
+        resting: RestingAxes::new([Vector3::z_axis(), -Vector3::z_axis()]),
+        ..Prior::NONE
+    };
+    let axes = face::face_axes(m);
+    for z in [1.0, -1.0] {
+        assert!(
+            axes.iter().any(|a| a.z * z > 0.99),
+            "the plate's face {z} is not among its faces: {axes:?}"
+        );
+    }
+    let est = locate(m, &pts, sensor, &prior, &params);
+    // The plain box is itself turned half round about each of its axes
+    // through its centre: the error is the least over those.
+    let centre = Translation3::new(0.0, 0.0, 0.002);
+    let turns: Vec<Isometry3<f64>> = [Vector3::x_axis(), Vector3::y_axis(), Vector3::z_axis()]
+        .iter()
+        .map(|a| {
+            (centre * UnitQuaternion::from_axis_angle(a, std::f32::consts::PI) * centre.inverse())
+                .cast::<f64>()
+        })
+        .chain([Isometry3::identity()])
+        .collect();
+    let t64 = truth.cast::<f64>();
+    let errs: Vec<f64> = est
+        .detections
+        .iter()
+        .map(|det| {
+            turns
+                .iter()
+                .map(|s| add_error(m, &det.world_from_object, &(t64 * s)) / d)
+                .fold(f64::INFINITY, f64::min)
+        })
+        .collect();
+    assert!(
+        errs.iter().any(|&e| e < 0.1),
+        "ADD ÷ D of the detections: {errs:?}"
+    );
 }

@@ -20,15 +20,17 @@ use super::scene::{NO_BLOB, Scene};
 /// support normal (degrees): a little wider than the plane search's 15°,
 /// as a small top's voxel normals are noisy; the patch only seeds a height,
 /// and the top is then every blob voxel at that height.
-const UP_DEG: f32 = 20.0;
+pub(super) const UP_DEG: f32 = 20.0;
+/// A resting axis within this cosine of the axis of symmetry is along it.
+const ALONG_COS: f32 = 0.985;
 /// Heights within this fraction of a cell are one face.
 const FACE_BAND_CELLS: f64 = 0.25;
 /// A face smaller than this many cells, or than this share of the resting
 /// pose's largest face, is a ledge its outline cannot pin.
-const MIN_FACE_CELLS: usize = 8;
+pub(super) const MIN_FACE_CELLS: usize = 8;
 const MIN_FACE_SHARE: f64 = 0.15;
 /// An up-facing patch of fewer voxels than this seeds no flat top.
-const MIN_SEED_VOXELS: usize = 4;
+pub(super) const MIN_SEED_VOXELS: usize = 4;
 /// The faces kept per resting axis, largest first.
 const MAX_FACES: usize = 3;
 /// A patch holding less than this share of a face's cells is too little of
@@ -46,7 +48,7 @@ const MAX_CELL_STEPS: usize = 6;
 /// gap between the sensor's points, not beyond the outline.
 const HOLE_NEIGHBOURS: usize = 5;
 /// The yaw steps of the coarse 2D match, and its refinement.
-const YAW_STEPS: usize = 36;
+pub(super) const YAW_STEPS: usize = 36;
 const FINE_YAW_DEG: f64 = 5.0;
 /// Shifts searched about a chunk's centroid: ±1 cell for every yaw, ±3
 /// about the best yaws.
@@ -64,14 +66,14 @@ const MAX_MATCH_CELLS: usize = 256;
 
 /// The world-frame 2D frame of the support: its normal `n` and two
 /// in-plane axes, (e1, e2, n) right-handed.
-struct Frame {
-    n: Vector3<f64>,
-    e1: Vector3<f64>,
-    e2: Vector3<f64>,
+pub(super) struct Frame {
+    pub(super) n: Vector3<f64>,
+    pub(super) e1: Vector3<f64>,
+    pub(super) e2: Vector3<f64>,
 }
 
 impl Frame {
-    fn new(n: Unit<Vector3<f64>>) -> Self {
+    pub(super) fn new(n: Unit<Vector3<f64>>) -> Self {
         let n = n.into_inner();
         let helper = if n.x.abs() < 0.9 {
             Vector3::x()
@@ -83,13 +85,13 @@ impl Frame {
         Self { n, e1, e2 }
     }
 
-    fn plane(&self, p: &Vector3<f64>) -> [f64; 2] {
+    pub(super) fn plane(&self, p: &Vector3<f64>) -> [f64; 2] {
         [p.dot(&self.e1), p.dot(&self.e2)]
     }
 }
 
 /// One up-facing face of the part resting on one axis.
-struct Face {
+pub(super) struct Face {
     /// Object → world rotation of the resting pose at yaw 0.
     rest: UnitQuaternion<f64>,
     /// The face's height along n, rest frame (object origin at 0).
@@ -101,11 +103,14 @@ struct Face {
     cells: Vec<[f64; 2]>,
     ring: Vec<[f64; 2]>,
     /// How many cells it covers.
-    area: usize,
+    pub(super) area: usize,
+    /// Its axis lies along the part's axis of symmetry: turned about it,
+    /// the face is itself, and one yaw places it.
+    along: bool,
 }
 
 /// The up-facing faces of the part in each resting pose about `n`.
-fn faces(
+pub(super) fn faces(
     model: &PreparedModel,
     axes: impl Iterator<Item = Unit<Vector3<f32>>>,
     frame: &Frame,
@@ -113,7 +118,9 @@ fn faces(
 ) -> Vec<Face> {
     let up_cos = f64::from(UP_DEG.to_radians().cos());
     let mut out = Vec::new();
+    let symmetry = model.symmetry_axis();
     for u in axes {
+        let along = symmetry.is_some_and(|s| u.dot(&s).abs() > ALONG_COS);
         let u = u.into_inner().cast::<f64>();
         let rest = UnitQuaternion::rotation_between(&u, &frame.n).unwrap_or_else(|| {
             // u = −n: half a turn about any axis across it.
@@ -138,7 +145,7 @@ fn faces(
             if i < up.len() && up[i].0 - up[i - 1].0 < FACE_BAND_CELLS * cell {
                 continue;
             }
-            if let Some(f) = face(rest, &up[start..i], cell) {
+            if let Some(f) = face(rest, &up[start..i], cell, along) {
                 axis_faces.push(f);
             }
             start = i;
@@ -156,7 +163,12 @@ fn faces(
 
 /// A face from its points (height, plane coordinates), with one point per
 /// occupied cell.
-fn face(rest: UnitQuaternion<f64>, pts: &[(f64, [f64; 2])], cell: f64) -> Option<Face> {
+fn face(
+    rest: UnitQuaternion<f64>,
+    pts: &[(f64, [f64; 2])],
+    cell: f64,
+    along: bool,
+) -> Option<Face> {
     if pts.is_empty() {
         return None;
     }
@@ -200,15 +212,16 @@ fn face(rest: UnitQuaternion<f64>, pts: &[(f64, [f64; 2])], cell: f64) -> Option
         cells: thin(keyed.iter().map(|k| at(k.0)).collect()),
         ring: thin(ring.into_iter().map(at).collect()),
         area,
+        along,
     })
 }
 
 /// One connected up-facing patch of a blob: its voxels' plane coordinates
 /// and heights.
-struct Patch {
-    blob: u32,
-    plane: Vec<[f64; 2]>,
-    heights: Vec<f64>,
+pub(super) struct Patch {
+    pub(super) blob: u32,
+    pub(super) plane: Vec<[f64; 2]>,
+    pub(super) heights: Vec<f64>,
 }
 
 /// The flat tops of the scene's blobs: each blob's voxels within `band`
@@ -448,6 +461,7 @@ fn place(
     chunk: usize,
     cell: f64,
     yaws: usize,
+    min_match: f64,
 ) -> Vec<Placement> {
     // The share of the face on the patch (of the chunk, when that is the
     // larger), less the share of the cells round its outline that are
@@ -482,7 +496,7 @@ fn place(
     coarse.sort_by(|a, b| b.score.total_cmp(&a.score));
     let mut kept: Vec<Placement> = Vec::new();
     for c in coarse {
-        if kept.len() >= MAX_PER_CHUNK || c.score < MIN_MATCH {
+        if kept.len() >= MAX_PER_CHUNK || c.score < min_match {
             break;
         }
         // One per yaw basin: a neighbour of a kept yaw is the same peak.
@@ -535,6 +549,10 @@ pub(crate) fn top_clusters(
         } else {
             YAW_STEPS
         },
+        to_frame: UnitQuaternion::identity(),
+        up: Some(n),
+        max_share: MAX_PARTS_PER_PATCH as f64 + 0.5,
+        min_match: MIN_MATCH,
     };
     let mut out: Vec<Vec<(f64, Cluster)>> = vec![Vec::new(); scene.blobs.len()];
     let mut faces_by_cell = FacesByCell::new();
@@ -560,7 +578,7 @@ pub(crate) fn top_clusters(
 /// would be a sieve: its cells are at least [`CELL_PIXELS`] pixels wide
 /// (`spacing`, m, is one pixel's at the patch). The step of the voxel's
 /// growth, and the cell (m).
-fn cell_for(spacing: f64, voxel: f32) -> (usize, f64) {
+pub(super) fn cell_for(spacing: f64, voxel: f32) -> (usize, f64) {
     let step = (0..=MAX_CELL_STEPS)
         .find(|&k| f64::from(voxel) * CELL_GROWTH.powi(k as i32) >= CELL_PIXELS * spacing)
         .unwrap_or(MAX_CELL_STEPS);
@@ -569,14 +587,18 @@ fn cell_for(spacing: f64, voxel: f32) -> (usize, f64) {
 
 /// The part's faces rasterised per cell step, made as patches ask for
 /// them, with the radius their cells reach from their centres (m).
-struct FacesByCell(Vec<Option<(Vec<Face>, f64)>>);
+pub(super) struct FacesByCell(Vec<Option<(Vec<Face>, f64)>>);
 
 impl FacesByCell {
-    fn new() -> Self {
+    pub(super) fn new() -> Self {
         Self((0..=MAX_CELL_STEPS).map(|_| None).collect())
     }
 
-    fn get(&mut self, step: usize, make: impl FnOnce() -> Vec<Face>) -> &(Vec<Face>, f64) {
+    pub(super) fn get(
+        &mut self,
+        step: usize,
+        make: impl FnOnce() -> Vec<Face>,
+    ) -> &(Vec<Face>, f64) {
         self.0[step].get_or_insert_with(|| {
             let faces = make();
             let radius = faces
@@ -591,7 +613,7 @@ impl FacesByCell {
 
 impl Patch {
     /// The patch's centroid (world, m).
-    fn centroid(&self, frame: &Frame) -> Vector3<f64> {
+    pub(super) fn centroid(&self, frame: &Frame) -> Vector3<f64> {
         let m = self.plane.len() as f64;
         self.plane
             .iter()
@@ -609,21 +631,30 @@ impl Patch {
     }
 }
 
-/// What placing faces on every patch reads: the support's frame and
-/// normal `n`, the model's centroid (object frame) and the yaws of the
-/// coarse match.
-struct Tops {
-    frame: Frame,
-    n: Unit<Vector3<f64>>,
-    c_obj: Vector3<f64>,
-    yaws: usize,
+/// What placing faces on every patch reads: the patches' frame and
+/// normal `n`, the model's centroid (object frame), the yaws of the coarse
+/// match, the rotation from the frame the faces were made in to the
+/// patches' (the identity on the support), the normal the clusters rest
+/// on, if any, and the match's bounds.
+pub(super) struct Tops {
+    pub(super) frame: Frame,
+    pub(super) n: Unit<Vector3<f64>>,
+    pub(super) c_obj: Vector3<f64>,
+    pub(super) yaws: usize,
+    pub(super) to_frame: UnitQuaternion<f64>,
+    pub(super) up: Option<Unit<Vector3<f64>>>,
+    /// A patch is matched when it holds `MIN_PATCH_SHARE` to `max_share`
+    /// faces' worth of cells, and a placement kept when it scores
+    /// `min_match`.
+    pub(super) max_share: f64,
+    pub(super) min_match: f64,
 }
 
 impl Tops {
     /// Appends to `out` the clusters of each face placed on `patch` (split
     /// into as many chunks as the face fits times in it), rasterised at
     /// `cell` (m); `radius` is the faces' reach (m).
-    fn place_on(
+    pub(super) fn place_on(
         &self,
         patch: &Patch,
         faces: &[Face],
@@ -631,6 +662,7 @@ impl Tops {
         cell: f64,
         out: &mut Vec<(f64, Cluster)>,
     ) {
+        let max_share = self.max_share;
         let map = Bitmap::new(
             &patch.plane,
             cell,
@@ -642,17 +674,19 @@ impl Tops {
         // faces' are, not in voxels.
         let area = map.bits.iter().filter(|&&b| b).count();
         let per_voxel = area as f64 / patch.plane.len() as f64;
-        let mut split: Vec<Option<Vec<Chunk>>> = vec![None; MAX_PARTS_PER_PATCH + 1];
+        let max_parts = ((max_share - 0.5).round() as usize).clamp(1, MAX_PARTS_PER_PATCH);
+        let mut split: Vec<Option<Vec<Chunk>>> = vec![None; max_parts + 1];
         for f in faces {
             let share = area as f64 / f.area as f64;
-            if !(MIN_PATCH_SHARE..=MAX_PARTS_PER_PATCH as f64 + 0.5).contains(&share) {
+            if !(MIN_PATCH_SHARE..=max_share).contains(&share) {
                 continue;
             }
-            let k = (share.round() as usize).clamp(1, MAX_PARTS_PER_PATCH);
+            let k = (share.round() as usize).clamp(1, max_parts);
             let parts = split[k].get_or_insert_with(|| chunks(&patch.plane, k));
             for &(at, voxels) in parts.iter() {
                 let size = (voxels as f64 * per_voxel).round() as usize;
-                for p in place(f, &map, at, size, cell, self.yaws) {
+                let yaws = if f.along { 1 } else { self.yaws };
+                for p in place(f, &map, at, size, cell, yaws, self.min_match) {
                     out.push((p.score, self.cluster(f, &p, height)));
                 }
             }
@@ -664,7 +698,7 @@ impl Tops {
     fn cluster(&self, f: &Face, p: &Placement, height: f64) -> Cluster {
         let frame = &self.frame;
         let yaw = UnitQuaternion::from_axis_angle(&self.n, p.yaw);
-        let rot = yaw * f.rest;
+        let rot = yaw * self.to_frame * f.rest;
         let c = yaw * (f.centre[0] * frame.e1 + f.centre[1] * frame.e2);
         let t = p.at[0] * frame.e1 + p.at[1] * frame.e2 - c + (height - f.height) * frame.n;
         let pose = Translation3::from(t) * rot;
@@ -673,7 +707,7 @@ impl Tops {
             pose,
             votes: p.score as f32,
             centre: centre.cast::<f32>(),
-            up: Some(self.n),
+            up: self.up,
         }
     }
 }
