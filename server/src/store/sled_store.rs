@@ -69,13 +69,25 @@ pub struct SledStore {
     /// batch, and to empty the log (checkpoint, forget, sync), which first
     /// waits until every logged batch is applied.
     write_lock: Mutex<Wal>,
-    /// The highest event id applied to sled; everything logged at or below
-    /// it is in sled's trees. Signalled by `applied_cv`.
-    applied: Mutex<u64>,
+    /// How far sled holds the log, and who waits for it. Signalled by
+    /// `applied_cv`.
+    applied: Mutex<Applied>,
     applied_cv: Condvar,
     /// Serialises sled flushes: there is exactly one flusher at a time
     /// (sled #1308). Never held while waiting for `write_lock` or `applied`.
     flush_lock: Mutex<()>,
+}
+
+/// What [`SledStore::apply`] has done, under one lock with who waits for it.
+struct Applied {
+    /// The highest event id applied to sled; everything logged at or below
+    /// it is in sled's trees.
+    through: u64,
+    /// Threads in [`SledStore::wait_applied`]. `Condvar::notify_all` is a
+    /// `futex` call even with nobody waiting, which the applier made once
+    /// per group commit; it now signals only when someone waits (a
+    /// checkpoint, forget or sync, all rare).
+    waiters: u32,
 }
 
 fn io(e: impl std::fmt::Display) -> StoreError {
@@ -244,7 +256,10 @@ impl SledStore {
             data_file,
             count: AtomicU64::new(events.len() as u64),
             next_id: AtomicU64::new(last + 1),
-            applied: Mutex::new(last),
+            applied: Mutex::new(Applied {
+                through: last,
+                waiters: 0,
+            }),
             applied_cv: Condvar::new(),
             flush_lock: Mutex::new(()),
             path,
@@ -335,11 +350,13 @@ impl SledStore {
     fn wait_applied(&self, _wal: &Wal) -> Result<(), StoreError> {
         let logged = self.next_id.load(Ordering::Acquire) - 1;
         let mut applied = self.applied.lock().map_err(|_| StoreError::Closed)?;
-        while *applied < logged {
+        while applied.through < logged {
+            applied.waiters += 1;
             applied = self
                 .applied_cv
                 .wait(applied)
                 .map_err(|_| StoreError::Closed)?;
+            applied.waiters -= 1;
         }
         Ok(())
     }
@@ -485,8 +502,10 @@ impl Store for SledStore {
         // Done with, even when it failed: nothing waits for it forever.
         if let Some(last) = logged.ids.last() {
             let mut applied = self.applied.lock().map_err(|_| StoreError::Closed)?;
-            *applied = (*applied).max(last.0);
-            self.applied_cv.notify_all();
+            applied.through = applied.through.max(last.0);
+            if applied.waiters > 0 {
+                self.applied_cv.notify_all();
+            }
         }
         result
     }
