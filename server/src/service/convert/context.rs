@@ -32,8 +32,9 @@ impl TryFrom<pb::RecordEventRequest> for PoseEvent {
 
     fn try_from(request: pb::RecordEventRequest) -> Checked<Self> {
         let pb::RecordEventRequest { event } = request;
-        let parent = field::<pb::RecordEventRequest>("event");
-        super::pose_event(super::required(&event, &parent)?, &parent, Timestamp::now())
+        let parent = || field::<pb::RecordEventRequest>("event");
+        let event = event.ok_or_else(|| FieldViolation::new(parent(), "is required"))?;
+        super::pose_event_at(event, &parent, Timestamp::now())
     }
 }
 

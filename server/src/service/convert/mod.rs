@@ -74,9 +74,21 @@ pub fn optional_object_type(label: &str, field: &str) -> Checked<Option<ObjectTy
 
 /// `parent` is the path of the Pose field, e.g. `locus.v1.PoseEvent.pose`.
 pub fn pose(pose: &Option<pb::Pose>, parent: &str) -> Checked<Isometry3<f64>> {
-    let p = required(pose, parent)?;
-    let position = required(&p.position, &format!("{parent}.position"))?;
-    let q = required(&p.orientation, &format!("{parent}.orientation"))?;
+    pose_at(pose, &|| parent.to_owned())
+}
+
+/// [`pose`], with the Pose field's path built only for a violation: a
+/// valid pose costs no formatting (RecordEvent's hot path).
+fn pose_at(pose: &Option<pb::Pose>, parent: &dyn Fn() -> String) -> Checked<Isometry3<f64>> {
+    let required = |name: &str| FieldViolation::new(format!("{}.{name}", parent()), "is required");
+    let p = pose
+        .as_ref()
+        .ok_or_else(|| FieldViolation::new(parent(), "is required"))?;
+    let position = p.position.as_ref().ok_or_else(|| required("position"))?;
+    let q = p
+        .orientation
+        .as_ref()
+        .ok_or_else(|| required("orientation"))?;
     events::try_pose([position.x, position.y, position.z], [q.x, q.y, q.z, q.w]).map_err(|e| {
         let component = match &e {
             EventError::NotFinite { component, .. } | EventError::OutOfRange { component, .. } => {
@@ -84,7 +96,7 @@ pub fn pose(pose: &Option<pb::Pose>, parent: &str) -> Checked<Isometry3<f64>> {
             }
             _ => "orientation".into(),
         };
-        FieldViolation::new(format!("{parent}.{component}"), e)
+        FieldViolation::new(format!("{}.{component}", parent()), e)
     })
 }
 
@@ -148,6 +160,18 @@ pub fn timestamp_to_proto(t: Timestamp) -> prost_types::Timestamp {
 
 /// Validates a pose event; `now` stamps an event without a time.
 pub fn pose_event(event: &pb::PoseEvent, parent: &str, now: Timestamp) -> Checked<PoseEvent> {
+    pose_event_at(event.clone(), &|| parent.to_owned(), now)
+}
+
+/// [`pose_event`] of an owned message, whose strings it keeps, with the
+/// paths of its fields built only for a violation: a valid event costs no
+/// formatting and no copy (RecordEvent's hot path, where both were ~5 000
+/// instructions of a call). `parent` gives the PoseEvent field's path.
+pub fn pose_event_at(
+    event: pb::PoseEvent,
+    parent: &dyn Fn() -> String,
+    now: Timestamp,
+) -> Checked<PoseEvent> {
     let pb::PoseEvent {
         object_type: label,
         pose: p,
@@ -155,15 +179,17 @@ pub fn pose_event(event: &pb::PoseEvent, parent: &str, now: Timestamp) -> Checke
         time,
         source,
     } = event;
-    let object_type = object_type(label, &format!("{parent}.object_type"))?;
-    let world_from_object = pose(p, &format!("{parent}.pose"))?;
-    let action = action(*a, &format!("{parent}.action"))?;
+    let at = |name: &str| format!("{}.{name}", parent());
+    let object_type =
+        ObjectType::try_new(label).map_err(|e| FieldViolation::new(at("object_type"), e))?;
+    let world_from_object = pose_at(&p, &|| at("pose"))?;
+    let action = action(a, "").map_err(|v| FieldViolation::new(at("action"), v.message))?;
     let time = match time {
         Some(t) => {
-            let t = timestamp(t, &format!("{parent}.time"))?;
+            let t = timestamp(&t, "").map_err(|v| FieldViolation::new(at("time"), v.message))?;
             if t.seconds_since(now) > MAX_FUTURE_SECONDS {
                 return Err(FieldViolation::new(
-                    format!("{parent}.time"),
+                    at("time"),
                     "lies more than a day in the future",
                 ));
             }
@@ -171,13 +197,13 @@ pub fn pose_event(event: &pb::PoseEvent, parent: &str, now: Timestamp) -> Checke
         }
         None => now,
     };
-    events::check_source(source).map_err(|e| FieldViolation::new(format!("{parent}.source"), e))?;
+    events::check_source(&source).map_err(|e| FieldViolation::new(at("source"), e))?;
     Ok(PoseEvent {
         object_type,
         world_from_object,
         action,
         time,
-        source: source.clone(),
+        source,
     })
 }
 
