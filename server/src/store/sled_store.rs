@@ -38,7 +38,8 @@ pub const MAX_CACHE_MB: u64 = 64 * 1024;
 /// in groups of 10 000, RSS was 6.4 GB with one batch per group, 2.1 GB with
 /// batches of 1 000 and 0.11 GB with batches of 256 (16 MiB cache). So a
 /// replayed log, an index build or a forget goes to sled in batches of this
-/// many keys; a group commit goes key by key (see [`Store::apply`]).
+/// many keys, and so does a group commit of at least this many events (a
+/// smaller one goes key by key, see [`Store::apply`]).
 const APPLY_CHUNK: usize = 256;
 
 /// The layout version this build reads and writes.
@@ -474,26 +475,49 @@ impl Store for SledStore {
 
     fn apply(&self, logged: &Logged) -> Result<(), StoreError> {
         let result = (|| {
-            // Key by key, not as sled batches: every `apply_batch` rolls
-            // sled's log buffer, writing it out with a waiting
-            // `sync_file_range`, before and after the batch, on sled's I/O
-            // threads. Two batches per group made four such writes per
-            // group commit: measured at 64 clients, 4 `sync_file_range` per
-            // `fdatasync` and ~30 µs of CPU per event on sled's I/O threads.
-            // The batch's atomicity buys nothing here: what sled holds of
-            // a group after a crash, whole or not, the log restores.
+            // A group smaller than one sled batch goes key by key: every
+            // `apply_batch` rolls sled's log buffer, writing it out with a
+            // waiting `sync_file_range`, before and after the batch, on
+            // sled's I/O threads. Two batches per group made four such
+            // writes per group commit: measured at 64 clients, 4
+            // `sync_file_range` per `fdatasync` and ~30 µs of CPU per event
+            // on sled's I/O threads. The batch's atomicity buys nothing
+            // here: what sled holds of a group after a crash, whole or not,
+            // the log restores. A larger group (an import) still goes in
+            // batches of APPLY_CHUNK keys, whose writes are spread over
+            // 2·APPLY_CHUNK keys: key by key, sled's files grew faster
+            // there (memory bench, groups of 10 000: 53 against 45 MB per
+            // 100 000 events).
             //
             // Events first: a crash between the two leaves index entries
             // missing (the log restores them), never an entry without its
             // event.
-            for (&id, bytes) in logged.ids.iter().zip(&logged.records) {
-                self.events
-                    .insert(event_key(id), bytes.as_slice())
-                    .map_err(io)?;
-            }
-            for (&id, bytes) in logged.ids.iter().zip(&logged.records) {
-                let (key, time) = index_entry(id, bytes)?;
-                self.by_type.insert(key, &time).map_err(io)?;
+            if logged.ids.len() < APPLY_CHUNK {
+                for (&id, bytes) in logged.ids.iter().zip(&logged.records) {
+                    self.events
+                        .insert(event_key(id), bytes.as_slice())
+                        .map_err(io)?;
+                }
+                for (&id, bytes) in logged.ids.iter().zip(&logged.records) {
+                    let (key, time) = index_entry(id, bytes)?;
+                    self.by_type.insert(key, &time).map_err(io)?;
+                }
+            } else {
+                for (ids, records) in logged
+                    .ids
+                    .chunks(APPLY_CHUNK)
+                    .zip(logged.records.chunks(APPLY_CHUNK))
+                {
+                    let mut batch = sled::Batch::default();
+                    let mut index = sled::Batch::default();
+                    for (&id, bytes) in ids.iter().zip(records) {
+                        let (key, time) = index_entry(id, bytes)?;
+                        index.insert(key, &time);
+                        batch.insert(&event_key(id), bytes.as_slice());
+                    }
+                    self.events.apply_batch(batch).map_err(io)?;
+                    self.by_type.apply_batch(index).map_err(io)?;
+                }
             }
             self.count
                 .fetch_add(logged.ids.len() as u64, Ordering::AcqRel);
