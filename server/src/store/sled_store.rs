@@ -37,8 +37,9 @@ pub const MAX_CACHE_MB: u64 = 64 * 1024;
 /// long after it is applied and flushed: measured with 1 M events appended
 /// in groups of 10 000, RSS was 6.4 GB with one batch per group, 2.1 GB with
 /// batches of 1 000 and 0.11 GB with batches of 256 (16 MiB cache). So a
-/// group, a replayed log, an index build or a forget goes to sled in batches
-/// of this many keys.
+/// replayed log, an index build or a forget goes to sled in batches of this
+/// many keys, and so does a group commit of at least this many events (a
+/// smaller one goes key by key, see [`Store::apply`]).
 const APPLY_CHUNK: usize = 256;
 
 /// The layout version this build reads and writes.
@@ -69,13 +70,25 @@ pub struct SledStore {
     /// batch, and to empty the log (checkpoint, forget, sync), which first
     /// waits until every logged batch is applied.
     write_lock: Mutex<Wal>,
-    /// The highest event id applied to sled; everything logged at or below
-    /// it is in sled's trees. Signalled by `applied_cv`.
-    applied: Mutex<u64>,
+    /// How far sled holds the log, and who waits for it. Signalled by
+    /// `applied_cv`.
+    applied: Mutex<Applied>,
     applied_cv: Condvar,
     /// Serialises sled flushes: there is exactly one flusher at a time
     /// (sled #1308). Never held while waiting for `write_lock` or `applied`.
     flush_lock: Mutex<()>,
+}
+
+/// What [`SledStore::apply`] has done, under one lock with who waits for it.
+struct Applied {
+    /// The highest event id applied to sled; everything logged at or below
+    /// it is in sled's trees.
+    through: u64,
+    /// Threads in [`SledStore::wait_applied`]. `Condvar::notify_all` is a
+    /// `futex` call even with nobody waiting, which the applier made once
+    /// per group commit; it now signals only when someone waits (a
+    /// checkpoint, forget or sync, all rare).
+    waiters: u32,
 }
 
 fn io(e: impl std::fmt::Display) -> StoreError {
@@ -244,7 +257,10 @@ impl SledStore {
             data_file,
             count: AtomicU64::new(events.len() as u64),
             next_id: AtomicU64::new(last + 1),
-            applied: Mutex::new(last),
+            applied: Mutex::new(Applied {
+                through: last,
+                waiters: 0,
+            }),
             applied_cv: Condvar::new(),
             flush_lock: Mutex::new(()),
             path,
@@ -335,11 +351,13 @@ impl SledStore {
     fn wait_applied(&self, _wal: &Wal) -> Result<(), StoreError> {
         let logged = self.next_id.load(Ordering::Acquire) - 1;
         let mut applied = self.applied.lock().map_err(|_| StoreError::Closed)?;
-        while *applied < logged {
+        while applied.through < logged {
+            applied.waiters += 1;
             applied = self
                 .applied_cv
                 .wait(applied)
                 .map_err(|_| StoreError::Closed)?;
+            applied.waiters -= 1;
         }
         Ok(())
     }
@@ -457,23 +475,49 @@ impl Store for SledStore {
 
     fn apply(&self, logged: &Logged) -> Result<(), StoreError> {
         let result = (|| {
-            for (ids, records) in logged
-                .ids
-                .chunks(APPLY_CHUNK)
-                .zip(logged.records.chunks(APPLY_CHUNK))
-            {
-                let mut batch = sled::Batch::default();
-                let mut index = sled::Batch::default();
-                for (&id, bytes) in ids.iter().zip(records) {
-                    let (key, time) = index_entry(id, bytes)?;
-                    index.insert(key, &time);
-                    batch.insert(&event_key(id), bytes.as_slice());
+            // A group smaller than one sled batch goes key by key: every
+            // `apply_batch` rolls sled's log buffer, writing it out with a
+            // waiting `sync_file_range`, before and after the batch, on
+            // sled's I/O threads. Two batches per group made four such
+            // writes per group commit: measured at 64 clients, 4
+            // `sync_file_range` per `fdatasync` and ~30 µs of CPU per event
+            // on sled's I/O threads. The batch's atomicity buys nothing
+            // here: what sled holds of a group after a crash, whole or not,
+            // the log restores. A larger group (an import) still goes in
+            // batches of APPLY_CHUNK keys, whose writes are spread over
+            // 2·APPLY_CHUNK keys: key by key, sled's files grew faster
+            // there (memory bench, groups of 10 000: 53 against 45 MB per
+            // 100 000 events).
+            //
+            // Events first: a crash between the two leaves index entries
+            // missing (the log restores them), never an entry without its
+            // event.
+            if logged.ids.len() < APPLY_CHUNK {
+                for (&id, bytes) in logged.ids.iter().zip(&logged.records) {
+                    self.events
+                        .insert(event_key(id), bytes.as_slice())
+                        .map_err(io)?;
                 }
-                // Events first: a crash between the two leaves index entries
-                // missing (the log restores them), never an entry without its
-                // event.
-                self.events.apply_batch(batch).map_err(io)?;
-                self.by_type.apply_batch(index).map_err(io)?;
+                for (&id, bytes) in logged.ids.iter().zip(&logged.records) {
+                    let (key, time) = index_entry(id, bytes)?;
+                    self.by_type.insert(key, &time).map_err(io)?;
+                }
+            } else {
+                for (ids, records) in logged
+                    .ids
+                    .chunks(APPLY_CHUNK)
+                    .zip(logged.records.chunks(APPLY_CHUNK))
+                {
+                    let mut batch = sled::Batch::default();
+                    let mut index = sled::Batch::default();
+                    for (&id, bytes) in ids.iter().zip(records) {
+                        let (key, time) = index_entry(id, bytes)?;
+                        index.insert(key, &time);
+                        batch.insert(&event_key(id), bytes.as_slice());
+                    }
+                    self.events.apply_batch(batch).map_err(io)?;
+                    self.by_type.apply_batch(index).map_err(io)?;
+                }
             }
             self.count
                 .fetch_add(logged.ids.len() as u64, Ordering::AcqRel);
@@ -482,8 +526,10 @@ impl Store for SledStore {
         // Done with, even when it failed: nothing waits for it forever.
         if let Some(last) = logged.ids.last() {
             let mut applied = self.applied.lock().map_err(|_| StoreError::Closed)?;
-            *applied = (*applied).max(last.0);
-            self.applied_cv.notify_all();
+            applied.through = applied.through.max(last.0);
+            if applied.waiters > 0 {
+                self.applied_cv.notify_all();
+            }
         }
         result
     }
