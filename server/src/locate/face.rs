@@ -11,7 +11,7 @@ use nalgebra::{Matrix3, Rotation3, Unit, UnitQuaternion, Vector3};
 
 use super::PreparedModel;
 use super::cluster::Cluster;
-use super::scene::{NO_BLOB, Scene};
+use super::scene::Scene;
 use super::top::{
     FacesByCell, Frame, MIN_FACE_CELLS, MIN_SEED_VOXELS, Patch, Tops, UP_DEG, YAW_STEPS, cell_for,
     faces,
@@ -253,16 +253,7 @@ fn patches(scene: &Scene, band: f64) -> Vec<TiltedPatch> {
         if !mask.iter().any(|&m| m) {
             continue;
         }
-        let (labels, sizes) = scene.components(&mask);
-        let mut members: Vec<Vec<u32>> = sizes
-            .iter()
-            .map(|&s| Vec::with_capacity(s as usize))
-            .collect();
-        for (v, &l) in labels.iter().enumerate() {
-            if l != NO_BLOB {
-                members[l as usize].push(v as u32);
-            }
-        }
+        let members = scene.component_members(&mask);
         for m in members.iter().filter(|m| m.len() >= MIN_SEED_VOXELS) {
             let blob = scene.blob[m[0] as usize];
             let dir = dirs[blob as usize][k as usize];

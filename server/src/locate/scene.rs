@@ -531,6 +531,21 @@ impl Scene {
         (n, o)
     }
 
+    /// The voxels of each 26-connected component of `mask`, ascending.
+    pub(crate) fn component_members(&self, mask: &[bool]) -> Vec<Vec<u32>> {
+        let (labels, sizes) = self.components(mask);
+        let mut members: Vec<Vec<u32>> = sizes
+            .iter()
+            .map(|&s| Vec::with_capacity(s as usize))
+            .collect();
+        for (v, &l) in labels.iter().enumerate() {
+            if l != NO_BLOB {
+                members[l as usize].push(v as u32);
+            }
+        }
+        members
+    }
+
     /// 26-connected components of the voxels in `mask`.
     pub(crate) fn components(&self, mask: &[bool]) -> (Vec<u32>, Vec<u32>) {
         // Union-find over the masked voxels only (a plane's inliers are a

@@ -234,17 +234,8 @@ fn patches(scene: &Scene, frame: &Frame, band: f64) -> Vec<Patch> {
     let mask: Vec<bool> = (0..scene.pts.len())
         .map(|v| scene.blob[v] != NO_BLOB && Vector3::from(scene.nrm[v]).dot(&n) > up_cos)
         .collect();
-    let (labels, sizes) = scene.components(&mask);
+    let members = scene.component_members(&mask);
     let height = |v: usize| Vector3::from(scene.pts[v]).cast::<f64>().dot(&frame.n);
-    let mut members: Vec<Vec<u32>> = sizes
-        .iter()
-        .map(|&s| Vec::with_capacity(s as usize))
-        .collect();
-    for (v, &l) in labels.iter().enumerate() {
-        if l != NO_BLOB {
-            members[l as usize].push(v as u32);
-        }
-    }
     // (blob, height, size) of each up-facing patch, largest first; one per
     // height band of a blob.
     let mut seeds: Vec<(u32, f64, usize)> = members
