@@ -678,8 +678,16 @@ fn vote_and_cluster(
         expected_visible,
         per_blob,
     );
-    add_top_clusters(model, scene, scales, prior, expected_visible, &mut clusters);
-    add_face_clusters(model, scene, scales, prior, expected_visible, &mut clusters);
+    let tops_on = add_top_clusters(model, scene, scales, prior, expected_visible, &mut clusters);
+    add_face_clusters(
+        model,
+        scene,
+        scales,
+        prior,
+        tops_on,
+        expected_visible,
+        &mut clusters,
+    );
     voted.clusters = clusters.iter().flatten().map(Vec::len).sum();
     voted.cluster_ms = ms(t_cluster);
     Some((clusters, voted))
@@ -848,7 +856,8 @@ fn top_axes(model: &PreparedModel, resting: &RestingAxes) -> Vec<Unit<Vector3<f3
 /// Placements of the part's up-facing faces in its resting axes on the
 /// blobs' up-facing patches ([`top`]), a list of their own after the
 /// vote's, without what those hold already: a flat top the vote cannot
-/// see. At most [`TOP_PER_INSTANCE`] per part the blob could hold.
+/// see. At most [`TOP_PER_INSTANCE`] per part the blob could hold. The
+/// support normal they were placed on, if they were.
 fn add_top_clusters(
     model: &PreparedModel,
     scene: &Scene,
@@ -856,16 +865,14 @@ fn add_top_clusters(
     prior: &Prior,
     expected_visible: f32,
     clusters: &mut [BlobClusters],
-) {
-    let Some(n) = scene.support_normal else {
-        return;
-    };
+) -> Option<Unit<Vector3<f64>>> {
+    let n = scene.support_normal?;
     if prior.stable.is_some() || prior.resting.is_empty() {
-        return;
+        return None;
     }
     let axes = top_axes(model, &prior.resting);
     if axes.is_empty() {
-        return;
+        return None;
     }
     let n = Unit::new_normalize(Vector3::from(n).cast::<f64>());
     let tops = top::top_clusters(
@@ -879,6 +886,7 @@ fn add_top_clusters(
         scales.inlier,
     );
     push_new_lists(model, scene, expected_visible, clusters, tops);
+    Some(n)
 }
 
 /// Top-face placements refined per part a blob could hold.
@@ -919,7 +927,7 @@ fn push_new_lists(
 /// tilt ([`face`]), a list of their own after the others, without what
 /// those hold already: a plate leaning on another, or a face of a part
 /// jumbled in a bin, is one plane the vote cannot pin. Patches facing the
-/// support are left to the tops when those were placed. None in the
+/// support the tops were placed on (`tops_on`) are left to them. None in the
 /// prior's stable pose, which fixes the tilt. At most
 /// [`TOP_PER_INSTANCE`] per part the blob could hold.
 fn add_face_clusters(
@@ -927,6 +935,7 @@ fn add_face_clusters(
     scene: &Scene,
     scales: &Scales,
     prior: &Prior,
+    tops_on: Option<Unit<Vector3<f64>>>,
     expected_visible: f32,
     clusters: &mut [BlobClusters],
 ) {
@@ -934,16 +943,11 @@ fn add_face_clusters(
         return;
     }
     let axes = face::face_axes(model);
-    let tops_placed = !prior.resting.is_empty() && !top_axes(model, &prior.resting).is_empty();
-    let skip_up = scene
-        .support_normal
-        .filter(|_| tops_placed)
-        .map(|n| Unit::new_normalize(Vector3::from(n).cast::<f64>()));
     let found = face::face_clusters(
         model,
         scene,
         &axes,
-        skip_up,
+        tops_on,
         scales.pixel_angle,
         scales.voxel,
         scales.inlier,
